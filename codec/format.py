@@ -1,0 +1,65 @@
+"""The one place that owns the `.mwv` magic, format version and every on-wire enum.
+
+Values are explicit and never renumbered; new values are only ever added. The encoder writes
+the newest version; the decoder checks magic, major and minor separately (see docs/format.md).
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+MAGIC = b"MWV1"
+"""First 4 bytes of every `.mwv` stream."""
+
+VERSION_MAJOR = 1
+"""Incompatible changes bump the major version; a decoder rejects any other major."""
+
+VERSION_MINOR = 0
+"""Compatible additions bump the minor; a decoder rejects a minor newer than its own."""
+
+
+class ChunkType(IntEnum):
+    """Chunk type byte."""
+
+    HEADER = 1
+    CONNECTIVITY = 2
+    LF = 3
+    DETAIL = 4
+
+
+class Scheme(IntEnum):
+    """Temporal lifting scheme `[predict taps, update taps]`."""
+
+    S20 = 1  # [2,0]
+    S22 = 2  # [2,2]
+    S42 = 3  # [4,2]
+    S62 = 4  # [6,2]
+
+
+SCHEME_NAMES: dict[Scheme, str] = {
+    Scheme.S20: "2,0",
+    Scheme.S22: "2,2",
+    Scheme.S42: "4,2",
+    Scheme.S62: "6,2",
+}
+
+
+class SpatialMode(IntEnum):
+    """How quantized coefficients are predicted across the mesh before entropy coding."""
+
+    NONE = 0  # i.i.d. subband samples, as in the seed paper
+    PARALLELOGRAM = 1  # wavefront traversal, parallelogram / neighbour-mean prediction
+
+
+class TemporalMode(IntEnum):
+    """How an LF frame is predicted from the previous LF frame."""
+
+    NONE = 0
+    PREVIOUS = 1  # residual against the previous LF frame (after spatial prediction)
+
+
+class ConnectivityMethod(IntEnum):
+    """Connectivity chunk coding method."""
+
+    RAW = 0  # face sizes and indices as plain little-endian integers
+    ADJACENCY = 1  # adjacency-predicted, entropy-coded (codec/connectivity.py)
