@@ -1,0 +1,264 @@
+"""The `meshwave` console script: the codec commands plus `serve`, `upload` and `fetch`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+from urllib.parse import parse_qs, urlsplit, urlunsplit
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+
+
+def _bar(
+    desc: str, total: int, unit: str, quiet: bool
+) -> tuple[Callable[[int], None], Callable[[], None]]:
+    """A tqdm bar on stderr set to absolute positions; returns (set_position, close)."""
+    if quiet:
+        return (lambda _n: None), (lambda: None)
+    from tqdm import tqdm
+
+    scale = unit == "B"
+    bar = tqdm(
+        total=total,
+        desc=desc,
+        unit=unit,
+        unit_scale=scale,
+        unit_divisor=1024 if scale else 1000,
+        leave=False,
+        file=sys.stderr,
+        mininterval=0.1,
+    )
+
+    def update(n: int) -> None:
+        if n > bar.n:
+            bar.update(min(n, total) - bar.n)
+
+    return update, bar.close
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from service.server import run
+
+    data_dir = Path(args.data_dir) if args.data_dir else None
+    run(args.host, args.port, data_dir, args.workers)
+    return 0
+
+
+def _cmd_upload(args: argparse.Namespace) -> int:
+    from service.client import Client, expand_inputs
+
+    paths = expand_inputs(args.files)
+    server = args.server.rstrip("/")
+    with Client(server, api_key=args.api_key) as client:
+        total = sum(p.stat().st_size for p in paths) + (
+            Path(args.mesh).stat().st_size if args.mesh else 0
+        )
+        set_sent, close = _bar(f"upload {len(paths)} file(s)", total, "B", args.quiet)
+        try:
+            res = client.upload(
+                paths,
+                bpvf=args.bpvf,
+                kg=args.kg,
+                scheme=args.scheme,
+                levels=args.levels,
+                public=args.public,
+                mesh=args.mesh,
+                progress=lambda sent, _total: set_sent(sent),
+            )
+        finally:
+            close()
+        url = f"{server}/v1/animations/{res.id}"
+        out: dict[str, Any] = {"id": res.id, "url": url, "status_url": res.status_url}
+        if res.read_token:
+            out["read_token"] = res.read_token
+        if args.wait:
+            set_job, close = _bar("encode", 1000, "‰", args.quiet)
+            try:
+                st = client.wait(
+                    res.id, timeout=args.timeout, progress=lambda f: set_job(int(f * 1000))
+                )
+            finally:
+                close()
+            out["status"] = st
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"{res.id} {url}")
+    if res.read_token:
+        print(f"read token: {res.read_token}")
+    if args.wait:
+        st = out["status"]
+        parts = [f"{st.get('frames')} frames x {st.get('vertices')} vertices"]
+        if st.get("bytes") is not None:
+            parts.append(f"{st['bytes']} bytes")
+        if isinstance(st.get("bpvf"), int | float):
+            parts.append(f"{st['bpvf']:.3f} bpvf")
+        if isinstance(st.get("kg"), int | float):
+            parts.append(f"KG {st['kg']:.4f} %")
+        if st.get("levels") is not None:
+            parts.append(f"{st['levels']} levels")
+        print("done: " + ", ".join(parts))
+    return 0
+
+
+def split_animation_url(url: str) -> tuple[str, str, str | None]:
+    """`http://h:p/v1/animations/ID[/...][?token=T]` -> (base URL, ID, token or None)."""
+    parts = urlsplit(url)
+    marker = "/v1/animations/"
+    if parts.scheme not in ("http", "https") or marker not in parts.path:
+        raise ValueError(f"{url}: expected an animation URL like http://HOST/v1/animations/ID")
+    prefix, _, rest = parts.path.partition(marker)
+    animation_id = rest.split("/", 1)[0]
+    if not animation_id:
+        raise ValueError(f"{url}: no animation id after {marker}")
+    base = urlunsplit((parts.scheme, parts.netloc, prefix, "", ""))
+    token = parse_qs(parts.query).get("token", [None])[0]
+    return base, animation_id, token
+
+
+def _cmd_fetch(args: argparse.Namespace) -> int:
+    base, animation_id, url_token = split_animation_url(args.url)
+
+    from codec.coder import decode
+
+    from codec.io import write_animation
+    from service.client import Client, LevelTiming
+
+    token = args.token or url_token
+    t0 = time.perf_counter()
+    with Client(base, api_key=args.api_key) as client:
+        if args.progressive:
+            timings: list[LevelTiming] = []
+
+            def report(k: int, anim: Any) -> None:
+                t = timings[-1]
+                if not args.quiet:
+                    print(
+                        f"level {k}: {t.bytes} bytes, {anim.frames} frames decoded, "
+                        f"received at {t.received_s * 1e3:.1f} ms, decoded at "
+                        f"{t.decoded_s * 1e3:.1f} ms",
+                        file=sys.stderr,
+                    )
+
+            data = client.fetch_progressive(animation_id, report, token=token, timings=timings)
+            anim = decode(data)
+            first = timings[0].decoded_s if timings else float("nan")
+            summary = {
+                "levels": [
+                    {
+                        "level": t.level,
+                        "bytes": t.bytes,
+                        "frames": t.frames,
+                        "received_ms": round(t.received_s * 1e3, 2),
+                        "decoded_ms": round(t.decoded_s * 1e3, 2),
+                    }
+                    for t in timings
+                ],
+                "time_to_first_frame_ms": round(first * 1e3, 2),
+            }
+        else:
+            total = int(client.status(animation_id, token=token).get("bytes") or 0)
+            set_recv, close = _bar("fetch", total, "B", args.quiet or not total)
+            buf = bytearray()
+            try:
+                for chunk in client.iter_bitstream(animation_id, token=token):
+                    buf += chunk
+                    set_recv(len(buf))
+            finally:
+                close()
+            data = bytes(buf)
+            anim = decode(data)
+            summary = {}
+    write_animation(anim, args.output)
+    seconds = time.perf_counter() - t0
+    if args.json:
+        summary.update(
+            {
+                "output": str(args.output),
+                "bytes": len(data),
+                "frames": anim.frames,
+                "vertices": anim.vertices,
+                "seconds": round(seconds, 3),
+            }
+        )
+        print(json.dumps(summary, indent=2))
+        return 0
+    if args.progressive:
+        print(f"time to first decoded frame: {summary['time_to_first_frame_ms']:.1f} ms")
+    print(
+        f"{args.output}: {anim.frames} frames at {anim.fps:g} fps, {anim.vertices} vertices "
+        f"({len(data)} bytes fetched, {seconds:.2f} s)"
+    )
+    return 0
+
+
+def add_service_commands(sub: Any) -> None:
+    """Add serve, upload and fetch to the codec CLI's subparsers."""
+    p = sub.add_parser("serve", help="run the HTTP service (uvicorn)")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs API keys)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--data-dir", help="where animations are stored (default: MESHWAVE_DATA_DIR)")
+    p.add_argument("--workers", type=int, help="encode worker processes")
+    p.set_defaults(func=_cmd_serve)
+
+    server_default = os.environ.get("MESHWAVE_SERVER", DEFAULT_SERVER)
+    key_default = os.environ.get("MESHWAVE_API_KEY")
+
+    p = sub.add_parser("upload", help="upload frames to a server and queue an encode job")
+    p.add_argument("files", nargs="+", help="OBJ frames in order (a folder = its *.obj, sorted)")
+    p.add_argument(
+        "--server", default=server_default, help=f"server URL (default {server_default})"
+    )
+    rate = p.add_mutually_exclusive_group()
+    rate.add_argument("--bpvf", type=float, help="target bits per vertex per frame")
+    rate.add_argument("--kg", type=float, help="target KG error in percent")
+    p.add_argument("--scheme", help="lifting scheme: 2,0 | 2,2 | 4,2 | 6,2")
+    p.add_argument("--levels", type=int, help="temporal decomposition levels")
+    p.add_argument("--public", action="store_true", help="readable without a key or token")
+    p.add_argument("--mesh", help="connectivity file for .pc2/.mdd input")
+    p.add_argument("--api-key", default=key_default, help="API key (default: env MESHWAVE_API_KEY)")
+    p.add_argument("--wait", action="store_true", help="wait for the encode job to finish")
+    p.add_argument("--timeout", type=float, default=1800.0, help="--wait limit in seconds")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_upload)
+
+    p = sub.add_parser("fetch", help="download an animation from a server and decode it")
+    p.add_argument("url", help="the animation's URL, http://HOST/v1/animations/ID")
+    p.add_argument("output", help="folder of OBJ frames, .zip, .npz, .glb, .pc2, .mdd")
+    p.add_argument(
+        "--progressive",
+        action="store_true",
+        help="fetch level by level, decoding each prefix; report frames and timings",
+    )
+    p.add_argument("--token", help="read token of a private animation")
+    p.add_argument("--api-key", default=key_default, help="API key (default: env MESHWAVE_API_KEY)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_fetch)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full `meshwave` parser: codec commands plus service commands."""
+    from codec.cli import build_parser as codec_parser
+
+    parser, sub = codec_parser()
+    add_service_commands(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console-script entry point."""
+    from codec.cli import run
+
+    return run(build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

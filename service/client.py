@@ -1,0 +1,510 @@
+"""A small synchronous HTTP client for the meshwave service (httpx).
+
+    from service.client import Client
+    with Client("http://127.0.0.1:8000", api_key="...") as c:
+        up = c.upload(sorted(Path("frames").glob("*.obj")), kg=0.5)
+        c.wait(up.id, timeout=300)
+        data = c.fetch_progressive(up.id, lambda k, anim: print(k, anim.frames))
+
+Every failed request raises `ClientError` carrying the server's problem+json `detail`; transport
+failures (refused connection, timeouts) are wrapped in `ClientError` too (status 0).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import IO, TYPE_CHECKING, Any
+from urllib.parse import quote
+
+import httpx
+
+from codec.errors import MeshwaveError
+
+if TYPE_CHECKING:
+    from codec.animation import Animation
+
+#: Called with (bytes sent so far, total bytes) while an upload streams.
+UploadProgress = Callable[[int, int], None]
+#: Called with the job's progress in 0..1 while waiting.
+JobProgress = Callable[[float], None]
+#: Called with (level index, animation decoded from levels 0..k) as each level arrives.
+LevelCallback = Callable[[int, "Animation"], None]
+
+DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
+
+
+class ClientError(MeshwaveError):
+    """A request to the service failed; `detail` is the problem+json detail (or a summary)."""
+
+    def __init__(
+        self, status: int, detail: str, *, title: str | None = None, body: Any = None
+    ) -> None:
+        self.status = status
+        self.detail = detail
+        self.title = title
+        self.body = body
+        prefix = f"HTTP {status}" if status else "connection failed"
+        super().__init__(f"{prefix}: {detail}")
+
+
+@dataclass(frozen=True)
+class UploadResult:
+    """What `POST /v1/animations` answered (202)."""
+
+    id: str
+    status_url: str
+    read_token: str | None = None
+    raw: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LevelTiming:
+    """One level of a progressive fetch: sizes, decoded frames and times since the start."""
+
+    level: int
+    bytes: int
+    frames: int
+    received_s: float
+    decoded_s: float
+
+
+class _CountingReader:
+    """A binary file wrapper that reports how many bytes httpx has read from it so far."""
+
+    def __init__(self, fh: IO[bytes], on_read: Callable[[int], None]) -> None:
+        self._fh = fh
+        self._on_read = on_read
+        self.name = getattr(fh, "name", "upload")
+
+    def read(self, n: int = -1) -> bytes:
+        chunk = self._fh.read(n)
+        if chunk:
+            self._on_read(len(chunk))
+        return chunk
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        return self._fh.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def fileno(self) -> int:
+        return self._fh.fileno()
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def _problem(resp: httpx.Response) -> ClientError:
+    """A ClientError from an error response (problem+json when the server sent it)."""
+    body: Any = None
+    detail = resp.reason_phrase or "request failed"
+    title = None
+    try:
+        body = resp.json()
+    except ValueError:
+        text = resp.text.strip()
+        if text:
+            detail = text[:500]
+    if isinstance(body, dict):
+        title = body.get("title")
+        raw = body.get("detail", title or detail)
+        # FastAPI validation errors put a list in `detail`.
+        detail = raw if isinstance(raw, str) else str(raw)
+    return ClientError(resp.status_code, detail, title=title, body=body)
+
+
+class Client:
+    """Client of one meshwave server (`base_url` like `http://127.0.0.1:8000`)."""
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
+        *,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.api_key = api_key
+        headers = {"User-Agent": "meshwave-client/0.1"}
+        if api_key:
+            headers["Authorization"] = f"Bearer {api_key}"
+        self._http = httpx.Client(
+            base_url=self.base_url, headers=headers, timeout=timeout, transport=transport
+        )
+
+    # -- plumbing -------------------------------------------------------------------------
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    @staticmethod
+    def _path(animation_id: str, *rest: str) -> str:
+        return "/".join(["/v1/animations", quote(animation_id, safe=""), *rest])
+
+    @staticmethod
+    def _read_params(token: str | None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Query parameters of a read request (the read token travels as `token`)."""
+        params = dict(extra or {})
+        if token:
+            params["token"] = token
+        return params
+
+    def _request(self, method: str, url: str, **kw: Any) -> httpx.Response:
+        try:
+            resp = self._http.request(method, url, **kw)
+        except httpx.TransportError as exc:
+            raise ClientError(0, f"{method} {self.base_url}{url}: {exc}") from exc
+        if resp.status_code >= 400:
+            raise _problem(resp)
+        return resp
+
+    def _json(self, method: str, url: str, **kw: Any) -> Any:
+        resp = self._request(method, url, **kw)
+        try:
+            return resp.json()
+        except ValueError as exc:
+            raise ClientError(resp.status_code, f"{url}: the server sent invalid JSON") from exc
+
+    # -- API ------------------------------------------------------------------------------
+
+    def health(self) -> dict[str, Any]:
+        """`GET /healthz`."""
+        out: dict[str, Any] = self._json("GET", "/healthz")
+        return out
+
+    def upload(
+        self,
+        paths: Sequence[str | os.PathLike[str]],
+        *,
+        bpvf: float | None = None,
+        kg: float | None = None,
+        scheme: str | None = None,
+        levels: int | None = None,
+        public: bool = False,
+        mesh: str | os.PathLike[str] | None = None,
+        progress: UploadProgress | None = None,
+    ) -> UploadResult:
+        """Upload animation frames (one `file` part per path, in order), streamed from disk.
+
+        Returns once the server has queued the encode job (202); see `wait`.
+        """
+        if not paths:
+            raise ValueError("upload: no files given")
+        if bpvf is not None and kg is not None:
+            raise ValueError("upload: give --bpvf or --kg, not both")
+        all_paths = [Path(p) for p in paths] + ([Path(mesh)] if mesh is not None else [])
+        total = sum(p.stat().st_size for p in all_paths)  # raises a clean OSError if missing
+        sent = 0
+
+        def on_read(n: int) -> None:
+            nonlocal sent
+            sent = min(total, sent + n)
+            if progress is not None:
+                progress(sent, total)
+
+        data: dict[str, str] = {}
+        if bpvf is not None:
+            data["bpvf"] = repr(float(bpvf))
+        if kg is not None:
+            data["kg"] = repr(float(kg))
+        if scheme is not None:
+            data["scheme"] = scheme
+        if levels is not None:
+            data["levels"] = str(int(levels))
+        if public:
+            data["public"] = "true"
+
+        handles: list[IO[bytes]] = []
+        try:
+            files: list[tuple[str, tuple[str, Any, str]]] = []
+            for p in paths:
+                fh: IO[bytes] = open(p, "rb")  # noqa: SIM115 - closed below
+                handles.append(fh)
+                files.append(("file", (Path(p).name, _CountingReader(fh, on_read), _ctype(p))))
+            if mesh is not None:
+                fh = open(mesh, "rb")  # noqa: SIM115
+                handles.append(fh)
+                files.append(
+                    ("mesh", (Path(mesh).name, _CountingReader(fh, on_read), _ctype(mesh)))
+                )
+            body = self._json("POST", "/v1/animations", data=data, files=files)
+        finally:
+            for fh in handles:
+                fh.close()
+        if progress is not None:
+            progress(total, total)
+        if not isinstance(body, dict) or "id" not in body:
+            raise ClientError(202, f"unexpected upload answer: {body!r}", body=body)
+        return UploadResult(
+            id=str(body["id"]),
+            status_url=str(body.get("status_url", self._path(str(body["id"])))),
+            read_token=body.get("read_token"),
+            raw=body,
+        )
+
+    def status(self, animation_id: str, *, token: str | None = None) -> dict[str, Any]:
+        """`GET /v1/animations/{id}`: status, progress, error and (when done) the stream facts."""
+        out: dict[str, Any] = self._json(
+            "GET", self._path(animation_id), params=self._read_params(token)
+        )
+        return out
+
+    def wait(
+        self,
+        animation_id: str,
+        *,
+        timeout: float = 600.0,
+        progress: JobProgress | None = None,
+        interval: float = 0.1,
+        token: str | None = None,
+    ) -> dict[str, Any]:
+        """Poll the status until the job is done; raise ClientError if it failed or timed out."""
+        deadline = time.monotonic() + timeout
+        delay = interval
+        while True:
+            st = self.status(animation_id, token=token)
+            state = st.get("status")
+            if progress is not None and isinstance(st.get("progress"), int | float):
+                progress(float(st["progress"]))
+            if state == "done":
+                if progress is not None:
+                    progress(1.0)
+                return st
+            if state == "failed":
+                raise ClientError(
+                    422, f"encode job {animation_id} failed: {st.get('error')}", body=st
+                )
+            if time.monotonic() + delay > deadline:
+                raise ClientError(
+                    408, f"encode job {animation_id} still {state} after {timeout:g} s", body=st
+                )
+            time.sleep(delay)
+            delay = min(1.0, delay * 1.5)
+
+    def manifest(self, animation_id: str, *, token: str | None = None) -> dict[str, Any]:
+        """`GET /v1/animations/{id}/manifest`: fps, frames and the levels' byte ranges."""
+        out: dict[str, Any] = self._json(
+            "GET", self._path(animation_id, "manifest"), params=self._read_params(token)
+        )
+        return out
+
+    def fetch_level(self, animation_id: str, k: int, *, token: str | None = None) -> bytes:
+        """The bytes of level `k` (level 0 = header + connectivity + LF frames)."""
+        resp = self._request(
+            "GET", self._path(animation_id, "levels", str(int(k))), params=self._read_params(token)
+        )
+        return resp.content
+
+    def fetch_progressive(
+        self,
+        animation_id: str,
+        on_level: LevelCallback | None = None,
+        *,
+        token: str | None = None,
+        timings: list[LevelTiming] | None = None,
+    ) -> bytes:
+        """Fetch level after level, decode each prefix as it completes, call `on_level(k, anim)`.
+
+        Returns the whole stream. If `timings` is a list, one LevelTiming per level is appended.
+        """
+        from codec.coder import decode
+
+        t0 = time.perf_counter()
+        levels = _levels(self.manifest(animation_id, token=token))
+        buf = bytearray()
+        for k, lev in enumerate(levels):
+            chunk = self.fetch_level(animation_id, k, token=token)
+            if len(chunk) != lev["length"] or len(buf) != lev["offset"]:
+                raise ClientError(
+                    200,
+                    f"level {k}: got {len(chunk)} bytes at offset {len(buf)}, manifest says "
+                    f"{lev['length']} at {lev['offset']}",
+                )
+            buf += chunk
+            t_recv = time.perf_counter() - t0
+            anim = decode(bytes(buf), levels=k)
+            if timings is not None:
+                timings.append(
+                    LevelTiming(k, len(chunk), anim.frames, t_recv, time.perf_counter() - t0)
+                )
+            if on_level is not None:
+                on_level(k, anim)
+        return bytes(buf)
+
+    def iter_bitstream(
+        self,
+        animation_id: str,
+        *,
+        token: str | None = None,
+        start: int = 0,
+        end: int | None = None,
+        chunk_size: int = 64 * 1024,
+    ) -> Iterator[bytes]:
+        """Stream `GET /bitstream` (optionally the byte range start..end-1) chunk by chunk."""
+        headers = {}
+        if start or end is not None:
+            headers["Range"] = f"bytes={start}-" + ("" if end is None else str(end - 1))
+        url = self._path(animation_id, "bitstream")
+        try:
+            with self._http.stream(
+                "GET", url, params=self._read_params(token), headers=headers
+            ) as resp:
+                if resp.status_code >= 400:
+                    resp.read()
+                    raise _problem(resp)
+                if headers and resp.status_code != 206:
+                    raise ClientError(resp.status_code, "the server ignored the Range header")
+                yield from resp.iter_bytes(chunk_size)
+        except httpx.TransportError as exc:
+            raise ClientError(0, f"GET {self.base_url}{url}: {exc}") from exc
+
+    def bitstream(
+        self,
+        animation_id: str,
+        on_level: LevelCallback | None = None,
+        *,
+        token: str | None = None,
+        timings: list[LevelTiming] | None = None,
+    ) -> bytes:
+        """Download the whole stream in one request, reading the body incrementally.
+
+        With `on_level`, each level is decoded (prefix 0..k) as soon as its last byte has
+        arrived, while the rest is still downloading; `timings` collects LevelTiming rows.
+        """
+        ends: list[int] = []
+        if on_level is not None or timings is not None:
+            ends = [
+                lev["offset"] + lev["length"]
+                for lev in _levels(self.manifest(animation_id, token=token))
+            ]
+        t0 = time.perf_counter()
+        buf = bytearray()
+        k = 0
+        for chunk in self.iter_bitstream(animation_id, token=token):
+            buf += chunk
+            while k < len(ends) and len(buf) >= ends[k]:
+                self._decoded_level(buf, ends, k, t0, on_level, timings)
+                k += 1
+        if ends and len(buf) != ends[-1]:
+            raise ClientError(200, f"bitstream is {len(buf)} bytes, manifest says {ends[-1]}")
+        return bytes(buf)
+
+    @staticmethod
+    def _decoded_level(
+        buf: bytearray,
+        ends: list[int],
+        k: int,
+        t0: float,
+        on_level: LevelCallback | None,
+        timings: list[LevelTiming] | None,
+    ) -> None:
+        from codec.coder import decode
+
+        t_recv = time.perf_counter() - t0
+        anim = decode(bytes(buf[: ends[k]]), levels=k)
+        if timings is not None:
+            size = ends[k] - (ends[k - 1] if k else 0)
+            timings.append(LevelTiming(k, size, anim.frames, t_recv, time.perf_counter() - t0))
+        if on_level is not None:
+            on_level(k, anim)
+
+    def decoded(
+        self,
+        animation_id: str,
+        *,
+        levels: int | None = None,
+        format: str = "glb",
+        token: str | None = None,
+    ) -> bytes:
+        """`GET /v1/animations/{id}/decoded?levels=k&format=glb|obj|pc2`."""
+        extra: dict[str, Any] = {"format": format}
+        if levels is not None:
+            extra["levels"] = int(levels)
+        resp = self._request(
+            "GET", self._path(animation_id, "decoded"), params=self._read_params(token, extra)
+        )
+        return resp.content
+
+    def delete(self, animation_id: str) -> None:
+        """`DELETE /v1/animations/{id}`."""
+        self._request("DELETE", self._path(animation_id))
+
+    def list(self) -> list[dict[str, Any]]:
+        """`GET /v1/animations`: the animations visible to this API key."""
+        body = self._json("GET", "/v1/animations")
+        if isinstance(body, dict):
+            for key in ("items", "animations", "data"):
+                if isinstance(body.get(key), list):
+                    return list(body[key])
+        if isinstance(body, list):
+            return body
+        raise ClientError(200, f"unexpected list answer: {body!r}", body=body)
+
+
+def _levels(manifest: dict[str, Any]) -> list[dict[str, int]]:
+    """The manifest's levels, checked to tile the stream contiguously from byte 0."""
+    levels = manifest.get("levels")
+    if not isinstance(levels, list) or not levels:
+        raise ClientError(200, f"manifest without levels: {manifest!r}", body=manifest)
+    out: list[dict[str, int]] = []
+    pos = 0
+    for k, lev in enumerate(levels):
+        try:
+            off, length = int(lev["offset"]), int(lev["length"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ClientError(200, f"manifest level {k} malformed: {lev!r}") from exc
+        if off != pos or length <= 0:
+            raise ClientError(200, f"manifest level {k} does not start at byte {pos}: {lev!r}")
+        out.append({"offset": off, "length": length, "frames": int(lev.get("frames", 0))})
+        pos += length
+    return out
+
+
+def _ctype(path: str | os.PathLike[str]) -> str:
+    ext = Path(path).suffix.lower()
+    return {
+        ".obj": "model/obj",
+        ".glb": "model/gltf-binary",
+        ".gltf": "model/gltf+json",
+        ".zip": "application/zip",
+    }.get(ext, "application/octet-stream")
+
+
+def expand_inputs(items: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """Paths to upload: files as given; a folder becomes its OBJ frames in natural order."""
+    out: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            frames = sorted((f for f in p.iterdir() if f.suffix.lower() == ".obj"), key=natural_key)
+            if not frames:
+                raise ValueError(f"{p}: folder holds no .obj files")
+            out.extend(frames)
+        else:
+            out.append(p)
+    return out
+
+
+def natural_key(path: Path) -> list[Any]:
+    """Sort key ordering `2.obj` before `10.obj` (like `sort -V`)."""
+    import re
+
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
