@@ -1,0 +1,217 @@
+"""OBJ sequences: a folder, a .zip or a list of OBJ files, one frame per file, natural order."""
+
+from __future__ import annotations
+
+import re
+import zipfile
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from codec.animation import Animation, Faces
+from codec.errors import InputError
+from codec.io.limits import DEFAULT_LIMITS, Limits
+from codec.io.obj import ObjMesh, format_faces, format_uvs, format_vertices, parse_obj
+from codec.io.zip_archive import open_zip, read_entry
+
+DEFAULT_FPS = 30.0
+"""Frame rate given to OBJ sequences, which store none, unless the caller passes `fps`."""
+
+_DIGITS = re.compile(r"(\d+)")
+
+
+def natural_key(name: str) -> tuple[tuple[int, int | str], ...]:
+    """Sort key putting `frame2` before `frame10` (digit runs compare as numbers)."""
+    parts = _DIGITS.split(name)
+    key: list[tuple[int, int | str]] = []
+    for i, part in enumerate(parts):
+        key.append((1, int(part)) if i % 2 else (0, part.lower()))
+    return (*key, (2, name))
+
+
+def _first_face_difference(a: Faces, b: Faces) -> str:
+    off_a, off_b = a.offsets, b.offsets
+    n = min(a.count, b.count)
+    same_size = a.sizes[:n] == b.sizes[:n]
+    if not same_size.all():
+        i = int(np.argmin(same_size))
+        return f"face {i} has {int(b.sizes[i])} corners, {int(a.sizes[i])} in the first frame"
+    m = int(off_a[n])
+    diff = np.flatnonzero(a.indices[:m] != b.indices[:m])
+    if len(diff):
+        i = int(np.searchsorted(off_a, diff[0], side="right") - 1)
+        fa = (a.indices[off_a[i] : off_a[i + 1]] + 1).tolist()
+        fb = (b.indices[off_b[i] : off_b[i + 1]] + 1).tolist()
+        return f"face {i} is {fb}, {fa} in the first frame (1-based)"
+    return f"{b.count} faces, {a.count} in the first frame"
+
+
+def read_obj_stream(
+    frames: Iterable[tuple[str, Callable[[], bytes]]],
+    count: int,
+    *,
+    fps: float | None = None,
+    name: str = "",
+    limits: Limits = DEFAULT_LIMITS,
+) -> Animation:
+    """Build an animation from `count` (frame name, loader) pairs already in frame order.
+
+    Every frame must have the first frame's vertex count and faces (the error names the first
+    frame that differs); UVs are taken from the first frame. Positions are float32 `(T, V, 3)`.
+    """
+    if count < 1:
+        raise InputError(f"{name or 'OBJ sequence'}: no .obj frames found")
+    if count > limits.max_frames:
+        raise InputError(f"{name}: {count} frames exceeds the limit of {limits.max_frames}")
+    first: ObjMesh | None = None
+    positions: np.ndarray | None = None
+    first_name = ""
+    for t, (frame_name, load) in enumerate(frames):
+        data = load()
+        if first is None:
+            first = parse_obj(data, frame_name)
+            first_name = frame_name
+            nbytes = count * first.positions.shape[0] * 12
+            if nbytes > limits.max_position_bytes:
+                raise InputError(f"{name}: {count} frames x {len(first.positions)} vertices "
+                                 f"exceeds the limit of {limits.max_position_bytes} bytes")
+            positions = np.empty((count, len(first.positions), 3), dtype=np.float32)
+            positions[0] = first.positions
+            continue
+        assert positions is not None
+        mesh = parse_obj(data, frame_name, want_uvs=False, same_faces_as=first.face_block)
+        if len(mesh.positions) != positions.shape[1]:
+            raise InputError(
+                f"{frame_name}: frame {t} has {len(mesh.positions)} vertices, "
+                f"{positions.shape[1]} in the first frame ({first_name})"
+            )
+        if mesh.face_block != first.face_block and mesh.faces != first.faces:
+            raise InputError(
+                f"{frame_name}: frame {t} has different faces from the first frame "
+                f"({first_name}): {_first_face_difference(first.faces, mesh.faces)}"
+            )
+        positions[t] = mesh.positions
+    if first is None or positions is None:
+        raise InputError(f"{name or 'OBJ sequence'}: no .obj frames found")
+    anim = Animation(
+        positions=positions,
+        faces=first.faces,
+        fps=float(fps) if fps is not None else DEFAULT_FPS,
+        uvs=None if first.uvs is None else first.uvs.astype(np.float32),
+        uv_indices=first.uv_indices,
+        name=name,
+    )
+    anim.validate(name or first_name)
+    return anim
+
+
+def _loader(path: Path, limits: Limits) -> Callable[[], bytes]:
+    def load() -> bytes:
+        try:
+            size = path.stat().st_size
+            if size > limits.max_file_bytes:
+                raise InputError(f"{path}: {size} bytes exceeds the limit of "
+                                 f"{limits.max_file_bytes} bytes")
+            return path.read_bytes()
+        except OSError as e:
+            raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
+
+    return load
+
+
+def read_obj_frames(
+    paths: Sequence[str | Path], *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS
+) -> Animation:
+    """Several OBJ files (e.g. uploaded), one frame each, sorted naturally by file name."""
+    ps = [Path(p) for p in paths]
+    names = [p.name for p in ps]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise InputError(f"{dup}: two frames have the same file name")
+    ps.sort(key=lambda p: natural_key(p.name))
+    name = ps[0].parent.name if ps else ""
+    return read_obj_stream(
+        ((str(p), _loader(p, limits)) for p in ps), len(ps), fps=fps, name=name, limits=limits
+    )
+
+
+def read_obj_folder(
+    folder: str | Path, *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS
+) -> Animation:
+    """Every `*.obj` file directly inside `folder`, natural order (other files ignored)."""
+    d = Path(folder)
+    try:
+        ps = [p for p in d.iterdir() if p.suffix.lower() == ".obj" and p.is_file()]
+    except OSError as e:
+        raise InputError(f"{d}: cannot list folder ({e.strerror or e})") from None
+    if not ps:
+        raise InputError(f"{d}: no .obj files in this folder")
+    anim = read_obj_frames(ps, fps=fps, limits=limits)
+    anim.name = d.resolve().name
+    return anim
+
+
+def read_obj_zip(
+    path: str | Path, *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS
+) -> Animation:
+    """Every `.obj` entry of a zip archive, natural order of entry paths (see `open_zip`)."""
+    p = Path(path)
+    with open_zip(p, limits) as zf:
+        infos = [
+            i for i in zf.infolist()
+            if not i.is_dir() and i.filename.lower().endswith(".obj")
+            and not i.filename.startswith("__MACOSX/")
+        ]
+        if not infos:
+            raise InputError(f"{p}: no .obj entries in this archive")
+        infos.sort(key=lambda i: natural_key(i.filename))
+
+        def loader(info: zipfile.ZipInfo) -> Callable[[], bytes]:
+            return lambda: read_entry(zf, info, p)
+
+        return read_obj_stream(
+            ((f"{p}:{i.filename}", loader(i)) for i in infos),
+            len(infos), fps=fps, name=p.stem, limits=limits,
+        )
+
+
+def frame_names(count: int, stem: str = "frame") -> list[str]:
+    """`stem_0001.obj` ... (zero-padded to at least 4 digits, 1-based)."""
+    width = max(4, len(str(count)))
+    return [f"{stem}_{k + 1:0{width}d}.obj" for k in range(count)]
+
+
+def obj_frame_bytes(anim: Animation) -> Iterable[bytes]:
+    """The text of each frame's OBJ file (faces and UVs formatted once)."""
+    has_uv = anim.uvs is not None and anim.uv_indices is not None
+    tail = (format_uvs(anim.uvs) if has_uv else b"") + format_faces(  # type: ignore[arg-type]
+        anim.faces, anim.uv_indices if has_uv else None
+    )
+    pos = np.asarray(anim.positions)
+    for t in range(anim.frames):
+        yield format_vertices(pos[t]) + tail
+
+
+def write_obj_folder(anim: Animation, folder: str | Path) -> None:
+    """Write one `frame_NNNN.obj` per frame into `folder` (created if needed).
+
+    Refuses a folder that already holds other `.obj` files, which would mix into the sequence.
+    """
+    d = Path(folder)
+    d.mkdir(parents=True, exist_ok=True)
+    names = frame_names(anim.frames)
+    ours = set(names)
+    others = sorted(p.name for p in d.glob("*.obj") if p.name not in ours)
+    if others:
+        raise InputError(f"{d}: folder already holds other .obj files ({others[0]}, ...)")
+    for name, text in zip(names, obj_frame_bytes(anim), strict=True):
+        (d / name).write_bytes(text)
+
+
+def write_obj_zip(anim: Animation, path: str | Path) -> None:
+    """Write a zip archive of `frame_NNNN.obj` entries (deflate-compressed)."""
+    names = frame_names(anim.frames)
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=6) as zf:
+        for name, text in zip(names, obj_frame_bytes(anim), strict=True):
+            zf.writestr(name, text)
