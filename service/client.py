@@ -432,12 +432,15 @@ class Client:
         *,
         levels: int | None = None,
         format: str = "glb",
+        full_rate: bool = False,
         token: str | None = None,
     ) -> bytes:
-        """`GET /v1/animations/{id}/decoded?levels=k&format=glb|obj|pc2`."""
+        """`GET /v1/animations/{id}/decoded?levels=k&format=glb|obj|pc2` (obj comes as a zip)."""
         extra: dict[str, Any] = {"format": format}
         if levels is not None:
             extra["levels"] = int(levels)
+        if full_rate:
+            extra["full_rate"] = "true"
         resp = self._request(
             "GET", self._path(animation_id, "decoded"), params=self._read_params(token, extra)
         )

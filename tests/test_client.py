@@ -178,7 +178,7 @@ def test_public_upload_readable_anonymously_and_decoded_formats(
         obj = anon.decoded(up.id, levels=0, format="obj")
         pc2 = anon.decoded(up.id, format="pc2")
         glb = anon.decoded(up.id, format="glb")
-    assert obj and pc2.startswith(b"POINTCACHE2\0") and glb[:4] == b"glTF"
+    assert obj[:2] == b"PK" and pc2.startswith(b"POINTCACHE2\0") and glb[:4] == b"glTF"
 
 
 def test_errors_carry_problem_detail(server: Server, frames: tuple[list[Path], np.ndarray]) -> None:
