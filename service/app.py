@@ -1,0 +1,138 @@
+"""The FastAPI application factory (importing this module has no side effects)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.utils import get_openapi
+from fastapi.routing import APIRoute
+
+from service import problems
+from service.auth import KeyRing, TokenSigner, load_secret
+from service.deps import Services
+from service.jobs.runner import LocalProcessRunner, upload_prefix
+from service.routers import animations, health, streams
+from service.settings import Settings
+from service.storage.blobs import LocalBlobStore
+from service.storage.meta import SQLiteMetadataStore
+
+log = logging.getLogger("meshwave.service")
+
+API_VERSION = "1.0.0"
+
+
+def operation_id(route: APIRoute) -> str:
+    """Stable operation ids: `<tag>-<function name>`."""
+    return f"{route.tags[0]}-{route.name}" if route.tags else route.name
+
+
+def start_services(settings: Settings) -> Services:
+    """Open storage, recover interrupted jobs and start the job runner."""
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    blobs = LocalBlobStore(settings.data_dir / "blobs")
+    blobs.init()
+    store = SQLiteMetadataStore(settings.database_path)
+    store.init()
+    requeued, failed = store.recover(settings.max_attempts)
+    for anim_id in failed:
+        blobs.delete_prefix(upload_prefix(anim_id))
+    if requeued or failed:
+        log.warning(
+            "recovered after a restart: %d job(s) re-queued, %d marked failed",
+            len(requeued), len(failed),
+        )  # fmt: skip
+    runner = LocalProcessRunner(store, blobs, settings.workers, settings.job_timeout_s)
+    runner.start()
+    return Services(
+        settings=settings,
+        store=store,
+        blobs=blobs,
+        runner=runner,
+        keys=KeyRing(settings),
+        tokens=TokenSigner(load_secret(settings), settings.token_ttl_s),
+    )
+
+
+def stop_services(services: Services) -> None:
+    services.runner.stop()
+    close = getattr(services.store, "close", None)
+    if close is not None:
+        close()
+
+
+def _problem_openapi(schema: dict[str, Any]) -> dict[str, Any]:
+    """Document validation errors as problem+json like every other error."""
+    comps = schema.setdefault("components", {}).setdefault("schemas", {})
+    comps["Problem"] = problems.Problem.model_json_schema(
+        ref_template="#/components/schemas/{model}"
+    )
+    comps.pop("HTTPValidationError", None)
+    comps.pop("ValidationError", None)
+    for path in schema.get("paths", {}).values():
+        for op in path.values():
+            resp = op.get("responses", {})
+            if "422" in resp:
+                resp["422"] = {
+                    "description": "Unprocessable Content",
+                    "content": {
+                        problems.PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}
+                    },
+                }
+    return schema
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app; storage and workers start in its lifespan, not here."""
+    settings = settings if settings is not None else Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        services = start_services(settings)
+        app.state.services = services
+        try:
+            yield
+        finally:
+            app.state.services = None
+            stop_services(services)
+
+    app = FastAPI(
+        title="meshwave",
+        version=API_VERSION,
+        description="Upload mesh animations, encode them in worker processes and stream them "
+        "progressively: the coarse low-frame-rate level first, then each detail level.",
+        generate_unique_id_function=operation_id,
+        lifespan=lifespan,
+    )
+    app.state.services = None
+    problems.install(app)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "Range", "If-None-Match", "If-Range", "Content-Type"],
+            expose_headers=["ETag", "Content-Range", "Content-Length", "Accept-Ranges"],
+        )
+    app.include_router(health.router)
+    app.include_router(animations.router)
+    app.include_router(streams.router)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            app.openapi_schema = _problem_openapi(
+                get_openapi(
+                    title=app.title,
+                    version=app.version,
+                    description=app.description,
+                    routes=app.routes,
+                )
+            )
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app

@@ -1,0 +1,281 @@
+"""The job runner: one supervised worker process per job, at most `workers` at a time.
+
+The metadata store is the queue (so queued jobs survive restarts); a supervisor thread claims
+queued jobs, starts a process for each, relays its progress to the store, enforces the time
+limit and turns a worker that died into a failed job with the reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
+from pathlib import Path
+from typing import Any, Protocol
+
+from service.storage.blobs import BlobStore
+from service.storage.meta import AnimationRecord, MetadataStore
+
+log = logging.getLogger("meshwave.jobs")
+
+
+class JobRunner(Protocol):
+    """What the HTTP layer needs from a job engine."""
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def wake(self) -> None:
+        """A job was queued: look for work now."""
+        ...
+
+    def cancel(self, anim_id: str) -> None:
+        """Stop the job of `anim_id` if it is running (its record is being deleted)."""
+        ...
+
+    def usable(self) -> bool: ...
+
+
+def stream_key(anim_id: str) -> str:
+    return f"animations/{anim_id}/stream.mwv"
+
+
+def upload_prefix(anim_id: str) -> str:
+    return f"animations/{anim_id}/upload"
+
+
+@dataclass
+class _Running:
+    rec: AnimationRecord
+    proc: BaseProcess
+    conn: Connection
+    out: str
+    deadline: float
+    outcome: tuple[str, Any] | None = None
+    last_progress: float = 0.0
+    last_write: float = field(default_factory=time.monotonic)
+    cancelled: bool = False
+
+
+def _context() -> Any:
+    try:
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["service.jobs.worker", "codec.coder", "codec.io"])
+        return ctx
+    except ValueError:  # no forkserver on this platform
+        return mp.get_context("spawn")
+
+
+def _signal_name(code: int) -> str:
+    try:
+        return signal.Signals(-code).name
+    except ValueError:
+        return f"signal {-code}"
+
+
+class LocalProcessRunner:
+    """Runs jobs in local worker processes (forkserver, else spawn)."""
+
+    def __init__(
+        self, store: MetadataStore, blobs: BlobStore, workers: int, timeout_s: float
+    ) -> None:
+        self.store = store
+        self.blobs = blobs
+        self.workers = workers
+        self.timeout_s = timeout_s
+        self._ctx = _context()
+        self._running: dict[str, _Running] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._wake_r, self._wake_w = mp.Pipe(duplex=False)
+        self._thread: threading.Thread | None = None
+        self._cancel: set[str] = set()
+
+    # -- public interface -------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._loop, name="meshwave-jobs", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the supervisor and its workers; their jobs stay `running` for `recover`."""
+        self._stop.set()
+        self.wake()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+        with self._lock:
+            running = list(self._running.values())
+            self._running.clear()
+        for r in running:
+            self._kill(r.proc)
+
+    def wake(self) -> None:
+        try:
+            self._wake_w.send_bytes(b"x")
+        except OSError:
+            pass
+
+    def cancel(self, anim_id: str) -> None:
+        with self._lock:
+            self._cancel.add(anim_id)
+        self.wake()
+
+    def usable(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- supervisor -------------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._step()
+            except Exception:  # keep supervising whatever happens
+                log.exception("job supervisor step failed")
+                time.sleep(0.5)
+
+    def _step(self) -> None:
+        self._fill()
+        with self._lock:
+            running = list(self._running.values())
+        objs: list[Any] = [self._wake_r]
+        for r in running:
+            objs.append(r.conn)
+            objs.append(r.proc.sentinel)
+        ready = wait(objs, timeout=0.5)
+        if self._wake_r in ready:
+            while self._wake_r.poll():
+                self._wake_r.recv_bytes()
+        for r in running:
+            self._drain(r)
+        self._handle_cancel()
+        now = time.monotonic()
+        for r in running:
+            if not r.proc.is_alive() or r.outcome is not None:
+                r.proc.join(timeout=5)
+                self._drain(r)
+                self._finish(r)
+            elif now > r.deadline:
+                self._kill(r.proc)
+                self._drain(r)
+                r.outcome = (
+                    "failed",
+                    f"stopped: the job ran longer than the time limit of {self.timeout_s:g} s",
+                )
+                self._finish(r)
+
+    def _fill(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                if len(self._running) >= self.workers:
+                    return
+            rec = self.store.claim_next()
+            if rec is None:
+                return
+            try:
+                self._launch(rec)
+            except Exception as exc:
+                log.exception("could not start a worker for %s", rec.id)
+                self.store.fail(rec.id, f"could not start a worker process: {exc}")
+
+    def _launch(self, rec: AnimationRecord) -> None:
+        from service.jobs.worker import job_main
+
+        frames = [self.blobs.local_path(i["key"]) for i in rec.inputs if i["role"] == "frame"]
+        mesh = [self.blobs.local_path(i["key"]) for i in rec.inputs if i["role"] == "mesh"]
+        missing = [p.name for p in frames + mesh if not p.exists()]
+        if missing:
+            self.store.fail(rec.id, f"the uploaded file {missing[0]} is missing from storage")
+            return
+        out = self.blobs.scratch_dir() / f"{rec.id}-{rec.attempts}.mwv"
+        spec = {
+            "frames": [str(p) for p in frames],
+            "mesh": str(mesh[0]) if mesh else None,
+            "params": rec.params,
+            "out": str(out),
+            "upload_dir": str(self.blobs.local_path(upload_prefix(rec.id))),
+        }
+        parent, child = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(
+            target=job_main, args=(child, spec), name=f"meshwave-job-{rec.id}", daemon=True
+        )
+        proc.start()
+        child.close()
+        self.store.set_worker(rec.id, proc.pid)
+        log.info("job %s started in worker pid %s (attempt %d)", rec.id, proc.pid, rec.attempts)
+        with self._lock:
+            self._running[rec.id] = _Running(
+                rec, proc, parent, str(out), time.monotonic() + self.timeout_s
+            )
+
+    def _drain(self, r: _Running) -> None:
+        try:
+            while r.conn.poll():
+                msg = r.conn.recv()
+                if msg[0] == "progress":
+                    self._progress(r, float(msg[1]))
+                else:
+                    r.outcome = (str(msg[0]), msg[1])
+        except (EOFError, OSError):
+            pass
+
+    def _progress(self, r: _Running, p: float) -> None:
+        now = time.monotonic()
+        if p - r.last_progress >= 0.02 or now - r.last_write >= 1.0:
+            r.last_progress, r.last_write = p, now
+            self.store.set_progress(r.rec.id, p)
+
+    def _handle_cancel(self) -> None:
+        with self._lock:
+            ids, self._cancel = self._cancel, set()
+            targets = [self._running[i] for i in ids if i in self._running]
+        for r in targets:
+            r.cancelled = True
+            self._kill(r.proc)
+            self._finish(r)
+
+    def _finish(self, r: _Running) -> None:
+        with self._lock:
+            if self._running.pop(r.rec.id, None) is None:
+                return
+        r.conn.close()
+        anim_id = r.rec.id
+        out = Path(r.out)
+        try:
+            if r.cancelled:
+                return
+            if r.outcome is not None and r.outcome[0] == "done":
+                self.blobs.put_file(stream_key(anim_id), out)
+                if self.store.finish(anim_id, r.outcome[1]):
+                    self.blobs.delete_prefix(upload_prefix(anim_id))
+                    log.info("job %s done", anim_id)
+                else:  # deleted while running
+                    self.blobs.delete_prefix(f"animations/{anim_id}")
+                return
+            if r.outcome is not None:
+                reason = str(r.outcome[1])
+            elif (code := r.proc.exitcode) is not None and code < 0:
+                reason = f"the worker process was killed by {_signal_name(code)}"
+                if code == -signal.SIGKILL:
+                    reason += " (killed externally or out of memory)"
+            else:
+                reason = f"the worker process exited unexpectedly with code {code}"
+            log.info("job %s failed: %s", anim_id, reason)
+            if self.store.fail(anim_id, reason):
+                self.blobs.delete_prefix(upload_prefix(anim_id))
+        finally:
+            out.unlink(missing_ok=True)
+
+    @staticmethod
+    def _kill(proc: BaseProcess) -> None:
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=2)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=2)

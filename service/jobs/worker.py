@@ -1,0 +1,140 @@
+"""What runs inside an encoder worker process: read the upload, encode, verify, report.
+
+The worker only sees local paths and talks to its parent over a pipe; it never touches the
+metadata store, so a killed worker cannot leave it half-written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import threading
+import time
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from codec.errors import MeshwaveError
+
+
+def _watch_parent(initial_ppid: int) -> None:
+    """Exit when the parent goes away (an orphaned encode would only waste CPU)."""
+    while True:
+        time.sleep(1.0)
+        if os.getppid() != initial_ppid:
+            os._exit(3)
+
+
+def _read(spec: dict[str, Any]) -> Any:
+    from codec.io import read_animation, read_obj_frames
+
+    frames = [Path(p) for p in spec["frames"]]
+    fps = spec["params"].get("fps")
+    if len(frames) > 1 or frames[0].suffix.lower() == ".obj":
+        anim = read_obj_frames(frames)
+        if fps is not None:
+            anim.fps = float(fps)
+    else:
+        mesh = Path(spec["mesh"]) if spec.get("mesh") else None
+        anim = read_animation(frames[0], fps=fps, mesh=mesh)
+    anim.validate(frames[0].name if len(frames) == 1 else f"{len(frames)} OBJ frames")
+    return anim
+
+
+def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
+    """Encode `spec` (frames, mesh, params, out) and return the facts of the stream."""
+    from codec.coder import decode, encode
+    from codec.container import read_stream_info
+
+    from codec.metrics import bpvf, kg_error
+
+    anim = _read(spec)
+    send(("progress", 0.05))
+    params = spec["params"]
+    last = [0.0]
+
+    def progress(p: float) -> None:
+        q = 0.05 + 0.85 * min(max(float(p), 0.0), 1.0)
+        if q - last[0] >= 0.01:
+            last[0] = q
+            send(("progress", q))
+
+    data = encode(
+        anim,
+        bpvf=params.get("bpvf"),
+        kg=params.get("kg"),
+        scheme=params.get("scheme", "4,2"),
+        levels=int(params.get("levels", 4)),
+        progress=progress,
+    )
+    out = Path(spec["out"])
+    with open(out, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    send(("progress", 0.9))
+
+    info = read_stream_info(data)
+    decoded = decode(data)
+    if decoded.positions.shape != anim.positions.shape:
+        raise RuntimeError(
+            f"decoder returned {decoded.positions.shape}, expected {anim.positions.shape}"
+        )
+    kg = kg_error(anim.positions, decoded.positions)
+    levels = []
+    for lev in info.levels:
+        chunk = data[lev.offset : lev.offset + lev.length]
+        levels.append(
+            {
+                "index": int(lev.index),
+                "offset": int(lev.offset),
+                "length": int(lev.length),
+                "frames": int(lev.frames),
+                "sha256": hashlib.sha256(chunk).hexdigest(),
+            }
+        )
+    header = info.header
+    return {
+        "vertices": int(anim.vertices),
+        "faces": int(anim.faces.count),
+        "frames": int(anim.frames),
+        "fps": float(anim.fps),
+        "scheme": str(header.scheme),
+        "levels": int(header.levels),
+        "bytes": len(data),
+        "bpvf": float(bpvf(len(data), anim.frames, anim.vertices)),
+        "kg": float(kg) if np.isfinite(kg) else None,
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "level_info": levels,
+    }
+
+
+def _clean_message(exc: BaseException, upload_dir: str) -> str:
+    msg = str(exc) or type(exc).__name__
+    for prefix in (upload_dir + os.sep, upload_dir):
+        msg = msg.replace(prefix, "")
+    return msg
+
+
+def job_main(conn: Connection, spec: dict[str, Any]) -> None:
+    """Process entry point: run one job and send ("done", result) or ("failed", reason)."""
+    threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
+    upload_dir = str(spec.get("upload_dir", ""))
+    try:
+        result = encode_job(spec, conn.send)
+    except MeshwaveError as exc:
+        conn.send(("failed", _clean_message(exc, upload_dir)))
+    except ValueError as exc:
+        conn.send(("failed", f"invalid input or parameters: {_clean_message(exc, upload_dir)}"))
+    except MemoryError:
+        conn.send(("failed", "out of memory while encoding"))
+    except Exception as exc:  # report, do not crash: the reason goes to the job record
+        conn.send(
+            ("failed", f"internal error: {type(exc).__name__}: {_clean_message(exc, upload_dir)}")
+        )
+    else:
+        conn.send(("done", result))
+    finally:
+        conn.close()

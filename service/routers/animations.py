@@ -1,0 +1,151 @@
+"""The animations resource: upload (creates an encoding job), status, list, delete."""
+
+from __future__ import annotations
+
+import secrets
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
+
+from service import problems
+from service.deps import AnimationId, KeyDep, ReadableDep, Services, ServicesDep
+from service.jobs.runner import upload_prefix
+from service.problems import ProblemError
+from service.schemas import AnimationList, AnimationStatus, Created, LevelSummary
+from service.storage.meta import AnimationRecord
+from service.uploads import receive_multipart, upload_openapi
+
+router = APIRouter(prefix="/v1/animations", tags=["animations"])
+
+
+def status_url(anim_id: str) -> str:
+    return f"/v1/animations/{anim_id}"
+
+
+def to_status(rec: AnimationRecord) -> AnimationStatus:
+    """The public view of a record."""
+    out = AnimationStatus(
+        id=rec.id,
+        status=rec.status,  # type: ignore[arg-type]
+        progress=min(max(rec.progress, 0.0), 1.0),
+        error=rec.error,
+        public=rec.public,
+        created_at=rec.created_at,
+        finished_at=rec.finished_at,
+    )
+    r = rec.result
+    if rec.status == "done" and r is not None:
+        out.vertices, out.faces, out.frames = r["vertices"], r["faces"], r["frames"]
+        out.fps, out.scheme, out.levels = r["fps"], r["scheme"], r["levels"]
+        out.bytes, out.bpvf, out.kg = r["bytes"], r["bpvf"], r["kg"]
+        out.level_info = [
+            LevelSummary(index=lv["index"], frames=lv["frames"], bytes=lv["length"])
+            for lv in r["level_info"]
+        ]
+    return out
+
+
+def _check_capacity(services: Services, owner: str) -> None:
+    max_jobs, _ = services.settings.limits_for(owner)
+    active = services.store.count_active(owner)
+    if active >= max_jobs:
+        raise ProblemError(
+            429,
+            f"this key already has {active} queued or running jobs (limit {max_jobs}); "
+            "retry when one has finished",
+            headers={"Retry-After": "5"},
+        )
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=Created,
+    openapi_extra=upload_openapi(),
+    responses=problems.responses(400, 401, 413, 415, 422, 429),
+)
+async def create_animation(
+    request: Request, response: Response, services: ServicesDep, principal: KeyDep
+) -> Created:
+    """Upload an animation and queue its encoding (multipart, streamed to disk).
+
+    Checks that need no parsing (types, sizes, archive entry paths, GLB length) answer 4xx
+    here; problems found while reading the animation make the job `failed` with the reason.
+    """
+    settings = services.settings
+    _check_capacity(services, principal.owner)
+    _, cap = settings.limits_for(principal.owner)
+    up = await receive_multipart(
+        request,
+        services.blobs.scratch_dir(),
+        cap,
+        settings.max_upload_files,
+        settings.max_unpacked_bytes,
+    )
+    anim_id = secrets.token_urlsafe(12)
+    try:
+        _check_capacity(services, principal.owner)
+        inputs: list[dict[str, str]] = []
+        names: set[str] = set()
+        for i, f in enumerate(up.files):
+            name = f.filename if f.filename not in names else f"{i:05d}-{f.filename}"
+            names.add(name)
+            key = f"{upload_prefix(anim_id)}/{name}"
+            services.blobs.put_file(key, f.path)
+            role = "frame" if f.field == "file" else "mesh"
+            inputs.append({"role": role, "key": key, "filename": f.filename})
+        params = up.params.model_dump(exclude={"public"}, exclude_none=True)
+        rec = AnimationRecord(
+            id=anim_id,
+            owner=principal.owner,
+            public=up.params.public,
+            params=params,
+            inputs=inputs,
+        )
+        services.store.create(rec)
+    except BaseException:
+        services.blobs.delete_prefix(f"animations/{anim_id}")
+        raise
+    finally:
+        up.cleanup()
+    services.runner.wake()
+    url = status_url(anim_id)
+    response.headers["Location"] = url
+    out = Created(id=anim_id, status_url=url, public=rec.public)
+    if not rec.public:
+        out.read_token, out.read_token_expires = services.tokens.issue(anim_id)
+    return out
+
+
+@router.get("", response_model=AnimationList, responses=problems.responses(401))
+def list_animations(
+    services: ServicesDep,
+    principal: KeyDep,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+) -> AnimationList:
+    """Every animation, newest first, a page at a time."""
+    recs, total = services.store.page(offset, limit)
+    return AnimationList(data=[to_status(r) for r in recs], count=total, offset=offset, limit=limit)
+
+
+@router.get("/{id}", response_model=AnimationStatus, responses=problems.responses(401, 403, 404))
+def read_animation(rec: ReadableDep) -> AnimationStatus:
+    """Job status and progress; when done, the stream's facts and per-level sizes."""
+    return to_status(rec)
+
+
+@router.delete(
+    "/{id}",
+    status_code=204,
+    response_class=Response,
+    responses=problems.responses(401, 404),
+)
+def delete_animation(id: AnimationId, services: ServicesDep, principal: KeyDep) -> Response:
+    """Delete an animation (stopping its job if running) and all its blobs."""
+    if services.store.get(id) is None:
+        raise ProblemError(404, f"no animation {id!r}")
+    services.runner.cancel(id)
+    services.store.delete(id)
+    services.blobs.delete_prefix(f"animations/{id}")
+    return Response(status_code=204)

@@ -1,0 +1,269 @@
+"""The stream of a finished animation: manifest, levels, bitstream (Range) and server decode."""
+
+from __future__ import annotations
+
+import re
+import tempfile
+import threading
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Header, Query, Request
+from fastapi import Path as PathParam
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import Response, StreamingResponse
+
+from service import problems
+from service.deps import DoneDep, ServicesDep
+from service.jobs.runner import stream_key
+from service.problems import ProblemError
+from service.schemas import Manifest, ManifestLevel
+from service.storage.meta import AnimationRecord
+
+router = APIRouter(prefix="/v1/animations/{id}", tags=["streams"])
+
+MWV_TYPE = "application/vnd.meshwave.mwv"
+IMMUTABLE = "max-age=31536000, immutable"
+_BINARY: dict[int | str, dict[str, Any]] = {
+    200: {"content": {MWV_TYPE: {"schema": {"type": "string", "format": "binary"}}}}
+}
+
+
+def _cache_control(rec: AnimationRecord) -> str:
+    # A private animation must not be kept by shared caches (it would leak to anyone).
+    return ("public, " if rec.public else "private, ") + IMMUTABLE
+
+
+def _etag_matches(if_none_match: str | None, etag: str) -> bool:
+    if not if_none_match:
+        return False
+    if if_none_match.strip() == "*":
+        return True
+    tags = [t.strip().removeprefix("W/") for t in if_none_match.split(",")]
+    return etag in tags
+
+
+def _levels(rec: AnimationRecord) -> list[dict[str, Any]]:
+    assert rec.result is not None
+    levels: list[dict[str, Any]] = rec.result["level_info"]
+    return levels
+
+
+@router.get("/manifest", response_model=Manifest, responses=problems.responses(401, 403, 404, 409))
+def read_manifest(rec: DoneDep) -> Manifest:
+    """Byte ranges of the levels in stream order and the frames each prefix decodes to."""
+    r = rec.result
+    assert r is not None
+    base = f"/v1/animations/{rec.id}"
+    return Manifest(
+        id=rec.id,
+        fps=r["fps"],
+        frames=r["frames"],
+        vertices=r["vertices"],
+        faces=r["faces"],
+        scheme=r["scheme"],
+        bytes=r["bytes"],
+        levels=[
+            ManifestLevel(
+                index=lv["index"],
+                offset=lv["offset"],
+                length=lv["length"],
+                frames=lv["frames"],
+                url=f"{base}/levels/{lv['index']}",
+            )
+            for lv in _levels(rec)
+        ],
+        bitstream_url=f"{base}/bitstream",
+    )
+
+
+LevelIndex = Annotated[int, PathParam(ge=0, le=64, description="0 = header, connectivity, LF")]
+IfNoneMatch = Annotated[str | None, Header(include_in_schema=False)]
+
+
+@router.get(
+    "/levels/{k}",
+    response_class=Response,
+    responses={
+        **_BINARY,
+        304: {"description": "Not Modified"},
+        **problems.responses(401, 403, 404, 409),
+    },
+)
+def read_level(
+    rec: DoneDep, k: LevelIndex, services: ServicesDep, if_none_match: IfNoneMatch = None
+) -> Response:
+    """The bytes of level k alone; levels 0..k concatenated are a valid `.mwv` prefix."""
+    levels = _levels(rec)
+    if k >= len(levels):
+        raise ProblemError(404, f"animation {rec.id} has levels 0..{len(levels) - 1}, not {k}")
+    lv = levels[k]
+    etag = f'"{lv["sha256"]}"'
+    headers = {"ETag": etag, "Cache-Control": _cache_control(rec)}
+    if _etag_matches(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    headers["Content-Length"] = str(lv["length"])
+    body = services.blobs.read(stream_key(rec.id), lv["offset"], lv["length"])
+    return StreamingResponse(body, media_type=MWV_TYPE, headers=headers)
+
+
+_RANGE = re.compile(r"^\s*bytes\s*=\s*(\d*)\s*-\s*(\d*)\s*$")
+
+
+def _parse_range(value: str, size: int) -> tuple[int, int] | None:
+    """(start, end exclusive) of a single `bytes=` range; None to serve the whole body."""
+    if "," in value:
+        return None  # multiple ranges: allowed to answer with the full representation
+    m = _RANGE.match(value)
+    if m is None:
+        return None
+    first, last = m.group(1), m.group(2)
+    if first == "" and last == "":
+        return None
+    if first == "":
+        n = int(last)
+        if n == 0:
+            raise ProblemError(416, "empty suffix range", {"Content-Range": f"bytes */{size}"})
+        return max(0, size - n), size
+    start = int(first)
+    end = min(int(last) + 1, size) if last else size
+    if start >= size or (last and int(last) < start):
+        raise ProblemError(
+            416,
+            f"range {value.strip()} is outside the {size}-byte bitstream",
+            {"Content-Range": f"bytes */{size}"},
+        )
+    return start, end
+
+
+@router.get(
+    "/bitstream",
+    response_class=Response,
+    responses={
+        **_BINARY,
+        206: {
+            "description": "Partial Content",
+            "content": {MWV_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+        },
+        304: {"description": "Not Modified"},
+        **problems.responses(401, 403, 404, 409, 416),
+    },
+)
+def read_bitstream(
+    rec: DoneDep,
+    services: ServicesDep,
+    range_: Annotated[str | None, Header(alias="range", include_in_schema=False)] = None,
+    if_range: Annotated[str | None, Header(include_in_schema=False)] = None,
+    if_none_match: IfNoneMatch = None,
+) -> Response:
+    """The whole `.mwv` in level order (decode each level as it arrives); Range gives 206."""
+    r = rec.result
+    assert r is not None
+    size = int(r["bytes"])
+    etag = f'"{r["sha256"]}"'
+    headers = {"ETag": etag, "Cache-Control": _cache_control(rec), "Accept-Ranges": "bytes"}
+    if _etag_matches(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    span = None
+    if range_ is not None and (if_range is None or if_range.strip() == etag):
+        span = _parse_range(range_, size)
+    key = stream_key(rec.id)
+    if span is None:
+        headers["Content-Length"] = str(size)
+        return StreamingResponse(services.blobs.read(key), media_type=MWV_TYPE, headers=headers)
+    start, end = span
+    headers["Content-Length"] = str(end - start)
+    headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
+    return StreamingResponse(
+        services.blobs.read(key, start, end - start),
+        status_code=206,
+        media_type=MWV_TYPE,
+        headers=headers,
+    )
+
+
+class DecodedFormat(StrEnum):
+    glb = "glb"
+    obj = "obj"
+    pc2 = "pc2"
+
+
+_FORMATS = {
+    DecodedFormat.glb: (".glb", "model/gltf-binary"),
+    DecodedFormat.obj: (".zip", "application/zip"),
+    DecodedFormat.pc2: (".pc2", "application/octet-stream"),
+}
+_decode_locks: dict[str, threading.Lock] = {}
+_decode_locks_guard = threading.Lock()
+
+
+def _lock_for(key: str) -> threading.Lock:
+    with _decode_locks_guard:
+        return _decode_locks.setdefault(key, threading.Lock())
+
+
+def _decode_to_blob(
+    services: Any, rec: AnimationRecord, k: int, full_rate: bool, fmt: DecodedFormat, key: str
+) -> None:
+    from codec.coder import decode
+
+    from codec.io import write_animation
+
+    with _lock_for(key):
+        if services.blobs.exists(key):
+            return
+        lv = _levels(rec)[k]
+        data = b"".join(services.blobs.read(stream_key(rec.id), 0, lv["offset"] + lv["length"]))
+        anim = decode(data, levels=k, full_rate=full_rate)
+        ext = _FORMATS[fmt][0]
+        with tempfile.TemporaryDirectory(dir=services.blobs.scratch_dir()) as tmp:
+            path = Path(tmp) / f"{rec.id}{ext}"
+            write_animation(anim, path)
+            services.blobs.put_file(key, path)
+
+
+@router.get(
+    "/decoded",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {
+                t: {"schema": {"type": "string", "format": "binary"}} for _, t in _FORMATS.values()
+            }
+        },
+        **problems.responses(401, 403, 404, 409, 422),
+    },
+)
+async def read_decoded(
+    request: Request,
+    rec: DoneDep,
+    services: ServicesDep,
+    levels: Annotated[
+        int | None, Query(ge=0, le=64, description="Detail levels to apply (default: all).")
+    ] = None,
+    format: Annotated[DecodedFormat, Query(description="glb, obj (a .zip) or pc2")] = (
+        DecodedFormat.glb
+    ),
+    full_rate: Annotated[
+        bool, Query(description="Interpolate a partial decode to the full frame rate.")
+    ] = False,
+) -> Response:
+    """Decode on the server (cached) for clients without a decoder."""
+    n = len(_levels(rec)) - 1
+    k = n if levels is None else levels
+    if k > n:
+        raise ProblemError(404, f"animation {rec.id} has detail levels 0..{n}, not {k}")
+    ext, media = _FORMATS[format]
+    key = f"animations/{rec.id}/decoded/L{k}{'-full' if full_rate else ''}{ext}"
+    if not services.blobs.exists(key):
+        await run_in_threadpool(_decode_to_blob, services, rec, k, full_rate, format, key)
+    name = f"{rec.id}-L{k}{ext}"
+    headers = {
+        "Content-Length": str(services.blobs.size(key)),
+        "Content-Disposition": f'attachment; filename="{name}"',
+        "Cache-Control": _cache_control(rec),
+        "ETag": f'"{rec.result["sha256"][:40] if rec.result else ""}-{k}-{format.value}'
+        f'-{int(full_rate)}"',
+    }
+    return StreamingResponse(services.blobs.read(key), media_type=media, headers=headers)

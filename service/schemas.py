@@ -1,0 +1,97 @@
+"""Request and response bodies of the HTTP API."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+Status = Literal["queued", "running", "done", "failed"]
+
+
+class Created(BaseModel):
+    """Answer to an accepted upload (202)."""
+
+    id: str
+    status_url: str
+    """Where to poll the job (absolute path of `GET /v1/animations/{id}`)."""
+    public: bool
+    read_token: str | None = None
+    """For a private animation: a signed token granting read access (`?token=`)."""
+    read_token_expires: int | None = None
+    """Unix time when `read_token` stops working."""
+
+
+class LevelSummary(BaseModel):
+    index: int
+    frames: int
+    """Frames that the prefix up to and including this level decodes to."""
+    bytes: int
+    """Byte length of this level alone."""
+
+
+class AnimationStatus(BaseModel):
+    """An animation and its encoding job."""
+
+    id: str
+    status: Status
+    progress: float = Field(ge=0.0, le=1.0)
+    error: str | None = None
+    public: bool
+    created_at: float
+    finished_at: float | None = None
+    vertices: int | None = None
+    faces: int | None = None
+    frames: int | None = None
+    fps: float | None = None
+    scheme: str | None = None
+    levels: int | None = None
+    """Number of detail levels (the stream has `levels + 1` parts)."""
+    bytes: int | None = None
+    bpvf: float | None = None
+    """Achieved rate, bits per vertex per frame."""
+    kg: float | None = None
+    """Achieved Karni-Gotsman error of the full stream, percent."""
+    level_info: list[LevelSummary] | None = None
+
+
+class AnimationList(BaseModel):
+    data: list[AnimationStatus]
+    count: int
+    """Total number of animations."""
+    offset: int
+    limit: int
+
+
+class ManifestLevel(BaseModel):
+    index: int
+    offset: int
+    length: int
+    frames: int
+    url: str
+    """Path of `GET /v1/animations/{id}/levels/{index}`."""
+
+
+class Manifest(BaseModel):
+    id: str
+    fps: float
+    frames: int
+    """Frame count of the full-rate animation."""
+    vertices: int
+    faces: int
+    scheme: str
+    bytes: int
+    levels: list[ManifestLevel]
+    bitstream_url: str
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    status: Literal["ready", "unavailable"]
+    storage: bool
+    metadata: bool
+    workers: bool
+    open_mode: bool

@@ -1,0 +1,119 @@
+"""Service settings, read from `MESHWAVE_*` environment variables and validated at start-up."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1", "ip6-localhost"})
+
+
+def key_id(key: str) -> str:
+    """Stable, non-reversible identifier of an API key (what is stored and logged instead)."""
+    return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def is_loopback(host: str) -> bool:
+    """True when `host` names only the loopback interface."""
+    if host in LOOPBACK_HOSTS:
+        return True
+    return host.startswith("127.")
+
+
+class KeyLimits(BaseModel):
+    """Limits for one API key (every field optional: unset falls back to the defaults)."""
+
+    max_concurrent_jobs: int | None = Field(default=None, ge=1)
+    max_upload_bytes: int | None = Field(default=None, ge=1)
+
+
+def _split_csv(value: Any) -> Any:
+    if isinstance(value, str):
+        return [part.strip() for part in value.split(",") if part.strip()]
+    return value
+
+
+class Settings(BaseSettings):
+    """Every knob of the service. Environment: `MESHWAVE_<FIELD>` (case-insensitive)."""
+
+    model_config = SettingsConfigDict(env_prefix="MESHWAVE_", extra="ignore")
+
+    data_dir: Path = Path("meshwave-data")
+    """Root of all state: the SQLite file, blobs and temporary files."""
+    database: Path | None = None
+    """SQLite file; default `<data_dir>/meshwave.sqlite3`."""
+
+    api_keys: Annotated[list[SecretStr], NoDecode] = []
+    """Comma-separated keys. Empty: the server runs open and only binds to loopback."""
+    key_limits: dict[str, KeyLimits] = {}
+    """JSON object: key id (see `key_id`, first 16 hex of sha256 of the key) -> limits."""
+    key_max_concurrent_jobs: int = Field(default=4, ge=1)
+    """Default number of queued + running jobs one key (or the open server) may have."""
+
+    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=256)
+    """Encoder worker processes."""
+    job_timeout_s: float = Field(default=1800.0, gt=0)
+    """A job running longer than this is stopped and marked failed."""
+    max_attempts: int = Field(default=2, ge=1)
+    """A job interrupted by a restart is re-queued until it has been started this many times."""
+
+    max_upload_bytes: int = Field(default=1 << 30, ge=1024)
+    """Cap on one upload request body; passing it answers 413 at once."""
+    max_unpacked_bytes: int = Field(default=4 << 30, ge=1024)
+    """Cap on the total uncompressed size of an uploaded archive."""
+    max_upload_files: int = Field(default=10_000, ge=1)
+
+    token_secret: SecretStr | None = None
+    """HMAC secret for read tokens; default: random, kept in `<data_dir>/token_secret`."""
+    token_ttl_s: int = Field(default=7 * 24 * 3600, ge=1)
+
+    cors_origins: Annotated[list[str], NoDecode] = []
+    """Comma-separated origins allowed to read from browsers (`*` for any)."""
+
+    log_level: str = "info"
+
+    @field_validator("api_keys", "cors_origins", mode="before")
+    @classmethod
+    def _csv(cls, value: Any) -> Any:
+        return _split_csv(value)
+
+    @field_validator("api_keys")
+    @classmethod
+    def _keys_long_enough(cls, value: list[SecretStr]) -> list[SecretStr]:
+        for key in value:
+            if len(key.get_secret_value()) < 8:
+                raise ValueError("every API key must be at least 8 characters long")
+        return value
+
+    @model_validator(mode="after")
+    def _limits_name_known_keys(self) -> Settings:
+        known = set(self.key_ids)
+        unknown = sorted(set(self.key_limits) - known)
+        if unknown:
+            raise ValueError(f"key_limits names unknown key ids: {', '.join(unknown)}")
+        return self
+
+    @property
+    def key_ids(self) -> list[str]:
+        return [key_id(k.get_secret_value()) for k in self.api_keys]
+
+    @property
+    def open_mode(self) -> bool:
+        """No API key configured: no authentication, loopback only."""
+        return not self.api_keys
+
+    @property
+    def database_path(self) -> Path:
+        return self.database if self.database is not None else self.data_dir / "meshwave.sqlite3"
+
+    def limits_for(self, owner: str) -> tuple[int, int]:
+        """(max concurrent jobs, max upload bytes) for a key id (or "anonymous")."""
+        lim = self.key_limits.get(owner, KeyLimits())
+        jobs = lim.max_concurrent_jobs or self.key_max_concurrent_jobs
+        size = min(lim.max_upload_bytes or self.max_upload_bytes, self.max_upload_bytes)
+        return jobs, size
