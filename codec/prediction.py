@@ -1,0 +1,265 @@
+"""Spatial prediction of quantized coefficients across the mesh, in breadth-first layers.
+
+Every vertex gets a *stencil* computed from the connectivity alone (so the decoder rebuilds it):
+vertices are grouped in breadth-first layers from one seed per connected component (a central
+vertex, found by a double sweep), and a vertex is predicted only from vertices of earlier layers:
+- by the rounded mean of its parallelogram predictions `a + b - c` (a triangle `(v, a, b)` whose
+  edge `(a, b)` is shared with a triangle `(a, b, c)`, all of `a, b, c` in earlier layers);
+- otherwise by the rounded mean of its earlier-layer neighbours;
+- otherwise (layer 0, isolated vertices) by 0.
+Polygons are fan-triangulated for this purpose only. Prediction works on integers, exactly:
+`pred = floor((2 S + n) / (2 n))` for a weighted term sum `S` over `n` predictions. The encoder
+computes every residual at once; the decoder runs one vectorised step per layer.
+
+Arrays of coefficients are handled as rows (vertices in processing order) by columns (fields x
+coordinates), int64.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from codec.animation import Faces
+
+
+@dataclass(frozen=True)
+class Stencils:
+    """Prediction structure of a mesh.
+
+    order: `(V,)` vertex ids in processing order (layer by layer, increasing id within a layer).
+    rank: `(V,)` position of each vertex in `order`.
+    layer_start: `(L + 1,)` row offsets of each layer in processing order.
+    term_ptr: `(V + 1,)` CSR pointers: row i's terms are `term_row[term_ptr[i]:term_ptr[i+1]]`.
+    term_row: rows (processing order) of the vertices each row is predicted from.
+    term_weight: `+1` / `-1` weight of each term.
+    divisor: `(V,)` number of predictions averaged per row (0 = predicted as 0).
+    """
+
+    order: np.ndarray
+    rank: np.ndarray
+    layer_start: np.ndarray
+    term_ptr: np.ndarray
+    term_row: np.ndarray
+    term_weight: np.ndarray
+    divisor: np.ndarray
+
+    @property
+    def layers(self) -> int:
+        return int(len(self.layer_start) - 1)
+
+    @property
+    def vertices(self) -> int:
+        return int(len(self.order))
+
+
+def _edges(tri: np.ndarray) -> np.ndarray:
+    """Undirected unique edges `(E, 2)` (min, max) of a triangle array."""
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    return np.unique(e, axis=0) if len(e) else e.reshape(0, 2)
+
+
+def _distances(adj: sparse.csr_matrix, seeds: np.ndarray) -> np.ndarray:
+    """Hop distance to the nearest seed (-1 where unreachable)."""
+    d = sparse.csgraph.dijkstra(adj, directed=False, indices=seeds, unweighted=True, min_only=True)
+    out = np.where(np.isfinite(d), d, -1).astype(np.int64)
+    return out
+
+
+def _farthest(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
+    """Per component, the vertex farthest from the seeds (lowest id on ties)."""
+    n = len(dist)
+    key = dist * (n + 1) + (n - np.arange(n))
+    far = np.full(ncomp, -1, dtype=np.int64)
+    np.maximum.at(far, comp, key)
+    return np.asarray(n - far % (n + 1), dtype=np.int64)
+
+
+def _central_seeds(adj: sparse.csr_matrix, n: int) -> np.ndarray:
+    """One central vertex per connected component (double-sweep approximation), sorted."""
+    ncomp, comp = sparse.csgraph.connected_components(adj, directed=False)
+    first = np.full(ncomp, n, dtype=np.int64)
+    np.minimum.at(first, comp, np.arange(n))
+    end_a = _farthest(_distances(adj, first), comp, ncomp)
+    dist_a = _distances(adj, end_a)
+    end_b = _farthest(dist_a, comp, ncomp)
+    dist_b = _distances(adj, end_b)
+    ecc = np.maximum(dist_a, dist_b)
+    key = ecc * (n + 1) + np.arange(n)
+    best = np.full(ncomp, np.iinfo(np.int64).max, dtype=np.int64)
+    np.minimum.at(best, comp, key)
+    return np.sort(best % (n + 1))
+
+
+def _bfs_order(adj: sparse.csr_matrix, seeds: np.ndarray, n: int) -> np.ndarray:
+    """Breadth-first visiting order from each seed in turn, neighbours by increasing id."""
+    seen = np.zeros(n, dtype=bool)
+    parts = []
+    for s in seeds.tolist():
+        if seen[s]:
+            continue
+        part = sparse.csgraph.breadth_first_order(
+            adj, s, directed=False, return_predecessors=False
+        )
+        seen[part] = True
+        parts.append(part)
+    rest = np.flatnonzero(~seen)
+    parts.append(rest)
+    return np.concatenate(parts).astype(np.int64)
+
+
+def _depths(term_ptr: np.ndarray, term_row: np.ndarray) -> np.ndarray:
+    """Dependency depth of each row, rows given in a topological order (terms point back)."""
+    n = len(term_ptr) - 1
+    depth = [0] * n
+    ptr = term_ptr.tolist()
+    tr = term_row.tolist()
+    for i in range(n):
+        a, b = ptr[i], ptr[i + 1]
+        if a != b:
+            depth[i] = 1 + max(depth[j] for j in tr[a:b])
+    return np.array(depth, dtype=np.int64)
+
+
+def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> Stencils:
+    """The prediction structure of a mesh; `spatial=False` gives no prediction at all."""
+    n = int(n_vertices)
+    if not spatial or faces.count == 0 or n == 0:
+        return _no_prediction(n)
+    tri = faces.triangulate().astype(np.int64)
+    edges = _edges(tri)
+    if len(edges) == 0:
+        return _no_prediction(n)
+    adj = sparse.coo_matrix(
+        (np.ones(2 * len(edges), dtype=np.int8), (edges.ravel(), edges[:, ::-1].ravel())),
+        shape=(n, n),
+    ).tocsr()
+    seeds = _central_seeds(adj, n)
+    bfs = _bfs_order(adj, seeds, n)
+    pos = np.empty(n, dtype=np.int64)
+    pos[bfs] = np.arange(n)
+
+    # Parallelogram candidates: for each triangle corner v with opposite edge (a, b), every
+    # other triangle corner c on edge (a, b); usable when a, b, c all come before v.
+    corners = np.concatenate([tri, tri[:, [1, 2, 0]], tri[:, [2, 0, 1]]])  # (v, a, b)
+    ok = (corners[:, 0] != corners[:, 1]) & (corners[:, 1] != corners[:, 2])
+    ok &= corners[:, 0] != corners[:, 2]
+    corners = corners[ok]
+    lo = np.minimum(corners[:, 1], corners[:, 2])
+    hi = np.maximum(corners[:, 1], corners[:, 2])
+    ekey = lo * n + hi
+    srt = np.argsort(ekey, kind="stable")
+    ekey_s = ekey[srt]
+    start = np.searchsorted(ekey_s, ekey, side="left")
+    counts = np.minimum(np.searchsorted(ekey_s, ekey, side="right") - start, 8)
+    rep = np.repeat(np.arange(len(corners)), counts)
+    offs = np.arange(len(rep)) - np.repeat(np.cumsum(counts) - counts, counts)
+    partner = srt[start[rep] + offs]
+    v, a, b = corners[rep, 0], corners[rep, 1], corners[rep, 2]
+    c = corners[partner, 0]
+    pv = pos[v]
+    good = (c != v) & (pos[a] < pv) & (pos[b] < pv) & (pos[c] < pv)
+    par = np.stack([v[good], a[good], b[good], c[good]], axis=1)
+    par = np.unique(par, axis=0) if len(par) else par.reshape(0, 4)
+    has_par = np.zeros(n, dtype=bool)
+    has_par[par[:, 0]] = True
+
+    # Neighbour-mean fallback for vertices without a parallelogram.
+    d_edges = np.concatenate([edges, edges[:, ::-1]])  # (v, u)
+    keep = (pos[d_edges[:, 1]] < pos[d_edges[:, 0]]) & ~has_par[d_edges[:, 0]]
+    nbr = d_edges[keep]
+
+    # Terms in BFS order first, to compute dependency depths (the decoder's layers).
+    terms = np.concatenate(
+        [
+            np.stack([par[:, 0], par[:, 1], np.ones(len(par), np.int64)], axis=1),
+            np.stack([par[:, 0], par[:, 2], np.ones(len(par), np.int64)], axis=1),
+            np.stack([par[:, 0], par[:, 3], -np.ones(len(par), np.int64)], axis=1),
+            np.stack([nbr[:, 0], nbr[:, 1], np.ones(len(nbr), np.int64)], axis=1),
+        ]
+    )
+    divisor_v = np.bincount(par[:, 0], minlength=n) + np.bincount(nbr[:, 0], minlength=n)
+    bptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(pos[terms[:, 0]], minlength=n), out=bptr[1:])
+    tb = terms[np.argsort(pos[terms[:, 0]], kind="stable")]
+    depth = _depths(bptr, pos[tb[:, 1]])[pos]  # per vertex
+
+    order = np.lexsort((pos, depth))
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    n_layers = int(depth.max()) + 1
+    layer_start = np.searchsorted(depth[order], np.arange(n_layers + 1), side="left")
+    rows = rank[terms[:, 0]]
+    srt_t = np.lexsort((rank[terms[:, 1]], rows))
+    terms = terms[srt_t]
+    term_ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rank[terms[:, 0]], minlength=n), out=term_ptr[1:])
+    divisor = divisor_v[order]
+    return Stencils(
+        order=order,
+        rank=rank,
+        layer_start=layer_start.astype(np.int64),
+        term_ptr=term_ptr,
+        term_row=rank[terms[:, 1]].astype(np.int64),
+        term_weight=terms[:, 2].astype(np.int64),
+        divisor=divisor.astype(np.int64),
+    )
+
+
+def _no_prediction(n: int) -> Stencils:
+    return Stencils(
+        order=np.arange(n, dtype=np.int64),
+        rank=np.arange(n, dtype=np.int64),
+        layer_start=np.array([0, n], dtype=np.int64),
+        term_ptr=np.zeros(n + 1, dtype=np.int64),
+        term_row=np.zeros(0, dtype=np.int64),
+        term_weight=np.zeros(0, dtype=np.int64),
+        divisor=np.zeros(n, dtype=np.int64),
+    )
+
+
+def _segment_sums(values: np.ndarray, ptr: np.ndarray) -> np.ndarray:
+    """Sum of `values[ptr[i]:ptr[i+1]]` for each i (empty segments give 0), along axis 0."""
+    csum = np.zeros((len(values) + 1,) + values.shape[1:], dtype=values.dtype)
+    np.cumsum(values, axis=0, out=csum[1:])
+    return csum[ptr[1:]] - csum[ptr[:-1]]
+
+
+def _rounded_mean(total: np.ndarray, divisor: np.ndarray) -> np.ndarray:
+    """`floor((2 total + n) / (2 n))` row-wise; 0 where n == 0."""
+    nd = np.maximum(divisor, 1)[:, None]
+    pred = (2 * total + nd) // (2 * nd)
+    pred[divisor == 0] = 0
+    return pred
+
+
+def to_residuals(rows: np.ndarray, st: Stencils) -> np.ndarray:
+    """Prediction residuals of `(V, C)` int64 coefficients given in processing order."""
+    gathered = rows[st.term_row] * st.term_weight[:, None]
+    return rows - _rounded_mean(_segment_sums(gathered, st.term_ptr), st.divisor)
+
+
+def from_residuals(residuals: np.ndarray, st: Stencils) -> np.ndarray:
+    """Inverse of `to_residuals`: one vectorised step per layer."""
+    rows = np.empty_like(residuals)
+    ls = st.layer_start
+    for k in range(st.layers):
+        i0, i1 = int(ls[k]), int(ls[k + 1])
+        t0, t1 = int(st.term_ptr[i0]), int(st.term_ptr[i1])
+        gathered = rows[st.term_row[t0:t1]] * st.term_weight[t0:t1, None]
+        ptr = st.term_ptr[i0 : i1 + 1] - t0
+        total = _segment_sums(gathered, ptr)
+        rows[i0:i1] = residuals[i0:i1] + _rounded_mean(total, st.divisor[i0:i1])
+    return rows
+
+
+def float_residuals(rows: np.ndarray, st: Stencils) -> np.ndarray:
+    """Unquantized prediction residuals `(V, C)` float64 (for rate estimation)."""
+    gathered = rows[st.term_row] * st.term_weight[:, None]
+    total = _segment_sums(gathered, st.term_ptr)
+    pred = total / np.maximum(st.divisor, 1)[:, None]
+    return rows - pred
