@@ -46,7 +46,9 @@ def start_services(settings: Settings) -> Services:
             "recovered after a restart: %d job(s) re-queued, %d marked failed",
             len(requeued), len(failed),
         )  # fmt: skip
-    runner = LocalProcessRunner(store, blobs, settings.workers, settings.job_timeout_s)
+    runner = LocalProcessRunner(
+        store, blobs, settings.workers, settings.job_timeout_s, settings.max_unpacked_bytes
+    )
     runner.start()
     return Services(
         settings=settings,

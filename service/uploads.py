@@ -19,7 +19,7 @@ from starlette.requests import ClientDisconnect
 from service.problems import ProblemError
 
 SINGLE_TYPES = (".glb", ".gltf", ".zip", ".obj", ".npz", ".pc2", ".mdd")
-MESH_TYPES = (".obj", ".glb", ".gltf")
+MESH_TYPES = (".obj", ".glb", ".gltf", ".npz")
 SCHEMES = ("2,0", "2,2", "4,2", "6,2")
 TEXT_FIELDS = ("bpvf", "kg", "scheme", "levels", "public", "fps")
 FILE_FIELDS = ("file", "mesh")
@@ -324,8 +324,22 @@ def upload_openapi() -> dict[str, Any]:
             "description": "Connectivity for a PC2/MDD upload.",
         },
     }
-    for name, schema in UploadParams.model_json_schema()["properties"].items():
-        props[name] = {k: v for k, v in schema.items() if k != "title"}
+    props.update(
+        {
+            "bpvf": {"type": "number", "exclusiveMinimum": 0, "maximum": 256,
+                     "description": "Target rate in bits per vertex per frame (or give kg)."},
+            "kg": {"type": "number", "exclusiveMinimum": 0, "maximum": 1000,
+                   "description": "Target Karni-Gotsman error in percent (or give bpvf)."},
+            "scheme": {"type": "string", "enum": list(SCHEMES), "default": "4,2",
+                       "description": "Temporal lifting scheme [predict, update] taps."},
+            "levels": {"type": "integer", "minimum": 0, "maximum": 10, "default": 4,
+                       "description": "Temporal decomposition (detail) levels."},
+            "public": {"type": "boolean", "default": False,
+                       "description": "Readable by anyone holding the id (else key or token)."},
+            "fps": {"type": "number", "exclusiveMinimum": 0, "maximum": 1000,
+                    "description": "Frame rate, overriding the file's (OBJ has none)."},
+        }
+    )  # fmt: skip
     return {
         "requestBody": {
             "required": True,

@@ -83,8 +83,14 @@ class LocalProcessRunner:
     """Runs jobs in local worker processes (forkserver, else spawn)."""
 
     def __init__(
-        self, store: MetadataStore, blobs: BlobStore, workers: int, timeout_s: float
+        self,
+        store: MetadataStore,
+        blobs: BlobStore,
+        workers: int,
+        timeout_s: float,
+        max_unpacked: int = 4 << 30,
     ) -> None:
+        self.max_unpacked = max_unpacked
         self.store = store
         self.blobs = blobs
         self.workers = workers
@@ -199,6 +205,7 @@ class LocalProcessRunner:
             "params": rec.params,
             "out": str(out),
             "upload_dir": str(self.blobs.local_path(upload_prefix(rec.id))),
+            "max_unpacked": self.max_unpacked,
         }
         parent, child = self._ctx.Pipe(duplex=False)
         proc = self._ctx.Process(

@@ -28,17 +28,16 @@ def _watch_parent(initial_ppid: int) -> None:
 
 
 def _read(spec: dict[str, Any]) -> Any:
-    from codec.io import read_animation, read_obj_frames
+    from codec.io import Limits, read_animation, read_obj_frames
 
     frames = [Path(p) for p in spec["frames"]]
     fps = spec["params"].get("fps")
+    limits = Limits(max_uncompressed_bytes=int(spec["max_unpacked"]))
     if len(frames) > 1 or frames[0].suffix.lower() == ".obj":
-        anim = read_obj_frames(frames)
-        if fps is not None:
-            anim.fps = float(fps)
+        anim = read_obj_frames(frames, fps=fps, limits=limits)
     else:
         mesh = Path(spec["mesh"]) if spec.get("mesh") else None
-        anim = read_animation(frames[0], fps=fps, mesh=mesh)
+        anim = read_animation(frames[0], fps=fps, mesh=mesh, limits=limits)
     anim.validate(frames[0].name if len(frames) == 1 else f"{len(frames)} OBJ frames")
     return anim
 

@@ -86,11 +86,11 @@ async def create_animation(
     try:
         _check_capacity(services, principal.owner)
         inputs: list[dict[str, str]] = []
-        names: set[str] = set()
-        for i, f in enumerate(up.files):
-            name = f.filename if f.filename not in names else f"{i:05d}-{f.filename}"
-            names.add(name)
-            key = f"{upload_prefix(anim_id)}/{name}"
+        for f in up.files:
+            # Frames keep their names (the OBJ reader orders them naturally by name); the
+            # mesh of a point cache goes to its own folder so names cannot collide.
+            sub = "" if f.field == "file" else "mesh/"
+            key = f"{upload_prefix(anim_id)}/{sub}{f.filename}"
             services.blobs.put_file(key, f.path)
             role = "frame" if f.field == "file" else "mesh"
             inputs.append({"role": role, "key": key, "filename": f.filename})

@@ -1,0 +1,213 @@
+"""Fixtures and helpers of the service tests: a real uvicorn subprocess on a free loopback
+port with a temporary data directory, generated animations written as real files."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import os
+import socket
+import subprocess
+import sys
+import time
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("MESHWAVE_TEST_DATA", REPO.parent / "shared" / "data"))
+if not DATA.exists():
+    DATA = Path("/work/shared/data")
+KEY = "service-test-key-0001"
+OTHER_KEY = "service-test-key-0002"
+
+
+def codec_ready() -> bool:
+    return all(importlib.util.find_spec(m) is not None for m in ("codec.coder", "codec.container"))
+
+
+needs_codec = pytest.mark.skipif(
+    not codec_ready(), reason="codec.coder / codec.container have not landed yet"
+)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Server:
+    """A `python -m service.server` process we started."""
+
+    data_dir: Path
+    env: dict[str, str]
+    workers: int = 1
+    port: int = 0
+    proc: subprocess.Popen[bytes] | None = None
+    log_path: Path | None = None
+    _log: Any = field(default=None, repr=False)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 30.0) -> None:
+        self.port = free_port()
+        self.log_path = self.data_dir.parent / f"{self.data_dir.name}-server.log"
+        self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in stop()
+        cmd = [sys.executable, "-m", "service.server", "--host", "127.0.0.1",
+               "--port", str(self.port), "--data-dir", str(self.data_dir),
+               "--workers", str(self.workers)]  # fmt: skip
+        self.proc = subprocess.Popen(
+            cmd, cwd=REPO, env=self.env, stdout=self._log, stderr=subprocess.STDOUT
+        )
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1.0).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.05)
+        raise TimeoutError(f"server not ready after {timeout} s:\n{self.log()}")
+
+    def stop(self, sig_kill: bool = False) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            if sig_kill:
+                self.proc.kill()
+            else:
+                self.proc.terminate()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def restart(self) -> None:
+        self.stop()
+        self.start()
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path else ""
+
+    def client(self, key: str | None = KEY, **kw: Any) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {key}"} if key else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=60.0, **kw)
+
+
+def server_env(**settings: str) -> dict[str, str]:
+    """The test process's environment without MESHWAVE_*, plus the given settings."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MESHWAVE_")}
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env["MESHWAVE_LOG_LEVEL"] = "info"
+    for k, v in settings.items():
+        env[f"MESHWAVE_{k.upper()}"] = v
+    return env
+
+
+@contextlib.contextmanager
+def running_server(data_dir: Path, workers: int = 1, **settings: str) -> Iterator[Server]:
+    srv = Server(data_dir=data_dir, env=server_env(**settings), workers=workers)
+    srv.start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+# -- generated animations ---------------------------------------------------------------------
+
+
+def grid_animation(nx: int = 10, ny: int = 20, frames: int = 20, seed: int = 0) -> Any:
+    """A waving nx*ny grid (default 200 vertices x 20 frames) as a codec Animation."""
+    from codec.animation import Animation, Faces
+
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 2, ny), indexing="ij")
+    base = np.stack([u.ravel(), v.ravel(), np.zeros(nx * ny)], axis=1)
+    t = np.arange(frames)[:, None] / frames
+    pos = np.repeat(base[None], frames, axis=0)
+    phase = rng.uniform(0, 2 * np.pi)
+    pos[:, :, 2] = 0.25 * np.sin(2 * np.pi * (base[None, :, 0] + t) + phase) * base[None, :, 1]
+    pos[:, :, 0] += 0.3 * t
+    tris = []
+    for i in range(nx - 1):
+        for j in range(ny - 1):
+            a, b, c, d = i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1
+            tris += [(a, b, c), (a, c, d)]
+    return Animation(pos.astype(np.float32), Faces.from_triangles(np.array(tris)), fps=25.0)
+
+
+def obj_text(positions: np.ndarray, faces: list[list[int]]) -> bytes:
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in positions]
+    lines += ["f " + " ".join(str(i + 1) for i in f) for f in faces]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def obj_frames(anim: Any) -> list[tuple[str, bytes]]:
+    """(file name, OBJ bytes) per frame, names `frame_1.obj`.."""
+    faces = anim.faces.as_lists()
+    return [(f"frame_{t + 1}.obj", obj_text(anim.positions[t], faces)) for t in range(anim.frames)]
+
+
+def zip_bytes(entries: list[tuple[str, bytes]]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, data in entries:
+            zf.writestr(name, data)
+    return buf.getvalue()
+
+
+def upload(
+    client: httpx.Client,
+    files: list[tuple[str, bytes]],
+    *,
+    mesh: tuple[str, bytes] | None = None,
+    **fields: Any,
+) -> httpx.Response:
+    parts: list[tuple[str, tuple[str, bytes, str]]] = [
+        ("file", (name, data, "application/octet-stream")) for name, data in files
+    ]
+    if mesh is not None:
+        parts.append(("mesh", (mesh[0], mesh[1], "application/octet-stream")))
+    data = {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in fields.items()}
+    return client.post("/v1/animations", files=parts, data=data)
+
+
+def wait_job(client: httpx.Client, anim_id: str, timeout: float = 60.0,
+             params: dict[str, str] | None = None) -> dict[str, Any]:
+    """Poll the status until done or failed."""
+    deadline = time.monotonic() + timeout
+    while True:
+        r = client.get(f"/v1/animations/{anim_id}", params=params)
+        assert r.status_code == 200, r.text
+        st: dict[str, Any] = r.json()
+        if st["status"] in ("done", "failed"):
+            return st
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"job {anim_id} still {st['status']} after {timeout} s")
+        time.sleep(0.05)
+
+
+def real_sequence(name: str) -> list[Path]:
+    """The OBJ frames of a real sequence under DATA (skips when absent)."""
+    folder = DATA / name
+    if not folder.is_dir():
+        pytest.skip(f"real data {folder} not present (see shared/data/SOURCES.md)")
+    from codec.io import natural_key
+
+    return sorted(folder.glob("*.obj"), key=lambda p: natural_key(p.name))

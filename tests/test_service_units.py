@@ -1,0 +1,199 @@
+"""Service building blocks without a server: settings, keys, tokens, stores, ranges."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from service.auth import KeyRing, TokenSigner
+from service.problems import ProblemError
+from service.routers.streams import _parse_range
+from service.server import check_bind
+from service.settings import Settings, key_id
+from service.storage.blobs import LocalBlobStore
+from service.storage.meta import AnimationRecord, SQLiteMetadataStore
+from service.uploads import safe_filename
+from tests.service_helpers import REPO, server_env
+
+
+def test_settings_from_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("MESHWAVE_API_KEYS", " alpha-key-1 , beta-key-22 ,")
+    monkeypatch.setenv("MESHWAVE_CORS_ORIGINS", "http://a.example,http://b.example")
+    monkeypatch.setenv("MESHWAVE_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("MESHWAVE_WORKERS", "3")
+    s = Settings()
+    assert [k.get_secret_value() for k in s.api_keys] == ["alpha-key-1", "beta-key-22"]
+    assert s.cors_origins == ["http://a.example", "http://b.example"]
+    assert s.workers == 3 and s.data_dir == tmp_path and not s.open_mode
+    assert s.database_path == tmp_path / "meshwave.sqlite3"
+    assert "alpha-key-1" not in repr(s)  # secrets are not printed
+
+
+def test_settings_rejected(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ValidationError, match="at least 8"):
+        Settings(api_keys="short")  # type: ignore[arg-type]
+    with pytest.raises(ValidationError):
+        Settings(workers=0)
+    with pytest.raises(ValidationError, match="unknown key ids"):
+        Settings(api_keys="alpha-key-1", key_limits={"0000": {"max_concurrent_jobs": 1}})  # type: ignore[arg-type,dict-item]
+
+
+def test_per_key_limits() -> None:
+    kid = key_id("alpha-key-1")
+    s = Settings(
+        api_keys="alpha-key-1,beta-key-22",  # type: ignore[arg-type]
+        key_limits={kid: {"max_concurrent_jobs": 1, "max_upload_bytes": 5000}},  # type: ignore[dict-item]
+        max_upload_bytes=10_000,
+        key_max_concurrent_jobs=3,
+    )
+    assert s.limits_for(kid) == (1, 5000)
+    assert s.limits_for(key_id("beta-key-22")) == (3, 10_000)
+
+
+def test_open_server_refuses_non_loopback() -> None:
+    open_s = Settings()
+    check_bind("127.0.0.1", open_s)
+    check_bind("::1", open_s)
+    for host in ("0.0.0.0", "::", "192.168.1.10"):
+        with pytest.raises(SystemExit, match="refusing"):
+            check_bind(host, open_s)
+    check_bind("0.0.0.0", Settings(api_keys="alpha-key-1"))  # type: ignore[arg-type]
+
+
+def test_server_process_exits_on_bad_start(tmp_path: Path) -> None:
+    cmd = [sys.executable, "-m", "service.server", "--data-dir", str(tmp_path)]
+    r = subprocess.run([*cmd, "--host", "0.0.0.0", "--port", "1"], cwd=REPO, env=server_env(),
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode != 0 and "refusing to listen on '0.0.0.0' without API keys" in r.stderr
+    r = subprocess.run(cmd, cwd=REPO, env=server_env(job_timeout_s="-1"), capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert r.returncode != 0 and "invalid settings" in r.stderr and "job_timeout_s" in r.stderr
+
+
+def test_keyring() -> None:
+    ring = KeyRing(Settings(api_keys="alpha-key-1,beta-key-22"))  # type: ignore[arg-type]
+    assert ring.match("beta-key-22") == key_id("beta-key-22")
+    assert ring.match("beta-key-2") is None and ring.match("") is None and ring.match(None) is None
+    assert KeyRing(Settings()).open
+
+
+def test_read_tokens() -> None:
+    signer = TokenSigner(b"s" * 32, ttl_s=60)
+    token, expires = signer.issue("abc", now=1000.0)
+    assert expires == 1060
+    assert signer.check("abc", token, now=1059.0)
+    assert not signer.check("abc", token, now=1061.0)  # expired
+    assert not signer.check("abd", token, now=1000.0)  # another animation
+    assert not signer.check("abc", token[:-1] + ("A" if token[-1] != "A" else "B"), now=1000.0)
+    forged_expiry = f"{expires + 10**6}.{token.split('.', 1)[1]}"
+    assert not signer.check("abc", forged_expiry, now=1000.0)
+    assert not TokenSigner(b"t" * 32, 60).check("abc", token, now=1000.0)
+    assert not signer.check("abc", "garbage")
+
+
+def _rec(i: int, owner: str = "k") -> AnimationRecord:
+    return AnimationRecord(id=f"a{i}", owner=owner, public=False, params={"levels": 2},
+                           inputs=[], created_at=1000.0 + i)  # fmt: skip
+
+
+def test_sqlite_store_job_lifecycle(tmp_path: Path) -> None:
+    store = SQLiteMetadataStore(tmp_path / "m.sqlite3")
+    store.init()
+    for i in range(3):
+        store.create(_rec(i))
+    assert store.count_active("k") == 3
+    first = store.claim_next()
+    assert first is not None and first.id == "a0" and first.attempts == 1
+    assert store.get("a0").status == "running"  # type: ignore[union-attr]
+    store.set_progress("a0", 0.5)
+    assert store.get("a0").progress == 0.5  # type: ignore[union-attr]
+    assert not store.finish("a1", {"x": 1})  # not running: refused
+    assert store.finish("a0", {"x": 1})
+    assert store.get("a0").result == {"x": 1}  # type: ignore[union-attr]
+    assert not store.fail("a0", "late")  # done stays done
+    items, total = store.page(0, 2)
+    assert total == 3 and [r.id for r in items] == ["a2", "a1"]
+    assert store.delete("a2") and not store.delete("a2")
+    store.close()
+
+
+def test_sqlite_store_recovery(tmp_path: Path) -> None:
+    path = tmp_path / "m.sqlite3"
+    store = SQLiteMetadataStore(path)
+    store.init()
+    store.create(_rec(0))
+    store.create(_rec(1))
+    store.claim_next()  # a0 running, attempt 1
+    store.close()
+    # "restart": a0 was running -> re-queued; a1 still queued
+    store = SQLiteMetadataStore(path)
+    store.init()
+    assert store.recover(max_attempts=2) == (["a0"], [])
+    assert store.get("a0").status == "queued"  # type: ignore[union-attr]
+    assert store.claim_next().id == "a0"  # type: ignore[union-attr]
+    # interrupted a second time: attempts exhausted -> failed with a reason
+    assert store.recover(max_attempts=2) == ([], ["a0"])
+    rec = store.get("a0")
+    assert rec is not None and rec.status == "failed" and "server stopped" in (rec.error or "")
+    assert store.get("a1").status == "queued"  # type: ignore[union-attr]
+
+
+def test_blob_store_atomic(tmp_path: Path) -> None:
+    blobs = LocalBlobStore(tmp_path / "b")
+    blobs.init()
+    with blobs.writer("animations/x/stream.mwv") as fh:
+        fh.write(b"0123456789" * 10_000)
+    assert blobs.size("animations/x/stream.mwv") == 100_000
+    assert b"".join(blobs.read("animations/x/stream.mwv", 5, 7)) == b"5678901"
+    assert len(b"".join(blobs.read("animations/x/stream.mwv", 99_990))) == 10
+    with pytest.raises(RuntimeError), blobs.writer("animations/y/stream.mwv") as fh:
+        fh.write(b"partial")
+        raise RuntimeError("crash mid-write")
+    assert not blobs.exists("animations/y/stream.mwv")
+    assert list((tmp_path / "b" / ".tmp").iterdir()) == []
+    for bad in ("../x", "a//b", "/abs", "a/./b", ""):
+        with pytest.raises(ValueError):
+            blobs.exists(bad)
+    blobs.delete_prefix("animations/x")
+    assert not blobs.exists("animations/x/stream.mwv")
+
+
+def test_parse_range() -> None:
+    assert _parse_range("bytes=0-9", 100) == (0, 10)
+    assert _parse_range("bytes=90-", 100) == (90, 100)
+    assert _parse_range("bytes=-10", 100) == (90, 100)
+    assert _parse_range("bytes=-1000", 100) == (0, 100)
+    assert _parse_range("bytes=50-1000", 100) == (50, 100)
+    assert _parse_range("bytes=0-1,5-6", 100) is None  # multi-range: whole body
+    assert _parse_range("items=0-1", 100) is None
+    for bad in ("bytes=100-", "bytes=9-3", "bytes=-0"):
+        with pytest.raises(ProblemError) as err:
+            _parse_range(bad, 100)
+        assert err.value.status == 416
+
+
+def test_safe_filename() -> None:
+    assert safe_filename("../../etc/passwd", 0) == "passwd"
+    assert safe_filename("C:\\frames\\f1.obj", 0) == "f1.obj"
+    assert safe_filename("..", 3) == "upload-3"
+    assert safe_filename("a\x00b\n.obj", 0) == "ab.obj"
+    long = safe_filename("x" * 300 + ".obj", 0)
+    assert len(long) <= 128 and long.endswith(".obj")
+
+
+def test_store_timestamps_monotone(tmp_path: Path) -> None:
+    store = SQLiteMetadataStore(tmp_path / "m.sqlite3")
+    store.init()
+    rec = _rec(0)
+    rec.created_at = time.time()
+    store.create(rec)
+    store.claim_next()
+    store.fail("a0", "boom")
+    got = store.get("a0")
+    assert got is not None and got.finished_at is not None and got.finished_at >= rec.created_at
+    assert got.error == "boom" and got.worker_pid is None
