@@ -63,3 +63,10 @@ class ConnectivityMethod(IntEnum):
 
     RAW = 0  # face sizes and indices as plain little-endian integers
     ADJACENCY = 1  # adjacency-predicted, entropy-coded (codec/connectivity.py)
+
+
+class BandMode(IntEnum):
+    """How a subband's coefficients are represented before quantization."""
+
+    FRAMES = 0  # the subband's frames themselves
+    BASIS = 1  # a temporal KLT: float32 basis (n x K) times K quantized spatial fields

@@ -1,0 +1,427 @@
+"""Encode an animation to a `.mwv` stream and decode any chunk-aligned prefix of one.
+
+Pipeline: temporal lifting (codec/lifting.py) -> per-subband representation and quantizer steps
+(codec/allocation.py) -> quantization -> spatial prediction of the indices
+(codec/prediction.py) -> context-adaptive range coding (codec/entropy.py) -> chunks
+(codec/container.py). Connectivity is coded once (codec/connectivity.py).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from codec.allocation import BandPlan, RateDistortionModel, basis_fields_kept
+from codec.animation import Animation, Faces
+from codec.container import (
+    StreamHeader,
+    read_header,
+    read_stream_info,
+    subband_frame_counts,
+    write_chunk,
+    write_file_header,
+    write_header,
+)
+from codec.entropy import decode_residuals, encode_residuals
+from codec.errors import FormatError, InputError
+from codec.format import BandMode, ChunkType, SpatialMode
+from codec.lifting import Decomposition, effective_levels, lift, parse_scheme, synthesis_gains
+from codec.lifting import unlift
+from codec.metrics import kg_error
+from codec.prediction import Stencils, build_stencils, from_residuals, to_residuals
+from codec.quantization import dequantize, quantize
+
+try:  # the connectivity coder lives in its own module (written alongside)
+    from codec.connectivity import decode_connectivity, encode_connectivity
+except ImportError:  # pragma: no cover - fallback while it is being written
+    encode_connectivity = None  # type: ignore[assignment]
+    decode_connectivity = None  # type: ignore[assignment]
+
+DEFAULT_KG = 0.1
+"""KG error (percent) aimed at when no target is given."""
+
+BAND_HEADER = struct.Struct("<BBHI3d")
+"""mode, temporal, reserved, K (fields), steps (x, y, z)."""
+
+Progress = Callable[[float], None]
+
+
+@dataclass
+class _Prepared:
+    anim: Animation
+    positions: np.ndarray  # (T, V, 3) float64
+    dec: Decomposition
+    bands: list[np.ndarray]
+    gains: list[float]
+    stencils: Stencils
+    header: StreamHeader
+    connectivity: bytes
+
+
+def _connectivity_bytes(faces: Faces, n_vertices: int) -> bytes:
+    if encode_connectivity is not None:
+        return encode_connectivity(faces, n_vertices)
+    return b"\x00" + faces.sizes.astype("<u4").tobytes() + faces.indices.astype("<u4").tobytes()
+
+
+def _faces_from_bytes(payload: bytes, h: StreamHeader) -> Faces:
+    if decode_connectivity is not None:
+        return decode_connectivity(payload, h.vertices, h.faces, h.corners)
+    need = 1 + 4 * h.faces + 4 * h.corners
+    if len(payload) != need or payload[:1] != b"\x00":
+        raise FormatError("bad raw connectivity payload", chunk="CONNECTIVITY")
+    sizes = np.frombuffer(payload, "<u4", h.faces, 1).astype(np.int64)
+    idx = np.frombuffer(payload, "<u4", h.corners, 1 + 4 * h.faces).astype(np.int64)
+    if int(sizes.sum()) != h.corners or (len(idx) and int(idx.max()) >= h.vertices):
+        raise FormatError("inconsistent raw connectivity", chunk="CONNECTIVITY")
+    return Faces(idx, sizes)
+
+
+def _prepare(anim: Animation, scheme: str, levels: int, spatial: bool) -> _Prepared:
+    anim.validate(anim.name or "input")
+    if levels < 0:
+        raise ValueError(f"levels must be >= 0, got {levels}")
+    sch = parse_scheme(scheme)
+    positions = np.asarray(anim.positions, dtype=np.float64)
+    t, v, _ = positions.shape
+    n_levels = effective_levels(t, levels)
+    dec = lift(positions, sch, n_levels)
+    lf_gain, detail_gains = synthesis_gains(t, sch, n_levels)
+    faces = anim.faces
+    st = build_stencils(faces, v, spatial=spatial)
+    header = StreamHeader(
+        frames=t,
+        vertices=v,
+        faces=faces.count,
+        corners=int(len(faces.indices)),
+        fps=float(anim.fps),
+        scheme_id=sch,
+        levels=n_levels,
+        spatial=SpatialMode.PARALLELOGRAM if spatial else SpatialMode.NONE,
+    )
+    return _Prepared(
+        anim=anim,
+        positions=positions,
+        dec=dec,
+        bands=[dec.lf, *dec.details],
+        gains=[lf_gain, *detail_gains],
+        stencils=st,
+        header=header,
+        connectivity=_connectivity_bytes(faces, v),
+    )
+
+
+def _quantized_fields(plan: BandPlan) -> tuple[np.ndarray, np.ndarray | None]:
+    """(K, V, 3) int64 indices and the (n, K) float32 basis (BASIS mode) of a planned band."""
+    rep = plan.representation
+    if rep.mode == BandMode.BASIS:
+        kept = basis_fields_kept(rep.fields, plan.steps)
+        assert rep.basis is not None
+        return quantize(rep.fields[:kept], plan.steps), rep.basis[:, :kept]
+    return quantize(rep.fields, plan.steps), None
+
+
+def _reconstruct(q: np.ndarray, steps: np.ndarray, basis: np.ndarray | None, n: int) -> np.ndarray:
+    """Subband `(n, V, 3)` float64 from its indices."""
+    fields = dequantize(q, steps)
+    if basis is None:
+        return fields
+    v = q.shape[1]
+    if basis.shape[1] == 0:
+        return np.zeros((n, v, 3))
+    return (basis.astype(np.float64) @ fields.reshape(len(q), -1)).reshape(n, v, 3)
+
+
+def _band_payload(plan: BandPlan, st: Stencils) -> bytes:
+    q, basis = _quantized_fields(plan)
+    rep = plan.representation
+    k, v, _ = q.shape
+    if rep.temporal:
+        q = np.concatenate([q[:1], np.diff(q, axis=0)])
+    rows = q.transpose(1, 0, 2).reshape(v, 3 * k)[st.order]
+    head = BAND_HEADER.pack(int(rep.mode), int(rep.temporal), 0, k, *plan.steps.tolist())
+    side = basis.astype("<f4").tobytes() if basis is not None else b""
+    return head + side + encode_residuals(to_residuals(rows, st), st)
+
+
+def _read_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) -> np.ndarray:
+    """Decode one subband payload to `(n, V, 3)` float64."""
+    if len(payload) < BAND_HEADER.size:
+        raise FormatError("band header truncated", chunk=where, offset=offset)
+    mode, temporal, reserved, k, *steps = BAND_HEADER.unpack_from(payload, 0)
+    try:
+        band_mode = BandMode(mode)
+    except ValueError:
+        raise FormatError(f"unknown band mode {mode}", chunk=where, offset=offset) from None
+    if temporal not in (0, 1) or reserved != 0:
+        raise FormatError("bad band flags", chunk=where, offset=offset + 1)
+    if band_mode == BandMode.FRAMES and k != n or band_mode == BandMode.BASIS and k > n:
+        raise FormatError(f"{k} fields for a {n}-frame band", chunk=where, offset=offset + 4)
+    steps_arr = np.array(steps, dtype=np.float64)
+    if not np.all(np.isfinite(steps_arr) & (steps_arr > 0)):
+        raise FormatError("quantizer steps must be finite and positive", chunk=where, offset=offset)
+    pos = BAND_HEADER.size
+    basis = None
+    if band_mode == BandMode.BASIS:
+        need = 4 * n * k
+        if pos + need > len(payload):
+            raise FormatError("basis truncated", chunk=where, offset=offset + pos)
+        basis = np.frombuffer(payload, "<f4", n * k, pos).reshape(n, k).astype(np.float32)
+        if not np.all(np.isfinite(basis)):
+            raise FormatError("non-finite basis value", chunk=where, offset=offset + pos)
+        pos += need
+    v = st.vertices
+    rest = payload[pos:]
+    # every coded symbol costs some bits: bound the work by the payload size
+    if 3 * k * v > (1 << 22) + (len(rest) << 16):
+        raise FormatError("band too large for its payload", chunk=where, offset=offset + pos)
+    r = decode_residuals(rest, st, 3 * k, where=f"{where} (offset {offset + pos})")
+    rows = from_residuals(r, st)
+    q = np.empty_like(rows)
+    q[st.order] = rows
+    q = q.reshape(v, k, 3).transpose(1, 0, 2)
+    if temporal:
+        q = np.cumsum(q, axis=0)
+    if q.size and int(np.abs(q).max()) > (1 << 52):
+        raise FormatError("coefficient out of range", chunk=where, offset=offset + pos)
+    return _reconstruct(q, steps_arr, basis, n)
+
+
+def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
+    """Exact KG error (percent) of quantizing with `plans` (no entropy coding needed)."""
+    recon = []
+    for plan, band in zip(plans, prep.bands, strict=True):
+        q, basis = _quantized_fields(plan)
+        recon.append(_reconstruct(q, plan.steps, basis, band.shape[0]))
+    dec = Decomposition(recon[0], recon[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
+    return kg_error(prep.positions, unlift(dec))
+
+
+def _scaled(plans: list[BandPlan], factor: float) -> list[BandPlan]:
+    return [BandPlan(p.representation, p.steps * factor) for p in plans]
+
+
+def _assemble(prep: _Prepared, plans: list[BandPlan], progress: Progress | None) -> bytes:
+    parts = [
+        write_file_header(),
+        write_chunk(ChunkType.HEADER, 0, write_header(prep.header)),
+        write_chunk(ChunkType.CONNECTIVITY, 0, prep.connectivity),
+    ]
+    for b, plan in enumerate(plans):
+        kind = ChunkType.LF if b == 0 else ChunkType.DETAIL
+        parts.append(write_chunk(kind, b, _band_payload(plan, prep.stencils)))
+        if progress is not None:
+            progress(0.5 + 0.5 * (b + 1) / len(plans))
+    return b"".join(parts)
+
+
+def _max_error_plans(prep: _Prepared, bound: float) -> list[BandPlan]:
+    """Steps whose worst-case synthesis error stays within `bound` per coordinate."""
+    from codec.allocation import Representation
+
+    t = prep.dec.frames
+    l1 = _synthesis_l1(prep)
+    counts = np.array([b.shape[0] for b in prep.bands], dtype=np.float64)
+    # output error <= sum_b l1_b * step_b / 2; rate ~ -sum_b n_b log(step_b): step_b ~ n_b / l1_b
+    shape = counts / l1
+    margin = 1.0 - 1e-6
+    float_slack = 4.0 * np.finfo(np.float32).eps * float(np.abs(prep.positions).max())
+    budget = max(bound - float_slack, 0.0) * margin
+    if budget <= 0:
+        raise ValueError(f"max error {bound} is below float32 precision of the positions")
+    factor = 2.0 * budget / float((l1 * shape).sum())
+    del t
+    return [
+        BandPlan(Representation(BandMode.FRAMES, False, band, None), np.full(3, s * factor))
+        for band, s in zip(prep.bands, shape, strict=True)
+    ]
+
+
+def _synthesis_l1(prep: _Prepared) -> np.ndarray:
+    """Per subband, the largest l1 norm of a coefficient's synthesis response (impulses)."""
+    dec = prep.dec
+    shapes = [b.shape[0] for b in prep.bands]
+    out = np.zeros(len(shapes))
+    for b, n in enumerate(shapes):
+        idx = np.unique(np.concatenate([np.arange(min(n, 40)), np.arange(max(0, n - 40), n)]))
+        idx = np.unique(np.concatenate([idx, np.linspace(0, n - 1, min(n, 16)).astype(int)]))
+        subbands = [np.zeros((m, len(idx))) for m in shapes]
+        subbands[b][idx, np.arange(len(idx))] = 1.0
+        imp = Decomposition(subbands[0], subbands[1:], dec.frames, dec.scheme, dec.levels)
+        out[b] = float(np.abs(unlift(imp)).sum(axis=0).max())
+    return out
+
+
+def encode(
+    anim: Animation,
+    *,
+    bpvf: float | None = None,
+    kg: float | None = None,
+    max_error: float | None = None,
+    scheme: str = "4,2",
+    levels: int = 4,
+    spatial: bool = True,
+    progress: Progress | None = None,
+) -> bytes:
+    """Compress `anim` (positions `(T, V, 3)`) to a `.mwv` stream.
+
+    bpvf: target size in bits per vertex per frame, everything counted (within 2 % when
+    reachable). kg: the fewest bits whose KG error (percent) is <= kg. max_error: an absolute
+    bound on every coordinate's reconstruction error (in position units). At most one; none
+    means kg = DEFAULT_KG. spatial=False is the seed paper's i.i.d. subband coding.
+    """
+    given = [x is not None for x in (bpvf, kg, max_error)]
+    if sum(given) > 1:
+        raise ValueError("give at most one of bpvf, kg, max_error")
+    for name, val in (("bpvf", bpvf), ("kg", kg), ("max_error", max_error)):
+        if val is not None and not (np.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be a positive number, got {val}")
+    if not any(given):
+        kg = DEFAULT_KG
+    prep = _prepare(anim, scheme, levels, spatial)
+    if progress is not None:
+        progress(0.1)
+    if max_error is not None:
+        plans = _max_error_plans(prep, max_error)
+        return _assemble(prep, plans, progress)
+
+    model = RateDistortionModel(prep.bands, prep.gains, prep.stencils, allow_basis=spatial)
+    if progress is not None:
+        progress(0.3)
+    t, v = prep.header.frames, prep.header.vertices
+    if kg is not None:
+        norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+        target_sse = (kg / 100.0 * norm) ** 2
+        if target_sse <= 0:
+            raise InputError("the animation has no extent (all vertices coincide)")
+        lam = model.lambda_for_distortion(target_sse)
+        plans, _, _ = model.solve(lam)
+        plans = _fit_kg(prep, plans, kg)
+        return _assemble(prep, plans, progress)
+
+    assert bpvf is not None
+    target_bytes = bpvf * t * v / 8.0
+    fixed = 8 + 3 * 12 + len(prep.connectivity) + 28 + len(prep.bands) * (12 + BAND_HEADER.size)
+    calib = 1.0
+    best: bytes | None = None
+    for _ in range(4):
+        budget_bits = max((target_bytes - fixed) * 8.0 / calib, 1.0)
+        lam = model.lambda_for_bits(budget_bits)
+        plans, model_bits, _ = model.solve(lam)
+        data = _assemble(prep, plans, None)
+        best = data if best is None or _closer(data, best, target_bytes) else best
+        if abs(len(data) - target_bytes) <= 0.01 * target_bytes:
+            break
+        calib = max((len(data) - fixed) * 8.0, 1.0) / max(model_bits, 1.0)
+    assert best is not None
+    if abs(len(best) - target_bytes) > 0.015 * target_bytes:
+        best = _fit_bytes(prep, plans, target_bytes, best)
+    if progress is not None:
+        progress(1.0)
+    return best
+
+
+def _closer(a: bytes, b: bytes, target: float) -> bool:
+    return abs(len(a) - target) < abs(len(b) - target)
+
+
+def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]:
+    """Scale all steps so the exact KG error is just below `kg`."""
+    lo, hi = 0.0, None  # log2 step factors: lo satisfies, hi violates
+    err = _plans_error(prep, plans)
+    if err > kg:
+        hi = 0.0
+        lo = -1.0
+        while _plans_error(prep, _scaled(plans, 2.0**lo)) > kg:
+            lo -= 1.0
+            if lo < -40:
+                raise ValueError(f"KG target {kg} % is not reachable")
+    else:
+        hi = 1.0
+        while _plans_error(prep, _scaled(plans, 2.0**hi)) <= kg and hi < 40:
+            lo = hi
+            hi += 1.0
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        if _plans_error(prep, _scaled(plans, 2.0**mid)) <= kg:
+            lo = mid
+        else:
+            hi = mid
+    return _scaled(plans, 2.0**lo)
+
+
+def _fit_bytes(
+    prep: _Prepared, plans: list[BandPlan], target: float, best: bytes
+) -> bytes:
+    """Secant search on a common step factor for the real coded size."""
+    x0, y0 = 0.0, np.log(len(_assemble(prep, plans, None)))
+    x1 = 0.25 if y0 > np.log(target) else -0.25
+    for _ in range(8):
+        data = _assemble(prep, _scaled(plans, 2.0**x1), None)
+        if _closer(data, best, target):
+            best = data
+        if abs(len(data) - target) <= 0.01 * target:
+            break
+        y1 = np.log(len(data))
+        slope = (y1 - y0) / (x1 - x0) if x1 != x0 else -1.0
+        if slope >= 0:
+            slope = -0.5
+        x0, y0, x1 = x1, y1, x1 + (np.log(target) - y1) / slope
+    return best
+
+
+def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -> Animation:
+    """Decode a `.mwv` stream, or a prefix ending on a chunk boundary.
+
+    levels: detail levels to apply (None: all present); the result has
+    ceil(T / 2**(N - k)) frames at fps / 2**(N - k), or all T frames with full_rate=True (the
+    missing finer details taken as zero). Raises FormatError on malformed input.
+    """
+    info = read_stream_info(data)
+    h = info.header
+    if len(info.chunks) < 3:
+        raise FormatError(
+            "stream prefix ends before the LF chunk", chunk="LF", offset=len(data)
+        )
+    available = len(info.chunks) - 3
+    k = available if levels is None else levels
+    if not 0 <= k <= h.levels:
+        raise ValueError(f"levels must lie in [0, {h.levels}], got {k}")
+    if k > available:
+        raise FormatError(
+            f"{k} detail levels asked for, the stream holds {available}",
+            chunk=f"DETAIL {available + 1}",
+            offset=len(data),
+        )
+    conn = info.chunks[1]
+    faces = _faces_from_bytes(conn.payload, h)
+    st = build_stencils(faces, h.vertices, spatial=h.spatial == SpatialMode.PARALLELOGRAM)
+    lf_len, detail_lens = subband_frame_counts(h)
+    lf_chunk = info.chunks[2]
+    lf = _read_band(lf_chunk.payload, st, lf_len, "LF", lf_chunk.offset + 8)
+    details: list[np.ndarray] = []
+    for j in range(k):
+        c = info.chunks[3 + j]
+        details.append(_read_band(c.payload, st, detail_lens[j], f"DETAIL {j + 1}", c.offset + 8))
+    for j in range(k, h.levels):
+        details.append(np.zeros((detail_lens[j], h.vertices, 3)))
+    dec = Decomposition(lf, details, h.frames, h.scheme_id, h.levels)
+    if full_rate:
+        positions = unlift(dec)
+        fps = h.fps
+    else:
+        positions = unlift(dec, levels=k)
+        fps = h.fps / (1 << (h.levels - k))
+    out = positions.astype(np.float32)
+    if not np.all(np.isfinite(out)):
+        raise FormatError("decoded positions are not finite", chunk="LF", offset=lf_chunk.offset)
+    return Animation(positions=out, faces=faces, fps=fps)
+
+
+def header_of(data: bytes) -> StreamHeader:
+    """The stream header alone (cheap)."""
+    info = read_stream_info(data)
+    return read_header(info.chunks[0].payload, info.chunks[0].offset + 8)
