@@ -181,7 +181,11 @@ async def receive_multipart(
             out.fields[obj[0]] = obj[1].decode("utf-8", "replace").strip()
         state["cur"] = None
 
+    def on_end() -> None:
+        state["ended"] = True
+
     callbacks: Any = {
+        "on_end": on_end,
         "on_part_begin": on_part_begin,
         "on_header_field": on_header_field,
         "on_header_value": on_header_value,
@@ -202,6 +206,8 @@ async def receive_multipart(
                 if errors:
                     raise errors[0]
             parser.finalize()
+            if not state.get("ended"):
+                raise ProblemError(400, "malformed multipart body: no closing boundary")
         except ProblemError:
             raise
         except ClientDisconnect:
@@ -240,6 +246,15 @@ def check_files(up: ParsedUpload, max_unpacked: int | None = None) -> None:
         bad = [f.filename for f in frames if f.ext != ".obj"]
         if bad:
             raise ProblemError(415, f"several 'file' parts must all be .obj frames; got {bad[0]!r}")
+        seen: set[str] = set()
+        for f in frames:
+            if f.filename in seen:
+                raise ProblemError(
+                    422,
+                    f"{f.filename}: two frames have the same file name (frames are "
+                    "ordered by file name)",
+                )
+            seen.add(f.filename)
     else:
         ext = frames[0].ext
         if ext not in SINGLE_TYPES:

@@ -188,8 +188,9 @@ def upload(
     return client.post("/v1/animations", files=parts, data=data)
 
 
-def wait_job(client: httpx.Client, anim_id: str, timeout: float = 60.0,
-             params: dict[str, str] | None = None) -> dict[str, Any]:
+def wait_job(
+    client: httpx.Client, anim_id: str, timeout: float = 60.0, params: dict[str, str] | None = None
+) -> dict[str, Any]:
     """Poll the status until done or failed."""
     deadline = time.monotonic() + timeout
     while True:
@@ -211,3 +212,59 @@ def real_sequence(name: str) -> list[Path]:
     from codec.io import natural_key
 
     return sorted(folder.glob("*.obj"), key=lambda p: natural_key(p.name))
+
+
+def npz_upload(anim: Any, tmp: Path, name: str = "anim.npz") -> tuple[str, bytes]:
+    """`anim` written by the codec's .npz writer, as an upload part."""
+    from codec.io import write_animation
+
+    path = tmp / name
+    write_animation(anim, path)
+    return name, path.read_bytes()
+
+
+def job_row(srv: Server, anim_id: str) -> dict[str, Any]:
+    """The job's row in the server's SQLite file (read-only), e.g. its worker pid."""
+    import sqlite3
+
+    uri = f"file:{srv.data_dir / 'meshwave.sqlite3'}?mode=ro"
+    with contextlib.closing(sqlite3.connect(uri, uri=True, timeout=10)) as conn:
+        conn.row_factory = sqlite3.Row
+        row = conn.execute("SELECT * FROM animations WHERE id = ?", (anim_id,)).fetchone()
+    return dict(row) if row else {}
+
+
+def wait_running(
+    srv: Server,
+    client: httpx.Client,
+    anim_id: str,
+    min_progress: float = 0.0,
+    timeout: float = 30.0,
+) -> tuple[int, float]:
+    """Wait until the job runs in a worker with progress >= min_progress: (pid, progress)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = client.get(f"/v1/animations/{anim_id}").json()
+        assert st["status"] in ("queued", "running"), st
+        pid = job_row(srv, anim_id).get("worker_pid")
+        if st["status"] == "running" and pid and st["progress"] >= min_progress:
+            return int(pid), float(st["progress"])
+        time.sleep(0.03)
+    raise TimeoutError(f"job {anim_id} not running after {timeout} s")
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def wait_gone(pid: int, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not pid_alive(pid):
+            return True
+        time.sleep(0.05)
+    return False

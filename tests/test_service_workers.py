@@ -1,0 +1,119 @@
+"""Worker processes: a killed worker fails its job with the reason, the time limit stops a
+job, per-key job limits; the service keeps serving what it stored before."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.service_helpers import (
+    Server,
+    grid_animation,
+    needs_codec,
+    npz_upload,
+    obj_frames,
+    pid_alive,
+    running_server,
+    upload,
+    wait_gone,
+    wait_job,
+    wait_running,
+)
+
+pytestmark = needs_codec
+LIMIT_S = 2.5
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    with running_server(
+        tmp_path_factory.mktemp("workers") / "data",
+        workers=1,
+        api_keys="service-test-key-0001",
+        job_timeout_s=str(LIMIT_S),
+        key_max_concurrent_jobs="1",
+    ) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def client(srv: Server) -> Iterator[httpx.Client]:
+    with srv.client() as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def slow(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, bytes]:
+    """An animation that takes several seconds to encode (3600 vertices x 64 frames)."""
+    return npz_upload(grid_animation(nx=60, ny=60, frames=64, seed=1),
+                      tmp_path_factory.mktemp("slow"))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def baseline(client: httpx.Client) -> dict[str, Any]:
+    r = upload(client, obj_frames(grid_animation(seed=2)), kg=1.0, levels=2)
+    st = wait_job(client, r.json()["id"])
+    assert st["status"] == "done", st
+    data = client.get(f"/v1/animations/{st['id']}/bitstream").content
+    return {"id": st["id"], "sha": hashlib.sha256(data).hexdigest()}
+
+
+def _unharmed(client: httpx.Client, baseline: dict[str, Any]) -> None:
+    data = client.get(f"/v1/animations/{baseline['id']}/bitstream").content
+    assert hashlib.sha256(data).hexdigest() == baseline["sha"]
+    assert client.get("/readyz").json()["status"] == "ready"
+
+
+def test_killed_worker_fails_job_and_service_goes_on(
+    srv: Server, client: httpx.Client, baseline: dict[str, Any], slow: tuple[str, bytes]
+) -> None:
+    r = upload(client, [slow], kg=0.5, levels=3)
+    assert r.status_code == 202, r.text
+    aid = r.json()["id"]
+    pid, progress = wait_running(srv, client, aid, min_progress=0.1)
+    assert 0.1 <= progress < 1.0  # the worker reports progress mid-job
+    # per-key limit: one queued or running job at a time
+    busy = upload(client, obj_frames(grid_animation(nx=3, ny=3, frames=2)))
+    assert busy.status_code == 429 and "limit 1" in busy.json()["detail"]
+    os.kill(pid, signal.SIGKILL)
+    st = wait_job(client, aid)
+    assert st["status"] == "failed" and "killed by SIGKILL" in st["error"], st
+    assert wait_gone(pid)
+    _unharmed(client, baseline)
+    after = upload(client, obj_frames(grid_animation(nx=5, ny=6, frames=8)), levels=2)
+    assert wait_job(client, after.json()["id"])["status"] == "done"
+    assert "Traceback" not in srv.log()
+
+
+def test_time_limit_stops_the_job(
+    srv: Server, client: httpx.Client, baseline: dict[str, Any], slow: tuple[str, bytes]
+) -> None:
+    r = upload(client, [slow], kg=0.5, levels=3)
+    aid = r.json()["id"]
+    pid, _ = wait_running(srv, client, aid)
+    st = wait_job(client, aid, timeout=30)
+    assert st["status"] == "failed" and f"time limit of {LIMIT_S:g} s" in st["error"], st
+    assert st["finished_at"] - st["created_at"] < LIMIT_S + 3
+    assert wait_gone(pid) and not pid_alive(pid)
+    leftovers = [p.name for p in (srv.data_dir / "blobs" / ".tmp").iterdir()]
+    assert leftovers == []
+    assert not (srv.data_dir / "blobs/animations" / aid / "upload").exists()
+    _unharmed(client, baseline)
+
+
+def test_delete_running_job_stops_worker(
+    srv: Server, client: httpx.Client, slow: tuple[str, bytes], tmp_path: Path
+) -> None:
+    aid = upload(client, [slow], kg=0.5).json()["id"]
+    pid, _ = wait_running(srv, client, aid)
+    assert client.delete(f"/v1/animations/{aid}").status_code == 204
+    assert wait_gone(pid)
+    assert client.get(f"/v1/animations/{aid}").status_code == 404
+    assert not (srv.data_dir / "blobs/animations" / aid).exists()
