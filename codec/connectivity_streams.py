@@ -1,0 +1,259 @@
+"""Byte-level building blocks of the connectivity payload (see docs/connectivity.md).
+
+Varints, static frequency tables turned into exact 24-bit integer probabilities, one
+constriction range-coded section holding several i.i.d. symbol streams, exp-Golomb
+integers (bucket symbol + raw bits) and the MSB-first raw-bit section. Every reader takes
+untrusted bytes and raises `FormatError` with the byte offset within the payload.
+"""
+
+from __future__ import annotations
+
+import constriction  # type: ignore[import-untyped]
+import numpy as np
+
+from codec.errors import FormatError
+
+PRECISION = 24
+"""Fixed-point precision of every categorical model: probabilities are integers / 2**24."""
+
+MAX_FREQ = 4095
+"""Largest transmitted frequency; the encoder scales its counts down to this."""
+
+EG_ALPHABET = 40
+"""Exp-Golomb bucket alphabet: bucket b carries b raw bits, so values below 2**40 - 1."""
+
+CHUNK = "CONNECTIVITY"
+
+
+def fail(msg: str, offset: int) -> FormatError:
+    """A FormatError for the connectivity chunk at `offset` bytes into the payload."""
+    return FormatError(msg, chunk=CHUNK, offset=offset)
+
+
+# ---------------------------------------------------------------- varints
+
+
+def write_varint(out: bytearray, value: int) -> None:
+    """Append unsigned LEB128 `value` (7 bits per byte, low group first)."""
+    if value < 0:
+        raise ValueError("varint must be non-negative")
+    while True:
+        b = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return
+
+
+def read_varint(buf: bytes, pos: int, limit: int = (1 << 63) - 1) -> tuple[int, int]:
+    """Read an unsigned LEB128 of at most 9 bytes at `pos`; return (value, new pos)."""
+    start = pos
+    value = 0
+    shift = 0
+    while True:
+        if pos >= len(buf):
+            raise fail("truncated varint", start)
+        b = buf[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        if not b & 0x80:
+            break
+        shift += 7
+        if shift >= 63:
+            raise fail("varint longer than 9 bytes", start)
+    if value > limit:
+        raise fail(f"value {value} exceeds the limit {limit}", start)
+    return value, pos
+
+
+# ---------------------------------------------------------------- frequency tables
+
+
+def scale_counts(counts: np.ndarray) -> np.ndarray:
+    """Frequencies to transmit: counts scaled so the largest is <= MAX_FREQ, zeros kept zero."""
+    c = np.asarray(counts, dtype=np.int64)
+    top = int(c.max()) if len(c) else 0
+    if top <= MAX_FREQ:
+        return c.copy()
+    f = (c * MAX_FREQ + top - 1) // top  # ceil: every used symbol keeps frequency >= 1
+    return np.where(c > 0, np.maximum(f, 1), 0)
+
+
+def quantize(freqs: np.ndarray) -> np.ndarray:
+    """Exact integer probabilities q (sum 2**24, every q >= 1) from frequencies (docs §2.2)."""
+    f = np.asarray(freqs, dtype=np.int64)
+    n = len(f)
+    total = int(f.sum())
+    free = (1 << PRECISION) - n
+    q = 1 + (f * free) // total
+    q[int(np.argmax(f))] += (1 << PRECISION) - int(q.sum())
+    return q
+
+
+def model_of(q: np.ndarray) -> constriction.stream.model.Categorical:
+    """A constriction model that reproduces the integer probabilities `q` exactly.
+
+    constriction's fast quantizer (perfect=False) gives symbol i the weight
+    floor(S_{i+1} * s) - floor(S_i * s) + 1 where S are the running sums of the float inputs
+    and s = (2**24 - n) / sum. Passing p_i = q_i - 1 makes sum = 2**24 - n, s = 1 and all
+    sums exact integers below 2**24, so the weights are exactly q.
+    """
+    return constriction.stream.model.Categorical((q - 1).astype(np.float64), perfect=False)
+
+
+def write_table(out: bytearray, freqs: np.ndarray) -> None:
+    """Sparse table: varint K, then K pairs (varint index gap, varint frequency >= 1)."""
+    nz = np.flatnonzero(freqs)
+    write_varint(out, len(nz))
+    prev = -1
+    for i in nz.tolist():
+        write_varint(out, i - prev - 1)
+        write_varint(out, int(freqs[i]))
+        prev = i
+
+
+def read_table(buf: bytes, pos: int, alphabet: int) -> tuple[np.ndarray | None, int]:
+    """Read a sparse table over `alphabet` symbols; None when it is empty (K = 0)."""
+    start = pos
+    k, pos = read_varint(buf, pos, alphabet)
+    if k == 0:
+        return None, pos
+    freqs = np.zeros(alphabet, dtype=np.int64)
+    idx = -1
+    for _ in range(k):
+        at = pos
+        gap, pos = read_varint(buf, pos, alphabet)
+        idx += gap + 1
+        if idx >= alphabet:
+            raise fail(f"frequency table index {idx} outside alphabet {alphabet}", at)
+        at = pos
+        f, pos = read_varint(buf, pos, MAX_FREQ)
+        if f == 0:
+            raise fail("zero frequency in a sparse table", at)
+        freqs[idx] = f
+    del start
+    return freqs, pos
+
+
+# ---------------------------------------------------------------- exp-Golomb split / merge
+
+
+def eg_split(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Non-negative ints -> (bucket b = floor(log2(x + 1)), raw payload x + 1 - 2**b, width b)."""
+    x = np.asarray(values, dtype=np.int64) + 1
+    if len(x) and int(x.max()) >= (1 << (EG_ALPHABET - 1)):
+        raise ValueError("value too large for the exp-Golomb alphabet")
+    b = np.zeros(len(x), dtype=np.int64)
+    if len(x):
+        # exact integer floor(log2(x)) without float rounding
+        b = np.floor(np.log2(x.astype(np.float64))).astype(np.int64)
+        b -= (np.left_shift(1, b) > x).astype(np.int64)
+        b += (np.left_shift(1, b + 1) <= x).astype(np.int64)
+    return b, x - np.left_shift(1, b), b
+
+
+def eg_merge(buckets: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """Inverse of eg_split: 2**b - 1 + raw."""
+    return np.left_shift(1, buckets) - 1 + raw
+
+
+def zigzag(d: np.ndarray) -> np.ndarray:
+    """Signed -> unsigned: 0, -1, 1, -2, ... -> 0, 1, 2, 3, ..."""
+    d = np.asarray(d, dtype=np.int64)
+    return np.where(d >= 0, 2 * d, -2 * d - 1)
+
+
+def unzigzag(z: np.ndarray) -> np.ndarray:
+    """Inverse of zigzag."""
+    z = np.asarray(z, dtype=np.int64)
+    return np.where(z & 1, -(z >> 1) - 1, z >> 1)
+
+
+# ---------------------------------------------------------------- raw bits (MSB first)
+
+
+def pack_bits(values: np.ndarray, widths: np.ndarray) -> bytes:
+    """Concatenate each value's `width` low bits, most significant first, zero-padded bytes."""
+    w = np.asarray(widths, dtype=np.int64)
+    total = int(w.sum())
+    if total == 0:
+        return b""
+    v = np.asarray(values, dtype=np.int64)
+    keep = w > 0
+    v, w = v[keep], w[keep]
+    owner = np.repeat(np.arange(len(w)), w)
+    start = np.cumsum(w) - w
+    k = np.arange(total) - start[owner]  # bit index inside its value, 0 = most significant
+    bits = (v[owner] >> (w[owner] - 1 - k)) & 1
+    return np.packbits(bits.astype(np.uint8)).tobytes()
+
+
+class BitReader:
+    """Sequential reader of the raw-bit section `buf[pos:]` (MSB first, groups of widths)."""
+
+    def __init__(self, buf: bytes, pos: int):
+        self.pos = pos
+        self.nbytes = len(buf) - pos
+        self.bits = np.unpackbits(np.frombuffer(buf, dtype=np.uint8, offset=pos)).astype(np.int64)
+        self.used = 0
+
+    def read(self, widths: np.ndarray) -> np.ndarray:
+        """The next len(widths) values, value i taking widths[i] bits."""
+        w = np.asarray(widths, dtype=np.int64)
+        out = np.zeros(len(w), dtype=np.int64)
+        total = int(w.sum())
+        if total == 0:
+            return out
+        if self.used + total > len(self.bits):
+            raise fail("raw-bit section is truncated", self.pos + self.nbytes)
+        start = self.used + np.cumsum(w) - w
+        for k in range(int(w.max())):
+            m = w > k
+            out[m] = (out[m] << 1) | self.bits[start[m] + k]
+        self.used += total
+        return out
+
+    def finish(self) -> None:
+        """Check the section is exactly ceil(used / 8) bytes with zero padding."""
+        need = (self.used + 7) // 8
+        if self.nbytes != need:
+            raise fail(f"raw-bit section has {self.nbytes} bytes, expected {need}", self.pos)
+        if self.bits[self.used :].any():
+            raise fail("non-zero padding bits in the raw-bit section", self.pos + need - 1)
+
+
+# ---------------------------------------------------------------- range-coded section
+
+
+def range_encode(streams: list[tuple[np.ndarray, np.ndarray | None]]) -> bytes:
+    """Encode each (symbols, integer probabilities q) in order into one range-coded section."""
+    enc = constriction.stream.queue.RangeEncoder()
+    for symbols, q in streams:
+        if len(symbols):
+            assert q is not None
+            enc.encode(np.asarray(symbols, dtype=np.int32), model_of(q))
+    words = enc.get_compressed()
+    return np.asarray(words, dtype="<u4").tobytes()
+
+
+def range_decoder(buf: bytes, pos: int, nbytes: int) -> constriction.stream.queue.RangeDecoder:
+    """A decoder over the little-endian u32 words `buf[pos:pos + nbytes]`."""
+    if nbytes % 4:
+        raise fail(f"range-coded section length {nbytes} is not a multiple of 4", pos)
+    if pos + nbytes > len(buf):
+        raise fail("range-coded section runs past the end of the payload", pos)
+    words = np.frombuffer(buf, dtype="<u4", count=nbytes // 4, offset=pos).astype(np.uint32)
+    return constriction.stream.queue.RangeDecoder(words)
+
+
+def range_decode(
+    dec: constriction.stream.queue.RangeDecoder, q: np.ndarray | None, count: int, pos: int
+) -> np.ndarray:
+    """Decode `count` i.i.d. symbols with the integer probabilities `q`."""
+    if count == 0:
+        return np.zeros(0, dtype=np.int64)
+    if q is None:
+        raise fail(f"{count} symbols to decode but the frequency table is empty", pos)
+    return np.asarray(dec.decode(model_of(q), count), dtype=np.int64)
