@@ -59,3 +59,39 @@ def obj_text(positions: np.ndarray, faces: list[list[str]], extra: str = "", *,
         lines += [f"vt {u!r} {v!r}" for u, v in np.asarray(vts, dtype=float).tolist()]
     lines += ["f " + " ".join(c) for c in faces]
     return (newline.join(lines) + newline).encode()
+
+
+class GltfFixture:
+    """Builds small glTF/GLB files by hand for the reader tests (independent of the writer)."""
+
+    def __init__(self) -> None:
+        self.bin = bytearray()
+        self.doc: dict = {"asset": {"version": "2.0"}, "accessors": [], "bufferViews": []}
+
+    def view(self, data: bytes) -> int:
+        self.bin += b"\0" * ((-len(self.bin)) % 4)
+        self.doc["bufferViews"].append(
+            {"buffer": 0, "byteOffset": len(self.bin), "byteLength": len(data)})
+        self.bin += data
+        return len(self.doc["bufferViews"]) - 1
+
+    def add(self, arr, atype: str, ctype: int = 5126, **extra) -> int:
+        dtype = {5126: "<f4", 5125: "<u4", 5123: "<u2", 5121: "u1", 5122: "<i2", 5120: "i1"}
+        a = np.asarray(arr).astype(dtype[ctype])
+        acc = {"bufferView": self.view(a.tobytes()), "componentType": ctype,
+               "count": len(a), "type": atype, **extra}
+        self.doc["accessors"].append(acc)
+        return len(self.doc["accessors"]) - 1
+
+    def glb(self) -> bytes:
+        import json
+        import struct
+
+        doc = dict(self.doc)
+        blob = bytes(self.bin) + b"\0" * ((-len(self.bin)) % 4)
+        doc["buffers"] = [{"byteLength": len(blob)}]
+        text = json.dumps(doc).encode()
+        text += b" " * ((-len(text)) % 4)
+        total = 28 + len(text) + len(blob)
+        return (struct.pack("<4sII", b"glTF", 2, total) + struct.pack("<II", len(text), 0x4E4F534A)
+                + text + struct.pack("<II", len(blob), 0x004E4942) + blob)

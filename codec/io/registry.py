@@ -84,7 +84,31 @@ def _reader(fmt: str) -> Callable[..., Animation]:
         from codec.io.npz import read_npz
 
         return read_npz
-    raise InputError(f"reading {fmt} is not supported yet")
+    if fmt in ("gltf", "glb"):
+        from codec.io.gltf import read_gltf
+
+        return read_gltf
+    if fmt in ("pc2", "mdd"):
+        return lambda path, *, mesh, **kw: _read_cache(fmt, path, mesh, **kw)
+    raise InputError(f"reading {fmt} is not supported")
+
+
+def _read_cache(fmt: str, path: Path, mesh: str | Path, *, fps: float | None,
+                limits: Limits) -> Animation:
+    mp = Path(mesh)
+    if not mp.exists():
+        raise InputError(f"{mp}: no such mesh file")
+    mfmt = sniff_format(mp)
+    if mfmt not in ("obj", "gltf", "glb", "npz", "obj-folder", "obj-zip"):
+        raise InputError(f"{mp}: the connectivity mesh must be OBJ, glTF/GLB or .npz")
+    connectivity = _reader(mfmt)(mp, fps=None, limits=limits)
+    if fmt == "pc2":
+        from codec.io.pc2 import read_pc2
+
+        return read_pc2(path, connectivity, fps=fps, limits=limits)
+    from codec.io.mdd import read_mdd
+
+    return read_mdd(path, connectivity, fps=fps, limits=limits)
 
 
 def read_animation(
@@ -149,8 +173,18 @@ def write_animation(anim: Animation, path: str | Path) -> None:
         from codec.io.npz import write_npz
 
         write_npz(anim, path)
+    elif fmt == "pc2":
+        from codec.io.pc2 import write_pc2
+
+        write_pc2(anim, path)
+    elif fmt == "mdd":
+        from codec.io.mdd import write_mdd
+
+        write_mdd(anim, path)
     else:
-        raise InputError(f"writing {fmt} is not supported yet")
+        from codec.io.gltf import write_gltf
+
+        write_gltf(anim, path)
 
 
 def convert(

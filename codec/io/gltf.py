@@ -1,0 +1,593 @@
+"""glTF 2.0 / GLB animations: baked to per-frame positions on read, morph-per-frame on write.
+
+Reading evaluates the scene at each frame: node TRS animation, morph-target `weights`
+channels and linear-blend skinning, for every mesh primitive in the scene (concatenated into
+one vertex array), in world space. Frames are the animation's keyframes when they are evenly
+spaced, else a uniform sampling at `fps` (default 30) over the animation's time range.
+
+Writing produces a viewer-playable GLB (or a `.gltf` with an embedded buffer): the first frame
+is the base mesh, every later frame one morph target (position and normal deltas), and a
+LINEAR `weights` animation steps through them at the sequence's fps. UV seams are split into
+separate glTF vertices and polygons fan-triangulated; `mesh.extras.meshwave` stores the vertex,
+UV and face-size maps so meshwave reads its own files back with the original vertices, UVs and
+polygons. glTF texture coordinates have v pointing down: they are flipped to OBJ's convention.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from codec.animation import Animation, Faces
+from codec.errors import InputError
+from codec.io.gltf_animation import Channel, morph_weights, node_matrices, parents, read_channels
+from codec.io.gltf_container import GltfDocument, load_gltf
+from codec.io.gltf_skinning import skin
+from codec.io.limits import DEFAULT_LIMITS, Limits
+from codec.io.obj_sequence import DEFAULT_FPS
+
+_IGNORED_EXTENSION_PREFIXES = ("KHR_materials_", "KHR_texture_", "EXT_texture_")
+_SUPPORTED_EXTENSIONS = {
+    "KHR_mesh_quantization", "EXT_meshopt_compression", "KHR_meshopt_compression",
+    "KHR_draco_mesh_compression", "KHR_lights_punctual",
+}
+DENSE_WEIGHTS_MAX_BYTES = 16 * 1024**2
+"""Above this size the writer stores the weights animation as a sparse accessor."""
+
+
+@dataclass
+class _Primitive:
+    node: int
+    positions: np.ndarray  # (V, 3) float32
+    triangles: np.ndarray  # (n, 3) int64
+    uvs: np.ndarray | None  # (V, 2) float32, glTF convention
+    targets: np.ndarray | None  # (m, V, 3) float32 position deltas
+    default_weights: np.ndarray  # (m,)
+    joints: np.ndarray | None  # (V, K) int64
+    weights: np.ndarray | None  # (V, K) float32
+    extras: dict[str, Any]
+
+
+def _check_required_extensions(doc: GltfDocument) -> None:
+    req = doc.gltf.get("extensionsRequired", [])
+    if not isinstance(req, list):
+        raise InputError(f"{doc.source}: extensionsRequired must be an array")
+    for name in req:
+        if name in _SUPPORTED_EXTENSIONS or str(name).startswith(_IGNORED_EXTENSION_PREFIXES):
+            continue
+        raise InputError(f"{doc.source}: requires unsupported extension {name!r}")
+
+
+def _scene_nodes(doc: GltfDocument) -> list[int]:
+    """Nodes of the default scene (or of every root when there are no scenes), depth first."""
+    parent = parents(doc)
+    nodes = doc.items("nodes")
+    scenes = doc.items("scenes")
+    if scenes:
+        s = doc.gltf.get("scene", 0)
+        roots = doc.item("scenes", s).get("nodes", [])
+        if not isinstance(roots, list):
+            raise InputError(f"{doc.source}: scenes[{s}].nodes must be an array")
+    else:
+        roots = [i for i in range(len(nodes)) if parent[i] == -1]
+    order: list[int] = []
+    stack = list(reversed(roots))
+    seen: set[int] = set()
+    while stack:
+        i = stack.pop()
+        doc.item("nodes", i)
+        if i in seen:
+            continue
+        seen.add(i)
+        order.append(i)
+        stack.extend(reversed(nodes[i].get("children", [])))
+    return order
+
+
+def _triangles(mode: int, idx: np.ndarray, where: str) -> np.ndarray:
+    if mode == 4:
+        if len(idx) % 3:
+            raise InputError(f"{where}: {len(idx)} triangle indices is not a multiple of 3")
+        return idx.reshape(-1, 3)
+    if len(idx) < 3:
+        return np.zeros((0, 3), dtype=np.int64)
+    k = np.arange(len(idx) - 2)
+    if mode == 5:  # strip: alternate winding
+        a, b, c = idx[k], idx[k + 1], idx[k + 2]
+        odd = (k % 2) == 1
+        return np.stack([np.where(odd, b, a), np.where(odd, a, b), c], axis=1)
+    return np.stack([np.full(len(k), idx[0]), idx[k + 1], idx[k + 2]], axis=1)  # fan
+
+
+def _draco(doc: GltfDocument, ext: Any, where: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    try:
+        import DracoPy
+    except ImportError:
+        raise InputError(f"{where}: Draco-compressed; install 'DracoPy' to decode it") from None
+    if not isinstance(ext, dict) or not isinstance(ext.get("attributes"), dict):
+        raise InputError(f"{where}: malformed KHR_draco_mesh_compression")
+    data, off, length, _ = doc.view(ext.get("bufferView"))  # type: ignore[arg-type]
+    try:
+        mesh = DracoPy.decode(bytes(data[off : off + length]))
+    except Exception as e:  # DracoPy raises assorted errors on corrupt data
+        raise InputError(f"{where}: Draco data does not decode ({e})") from None
+    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1)
+    by_id = {a["unique_id"]: np.asarray(a["data"]) for a in mesh.attributes}
+    attrs: dict[str, np.ndarray] = {}
+    for name, uid in ext["attributes"].items():
+        if uid not in by_id:
+            raise InputError(f"{where}: Draco attribute {name} (id {uid!r}) is missing")
+        a = by_id[uid]
+        attrs[name] = a.reshape(len(a), -1)
+    return faces, attrs
+
+
+def _read_primitive(doc: GltfDocument, node: int, mesh_i: int, p_i: int,
+                    skinned: bool) -> _Primitive | None:
+    mesh = doc.item("meshes", mesh_i)
+    prims = mesh.get("primitives")
+    if not isinstance(prims, list):
+        raise InputError(f"{doc.source}: meshes[{mesh_i}].primitives must be an array")
+    prim = prims[p_i]
+    where = f"{doc.source}: meshes[{mesh_i}].primitives[{p_i}]"
+    if not isinstance(prim, dict) or not isinstance(prim.get("attributes"), dict):
+        raise InputError(f"{where} has no attributes")
+    mode = prim.get("mode", 4)
+    if mode not in (0, 1, 2, 3, 4, 5, 6):
+        raise InputError(f"{where}: unknown mode {mode!r}")
+    if mode < 4:
+        return None  # points and lines carry no faces
+    targets_json = prim.get("targets", [])
+    if not isinstance(targets_json, list):
+        raise InputError(f"{where}: targets must be an array")
+    ext = (prim.get("extensions") or {}).get("KHR_draco_mesh_compression")
+    attrs_json = prim["attributes"]
+    if ext is not None:
+        if targets_json:
+            raise InputError(f"{where}: Draco-compressed primitive with morph targets is not "
+                             "supported (KHR_draco_mesh_compression cannot carry targets "
+                             "portably); export without Draco")
+        idx, attrs = _draco(doc, ext, where)
+        for name in ("POSITION", "TEXCOORD_0", "JOINTS_0", "WEIGHTS_0"):
+            if name in attrs_json and name not in attrs:
+                raise InputError(f"{where}: attribute {name} is not in the Draco data")
+    else:
+        attrs = {name: doc.accessor(acc) for name, acc in attrs_json.items()
+                 if name == "POSITION" or name == "TEXCOORD_0"
+                 or (skinned and name.startswith(("JOINTS_", "WEIGHTS_")))}
+        idx = np.arange(0)
+    if "POSITION" not in attrs:
+        raise InputError(f"{where} has no POSITION attribute")
+    pos = attrs["POSITION"]
+    if pos.shape[1] != 3:
+        raise InputError(f"{where}: POSITION must be VEC3")
+    pos = pos.astype(np.float32)
+    nv = len(pos)
+    for name, a in attrs.items():
+        if len(a) != nv:
+            raise InputError(f"{where}: attribute {name} has {len(a)} elements, POSITION {nv}")
+    if not np.isfinite(pos).all():
+        raise InputError(f"{where}: POSITION has non-finite values (vertex "
+                         f"{int(np.argwhere(~np.isfinite(pos))[0][0])})")
+    if ext is None:
+        if "indices" in prim:
+            idx = doc.accessor(prim["indices"], normalize=False)
+            if idx.shape[1] != 1 or idx.dtype.kind not in "u":
+                raise InputError(f"{where}: indices must be unsigned integer scalars")
+            idx = idx.reshape(-1).astype(np.int64)
+        else:
+            idx = np.arange(nv, dtype=np.int64)
+    if len(idx) and (idx.min() < 0 or idx.max() >= nv):
+        raise InputError(f"{where}: an index is outside the {nv} vertices")
+    tris = _triangles(int(mode), idx, where)
+    uvs = attrs.get("TEXCOORD_0")
+    if uvs is not None:
+        uvs = uvs.astype(np.float32) if uvs.shape[1] == 2 else None
+    targets = None
+    if targets_json:
+        targets = np.zeros((len(targets_json), nv, 3), dtype=np.float32)
+        for k, tg in enumerate(targets_json):
+            if not isinstance(tg, dict):
+                raise InputError(f"{where}: targets[{k}] must be an object")
+            if "POSITION" in tg:
+                d = doc.accessor(tg["POSITION"])
+                if d.shape != (nv, 3):
+                    raise InputError(f"{where}: targets[{k}].POSITION must be {nv} VEC3")
+                if not np.isfinite(d).all():
+                    raise InputError(f"{where}: targets[{k}].POSITION has non-finite values")
+                targets[k] = d
+    weights_default = np.asarray(mesh.get("weights", [0.0] * len(targets_json)), np.float64)
+    if weights_default.shape != (len(targets_json),):
+        raise InputError(f"{doc.source}: meshes[{mesh_i}].weights must have one per target")
+    joints = weights = None
+    if skinned:
+        j_sets = sorted(k for k in attrs if k.startswith("JOINTS_"))
+        w_sets = sorted(k for k in attrs if k.startswith("WEIGHTS_"))
+        if not j_sets or len(j_sets) != len(w_sets):
+            raise InputError(f"{where}: skinned node needs matching JOINTS_n / WEIGHTS_n")
+        joints = np.concatenate([attrs[k] for k in j_sets], axis=1).astype(np.int64)
+        weights = np.concatenate([attrs[k] for k in w_sets], axis=1).astype(np.float32)
+        if joints.shape != weights.shape:
+            raise InputError(f"{where}: JOINTS and WEIGHTS shapes differ")
+        if not np.isfinite(weights).all() or (weights < 0).any():
+            raise InputError(f"{where}: WEIGHTS must be finite and non-negative")
+    extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
+    return _Primitive(node, pos, tris, uvs, targets, weights_default, joints, weights,
+                      extras or {})
+
+
+def _frame_times(channels: list[Channel], fps: float | None, limits: Limits,
+                 src: str) -> tuple[np.ndarray, float]:
+    if not channels:
+        return np.zeros(1), float(fps) if fps is not None else DEFAULT_FPS
+    keys = np.unique(np.concatenate([c.times for c in channels]))
+    t0, t1 = float(keys[0]), float(keys[-1])
+    if fps is None:
+        if len(keys) == 1:
+            return keys, DEFAULT_FPS
+        d = np.diff(keys)
+        if d.max() - d.min() <= 1e-3 * d.mean():
+            rate = round(1.0 / float(d.mean()), 3)
+            if len(keys) > limits.max_frames:
+                raise InputError(f"{src}: {len(keys)} keyframes exceeds the limit of "
+                                 f"{limits.max_frames} frames")
+            return keys, rate
+        fps = DEFAULT_FPS
+    n = int(np.floor((t1 - t0) * fps + 1e-6)) + 1
+    if n > limits.max_frames:
+        raise InputError(f"{src}: {t1 - t0:.3f} s at {fps} fps is {n} frames, over the limit of "
+                         f"{limits.max_frames}")
+    return t0 + np.arange(n) / fps, float(fps)
+
+
+def _morph(prim: _Primitive, w: np.ndarray) -> np.ndarray:
+    """`(T, V, 3)` float64 base + weighted target deltas."""
+    nt, nv = len(w), len(prim.positions)
+    base = prim.positions.astype(np.float64)
+    if prim.targets is None or not np.any(w):
+        return np.broadcast_to(base, (nt, nv, 3))
+    flat = prim.targets.reshape(len(prim.targets), -1).astype(np.float64)
+    if np.count_nonzero(w) <= 0.25 * w.size:
+        delta = sp.csr_matrix(w) @ flat
+    else:
+        delta = w @ flat
+    return base + np.asarray(delta).reshape(nt, nv, 3)
+
+
+def _inverse_binds(doc: GltfDocument, skin_i: int, njoints: int) -> np.ndarray:
+    s = doc.item("skins", skin_i)
+    if "inverseBindMatrices" not in s:
+        return np.broadcast_to(np.eye(4), (njoints, 4, 4))
+    m = doc.accessor(s["inverseBindMatrices"]).astype(np.float64)
+    if m.shape[1] != 16 or len(m) < njoints:
+        raise InputError(f"{doc.source}: skins[{skin_i}].inverseBindMatrices must be {njoints} "
+                         "MAT4")
+    if not np.isfinite(m).all():
+        raise InputError(f"{doc.source}: skins[{skin_i}].inverseBindMatrices has non-finite "
+                         "values")
+    return m[:njoints].reshape(njoints, 4, 4).transpose(0, 2, 1)
+
+
+def read_gltf(
+    path: str | Path, *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS,
+    animation: int = 0,
+) -> Animation:
+    """Bake a glTF/GLB scene's animation `animation` to `(T, V, 3)` float32 world positions."""
+    doc = load_gltf(path, limits)
+    src = doc.source
+    _check_required_extensions(doc)
+    nodes = doc.items("nodes")
+    prims: list[_Primitive] = []
+    skins: dict[int, int] = {}
+    for n_i in _scene_nodes(doc):
+        node = nodes[n_i]
+        if "mesh" not in node:
+            continue
+        mesh = doc.item("meshes", node["mesh"])
+        skinned = "skin" in node
+        if skinned:
+            doc.item("skins", node["skin"])
+            skins[n_i] = node["skin"]
+        for p_i in range(len(mesh.get("primitives", []))):
+            p = _read_primitive(doc, n_i, node["mesh"], p_i, skinned)
+            if p is not None:
+                prims.append(p)
+    if not prims:
+        raise InputError(f"{src}: the scene has no triangle mesh")
+    morph_counts = {p.node: len(p.default_weights) for p in prims}
+    anims = doc.items("animations")
+    if anims and not 0 <= animation < len(anims):
+        raise InputError(f"{src}: animation {animation} does not exist ({len(anims)} animations)")
+    channels = read_channels(doc, animation, morph_counts) if anims else []
+    times, rate = _frame_times(channels, fps, limits, src)
+    total_v = sum(len(p.positions) for p in prims)
+    if len(times) * total_v * 12 > limits.max_position_bytes:
+        raise InputError(f"{src}: {len(times)} frames x {total_v} vertices exceeds the "
+                         "position-size limit")
+    world = node_matrices(doc, channels, times)
+    out = np.empty((len(times), total_v, 3), dtype=np.float32)
+    tris, uvs = [], []
+    at = 0
+    for p in prims:
+        node_w = p.node
+        w = morph_weights(doc, channels, node_w, len(p.default_weights), p.default_weights, times)
+        nv = len(p.positions)
+        if p.node in skins and p.joints is not None and p.weights is not None:
+            s_i = skins[p.node]
+            joints = doc.item("skins", s_i).get("joints")
+            if not isinstance(joints, list) or not joints:
+                raise InputError(f"{src}: skins[{s_i}].joints must be a non-empty array")
+            for j in joints:
+                doc.item("nodes", j)
+            if p.joints.max() >= len(joints) or p.joints.min() < 0:
+                raise InputError(f"{src}: a JOINTS index is outside skins[{s_i}]'s "
+                                 f"{len(joints)} joints")
+            jm = world[:, joints] @ _inverse_binds(doc, s_i, len(joints))[None]
+            out[:, at : at + nv] = skin(_morph(p, w), p.joints, p.weights, jm)
+        else:
+            m = world[:, p.node]
+            morphed = _morph(p, w)
+            out[:, at : at + nv] = np.einsum("tij,tvj->tvi", m[:, :3, :3], morphed) \
+                + m[:, None, :3, 3]
+        tris.append(p.triangles + at)
+        uvs.append(p.uvs)
+        at += nv
+    if not np.isfinite(out).all():
+        t, v, _ = np.argwhere(~np.isfinite(out))[0]
+        raise InputError(f"{src}: animation produces a non-finite position at frame {t}, "
+                         f"vertex {v}")
+    triangles = np.concatenate(tris).astype(np.int64)
+    faces = Faces.from_triangles(triangles)
+    anim = Animation(out, faces, rate, name=Path(path).stem)
+    if all(u is not None for u in uvs):
+        tex: np.ndarray = np.concatenate([u for u in uvs if u is not None])
+        anim.uvs = np.stack([tex[:, 0], 1.0 - tex[:, 1]], axis=1).astype(np.float32)
+        anim.uv_indices = faces.indices.copy()
+    if len(prims) == 1:
+        anim = _restore_meshwave(doc, prims[0], anim, fps)
+    anim.validate(src)
+    return anim
+
+
+def _restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
+                      fps: float | None) -> Animation:
+    """Undo the writer's seam splitting and triangulation when `extras.meshwave` is present."""
+    info = prim.extras.get("meshwave")
+    if not isinstance(info, dict):
+        return anim
+    try:
+        vmap = doc.accessor(info["vertexMap"], normalize=False).reshape(-1).astype(np.int64)
+        sizes = doc.accessor(info["faceSizes"], normalize=False).reshape(-1).astype(np.int64)
+        nverts = int(info["vertices"])
+    except (KeyError, TypeError, ValueError, InputError):
+        return anim
+    g = anim.vertices
+    tri = anim.faces.triangulate()
+    if (len(vmap) != g or nverts < 1 or vmap.min(initial=0) < 0 or vmap.max(initial=0) >= nverts
+            or len(np.unique(vmap)) != nverts or (sizes < 3).any()
+            or int((sizes - 2).sum()) != len(tri)):
+        return anim
+    off = np.zeros(len(sizes) + 1, dtype=np.int64)
+    np.cumsum(sizes, out=off[1:])
+    first = np.zeros(len(sizes), dtype=np.int64)
+    np.cumsum(sizes[:-1] - 2, out=first[1:])
+    corners = np.empty(int(off[-1]), dtype=np.int64)
+    corners[off[:-1]] = tri[first, 0]
+    corners[off[:-1] + 1] = tri[first, 1]
+    face_of = np.repeat(np.arange(len(sizes)), sizes - 2)
+    j = np.arange(len(tri)) - first[face_of]
+    corners[off[face_of] + 2 + j] = tri[:, 2]
+    if not (np.array_equal(tri[:, 0], corners[off[face_of]])
+            and np.array_equal(tri[:, 1], corners[off[face_of] + 1 + j])):
+        return anim  # not a fan triangulation: the file was rewritten by another tool
+    pos = np.empty((anim.frames, nverts, 3), dtype=np.float32)
+    pos[:, vmap] = anim.positions
+    rate = info.get("fps")
+    if not (fps is None and isinstance(rate, int | float) and 0 < rate < 1e6):
+        rate = anim.fps
+    out = Animation(pos, Faces(vmap[corners], sizes), float(rate), name=anim.name)
+    if anim.uvs is not None and "uvMap" in info:
+        try:
+            umap = doc.accessor(info["uvMap"], normalize=False).reshape(-1).astype(np.int64)
+            umap[umap == 0xFFFFFFFF] = -1
+            nuv = int(info["uvCount"])
+        except (KeyError, TypeError, ValueError, InputError):
+            return out
+        if len(umap) == g and nuv >= 1 and umap.min() >= -1 and umap.max() < nuv:
+            uvs = np.zeros((nuv, 2), dtype=np.float32)
+            ok = umap >= 0
+            uvs[umap[ok]] = anim.uvs[ok]
+            if (umap[corners] >= 0).all():
+                out.uvs, out.uv_indices = uvs, umap[corners]
+    return out
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals `(T, V, 3)` float32 ((0, 0, 1) where undefined)."""
+    p = np.asarray(positions, dtype=np.float64)
+    nt, nv = p.shape[:2]
+    a, b, c = p[:, triangles[:, 0]], p[:, triangles[:, 1]], p[:, triangles[:, 2]]
+    fn = np.cross(b - a, c - a)  # (T, n, 3), length = 2 * area
+    inc = sp.csr_matrix(
+        (np.ones(3 * len(triangles)), (triangles.reshape(-1), np.repeat(
+            np.arange(len(triangles)), 3))), shape=(nv, len(triangles)))
+    n = np.asarray(inc @ fn.transpose(1, 0, 2).reshape(len(triangles), -1))
+    n = n.reshape(nv, nt, 3).transpose(1, 0, 2)
+    length = np.linalg.norm(n, axis=2, keepdims=True)
+    out = np.where(length > 1e-20, n / np.where(length > 1e-20, length, 1.0), [0.0, 0.0, 1.0])
+    return out.astype(np.float32)
+
+
+class _Builder:
+    """Accumulates 4-byte aligned buffer views and accessors of one binary buffer."""
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+        self.size = 0
+        self.views: list[dict[str, Any]] = []
+        self.accessors: list[dict[str, Any]] = []
+
+    def view(self, data: bytes, target: int | None = None) -> int:
+        pad = (-self.size) % 4
+        if pad:
+            self.chunks.append(b"\0" * pad)
+            self.size += pad
+        v: dict[str, Any] = {"buffer": 0, "byteOffset": self.size, "byteLength": len(data)}
+        if target is not None:
+            v["target"] = target
+        self.chunks.append(data)
+        self.size += len(data)
+        self.views.append(v)
+        return len(self.views) - 1
+
+    def accessor(self, arr: np.ndarray, atype: str, *, target: int | None = None,
+                 minmax: bool = False) -> int:
+        ctype = {np.dtype("float32"): 5126, np.dtype("uint32"): 5125,
+                 np.dtype("uint16"): 5123}[arr.dtype]
+        a: dict[str, Any] = {
+            "bufferView": self.view(np.ascontiguousarray(arr).astype(arr.dtype.newbyteorder("<"))
+                                    .tobytes(), target),
+            "componentType": ctype, "count": int(len(arr)), "type": atype,
+        }
+        if minmax:
+            flat = arr.reshape(len(arr), -1)
+            a["min"] = [float(x) for x in flat.min(axis=0)]
+            a["max"] = [float(x) for x in flat.max(axis=0)]
+        self.accessors.append(a)
+        return len(self.accessors) - 1
+
+    def sparse_accessor(self, count: int, indices: np.ndarray, values: np.ndarray) -> int:
+        a = {
+            "componentType": 5126, "count": count, "type": "SCALAR",
+            "sparse": {
+                "count": int(len(indices)),
+                "indices": {"bufferView": self.view(indices.astype("<u4").tobytes()),
+                            "componentType": 5125},
+                "values": {"bufferView": self.view(values.astype("<f4").tobytes())},
+            },
+        }
+        self.accessors.append(a)
+        return len(self.accessors) - 1
+
+    def blob(self) -> bytes:
+        data = b"".join(self.chunks)
+        return data + b"\0" * ((-len(data)) % 4)
+
+
+def _gltf_vertices(anim: Animation) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(glTF vertex -> original vertex, corner -> glTF vertex, glTF vertex -> uv or -1)."""
+    nv = anim.vertices
+    if anim.uvs is None or anim.uv_indices is None:
+        return np.arange(nv), anim.faces.indices, None
+    nuv = len(anim.uvs)
+    key = anim.faces.indices * nuv + anim.uv_indices
+    uniq, corner_to_g = np.unique(key, return_inverse=True)
+    vmap, umap = uniq // nuv, uniq % nuv
+    unused = np.setdiff1d(np.arange(nv), vmap)
+    vmap = np.concatenate([vmap, unused])
+    umap = np.concatenate([umap, np.full(len(unused), -1)])
+    return vmap, corner_to_g.reshape(-1), umap
+
+
+def gltf_json_and_buffer(anim: Animation) -> tuple[dict[str, Any], bytes]:
+    """The glTF JSON (without buffer uri) and binary buffer for `anim` (see module docs)."""
+    vmap, corner_g, umap = _gltf_vertices(anim)
+    tri = Faces(corner_g.astype(np.int64), anim.faces.sizes).triangulate()
+    pos = np.asarray(anim.positions, dtype=np.float32)
+    normals = vertex_normals(pos, anim.faces.triangulate())[:, vmap]
+    gpos = pos[:, vmap]
+    nt, g = gpos.shape[:2]
+    b = _Builder()
+    attrs = {
+        "POSITION": b.accessor(gpos[0], "VEC3", target=34962, minmax=True),
+        "NORMAL": b.accessor(normals[0], "VEC3", target=34962),
+    }
+    if umap is not None and anim.uvs is not None:
+        uv = np.asarray(anim.uvs, dtype=np.float32)[np.maximum(umap, 0)]
+        uv[umap < 0] = 0.0
+        tex = np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1).astype(np.float32)
+        attrs["TEXCOORD_0"] = b.accessor(tex, "VEC2", target=34962)
+    itype = np.uint16 if g < 65535 else np.uint32
+    prim: dict[str, Any] = {
+        "attributes": attrs, "mode": 4,
+        "indices": b.accessor(tri.reshape(-1).astype(itype), "SCALAR", target=34963),
+    }
+    targets = []
+    for t in range(1, nt):
+        dp = (gpos[t] - gpos[0]).astype(np.float32)
+        dn = (normals[t] - normals[0]).astype(np.float32)
+        targets.append({"POSITION": b.accessor(dp, "VEC3", target=34962, minmax=True),
+                        "NORMAL": b.accessor(dn, "VEC3", target=34962)})
+    meshwave: dict[str, Any] = {
+        "vertexMap": b.accessor(vmap.astype(np.uint32), "SCALAR"),
+        "faceSizes": b.accessor(anim.faces.sizes.astype(np.uint32), "SCALAR"),
+        "vertices": anim.vertices,
+        "fps": anim.fps,
+    }
+    if umap is not None and anim.uvs is not None:
+        meshwave["uvMap"] = b.accessor(np.where(umap < 0, 0xFFFFFFFF, umap).astype(np.uint32),
+                                       "SCALAR")
+        meshwave["uvCount"] = len(anim.uvs)
+    mesh: dict[str, Any] = {"name": anim.name or "animation", "primitives": [prim],
+                            "extras": {"meshwave": meshwave}}
+    doc: dict[str, Any] = {
+        "asset": {"version": "2.0", "generator": "meshwave codec.io"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": anim.name or "animation"}],
+        "meshes": [mesh],
+    }
+    if targets:
+        prim["targets"] = targets
+        mesh["weights"] = [0.0] * len(targets)
+        mesh["extras"]["targetNames"] = [f"frame_{t + 1:04d}" for t in range(1, nt)]
+        times = (np.arange(nt) / anim.fps).astype(np.float32)
+        m = nt - 1
+        flat_ones = np.arange(1, nt) * m + np.arange(m)  # frame t shows target t-1 fully
+        if nt * m * 4 <= DENSE_WEIGHTS_MAX_BYTES:
+            w = np.zeros(nt * m, dtype=np.float32)
+            w[flat_ones] = 1.0
+            out_acc = b.accessor(w, "SCALAR")
+        else:
+            out_acc = b.sparse_accessor(nt * m, flat_ones, np.ones(m, np.float32))
+        doc["animations"] = [{
+            "name": "vertex_cache",
+            "samplers": [{"input": b.accessor(times, "SCALAR", minmax=True),
+                          "output": out_acc, "interpolation": "LINEAR"}],
+            "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
+        }]
+    doc["accessors"] = b.accessors
+    doc["bufferViews"] = b.views
+    blob = b.blob()
+    doc["buffers"] = [{"byteLength": len(blob)}]
+    return doc, blob
+
+
+def write_gltf(anim: Animation, path: str | Path) -> None:
+    """Write `.glb` (binary) or `.gltf` (JSON with an embedded base64 buffer), by extension."""
+    p = Path(path)
+    doc, blob = gltf_json_and_buffer(anim)
+    if p.suffix.lower() == ".gltf":
+        doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + \
+            base64.b64encode(blob).decode()
+        p.write_text(json.dumps(doc, separators=(",", ":")))
+        return
+    text = json.dumps(doc, separators=(",", ":")).encode()
+    text += b" " * ((-len(text)) % 4)
+    total = 12 + 8 + len(text) + 8 + len(blob)
+    with open(p, "wb") as f:
+        f.write(struct.pack("<4sII", b"glTF", 2, total))
+        f.write(struct.pack("<II", len(text), 0x4E4F534A))
+        f.write(text)
+        f.write(struct.pack("<II", len(blob), 0x004E4942))
+        f.write(blob)

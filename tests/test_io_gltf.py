@@ -1,0 +1,389 @@
+"""glTF/GLB: morph and skinned animation baking, quantized and sparse data, the GLB writer."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation, Slerp
+
+from codec.errors import InputError
+from codec.io import read_animation, write_animation
+from codec.io.gltf import read_gltf
+from codec.io.gltf_container import load_gltf
+from tests.fixtures_io import GltfFixture, polygon_animation, triangle_animation
+
+QUAD = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=np.float32)
+D0 = np.array([[0, 0, 1], [0, 0, 1], [0, 0, 0], [0, 0, 0]], dtype=np.float32)
+D1 = np.array([[0, 0, 0], [0, 2, 0], [0, 0, 0], [-1, 0, 0]], dtype=np.float32)
+
+
+def _morph_file(tmp_path: Path, interpolation: str, node_extra: dict | None = None,
+                key_values=None) -> Path:
+    g = GltfFixture()
+    pos = g.add(QUAD, "VEC3", min=QUAD.min(0).tolist(), max=QUAD.max(0).tolist())
+    idx = g.add(np.array([0, 1, 2, 0, 2, 3]), "SCALAR", 5123)
+    t0, t1 = g.add(D0, "VEC3"), g.add(D1, "VEC3")
+    times = g.add(np.array([0.0, 1.0, 2.0]), "SCALAR", min=[0.0], max=[2.0])
+    keys = key_values if key_values is not None else np.array([[0, 0], [1, 0], [0, 1]], float)
+    out = g.add(np.asarray(keys).reshape(-1), "SCALAR")
+    g.doc.update({
+        "scenes": [{"nodes": [0]}], "scene": 0,
+        "nodes": [{"mesh": 0, **(node_extra or {})}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": pos}, "indices": idx,
+                                    "targets": [{"POSITION": t0}, {"POSITION": t1}]}],
+                    "weights": [0.0, 0.0]}],
+        "animations": [{"samplers": [{"input": times, "output": out,
+                                      "interpolation": interpolation}],
+                        "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}],
+    })
+    p = tmp_path / f"morph_{interpolation}.glb"
+    p.write_bytes(g.glb())
+    return p
+
+
+def _expected_morph(w: np.ndarray) -> np.ndarray:
+    return QUAD[None] + w[:, 0, None, None] * D0[None] + w[:, 1, None, None] * D1[None]
+
+
+def test_morph_linear_at_keyframes_and_at_fps(tmp_path: Path) -> None:
+    p = _morph_file(tmp_path, "LINEAR")
+    at_keys = read_animation(p)
+    assert at_keys.frames == 3 and at_keys.fps == 1.0
+    np.testing.assert_allclose(at_keys.positions, _expected_morph(np.array([[0, 0], [1, 0],
+                                                                            [0, 1]])), atol=1e-6)
+    sampled = read_animation(p, fps=4)
+    t = np.arange(9) / 4
+    w = np.stack([np.interp(t, [0, 1, 2], [0, 1, 0]), np.interp(t, [0, 1, 2], [0, 0, 1])], 1)
+    assert sampled.frames == 9 and sampled.fps == 4
+    np.testing.assert_allclose(sampled.positions, _expected_morph(w), atol=1e-6)
+    assert sampled.faces.triangulate().tolist() == [[0, 1, 2], [0, 2, 3]]
+
+
+def test_morph_step(tmp_path: Path) -> None:
+    anim = read_animation(_morph_file(tmp_path, "STEP"), fps=4)
+    t = np.arange(9) / 4
+    k = np.minimum(np.floor(t).astype(int), 2)
+    w = np.array([[0, 0], [1, 0], [0, 1]], float)[k]
+    np.testing.assert_allclose(anim.positions, _expected_morph(w), atol=1e-6)
+
+
+def test_morph_cubicspline_hermite(tmp_path: Path) -> None:
+    # per keyframe: in-tangent (2 weights), value (2), out-tangent (2)
+    keys = np.array([
+        [[0, 0], [0, 0], [2, 0]],
+        [[0.5, 1], [1, 0], [-1, 1]],
+        [[0, 0], [0, 1], [0, 0]],
+    ], float)
+    anim = read_animation(_morph_file(tmp_path, "CUBICSPLINE", key_values=keys), fps=4)
+    w = []
+    for t in np.arange(9) / 4:
+        k = min(int(t), 1)
+        s = t - k
+        v0, b0, a1, v1 = keys[k, 1], keys[k, 2], keys[k + 1, 0], keys[k + 1, 1]
+        w.append((2 * s**3 - 3 * s**2 + 1) * v0 + (s**3 - 2 * s**2 + s) * b0
+                 + (-2 * s**3 + 3 * s**2) * v1 + (s**3 - s**2) * a1)
+    np.testing.assert_allclose(anim.positions, _expected_morph(np.array(w)), atol=1e-5)
+
+
+def test_node_transform_is_applied(tmp_path: Path) -> None:
+    p = _morph_file(tmp_path, "LINEAR", {"translation": [10, 0, 0], "scale": [2, 2, 2]})
+    anim = read_animation(p)
+    expected = _expected_morph(np.array([[0, 0], [1, 0], [0, 1]], float)) * 2 + [10, 0, 0]
+    np.testing.assert_allclose(anim.positions, expected, atol=1e-5)
+
+
+def _skinned_file(tmp_path: Path, rot_interp: str = "LINEAR",
+                  root_interp: str = "LINEAR") -> tuple[Path, np.ndarray, np.ndarray]:
+    xs = np.arange(5, dtype=np.float32)
+    rest = np.concatenate([np.stack([xs, -0.5 + 0 * xs, 0 * xs], 1),
+                           np.stack([xs, 0.5 + 0 * xs, 0 * xs], 1)]).astype(np.float32)
+    tris = []
+    for i in range(4):
+        tris += [[i, i + 1, i + 6], [i, i + 6, i + 5]]
+    w1 = np.clip((rest[:, 0] - 1) / 2, 0, 1)  # 0 for x<=1, 0.5 at x=2, 1 for x>=3
+    joints = np.tile([0, 1, 0, 0], (10, 1))
+    weights = np.stack([1 - w1, w1, 0 * w1, 0 * w1], 1)
+    g = GltfFixture()
+    attrs = {
+        "POSITION": g.add(rest, "VEC3", min=rest.min(0).tolist(), max=rest.max(0).tolist()),
+        "JOINTS_0": g.add(joints, "VEC4", 5121),
+        "WEIGHTS_0": g.add(weights, "VEC4"),
+    }
+    idx = g.add(np.array(tris).reshape(-1), "SCALAR", 5123)
+    ibm = np.stack([np.eye(4), np.eye(4)])
+    ibm[1, 0, 3] = -2.0  # child bind pose is at x = 2
+    ibm_acc = g.add(ibm.transpose(0, 2, 1).reshape(2, 16), "MAT4")
+    times = g.add(np.array([0.0, 1.0]), "SCALAR", min=[0.0], max=[1.0])
+    q = Rotation.from_euler("z", [[0], [90]], degrees=True).as_quat()  # x, y, z, w
+    if rot_interp == "CUBICSPLINE":
+        rot_vals = np.stack([np.zeros((2, 4)), q, np.zeros((2, 4))], 1).reshape(-1, 4)
+    else:
+        rot_vals = q
+    rot = g.add(rot_vals, "VEC4")
+    tr_vals = np.array([[0, 0, 0], [0, 1, 0]], float)
+    if root_interp == "CUBICSPLINE":
+        tr_vals = np.stack([np.zeros((2, 3)), tr_vals, np.zeros((2, 3))], 1).reshape(-1, 3)
+    tr = g.add(tr_vals, "VEC3")
+    g.doc.update({
+        "scenes": [{"nodes": [0, 1]}],
+        "nodes": [{"mesh": 0, "skin": 0, "translation": [100, 0, 0]},  # ignored when skinned
+                  {"children": [2]}, {"translation": [2, 0, 0]}],
+        "skins": [{"joints": [1, 2], "inverseBindMatrices": ibm_acc}],
+        "meshes": [{"primitives": [{"attributes": attrs, "indices": idx}]}],
+        "animations": [{
+            "samplers": [{"input": times, "output": rot, "interpolation": rot_interp},
+                         {"input": times, "output": tr, "interpolation": root_interp}],
+            "channels": [{"sampler": 0, "target": {"node": 2, "path": "rotation"}},
+                         {"sampler": 1, "target": {"node": 1, "path": "translation"}}],
+        }],
+    })
+    p = tmp_path / "skin.glb"
+    p.write_bytes(g.glb())
+    return p, rest, w1
+
+
+def _expected_skin(rest: np.ndarray, w1: np.ndarray, t: np.ndarray, angle: np.ndarray,
+                   lift: np.ndarray) -> np.ndarray:
+    out = []
+    for a, h in zip(angle, lift, strict=True):
+        r = Rotation.from_euler("z", a, degrees=True).as_matrix()
+        child = (rest - [2, 0, 0]) @ r.T + [2, 0, 0]
+        blended = (1 - w1)[:, None] * rest + w1[:, None] * child
+        out.append(blended + [0, h, 0])
+    return np.array(out)
+
+
+def test_skinned_linear_slerp_and_translation(tmp_path: Path) -> None:
+    p, rest, w1 = _skinned_file(tmp_path)
+    anim = read_animation(p, fps=8)
+    t = np.arange(9) / 8
+    slerp = Slerp([0, 1], Rotation.from_euler("z", [[0], [90]], degrees=True))
+    angle = slerp(t).as_euler("xyz", degrees=True)[:, 2]
+    np.testing.assert_allclose(anim.positions, _expected_skin(rest, w1, t, angle, t), atol=1e-5)
+    assert anim.frames == 9 and anim.faces.count == 8
+
+
+def test_skinned_cubicspline_with_zero_tangents_is_smoothstep(tmp_path: Path) -> None:
+    p, rest, w1 = _skinned_file(tmp_path, "STEP", "CUBICSPLINE")
+    anim = read_animation(p, fps=4)
+    t = np.arange(5) / 4
+    lift = 3 * t**2 - 2 * t**3
+    angle = np.where(t >= 1, 90.0, 0.0)
+    np.testing.assert_allclose(anim.positions, _expected_skin(rest, w1, t, angle, lift),
+                               atol=1e-5)
+
+
+def test_quantized_positions_and_sparse_target(tmp_path: Path) -> None:
+    g = GltfFixture()
+    q = np.array([[0, 0, 0], [32767, 0, 0], [0, 32767, 0], [-32767, -32767, 16384]])
+    pos = g.add(q, "VEC3", 5122, normalized=True, min=q.min(0).tolist(), max=q.max(0).tolist())
+    idx = g.add(np.array([0, 1, 2, 0, 2, 3]), "SCALAR", 5125)
+    sp_idx = g.view(np.array([1, 3], "<u2").tobytes())
+    sp_val = g.view(np.array([[0, 0, 1], [0, 0, -2]], "<f4").tobytes())
+    g.doc["accessors"].append({"componentType": 5126, "count": 4, "type": "VEC3",
+                               "sparse": {"count": 2,
+                                          "indices": {"bufferView": sp_idx, "componentType": 5123},
+                                          "values": {"bufferView": sp_val}}})
+    g.doc.update({
+        "extensionsUsed": ["KHR_mesh_quantization"],
+        "extensionsRequired": ["KHR_mesh_quantization"],
+        "nodes": [{"mesh": 0, "scale": [4, 4, 4]}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": pos}, "indices": idx,
+                                    "targets": [{"POSITION": len(g.doc["accessors"]) - 1}]}],
+                    "weights": [0.5]}],
+    })
+    (tmp_path / "q.glb").write_bytes(g.glb())
+    anim = read_animation(tmp_path / "q.glb")
+    base = np.maximum(q / 32767.0, -1.0)
+    base[[1, 3]] += 0.5 * np.array([[0, 0, 1], [0, 0, -2]])
+    np.testing.assert_allclose(anim.positions[0], 4 * base, atol=1e-5)
+    assert anim.frames == 1
+
+
+def test_writer_round_trip_keeps_polygons_uvs_and_fps(tmp_path: Path) -> None:
+    anim = polygon_animation(frames=7)
+    for name in ("a.glb", "a.gltf"):
+        write_animation(anim, tmp_path / name)
+        back = read_animation(tmp_path / name)
+        assert back.faces == anim.faces and back.fps == anim.fps
+        np.testing.assert_allclose(back.positions, anim.positions, atol=1e-6)
+        np.testing.assert_array_equal(back.uv_indices, anim.uv_indices)
+        used = np.unique(anim.uv_indices)
+        np.testing.assert_allclose(back.uvs[used], anim.uvs[used], atol=1e-6)
+
+
+def test_written_glb_base_mesh_matches_trimesh(tmp_path: Path) -> None:
+    trimesh = pytest.importorskip("trimesh")
+    anim = triangle_animation(frames=3)
+    write_animation(anim, tmp_path / "t.glb")
+    scene = trimesh.load(tmp_path / "t.glb", process=False)
+    mesh = next(iter(scene.geometry.values()))
+    np.testing.assert_allclose(mesh.vertices, anim.positions[0], atol=1e-6)
+    np.testing.assert_array_equal(mesh.faces, anim.faces.triangulate())
+
+
+def test_large_sequences_use_sparse_weights(tmp_path: Path, monkeypatch) -> None:
+    import codec.io.gltf as g
+
+    monkeypatch.setattr(g, "DENSE_WEIGHTS_MAX_BYTES", 0)
+    anim = triangle_animation(frames=6)
+    write_animation(anim, tmp_path / "s.glb")
+    back = read_gltf(tmp_path / "s.glb")
+    np.testing.assert_allclose(back.positions, anim.positions, atol=1e-6)
+    doc = load_gltf(tmp_path / "s.glb").gltf
+    out = doc["animations"][0]["samplers"][0]["output"]
+    assert "sparse" in doc["accessors"][out]
+
+
+def test_draco_primitive_with_targets_is_rejected(tmp_path: Path) -> None:
+    g = GltfFixture()
+    pos = g.add(QUAD, "VEC3", min=QUAD.min(0).tolist(), max=QUAD.max(0).tolist())
+    view = g.view(b"\0" * 16)
+    g.doc.update({
+        "extensionsRequired": ["KHR_draco_mesh_compression"],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{
+            "attributes": {"POSITION": pos}, "targets": [{"POSITION": pos}],
+            "extensions": {"KHR_draco_mesh_compression": {"bufferView": view,
+                                                          "attributes": {"POSITION": 0}}}}]}],
+    })
+    (tmp_path / "d.glb").write_bytes(g.glb())
+    with pytest.raises(InputError, match="Draco-compressed primitive with morph targets"):
+        read_animation(tmp_path / "d.glb")
+
+
+def test_draco_primitive_without_targets_is_decoded(tmp_path: Path) -> None:
+    dracopy = pytest.importorskip("DracoPy")
+    pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    blob = dracopy.encode(pts, np.array([[0, 1, 2], [0, 2, 3]], np.uint32))
+    decoded = dracopy.decode(blob)
+    pid = next(a["unique_id"] for a in decoded.attributes if a["attribute_type"] == 0)
+    g = GltfFixture()
+    view = g.view(blob)
+    g.doc["accessors"].append({"componentType": 5126, "count": 4, "type": "VEC3",
+                               "min": [0, 0, 0], "max": [1, 1, 0]})
+    g.doc.update({
+        "extensionsRequired": ["KHR_draco_mesh_compression"],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{
+            "attributes": {"POSITION": 0},
+            "extensions": {"KHR_draco_mesh_compression": {"bufferView": view,
+                                                          "attributes": {"POSITION": pid}}}}]}],
+    })
+    (tmp_path / "d.glb").write_bytes(g.glb())
+    anim = read_animation(tmp_path / "d.glb")
+    assert anim.faces.count == 2
+    tri = anim.positions[0][anim.faces.triangulate()]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    np.testing.assert_allclose(area.sum(), 1.0, atol=1e-3)
+
+
+# ------------------------------------------------------------------------ hostile files
+
+
+def _valid_glb(tmp_path: Path) -> bytes:
+    write_animation(triangle_animation(frames=3), tmp_path / "ok.glb")
+    return (tmp_path / "ok.glb").read_bytes()
+
+
+@pytest.mark.parametrize("cut", [3, 11, 19, 40, 0.5, -5])
+def test_truncated_glb(tmp_path: Path, cut) -> None:
+    data = _valid_glb(tmp_path)
+    n = int(len(data) * cut) if isinstance(cut, float) else cut % len(data)
+    (tmp_path / "t.glb").write_bytes(data[:n])
+    with pytest.raises(InputError, match="t.glb"):
+        read_animation(tmp_path / "t.glb")
+
+
+def _fixture_with(tmp_path: Path, mutate) -> Path:
+    g = GltfFixture()
+    pos = g.add(QUAD, "VEC3")
+    idx = g.add(np.array([0, 1, 2, 0, 2, 3]), "SCALAR", 5123)
+    g.doc.update({"nodes": [{"mesh": 0}],
+                  "meshes": [{"primitives": [{"attributes": {"POSITION": pos},
+                                              "indices": idx}]}]})
+    mutate(g)
+    p = tmp_path / "h.glb"
+    p.write_bytes(g.glb())
+    return p
+
+
+@pytest.mark.parametrize(
+    ("mutate", "needle"),
+    [
+        (lambda g: g.doc["accessors"][0].update(count=10**6), "needs"),
+        (lambda g: g.doc["accessors"][0].update(count=10**15), "over the limit"),
+        (lambda g: g.doc["accessors"][0].update(byteOffset=40), "needs"),
+        (lambda g: g.doc["bufferViews"][0].update(byteOffset=10**9), "past the end"),
+        (lambda g: g.doc["bufferViews"][0].update(byteLength=-1), "byteLength"),
+        (lambda g: g.doc["accessors"][1].update(count=5), "not a multiple of 3"),
+        (lambda g: g.doc["meshes"][0]["primitives"][0].update(indices=9), "accessors index 9"),
+        (lambda g: g.doc["nodes"].append({"children": [1]}), "more than one parent"),
+        (lambda g: g.doc["accessors"][0].update(type="VEC7"), "unknown type"),
+        (lambda g: g.doc.update(extensionsRequired=["EXT_mesh_gpu_instancing"]), "unsupported"),
+        (lambda g: g.doc["meshes"][0]["primitives"][0]["attributes"].pop("POSITION"),
+         "no POSITION"),
+    ],
+)
+def test_bad_gltf_structure(tmp_path: Path, mutate, needle: str) -> None:
+    with pytest.raises(InputError, match="h.glb") as e:
+        read_animation(_fixture_with(tmp_path, mutate))
+    assert needle in str(e.value)
+
+
+def test_index_out_of_range_and_nan_positions(tmp_path: Path) -> None:
+    g = GltfFixture()
+    pos = g.add(np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), "VEC3")
+    idx = g.add(np.array([0, 1, 2]), "SCALAR", 5123)
+    g.doc.update({"nodes": [{"mesh": 0}],
+                  "meshes": [{"primitives": [{"attributes": {"POSITION": pos}, "indices": idx}]}]})
+    (tmp_path / "n.glb").write_bytes(g.glb())
+    with pytest.raises(InputError, match="non-finite values \\(vertex 2\\)"):
+        read_animation(tmp_path / "n.glb")
+
+
+def test_glb_claiming_a_1gb_json_chunk_is_rejected_without_reading_it(tmp_path: Path) -> None:
+    huge = 1 << 30
+    p = tmp_path / "huge.glb"
+    with open(p, "wb") as f:
+        f.write(struct.pack("<4sII", b"glTF", 2, 20 + huge))
+        f.write(struct.pack("<II", huge, 0x4E4F534A))
+        f.truncate(20 + huge)  # sparse file: nothing is written to disk
+    with pytest.raises(InputError, match="exceeds the limit"):
+        read_animation(p)
+    q = tmp_path / "short.glb"
+    q.write_bytes(p.open("rb").read(64))  # header claims 1 GB, file is 64 bytes
+    with pytest.raises(InputError, match="truncated"):
+        read_animation(q)
+
+
+def test_gltf_json_of_1gb_whitespace_is_rejected_by_size(tmp_path: Path) -> None:
+    import tracemalloc
+
+    p = tmp_path / "ws.gltf"
+    with open(p, "wb") as f:
+        f.write(b" " * 4096)
+        f.truncate(1 << 30)  # a 1 GB JSON file (sparse; the reader must not load it)
+    tracemalloc.start()
+    with pytest.raises(InputError, match="exceeds the limit"):
+        read_animation(p)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 16 * 1024**2
+    small = tmp_path / "ws2.gltf"
+    small.write_bytes(b" " * 200_000 + b'{"asset": {"version": "2.0"}}')
+    from codec.io import Limits
+    with pytest.raises(InputError, match="exceeds the limit"):
+        read_animation(small, limits=Limits(max_json_bytes=100_000))
+    with pytest.raises(InputError, match="no triangle mesh"):
+        read_animation(small)
+
+
+def test_deeply_nested_json_is_a_clear_error(tmp_path: Path) -> None:
+    p = tmp_path / "deep.gltf"
+    p.write_bytes(b"[" * 200_000 + b"]" * 200_000)
+    with pytest.raises(InputError, match="does not parse"):
+        read_animation(p)
