@@ -181,7 +181,9 @@ def test_public_upload_readable_anonymously_and_decoded_formats(
     assert obj[:2] == b"PK" and pc2.startswith(b"POINTCACHE2\0") and glb[:4] == b"glTF"
 
 
-def test_errors_carry_problem_detail(server: Server, frames: tuple[list[Path], np.ndarray]) -> None:
+def test_errors_carry_problem_detail(
+    server: Server, done: dict[str, Any], frames: tuple[list[Path], np.ndarray]
+) -> None:
     from service.client import Client, ClientError
 
     paths, _ = frames
@@ -190,8 +192,8 @@ def test_errors_carry_problem_detail(server: Server, frames: tuple[list[Path], n
             c.status("does-not-exist")
         assert err.value.status == 404 and err.value.detail and "HTTP 404" in str(err.value)
         with pytest.raises(ClientError) as err:
-            c.fetch_level(c.list()[0]["id"], 99)
-        assert err.value.status in (404, 416) and err.value.detail
+            c.fetch_level(done["up"].id, 9)
+        assert err.value.status == 404 and "levels 0..3" in err.value.detail
     with Client(server.url) as anon, pytest.raises(ClientError) as err:
         anon.upload(paths[:3])
     assert err.value.status == 401 and err.value.detail
