@@ -256,4 +256,8 @@ def range_decode(
         return np.zeros(0, dtype=np.int64)
     if q is None:
         raise fail(f"{count} symbols to decode but the frequency table is empty", pos)
-    return np.asarray(dec.decode(model_of(q), count), dtype=np.int64)
+    try:
+        sym = dec.decode(model_of(q), count)
+    except Exception as exc:  # constriction: "invalid compressed data" (quantile >= 2**24)
+        raise fail(f"invalid range-coded data ({exc})", pos) from None
+    return np.asarray(sym, dtype=np.int64)
