@@ -8,6 +8,8 @@ untrusted bytes and raises `FormatError` with the byte offset within the payload
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import constriction  # type: ignore[import-untyped]
 import numpy as np
 
@@ -227,7 +229,7 @@ class BitReader:
 # ---------------------------------------------------------------- range-coded section
 
 
-def range_encode(streams: list[tuple[np.ndarray, np.ndarray | None]]) -> bytes:
+def range_encode(streams: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> bytes:
     """Encode each (symbols, integer probabilities q) in order into one range-coded section."""
     enc = constriction.stream.queue.RangeEncoder()
     for symbols, q in streams:
