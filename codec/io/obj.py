@@ -39,10 +39,14 @@ _CONTINUATION = re.compile(rb"\\\r?\n")
 
 
 def _normalise(data: bytes) -> bytes:
-    if b"\\\n" in data or b"\\\r\n" in data:
-        data = _CONTINUATION.sub(b" ", data)  # line continuations (rare; shifts line numbers)
-    if data[:1].isspace() or b"\n " in data or b"\n\t" in data:
-        data = b"\n".join(ln.lstrip() for ln in data.split(b"\n"))
+    """Join `\\` line continuations and strip leading blanks (both rare: checked cheaply)."""
+    if data.find(b"\\") >= 0:
+        data = _CONTINUATION.sub(b" ", data)  # line continuations (shifts line numbers)
+    buf = np.frombuffer(data, dtype=np.uint8)
+    if len(buf):
+        first = np.concatenate(([buf[0]], buf[1:][buf[:-1] == 10]))
+        if np.any((first == 32) | (first == 9)):
+            data = b"\n".join(ln.lstrip() for ln in data.split(b"\n"))
     return data
 
 
@@ -134,41 +138,49 @@ def _fast_uvs(block: bytes, count: int) -> np.ndarray:
 
 
 def _fast_faces(block: bytes, nfaces: int, nverts: int) -> tuple[Faces, np.ndarray | None]:
+    """Vectorised `f` block parser: token boundaries and per-corner slash counts from the bytes,
+    integers with one `np.fromstring`. Raises ValueError for anything unusual."""
     if nfaces == 0:
         return Faces(np.zeros(0, np.int64), np.zeros(0, np.int64)), None
-    if b"-" in block:
+    if block.find(b"-") >= 0:
         raise ValueError("relative indices: use the sequential parser")
-    toks = np.array(block.split())
-    is_f = toks == b"f"
-    starts = np.flatnonzero(is_f)
-    if len(starts) != nfaces:
+    buf = np.frombuffer(block, dtype=np.uint8)
+    ws = (buf == 32) | (buf == 10) | (buf == 13) | (buf == 9)
+    start = ~ws
+    start[1:] &= ws[:-1]
+    is_f = start & (buf == ord("f"))
+    tok_face = np.cumsum(is_f)[start] - 1  # face of each token ('f' tokens included)
+    if int(is_f.sum()) != nfaces or tok_face[0] != 0:
         raise ValueError
-    sizes = np.diff(np.append(starts, len(toks))) - 1
-    if len(sizes) and sizes.min() < 3:
+    sizes = np.bincount(tok_face, minlength=nfaces) - 1
+    if sizes.min() < 3:
         raise ValueError("face with fewer than 3 corners")
-    corners = toks[~is_f]
-    n = len(corners)
-    slashes = block.count(b"/")
+    n = int(sizes.sum())
+    text = block.replace(b"f", b" ")
     uv_idx = None
-    if slashes == 0:
-        vi = np.fromstring(b" ".join(corners.tolist()), dtype=np.int64, sep=" ")
+    slash = buf == ord("/")
+    if not slash.any():
+        vi = np.fromstring(text, dtype=np.int64, sep=" ")
         if len(vi) != n:
             raise ValueError
     else:
-        text = b" ".join(corners.tolist()).replace(b"//", b"/0/").replace(b"/", b" ")
-        if slashes not in (n, 2 * n):
+        tok_id = np.cumsum(start) - 1
+        per_tok = np.bincount(tok_id[slash], minlength=len(tok_face))
+        per_corner = per_tok[buf[start] != ord("f")]
+        k = int(per_corner[0])
+        if k not in (1, 2) or np.any(per_corner != k) or np.any(per_tok[buf[start] == ord("f")]):
             raise ValueError("mixed corner forms")
-        k = slashes // n + 1
-        arr = np.fromstring(text, dtype=np.int64, sep=" ")
-        if len(arr) != k * n:
+        arr = np.fromstring(text.replace(b"//", b"/0/").replace(b"/", b" "), dtype=np.int64,
+                            sep=" ")
+        if len(arr) != (k + 1) * n:
             raise ValueError
-        arr = arr.reshape(n, k)
+        arr = arr.reshape(n, k + 1)
         vi = arr[:, 0]
         if (arr[:, 1] > 0).all():
             uv_idx = arr[:, 1] - 1
         elif (arr[:, 1] != 0).any():
             raise ValueError("some corners without vt: use the sequential parser")
-    if n and (vi.min() < 1 or vi.max() > nverts):
+    if vi.min() < 1 or vi.max() > nverts:
         raise ValueError("index out of range")
     return Faces(vi - 1, sizes.astype(np.int64)), uv_idx
 

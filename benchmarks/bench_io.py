@@ -1,0 +1,89 @@
+"""Load time of each real OBJ sequence: codec.io's parser against trimesh (frames per second).
+
+Usage: python benchmarks/bench_io.py [DATA_DIR] [--trimesh-frames N] [--json OUT]
+
+DATA_DIR defaults to ../shared/data beside the repo. trimesh is timed on the first N frames of
+each sequence (default 8) with `process=False, maintain_order=True`, which keeps the file's
+vertex order like our reader does (trimesh's import cost is paid before timing). Times are CPU
+seconds of this process (`time.process_time`), so other load on a shared machine does not
+count; wall-clock seconds are reported too. Also times a GLB write + read of each sequence.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from codec.io import natural_key, read_animation, write_animation  # noqa: E402
+
+
+def _frames(folder: Path) -> list[Path]:
+    return sorted(folder.glob("*.obj"), key=lambda p: natural_key(p.name))
+
+
+def bench_sequence(folder: Path, trimesh_frames: int) -> dict[str, float | int | str]:
+    files = _frames(folder)
+    size = sum(p.stat().st_size for p in files)
+    for p in files:  # warm the page cache so both readers see the same conditions
+        p.read_bytes()
+    w0, t0 = time.perf_counter(), time.process_time()
+    anim = read_animation(folder)
+    ours, ours_wall = time.process_time() - t0, time.perf_counter() - w0
+    row: dict[str, float | int | str] = {
+        "sequence": folder.name, "frames": anim.frames, "vertices": anim.vertices,
+        "faces": anim.faces.count, "megabytes": round(size / 1e6, 1),
+        "ours_cpu_s": round(ours, 3), "ours_wall_s": round(ours_wall, 3),
+        "ours_fps": round(anim.frames / ours, 1),
+        "ours_MBps": round(size / 1e6 / ours, 1),
+    }
+    try:
+        import trimesh
+    except ImportError:
+        return row
+    sub = files[:trimesh_frames]
+    trimesh.load(sub[0], process=False, maintain_order=True)  # import and warm-up
+    t0 = time.process_time()
+    for p in sub:
+        trimesh.load(p, process=False, maintain_order=True)
+    tm = time.process_time() - t0
+    row["trimesh_fps"] = round(len(sub) / tm, 1)
+    row["speedup"] = round(float(row["ours_fps"]) / float(row["trimesh_fps"]), 1)
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "a.glb"
+        t0 = time.process_time()
+        write_animation(anim, out)
+        row["glb_write_cpu_s"] = round(time.process_time() - t0, 3)
+        t0 = time.process_time()
+        read_animation(out)
+        row["glb_read_cpu_s"] = round(time.process_time() - t0, 3)
+        row["glb_MB"] = round(out.stat().st_size / 1e6, 1)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", nargs="?", type=Path,
+                    default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    ap.add_argument("--trimesh-frames", type=int, default=8)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    if not args.data.is_dir():
+        sys.exit(f"{args.data}: data folder absent (see shared/data/SOURCES.md)")
+    rows = [bench_sequence(d, args.trimesh_frames)
+            for d in sorted(args.data.iterdir()) if d.is_dir() and any(d.glob("*.obj"))]
+    keys = list(rows[0])
+    print(" | ".join(keys))
+    for r in rows:
+        print(" | ".join(str(r.get(k, "")) for k in keys))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
