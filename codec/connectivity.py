@@ -65,8 +65,9 @@ KIND_ALPHABET = 4 + NEAR  # 4 + d - 1 = NEAR back d corners
 # stream ids, in range-coder order
 S_SIZE = 0
 S_ROT = 1  # S_ROT + (k - 3) for k = 3..MAX_ROT
-S_KIND = S_ROT + MAX_ROT - 2  # 5 contexts
-S_NEW = S_KIND + 5
+S_KIND = S_ROT + MAX_ROT - 2  # N_KIND_CTX contexts
+N_KIND_CTX = 10  # 5 corner positions x (previous face's last corner NEW or not)
+S_NEW = S_KIND + N_KIND_CTX
 S_FAR0 = S_NEW + 1
 S_FAR1 = S_NEW + 2
 N_STREAMS = S_FAR1 + 1
@@ -219,13 +220,14 @@ def encode_adjacency(faces: Faces, n_vertices: int) -> bytes:
     seen = [False] * nv
     opn: dict[int, int] = {}  # open half-edges a -> b, keyed a * nv + b
     rots: list[list[int]] = [[] for _ in range(MAX_ROT - 2)]
-    kinds: list[list[int]] = [[] for _ in range(5)]
+    kinds: list[list[int]] = [[] for _ in range(N_KIND_CTX)]
     news: list[int] = []
     far0: list[int] = []
     far1: list[int] = []
     prevnew = -1
     base = 0
     prev = -1  # H[-1]
+    lnew = False  # was the previous face's last coded corner NEW?
     for k in sizes_l:
         f = idx_l[base : base + k]
         r = 0
@@ -244,10 +246,11 @@ def encode_adjacency(faces: Faces, n_vertices: int) -> bytes:
         g = f[r:] + f[:r] if r else f
         first = -1
         pnew = True
+        off = 5 if lnew else 0
         for j in range(k):
             x = g[j]
             c = base + j
-            ctx = 0 if j == 0 else (1 if j < k - 1 else 3) + (0 if pnew else 1)
+            ctx = off + (0 if j == 0 else (1 if j < k - 1 else 3) + (0 if pnew else 1))
             if not seen[x]:
                 kinds[ctx].append(K_NEW)
                 news.append(x - prevnew - 1)
@@ -283,6 +286,7 @@ def encode_adjacency(faces: Faces, n_vertices: int) -> bytes:
                 oout[a] = b
                 oin[b] = a
         prev = f[-1]
+        lnew = pnew
         base += k
 
     size_b, size_r, size_w = _eg_stream(np.asarray(sizes_l, dtype=np.int64) - 3)
@@ -324,7 +328,7 @@ def decode_adjacency(payload: bytes, n_vertices: int, n_faces: int, n_corners: i
         raise fail(f"unknown ADJACENCY flags {payload[1]}", 1)
     pos = 2
     kind_counts = []
-    for _ in range(5):
+    for _ in range(N_KIND_CTX):
         n, pos = read_varint(payload, pos, n_corners)
         kind_counts.append(n)
     if sum(kind_counts) != n_corners:
@@ -354,10 +358,11 @@ def decode_adjacency(payload: bytes, n_vertices: int, n_faces: int, n_corners: i
         raise fail(f"decoded face sizes add up to {int(sizes.sum())}, not {n_corners}", range_pos)
     rot_counts = np.bincount(np.minimum(sizes, MAX_ROT + 1), minlength=MAX_ROT + 2)
     rots = [get(S_ROT + k - 3, int(rot_counts[k])) for k in range(3, MAX_ROT + 1)]
-    kinds = [get(S_KIND + c, kind_counts[c]) for c in range(5)]
+    kinds = [get(S_KIND + c, kind_counts[c]) for c in range(N_KIND_CTX)]
     n_new = sum(int(np.count_nonzero(kd == K_NEW)) for kd in kinds)
-    n_far0 = int(np.count_nonzero(kinds[0] == K_FAR))
-    n_far1 = sum(int(np.count_nonzero(kd == K_FAR)) for kd in kinds[1:])
+    n_far = [int(np.count_nonzero(kd == K_FAR)) for kd in kinds]
+    n_far0 = n_far[0] + n_far[5]
+    n_far1 = sum(n_far) - n_far0
     new_b = get(S_NEW, n_new)
     f0_b = get(S_FAR0, n_far0)
     f1_b = get(S_FAR1, n_far1)
@@ -410,12 +415,14 @@ def _walk_polygons(
     new_it = iter(new_labels)
     f0_it = iter(far0)
     f1_it = iter(far1)
+    lnew = False
     for k in sizes:
         r = next(rot_it[k - 3]) if k <= MAX_ROT else 0
         g: list[int] = []
         pnew = True
+        off = 5 if lnew else 0
         for j in range(k):
-            ctx = 0 if j == 0 else (1 if j < k - 1 else 3) + (0 if pnew else 1)
+            ctx = off + (0 if j == 0 else (1 if j < k - 1 else 3) + (0 if pnew else 1))
             s = next(kind_it[ctx])
             pnew = s == K_NEW
             if s == K_NEW:
@@ -433,6 +440,7 @@ def _walk_polygons(
                 d = s - K_FAR
                 x = g[j - d] if d <= j else out[j - d]
             g.append(x)
+        lnew = pnew
         if r:
             g = g[k - r :] + g[: k - r]
         out.extend(g)
@@ -468,7 +476,9 @@ def _walk_triangles(
     out: list[int] = []
     ext = out.extend
     kit = [iter(kd.tolist()) for kd in kinds]
-    k0, k1, k2, k3, k4 = (it.__next__ for it in kit)
+    ka = tuple(it.__next__ for it in kit[:5])
+    kb = tuple(it.__next__ for it in kit[5:])
+    lnew = False
     nit = iter(new_labels)
     nn = nit.__next__
     f0i = iter(far0)
@@ -478,6 +488,7 @@ def _walk_triangles(
     rot_list = rots[0].tolist()
     last = 0
     for r in rot_list:
+        k0, k1, k2, k3, k4 = kb if lnew else ka
         s = k0()
         if s == 0:
             a = nn()
@@ -521,6 +532,7 @@ def _walk_triangles(
             c = a
         else:
             c = out[5 - s]
+        lnew = s == 0
         if r == 1:
             a, b, c = c, a, b
         elif r == 2:

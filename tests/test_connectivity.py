@@ -71,7 +71,7 @@ def test_triangle_grid_roundtrip_and_rate() -> None:
     payload = roundtrip(faces, nv)
     assert payload[0] == ConnectivityMethod.ADJACENCY
     bpv = 8 * len(payload) / nv
-    assert bpv < 5.0, bpv  # measured 4.82 bits/vertex
+    assert bpv < 1.3, bpv  # measured 1.13 bits/vertex
 
 
 def test_quad_grid_and_mixed_polygons() -> None:

@@ -1,0 +1,152 @@
+"""Connectivity coding benchmark: bits per vertex and encode/decode time on the real meshes.
+
+Usage: python -m benchmarks.bench_connectivity [DATA_DIR] [--repeat N]
+
+For each sequence folder present it reads the first frame (`v` and `f` lines, `v/vt` faces
+taken by their vertex index), and reports for the chosen payload and for RAW: bytes, bits per
+vertex, median encode and decode wall time. For comparison (triangle meshes, DracoPy
+installed): Draco's edgebreaker at compression level 10 with 1-bit positions (so the bytes are
+almost all connectivity; Draco reorders vertices and faces), Draco with preserve_order=True,
+and log2(V!) + log2(F!) + F*log2(3): what restoring input order after a canonical coder costs
+when the permutations and rotations are coded without any locality.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from codec.animation import Faces
+from codec.connectivity import decode_connectivity, encode_connectivity, encode_raw
+
+SEQUENCES = [
+    "horse-gallop",
+    "chicken-crossing",
+    "samba",
+    "horse-collapse",
+    "elastic-cow",
+    "walking-cat",
+]
+
+
+def first_frame(folder: Path) -> tuple[np.ndarray, Faces]:
+    """Positions and faces of the naturally-first OBJ file in `folder`."""
+
+    def key(s: str) -> list[object]:
+        return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+
+    path = folder / sorted((p.name for p in folder.glob("*.obj")), key=key)[0]
+    verts: list[list[float]] = []
+    faces: list[list[int]] = []
+    with open(path) as fh:
+        for line in fh:
+            if line.startswith("v "):
+                verts.append([float(t) for t in line.split()[1:4]])
+            elif line.startswith("f "):
+                faces.append([int(t.split("/")[0]) - 1 for t in line.split()[1:]])
+    return np.array(verts), Faces.from_lists(faces)
+
+
+def grid(n: int) -> tuple[np.ndarray, Faces]:
+    """Row-major n x n quad grid split into triangles."""
+    v = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = v[:-1, :-1].ravel(), v[:-1, 1:].ravel(), v[1:, 1:].ravel(), v[1:, :-1].ravel()
+    tri = np.stack([np.stack([a, b, c], 1), np.stack([a, c, d], 1)], 1).reshape(-1, 3)
+    xy = np.stack(np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij"), -1)
+    pts = np.concatenate([xy.reshape(-1, 2), np.zeros(((n + 1) ** 2, 1))], 1).astype(float)
+    return pts, Faces.from_triangles(tri)
+
+
+def timed(fn, repeat: int) -> tuple[object, float]:  # type: ignore[no-untyped-def]
+    times = []
+    out = None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return out, 1e3 * statistics.median(times)
+
+
+def draco_bytes(pts: np.ndarray, faces: Faces, preserve: bool) -> int | None:
+    try:
+        import DracoPy  # type: ignore[import-untyped]
+    except ImportError:
+        return None
+    tri = faces.triangulate().astype(np.uint32)
+    return len(
+        DracoPy.encode(
+            pts.astype(np.float32),
+            tri,
+            quantization_bits=1,
+            compression_level=10,
+            preserve_order=preserve,
+        )
+    )
+
+
+def row(name: str, pts: np.ndarray, faces: Faces, repeat: int) -> str:
+    nv = len(pts)
+    payload, t_enc = timed(lambda: encode_connectivity(faces, nv), repeat)
+    assert isinstance(payload, bytes)
+    back, t_dec = timed(
+        lambda: decode_connectivity(payload, nv, faces.count, len(faces.indices)), repeat
+    )
+    assert back == faces, name
+    raw = encode_raw(faces, nv)
+    perm = (math.lgamma(nv + 1) + math.lgamma(faces.count + 1)) / math.log(2)
+    perm += faces.count * math.log2(3)
+    cells = [
+        name,
+        str(nv),
+        str(faces.count),
+        "RAW" if payload[0] == 0 else "ADJ",
+        str(len(payload)),
+        f"{8 * len(payload) / nv:.2f}",
+        f"{8 * len(raw) / nv:.1f}",
+        f"{t_enc:.1f}",
+        f"{t_dec:.1f}",
+    ]
+    if faces.is_triangles:
+        d_canon = draco_bytes(pts, faces, False)
+        d_keep = draco_bytes(pts, faces, True)
+        cells += [
+            "-" if d_canon is None else f"{8 * d_canon / nv:.2f}",
+            "-" if d_keep is None else f"{8 * d_keep / nv:.2f}",
+        ]
+    else:
+        cells += ["(polygons)", "(polygons)"]
+    cells.append(f"{perm / nv:.1f}")
+    return "| " + " | ".join(cells) + " |"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data", nargs="?", default="/work/shared/data")
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args(argv)
+    print(
+        "| mesh | V | F | method | bytes | bits/vertex | RAW bits/vertex | encode ms | decode ms "
+        "| Draco canonical bpv | Draco preserve_order bpv | uncoded-permutation bpv |"
+    )
+    print("|" + "---|" * 12)
+    pts, faces = grid(100)
+    print(row("grid 100x100 (generated)", pts, faces, args.repeat))
+    data = Path(args.data)
+    for seq in SEQUENCES:
+        if not (data / seq).is_dir():
+            print(f"| {seq} | (absent: {data / seq}) |", file=sys.stderr)
+            continue
+        pts, faces = first_frame(data / seq)
+        print(row(seq, pts, faces, args.repeat), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
