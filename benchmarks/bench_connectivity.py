@@ -4,7 +4,7 @@ Usage: python -m benchmarks.bench_connectivity [DATA_DIR] [--repeat N]
 
 For each sequence folder present it reads the first frame (`v` and `f` lines, `v/vt` faces
 taken by their vertex index), and reports for the chosen payload and for RAW: bytes, bits per
-vertex, median encode and decode wall time. For comparison (triangle meshes, DracoPy
+vertex, best-of-N encode and decode wall time. For comparison (triangle meshes, DracoPy
 installed): Draco's edgebreaker at compression level 10 with 1-bit positions (so the bytes are
 almost all connectivity; Draco reorders vertices and faces), Draco with preserve_order=True,
 and log2(V!) + log2(F!) + F*log2(3): what restoring input order after a canonical coder costs
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import math
 import re
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -71,7 +70,7 @@ def timed(fn, repeat: int) -> tuple[object, float]:  # type: ignore[no-untyped-d
         t = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t)
-    return out, 1e3 * statistics.median(times)
+    return out, 1e3 * min(times)  # best of N: least disturbed by other load on the machine
 
 
 def draco_bytes(pts: np.ndarray, faces: Faces, preserve: bool) -> int | None:
