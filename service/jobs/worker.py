@@ -46,7 +46,6 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
     """Encode `spec` (frames, mesh, params, out) and return the facts of the stream."""
     from codec.coder import decode, encode
     from codec.container import read_stream_info
-
     from codec.metrics import bpvf, kg_error
 
     anim = _read(spec)

@@ -207,7 +207,6 @@ def _decode_to_blob(
     services: Any, rec: AnimationRecord, k: int, full_rate: bool, fmt: DecodedFormat, key: str
 ) -> None:
     from codec.coder import decode
-
     from codec.io import write_animation
 
     with _lock_for(key):
