@@ -158,49 +158,60 @@ def generate(folder: Path, n: int = 50, frames: int = 48) -> list[Path]:
 
 
 async def _one_client(
-    base: str, paths: list[str], rounds: int, deadline: float, headers: dict[str, str]
+    http: httpx.AsyncClient, paths: list[str], rounds: int, deadline: float, start: asyncio.Event
 ) -> tuple[list[float], list[float], int, int]:
     """Stream `paths` in order `rounds` times; (latencies s, first-level times s, bytes, errors)."""
     lat: list[float] = []
     first: list[float] = []
     nbytes = errors = 0
-    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
-    async with httpx.AsyncClient(
-        base_url=base, headers=headers, limits=limits, timeout=30.0
-    ) as http:
-        for _ in range(rounds):
-            if time.perf_counter() > deadline:
-                break
-            t_round = time.perf_counter()
-            for i, path in enumerate(paths):
-                t0 = time.perf_counter()
-                try:
-                    resp = await http.get(path)
-                    body = resp.content
-                    ok = resp.status_code == 200
-                except httpx.HTTPError:
-                    ok, body = False, b""
-                t1 = time.perf_counter()
-                if not ok:
-                    errors += 1
-                    continue
-                lat.append(t1 - t0)
-                nbytes += len(body)
-                if i == 1:  # manifest, then level 0: the LF prefix has arrived
-                    first.append(t1 - t_round)
+    await start.wait()
+    for _ in range(rounds):
+        if time.perf_counter() > deadline:
+            break
+        t_round = time.perf_counter()
+        for i, path in enumerate(paths):
+            t0 = time.perf_counter()
+            try:
+                resp = await http.get(path)
+                body = resp.content
+                ok = resp.status_code == 200
+            except httpx.HTTPError:
+                ok, body = False, b""
+            t1 = time.perf_counter()
+            if not ok:
+                errors += 1
+                continue
+            lat.append(t1 - t0)
+            nbytes += len(body)
+            if i == 1:  # manifest, then level 0: the LF prefix has arrived
+                first.append(t1 - t_round)
     return lat, first, nbytes, errors
 
 
 async def _load(
     base: str, paths: list[str], clients: int, rounds: int, seconds: float, key: str | None
 ) -> dict[str, Any]:
+    """`clients` independent clients (one connection each), all released at the same moment."""
     headers = {"Authorization": f"Bearer {key}"} if key else {}
-    t0 = time.perf_counter()
-    deadline = t0 + seconds
-    results = await asyncio.gather(
-        *(_one_client(base, paths, rounds, deadline, headers) for _ in range(clients))
-    )
-    wall = time.perf_counter() - t0
+    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
+    ssl_ctx = httpx.create_ssl_context()  # built once: plain http, but httpx makes one per client
+    https = [
+        httpx.AsyncClient(
+            base_url=base, headers=headers, limits=limits, timeout=30.0, verify=ssl_ctx
+        )
+        for _ in range(clients)
+    ]
+    start = asyncio.Event()
+    try:
+        t0 = time.perf_counter()
+        runs = [_one_client(h, paths, rounds, t0 + seconds, start) for h in https]
+        tasks = [asyncio.ensure_future(r) for r in runs]
+        start.set()
+        results = await asyncio.wait_for(asyncio.gather(*tasks), timeout=seconds + 60)
+        wall = time.perf_counter() - t0
+    finally:
+        for h in https:
+            await h.aclose()
     lat = [x for r in results for x in r[0]]
     first = [x for r in results for x in r[1]]
     return {
@@ -241,14 +252,14 @@ def run_load(
     seconds: float,
     key: str | None,
     probe: Any = None,
-) -> tuple[dict[str, Any], list[float]]:
+) -> tuple[dict[str, Any], list[tuple[float, float]]]:
     """Run the load in a child process; call `probe()` repeatedly meanwhile (its results)."""
     cmd = [sys.executable, __file__, "--load-worker", "--base", base, "--clients", str(clients)]
     cmd += ["--rounds", str(rounds), "--seconds", str(seconds), "--paths", *paths]
     if key:
         cmd += ["--key", key]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
-    probes: list[float] = []
+    probes: list[tuple[float, float]] = []
     time.sleep(0.3)  # let the clients connect
     while probe is not None and proc.poll() is None and len(probes) < 200:
         probes.append(probe())
@@ -262,21 +273,32 @@ def run_load(
 # ---- time to first decoded frame -------------------------------------------------------------
 
 
-def ttff(base: str, anim_id: str, key: str | None) -> float:
-    """Seconds from the first request (fresh connection) to the decoded LF animation."""
-    from codec.coder import decode
+def ttff(base: str, anim_id: str, key: str | None) -> tuple[float, float]:
+    """(seconds to the LF bytes, seconds to the decoded LF animation) from the first request.
 
-    headers = {"Authorization": f"Bearer {key}"} if key else {}
-    t0 = time.perf_counter()
-    with httpx.Client(base_url=base, headers=headers, timeout=30.0) as http:
-        man = http.get(f"/v1/animations/{anim_id}/manifest")
-        man.raise_for_status()
-        url = man.json()["levels"][0].get("url") or f"/v1/animations/{anim_id}/levels/0"
-        lf = http.get(url)
-        lf.raise_for_status()
-        anim = decode(lf.content, levels=0)
-    assert anim.frames >= 1
-    return time.perf_counter() - t0
+    What `meshwave fetch --progressive` does, stopped after level 0: a fresh Client (new
+    connection), manifest and level 0 requested together, then the LF prefix decoded.
+    """
+    from service.client import Client, LevelTiming
+
+    timings: list[LevelTiming] = []
+    with Client(base, api_key=key) as c:
+        c.fetch_progressive(anim_id, levels=0, timings=timings)
+    assert timings and timings[0].frames >= 1
+    return timings[0].received_s, timings[0].decoded_s
+
+
+def ttff_summary(samples: list[tuple[float, float]]) -> dict[str, float]:
+    """Percentiles (ms) of ttff() samples: bytes = LF bytes arrived, p50/p99 = decoded."""
+    got = [b * 1e3 for b, _ in samples]
+    done = [d * 1e3 for _, d in samples]
+    return {
+        "n": len(samples),
+        "bytes_p50": pct(got, 50),
+        "bytes_p99": pct(got, 99),
+        "p50": pct(done, 50),
+        "p99": pct(done, 99),
+    }
 
 
 # ---- main ------------------------------------------------------------------------------------
@@ -343,11 +365,12 @@ def main(argv: list[str] | None = None) -> int:
             decode(levels[0], levels=0)
             report["decode_lf_ms"] = (time.perf_counter() - t0) * 1e3
 
-            un = [ttff(base, up.id, API_KEY) * 1e3 for _ in range(args.probes)]
-            report["ttff_unloaded_ms"] = {"p50": pct(un, 50), "p99": pct(un, 99), "n": len(un)}
+            un = ttff_summary([ttff(base, up.id, API_KEY) for _ in range(args.probes)])
+            report["ttff_unloaded_ms"] = un
             print(
-                f"time to first decoded LF frame, unloaded: p50 {pct(un, 50):.1f} ms, "
-                f"p99 {pct(un, 99):.1f} ms (decode alone {report['decode_lf_ms']:.1f} ms)"
+                f"time to first decoded LF frame, unloaded: p50 {un['p50']:.1f} ms, "
+                f"p99 {un['p99']:.1f} ms (LF bytes in hand at p50 {un['bytes_p50']:.1f} ms; "
+                f"decode alone {report['decode_lf_ms']:.1f} ms)"
             )
 
             paths = [f"/v1/animations/{up.id}/manifest"]
@@ -356,12 +379,10 @@ def main(argv: list[str] | None = None) -> int:
             report["meshwave_1_client"] = single
             loaded, probes = run_load(
                 base, paths, args.clients, args.rounds, args.max_seconds, API_KEY,
-                probe=lambda: ttff(base, up.id, API_KEY) * 1e3,
+                probe=lambda: ttff(base, up.id, API_KEY),
             )  # fmt: skip
             report["meshwave_load"] = loaded
-            report["ttff_loaded_ms"] = {
-                "p50": pct(probes, 50), "p99": pct(probes, 99), "n": len(probes)
-            }  # fmt: skip
+            report["ttff_loaded_ms"] = ttff_summary(probes)
 
         # Baseline: the same bytes as static files behind `python -m http.server`.
         static = work / "static"
@@ -402,10 +423,16 @@ def print_report(r: dict[str, Any], clients: int) -> None:
             f"{x['p50_ms']:>9.1f}{x['p99_ms']:>9.1f}{x['first_level_p50_ms']:>9.1f}"
             f"{x['first_level_p99_ms']:>9.1f}"
         )
-    un, lo = r["ttff_unloaded_ms"], r["ttff_loaded_ms"]
-    print(f"time to first decoded LF frame (fresh connection, manifest + level 0 + decode): "
-          f"unloaded p50 {un['p50']:.1f} / p99 {un['p99']:.1f} ms; under {clients}-client load "
-          f"p50 {lo['p50']:.1f} / p99 {lo['p99']:.1f} ms (n={lo['n']})")  # fmt: skip
+    print()
+    print("time to first decoded LF frame (fresh connection: manifest + level 0 + decode)")
+    print(f"{'':<34}{'n':>5}{'bytes p50':>11}{'bytes p99':>11}{'decoded p50':>13}"
+          f"{'decoded p99':>13}")  # fmt: skip
+    for name, key in (("unloaded", "ttff_unloaded_ms"), (f"under {clients}-client load",
+                                                         "ttff_loaded_ms")):  # fmt: skip
+        x = r[key]
+        print(f"{name:<34}{x['n']:>5}{x['bytes_p50']:>11.1f}{x['bytes_p99']:>11.1f}"
+              f"{x['p50']:>13.1f}{x['p99']:>13.1f}")  # fmt: skip
+    un = r["ttff_unloaded_ms"]
     p99 = r["meshwave_load"]["p99_ms"]
     print(f"goals: TTFF < {GOAL_TTFF_MS:.0f} ms unloaded: "
           f"p50 {'met' if un['p50'] < GOAL_TTFF_MS else 'MISSED'}, "

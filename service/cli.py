@@ -126,7 +126,6 @@ def _cmd_fetch(args: argparse.Namespace) -> int:
     base, animation_id, url_token = split_animation_url(args.url)
 
     from codec.coder import decode
-
     from codec.io import write_animation
     from service.client import Client, LevelTiming
 
@@ -146,7 +145,9 @@ def _cmd_fetch(args: argparse.Namespace) -> int:
                         file=sys.stderr,
                     )
 
-            data = client.fetch_progressive(animation_id, report, token=token, timings=timings)
+            data = client.fetch_progressive(
+                animation_id, report, levels=args.levels, token=token, timings=timings
+            )
             anim = decode(data)
             first = timings[0].decoded_s if timings else float("nan")
             summary = {
@@ -236,6 +237,9 @@ def add_service_commands(sub: Any) -> None:
         "--progressive",
         action="store_true",
         help="fetch level by level, decoding each prefix; report frames and timings",
+    )
+    p.add_argument(
+        "--levels", type=int, help="with --progressive: stop after this level (default: all)"
     )
     p.add_argument("--token", help="read token of a private animation")
     p.add_argument("--api-key", default=key_default, help="API key (default: env MESHWAVE_API_KEY)")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -318,35 +319,51 @@ class Client:
         animation_id: str,
         on_level: LevelCallback | None = None,
         *,
+        levels: int | None = None,
         token: str | None = None,
         timings: list[LevelTiming] | None = None,
     ) -> bytes:
         """Fetch level after level, decode each prefix as it completes, call `on_level(k, anim)`.
 
-        Returns the whole stream. If `timings` is a list, one LevelTiming per level is appended.
+        Level 0 is requested at once, alongside the manifest (its URL needs no manifest), and
+        level k + 1 downloads while level k decodes. `levels` stops after that level (default:
+        all). Returns the bytes fetched (a valid stream prefix). If `timings` is a list, one
+        LevelTiming per level is appended (times from the first request).
         """
         from codec.coder import decode
 
         t0 = time.perf_counter()
-        levels = _levels(self.manifest(animation_id, token=token))
         buf = bytearray()
-        for k, lev in enumerate(levels):
-            chunk = self.fetch_level(animation_id, k, token=token)
-            if len(chunk) != lev["length"] or len(buf) != lev["offset"]:
-                raise ClientError(
-                    200,
-                    f"level {k}: got {len(chunk)} bytes at offset {len(buf)}, manifest says "
-                    f"{lev['length']} at {lev['offset']}",
-                )
-            buf += chunk
-            t_recv = time.perf_counter() - t0
-            anim = decode(bytes(buf), levels=k)
-            if timings is not None:
-                timings.append(
-                    LevelTiming(k, len(chunk), anim.frames, t_recv, time.perf_counter() - t0)
-                )
-            if on_level is not None:
-                on_level(k, anim)
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="meshwave-fetch") as pool:
+            man_f = pool.submit(self.manifest, animation_id, token=token)
+            next_f = pool.submit(self.fetch_level, animation_id, 0, token=token)
+            try:
+                table = _levels(man_f.result())
+                last = len(table) - 1 if levels is None else min(int(levels), len(table) - 1)
+                for k in range(last + 1):
+                    chunk = next_f.result()
+                    t_recv = time.perf_counter() - t0
+                    lev = table[k]
+                    if len(chunk) != lev["length"] or len(buf) != lev["offset"]:
+                        raise ClientError(
+                            200,
+                            f"level {k}: got {len(chunk)} bytes at offset {len(buf)}, manifest "
+                            f"says {lev['length']} at {lev['offset']}",
+                        )
+                    buf += chunk
+                    if k < last:  # download the next level while this one decodes
+                        next_f = pool.submit(self.fetch_level, animation_id, k + 1, token=token)
+                    anim = decode(bytes(buf), levels=k)
+                    if timings is not None:
+                        timings.append(
+                            LevelTiming(
+                                k, len(chunk), anim.frames, t_recv, time.perf_counter() - t0
+                            )
+                        )
+                    if on_level is not None:
+                        on_level(k, anim)
+            finally:
+                next_f.cancel()
         return bytes(buf)
 
     def iter_bitstream(

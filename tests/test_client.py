@@ -234,3 +234,19 @@ def test_failed_job_raises_with_error(server: Server, tmp_path: Path) -> None:
         with pytest.raises(ClientError) as err:
             c.wait(up.id, timeout=60)
     assert "failed" in str(err.value)
+
+
+def test_fetch_progressive_can_stop_early(server: Server, done: dict[str, Any]) -> None:
+    from codec.coder import decode
+    from service.client import Client
+
+    aid = done["up"].id
+    seen: list[int] = []
+    with Client(server.url, api_key=API_KEY) as c:
+        man = c.manifest(aid)
+        lf = c.fetch_progressive(aid, lambda k, a: seen.append(k), levels=0)
+        two = c.fetch_progressive(aid, levels=1)
+    assert seen == [0]
+    assert len(lf) == man["levels"][0]["length"]
+    assert len(two) == man["levels"][1]["offset"] + man["levels"][1]["length"]
+    assert decode(two).frames == man["levels"][1]["frames"]

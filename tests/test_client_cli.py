@@ -117,6 +117,9 @@ def test_fetch_whole_stream_token_in_url_and_text_report(
     assert res.returncode == 0, res.stderr
     assert "time to first decoded frame" in res.stdout
     assert "level 0:" in res.stderr
+    res = meshwave("fetch", url, str(tmp_path / "lf.npz"), "--progressive", "--levels", "0", "-q")
+    assert res.returncode == 0, res.stderr
+    assert read_animation(tmp_path / "lf.npz").frames < 13
 
 
 def test_fetch_bad_url_is_a_clean_error(tmp_path: Path) -> None:
