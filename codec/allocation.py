@@ -20,10 +20,10 @@ import numpy as np
 from codec.format import BandMode
 from codec.prediction import Stencils, float_residuals
 
-GRID_RATIO = 2.0**0.25
+GRID_RATIO = 2.0 ** (1.0 / 3.0)
 """Ratio between neighbouring candidate steps."""
 
-SAMPLES = 16_000
+SAMPLES = 8_000
 """Coefficients sampled per (subband, representation, coordinate) for the curves."""
 
 
@@ -32,7 +32,7 @@ class Representation:
     """A way to code one subband: the values quantized and what the decoder needs."""
 
     mode: BandMode
-    temporal: bool
+    temporal: int  # LF temporal prediction order: 0 none, 1 previous frame, 2 linear extrapolation
     fields: np.ndarray  # (K, V, 3) float64 values that get quantized
     basis: np.ndarray | None  # (n, K) float32 for BASIS, else None
 
@@ -47,17 +47,43 @@ class BandPlan:
 
 def representations(band: np.ndarray, *, is_lf: bool) -> list[Representation]:
     """Candidate representations of a `(n, V, 3)` subband."""
-    out = [Representation(BandMode.FRAMES, False, band, None)]
+    out = [Representation(BandMode.FRAMES, 0, band, None)]
     n = band.shape[0]
     if is_lf and n >= 2:
-        out.append(Representation(BandMode.FRAMES, True, band, None))
+        out.append(Representation(BandMode.FRAMES, 1, band, None))
+    if is_lf and n >= 3:
+        out.append(Representation(BandMode.FRAMES, 2, band, None))
     if n >= 3:
         m = band.reshape(n, -1)
         evals, evecs = np.linalg.eigh(m @ m.T)  # temporal KLT via the small Gram matrix
         basis = evecs[:, np.argsort(evals)[::-1]].astype(np.float32)
         fields = (basis.astype(np.float64).T @ m).reshape(band.shape)
-        out.append(Representation(BandMode.BASIS, False, fields, basis))
+        out.append(Representation(BandMode.BASIS, 0, fields, basis))
     return out
+
+
+def temporal_residuals(x: np.ndarray, order: int) -> np.ndarray:
+    """Temporal prediction residuals along axis 0 (order 0, 1, or 2 = linear extrapolation).
+
+    Frame 0 is kept, frame 1 predicted by frame 0 (order >= 1), frame t >= 2 by
+    `x[t-1]` (order 1) or `2 x[t-1] - x[t-2]` (order 2). Exact on integers.
+    """
+    r = x.copy()
+    if order >= 1 and len(x) >= 2:
+        r[1:] = x[1:] - x[:-1]
+    if order >= 2 and len(x) >= 3:
+        r[2:] = x[2:] - 2 * x[1:-1] + x[:-2]
+    return r
+
+
+def temporal_unresiduals(r: np.ndarray, order: int) -> np.ndarray:
+    """Inverse of `temporal_residuals`."""
+    if order == 0 or len(r) < 2:
+        return r
+    d = r.copy()
+    if order >= 2 and len(r) >= 3:
+        d[1:] = np.cumsum(r[1:], axis=0)
+    return np.cumsum(d, axis=0)
 
 
 def basis_fields_kept(fields: np.ndarray, steps: np.ndarray) -> int:
@@ -106,7 +132,7 @@ class RateDistortionModel:
         self.gains = gains
         scale = max(float(np.abs(b).max()) for b in bands if b.size)
         scale = scale if scale > 0 else 1.0
-        lo = scale * 1e-7
+        lo = scale * 1e-6
         n_grid = int(np.ceil(np.log(4.0 * scale / lo) / np.log(GRID_RATIO))) + 1
         self.grid = lo * GRID_RATIO ** np.arange(n_grid)
         rng = np.random.default_rng(rng_seed)
@@ -120,9 +146,7 @@ class RateDistortionModel:
             rates = np.zeros((len(reps), 3, n_grid))
             dists = np.zeros((len(reps), 3, n_grid))
             for ri, rep in enumerate(reps):
-                vals = rep.fields
-                if rep.temporal:
-                    vals = np.concatenate([vals[:1], np.diff(vals, axis=0)])
+                vals = temporal_residuals(rep.fields, rep.temporal)
                 k, v, _ = vals.shape
                 rows = vals.transpose(1, 0, 2).reshape(v, 3 * k)[st.order]
                 resid = float_residuals(rows, st)  # (V, 3K)

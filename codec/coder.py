@@ -14,7 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from codec.allocation import BandPlan, RateDistortionModel, basis_fields_kept
+from codec.allocation import (
+    BandPlan,
+    RateDistortionModel,
+    basis_fields_kept,
+    temporal_residuals,
+    temporal_unresiduals,
+)
 from codec.animation import Animation, Faces
 from codec.container import (
     StreamHeader,
@@ -25,7 +31,7 @@ from codec.container import (
     write_file_header,
     write_header,
 )
-from codec.entropy import decode_residuals, encode_residuals
+from codec.entropy import decode_residuals, encode_residuals, parent_activity
 from codec.errors import FormatError, InputError
 from codec.format import BandMode, ChunkType, SpatialMode
 from codec.lifting import Decomposition, effective_levels, lift, parse_scheme, synthesis_gains
@@ -135,20 +141,26 @@ def _reconstruct(q: np.ndarray, steps: np.ndarray, basis: np.ndarray | None, n: 
     return (basis.astype(np.float64) @ fields.reshape(len(q), -1)).reshape(n, v, 3)
 
 
-def _band_payload(plan: BandPlan, st: Stencils) -> bytes:
+def _band_payload(
+    plan: BandPlan, st: Stencils, previous: np.ndarray | None
+) -> tuple[bytes, np.ndarray]:
+    """A subband's chunk payload and its residuals (the next chunk's context)."""
     q, basis = _quantized_fields(plan)
     rep = plan.representation
     k, v, _ = q.shape
-    if rep.temporal:
-        q = np.concatenate([q[:1], np.diff(q, axis=0)])
+    q = temporal_residuals(q, rep.temporal)
     rows = q.transpose(1, 0, 2).reshape(v, 3 * k)[st.order]
     head = BAND_HEADER.pack(int(rep.mode), int(rep.temporal), 0, k, *plan.steps.tolist())
     side = basis.astype("<f4").tobytes() if basis is not None else b""
-    return head + side + encode_residuals(to_residuals(rows, st), st)
+    resid = to_residuals(rows, st)
+    coded = encode_residuals(resid, st, parent_activity(previous, st.vertices))
+    return head + side + coded, resid
 
 
-def _read_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) -> np.ndarray:
-    """Decode one subband payload to `(n, V, 3)` float64."""
+def _read_band(
+    payload: bytes, st: Stencils, n: int, previous: np.ndarray | None, where: str, offset: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Decode one subband payload to `(n, V, 3)` float64, plus its residuals."""
     if len(payload) < BAND_HEADER.size:
         raise FormatError("band header truncated", chunk=where, offset=offset)
     mode, temporal, reserved, k, *steps = BAND_HEADER.unpack_from(payload, 0)
@@ -156,7 +168,7 @@ def _read_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) ->
         band_mode = BandMode(mode)
     except ValueError:
         raise FormatError(f"unknown band mode {mode}", chunk=where, offset=offset) from None
-    if temporal not in (0, 1) or reserved != 0:
+    if temporal not in (0, 1, 2) or reserved != 0:
         raise FormatError("bad band flags", chunk=where, offset=offset + 1)
     if band_mode == BandMode.FRAMES and k != n or band_mode == BandMode.BASIS and k > n:
         raise FormatError(f"{k} fields for a {n}-frame band", chunk=where, offset=offset + 4)
@@ -178,16 +190,21 @@ def _read_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) ->
     # every coded symbol costs some bits: bound the work by the payload size
     if 3 * k * v > (1 << 22) + (len(rest) << 16):
         raise FormatError("band too large for its payload", chunk=where, offset=offset + pos)
-    r = decode_residuals(rest, st, 3 * k, where=f"{where} (offset {offset + pos})")
+    r = decode_residuals(
+        rest,
+        st,
+        3 * k,
+        parent_activity(previous, v),
+        where=f"{where} (offset {offset + pos})",
+    )
     rows = from_residuals(r, st)
     q = np.empty_like(rows)
     q[st.order] = rows
     q = q.reshape(v, k, 3).transpose(1, 0, 2)
-    if temporal:
-        q = np.cumsum(q, axis=0)
+    q = temporal_unresiduals(q, temporal)
     if q.size and int(np.abs(q).max()) > (1 << 52):
         raise FormatError("coefficient out of range", chunk=where, offset=offset + pos)
-    return _reconstruct(q, steps_arr, basis, n)
+    return _reconstruct(q, steps_arr, basis, n), r
 
 
 def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
@@ -210,9 +227,11 @@ def _assemble(prep: _Prepared, plans: list[BandPlan], progress: Progress | None)
         write_chunk(ChunkType.HEADER, 0, write_header(prep.header)),
         write_chunk(ChunkType.CONNECTIVITY, 0, prep.connectivity),
     ]
+    previous = None
     for b, plan in enumerate(plans):
         kind = ChunkType.LF if b == 0 else ChunkType.DETAIL
-        parts.append(write_chunk(kind, b, _band_payload(plan, prep.stencils)))
+        payload, previous = _band_payload(plan, prep.stencils, previous)
+        parts.append(write_chunk(kind, b, payload))
         if progress is not None:
             progress(0.5 + 0.5 * (b + 1) / len(plans))
     return b"".join(parts)
@@ -235,7 +254,7 @@ def _max_error_plans(prep: _Prepared, bound: float) -> list[BandPlan]:
     factor = 2.0 * budget / float((l1 * shape).sum())
     del t
     return [
-        BandPlan(Representation(BandMode.FRAMES, False, band, None), np.full(3, s * factor))
+        BandPlan(Representation(BandMode.FRAMES, 0, band, None), np.full(3, s * factor))
         for band, s in zip(prep.bands, shape, strict=True)
     ]
 
@@ -328,29 +347,36 @@ def _closer(a: bytes, b: bytes, target: float) -> bool:
     return abs(len(a) - target) < abs(len(b) - target)
 
 
+def _weighted_sse(prep: _Prepared, plans: list[BandPlan]) -> float:
+    """Quantization error energy weighted by synthesis gains (the model of the output SSE)."""
+    total = 0.0
+    for plan, band, gain in zip(plans, prep.bands, prep.gains, strict=True):
+        q, basis = _quantized_fields(plan)
+        err = _reconstruct(q, plan.steps, basis, band.shape[0]) - band
+        total += gain * float(np.einsum("ijk,ijk->", err, err))
+    return total
+
+
 def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]:
     """Scale all steps so the exact KG error is just below `kg`."""
-    lo, hi = 0.0, None  # log2 step factors: lo satisfies, hi violates
-    err = _plans_error(prep, plans)
-    if err > kg:
-        hi = 0.0
-        lo = -1.0
-        while _plans_error(prep, _scaled(plans, 2.0**lo)) > kg:
-            lo -= 1.0
-            if lo < -40:
-                raise ValueError(f"KG target {kg} % is not reachable")
-    else:
-        hi = 1.0
-        while _plans_error(prep, _scaled(plans, 2.0**hi)) <= kg and hi < 40:
-            lo = hi
-            hi += 1.0
-    for _ in range(10):
+    norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+    target = (kg / 100.0 * norm) ** 2
+    lo, hi = -24.0, 24.0  # log2 step factor
+    for _ in range(14):  # bisection on the gain-weighted model of the error
         mid = 0.5 * (lo + hi)
-        if _plans_error(prep, _scaled(plans, 2.0**mid)) <= kg:
+        if _weighted_sse(prep, _scaled(plans, 2.0**mid)) <= target:
             lo = mid
         else:
             hi = mid
-    return _scaled(plans, 2.0**lo)
+        if hi - lo < 0.01:
+            break
+    factor = 2.0**lo
+    for _ in range(8):  # then the exact error, shrinking when the model was optimistic
+        err = _plans_error(prep, _scaled(plans, factor))
+        if err <= kg:
+            return _scaled(plans, factor)
+        factor *= 0.999 * kg / err
+    raise ValueError(f"KG target {kg} % is not reachable")
 
 
 def _fit_bytes(
@@ -401,11 +427,14 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     st = build_stencils(faces, h.vertices, spatial=h.spatial == SpatialMode.PARALLELOGRAM)
     lf_len, detail_lens = subband_frame_counts(h)
     lf_chunk = info.chunks[2]
-    lf = _read_band(lf_chunk.payload, st, lf_len, "LF", lf_chunk.offset + 8)
+    lf, previous = _read_band(lf_chunk.payload, st, lf_len, None, "LF", lf_chunk.offset + 8)
     details: list[np.ndarray] = []
     for j in range(k):
         c = info.chunks[3 + j]
-        details.append(_read_band(c.payload, st, detail_lens[j], f"DETAIL {j + 1}", c.offset + 8))
+        band, previous = _read_band(
+            c.payload, st, detail_lens[j], previous, f"DETAIL {j + 1}", c.offset + 8
+        )
+        details.append(band)
     for j in range(k, h.levels):
         details.append(np.zeros((detail_lens[j], h.vertices, 3)))
     dec = Decomposition(lf, details, h.frames, h.scheme_id, h.levels)

@@ -30,6 +30,9 @@ STREAM_HEADER = struct.Struct("<IIIIdBBBB")
 MAX_FRAMES = 1 << 24
 MAX_VERTICES = 1 << 26
 MAX_CORNERS = 1 << 28
+VERTICES_PER_BYTE = 64
+"""A stream may not claim more vertices than this per byte of its own size (+4096): bounds
+what a decoder allocates by what it was given."""
 
 
 @dataclass(frozen=True)
@@ -272,6 +275,12 @@ def read_stream_info(data: bytes) -> StreamInfo:
     _expect_order(chunks[:1], None)
     header = read_header(chunks[0].payload, chunks[0].offset + CHUNK_HEADER.size)
     _expect_order(chunks, header)
+    if header.vertices > VERTICES_PER_BYTE * len(data) + 4096:
+        raise FormatError(
+            f"{header.vertices} vertices cannot be coded in {len(data)} bytes",
+            chunk="HEADER",
+            offset=chunks[0].offset + CHUNK_HEADER.size + 4,
+        )
     levels: list[LevelInfo] = []
     if len(chunks) >= 3:
         end0 = chunks[2].offset + chunks[2].length

@@ -37,7 +37,13 @@ CONTEXT_THRESHOLDS = np.array([1, 5, 9, 13, 21, 33, 49, 73, 105, 161, 257, 481],
 CONTEXTS = len(CONTEXT_THRESHOLDS) + 2
 """Context 0 is for symbols without any term to look at."""
 
-MODELS = 3 * CONTEXTS
+ACTIVITY_THRESHOLDS = np.array([4, 16, 48], dtype=np.int64)
+"""Parent activity class: number of thresholds <= floor(16 * sum_fields |r| / fields) of the
+same vertex and coordinate in the previous (coarser) chunk."""
+
+ACTIVITY_CLASSES = len(ACTIVITY_THRESHOLDS) + 1
+
+MODELS = 3 * CONTEXTS * ACTIVITY_CLASSES
 
 PRIOR = np.array(
     [max(1, 32 >> abs(s)) / 64 for s in range(-MAX_SYMBOL, MAX_SYMBOL + 1)] + [1 / 64],
@@ -65,9 +71,21 @@ def _contexts(abs_rows: np.ndarray, st: Stencils, i0: int, i1: int) -> np.ndarra
     return np.where(cnt > 0, ctx, 0)
 
 
-def _model_ids(ctx: np.ndarray) -> np.ndarray:
+def parent_activity(previous: np.ndarray | None, n_rows: int) -> np.ndarray:
+    """`(V, 3)` activity classes from the previous chunk's `(V, 3K)` residuals (0 if none)."""
+    if previous is None or previous.shape[1] == 0:
+        return np.zeros((n_rows, 3), dtype=np.int64)
+    k = previous.shape[1] // 3
+    total = np.abs(previous).reshape(n_rows, k, 3).sum(axis=1)
+    level = (16 * total) // k
+    return np.searchsorted(ACTIVITY_THRESHOLDS, level, side="right").astype(np.int64)
+
+
+def _model_ids(ctx: np.ndarray, activity: np.ndarray) -> np.ndarray:
+    """Model of each symbol: (coordinate, activity class, neighbour context)."""
     coord = np.arange(ctx.shape[1]) % 3
-    return coord[None, :] * CONTEXTS + ctx
+    act = activity[:, coord]  # (rows, C)
+    return (coord[None, :] * ACTIVITY_CLASSES + act) * CONTEXTS + ctx
 
 
 def _zigzag_varints(values: np.ndarray) -> bytes:
@@ -122,11 +140,17 @@ class _EscapeReader:
             raise FormatError(f"{len(self.data) - self.pos} unused escape bytes in {self.where}")
 
 
-def encode_residuals(residuals: np.ndarray, st: Stencils) -> bytes:
-    """Entropy-code `(V, C)` int64 residuals (rows in processing order)."""
+def encode_residuals(
+    residuals: np.ndarray, st: Stencils, activity: np.ndarray | None = None
+) -> bytes:
+    """Entropy-code `(V, C)` int64 residuals (rows in processing order).
+
+    activity: `(V, 3)` parent activity classes (`parent_activity` of the previous chunk).
+    """
     n_rows, n_cols = residuals.shape
     if n_rows != st.vertices:
         raise ValueError("residual rows do not match the stencils")
+    act = parent_activity(None, n_rows) if activity is None else activity
     abs_rows = np.abs(residuals)
     sym_all = np.where(abs_rows <= MAX_SYMBOL, residuals + MAX_SYMBOL, ESCAPE)
     counts = np.zeros((MODELS, ALPHABET), dtype=np.float64)
@@ -138,7 +162,7 @@ def encode_residuals(residuals: np.ndarray, st: Stencils) -> bytes:
         i0, i1 = int(ls[k]), int(ls[k + 1])
         if i1 == i0 or n_cols == 0:
             continue
-        models = _model_ids(_contexts(abs_rows, st, i0, i1)).ravel()
+        models = _model_ids(_contexts(abs_rows, st, i0, i1), act[i0:i1]).ravel()
         sym = sym_all[i0:i1].ravel()
         encoder.encode(sym.astype(np.int32), _FAMILY, counts[models])
         counts += np.bincount(
@@ -159,7 +183,13 @@ def encode_residuals(residuals: np.ndarray, st: Stencils) -> bytes:
     )
 
 
-def decode_residuals(payload: bytes, st: Stencils, n_cols: int, where: str = "") -> np.ndarray:
+def decode_residuals(
+    payload: bytes,
+    st: Stencils,
+    n_cols: int,
+    activity: np.ndarray | None = None,
+    where: str = "",
+) -> np.ndarray:
     """Inverse of `encode_residuals`; raises FormatError on malformed payloads."""
     if len(payload) < 4:
         raise FormatError(f"residual stream truncated in {where}")
@@ -175,6 +205,7 @@ def decode_residuals(payload: bytes, st: Stencils, n_cols: int, where: str = "")
             f"escape stream length {n_esc} does not match the {len(esc_data)} bytes left in {where}"
         )
     n_rows = st.vertices
+    act = parent_activity(None, n_rows) if activity is None else activity
     residuals = np.zeros((n_rows, n_cols), dtype=np.int64)
     abs_rows = np.zeros((n_rows, n_cols), dtype=np.int64)
     counts = np.zeros((MODELS, ALPHABET), dtype=np.float64)
@@ -186,7 +217,7 @@ def decode_residuals(payload: bytes, st: Stencils, n_cols: int, where: str = "")
         i0, i1 = int(ls[k]), int(ls[k + 1])
         if i1 == i0 or n_cols == 0:
             continue
-        models = _model_ids(_contexts(abs_rows, st, i0, i1)).ravel()
+        models = _model_ids(_contexts(abs_rows, st, i0, i1), act[i0:i1]).ravel()
         try:
             sym = decoder.decode(_FAMILY, counts[models]).astype(np.int64)
         except (KeyboardInterrupt, SystemExit):
