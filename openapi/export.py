@@ -1,7 +1,7 @@
 """Export the service's OpenAPI document to openapi/openapi.json.
 
-    python openapi/export.py           # (re)write the file
-    python openapi/export.py --check   # exit 1 if the file differs from the app (drift)
+python openapi/export.py           # (re)write the file
+python openapi/export.py --check   # exit 1 if the file differs from the app (drift)
 """
 
 from __future__ import annotations

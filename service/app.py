@@ -41,6 +41,10 @@ def start_services(settings: Settings) -> Services:
     requeued, failed = store.recover(settings.max_attempts)
     for anim_id in failed:
         blobs.delete_prefix(upload_prefix(anim_id))
+    for anim_id in blobs.children("animations"):
+        if store.get(anim_id) is None:  # a crash between storing an upload and its record
+            log.warning("removing blobs of unknown animation %s", anim_id)
+            blobs.delete_prefix(f"animations/{anim_id}")
     if requeued or failed:
         log.warning(
             "recovered after a restart: %d job(s) re-queued, %d marked failed",

@@ -197,3 +197,34 @@ def test_store_timestamps_monotone(tmp_path: Path) -> None:
     got = store.get("a0")
     assert got is not None and got.finished_at is not None and got.finished_at >= rec.created_at
     assert got.error == "boom" and got.worker_pid is None
+
+
+def test_start_recovers_jobs_and_removes_orphan_blobs(tmp_path: Path) -> None:
+    from service.app import start_services, stop_services
+
+    settings = Settings(data_dir=tmp_path, workers=1)
+    store = SQLiteMetadataStore(settings.database_path)
+    store.init()
+    rec = _rec(0)
+    rec.inputs = [{"role": "frame", "key": "animations/a0/upload/f.obj", "filename": "f.obj"}]
+    store.create(rec)
+    store.claim_next()  # was running when the server died
+    store.close()
+    blobs = LocalBlobStore(tmp_path / "blobs")
+    blobs.init()
+    with blobs.writer("animations/a0/upload/f.obj") as fh:
+        fh.write(b"not an obj")
+    with blobs.writer("animations/orphan/upload/x.obj") as fh:
+        fh.write(b"left behind by a crash before the record was written")
+    services = start_services(settings)
+    try:
+        assert blobs.children("animations") == ["a0"]
+        deadline = time.monotonic() + 60
+        while services.store.get("a0").status in ("queued", "running"):  # type: ignore[union-attr]
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        got = services.store.get("a0")
+        assert got is not None and got.status == "failed" and got.attempts == 2
+        assert "empty mesh" in (got.error or "")  # re-run, and failed with the reader's message
+    finally:
+        stop_services(services)

@@ -44,6 +44,10 @@ class BlobStore(Protocol):
         """Remove every blob whose key starts with `prefix/` (and `prefix` itself)."""
         ...
 
+    def children(self, prefix: str) -> list[str]:
+        """Names of the entries directly under `prefix/` (blobs or sub-prefixes)."""
+        ...
+
     def usable(self) -> bool:
         """True when blobs can be written right now."""
         ...
@@ -126,6 +130,10 @@ class LocalBlobStore:
         else:
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
+
+    def children(self, prefix: str) -> list[str]:
+        path = self._path(prefix)
+        return sorted(p.name for p in path.iterdir()) if path.is_dir() else []
 
     def usable(self) -> bool:
         try:
