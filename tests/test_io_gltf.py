@@ -387,3 +387,21 @@ def test_deeply_nested_json_is_a_clear_error(tmp_path: Path) -> None:
     p.write_bytes(b"[" * 200_000 + b"]" * 200_000)
     with pytest.raises(InputError, match="does not parse"):
         read_animation(p)
+
+
+def test_node_cycles_long_chains_and_item_limits(tmp_path: Path) -> None:
+    from codec.io import Limits
+
+    def chain(g: GltfFixture, n: int, cycle: bool) -> None:
+        nodes = [{"children": [i + 1]} for i in range(n - 1)]
+        nodes.append({"mesh": 0, "translation": [1, 0, 0], **({"children": [0]} if cycle else {})})
+        g.doc["nodes"] = nodes
+        g.doc["scenes"] = [{"nodes": [0]}]
+
+    with pytest.raises(InputError, match="cycle"):
+        read_animation(_fixture_with(tmp_path, lambda g: chain(g, 50, True)))
+    anim = read_animation(_fixture_with(tmp_path, lambda g: chain(g, 3000, False)))
+    np.testing.assert_allclose(anim.positions[0], QUAD + [1, 0, 0])
+    with pytest.raises(InputError, match="3000 nodes, more than the limit of 1000"):
+        read_animation(_fixture_with(tmp_path, lambda g: chain(g, 3000, False)),
+                       limits=Limits(max_gltf_items=1000))

@@ -275,6 +275,15 @@ def _inverse_binds(doc: GltfDocument, skin_i: int, njoints: int) -> np.ndarray:
     return m[:njoints].reshape(njoints, 4, 4).transpose(0, 2, 1)
 
 
+def _joint_list(doc: GltfDocument, skin_i: int) -> list[int]:
+    joints = doc.item("skins", skin_i).get("joints")
+    if not isinstance(joints, list) or not joints:
+        raise InputError(f"{doc.source}: skins[{skin_i}].joints must be a non-empty array")
+    for j in joints:
+        doc.item("nodes", j)
+    return joints
+
+
 def read_gltf(
     path: str | Path, *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS,
     animation: int = 0,
@@ -286,6 +295,7 @@ def read_gltf(
     nodes = doc.items("nodes")
     prims: list[_Primitive] = []
     skins: dict[int, int] = {}
+    instances = 0
     for n_i in _scene_nodes(doc):
         node = nodes[n_i]
         if "mesh" not in node:
@@ -295,7 +305,11 @@ def read_gltf(
         if skinned:
             doc.item("skins", node["skin"])
             skins[n_i] = node["skin"]
-        for p_i in range(len(mesh.get("primitives", []))):
+        prim_list = mesh.get("primitives", [])
+        instances += len(prim_list) if isinstance(prim_list, list) else 0
+        if instances > limits.max_gltf_items:
+            raise InputError(f"{src}: more than {limits.max_gltf_items} mesh primitive instances")
+        for p_i in range(len(prim_list)):
             p = _read_primitive(doc, n_i, node["mesh"], p_i, skinned)
             if p is not None:
                 prims.append(p)
@@ -311,7 +325,9 @@ def read_gltf(
     if len(times) * total_v * 12 > limits.max_position_bytes:
         raise InputError(f"{src}: {len(times)} frames x {total_v} vertices exceeds the "
                          "position-size limit")
-    world = node_matrices(doc, channels, times)
+    needed = sorted({p.node for p in prims} | {
+        j for s_i in skins.values() for j in _joint_list(doc, s_i)})
+    world = node_matrices(doc, channels, times, needed, limits.max_position_bytes)
     out = np.empty((len(times), total_v, 3), dtype=np.float32)
     tris, uvs = [], []
     at = 0
@@ -321,18 +337,15 @@ def read_gltf(
         nv = len(p.positions)
         if p.node in skins and p.joints is not None and p.weights is not None:
             s_i = skins[p.node]
-            joints = doc.item("skins", s_i).get("joints")
-            if not isinstance(joints, list) or not joints:
-                raise InputError(f"{src}: skins[{s_i}].joints must be a non-empty array")
-            for j in joints:
-                doc.item("nodes", j)
+            joints = _joint_list(doc, s_i)
             if p.joints.max() >= len(joints) or p.joints.min() < 0:
                 raise InputError(f"{src}: a JOINTS index is outside skins[{s_i}]'s "
                                  f"{len(joints)} joints")
-            jm = world[:, joints] @ _inverse_binds(doc, s_i, len(joints))[None]
+            jw = np.stack([world[j] for j in joints], axis=1)  # (T, J, 4, 4)
+            jm = jw @ _inverse_binds(doc, s_i, len(joints))[None]
             out[:, at : at + nv] = skin(_morph(p, w), p.joints, p.weights, jm)
         else:
-            m = world[:, p.node]
+            m = world[p.node]
             morphed = _morph(p, w)
             out[:, at : at + nv] = np.einsum("tij,tvj->tvi", m[:, :3, :3], morphed) \
                 + m[:, None, :3, 3]

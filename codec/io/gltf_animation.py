@@ -6,6 +6,7 @@ rotations renormalised), clamped outside their keyframe range, vectorised over f
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -86,15 +87,13 @@ def quaternion_matrices(q: np.ndarray) -> np.ndarray:
 
 
 def _vector(node: dict[str, Any], key: str, default: list[float], src: str,
-            where: str) -> np.ndarray:
+            where: str) -> list[float]:
     value = node.get(key, default)
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{src}: {where}.{key} must be numbers") from None
-    if arr.shape != (len(default),) or not np.isfinite(arr).all():
+    if (not isinstance(value, list) or len(value) != len(default)
+            or not all(isinstance(x, int | float) and not isinstance(x, bool)
+                       and math.isfinite(x) for x in value)):
         raise InputError(f"{src}: {where}.{key} must be {len(default)} finite numbers")
-    return arr
+    return value
 
 
 @dataclass
@@ -160,75 +159,109 @@ def parents(doc: GltfDocument) -> np.ndarray:
     nodes = doc.items("nodes")
     parent = np.full(len(nodes), -1, dtype=np.int64)
     for i, n in enumerate(nodes):
-        for c in n.get("children", []):
+        children = n.get("children", [])
+        if not isinstance(children, list):
+            raise InputError(f"{doc.source}: nodes[{i}].children must be an array")
+        for c in children:
             doc.item("nodes", c)
             if parent[c] != -1 or c == i:
                 raise InputError(f"{doc.source}: node {c} has more than one parent")
             parent[c] = i
-    # cycle check: walking up from any node must reach a root within N steps
+    # every node has at most one parent, so walking up either reaches a root or loops
+    state = np.zeros(len(nodes), dtype=np.int8)  # 0 unseen, 1 on the current path, 2 done
     for i in range(len(nodes)):
-        j, steps = i, 0
-        while j != -1:
+        path = []
+        j = i
+        while j != -1 and state[j] == 0:
+            state[j] = 1
+            path.append(j)
             j = int(parent[j])
-            steps += 1
-            if steps > len(nodes):
-                raise InputError(f"{doc.source}: node hierarchy has a cycle (node {i})")
+        if j != -1 and state[j] == 1:
+            raise InputError(f"{doc.source}: node hierarchy has a cycle (node {j})")
+        state[path] = 2
     return parent
 
 
-def node_matrices(doc: GltfDocument, channels: list[Channel], t: np.ndarray) -> np.ndarray:
-    """World matrices `(T, N, 4, 4)` of every node at times `t`, with animated TRS applied."""
+def _trs_matrices(tr: np.ndarray, rot: np.ndarray, sc: np.ndarray) -> np.ndarray:
+    """`(n, 4, 4)` matrices T @ R @ S from `(n, 3)`, `(n, 4)` (x, y, z, w) and `(n, 3)`."""
+    m = np.zeros((len(tr), 4, 4))
+    m[:, :3, :3] = quaternion_matrices(rot) * sc[:, None, :]
+    m[:, :3, 3] = tr
+    m[:, 3, 3] = 1.0
+    return m
+
+
+def _static_locals(doc: GltfDocument, ids: list[int]) -> np.ndarray:
+    """`(n, 4, 4)` local matrices of un-animated nodes, vectorised over the nodes."""
     src = doc.source
-    nodes = doc.items("nodes")
-    nt = len(t)
+    nodes = [doc.item("nodes", i) for i in ids]
+    tr = np.array([_vector(n, "translation", [0.0] * 3, src, f"nodes[{i}]")
+                   for i, n in zip(ids, nodes, strict=True)], dtype=np.float64).reshape(-1, 3)
+    rot = np.array([_vector(n, "rotation", [0.0, 0.0, 0.0, 1.0], src, f"nodes[{i}]")
+                    for i, n in zip(ids, nodes, strict=True)], dtype=np.float64).reshape(-1, 4)
+    sc = np.array([_vector(n, "scale", [1.0] * 3, src, f"nodes[{i}]")
+                   for i, n in zip(ids, nodes, strict=True)], dtype=np.float64).reshape(-1, 3)
+    out = _trs_matrices(tr, rot, sc)
+    for k, (i, n) in enumerate(zip(ids, nodes, strict=True)):
+        if "matrix" in n:
+            out[k] = np.array(_vector(n, "matrix", [0.0] * 16, src, f"nodes[{i}]")).reshape(4, 4).T
+    return out
+
+
+def _animated_local(doc: GltfDocument, i: int, anim: dict[str, Channel],
+                    t: np.ndarray) -> np.ndarray:
+    src, node, nt = doc.source, doc.item("nodes", i), len(t)
+    where = f"nodes[{i}]"
+    tr = np.broadcast_to(np.array(_vector(node, "translation", [0.0] * 3, src, where)), (nt, 3))
+    rot = np.broadcast_to(np.array(_vector(node, "rotation", [0.0, 0.0, 0.0, 1.0], src, where)),
+                          (nt, 4))
+    sc = np.broadcast_to(np.array(_vector(node, "scale", [1.0] * 3, src, where)), (nt, 3))
+    if "translation" in anim:
+        c = anim["translation"]
+        tr = sample(c.times, c.values, c.interpolation, t)
+    if "rotation" in anim:
+        c = anim["rotation"]
+        rot = sample(c.times, c.values, c.interpolation, t, rotation=True)
+    if "scale" in anim:
+        c = anim["scale"]
+        sc = sample(c.times, c.values, c.interpolation, t)
+    return _trs_matrices(np.asarray(tr), np.asarray(rot), np.asarray(sc))
+
+
+def node_matrices(
+    doc: GltfDocument, channels: list[Channel], t: np.ndarray, needed: list[int],
+    max_bytes: int,
+) -> dict[int, np.ndarray]:
+    """World matrices at times `t` of the `needed` nodes (and only their ancestors), animated
+    TRS applied: `(T, 4, 4)`, or `(4, 4)` for nodes with no animated ancestor. A node with a
+    `matrix` that is also animated uses its TRS (the spec forbids the combination)."""
     parent = parents(doc)
+    closure: list[int] = []
+    seen: set[int] = set()
+    for i in needed:
+        chain = []
+        j = i
+        while j != -1 and j not in seen:
+            seen.add(j)
+            chain.append(j)
+            j = int(parent[j])
+        closure.extend(reversed(chain))  # ancestors before descendants
     by_node: dict[int, dict[str, Channel]] = {}
     for ch in channels:
         if ch.path != "weights":
             by_node.setdefault(ch.node, {})[ch.path] = ch
-    local = np.empty((nt, len(nodes), 4, 4))
-    for i, node in enumerate(nodes):
-        where = f"nodes[{i}]"
-        anim = by_node.get(i, {})
-        if "matrix" in node and not anim:
-            m = _vector(node, "matrix", [0.0] * 16, src, where)
-            local[:, i] = m.reshape(4, 4).T
-            continue
-        tr = np.broadcast_to(_vector(node, "translation", [0.0, 0.0, 0.0], src, where), (nt, 3))
-        rot = np.broadcast_to(_vector(node, "rotation", [0.0, 0.0, 0.0, 1.0], src, where),
-                              (nt, 4))
-        sc = np.broadcast_to(_vector(node, "scale", [1.0, 1.0, 1.0], src, where), (nt, 3))
-        if "translation" in anim:
-            c = anim["translation"]
-            tr = sample(c.times, c.values, c.interpolation, t)
-        if "rotation" in anim:
-            c = anim["rotation"]
-            rot = sample(c.times, c.values, c.interpolation, t, rotation=True)
-        if "scale" in anim:
-            c = anim["scale"]
-            sc = sample(c.times, c.values, c.interpolation, t)
-        m = np.zeros((nt, 4, 4))
-        m[:, :3, :3] = quaternion_matrices(np.asarray(rot)) * np.asarray(sc)[:, None, :]
-        m[:, :3, 3] = tr
-        m[:, 3, 3] = 1.0
-        local[:, i] = m
-    world = np.empty_like(local)
-    done = np.zeros(len(nodes), dtype=bool)
-
-    def resolve(i: int) -> None:
-        chain = []
-        j = i
-        while j != -1 and not done[j]:
-            chain.append(j)
-            j = int(parent[j])
-        for k in reversed(chain):
-            p = int(parent[k])
-            world[:, k] = local[:, k] if p == -1 else world[:, p] @ local[:, k]
-            done[k] = True
-
-    for i in range(len(nodes)):
-        resolve(i)
-    return world
+    animated = [i for i in closure if i in by_node]
+    if (len(animated) + len(needed)) * len(t) * 128 > max_bytes:
+        raise InputError(f"{doc.source}: {len(closure)} nodes x {len(t)} frames of transforms "
+                         "exceeds the memory limit")
+    static_ids = [i for i in closure if i not in by_node]
+    static = dict(zip(static_ids, _static_locals(doc, static_ids), strict=True))
+    world: dict[int, np.ndarray] = {}
+    for i in closure:
+        local = static[i] if i in static else _animated_local(doc, i, by_node[i], t)
+        p = int(parent[i])
+        world[i] = local if p == -1 else world[p] @ local
+    return {i: np.broadcast_to(world[i], (len(t), 4, 4)) for i in needed}
 
 
 def morph_weights(doc: GltfDocument, channels: list[Channel], node: int, count: int,

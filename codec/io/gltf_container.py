@@ -55,12 +55,19 @@ class GltfDocument:
     limits: Limits
     _buffers: dict[int, bytes] = field(default_factory=dict)
     _views: dict[int, bytes] = field(default_factory=dict)
+    _checked: dict[str, list[Any]] = field(default_factory=dict)
 
     def items(self, key: str) -> list[Any]:
-        """The top-level array `key` (e.g. "nodes"), checked to be a list of objects."""
+        """The top-level array `key` (e.g. "nodes"), checked (once) to be a list of objects."""
+        if key in self._checked:
+            return self._checked[key]
         value = self.gltf.get(key, [])
         if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
             raise InputError(f"{self.source}: '{key}' must be an array of objects")
+        if len(value) > self.limits.max_gltf_items:
+            raise InputError(f"{self.source}: {len(value)} {key}, more than the limit of "
+                             f"{self.limits.max_gltf_items}")
+        self._checked[key] = value
         return value
 
     def item(self, key: str, index: Any) -> dict[str, Any]:

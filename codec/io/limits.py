@@ -16,6 +16,9 @@ MAX_JSON_BYTES = 64 * 1024**2
 MAX_FILE_BYTES = 4 * 1024**3
 """Largest single input file (an OBJ frame, a GLB, a buffer, a point cache), in bytes."""
 
+MAX_GLTF_ITEMS = 100_000
+"""Most entries any top-level glTF array (nodes, accessors, meshes, ...) may have."""
+
 MAX_FRAMES = 200_000
 """Most frames a reader will produce (glTF sampling at a given fps, point-cache headers)."""
 
@@ -31,6 +34,7 @@ class Limits:
     max_uncompressed_bytes: int = MAX_UNCOMPRESSED_BYTES
     max_json_bytes: int = MAX_JSON_BYTES
     max_file_bytes: int = MAX_FILE_BYTES
+    max_gltf_items: int = MAX_GLTF_ITEMS
     max_frames: int = MAX_FRAMES
     max_position_bytes: int = MAX_POSITION_BYTES
 
