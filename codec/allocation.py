@@ -35,6 +35,7 @@ class Representation:
     temporal: int  # LF temporal prediction order: 0 none, 1 previous frame, 2 linear extrapolation
     fields: np.ndarray  # (K, V, 3) float64 values that get quantized
     basis: np.ndarray | None  # (n, K) float32 for BASIS, else None
+    peaks: np.ndarray | None = None  # (K, 3) largest |value| of each field (BASIS)
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,8 @@ def representations(band: np.ndarray, *, is_lf: bool) -> list[Representation]:
         evals, evecs = np.linalg.eigh(m @ m.T)  # temporal KLT via the small Gram matrix
         basis = evecs[:, np.argsort(evals)[::-1]].astype(np.float32)
         fields = (basis.astype(np.float64).T @ m).reshape(band.shape)
-        out.append(Representation(BandMode.BASIS, 0, fields, basis))
+        peaks = np.abs(fields).max(axis=1)
+        out.append(Representation(BandMode.BASIS, 0, fields, basis, peaks))
     return out
 
 
@@ -86,16 +88,31 @@ def temporal_unresiduals(r: np.ndarray, order: int) -> np.ndarray:
     return np.cumsum(d, axis=0)
 
 
-def basis_fields_kept(fields: np.ndarray, steps: np.ndarray) -> int:
+def basis_fields_kept(rep: Representation, steps: np.ndarray) -> int:
     """K: fields up to the last one with a nonzero quantized value."""
-    peak = np.abs(fields).max(axis=1)  # (n, 3)
+    peak = rep.peaks if rep.peaks is not None else np.abs(rep.fields).max(axis=1)  # (n, 3)
     nonzero = np.any(peak >= 0.5 * steps[None, :], axis=1)
     idx = np.flatnonzero(nonzero)
     return int(idx[-1]) + 1 if len(idx) else 0
 
 
 def _entropy_bits_grid(values: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """Order-0 entropy (bits, summed) of round(values / step) for every step of `grid`."""
+    """Order-0 entropy (bits, summed) of round(values / step) for every step of `grid`.
+
+    Steps above twice the largest |value| give 0 bits; steps below it / 2^16 are charged a
+    fixed-length code without being histogrammed.
+    """
+    peak = float(np.abs(values).max()) if values.size else 0.0
+    out = np.zeros(len(grid))
+    live = (grid <= 2.0 * peak) & (grid >= peak / 65536.0)
+    tiny = grid < peak / 65536.0
+    out[tiny] = values.size * (np.log2(peak / grid[tiny]) + 2.0)
+    if live.any():
+        out[live] = _entropy_bits_live(values, grid[live])
+    return out
+
+
+def _entropy_bits_live(values: np.ndarray, grid: np.ndarray) -> np.ndarray:
     clip = 2048
     raw = np.rint(values[None, :] / grid[:, None])
     big = np.abs(raw) > clip  # out of the histogram: charge an Elias-gamma-like length
@@ -163,7 +180,8 @@ class RateDistortionModel:
                     rates[ri, c] = _entropy_bits_grid(e_s, self.grid) * factor
                     dists[ri, c] = _error_energy_grid(x_s, self.grid) * factor * gain
                 if rep.mode == BandMode.BASIS and rep.basis is not None:
-                    peak = np.abs(rep.fields).reshape(len(rep.fields), -1).max(axis=1)
+                    assert rep.peaks is not None
+                    peak = rep.peaks.max(axis=1)
                     last = np.zeros(n_grid)
                     for f in range(len(peak)):  # K(step) = last field with a nonzero index, + 1
                         last = np.where(peak[f] >= 0.5 * self.grid, f + 1, last)

@@ -124,7 +124,7 @@ def _quantized_fields(plan: BandPlan) -> tuple[np.ndarray, np.ndarray | None]:
     """(K, V, 3) int64 indices and the (n, K) float32 basis (BASIS mode) of a planned band."""
     rep = plan.representation
     if rep.mode == BandMode.BASIS:
-        kept = basis_fields_kept(rep.fields, plan.steps)
+        kept = basis_fields_kept(rep, plan.steps)
         assert rep.basis is not None
         return quantize(rep.fields[:kept], plan.steps), rep.basis[:, :kept]
     return quantize(rep.fields, plan.steps), None
@@ -358,20 +358,25 @@ def _weighted_sse(prep: _Prepared, plans: list[BandPlan]) -> float:
 
 
 def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]:
-    """Scale all steps so the exact KG error is just below `kg`."""
+    """Scale all steps so the exact KG error is just below `kg`.
+
+    A secant search on log(error) against log(step factor) using the gain-weighted model of
+    the error, then the exact error, shrinking when the model was optimistic.
+    """
     norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
-    target = (kg / 100.0 * norm) ** 2
-    lo, hi = -24.0, 24.0  # log2 step factor
-    for _ in range(14):  # bisection on the gain-weighted model of the error
-        mid = 0.5 * (lo + hi)
-        if _weighted_sse(prep, _scaled(plans, 2.0**mid)) <= target:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 0.01:
+    target = np.log((kg / 100.0 * norm) ** 2)
+    x0, y0 = 0.0, np.log(max(_weighted_sse(prep, plans), 1e-300))
+    x1 = 0.5 * (target - y0) / np.log(2.0)  # error ~ step^2
+    for _ in range(8):
+        y1 = np.log(max(_weighted_sse(prep, _scaled(plans, 2.0**x1)), 1e-300))
+        if abs(y1 - target) < 0.002:
             break
-    factor = 2.0**lo
-    for _ in range(8):  # then the exact error, shrinking when the model was optimistic
+        slope = (y1 - y0) / (x1 - x0) if x1 != x0 else 2.0 * np.log(2.0)
+        if not slope > 0.1:
+            slope = 2.0 * np.log(2.0)
+        x0, y0, x1 = x1, y1, x1 + (target - y1) / slope
+    factor = 2.0**x1
+    for _ in range(8):
         err = _plans_error(prep, _scaled(plans, factor))
         if err <= kg:
             return _scaled(plans, factor)

@@ -60,7 +60,11 @@ def _edges(tri: np.ndarray) -> np.ndarray:
     e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     e = np.sort(e, axis=1)
     e = e[e[:, 0] != e[:, 1]]
-    return np.unique(e, axis=0) if len(e) else e.reshape(0, 2)
+    if not len(e):
+        return e.reshape(0, 2)
+    n = int(e.max()) + 1
+    key = np.unique(e[:, 0] * n + e[:, 1])
+    return np.stack([key // n, key % n], axis=1)
 
 
 def _distances(adj: sparse.csr_matrix, seeds: np.ndarray) -> np.ndarray:
@@ -164,7 +168,16 @@ def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> St
     pv = pos[v]
     good = (c != v) & (pos[a] < pv) & (pos[b] < pv) & (pos[c] < pv)
     par = np.stack([v[good], a[good], b[good], c[good]], axis=1)
-    par = np.unique(par, axis=0) if len(par) else par.reshape(0, 4)
+    if len(par):
+        k1 = par[:, 0] * n + par[:, 3]
+        k2 = par[:, 1] * n + par[:, 2]
+        srt_p = np.lexsort((k2, k1))
+        k1, k2, par = k1[srt_p], k2[srt_p], par[srt_p]
+        first = np.ones(len(par), dtype=bool)
+        first[1:] = (k1[1:] != k1[:-1]) | (k2[1:] != k2[:-1])
+        par = par[first]
+    else:
+        par = par.reshape(0, 4)
     has_par = np.zeros(n, dtype=bool)
     has_par[par[:, 0]] = True
 
