@@ -83,13 +83,14 @@ class GltfFixture:
         self.doc["accessors"].append(acc)
         return len(self.doc["accessors"]) - 1
 
-    def glb(self) -> bytes:
+    def glb(self, extra_buffers: list[dict] | None = None) -> bytes:
+        """The GLB bytes: buffer 0 is the binary chunk, then `extra_buffers` as given."""
         import json
         import struct
 
         doc = dict(self.doc)
         blob = bytes(self.bin) + b"\0" * ((-len(self.bin)) % 4)
-        doc["buffers"] = [{"byteLength": len(blob)}]
+        doc["buffers"] = [{"byteLength": len(blob)}, *(extra_buffers or [])]
         text = json.dumps(doc).encode()
         text += b" " * ((-len(text)) % 4)
         total = 28 + len(text) + len(blob)

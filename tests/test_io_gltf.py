@@ -405,3 +405,55 @@ def test_node_cycles_long_chains_and_item_limits(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="3000 nodes, more than the limit of 1000"):
         read_animation(_fixture_with(tmp_path, lambda g: chain(g, 3000, False)),
                        limits=Limits(max_gltf_items=1000))
+
+
+def _meshopt_file(tmp_path: Path, meshopt) -> Path:
+    g = GltfFixture()
+    pos = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    idx = np.array([0, 1, 2, 0, 2, 3], np.uint16)
+    enc_pos = meshopt.encode_gltf_buffer(pos, "ATTRIBUTES")
+    enc_idx = meshopt.encode_gltf_buffer(idx.astype(np.uint32), "TRIANGLES")
+    g.view(enc_pos)
+    g.view(enc_idx)
+    p_at, i_at = (g.doc["bufferViews"][k]["byteOffset"] for k in (0, 1))
+    g.doc["bufferViews"] = [
+        {"buffer": 1, "byteLength": 48, "byteStride": 12, "extensions": {
+            "EXT_meshopt_compression": {"buffer": 0, "byteOffset": p_at,
+                                        "byteLength": len(enc_pos), "byteStride": 12,
+                                        "count": 4, "mode": "ATTRIBUTES"}}},
+        {"buffer": 1, "byteLength": 12, "extensions": {
+            "EXT_meshopt_compression": {"buffer": 0, "byteOffset": i_at,
+                                        "byteLength": len(enc_idx), "byteStride": 2,
+                                        "count": 6, "mode": "TRIANGLES"}}},
+    ]
+    g.doc["accessors"] = [
+        {"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3",
+         "min": [0, 0, 0], "max": [1, 1, 0]},
+        {"bufferView": 1, "componentType": 5123, "count": 6, "type": "SCALAR"},
+    ]
+    g.doc.update({
+        "extensionsUsed": ["EXT_meshopt_compression"],
+        "extensionsRequired": ["EXT_meshopt_compression"],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+    })
+    fallback = {"byteLength": 60, "extensions": {"EXT_meshopt_compression": {"fallback": True}}}
+    data = g.glb(extra_buffers=[fallback])  # buffer 1: the uncompressed views, not stored
+    p = tmp_path / "mo.glb"
+    p.write_bytes(data)
+    return p
+
+
+def test_meshopt_compressed_buffer_views(tmp_path: Path) -> None:
+    meshopt = pytest.importorskip("meshopt", reason="optional 'meshopt' decoder not installed")
+    anim = read_animation(_meshopt_file(tmp_path, meshopt))
+    np.testing.assert_array_equal(anim.positions[0], QUAD)
+    assert anim.faces.triangulate().tolist() == [[0, 1, 2], [0, 2, 3]]
+
+
+def test_meshopt_without_decoder_is_a_clear_error(tmp_path: Path, monkeypatch) -> None:
+    meshopt = pytest.importorskip("meshopt", reason="needs 'meshopt' to build the fixture")
+    p = _meshopt_file(tmp_path, meshopt)
+    monkeypatch.setitem(__import__("sys").modules, "meshopt", None)
+    with pytest.raises(InputError, match="install the 'meshopt' package"):
+        read_animation(p)
