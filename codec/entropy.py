@@ -46,10 +46,14 @@ ACTIVITY_CLASSES = len(ACTIVITY_THRESHOLDS) + 1
 MODELS = 3 * CONTEXTS * ACTIVITY_CLASSES
 
 PRIOR = np.array(
-    [max(1, 32 >> abs(s)) / 64 for s in range(-MAX_SYMBOL, MAX_SYMBOL + 1)] + [1 / 64],
-    dtype=np.float64,
+    [max(1, 32 >> abs(s)) for s in range(-MAX_SYMBOL, MAX_SYMBOL + 1)] + [1], dtype=np.int64
 )
-"""Initial pseudo-counts of every model (dyadic, exact in float64)."""
+"""Initial counts of every model; each coded symbol then adds COUNT_STEP to its own."""
+
+COUNT_STEP = 64
+
+PRECISION = 24
+"""Probabilities are integers summing to 2^PRECISION (constriction's range coder precision)."""
 
 MAX_ESCAPE = 1 << 40
 """Largest escaped residual magnitude a decoder accepts."""
@@ -81,11 +85,33 @@ def parent_activity(previous: np.ndarray | None, n_rows: int) -> np.ndarray:
     return np.searchsorted(ACTIVITY_THRESHOLDS, level, side="right").astype(np.int64)
 
 
+def probability_tables(counts: np.ndarray) -> np.ndarray:
+    """Exact integer probabilities q (each >= 1, rows summing to 2^24) from `(M, A)` counts.
+
+    q = 1 + floor(c * (2^24 - A) / sum(c)); the rounding remainder goes to the first largest
+    count. Returned as float64 `q - 1`: constriction's fast quantizer (perfect=False) then
+    reproduces q exactly (its scale factor is exactly 1, see docs/format.md).
+    """
+    width = counts.shape[1]
+    free = (1 << PRECISION) - width
+    total = counts.sum(axis=1, keepdims=True)
+    q = 1 + (counts * free) // total
+    top = np.argmax(counts, axis=1)
+    q[np.arange(len(q)), top] += (1 << PRECISION) - q.sum(axis=1)
+    return (q - 1).astype(np.float64)
+
+
 def _model_ids(ctx: np.ndarray, activity: np.ndarray) -> np.ndarray:
     """Model of each symbol: (coordinate, activity class, neighbour context)."""
     coord = np.arange(ctx.shape[1]) % 3
     act = activity[:, coord]  # (rows, C)
     return (coord[None, :] * ACTIVITY_CLASSES + act) * CONTEXTS + ctx
+
+
+def _rows(counts: np.ndarray, models: np.ndarray) -> np.ndarray:
+    """Per-symbol probability rows for the models used in one layer."""
+    used, inverse = np.unique(models, return_inverse=True)
+    return probability_tables(counts[used])[inverse]
 
 
 def _zigzag_varints(values: np.ndarray) -> bytes:
@@ -153,8 +179,7 @@ def encode_residuals(
     act = parent_activity(None, n_rows) if activity is None else activity
     abs_rows = np.abs(residuals)
     sym_all = np.where(abs_rows <= MAX_SYMBOL, residuals + MAX_SYMBOL, ESCAPE)
-    counts = np.zeros((MODELS, ALPHABET), dtype=np.float64)
-    counts += PRIOR
+    counts = np.tile(PRIOR, (MODELS, 1))
     encoder = constriction.stream.queue.RangeEncoder()
     escapes: list[np.ndarray] = []
     ls = st.layer_start
@@ -164,8 +189,8 @@ def encode_residuals(
             continue
         models = _model_ids(_contexts(abs_rows, st, i0, i1), act[i0:i1]).ravel()
         sym = sym_all[i0:i1].ravel()
-        encoder.encode(sym.astype(np.int32), _FAMILY, counts[models])
-        counts += np.bincount(
+        encoder.encode(sym.astype(np.int32), _FAMILY, _rows(counts, models))
+        counts += COUNT_STEP * np.bincount(
             models * ALPHABET + sym, minlength=MODELS * ALPHABET
         ).reshape(MODELS, ALPHABET)
         esc = sym == ESCAPE
@@ -208,8 +233,7 @@ def decode_residuals(
     act = parent_activity(None, n_rows) if activity is None else activity
     residuals = np.zeros((n_rows, n_cols), dtype=np.int64)
     abs_rows = np.zeros((n_rows, n_cols), dtype=np.int64)
-    counts = np.zeros((MODELS, ALPHABET), dtype=np.float64)
-    counts += PRIOR
+    counts = np.tile(PRIOR, (MODELS, 1))
     decoder = constriction.stream.queue.RangeDecoder(words)
     escapes = _EscapeReader(esc_data, where)
     ls = st.layer_start
@@ -219,12 +243,12 @@ def decode_residuals(
             continue
         models = _model_ids(_contexts(abs_rows, st, i0, i1), act[i0:i1]).ravel()
         try:
-            sym = decoder.decode(_FAMILY, counts[models]).astype(np.int64)
+            sym = decoder.decode(_FAMILY, _rows(counts, models)).astype(np.int64)
         except (KeyboardInterrupt, SystemExit):
             raise
         except BaseException as exc:  # constriction raises on invalid data
             raise FormatError(f"invalid range-coded data in {where}: {exc}") from None
-        counts += np.bincount(
+        counts += COUNT_STEP * np.bincount(
             models * ALPHABET + sym, minlength=MODELS * ALPHABET
         ).reshape(MODELS, ALPHABET)
         block = sym - MAX_SYMBOL
