@@ -71,6 +71,7 @@ def machine() -> dict[str, Any]:
         "os": platform.platform(),
         "python": platform.python_version(),
         "httpx": httpx.__version__,
+        "loadavg_1m_at_start": round(os.getloadavg()[0], 2),
     }
 
 
@@ -402,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
+    report["machine"]["loadavg_1m_at_end"] = round(os.getloadavg()[0], 2)
     print_report(report, args.clients)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
@@ -409,7 +411,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def print_report(r: dict[str, Any], clients: int) -> None:
+    m = r["machine"]
     print()
+    print(
+        f"machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB, Python {m['python']}; "
+        f"load average {m['loadavg_1m_at_start']} at start, {m['loadavg_1m_at_end']} at end"
+    )
     print(f"{'run':<34}{'req':>7}{'err':>5}{'req/s':>9}{'MB/s':>8}{'p50 ms':>9}"
           f"{'p99 ms':>9}{'LF p50':>9}{'LF p99':>9}")  # fmt: skip
     for name, key in (
