@@ -1,4 +1,4 @@
-"""Lossless, order-preserving connectivity coding (payload spec: docs/connectivity.md).
+"""Lossless, order-preserving connectivity coding (payload spec: docs/format.md §7).
 
 `encode_connectivity` writes a payload starting with a `ConnectivityMethod` byte and picks,
 per mesh, the smaller of
@@ -210,7 +210,7 @@ def _eg_stream(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def encode_adjacency(faces: Faces, n_vertices: int) -> bytes:
-    """ADJACENCY payload (docs/connectivity.md §3); the encoder's choices are heuristic."""
+    """ADJACENCY payload (docs/format.md §7.3); the encoder's choices are heuristic."""
     sizes_l = faces.sizes.tolist()
     idx_l = faces.indices.tolist()
     nv = n_vertices

@@ -1,4 +1,4 @@
-"""Byte-level building blocks of the connectivity payload (see docs/connectivity.md).
+"""Byte-level building blocks of the connectivity payload (see docs/format.md §7).
 
 Varints, static frequency tables turned into exact 24-bit integer probabilities, one
 constriction range-coded section holding several i.i.d. symbol streams, exp-Golomb

@@ -280,7 +280,7 @@ def test_absurd_counts_rejected() -> None:
 
 
 def reference_range_decode(words: np.ndarray, tables: list[tuple[np.ndarray, int]]) -> list[int]:
-    """Pure-Python range decoder exactly as docs/connectivity.md §2.3 describes it."""
+    """Pure-Python range decoder exactly as docs/format.md §7.2.3 describes it."""
     mask = (1 << 64) - 1
     w = [int(x) for x in words]
     pos = 0
