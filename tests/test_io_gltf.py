@@ -457,3 +457,20 @@ def test_meshopt_without_decoder_is_a_clear_error(tmp_path: Path, monkeypatch) -
     monkeypatch.setitem(__import__("sys").modules, "meshopt", None)
     with pytest.raises(InputError, match="install the 'meshopt' package"):
         read_animation(p)
+
+
+def test_vertex_normals_point_outward_and_chunking_is_exact(monkeypatch) -> None:
+    trimesh = pytest.importorskip("trimesh")
+    import codec.io.gltf as g
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    pos = np.stack([sphere.vertices * (1 + 0.1 * k) + [k, 0, 0] for k in range(5)])
+    tris = np.asarray(sphere.faces, dtype=np.int64)
+    n = g.vertex_normals(pos.astype(np.float32), tris)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=2), 1.0, atol=1e-6)
+    outward = np.sum(n * (pos - pos.mean(axis=1, keepdims=True)), axis=2)
+    assert outward.min() > 0.9
+    monkeypatch.setattr(g, "NORMALS_CHUNK_BYTES", 1)
+    np.testing.assert_array_equal(g.vertex_normals(pos.astype(np.float32), tris), n)
+    flat = g.vertex_normals(np.zeros((1, 3, 3), np.float32), np.array([[0, 1, 2]]))
+    np.testing.assert_array_equal(flat[0], [[0, 0, 1]] * 3)  # degenerate: the fallback

@@ -425,20 +425,28 @@ def _restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
 # --------------------------------------------------------------------------- writing
 
 
+NORMALS_CHUNK_BYTES = 64 * 1024**2
+"""Frames are processed in chunks so the float64 face normals stay under about this size."""
+
+
 def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals `(T, V, 3)` float32 ((0, 0, 1) where undefined)."""
-    p = np.asarray(positions, dtype=np.float64)
-    nt, nv = p.shape[:2]
-    a, b, c = p[:, triangles[:, 0]], p[:, triangles[:, 1]], p[:, triangles[:, 2]]
-    fn = np.cross(b - a, c - a)  # (T, n, 3), length = 2 * area
+    nt, nv = positions.shape[:2]
+    nf = len(triangles)
     inc = sp.csr_matrix(
-        (np.ones(3 * len(triangles)), (triangles.reshape(-1), np.repeat(
-            np.arange(len(triangles)), 3))), shape=(nv, len(triangles)))
-    n = np.asarray(inc @ fn.transpose(1, 0, 2).reshape(len(triangles), -1))
-    n = n.reshape(nv, nt, 3).transpose(1, 0, 2)
-    length = np.linalg.norm(n, axis=2, keepdims=True)
-    out = np.where(length > 1e-20, n / np.where(length > 1e-20, length, 1.0), [0.0, 0.0, 1.0])
-    return out.astype(np.float32)
+        (np.ones(3 * nf), (triangles.reshape(-1), np.repeat(np.arange(nf), 3))), shape=(nv, nf))
+    out = np.empty((nt, nv, 3), dtype=np.float32)
+    step = max(1, NORMALS_CHUNK_BYTES // max(1, nf * 24 * 4))
+    for t0 in range(0, nt, step):
+        p = np.asarray(positions[t0 : t0 + step], dtype=np.float64)
+        a, b, c = p[:, triangles[:, 0]], p[:, triangles[:, 1]], p[:, triangles[:, 2]]
+        fn = np.cross(b - a, c - a)  # (t, F, 3), length = 2 * area
+        n = np.asarray(inc @ fn.transpose(1, 0, 2).reshape(nf, -1))
+        n = n.reshape(nv, len(p), 3).transpose(1, 0, 2)
+        length = np.linalg.norm(n, axis=2, keepdims=True)
+        ok = length > 1e-20
+        out[t0 : t0 + step] = np.where(ok, n / np.where(ok, length, 1.0), [0.0, 0.0, 1.0])
+    return out
 
 
 class _Builder:
