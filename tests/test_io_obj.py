@@ -255,3 +255,18 @@ def test_real_sequence_matches_trimesh_on_a_frame() -> None:
     ours = read_obj_frames([f])
     np.testing.assert_allclose(ours.positions[0], mesh.vertices, rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(ours.faces.triangulate(), mesh.faces)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        b"v 0 0 0\rv 1 0 0\rv 0 1 0\rf 1 2 3\r",  # classic Mac line endings
+        b"v 0 0 0 1 0 0\nv 1 0 0 1 0 0\nv 0 1 0 0 1 0\nf 1 2 3\n",  # vertex colours
+        b"v 0 0 0 1\nv 1 0 0 1\nv 0 1 0 1\nf 1 2 3\n",  # homogeneous w
+        b"v 0 0 \\\n 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",  # line continuation
+    ],
+)
+def test_unusual_but_valid_layouts(text: bytes) -> None:
+    m = parse_obj(text, "u.obj")
+    np.testing.assert_array_equal(m.positions, [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    assert m.faces.as_lists() == [[0, 1, 2]]

@@ -40,6 +40,8 @@ _CONTINUATION = re.compile(rb"\\\r?\n")
 
 def _normalise(data: bytes) -> bytes:
     """Join `\\` line continuations and strip leading blanks (both rare: checked cheaply)."""
+    if data.find(b"\n") < 0 and data.find(b"\r") >= 0:
+        data = data.replace(b"\r", b"\n")  # classic Mac line endings
     if data.find(b"\\") >= 0:
         data = _CONTINUATION.sub(b" ", data)  # line continuations (shifts line numbers)
     buf = np.frombuffer(data, dtype=np.uint8)
@@ -120,11 +122,16 @@ def parse_obj(
 
 
 def _fast_vertices(block: bytes, count: int) -> np.ndarray:
+    """`v x y z` lines, or uniformly `v x y z w` / `v x y z r g b` (extra values dropped)."""
     toks = block.split()
-    if len(toks) != 4 * count:
-        raise ValueError("not exactly x y z on every v line")
-    del toks[::4]
-    return np.array(toks, dtype=np.float64).reshape(-1, 3)
+    if len(toks) == 4 * count:
+        del toks[::4]
+        return np.array(toks, dtype=np.float64).reshape(-1, 3)
+    for k in (5, 7):
+        if count and len(toks) == k * count and set(toks[::k]) == {b"v"}:
+            rows = np.array(toks, dtype=object).reshape(count, k)
+            return rows[:, 1:4].astype(np.float64)
+    raise ValueError("irregular v lines")
 
 
 def _fast_uvs(block: bytes, count: int) -> np.ndarray:
