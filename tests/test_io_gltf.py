@@ -474,3 +474,31 @@ def test_vertex_normals_point_outward_and_chunking_is_exact(monkeypatch) -> None
     np.testing.assert_array_equal(g.vertex_normals(pos.astype(np.float32), tris), n)
     flat = g.vertex_normals(np.zeros((1, 3, 3), np.float32), np.array([[0, 1, 2]]))
     np.testing.assert_array_equal(flat[0], [[0, 0, 1]] * 3)  # degenerate: the fallback
+
+
+def test_two_mesh_nodes_rigid_animation_uvs_and_node_weights(tmp_path: Path) -> None:
+    g = GltfFixture()
+    pos = g.add(QUAD, "VEC3", min=QUAD.min(0).tolist(), max=QUAD.max(0).tolist())
+    uv = g.add(np.array([[0, 0], [1, 0], [1, 0.25], [0, 1]]), "VEC2")
+    idx = g.add(np.array([0, 1, 2, 0, 2, 3]), "SCALAR", 5123)
+    tgt = g.add(D0, "VEC3")
+    times = g.add(np.array([0.0, 0.5, 1.0]), "SCALAR", min=[0.0], max=[1.0])
+    moves = g.add(np.array([[0, 0, 0], [0, 0, 3], [0, 0, 6]]), "VEC3")
+    prim = {"attributes": {"POSITION": pos, "TEXCOORD_0": uv}, "indices": idx,
+            "targets": [{"POSITION": tgt}]}
+    g.doc.update({
+        "scenes": [{"nodes": [0, 1]}],
+        "nodes": [{"mesh": 0}, {"mesh": 0, "weights": [1.0]}],
+        "meshes": [{"primitives": [prim], "weights": [0.0]}],
+        "animations": [{"samplers": [{"input": times, "output": moves}],
+                        "channels": [{"sampler": 0, "target": {"node": 1,
+                                                               "path": "translation"}}]}],
+    })
+    (tmp_path / "two.glb").write_bytes(g.glb())
+    anim = read_animation(tmp_path / "two.glb")
+    assert anim.frames == 3 and anim.fps == 2.0 and anim.vertices == 8
+    np.testing.assert_allclose(anim.positions[:, :4], np.broadcast_to(QUAD, (3, 4, 3)))
+    for k, z in enumerate([0, 3, 6]):
+        np.testing.assert_allclose(anim.positions[k, 4:], QUAD + D0 + [0, 0, z], atol=1e-6)
+    assert anim.faces.triangulate().tolist()[2:] == [[4, 5, 6], [4, 6, 7]]
+    np.testing.assert_allclose(anim.uvs[:4], [[0, 1], [1, 1], [1, 0.75], [0, 0]])

@@ -203,9 +203,15 @@ def _read_primitive(doc: GltfDocument, node: int, mesh_i: int, p_i: int,
                 if not np.isfinite(d).all():
                     raise InputError(f"{where}: targets[{k}].POSITION has non-finite values")
                 targets[k] = d
-    weights_default = np.asarray(mesh.get("weights", [0.0] * len(targets_json)), np.float64)
-    if weights_default.shape != (len(targets_json),):
-        raise InputError(f"{doc.source}: meshes[{mesh_i}].weights must have one per target")
+    default = doc.item("nodes", node).get("weights", mesh.get("weights"))  # node wins
+    try:
+        weights_default = np.asarray(
+            [0.0] * len(targets_json) if default is None else default, np.float64)
+    except (TypeError, ValueError):
+        weights_default = np.zeros(0)
+    if weights_default.shape != (len(targets_json),) or not np.isfinite(weights_default).all():
+        raise InputError(f"{doc.source}: default morph weights of node {node} / mesh {mesh_i} "
+                         "must be one finite number per target")
     joints = weights = None
     if skinned:
         j_sets = sorted(k for k in attrs if k.startswith("JOINTS_"))
