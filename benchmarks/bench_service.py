@@ -98,13 +98,15 @@ def wait_up(url: str, proc: subprocess.Popen[bytes], timeout: float = 30.0) -> N
 
 
 @contextlib.contextmanager
-def process(cmd: list[str], env: dict[str, str], health: str, log: Path) -> Iterator[None]:
+def process(
+    cmd: list[str], env: dict[str, str], health: str, log: Path
+) -> Iterator[subprocess.Popen[bytes]]:
     """Run `cmd` (output to `log`) until the block ends; it must answer on `health`."""
     with open(log, "wb") as out:
         proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
         try:
             wait_up(health, proc)
-            yield
+            yield proc
         finally:
             proc.terminate()
             try:
@@ -112,6 +114,15 @@ def process(cmd: list[str], env: dict[str, str], health: str, log: Path) -> Iter
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process `pid` so far (Linux /proc; NaN elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def pick_sequence(work: Path, name: str | None) -> tuple[str, list[Path]]:
@@ -205,11 +216,13 @@ async def _load(
     start = asyncio.Event()
     try:
         t0 = time.perf_counter()
+        cpu0 = time.process_time()
         runs = [_one_client(h, paths, rounds, t0 + seconds, start) for h in https]
         tasks = [asyncio.ensure_future(r) for r in runs]
         start.set()
         results = await asyncio.wait_for(asyncio.gather(*tasks), timeout=seconds + 60)
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - cpu0
     finally:
         for h in https:
             await h.aclose()
@@ -221,6 +234,7 @@ async def _load(
         "errors": sum(r[3] for r in results),
         "bytes": sum(r[2] for r in results),
         "wall_s": wall,
+        "client_cpu_ms_per_req": cpu * 1e3 / max(1, len(lat)),
         "rps": len(lat) / wall,
         "mbps": sum(r[2] for r in results) / wall / 1e6,
         "p50_ms": pct(lat, 50) * 1e3,
@@ -252,9 +266,14 @@ def run_load(
     rounds: int,
     seconds: float,
     key: str | None,
+    server_pid: int | None = None,
     probe: Any = None,
 ) -> tuple[dict[str, Any], list[tuple[float, float]]]:
-    """Run the load in a child process; call `probe()` repeatedly meanwhile (its results)."""
+    """Run the load in a child process; call `probe()` repeatedly meanwhile (its results).
+
+    With `server_pid`, the server's CPU time per request is added (probe requests included).
+    """
+    cpu0 = cpu_seconds(server_pid) if server_pid else float("nan")
     cmd = [sys.executable, __file__, "--load-worker", "--base", base, "--clients", str(clients)]
     cmd += ["--rounds", str(rounds), "--seconds", str(seconds), "--paths", *paths]
     if key:
@@ -268,7 +287,12 @@ def run_load(
     out, _ = proc.communicate(timeout=seconds + 60)
     if proc.returncode != 0:
         raise RuntimeError(f"load worker failed with {proc.returncode}")
-    return json.loads(out), probes
+    res: dict[str, Any] = json.loads(out)
+    if server_pid:
+        res["server_cpu_ms_per_req"] = (
+            (cpu_seconds(server_pid) - cpu0) * 1e3 / max(1, res["requests"] + 2 * len(probes))
+        )
+    return res, probes
 
 
 # ---- time to first decoded frame -------------------------------------------------------------
@@ -335,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         serve = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1"]
         serve += ["--port", str(port), "--data-dir", str(work / "data")]
         serve += ["--workers", str(args.workers)]
-        with process(serve, env, base + "/healthz", work / "server.log"):
+        with process(serve, env, base + "/healthz", work / "server.log") as srv:
             with Client(base, api_key=API_KEY, timeout=300.0) as c:
                 up_bytes = sum(p.stat().st_size for p in files)
                 t0 = time.perf_counter()
@@ -376,10 +400,12 @@ def main(argv: list[str] | None = None) -> int:
 
             paths = [f"/v1/animations/{up.id}/manifest"]
             paths += [f"/v1/animations/{up.id}/levels/{k}" for k in range(len(levels))]
-            single, _ = run_load(base, paths, 1, args.rounds * 5, args.max_seconds, API_KEY)
+            single, _ = run_load(
+                base, paths, 1, args.rounds * 5, args.max_seconds, API_KEY, srv.pid
+            )
             report["meshwave_1_client"] = single
             loaded, probes = run_load(
-                base, paths, args.clients, args.rounds, args.max_seconds, API_KEY,
+                base, paths, args.clients, args.rounds, args.max_seconds, API_KEY, srv.pid,
                 probe=lambda: ttff(base, up.id, API_KEY),
             )  # fmt: skip
             report["meshwave_load"] = loaded
@@ -396,9 +422,9 @@ def main(argv: list[str] | None = None) -> int:
         sbase = f"http://127.0.0.1:{sport}"
         static_cmd = [sys.executable, "-m", "http.server", "--bind", "127.0.0.1"]
         static_cmd += ["--directory", str(static), str(sport)]
-        with process(static_cmd, env, sbase + paths[0], work / "static.log"):
+        with process(static_cmd, env, sbase + paths[0], work / "static.log") as st_srv:
             report["static_load"], _ = run_load(
-                sbase, paths, args.clients, args.rounds, args.max_seconds, None
+                sbase, paths, args.clients, args.rounds, args.max_seconds, None, st_srv.pid
             )
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -418,7 +444,7 @@ def print_report(r: dict[str, Any], clients: int) -> None:
         f"load average {m['loadavg_1m_at_start']} at start, {m['loadavg_1m_at_end']} at end"
     )
     print(f"{'run':<34}{'req':>7}{'err':>5}{'req/s':>9}{'MB/s':>8}{'p50 ms':>9}"
-          f"{'p99 ms':>9}{'LF p50':>9}{'LF p99':>9}")  # fmt: skip
+          f"{'p99 ms':>9}{'LF p50':>9}{'LF p99':>9}{'srv cpu':>9}{'cli cpu':>9}")  # fmt: skip
     for name, key in (
         ("meshwave, 1 client", "meshwave_1_client"),
         (f"meshwave, {clients} clients", "meshwave_load"),
@@ -428,8 +454,10 @@ def print_report(r: dict[str, Any], clients: int) -> None:
         print(
             f"{name:<34}{x['requests']:>7}{x['errors']:>5}{x['rps']:>9.1f}{x['mbps']:>8.1f}"
             f"{x['p50_ms']:>9.1f}{x['p99_ms']:>9.1f}{x['first_level_p50_ms']:>9.1f}"
-            f"{x['first_level_p99_ms']:>9.1f}"
+            f"{x['first_level_p99_ms']:>9.1f}{x.get('server_cpu_ms_per_req', float('nan')):>9.2f}"
+            f"{x['client_cpu_ms_per_req']:>9.2f}"
         )
+    print("(LF = manifest + level 0 per round; cpu = CPU ms per request, server / load generator)")
     print()
     print("time to first decoded LF frame (fresh connection: manifest + level 0 + decode)")
     print(f"{'':<34}{'n':>5}{'bytes p50':>11}{'bytes p99':>11}{'decoded p50':>13}"
