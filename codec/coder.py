@@ -16,6 +16,7 @@ import numpy as np
 
 from codec.allocation import (
     BandPlan,
+    Representation,
     RateDistortionModel,
     basis_fields_kept,
     temporal_residuals,
@@ -31,11 +32,17 @@ from codec.container import (
     write_file_header,
     write_header,
 )
-from codec.entropy import decode_residuals, encode_residuals, parent_activity
+from codec.entropy import decode_chunks, encode_chunks
 from codec.errors import FormatError, InputError
 from codec.format import BandMode, ChunkType, SpatialMode
-from codec.lifting import Decomposition, effective_levels, lift, parse_scheme, synthesis_gains
-from codec.lifting import unlift
+from codec.lifting import (
+    Decomposition,
+    effective_levels,
+    lift,
+    parse_scheme,
+    synthesis_gains,
+    unlift,
+)
 from codec.metrics import kg_error
 from codec.prediction import Stencils, build_stencils, from_residuals, to_residuals
 from codec.quantization import dequantize, quantize
@@ -141,10 +148,8 @@ def _reconstruct(q: np.ndarray, steps: np.ndarray, basis: np.ndarray | None, n: 
     return (basis.astype(np.float64) @ fields.reshape(len(q), -1)).reshape(n, v, 3)
 
 
-def _band_payload(
-    plan: BandPlan, st: Stencils, previous: np.ndarray | None
-) -> tuple[bytes, np.ndarray]:
-    """A subband's chunk payload and its residuals (the next chunk's context)."""
+def _band_rows(plan: BandPlan, st: Stencils) -> tuple[bytes, np.ndarray]:
+    """A subband's payload head (band header + basis) and its residual rows `(V, 3K)`."""
     q, basis = _quantized_fields(plan)
     rep = plan.representation
     k, v, _ = q.shape
@@ -152,15 +157,22 @@ def _band_payload(
     rows = q.transpose(1, 0, 2).reshape(v, 3 * k)[st.order]
     head = BAND_HEADER.pack(int(rep.mode), int(rep.temporal), 0, k, *plan.steps.tolist())
     side = basis.astype("<f4").tobytes() if basis is not None else b""
-    resid = to_residuals(rows, st)
-    coded = encode_residuals(resid, st, parent_activity(previous, st.vertices))
-    return head + side + coded, resid
+    return head + side, to_residuals(rows, st)
 
 
-def _read_band(
-    payload: bytes, st: Stencils, n: int, previous: np.ndarray | None, where: str, offset: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Decode one subband payload to `(n, V, 3)` float64, plus its residuals."""
+@dataclass(frozen=True)
+class _BandHead:
+    mode: BandMode
+    temporal: int
+    fields: int
+    steps: np.ndarray
+    basis: np.ndarray | None
+    residual_payload: bytes
+    offset: int  # of the residual stream in the stream
+
+
+def _parse_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) -> _BandHead:
+    """The band header, basis and residual stream of one subband chunk payload."""
     if len(payload) < BAND_HEADER.size:
         raise FormatError("band header truncated", chunk=where, offset=offset)
     mode, temporal, reserved, k, *steps = BAND_HEADER.unpack_from(payload, 0)
@@ -185,26 +197,24 @@ def _read_band(
         if not np.all(np.isfinite(basis)):
             raise FormatError("non-finite basis value", chunk=where, offset=offset + pos)
         pos += need
-    v = st.vertices
     rest = payload[pos:]
     # every coded symbol costs some bits: bound the work by the payload size
-    if 3 * k * v > (1 << 22) + (len(rest) << 16):
+    if 3 * k * st.vertices > (1 << 22) + (len(rest) << 16):
         raise FormatError("band too large for its payload", chunk=where, offset=offset + pos)
-    r = decode_residuals(
-        rest,
-        st,
-        3 * k,
-        parent_activity(previous, v),
-        where=f"{where} (offset {offset + pos})",
-    )
-    rows = from_residuals(r, st)
+    return _BandHead(band_mode, temporal, k, steps_arr, basis, rest, offset + pos)
+
+
+def _finish_band(
+    head: _BandHead, rows: np.ndarray, st: Stencils, n: int, where: str
+) -> np.ndarray:
+    """`(n, V, 3)` float64 subband from its decoded index rows (processing order)."""
+    v, k = st.vertices, head.fields
     q = np.empty_like(rows)
     q[st.order] = rows
-    q = q.reshape(v, k, 3).transpose(1, 0, 2)
-    q = temporal_unresiduals(q, temporal)
+    q = temporal_unresiduals(q.reshape(v, k, 3).transpose(1, 0, 2), head.temporal)
     if q.size and int(np.abs(q).max()) > (1 << 52):
-        raise FormatError("coefficient out of range", chunk=where, offset=offset + pos)
-    return _reconstruct(q, steps_arr, basis, n), r
+        raise FormatError("coefficient out of range", chunk=where, offset=head.offset)
+    return _reconstruct(q, head.steps, head.basis, n)
 
 
 def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
@@ -222,37 +232,40 @@ def _scaled(plans: list[BandPlan], factor: float) -> list[BandPlan]:
 
 
 def _assemble(prep: _Prepared, plans: list[BandPlan], progress: Progress | None) -> bytes:
+    heads: list[bytes] = []
+    residuals: list[np.ndarray] = []
+    for plan in plans:
+        head, resid = _band_rows(plan, prep.stencils)
+        heads.append(head)
+        residuals.append(resid)
+    if progress is not None:
+        progress(0.7)
+    coded = encode_chunks(residuals, prep.stencils)
     parts = [
         write_file_header(),
         write_chunk(ChunkType.HEADER, 0, write_header(prep.header)),
         write_chunk(ChunkType.CONNECTIVITY, 0, prep.connectivity),
     ]
-    previous = None
-    for b, plan in enumerate(plans):
+    for b, (head, body) in enumerate(zip(heads, coded, strict=True)):
         kind = ChunkType.LF if b == 0 else ChunkType.DETAIL
-        payload, previous = _band_payload(plan, prep.stencils, previous)
-        parts.append(write_chunk(kind, b, payload))
-        if progress is not None:
-            progress(0.5 + 0.5 * (b + 1) / len(plans))
+        parts.append(write_chunk(kind, b, head + body))
+    if progress is not None:
+        progress(1.0)
     return b"".join(parts)
 
 
 def _max_error_plans(prep: _Prepared, bound: float) -> list[BandPlan]:
     """Steps whose worst-case synthesis error stays within `bound` per coordinate."""
-    from codec.allocation import Representation
-
-    t = prep.dec.frames
     l1 = _synthesis_l1(prep)
     counts = np.array([b.shape[0] for b in prep.bands], dtype=np.float64)
     # output error <= sum_b l1_b * step_b / 2; rate ~ -sum_b n_b log(step_b): step_b ~ n_b / l1_b
     shape = counts / l1
     margin = 1.0 - 1e-6
     float_slack = 4.0 * np.finfo(np.float32).eps * float(np.abs(prep.positions).max())
-    budget = max(bound - float_slack, 0.0) * margin
+    budget = max(float(bound) - float_slack, 0.0) * margin
     if budget <= 0:
         raise ValueError(f"max error {bound} is below float32 precision of the positions")
     factor = 2.0 * budget / float((l1 * shape).sum())
-    del t
     return [
         BandPlan(Representation(BandMode.FRAMES, 0, band, None), np.full(3, s * factor))
         for band, s in zip(prep.bands, shape, strict=True)
@@ -432,14 +445,29 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     st = build_stencils(faces, h.vertices, spatial=h.spatial == SpatialMode.PARALLELOGRAM)
     lf_len, detail_lens = subband_frame_counts(h)
     lf_chunk = info.chunks[2]
-    lf, previous = _read_band(lf_chunk.payload, st, lf_len, None, "LF", lf_chunk.offset + 8)
-    details: list[np.ndarray] = []
-    for j in range(k):
-        c = info.chunks[3 + j]
-        band, previous = _read_band(
-            c.payload, st, detail_lens[j], previous, f"DETAIL {j + 1}", c.offset + 8
-        )
-        details.append(band)
+    lens = [lf_len, *detail_lens[:k]]
+    names = ["LF"] + [f"DETAIL {j + 1}" for j in range(k)]
+    chunks = info.chunks[2 : 3 + k]
+    heads = [
+        _parse_band(c.payload, st, n, name, c.offset + 8)
+        for c, n, name in zip(chunks, lens, names, strict=True)
+    ]
+    residuals = decode_chunks(
+        [hd.residual_payload for hd in heads],
+        st,
+        [3 * hd.fields for hd in heads],
+        where=[f"{name} (offset {hd.offset})" for name, hd in zip(names, heads, strict=True)],
+    )
+    # the spatial inverse runs once over every chunk's columns
+    rows_all = from_residuals(np.concatenate(residuals, axis=1), st)
+    splits = np.cumsum([r.shape[1] for r in residuals])[:-1]
+    parts = np.split(rows_all, splits, axis=1)
+    bands = [
+        _finish_band(hd, r, st, n, name)
+        for hd, r, n, name in zip(heads, parts, lens, names, strict=True)
+    ]
+    lf = bands[0]
+    details = bands[1:]
     for j in range(k, h.levels):
         details.append(np.zeros((detail_lens[j], h.vertices, 3)))
     dec = Decomposition(lf, details, h.frames, h.scheme_id, h.levels)

@@ -166,56 +166,15 @@ class _EscapeReader:
             raise FormatError(f"{len(self.data) - self.pos} unused escape bytes in {self.where}")
 
 
-def encode_residuals(
-    residuals: np.ndarray, st: Stencils, activity: np.ndarray | None = None
-) -> bytes:
-    """Entropy-code `(V, C)` int64 residuals (rows in processing order).
-
-    activity: `(V, 3)` parent activity classes (`parent_activity` of the previous chunk).
-    """
-    n_rows, n_cols = residuals.shape
-    if n_rows != st.vertices:
-        raise ValueError("residual rows do not match the stencils")
-    act = parent_activity(None, n_rows) if activity is None else activity
-    abs_rows = np.abs(residuals)
-    sym_all = np.where(abs_rows <= MAX_SYMBOL, residuals + MAX_SYMBOL, ESCAPE)
-    counts = np.tile(PRIOR, (MODELS, 1))
-    encoder = constriction.stream.queue.RangeEncoder()
-    escapes: list[np.ndarray] = []
-    ls = st.layer_start
-    for k in range(st.layers):
-        i0, i1 = int(ls[k]), int(ls[k + 1])
-        if i1 == i0 or n_cols == 0:
-            continue
-        models = _model_ids(_contexts(abs_rows, st, i0, i1), act[i0:i1]).ravel()
-        sym = sym_all[i0:i1].ravel()
-        encoder.encode(sym.astype(np.int32), _FAMILY, _rows(counts, models))
-        counts += COUNT_STEP * np.bincount(
-            models * ALPHABET + sym, minlength=MODELS * ALPHABET
-        ).reshape(MODELS, ALPHABET)
-        esc = sym == ESCAPE
-        if esc.any():
-            escapes.append(residuals[i0:i1].ravel()[esc])
-    words = encoder.get_compressed().astype("<u4")
+def _pack(words: np.ndarray, escapes: list[np.ndarray]) -> bytes:
     esc_bytes = _zigzag_varints(np.concatenate(escapes)) if escapes else b""
+    w = words.astype("<u4")
     return b"".join(
-        [
-            struct.pack("<I", len(words)),
-            words.tobytes(),
-            struct.pack("<I", len(esc_bytes)),
-            esc_bytes,
-        ]
+        [struct.pack("<I", len(w)), w.tobytes(), struct.pack("<I", len(esc_bytes)), esc_bytes]
     )
 
 
-def decode_residuals(
-    payload: bytes,
-    st: Stencils,
-    n_cols: int,
-    activity: np.ndarray | None = None,
-    where: str = "",
-) -> np.ndarray:
-    """Inverse of `encode_residuals`; raises FormatError on malformed payloads."""
+def _unpack(payload: bytes, where: str) -> tuple[np.ndarray, bytes]:
     if len(payload) < 4:
         raise FormatError(f"residual stream truncated in {where}")
     (n_words,) = struct.unpack_from("<I", payload, 0)
@@ -229,33 +188,152 @@ def decode_residuals(
         raise FormatError(
             f"escape stream length {n_esc} does not match the {len(esc_data)} bytes left in {where}"
         )
+    return words, esc_data
+
+
+def _offsets(n_cols: list[int]) -> list[int]:
+    out = [0]
+    for c in n_cols:
+        out.append(out[-1] + c)
+    return out
+
+
+def encode_chunks(
+    residuals: list[np.ndarray], st: Stencils, activity: np.ndarray | None = None
+) -> list[bytes]:
+    """Entropy-code consecutive chunks' `(V, C_b)` int64 residuals (rows in processing order).
+
+    Chunk b's parent activity comes from chunk b-1 (`activity` for chunk 0, default 0). The
+    chunks are coded in one pass over the layers; each gets its own range coder and models.
+    """
     n_rows = st.vertices
-    act = parent_activity(None, n_rows) if activity is None else activity
-    residuals = np.zeros((n_rows, n_cols), dtype=np.int64)
-    abs_rows = np.zeros((n_rows, n_cols), dtype=np.int64)
-    counts = np.tile(PRIOR, (MODELS, 1))
-    decoder = constriction.stream.queue.RangeDecoder(words)
-    escapes = _EscapeReader(esc_data, where)
+    for r in residuals:
+        if r.shape[0] != n_rows:
+            raise ValueError("residual rows do not match the stencils")
+    n_cols = [r.shape[1] for r in residuals]
+    if not residuals:
+        return []
+    offs = _offsets(n_cols)
+    r_all = np.concatenate(residuals, axis=1)
+    a_all = np.abs(r_all)
+    sym_all = np.where(a_all <= MAX_SYMBOL, r_all + MAX_SYMBOL, ESCAPE)
+    ctx_all = _contexts(a_all, st, 0, n_rows) if r_all.shape[1] else sym_all
+    acts = [parent_activity(None, n_rows) if activity is None else activity]
+    acts += [parent_activity(r, n_rows) for r in residuals[:-1]]
+    model_all = np.concatenate(
+        [
+            b * MODELS + _model_ids(ctx_all[:, offs[b] : offs[b + 1]], acts[b])
+            for b in range(len(residuals))
+        ],
+        axis=1,
+    )
+    n_chunks = len(residuals)
+    counts = np.tile(PRIOR, (n_chunks * MODELS, 1))
+    encoders = [constriction.stream.queue.RangeEncoder() for _ in residuals]
+    escapes: list[list[np.ndarray]] = [[] for _ in residuals]
     ls = st.layer_start
     for k in range(st.layers):
         i0, i1 = int(ls[k]), int(ls[k + 1])
-        if i1 == i0 or n_cols == 0:
+        if i1 == i0 or r_all.shape[1] == 0:
             continue
-        models = _model_ids(_contexts(abs_rows, st, i0, i1), act[i0:i1]).ravel()
-        try:
-            sym = decoder.decode(_FAMILY, _rows(counts, models)).astype(np.int64)
-        except (KeyboardInterrupt, SystemExit):
-            raise
-        except BaseException as exc:  # constriction raises on invalid data
-            raise FormatError(f"invalid range-coded data in {where}: {exc}") from None
+        models = model_all[i0:i1]
+        sym = sym_all[i0:i1]
+        used, inverse = np.unique(models, return_inverse=True)
+        probs = probability_tables(counts[used])
+        inverse = inverse.reshape(models.shape)
+        for b in range(n_chunks):
+            c0, c1 = offs[b], offs[b + 1]
+            if c0 == c1:
+                continue
+            sb = sym[:, c0:c1].ravel()
+            encoders[b].encode(sb.astype(np.int32), _FAMILY, probs[inverse[:, c0:c1].ravel()])
+            esc = sb == ESCAPE
+            if esc.any():
+                escapes[b].append(r_all[i0:i1, c0:c1].ravel()[esc])
         counts += COUNT_STEP * np.bincount(
-            models * ALPHABET + sym, minlength=MODELS * ALPHABET
-        ).reshape(MODELS, ALPHABET)
-        block = sym - MAX_SYMBOL
-        esc = np.flatnonzero(sym == ESCAPE)
-        if len(esc):
-            block[esc] = escapes.take(len(esc))
-        residuals[i0:i1] = block.reshape(i1 - i0, n_cols)
-        abs_rows[i0:i1] = np.abs(residuals[i0:i1])
-    escapes.finish()
-    return residuals
+            (models * ALPHABET + sym).ravel(), minlength=n_chunks * MODELS * ALPHABET
+        ).reshape(n_chunks * MODELS, ALPHABET)
+    return [_pack(e.get_compressed(), esc) for e, esc in zip(encoders, escapes, strict=True)]
+
+
+def decode_chunks(
+    payloads: list[bytes],
+    st: Stencils,
+    n_cols: list[int],
+    activity: np.ndarray | None = None,
+    where: list[str] | None = None,
+) -> list[np.ndarray]:
+    """Inverse of `encode_chunks`; raises FormatError on malformed payloads."""
+    names = where if where is not None else [f"chunk {b}" for b in range(len(payloads))]
+    unpacked = [_unpack(p, w) for p, w in zip(payloads, names, strict=True)]
+    n_rows = st.vertices
+    n_chunks = len(payloads)
+    offs = _offsets(n_cols)
+    r_all = np.zeros((n_rows, offs[-1]), dtype=np.int64)
+    a_all = np.zeros((n_rows, offs[-1]), dtype=np.int64)
+    act0 = parent_activity(None, n_rows) if activity is None else activity
+    counts = np.tile(PRIOR, (n_chunks * MODELS, 1))
+    decoders = [constriction.stream.queue.RangeDecoder(w) for w, _ in unpacked]
+    escapes = [_EscapeReader(e, w) for (_, e), w in zip(unpacked, names, strict=True)]
+    ls = st.layer_start
+    probs = probability_tables(counts)
+    for k in range(st.layers):
+        i0, i1 = int(ls[k]), int(ls[k + 1])
+        if i1 == i0 or offs[-1] == 0:
+            continue
+        ctx = _contexts(a_all, st, i0, i1)
+        keys = []
+        for b in range(n_chunks):
+            c0, c1 = offs[b], offs[b + 1]
+            if c0 == c1:
+                continue
+            if b == 0:
+                act = act0[i0:i1]
+            else:
+                act = parent_activity(r_all[i0:i1, offs[b - 1] : c0], i1 - i0)
+            models = b * MODELS + _model_ids(ctx[:, c0:c1], act)
+            try:
+                sym = decoders[b].decode(_FAMILY, probs[models.ravel()]).astype(np.int64)
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except BaseException as exc:  # constriction raises on invalid data
+                raise FormatError(f"invalid range-coded data in {names[b]}: {exc}") from None
+            keys.append(models.ravel() * ALPHABET + sym)
+            block = sym - MAX_SYMBOL
+            esc = np.flatnonzero(sym == ESCAPE)
+            if len(esc):
+                block[esc] = escapes[b].take(len(esc))
+            block = block.reshape(i1 - i0, c1 - c0)
+            r_all[i0:i1, c0:c1] = block
+            a_all[i0:i1, c0:c1] = np.abs(block)
+        if keys:
+            all_keys = np.concatenate(keys)
+            counts += COUNT_STEP * np.bincount(
+                all_keys, minlength=n_chunks * MODELS * ALPHABET
+            ).reshape(n_chunks * MODELS, ALPHABET)
+            changed = np.unique(all_keys // ALPHABET)
+            probs[changed] = probability_tables(counts[changed])
+    for e in escapes:
+        e.finish()
+    return [r_all[:, offs[b] : offs[b + 1]] for b in range(n_chunks)]
+
+
+def encode_residuals(
+    residuals: np.ndarray, st: Stencils, activity: np.ndarray | None = None
+) -> bytes:
+    """Entropy-code one chunk's `(V, C)` int64 residuals (rows in processing order).
+
+    activity: `(V, 3)` parent activity classes (`parent_activity` of the previous chunk).
+    """
+    return encode_chunks([residuals], st, activity)[0]
+
+
+def decode_residuals(
+    payload: bytes,
+    st: Stencils,
+    n_cols: int,
+    activity: np.ndarray | None = None,
+    where: str = "",
+) -> np.ndarray:
+    """Inverse of `encode_residuals`; raises FormatError on malformed payloads."""
+    return decode_chunks([payload], st, [n_cols], activity, [where])[0]

@@ -24,7 +24,8 @@ def sample_animation(
     bend = 0.9 * np.sin(2 * np.pi * 0.5 * t) * h[None, :, None] ** 2
     radius = 0.2 * (1.0 + 0.15 * np.sin(2 * np.pi * (1.5 * t - 2.0 * h[None, :, None])))
     shape = (frames, rings, segments)
-    x = np.broadcast_to(radius * np.cos(ang)[None, None, :] + np.sin(bend) * h[None, :, None], shape)
+    sway = np.sin(bend) * h[None, :, None]
+    x = np.broadcast_to(radius * np.cos(ang)[None, None, :] + sway, shape)
     y = np.broadcast_to(radius * np.sin(ang)[None, None, :] + 0.0 * bend, shape)
     z = np.broadcast_to(np.cos(bend) * h[None, :, None] * 2.0, shape)
     ring_pos = np.stack([x, y, z], axis=-1).reshape(frames, rings * segments, 3)
