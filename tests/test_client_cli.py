@@ -6,7 +6,8 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -37,6 +38,35 @@ def meshwave(
         text=True,
         timeout=timeout,
     )
+
+
+@dataclass
+class Ran:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+Cli = Callable[..., Ran]
+
+
+@pytest.fixture
+def cli(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> Cli:
+    """`service.cli.main(ARGS)` in this process (quicker than a subprocess), output captured."""
+    from service.cli import main
+
+    def run(*args: str, env: dict[str, str] | None = None) -> Ran:
+        with monkeypatch.context() as m:
+            for k in [k for k in os.environ if k.startswith("MESHWAVE_")]:
+                m.delenv(k)
+            for k, v in (env or {}).items():
+                m.setenv(k, v)
+            capsys.readouterr()
+            rc = main(list(args))
+            out, err = capsys.readouterr()
+        return Ran(rc, out, err)
+
+    return run
 
 
 @pytest.fixture(scope="module")
@@ -73,20 +103,20 @@ def test_upload_wait_json(uploaded: dict[str, object], server: Server) -> None:
     assert uploaded["read_token"]
 
 
-def test_upload_needs_key(server: Server, tmp_path: Path) -> None:
+def test_upload_needs_key(server: Server, tmp_path: Path, cli: Cli) -> None:
     write_obj_frames(tmp_path, frames=3)
-    res = meshwave("upload", *map(str, frame_paths(tmp_path)), "--server", server.url, "-q")
+    res = cli("upload", *map(str, frame_paths(tmp_path)), "--server", server.url, "-q")
     assert res.returncode == 2
     assert "HTTP 401" in res.stderr and "Traceback" not in res.stderr
 
 
 def test_fetch_progressive_with_token(
-    uploaded: dict[str, object], server: Server, tmp_path: Path
+    uploaded: dict[str, object], server: Server, tmp_path: Path, cli: Cli
 ) -> None:
     from codec.io import read_animation
 
     out = tmp_path / "out.npz"
-    res = meshwave(
+    res = cli(
         "fetch", str(uploaded["url"]), str(out), "--progressive",
         "--token", str(uploaded["read_token"]), "--json",
     )  # fmt: skip
@@ -100,28 +130,28 @@ def test_fetch_progressive_with_token(
 
 
 def test_fetch_whole_stream_token_in_url_and_text_report(
-    uploaded: dict[str, object], tmp_path: Path
+    uploaded: dict[str, object], tmp_path: Path, cli: Cli
 ) -> None:
     from codec.io import read_animation
 
     out = tmp_path / "frames_out"
     url = f"{uploaded['url']}?token={uploaded['read_token']}"
-    res = meshwave("fetch", url, str(out), "-q")
+    res = cli("fetch", url, str(out), "-q")
     assert res.returncode == 0, res.stderr
     assert "13 frames" in res.stdout
     assert read_animation(out).frames == 13
-    res = meshwave("fetch", url.split("?")[0], str(tmp_path / "x.npz"), "--progressive")
+    res = cli("fetch", url.split("?")[0], str(tmp_path / "x.npz"), "--progressive")
     assert res.returncode == 2 and "HTTP 40" in res.stderr  # private: no token, no key
-    res = meshwave("fetch", str(uploaded["url"]), str(tmp_path / "y.npz"), "--progressive",
+    res = cli("fetch", str(uploaded["url"]), str(tmp_path / "y.npz"), "--progressive",
                    env={"MESHWAVE_API_KEY": API_KEY})  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert "time to first decoded frame" in res.stdout
     assert "level 0:" in res.stderr
-    res = meshwave("fetch", url, str(tmp_path / "lf.npz"), "--progressive", "--levels", "0", "-q")
+    res = cli("fetch", url, str(tmp_path / "lf.npz"), "--progressive", "--levels", "0", "-q")
     assert res.returncode == 0, res.stderr
     assert read_animation(tmp_path / "lf.npz").frames < 13
 
 
-def test_fetch_bad_url_is_a_clean_error(tmp_path: Path) -> None:
-    res = meshwave("fetch", "not-a-url", str(tmp_path / "o.npz"))
+def test_fetch_bad_url_is_a_clean_error(tmp_path: Path, cli: Cli) -> None:
+    res = cli("fetch", "not-a-url", str(tmp_path / "o.npz"))
     assert res.returncode == 2 and "expected an animation URL" in res.stderr
