@@ -16,13 +16,14 @@ import numpy as np
 
 from codec.allocation import (
     BandPlan,
-    Representation,
     RateDistortionModel,
+    Representation,
     basis_fields_kept,
     temporal_residuals,
     temporal_unresiduals,
 )
-from codec.animation import Animation, Faces
+from codec.animation import Animation
+from codec.connectivity import decode_connectivity, encode_connectivity
 from codec.container import (
     StreamHeader,
     read_header,
@@ -47,12 +48,6 @@ from codec.metrics import kg_error
 from codec.prediction import Stencils, build_stencils, from_residuals, to_residuals
 from codec.quantization import dequantize, quantize
 
-try:  # the connectivity coder lives in its own module (written alongside)
-    from codec.connectivity import decode_connectivity, encode_connectivity
-except ImportError:  # pragma: no cover - fallback while it is being written
-    encode_connectivity = None  # type: ignore[assignment]
-    decode_connectivity = None  # type: ignore[assignment]
-
 DEFAULT_KG = 0.1
 """KG error (percent) aimed at when no target is given."""
 
@@ -72,25 +67,6 @@ class _Prepared:
     stencils: Stencils
     header: StreamHeader
     connectivity: bytes
-
-
-def _connectivity_bytes(faces: Faces, n_vertices: int) -> bytes:
-    if encode_connectivity is not None:
-        return encode_connectivity(faces, n_vertices)
-    return b"\x00" + faces.sizes.astype("<u4").tobytes() + faces.indices.astype("<u4").tobytes()
-
-
-def _faces_from_bytes(payload: bytes, h: StreamHeader) -> Faces:
-    if decode_connectivity is not None:
-        return decode_connectivity(payload, h.vertices, h.faces, h.corners)
-    need = 1 + 4 * h.faces + 4 * h.corners
-    if len(payload) != need or payload[:1] != b"\x00":
-        raise FormatError("bad raw connectivity payload", chunk="CONNECTIVITY")
-    sizes = np.frombuffer(payload, "<u4", h.faces, 1).astype(np.int64)
-    idx = np.frombuffer(payload, "<u4", h.corners, 1 + 4 * h.faces).astype(np.int64)
-    if int(sizes.sum()) != h.corners or (len(idx) and int(idx.max()) >= h.vertices):
-        raise FormatError("inconsistent raw connectivity", chunk="CONNECTIVITY")
-    return Faces(idx, sizes)
 
 
 def _prepare(anim: Animation, scheme: str, levels: int, spatial: bool) -> _Prepared:
@@ -123,7 +99,7 @@ def _prepare(anim: Animation, scheme: str, levels: int, spatial: bool) -> _Prepa
         gains=[lf_gain, *detail_gains],
         stencils=st,
         header=header,
-        connectivity=_connectivity_bytes(faces, v),
+        connectivity=encode_connectivity(faces, v),
     )
 
 
@@ -261,8 +237,9 @@ def _max_error_plans(prep: _Prepared, bound: float) -> list[BandPlan]:
     # output error <= sum_b l1_b * step_b / 2; rate ~ -sum_b n_b log(step_b): step_b ~ n_b / l1_b
     shape = counts / l1
     margin = 1.0 - 1e-6
-    float_slack = 4.0 * np.finfo(np.float32).eps * float(np.abs(prep.positions).max())
-    budget = max(float(bound) - float_slack, 0.0) * margin
+    eps32 = float(np.finfo(np.float32).eps)
+    float_slack: float = 4.0 * eps32 * float(np.abs(prep.positions).max())
+    budget: float = max(float(bound) - float_slack, 0.0) * margin
     if budget <= 0:
         raise ValueError(f"max error {bound} is below float32 precision of the positions")
     factor = 2.0 * budget / float((l1 * shape).sum())
@@ -441,7 +418,7 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
             offset=len(data),
         )
     conn = info.chunks[1]
-    faces = _faces_from_bytes(conn.payload, h)
+    faces = decode_connectivity(conn.payload, h.vertices, h.faces, h.corners)
     st = build_stencils(faces, h.vertices, spatial=h.spatial == SpatialMode.PARALLELOGRAM)
     lf_len, detail_lens = subband_frame_counts(h)
     lf_chunk = info.chunks[2]
