@@ -13,35 +13,16 @@ from codec.errors import InputError
 from codec.io import read_animation, write_animation
 from codec.io.gltf import read_gltf
 from codec.io.gltf_container import load_gltf
-from tests.fixtures_io import GltfFixture, polygon_animation, triangle_animation
-
-QUAD = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=np.float32)
-D0 = np.array([[0, 0, 1], [0, 0, 1], [0, 0, 0], [0, 0, 0]], dtype=np.float32)
-D1 = np.array([[0, 0, 0], [0, 2, 0], [0, 0, 0], [-1, 0, 0]], dtype=np.float32)
-
-
-def _morph_file(tmp_path: Path, interpolation: str, node_extra: dict | None = None,
-                key_values=None) -> Path:
-    g = GltfFixture()
-    pos = g.add(QUAD, "VEC3", min=QUAD.min(0).tolist(), max=QUAD.max(0).tolist())
-    idx = g.add(np.array([0, 1, 2, 0, 2, 3]), "SCALAR", 5123)
-    t0, t1 = g.add(D0, "VEC3"), g.add(D1, "VEC3")
-    times = g.add(np.array([0.0, 1.0, 2.0]), "SCALAR", min=[0.0], max=[2.0])
-    keys = key_values if key_values is not None else np.array([[0, 0], [1, 0], [0, 1]], float)
-    out = g.add(np.asarray(keys).reshape(-1), "SCALAR")
-    g.doc.update({
-        "scenes": [{"nodes": [0]}], "scene": 0,
-        "nodes": [{"mesh": 0, **(node_extra or {})}],
-        "meshes": [{"primitives": [{"attributes": {"POSITION": pos}, "indices": idx,
-                                    "targets": [{"POSITION": t0}, {"POSITION": t1}]}],
-                    "weights": [0.0, 0.0]}],
-        "animations": [{"samplers": [{"input": times, "output": out,
-                                      "interpolation": interpolation}],
-                        "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}],
-    })
-    p = tmp_path / f"morph_{interpolation}.glb"
-    p.write_bytes(g.glb())
-    return p
+from tests.fixtures_io import (
+    D0,
+    D1,
+    QUAD,
+    GltfFixture,
+    morph_gltf,
+    polygon_animation,
+    skinned_gltf,
+    triangle_animation,
+)
 
 
 def _expected_morph(w: np.ndarray) -> np.ndarray:
@@ -49,7 +30,7 @@ def _expected_morph(w: np.ndarray) -> np.ndarray:
 
 
 def test_morph_linear_at_keyframes_and_at_fps(tmp_path: Path) -> None:
-    p = _morph_file(tmp_path, "LINEAR")
+    p = morph_gltf(tmp_path, "LINEAR")
     at_keys = read_animation(p)
     assert at_keys.frames == 3 and at_keys.fps == 1.0
     np.testing.assert_allclose(at_keys.positions, _expected_morph(np.array([[0, 0], [1, 0],
@@ -63,7 +44,7 @@ def test_morph_linear_at_keyframes_and_at_fps(tmp_path: Path) -> None:
 
 
 def test_morph_step(tmp_path: Path) -> None:
-    anim = read_animation(_morph_file(tmp_path, "STEP"), fps=4)
+    anim = read_animation(morph_gltf(tmp_path, "STEP"), fps=4)
     t = np.arange(9) / 4
     k = np.minimum(np.floor(t).astype(int), 2)
     w = np.array([[0, 0], [1, 0], [0, 1]], float)[k]
@@ -77,7 +58,7 @@ def test_morph_cubicspline_hermite(tmp_path: Path) -> None:
         [[0.5, 1], [1, 0], [-1, 1]],
         [[0, 0], [0, 1], [0, 0]],
     ], float)
-    anim = read_animation(_morph_file(tmp_path, "CUBICSPLINE", key_values=keys), fps=4)
+    anim = read_animation(morph_gltf(tmp_path, "CUBICSPLINE", key_values=keys), fps=4)
     w = []
     for t in np.arange(9) / 4:
         k = min(int(t), 1)
@@ -89,60 +70,10 @@ def test_morph_cubicspline_hermite(tmp_path: Path) -> None:
 
 
 def test_node_transform_is_applied(tmp_path: Path) -> None:
-    p = _morph_file(tmp_path, "LINEAR", {"translation": [10, 0, 0], "scale": [2, 2, 2]})
+    p = morph_gltf(tmp_path, "LINEAR", {"translation": [10, 0, 0], "scale": [2, 2, 2]})
     anim = read_animation(p)
     expected = _expected_morph(np.array([[0, 0], [1, 0], [0, 1]], float)) * 2 + [10, 0, 0]
     np.testing.assert_allclose(anim.positions, expected, atol=1e-5)
-
-
-def _skinned_file(tmp_path: Path, rot_interp: str = "LINEAR",
-                  root_interp: str = "LINEAR") -> tuple[Path, np.ndarray, np.ndarray]:
-    xs = np.arange(5, dtype=np.float32)
-    rest = np.concatenate([np.stack([xs, -0.5 + 0 * xs, 0 * xs], 1),
-                           np.stack([xs, 0.5 + 0 * xs, 0 * xs], 1)]).astype(np.float32)
-    tris = []
-    for i in range(4):
-        tris += [[i, i + 1, i + 6], [i, i + 6, i + 5]]
-    w1 = np.clip((rest[:, 0] - 1) / 2, 0, 1)  # 0 for x<=1, 0.5 at x=2, 1 for x>=3
-    joints = np.tile([0, 1, 0, 0], (10, 1))
-    weights = np.stack([1 - w1, w1, 0 * w1, 0 * w1], 1)
-    g = GltfFixture()
-    attrs = {
-        "POSITION": g.add(rest, "VEC3", min=rest.min(0).tolist(), max=rest.max(0).tolist()),
-        "JOINTS_0": g.add(joints, "VEC4", 5121),
-        "WEIGHTS_0": g.add(weights, "VEC4"),
-    }
-    idx = g.add(np.array(tris).reshape(-1), "SCALAR", 5123)
-    ibm = np.stack([np.eye(4), np.eye(4)])
-    ibm[1, 0, 3] = -2.0  # child bind pose is at x = 2
-    ibm_acc = g.add(ibm.transpose(0, 2, 1).reshape(2, 16), "MAT4")
-    times = g.add(np.array([0.0, 1.0]), "SCALAR", min=[0.0], max=[1.0])
-    q = Rotation.from_euler("z", [[0], [90]], degrees=True).as_quat()  # x, y, z, w
-    if rot_interp == "CUBICSPLINE":
-        rot_vals = np.stack([np.zeros((2, 4)), q, np.zeros((2, 4))], 1).reshape(-1, 4)
-    else:
-        rot_vals = q
-    rot = g.add(rot_vals, "VEC4")
-    tr_vals = np.array([[0, 0, 0], [0, 1, 0]], float)
-    if root_interp == "CUBICSPLINE":
-        tr_vals = np.stack([np.zeros((2, 3)), tr_vals, np.zeros((2, 3))], 1).reshape(-1, 3)
-    tr = g.add(tr_vals, "VEC3")
-    g.doc.update({
-        "scenes": [{"nodes": [0, 1]}],
-        "nodes": [{"mesh": 0, "skin": 0, "translation": [100, 0, 0]},  # ignored when skinned
-                  {"children": [2]}, {"translation": [2, 0, 0]}],
-        "skins": [{"joints": [1, 2], "inverseBindMatrices": ibm_acc}],
-        "meshes": [{"primitives": [{"attributes": attrs, "indices": idx}]}],
-        "animations": [{
-            "samplers": [{"input": times, "output": rot, "interpolation": rot_interp},
-                         {"input": times, "output": tr, "interpolation": root_interp}],
-            "channels": [{"sampler": 0, "target": {"node": 2, "path": "rotation"}},
-                         {"sampler": 1, "target": {"node": 1, "path": "translation"}}],
-        }],
-    })
-    p = tmp_path / "skin.glb"
-    p.write_bytes(g.glb())
-    return p, rest, w1
 
 
 def _expected_skin(rest: np.ndarray, w1: np.ndarray, t: np.ndarray, angle: np.ndarray,
@@ -157,7 +88,7 @@ def _expected_skin(rest: np.ndarray, w1: np.ndarray, t: np.ndarray, angle: np.nd
 
 
 def test_skinned_linear_slerp_and_translation(tmp_path: Path) -> None:
-    p, rest, w1 = _skinned_file(tmp_path)
+    p, rest, w1 = skinned_gltf(tmp_path)
     anim = read_animation(p, fps=8)
     t = np.arange(9) / 8
     slerp = Slerp([0, 1], Rotation.from_euler("z", [[0], [90]], degrees=True))
@@ -167,7 +98,7 @@ def test_skinned_linear_slerp_and_translation(tmp_path: Path) -> None:
 
 
 def test_skinned_cubicspline_with_zero_tangents_is_smoothstep(tmp_path: Path) -> None:
-    p, rest, w1 = _skinned_file(tmp_path, "STEP", "CUBICSPLINE")
+    p, rest, w1 = skinned_gltf(tmp_path, "STEP", "CUBICSPLINE")
     anim = read_animation(p, fps=4)
     t = np.arange(5) / 4
     lift = 3 * t**2 - 2 * t**3

@@ -7,15 +7,13 @@ Needs node and npm; the validator is installed once into a cache folder outside 
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 
 from codec.io import read_animation, write_animation
-from tests.fixtures_io import DATA, polygon_animation, triangle_animation
+from tests.fixtures_io import DATA, node_module, polygon_animation, triangle_animation
 
 VALIDATOR = "gltf-validator@2.0.0-dev.3.10"
 SCRIPT = """
@@ -34,21 +32,7 @@ const fs = require('fs');
 
 @pytest.fixture(scope="module")
 def validator() -> Path:
-    if shutil.which("node") is None or shutil.which("npm") is None:
-        pytest.skip("node/npm are not installed: cannot run the Khronos glTF validator")
-    cache = Path(os.environ.get("MESHWAVE_NODE_CACHE", Path.home() / ".cache" / "meshwave-node"))
-    module = cache / "node_modules" / "gltf-validator"
-    if not (module / "package.json").exists():
-        cache.mkdir(parents=True, exist_ok=True)
-        try:
-            r = subprocess.run(["npm", "install", "--no-audit", "--no-fund", "--prefix",
-                                str(cache), VALIDATOR], capture_output=True, text=True,
-                               timeout=180)
-        except subprocess.TimeoutExpired:
-            pytest.skip("npm install gltf-validator timed out (no registry access?)")
-        if r.returncode != 0 or not (module / "package.json").exists():
-            pytest.skip(f"npm install gltf-validator failed: {r.stderr.strip()[-300:]}")
-    return module
+    return node_module(VALIDATOR, "gltf-validator")
 
 
 def _validate(module: Path, files: list[Path], tmp_path: Path) -> list[dict]:
