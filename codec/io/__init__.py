@@ -1,6 +1,19 @@
-"""Readers and writers for the animation files people have (OBJ sequences, .npz, glTF/GLB,
-PC2/MDD point caches). Every reader returns a `codec.Animation`; every error is an
-`InputError` naming the file and the problem."""
+"""Readers and writers for the animation files people have.
+
+Every reader returns a `codec.Animation` (positions `(T, V, 3)` float32, polygon faces, fps,
+optional static UVs in OBJ convention: v = 0 at the image bottom); every error is an
+`InputError` naming the file and what is wrong (frame, line, entry or byte offset if known).
+
+- `read_animation(path, *, fps=None, mesh=None, limits=None)`: a folder of OBJ frames, a .zip of
+  them, a single .obj, .npz, .gltf/.glb (morph, skinned and node animation baked per frame),
+  .pc2/.mdd (with `mesh` for the faces). Chosen by extension, then by sniffing the content.
+- `read_obj_frames(paths)`: several OBJ files (e.g. uploaded), natural order by file name.
+- `write_animation(anim, path)`: folder (no extension or trailing `/`), .zip, .npz, .glb,
+  .gltf, .pc2, .mdd, by extension. `convert(src, dst, ...)` reads then writes.
+- `Limits` / the `MAX_*` constants bound what untrusted input may make us read or allocate.
+
+OBJ sequences carry no frame rate: `fps` defaults to 30 unless given.
+"""
 
 from codec.io.limits import (
     DEFAULT_LIMITS,
