@@ -65,6 +65,24 @@ def test_upload_reports_bytes_and_wait_reports_progress(
     assert job == sorted(job)
 
 
+def test_upload_streams_big_files_in_chunks(server: Server, tmp_path: Path) -> None:
+    from service.client import Client
+
+    write_obj_frames(tmp_path, frames=3, n=60)  # ~3600 vertices: > 64 KiB per file
+    paths = frame_paths(tmp_path)
+    sizes = [p.stat().st_size for p in paths]
+    assert min(sizes) > 2 * 64 * 1024
+    sent: list[int] = []
+    with Client(server.url, api_key=API_KEY) as c:
+        up = c.upload(paths, levels=1, progress=lambda a, _b: sent.append(a))
+        st = c.wait(up.id, timeout=60)
+    steps = [b - a for a, b in zip([0, *sent], sent, strict=False) if b > a]
+    assert sent[-1] == sum(sizes)
+    assert len(steps) >= sum(-(-s // (64 * 1024)) for s in sizes)  # >= one read per 64 KiB
+    assert max(steps) <= 64 * 1024
+    assert st["vertices"] == 3600 and st["frames"] == 3
+
+
 def test_status_when_done(done: dict[str, Any]) -> None:
     st = done["status"]
     assert st["status"] == "done" and st["id"] == done["up"].id
