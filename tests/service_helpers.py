@@ -215,12 +215,15 @@ def real_sequence(name: str) -> list[Path]:
 
 
 def npz_upload(anim: Any, tmp: Path, name: str = "anim.npz") -> tuple[str, bytes]:
-    """`anim` written by the codec's .npz writer, as an upload part."""
-    from codec.io import write_animation
-
-    path = tmp / name
-    write_animation(anim, path)
-    return name, path.read_bytes()
+    """`anim` as an uncompressed .npz (`positions`, `faces`, `fps`), as an upload part."""
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        positions=np.asarray(anim.positions, dtype=np.float32),
+        faces=anim.faces.indices.reshape(-1, 3).astype(np.int64),
+        fps=np.array(anim.fps, dtype=np.float64),
+    )
+    return name, buf.getvalue()
 
 
 def job_row(srv: Server, anim_id: str) -> dict[str, Any]:

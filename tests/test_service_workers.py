@@ -16,6 +16,7 @@ import pytest
 from tests.service_helpers import (
     Server,
     grid_animation,
+    job_row,
     needs_codec,
     npz_upload,
     obj_frames,
@@ -28,7 +29,7 @@ from tests.service_helpers import (
 )
 
 pytestmark = needs_codec
-LIMIT_S = 2.5
+LIMIT_S = 6.0  # far above the small jobs (< 1 s), far below the slow one (> 30 s)
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +52,8 @@ def client(srv: Server) -> Iterator[httpx.Client]:
 
 @pytest.fixture(scope="module")
 def slow(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, bytes]:
-    """An animation that takes several seconds to encode (3600 vertices x 64 frames)."""
-    return npz_upload(grid_animation(nx=60, ny=60, frames=64, seed=1),
+    """An animation that takes many seconds to encode (22500 vertices x 160 frames)."""
+    return npz_upload(grid_animation(nx=150, ny=150, frames=160, seed=1),
                       tmp_path_factory.mktemp("slow"))  # fmt: skip
 
 
@@ -77,8 +78,8 @@ def test_killed_worker_fails_job_and_service_goes_on(
     r = upload(client, [slow], kg=0.5, levels=3)
     assert r.status_code == 202, r.text
     aid = r.json()["id"]
-    pid, progress = wait_running(srv, client, aid, min_progress=0.1)
-    assert 0.1 <= progress < 1.0  # the worker reports progress mid-job
+    pid, progress = wait_running(srv, client, aid, min_progress=0.05)
+    assert 0.05 <= progress < 1.0  # the worker reports progress mid-job
     # per-key limit: one queued or running job at a time
     busy = upload(client, obj_frames(grid_animation(nx=3, ny=3, frames=2)))
     assert busy.status_code == 429 and "limit 1" in busy.json()["detail"]
@@ -100,7 +101,8 @@ def test_time_limit_stops_the_job(
     pid, _ = wait_running(srv, client, aid)
     st = wait_job(client, aid, timeout=30)
     assert st["status"] == "failed" and f"time limit of {LIMIT_S:g} s" in st["error"], st
-    assert st["finished_at"] - st["created_at"] < LIMIT_S + 3
+    row = job_row(srv, aid)
+    assert LIMIT_S <= row["finished_at"] - row["started_at"] < LIMIT_S + 3
     assert wait_gone(pid) and not pid_alive(pid)
     leftovers = [p.name for p in (srv.data_dir / "blobs" / ".tmp").iterdir()]
     assert leftovers == []
