@@ -185,7 +185,7 @@ def test_nan_in_a_later_frame_names_frame_and_line(tmp_path: Path) -> None:
     text = (tmp_path / "3.obj").read_bytes().split(b"\n")
     text[4] = b"v 0 nan 0"
     (tmp_path / "3.obj").write_bytes(b"\n".join(text))
-    with pytest.raises(InputError, match=r"3\.obj: line 5: non-finite"):
+    with pytest.raises(InputError, match=r"3\.obj \(frame 2\): line 5: non-finite"):
         read_animation(tmp_path)
 
 

@@ -70,7 +70,7 @@ def read_obj_stream(
     for t, (frame_name, load) in enumerate(frames):
         data = load()
         if first is None:
-            first = parse_obj(data, frame_name)
+            first = parse_obj(data, f"{frame_name} (frame 0)" if count > 1 else frame_name)
             first_name = frame_name
             nbytes = count * first.positions.shape[0] * 12
             if nbytes > limits.max_position_bytes:
@@ -80,7 +80,8 @@ def read_obj_stream(
             positions[0] = first.positions
             continue
         assert positions is not None
-        mesh = parse_obj(data, frame_name, want_uvs=False, same_faces_as=first.face_block)
+        mesh = parse_obj(data, f"{frame_name} (frame {t})", want_uvs=False,
+                         same_faces_as=first.face_block)
         if len(mesh.positions) != positions.shape[1]:
             raise InputError(
                 f"{frame_name}: frame {t} has {len(mesh.positions)} vertices, "
