@@ -433,3 +433,26 @@ def test_two_mesh_nodes_rigid_animation_uvs_and_node_weights(tmp_path: Path) -> 
         np.testing.assert_allclose(anim.positions[k, 4:], QUAD + D0 + [0, 0, z], atol=1e-6)
     assert anim.faces.triangulate().tolist()[2:] == [[4, 5, 6], [4, 6, 7]]
     np.testing.assert_allclose(anim.uvs[:4], [[0, 1], [1, 1], [1, 0.75], [0, 0]])
+
+
+def test_gltf_with_external_buffer_and_unsafe_uri(tmp_path: Path) -> None:
+    import json
+
+    p = morph_gltf(tmp_path, "LINEAR")
+    doc = load_gltf(p).gltf
+    blob = load_gltf(p).glb_bin
+    assert blob is not None
+    (tmp_path / "data.bin").write_bytes(blob)
+    doc["buffers"][0]["uri"] = "data.bin"
+    (tmp_path / "ext.gltf").write_text(json.dumps(doc))
+    np.testing.assert_allclose(read_animation(tmp_path / "ext.gltf").positions,
+                               read_animation(p).positions)
+    for uri in ("../data.bin", "/etc/passwd", "C:/x.bin"):
+        doc["buffers"][0]["uri"] = uri
+        (tmp_path / "bad.gltf").write_text(json.dumps(doc))
+        with pytest.raises(InputError, match="not a plain relative file"):
+            read_animation(tmp_path / "bad.gltf")
+    doc["buffers"][0]["uri"] = "missing.bin"
+    (tmp_path / "bad.gltf").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="cannot be read"):
+        read_animation(tmp_path / "bad.gltf")
