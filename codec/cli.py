@@ -36,11 +36,10 @@ def _progress_bar(desc: str, quiet: bool) -> tuple[Callable[[float], None], Call
 
 
 def _cmd_encode(args: argparse.Namespace) -> int:
-    from codec.coder import encode
+    from codec.coder import decode, encode
     from codec.container import read_stream_info
     from codec.io import read_animation
     from codec.metrics import bpvf, kg_error
-    from codec.coder import decode
 
     anim = read_animation(args.input, fps=args.fps, mesh=args.mesh)
     update, close = _progress_bar("encode", args.quiet)

@@ -17,8 +17,15 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from codec.errors import FormatError
-from codec.format import MAGIC, SCHEME_NAMES, VERSION_MAJOR, VERSION_MINOR, ChunkType, Scheme
-from codec.format import SpatialMode
+from codec.format import (
+    MAGIC,
+    SCHEME_NAMES,
+    VERSION_MAJOR,
+    VERSION_MINOR,
+    ChunkType,
+    Scheme,
+    SpatialMode,
+)
 from codec.lifting import effective_levels, subband_lengths
 
 FILE_HEADER = struct.Struct("<4sBBH")
