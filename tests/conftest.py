@@ -8,8 +8,12 @@ skip with the reason when the folder is absent.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -133,6 +137,71 @@ def permuted(anim: Animation, seed: int = 0) -> Animation:
     pos[:, perm] = anim.positions
     faces = Faces(perm[anim.faces.indices], anim.faces.sizes.copy())
     return Animation(pos, faces, fps=anim.fps, name=anim.name + "-permuted")
+
+
+# ------------------------------------------------------------------------------ isolation
+
+
+@dataclass
+class Isolated:
+    """What `run_isolated` saw: `kind` is "returned", "raised", "timeout" or "crashed"."""
+
+    kind: str
+    value: Any = None  # the return value, or the exception's type name
+    message: str = ""
+    seconds: float = float("nan")  # wall time of the call inside the child
+
+
+def _vm_bytes() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmSize:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def _child(conn: Any, fn: Callable[[], Any], extra_memory: int) -> None:
+    import resource
+    import time
+
+    limit = _vm_bytes() + extra_memory
+    resource.setrlimit(resource.RLIMIT_AS, (limit, resource.getrlimit(resource.RLIMIT_AS)[1]))
+    t0 = time.perf_counter()
+    try:
+        value = fn()
+        conn.send(Isolated("returned", value, "", time.perf_counter() - t0))
+    except BaseException as exc:  # report every failure, the parent judges it
+        conn.send(Isolated("raised", type(exc).__name__, str(exc), time.perf_counter() - t0))
+    conn.close()
+
+
+def run_isolated(
+    fn: Callable[[], Any], *, timeout: float = 2.0, extra_memory: int = 1 << 30
+) -> Isolated:
+    """Run `fn()` in a forked child limited to `extra_memory` more address space and killed
+    after `timeout` seconds: a runaway allocation or a hang in the code under test then
+    fails one test instead of exhausting the shared machine or blocking the run.
+    `fn` must return something picklable."""
+    ctx = mp.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(send, fn, extra_memory), daemon=True)
+    proc.start()
+    send.close()
+    try:
+        if recv.poll(timeout):
+            try:
+                return recv.recv()
+            except EOFError:
+                pass
+        else:
+            return Isolated("timeout", None, f"still running after {timeout} s", timeout)
+        proc.join(5)
+        return Isolated("crashed", proc.exitcode, f"child died with exit code {proc.exitcode}")
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join(5)
+        recv.close()
 
 
 # ------------------------------------------------------------------------------ fixtures
