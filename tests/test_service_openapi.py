@@ -116,6 +116,7 @@ CHECKS = [
 @settings(
     max_examples=12,
     deadline=None,
+    derandomize=True,
     phases=[Phase.explicit, Phase.generate],
     suppress_health_check=list(HealthCheck),
 )

@@ -6,6 +6,7 @@ import secrets
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
+from starlette.requests import ClientDisconnect
 
 from service import problems
 from service.deps import AnimationId, KeyDep, ReadableDep, Services, ServicesDep
@@ -75,13 +76,16 @@ async def create_animation(
     settings = services.settings
     _check_capacity(services, principal.owner)
     _, cap = settings.limits_for(principal.owner)
-    up = await receive_multipart(
-        request,
-        services.blobs.scratch_dir(),
-        cap,
-        settings.max_upload_files,
-        settings.max_unpacked_bytes,
-    )
+    try:
+        up = await receive_multipart(
+            request,
+            services.blobs.scratch_dir(),
+            cap,
+            settings.max_upload_files,
+            settings.max_unpacked_bytes,
+        )
+    except ClientDisconnect:
+        raise ProblemError(400, "the client disconnected during the upload") from None
     anim_id = secrets.token_urlsafe(12)
     try:
         _check_capacity(services, principal.owner)
