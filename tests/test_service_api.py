@@ -20,6 +20,7 @@ from tests.service_helpers import (
     Server,
     grid_animation,
     needs_codec,
+    npz_upload,
     obj_frames,
     real_sequence,
     running_server,
@@ -456,3 +457,27 @@ def test_real_walking_cat(client: httpx.Client) -> None:
     kg = kg_error(original.positions, decode(prefix).positions)
     assert kg == pytest.approx(st["kg"], rel=1e-6)
     assert kg < 2.0
+
+
+@needs_codec
+def test_every_upload_format_encodes(client: httpx.Client, tmp_path: Path) -> None:
+    from codec.io import write_animation
+
+    anim = grid_animation(nx=5, ny=6, frames=7, seed=9)
+    write_animation(anim, tmp_path / "a.glb")
+    write_animation(anim, tmp_path / "a.pc2")
+    frames = obj_frames(anim)
+    uploads = {
+        "glb": upload(client, [("a.glb", (tmp_path / "a.glb").read_bytes())], levels=2),
+        "zip": upload(client, [("frames.zip", zip_bytes(frames))], levels=2, fps=12),
+        "pc2": upload(client, [("a.pc2", (tmp_path / "a.pc2").read_bytes())],
+                      mesh=frames[0], levels=2),
+        "npz": upload(client, [npz_upload(anim, tmp_path)], levels=2),
+    }  # fmt: skip
+    for fmt, r in uploads.items():
+        assert r.status_code == 202, (fmt, r.text)
+    for fmt, r in uploads.items():
+        st = wait_job(client, r.json()["id"])
+        assert st["status"] == "done", (fmt, st)
+        assert (st["vertices"], st["faces"], st["frames"]) == (30, anim.faces.count, 7), fmt
+    assert wait_job(client, uploads["zip"].json()["id"])["fps"] == pytest.approx(12.0)
