@@ -141,6 +141,8 @@ def test_fast_parser_matches_line_parser(case) -> None:
         (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 x\n", "line 4: bad vertex index"),
         (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "line 4: vertex index 0 out of range"),
         (b"\x00\x01binary", "not a text OBJ"),
+        (b"v 0 0 1e39\n", "line 1: vertex coordinate beyond the float32 range"),
+        (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 1e300 0\nf 1/1 2/1 3/1\n", "line 4: texture"),
     ],
 )
 def test_bad_obj_names_file_and_line(text: bytes, needle: str) -> None:

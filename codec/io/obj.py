@@ -36,6 +36,7 @@ class ObjMesh:
 
 
 _CONTINUATION = re.compile(rb"\\\r?\n")
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def _normalise(data: bytes) -> bytes:
@@ -101,8 +102,7 @@ def parse_obj(
     face_block = _gather(data, starts, ends, kinds[2])
     try:
         pos = _fast_vertices(_gather(data, starts, ends, kinds[0]), n_v)
-        bad = ~np.isfinite(pos)
-        if bad.any():
+        if not (np.abs(pos) <= FLOAT32_MAX).all():  # NaN, inf or beyond float32
             raise ValueError
         if same_faces_as is not None and face_block == same_faces_as:
             faces = Faces(np.zeros(0, np.int64), np.zeros(0, np.int64))
@@ -113,6 +113,8 @@ def parse_obj(
         if want_uvs and uv_idx is not None:
             uvs = _fast_uvs(_gather(data, starts, ends, kinds[1]), n_vt)
             if len(uv_idx) and (uv_idx.min() < 0 or uv_idx.max() >= len(uvs)):
+                raise ValueError
+            if not (np.abs(uvs) <= FLOAT32_MAX).all():
                 raise ValueError
         if not want_uvs:
             uv_idx = None
@@ -231,6 +233,8 @@ def _slow_parse(lines: list[bytes], source: str, *, want_uvs: bool, face_block: 
                 raise InputError(f"{where}: bad vertex coordinate in {line[:80]!r}") from None
             if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
                 raise InputError(f"{where}: non-finite vertex coordinate (NaN or inf)")
+            if max(abs(x), abs(y), abs(z)) > FLOAT32_MAX:
+                raise InputError(f"{where}: vertex coordinate beyond the float32 range")
             pos.append((x, y, z))
         elif key == b"vt":
             try:
@@ -238,6 +242,8 @@ def _slow_parse(lines: list[bytes], source: str, *, want_uvs: bool, face_block: 
                 v = float(toks[2]) if len(toks) > 2 else 0.0
             except ValueError:
                 raise InputError(f"{where}: bad texture coordinate in {line[:80]!r}") from None
+            if not abs(u) <= FLOAT32_MAX or not abs(v) <= FLOAT32_MAX:
+                raise InputError(f"{where}: texture coordinate is not finite in float32")
             uvs.append((u, v))
         elif key == b"f":
             corners = toks[1:]

@@ -1,0 +1,74 @@
+"""Mutated files (truncated, bit-flipped, overwritten, spliced) give an InputError or a valid
+animation: never another exception, a warning, a hang or a huge allocation."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from codec.errors import InputError
+from codec.io import Limits, read_animation, write_animation
+from tests.fixtures_io import morph_gltf, polygon_animation, skinned_gltf
+
+CASES_PER_FORMAT = 60
+LIMITS = Limits(max_file_bytes=1 << 24, max_position_bytes=1 << 26, max_frames=10_000,
+                max_uncompressed_bytes=1 << 24, max_json_bytes=1 << 20)
+SPLICES = [b"0", b"9", b"-", b"e", b'"', b"{", b"nan", b"9999999999", b"\xff\xff\xff\x7f", b"/"]
+
+
+def _sources(d: Path) -> dict[str, tuple[str, bytes]]:
+    anim = polygon_animation(frames=4)
+    out = {}
+    for ext in ("glb", "gltf", "zip", "npz", "pc2", "mdd"):
+        write_animation(anim, d / f"src.{ext}")
+        out[ext] = (ext, (d / f"src.{ext}").read_bytes())
+    out["morph"] = ("glb", morph_gltf(d, "CUBICSPLINE").read_bytes())
+    out["skin"] = ("glb", skinned_gltf(d)[0].read_bytes())
+    write_animation(anim, d / "frames")
+    out["obj"] = ("obj", sorted((d / "frames").iterdir())[0].read_bytes())
+    return out
+
+
+def _mutate(data: bytes, rng: np.random.Generator) -> bytes:
+    b = bytearray(data)
+    kind = int(rng.integers(4))
+    if kind == 0:
+        return bytes(b[: int(rng.integers(len(b)))])
+    if kind == 1:
+        for _ in range(int(rng.integers(1, 8))):
+            b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+    elif kind == 2:
+        at, n = int(rng.integers(len(b))), int(rng.integers(1, 16))
+        b[at : at + n] = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+    else:
+        at = int(rng.integers(len(b)))
+        b[at:at] = SPLICES[int(rng.integers(len(SPLICES)))]
+    return bytes(b)
+
+
+@pytest.mark.parametrize("fmt", ["glb", "gltf", "zip", "npz", "pc2", "mdd", "morph", "skin",
+                                 "obj"])
+def test_mutated_files_fail_cleanly(tmp_path: Path, fmt: str) -> None:
+    ext, data = _sources(tmp_path)[fmt]
+    mesh = tmp_path / "mesh.npz"
+    write_animation(polygon_animation(frames=1), mesh)
+    rng = np.random.default_rng(sum(map(ord, fmt)))
+    outcomes = {"ok": 0, "error": 0}
+    for _ in range(CASES_PER_FORMAT):
+        p = tmp_path / f"case.{ext}"
+        p.write_bytes(_mutate(data, rng))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            try:
+                anim = read_animation(p, mesh=mesh if ext in ("pc2", "mdd") else None,
+                                      limits=LIMITS)
+            except InputError as e:
+                assert str(e)  # a message naming the problem
+                outcomes["error"] += 1
+                continue
+        anim.validate()
+        outcomes["ok"] += 1
+    assert outcomes["error"] > 0  # the mutations do reach the checks
