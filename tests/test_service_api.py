@@ -481,3 +481,15 @@ def test_every_upload_format_encodes(client: httpx.Client, tmp_path: Path) -> No
         assert st["status"] == "done", (fmt, st)
         assert (st["vertices"], st["faces"], st["frames"]) == (30, anim.faces.count, 7), fmt
     assert wait_job(client, uploads["zip"].json()["id"])["fps"] == pytest.approx(12.0)
+
+
+@needs_codec
+def test_open_server_on_loopback(tmp_path: Path) -> None:
+    """No key configured: no authentication, loopback only, and the log says so."""
+    with running_server(tmp_path / "data") as open_srv, open_srv.client(key=None) as c:
+        assert "running OPEN" in open_srv.log() and "loopback" in open_srv.log()
+        assert c.get("/readyz").json()["open_mode"] is True
+        r = upload(c, obj_frames(grid_animation(nx=3, ny=4, frames=3)), levels=1)
+        assert r.status_code == 202 and r.json()["read_token"]
+        assert wait_job(c, r.json()["id"])["status"] == "done"
+        assert c.get("/v1/animations").json()["count"] == 1
