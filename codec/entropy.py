@@ -43,14 +43,37 @@ same vertex and coordinate in the previous (coarser) chunk."""
 
 ACTIVITY_CLASSES = len(ACTIVITY_THRESHOLDS) + 1
 
-MODELS = 3 * CONTEXTS * ACTIVITY_CLASSES
-
-PRIOR = np.array(
-    [max(1, 32 >> abs(s)) for s in range(-MAX_SYMBOL, MAX_SYMBOL + 1)] + [1], dtype=np.int64
-)
-"""Initial counts of every model; each coded symbol then adds COUNT_STEP to its own."""
+MODELS = CONTEXTS * ACTIVITY_CLASSES
+"""Models per chunk: (activity class, neighbour context); the coordinates share them."""
 
 COUNT_STEP = 64
+"""Each coded symbol adds COUNT_STEP to its model's count."""
+
+PRIOR_DECAY = np.array(
+    [128, 23, 40, 78, 104, 132, 161, 184, 203, 217, 229, 238, 245, 250], dtype=np.int64
+)
+"""Per neighbour context, the prior's ratio between the counts of |r| and |r| + 1, in 1/256."""
+
+PRIOR_WEIGHT = 8 * COUNT_STEP
+"""Total prior count of a model (worth 8 coded symbols)."""
+
+
+def _prior_table() -> np.ndarray:
+    """`(CONTEXTS, ALPHABET)` int64 prior counts: two-sided geometric shapes, integers only."""
+    out = np.zeros((CONTEXTS, ALPHABET), dtype=np.int64)
+    for ctx, num in enumerate(PRIOR_DECAY.tolist()):
+        mag = [1 << 20]
+        for _ in range(MAX_SYMBOL + 1):
+            mag.append(mag[-1] * num // 256)
+        shape = [mag[abs(s)] for s in range(-MAX_SYMBOL, MAX_SYMBOL + 1)]
+        shape.append(mag[MAX_SYMBOL + 1] * 256 // (256 - num))  # the escape's tail mass
+        total = sum(shape)
+        out[ctx] = [max(1, x * PRIOR_WEIGHT // total) for x in shape]
+    return out
+
+
+PRIOR = _prior_table()
+"""Initial counts of the models of each neighbour context."""
 
 PRECISION = 24
 """Probabilities are integers summing to 2^PRECISION (constriction's range coder precision)."""
@@ -85,6 +108,11 @@ def parent_activity(previous: np.ndarray | None, n_rows: int) -> np.ndarray:
     return np.searchsorted(ACTIVITY_THRESHOLDS, level, side="right").astype(np.int64)
 
 
+def initial_counts(n_chunks: int) -> np.ndarray:
+    """`(n_chunks * MODELS, ALPHABET)` int64 starting counts of every model."""
+    return PRIOR[np.arange(n_chunks * MODELS) % CONTEXTS]
+
+
 def probability_tables(counts: np.ndarray) -> np.ndarray:
     """Exact integer probabilities q (each >= 1, rows summing to 2^24) from `(M, A)` counts.
 
@@ -102,10 +130,9 @@ def probability_tables(counts: np.ndarray) -> np.ndarray:
 
 
 def _model_ids(ctx: np.ndarray, activity: np.ndarray) -> np.ndarray:
-    """Model of each symbol: (coordinate, activity class, neighbour context)."""
+    """Model of each symbol: activity class of its vertex and coordinate, neighbour context."""
     coord = np.arange(ctx.shape[1]) % 3
-    act = activity[:, coord]  # (rows, C)
-    return (coord[None, :] * ACTIVITY_CLASSES + act) * CONTEXTS + ctx
+    return activity[:, coord] * CONTEXTS + ctx
 
 
 def _rows(counts: np.ndarray, models: np.ndarray) -> np.ndarray:
@@ -228,7 +255,7 @@ def encode_chunks(
         axis=1,
     )
     n_chunks = len(residuals)
-    counts = np.tile(PRIOR, (n_chunks * MODELS, 1))
+    counts = initial_counts(n_chunks)
     encoders = [constriction.stream.queue.RangeEncoder() for _ in residuals]
     escapes: list[list[np.ndarray]] = [[] for _ in residuals]
     ls = st.layer_start
@@ -272,7 +299,7 @@ def decode_chunks(
     r_all = np.zeros((n_rows, offs[-1]), dtype=np.int64)
     a_all = np.zeros((n_rows, offs[-1]), dtype=np.int64)
     act0 = parent_activity(None, n_rows) if activity is None else activity
-    counts = np.tile(PRIOR, (n_chunks * MODELS, 1))
+    counts = initial_counts(n_chunks)
     decoders = [constriction.stream.queue.RangeDecoder(w) for w, _ in unpacked]
     escapes = [_EscapeReader(e, w) for (_, e), w in zip(unpacked, names, strict=True)]
     ls = st.layer_start
