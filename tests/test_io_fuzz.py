@@ -72,3 +72,58 @@ def test_mutated_files_fail_cleanly(tmp_path: Path, fmt: str) -> None:
         anim.validate()
         outcomes["ok"] += 1
     assert outcomes["error"] > 0  # the mutations do reach the checks
+
+
+VALUES = [0, 1, -1, 3, 2**31, 2**40, 10**30, -2**63, 0.5, float("nan"), None, True, "x",
+          "SCALAR", "VEC4", "MAT4", [], {}, [0], {"a": 1}, 5126, 5121, "CUBICSPLINE", "STEP",
+          "weights", "rotation", [1, 2, 3], [0, 0, 0, 0]]
+
+
+def _json_paths(o, prefix=()):
+    yield prefix
+    if isinstance(o, dict):
+        for k, v in o.items():
+            yield from _json_paths(v, (*prefix, k))
+    elif isinstance(o, list):
+        for i, v in enumerate(o):
+            yield from _json_paths(v, (*prefix, i))
+
+
+@pytest.mark.parametrize("kind", ["written", "morph", "skin"])
+def test_gltf_json_with_wrong_values_fails_cleanly(tmp_path: Path, kind: str) -> None:
+    import copy
+    import json
+    import random
+
+    from codec.io.gltf_container import load_gltf
+    from tests.fixtures_io import GltfFixture
+
+    if kind == "written":
+        write_animation(polygon_animation(frames=4), tmp_path / "src.glb")
+        src = tmp_path / "src.glb"
+    else:
+        src = morph_gltf(tmp_path, "LINEAR") if kind == "morph" else skinned_gltf(tmp_path)[0]
+    base = load_gltf(src)
+    paths = [p for p in _json_paths(base.gltf) if p and p[0] != "buffers"]
+    rnd = random.Random(kind)
+    for _ in range(CASES_PER_FORMAT):
+        doc = copy.deepcopy(base.gltf)
+        for _ in range(rnd.randint(1, 3)):
+            path = rnd.choice(paths)
+            node = doc
+            try:
+                for k in path[:-1]:
+                    node = node[k]
+                node[path[-1]] = rnd.choice(VALUES)
+            except (KeyError, IndexError, TypeError):
+                pass
+        g = GltfFixture()
+        g.bin = bytearray(base.glb_bin or b"")
+        g.doc = {k: v for k, v in json.loads(json.dumps(doc)).items() if k != "buffers"}
+        (tmp_path / "case.glb").write_bytes(g.glb())
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            try:
+                read_animation(tmp_path / "case.glb", limits=LIMITS).validate()
+            except InputError as e:
+                assert "case.glb" in str(e)

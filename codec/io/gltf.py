@@ -294,7 +294,20 @@ def read_gltf(
     path: str | Path, *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS,
     animation: int = 0,
 ) -> Animation:
-    """Bake a glTF/GLB scene's animation `animation` to `(T, V, 3)` float32 world positions."""
+    """Bake a glTF/GLB scene's animation `animation` to `(T, V, 3)` float32 world positions.
+
+    Structural problems get specific messages; any other type confusion in the JSON (a list
+    where a number belongs, ...) is still reported as an InputError naming the file.
+    """
+    try:
+        return _read_gltf(path, fps, limits, animation)
+    except (TypeError, AttributeError, KeyError, IndexError, ValueError) as e:
+        raise InputError(f"{path}: malformed glTF ({type(e).__name__}: {str(e)[:200]})") \
+            from None
+
+
+def _read_gltf(path: str | Path, fps: float | None, limits: Limits,
+               animation: int) -> Animation:
     doc = load_gltf(path, limits)
     src = doc.source
     _check_required_extensions(doc)

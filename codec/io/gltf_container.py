@@ -198,11 +198,11 @@ class GltfDocument:
         a = self.item("accessors", index)
         where = f"accessors[{index}]"
         ctype = a.get("componentType")
-        if ctype not in COMPONENT_DTYPES:
+        if not isinstance(ctype, int) or ctype not in COMPONENT_DTYPES:
             raise InputError(f"{self.source}: {where} has unknown componentType {ctype!r}")
         dtype = COMPONENT_DTYPES[ctype]
         atype = a.get("type")
-        if atype not in TYPE_SIZES:
+        if not isinstance(atype, str) or atype not in TYPE_SIZES:
             raise InputError(f"{self.source}: {where} has unknown type {atype!r}")
         ncomp = TYPE_SIZES[atype]
         if atype in ("MAT2", "MAT3") and dtype.itemsize < 4:
@@ -253,7 +253,7 @@ class GltfDocument:
         if not isinstance(ind, dict) or not isinstance(val, dict):
             raise InputError(f"{self.source}: {where}.sparse needs indices and values")
         itype = ind.get("componentType")
-        if itype not in (5121, 5123, 5125):
+        if not isinstance(itype, int) or itype not in (5121, 5123, 5125):
             raise InputError(f"{self.source}: {where}.sparse.indices componentType {itype!r}")
         idx = self._packed(ind, COMPONENT_DTYPES[itype], n, 1, f"{where}.sparse.indices")
         vals = self._packed(val, out.dtype, n, out.shape[1], f"{where}.sparse.values")
