@@ -37,7 +37,7 @@ CONTEXT_THRESHOLDS = np.array([1, 5, 9, 13, 21, 33, 49, 73, 105, 161, 257, 481],
 CONTEXTS = len(CONTEXT_THRESHOLDS) + 2
 """Context 0 is for symbols without any term to look at."""
 
-ACTIVITY_THRESHOLDS = np.array([4, 16, 48], dtype=np.int64)
+ACTIVITY_THRESHOLDS = np.array([2, 6, 16, 40, 96], dtype=np.int64)
 """Parent activity class: number of thresholds <= floor(16 * sum_fields |r| / fields) of the
 same vertex and coordinate in the previous (coarser) chunk."""
 
