@@ -11,6 +11,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from codec.allocation import (
     temporal_residuals,
     temporal_unresiduals,
 )
-from codec.animation import Animation
+from codec.animation import Animation, Faces
 from codec.connectivity import decode_connectivity, encode_connectivity
 from codec.container import (
     StreamHeader,
@@ -394,6 +395,19 @@ def _fit_bytes(
     return best
 
 
+@lru_cache(maxsize=8)
+def _mesh_of(
+    payload: bytes, vertices: int, faces: int, corners: int, spatial: bool
+) -> tuple[Faces, Stencils]:
+    """Faces and prediction stencils of a connectivity payload (cached: a progressive client
+    decodes prefix after prefix of the same stream)."""
+    decoded = decode_connectivity(payload, vertices, faces, corners)
+    st = build_stencils(decoded, vertices, spatial=spatial)
+    for arr in (decoded.indices, decoded.sizes):
+        arr.flags.writeable = False  # shared between callers through the cache
+    return decoded, st
+
+
 def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -> Animation:
     """Decode a `.mwv` stream, or a prefix ending on a chunk boundary.
 
@@ -418,8 +432,9 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
             offset=len(data),
         )
     conn = info.chunks[1]
-    faces = decode_connectivity(conn.payload, h.vertices, h.faces, h.corners)
-    st = build_stencils(faces, h.vertices, spatial=h.spatial == SpatialMode.PARALLELOGRAM)
+    faces, st = _mesh_of(
+        conn.payload, h.vertices, h.faces, h.corners, h.spatial == SpatialMode.PARALLELOGRAM
+    )
     lf_len, detail_lens = subband_frame_counts(h)
     lf_chunk = info.chunks[2]
     lens = [lf_len, *detail_lens[:k]]
