@@ -1,0 +1,112 @@
+"""Golden streams: the encoder's exact output on fixed inputs, by format version.
+
+`tests/golden/v<major>.<minor>/<name>.mwv` holds the stream of each case of
+`tests/golden/make_golden.py` (small deterministic inputs from codec.sample.sample_animation and
+a tiny polygon patch, at a fixed KG or max error). The test re-encodes every case and demands
+the very same bytes, and decodes the stored files against the inputs.
+
+When the encoder's output changes on purpose, regenerate with ONE command and commit:
+
+    python tests/golden/make_golden.py
+
+Older version folders stay: the current decoder must still read every stream of the same
+major version.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from codec.coder import decode
+from codec.container import read_stream_info
+from codec.format import VERSION_MAJOR, VERSION_MINOR
+from codec.metrics import kg_error, max_error
+
+GOLDEN = Path(__file__).resolve().parent / "golden"
+CURRENT = GOLDEN / f"v{VERSION_MAJOR}.{VERSION_MINOR}"
+REGENERATE = "python tests/golden/make_golden.py"
+
+
+def _load_cases():
+    spec = importlib.util.spec_from_file_location("make_golden", GOLDEN / "make_golden.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+MAKE = _load_cases()
+CASES = MAKE.CASES
+
+
+def _stored(name: str) -> bytes:
+    path = CURRENT / f"{name}.mwv"
+    if not path.exists():
+        pytest.fail(f"{path} is missing: run `{REGENERATE}` and commit the result")
+    return path.read_bytes()
+
+
+def test_there_are_golden_cases():
+    assert 2 <= len(CASES) <= 5
+    assert CURRENT.is_dir(), f"no golden folder {CURRENT.name}: run `{REGENERATE}`"
+    assert sorted(p.stem for p in CURRENT.glob("*.mwv")) == sorted(CASES)
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_encoder_reproduces_golden_bytes(name):
+    stored = _stored(name)
+    fresh = MAKE.encode_case(CASES[name])
+    if fresh != stored:
+        first = next(
+            (i for i, (a, b) in enumerate(zip(fresh, stored, strict=False)) if a != b),
+            min(len(fresh), len(stored)),
+        )
+        pytest.fail(
+            f"{name}: the encoder now writes {len(fresh)} bytes, the golden stream has "
+            f"{len(stored)} (first difference at byte {first}). If the change is intended, "
+            f"run `{REGENERATE}` and commit the new streams."
+        )
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_golden_stream_decodes_within_its_target(name):
+    case = CASES[name]
+    src = case.animation()
+    data = _stored(name)
+    info = read_stream_info(data)
+    assert info.header.version == f"{VERSION_MAJOR}.{VERSION_MINOR}"
+    assert (info.header.frames, info.header.vertices) == (src.frames, src.vertices)
+    out = decode(data)
+    assert out.positions.shape == src.positions.shape
+    assert out.faces == src.faces
+    assert out.fps == src.fps
+    opts = case.options
+    if "max_error" in opts:
+        assert max_error(src.positions, out.positions) <= opts["max_error"]
+    if "kg" in opts:
+        err = kg_error(src.positions, out.positions)
+        assert 0.5 * opts["kg"] <= err <= opts["kg"]
+    if "scheme" in opts:
+        assert info.header.scheme == opts["scheme"]
+    for lv in info.levels:  # every streaming level of the stored file decodes
+        assert decode(data[: lv.offset + lv.length]).frames == lv.frames
+
+
+def _all_golden_files() -> list[Path]:
+    return sorted(GOLDEN.glob("v*/*.mwv"))
+
+
+@pytest.mark.parametrize("path", _all_golden_files(), ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_stored_version_still_decodes(path):
+    major, minor = (int(x) for x in path.parent.name[1:].split("."))
+    data = path.read_bytes()
+    if major != VERSION_MAJOR:
+        pytest.skip(f"{path.parent.name} is another major version")
+    assert minor <= VERSION_MINOR
+    assert read_stream_info(data).header.version == f"{major}.{minor}"
+    assert decode(data).frames == read_stream_info(data).header.frames
