@@ -456,3 +456,23 @@ def test_gltf_with_external_buffer_and_unsafe_uri(tmp_path: Path) -> None:
     (tmp_path / "bad.gltf").write_text(json.dumps(doc))
     with pytest.raises(InputError, match="cannot be read"):
         read_animation(tmp_path / "bad.gltf")
+
+
+def test_aliasing_and_zero_accessors_are_bounded(tmp_path: Path) -> None:
+    from codec.io import Limits
+
+    many_targets = _fixture_with(tmp_path, lambda g: g.doc["meshes"][0]["primitives"][0].update(
+        targets=[{"POSITION": 0}] * 5000))
+    with pytest.raises(InputError, match="morph targets exceeds the limit"):
+        read_animation(many_targets, limits=Limits(max_decoded_bytes=100_000))
+
+    def instances(g: GltfFixture) -> None:
+        g.doc["nodes"] = [{"mesh": 0} for _ in range(5000)]
+    with pytest.raises(InputError, match="positions exceeds the limit"):
+        read_animation(_fixture_with(tmp_path, instances), limits=Limits(max_decoded_bytes=100_000))
+
+    def zeros(g: GltfFixture) -> None:
+        g.doc["accessors"].append({"componentType": 5126, "count": 10**8, "type": "VEC3"})
+        g.doc["meshes"][0]["primitives"][0]["targets"] = [{"POSITION": 2}]
+    with pytest.raises(InputError, match="without a buffer view claims"):
+        read_animation(_fixture_with(tmp_path, zeros))

@@ -17,6 +17,7 @@ OBJ sequences carry no frame rate: `fps` defaults to 30 unless given.
 
 from codec.io.limits import (
     DEFAULT_LIMITS,
+    MAX_DECODED_BYTES,
     MAX_FILE_BYTES,
     MAX_FRAMES,
     MAX_GLTF_ITEMS,
@@ -31,6 +32,7 @@ from codec.io.registry import convert, output_format, read_animation, sniff_form
 
 __all__ = [
     "DEFAULT_LIMITS",
+    "MAX_DECODED_BYTES",
     "MAX_FILE_BYTES",
     "MAX_FRAMES",
     "MAX_GLTF_ITEMS",

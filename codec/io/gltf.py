@@ -191,7 +191,10 @@ def _read_primitive(doc: GltfDocument, node: int, mesh_i: int, p_i: int,
     if uvs is not None:
         uvs = uvs.astype(np.float32) if uvs.shape[1] == 2 else None
     targets = None
+    name = f"meshes[{mesh_i}].primitives[{p_i}]"
+    doc.charge(nv * 12, f"{name} positions")  # each instance gets its own copy
     if targets_json:
+        doc.charge(len(targets_json) * nv * 12, f"{name} morph targets")
         targets = np.zeros((len(targets_json), nv, 3), dtype=np.float32)
         for k, tg in enumerate(targets_json):
             if not isinstance(tg, dict):

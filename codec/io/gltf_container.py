@@ -33,6 +33,8 @@ COMPONENT_DTYPES: dict[int, np.dtype[Any]] = {
 }
 TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 MESHOPT_EXTENSIONS = ("EXT_meshopt_compression", "KHR_meshopt_compression")
+ZERO_ACCESSOR_MAX_BYTES = 256 * 1024**2
+"""Largest accessor without a buffer view (all zeros plus sparse values) we will allocate."""
 GLB_MAGIC = b"glTF"
 CHUNK_JSON = 0x4E4F534A
 CHUNK_BIN = 0x004E4942
@@ -56,6 +58,16 @@ class GltfDocument:
     _buffers: dict[int, bytes] = field(default_factory=dict)
     _views: dict[int, bytes] = field(default_factory=dict)
     _checked: dict[str, list[Any]] = field(default_factory=dict)
+    _accessors: dict[tuple[int, bool], np.ndarray] = field(default_factory=dict)
+    decoded_bytes: int = 0
+
+    def charge(self, nbytes: int, what: str) -> None:
+        """Count `nbytes` of decoded data against `Limits.max_decoded_bytes` (before
+        allocating it)."""
+        self.decoded_bytes += int(nbytes)
+        if self.decoded_bytes > self.limits.max_decoded_bytes:
+            raise InputError(f"{self.source}: decoding {what} exceeds the limit of "
+                             f"{self.limits.max_decoded_bytes} decoded bytes")
 
     def items(self, key: str) -> list[Any]:
         """The top-level array `key` (e.g. "nodes"), checked (once) to be a list of objects."""
@@ -194,8 +206,17 @@ class GltfDocument:
 
     def accessor(self, index: Any, *, normalize: bool = True) -> np.ndarray:
         """Accessor `index` as `(count, components)`: float32 for float or normalized data
-        (dequantized when `normalize`), else the integer type. Sparse values are applied."""
+        (dequantized when `normalize`), else the integer type. Sparse values are applied.
+        Results are cached (read-only); their size counts against `max_decoded_bytes`."""
         a = self.item("accessors", index)
+        key = (index, normalize)
+        if key not in self._accessors:
+            out = self._read_accessor(a, index, normalize)
+            out.flags.writeable = False
+            self._accessors[key] = out
+        return self._accessors[key]
+
+    def _read_accessor(self, a: dict[str, Any], index: int, normalize: bool) -> np.ndarray:
         where = f"accessors[{index}]"
         ctype = a.get("componentType")
         if not isinstance(ctype, int) or ctype not in COMPONENT_DTYPES:
@@ -212,6 +233,10 @@ class GltfDocument:
         elem = ncomp * dtype.itemsize
         if count * elem > self.limits.max_file_bytes:
             raise InputError(f"{self.source}: {where} claims {count} elements, over the limit")
+        self.charge(count * ncomp * 8, where)  # bound on the raw copy plus a float32 one
+        if "bufferView" not in a and count * elem > ZERO_ACCESSOR_MAX_BYTES:
+            raise InputError(f"{self.source}: {where} without a buffer view claims {count} "
+                             "elements, over the limit")
         if "bufferView" in a:
             data, view_off, view_len, stride = self.view(
                 _int(a["bufferView"], f"{where}.bufferView", self.source))

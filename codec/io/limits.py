@@ -19,6 +19,9 @@ MAX_FILE_BYTES = 4 * 1024**3
 MAX_GLTF_ITEMS = 100_000
 """Most entries any top-level glTF array (nodes, accessors, meshes, ...) may have."""
 
+MAX_DECODED_BYTES = 4 * 1024**3
+"""Most bytes a glTF's accessors (and morph-target arrays) may decode to, in total."""
+
 MAX_FRAMES = 200_000
 """Most frames a reader will produce (glTF sampling at a given fps, point-cache headers)."""
 
@@ -35,6 +38,7 @@ class Limits:
     max_json_bytes: int = MAX_JSON_BYTES
     max_file_bytes: int = MAX_FILE_BYTES
     max_gltf_items: int = MAX_GLTF_ITEMS
+    max_decoded_bytes: int = MAX_DECODED_BYTES
     max_frames: int = MAX_FRAMES
     max_position_bytes: int = MAX_POSITION_BYTES
 
