@@ -84,6 +84,12 @@ MAX_ESCAPE = 1 << 40
 _FAMILY = constriction.stream.model.Categorical(perfect=False)
 
 
+_CONTEXT_OF_LEVEL = 1 + np.searchsorted(
+    CONTEXT_THRESHOLDS, np.arange(int(CONTEXT_THRESHOLDS[-1]) + 1), side="right"
+)
+"""Lookup table level -> context (levels beyond the last threshold map to the last entry)."""
+
+
 def _contexts(abs_rows: np.ndarray, st: Stencils, i0: int, i1: int) -> np.ndarray:
     """Context of every symbol of rows i0..i1, from |residuals| of their term rows."""
     t0, t1 = int(st.term_ptr[i0]), int(st.term_ptr[i1])
@@ -94,7 +100,7 @@ def _contexts(abs_rows: np.ndarray, st: Stencils, i0: int, i1: int) -> np.ndarra
     total = csum[ptr[1:]] - csum[ptr[:-1]]
     cnt = np.diff(ptr)[:, None]
     level = (16 * total) // np.maximum(cnt, 1)
-    ctx = 1 + np.searchsorted(CONTEXT_THRESHOLDS, level, side="right")
+    ctx = _CONTEXT_OF_LEVEL[np.minimum(level, len(_CONTEXT_OF_LEVEL) - 1)]
     return np.where(cnt > 0, ctx, 0)
 
 
@@ -126,7 +132,7 @@ def probability_tables(counts: np.ndarray) -> np.ndarray:
     q = 1 + (counts * free) // total
     top = np.argmax(counts, axis=1)
     q[np.arange(len(q)), top] += (1 << PRECISION) - q.sum(axis=1)
-    return (q - 1).astype(np.float64)
+    return (q - 1).astype(np.float32)
 
 
 def _model_ids(ctx: np.ndarray, activity: np.ndarray) -> np.ndarray:
@@ -338,7 +344,7 @@ def decode_chunks(
             counts += COUNT_STEP * np.bincount(
                 all_keys, minlength=n_chunks * MODELS * ALPHABET
             ).reshape(n_chunks * MODELS, ALPHABET)
-            changed = np.unique(all_keys // ALPHABET)
+            changed = np.flatnonzero(np.bincount(all_keys // ALPHABET, minlength=len(probs)))
             probs[changed] = probability_tables(counts[changed])
     for e in escapes:
         e.finish()
