@@ -298,14 +298,26 @@ def run_load(
 # ---- time to first decoded frame -------------------------------------------------------------
 
 
+def forget_decoded_meshes() -> None:
+    """Drop the codec's in-process cache of decoded connectivity, so that each probe is a
+    first-time viewer (the cache only helps a client decoding prefix after prefix)."""
+    from codec import coder
+
+    cached = getattr(coder, "_mesh_of", None)
+    if cached is not None and hasattr(cached, "cache_clear"):
+        cached.cache_clear()
+
+
 def ttff(base: str, anim_id: str, key: str | None) -> tuple[float, float]:
     """(seconds to the LF bytes, seconds to the decoded LF animation) from the first request.
 
-    What `meshwave fetch --progressive` does, stopped after level 0: a fresh Client (new
-    connection), manifest and level 0 requested together, then the LF prefix decoded.
+    What `meshwave fetch --progressive` does, stopped after level 0, for a new viewer: a fresh
+    Client (new connection), cold decoder cache, manifest and level 0 requested together, then
+    the LF prefix decoded.
     """
     from service.client import Client, LevelTiming
 
+    forget_decoded_meshes()
     timings: list[LevelTiming] = []
     with Client(base, api_key=key) as c:
         c.fetch_progressive(anim_id, levels=0, timings=timings)
@@ -386,16 +398,25 @@ def main(argv: list[str] | None = None) -> int:
                 ],
             }
             print("sequence:", json.dumps(report["sequence"]))
-            t0 = time.perf_counter()
-            decode(levels[0], levels=0)
-            report["decode_lf_ms"] = (time.perf_counter() - t0) * 1e3
+            cold, warm = [], []
+            for _ in range(3):
+                forget_decoded_meshes()
+                t0 = time.perf_counter()
+                decode(levels[0], levels=0)
+                cold.append((time.perf_counter() - t0) * 1e3)
+                t0 = time.perf_counter()
+                decode(levels[0], levels=0)
+                warm.append((time.perf_counter() - t0) * 1e3)
+            report["decode_lf_ms"] = min(cold)
+            report["decode_lf_warm_ms"] = min(warm)
 
             un = ttff_summary([ttff(base, up.id, API_KEY) for _ in range(args.probes)])
             report["ttff_unloaded_ms"] = un
             print(
                 f"time to first decoded LF frame, unloaded: p50 {un['p50']:.1f} ms, "
                 f"p99 {un['p99']:.1f} ms (LF bytes in hand at p50 {un['bytes_p50']:.1f} ms; "
-                f"decode alone {report['decode_lf_ms']:.1f} ms)"
+                f"LF decode alone {report['decode_lf_ms']:.1f} ms cold, "
+                f"{report['decode_lf_warm_ms']:.1f} ms with the connectivity cached)"
             )
 
             paths = [f"/v1/animations/{up.id}/manifest"]
@@ -459,7 +480,8 @@ def print_report(r: dict[str, Any], clients: int) -> None:
         )
     print("(LF = manifest + level 0 per round; cpu = CPU ms per request, server / load generator)")
     print()
-    print("time to first decoded LF frame (fresh connection: manifest + level 0 + decode)")
+    print("time to first decoded LF frame, new viewer (fresh connection, cold decoder cache:"
+          " manifest + level 0 + decode)")  # fmt: skip
     print(f"{'':<34}{'n':>5}{'bytes p50':>11}{'bytes p99':>11}{'decoded p50':>13}"
           f"{'decoded p99':>13}")  # fmt: skip
     for name, key in (("unloaded", "ttff_unloaded_ms"), (f"under {clients}-client load",
