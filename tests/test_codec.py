@@ -140,12 +140,12 @@ def test_kg_target_met_at_float32_precision(tube16):
         assert err <= target, f"kg={target}: decoded KG {err}"
 
 
-def test_default_target_is_a_kg_target(tube_odd):
+def test_default_target_is_a_kg_target(tube_t2):
     from codec.coder import DEFAULT_KG
 
-    data = encode(tube_odd)
-    assert data == _encode_cached("tube17", tube_odd, kg=DEFAULT_KG)
-    assert kg_error(tube_odd.positions, decode(data).positions) <= DEFAULT_KG
+    data = encode(tube_t2)
+    assert data == encode(tube_t2, kg=DEFAULT_KG)
+    assert kg_error(tube_t2.positions, decode(data).positions) <= DEFAULT_KG
 
 
 # ------------------------------------------------------------------------------ rate target
@@ -175,7 +175,7 @@ BPVF_CASES = [
 def test_bpvf_target_within_two_percent(name, make, target):
     anim = make()
     assert _reachable(anim, target)
-    data = encode(anim, bpvf=target)
+    data = _encode_cached(name, anim, bpvf=target)
     rate = bpvf(len(data), anim.frames, anim.vertices)
     assert abs(rate - target) <= 0.02 * target, f"{name}: {rate:.4f} bpvf for target {target}"
     _check_same_structure(anim, decode(data))
@@ -193,7 +193,10 @@ def test_bpvf_target_on_real_sequence(real_sequence):
 
 def test_higher_bpvf_gives_lower_error():
     anim = tube(40)
-    errs = [kg_error(anim.positions, decode(encode(anim, bpvf=b)).positions) for b in (3.0, 7.0)]
+    errs = [
+        kg_error(anim.positions, decode(_encode_cached("tube40", anim, bpvf=b)).positions)
+        for b in (3.0, 7.0)
+    ]
     assert errs[1] < errs[0]
 
 
@@ -411,7 +414,17 @@ def test_float64_input_and_odd_fps():
 
 def test_encoding_is_deterministic(poly_anim):
     for kw in ({"kg": 1.0}, {"max_error": 1e-3}, {"kg": 1.0, "spatial": False}):
-        assert encode(poly_anim, **kw) == encode(poly_anim, **kw)
+        assert encode(polygon_animation(), **kw) == _encode_cached("polygons", poly_anim, **kw)
+
+
+@pytest.mark.parametrize("target", [{"kg": 1.0}, {"bpvf": 8.0}, {"max_error": 1e-2}])
+def test_progress_reports_climb_to_one(tube_t2, target):
+    seen: list[float] = []
+    encode(tube_t2, progress=seen.append, **target)
+    assert seen, "no progress reported"
+    assert all(0.0 <= f <= 1.0 for f in seen)
+    assert seen == sorted(seen)
+    assert seen[-1] == 1.0
 
 
 def test_bad_arguments_raise_value_error(tube_t2):

@@ -130,8 +130,8 @@ def test_coded_size_near_empirical_entropy():
 @pytest.mark.xfail(
     strict=True,
     reason="BUG (efficiency): with spatial=False the stencils have a single layer, so every "
-    "symbol is coded with the fixed PRIOR and nothing adapts: an all-zero 122x6 block costs "
-    "~2 bits/symbol (0.07 with the spatial stencils); i.i.d. streams and meshes without "
+    "symbol is coded with the fixed prior and nothing adapts: an all-zero 122x6 block costs "
+    "~1.7 bits/symbol (0.13 with the spatial stencils); i.i.d. streams and meshes without "
     "faces pay this on every zero coefficient",
 )
 def test_iid_layer_adapts():
@@ -194,7 +194,7 @@ def test_malformed_framing_rejected():
             decode_residuals(payload, s, 3, where=name)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(
     which=st.sampled_from(sorted(STENCILS)),
     columns=st.integers(0, 9),

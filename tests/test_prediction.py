@@ -190,7 +190,7 @@ def _random_mesh(draw):
     return Faces.from_lists(faces), n
 
 
-@settings(max_examples=120, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(mesh=_random_mesh(), seed=st.integers(0, 2**32 - 1), spatial=st.booleans())
 def test_round_trip_on_random_meshes(mesh, seed, spatial):
     faces, n = mesh

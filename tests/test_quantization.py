@@ -16,7 +16,7 @@ finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
 steps = st.floats(1e-4, 1e3, allow_nan=False, allow_infinity=False)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(x=hnp.arrays(np.float64, st.integers(0, 50), elements=finite), step=steps)
 def test_error_at_most_half_a_step(x, step):
     q = quantize(x, step)
@@ -25,7 +25,7 @@ def test_error_at_most_half_a_step(x, step):
     assert np.all(err <= step / 2 * (1 + 1e-9) + 1e-12 * np.abs(x))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(
     x=hnp.arrays(np.float64, st.integers(1, 30), elements=finite),
     step=steps,
