@@ -319,7 +319,7 @@ def test_inconsistent_header_with_valid_crc_rejected(small_stream, fields):
 def test_header_flags_and_size_checked(small_stream):
     chunks = _chunk_list(small_stream)
     payload = bytearray(chunks[0][2])
-    payload[-1] = 1
+    payload[-1] |= 0x80  # a flag bit no version defines
     with pytest.raises(FormatError, match="flags"):
         decode(_assemble([(1, 0, bytes(payload)), *chunks[1:]]))
     for cut in (chunks[0][2][:-1], chunks[0][2] + b"\x00"):
