@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -24,6 +24,18 @@ from codec.allocation import (
     temporal_unresiduals,
 )
 from codec.animation import Animation, Faces
+from codec.basis import (
+    MAX_COMPONENTS,
+    BasisFit,
+    QuantizedBasis,
+    fit_basis,
+    quantize_basis,
+    read_basis,
+    read_coefs,
+    with_band,
+    write_basis,
+    write_coefs,
+)
 from codec.connectivity import decode_connectivity, encode_connectivity
 from codec.container import (
     StreamHeader,
@@ -68,6 +80,23 @@ class _Prepared:
     stencils: Stencils
     header: StreamHeader
     connectivity: bytes
+    basis: QuantizedBasis | None = None
+    basis_bands: list[np.ndarray] | None = None  # the basis approximation of each subband
+
+
+def _with_basis(prep: _Prepared, qb: QuantizedBasis) -> _Prepared:
+    """`prep` coding the residual of the trajectory basis `qb` instead of the subbands."""
+    approx = qb.bands()
+    plain = prep.bands if prep.basis_bands is None else [
+        b + a for b, a in zip(prep.bands, prep.basis_bands, strict=True)
+    ]
+    return replace(
+        prep,
+        bands=[b - a for b, a in zip(plain, approx, strict=True)],
+        header=replace(prep.header, basis=True),
+        basis=qb,
+        basis_bands=approx,
+    )
 
 
 def _prepare(anim: Animation, scheme: str, levels: int, spatial: bool) -> _Prepared:
@@ -200,6 +229,8 @@ def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
     for plan, band in zip(plans, prep.bands, strict=True):
         q, basis = _quantized_fields(plan)
         recon.append(_reconstruct(q, plan.steps, basis, band.shape[0]))
+    if prep.basis_bands is not None:
+        recon = [r + a for r, a in zip(recon, prep.basis_bands, strict=True)]
     dec = Decomposition(recon[0], recon[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
     return kg_error(prep.positions, unlift(dec))
 
@@ -225,7 +256,10 @@ def _assemble(prep: _Prepared, plans: list[BandPlan], progress: Progress | None)
     ]
     for b, (head, body) in enumerate(zip(heads, coded, strict=True)):
         kind = ChunkType.LF if b == 0 else ChunkType.DETAIL
-        parts.append(write_chunk(kind, b, head + body))
+        extra = b""
+        if prep.basis is not None:
+            extra = write_basis(prep.basis, prep.stencils) if b == 0 else write_coefs(prep.basis, b)
+        parts.append(write_chunk(kind, b, extra + head + body))
     if progress is not None:
         progress(1.0)
     return b"".join(parts)
@@ -307,20 +341,55 @@ def encode(
         target_sse = (kg / 100.0 * norm) ** 2
         if target_sse <= 0:
             raise InputError("the animation has no extent (all vertices coincide)")
-        lam = model.lambda_for_distortion(target_sse)
-        plans, _, _ = model.solve(lam)
-        plans = _fit_kg(prep, plans, kg)
-        return _assemble(prep, plans, progress)
+        best = _encode_kg(prep, model, target_sse, kg)
+        if spatial:
+            pure = _pure_basis(prep, kg)
+            if pure is not None and len(pure) < len(best):
+                best = pure
+            for candidate in _basis_candidates(prep, kg):
+                try:
+                    data = _encode_kg(candidate, None, target_sse, kg)
+                except ValueError:
+                    continue
+                if len(data) < len(best):
+                    best = data
+        if progress is not None:
+            progress(1.0)
+        return best
 
     assert bpvf is not None
     target_bytes = bpvf * t * v / 8.0
+    best = _encode_bpvf(prep, model, target_bytes)
+    if spatial:
+        best_kg = _stream_kg(prep, best)
+        for candidate in _basis_candidates(prep, best_kg):
+            data = _encode_bpvf(candidate, None, target_bytes)
+            if abs(len(data) - target_bytes) <= 0.02 * target_bytes:
+                err = _stream_kg(candidate, data)
+                if err < best_kg:
+                    best, best_kg = data, err
+    if progress is not None:
+        progress(1.0)
+    return best
+
+
+def _stream_kg(prep: _Prepared, data: bytes) -> float:
+    """KG error (percent) of a coded stream against the prepared input."""
+    return kg_error(prep.positions, decode(data).positions)
+
+
+def _encode_bpvf(
+    prep: _Prepared, model: RateDistortionModel | None, target_bytes: float
+) -> bytes:
+    """The stream of `prep` whose size is closest to `target_bytes` (within 1-2 % if it can)."""
+    if model is None:
+        model = RateDistortionModel(prep.bands, prep.gains, prep.stencils)
     fixed = 8 + 3 * 12 + len(prep.connectivity) + 28 + len(prep.bands) * (12 + BAND_HEADER.size)
     calib = 1.0
     best: bytes | None = None
     for _ in range(4):
         budget_bits = max((target_bytes - fixed) * 8.0 / calib, 1.0)
-        lam = model.lambda_for_bits(budget_bits)
-        plans, model_bits, _ = model.solve(lam)
+        plans, model_bits, _ = model.solve(model.lambda_for_bits(budget_bits))
         data = _assemble(prep, plans, None)
         best = data if best is None or _closer(data, best, target_bytes) else best
         if abs(len(data) - target_bytes) <= 0.01 * target_bytes:
@@ -329,9 +398,106 @@ def encode(
     assert best is not None
     if abs(len(best) - target_bytes) > 0.015 * target_bytes:
         best = _fit_bytes(prep, plans, target_bytes, best)
-    if progress is not None:
-        progress(1.0)
     return best
+
+
+def _encode_kg(
+    prep: _Prepared, model: RateDistortionModel | None, target_sse: float, kg: float
+) -> bytes:
+    """The stream of `prep` whose KG error is just below `kg`."""
+    if model is None:
+        model = RateDistortionModel(prep.bands, prep.gains, prep.stencils)
+    plans, _, _ = model.solve(model.lambda_for_distortion(target_sse))
+    return _assemble(prep, _fit_kg(prep, plans, kg), None)
+
+
+def _basis_error(prep: _Prepared, qb: QuantizedBasis) -> float:
+    """KG error (percent) of the trajectory basis alone."""
+    bands = qb.bands()
+    dec = Decomposition(bands[0], bands[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
+    return kg_error(prep.positions, unlift(dec))
+
+
+BASIS_STEP_FACTORS = (1.0, 1.5, 2.5)
+"""Field steps tried, relative to the one at which the basis alone reaches 97 % of the target."""
+
+
+def _empty_plans(prep: _Prepared) -> list[BandPlan]:
+    """Plans that code nothing of any subband (a BASIS band with no field)."""
+    v = prep.header.vertices
+    return [
+        BandPlan(
+            Representation(
+                BandMode.BASIS,
+                0,
+                np.zeros((0, v, 3)),
+                np.zeros((band.shape[0], 0), dtype=np.float32),
+                np.zeros((0, 3)),
+            ),
+            np.ones(3),
+        )
+        for band in prep.bands
+    ]
+
+
+def _pure_basis(prep: _Prepared, kg: float) -> bytes | None:
+    """The trajectory basis alone, at the coarsest field step meeting `kg` (None: no basis)."""
+    fit = _fit_of(prep)
+    if fit is None:
+        return None
+    step = _basis_step(prep, fit, kg)
+    if step is None:
+        return None
+    pure = _with_basis(prep, quantize_basis(fit, prep.gains, step))
+    return _assemble(pure, _empty_plans(pure), None)
+
+
+def _fit_of(prep: _Prepared) -> BasisFit | None:
+    t, v = prep.header.frames, prep.header.vertices
+    if t < 4 or 3 * t > 4096 and v > 4096:
+        return None
+    fit = fit_basis(prep.positions, prep.dec, min(3 * t, v, MAX_COMPONENTS))
+    return fit if len(fit.scales) else None
+
+
+def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
+    """The largest field step (bisection in log2) whose basis alone has KG <= goal."""
+    lo, hi = np.log2(float(fit.scales[0])) - 20.0, np.log2(float(fit.scales[0])) + 2.0
+    if _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**lo)) > goal:
+        return None
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**mid)) <= goal:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 0.01:
+            break
+    return float(2.0**lo)
+
+
+def _basis_candidates(prep: _Prepared, kg: float) -> list[_Prepared]:
+    """Prepared streams with a trajectory basis at a few precisions (empty if it cannot help)."""
+    t, v = prep.header.frames, prep.header.vertices
+    if t < 4 or 3 * t > 4096 and v > 4096:
+        return []
+    fit = fit_basis(prep.positions, prep.dec, min(3 * t, v, MAX_COMPONENTS))
+    if not len(fit.scales):
+        return []
+    lo, hi = np.log2(float(fit.scales[0])) - 20.0, np.log2(float(fit.scales[0])) + 2.0
+    goal = 0.97 * kg
+    for _ in range(24):  # largest field step whose basis alone stays below the goal
+        mid = 0.5 * (lo + hi)
+        if _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**mid)) <= goal:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 0.05:
+            break
+    return [
+        _with_basis(prep, quantize_basis(fit, prep.gains, 2.0**lo * f))
+        for f in BASIS_STEP_FACTORS
+    ]
 
 
 def _closer(a: bytes, b: bytes, target: float) -> bool:
@@ -367,12 +533,22 @@ def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]
             slope = 2.0 * np.log(2.0)
         x0, y0, x1 = x1, y1, x1 + (target - y1) / slope
     factor = 2.0**x1
-    for _ in range(8):
+    for _ in range(4):
         err = _plans_error(prep, _scaled(plans, factor))
         if err <= kg:
             return _scaled(plans, factor)
         factor *= 0.999 * kg / err
-    raise ValueError(f"KG target {kg} % is not reachable")
+    # the model was far off (e.g. subbands that barely code): bisect on the exact error
+    lo, hi = np.log2(factor) - 30.0, np.log2(factor)
+    if _plans_error(prep, _scaled(plans, 2.0**lo)) > kg:
+        raise ValueError(f"KG target {kg} % is not reachable")
+    for _ in range(12):
+        mid = 0.5 * (lo + hi)
+        if _plans_error(prep, _scaled(plans, 2.0**mid)) <= kg:
+            lo = mid
+        else:
+            hi = mid
+    return _scaled(plans, 2.0**lo)
 
 
 def _fit_bytes(
@@ -440,10 +616,20 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     lens = [lf_len, *detail_lens[:k]]
     names = ["LF"] + [f"DETAIL {j + 1}" for j in range(k)]
     chunks = info.chunks[2 : 3 + k]
-    heads = [
-        _parse_band(c.payload, st, n, name, c.offset + 8)
-        for c, n, name in zip(chunks, lens, names, strict=True)
-    ]
+    qb: QuantizedBasis | None = None
+    heads = []
+    for b, (c, n, name) in enumerate(zip(chunks, lens, names, strict=True)):
+        pos = 0
+        if h.basis:
+            if b == 0:
+                qb, pos = read_basis(c.payload, st, n, name, c.offset + 8)
+            else:
+                assert qb is not None
+                coefs, factor, pos = read_coefs(
+                    c.payload, 0, n, qb.components, name, c.offset + 8
+                )
+                qb = with_band(qb, coefs, factor)
+        heads.append(_parse_band(c.payload[pos:], st, n, name, c.offset + 8 + pos))
     residuals = decode_chunks(
         [hd.residual_payload for hd in heads],
         st,
@@ -458,6 +644,8 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
         _finish_band(hd, r, st, n, name)
         for hd, r, n, name in zip(heads, parts, lens, names, strict=True)
     ]
+    if qb is not None:
+        bands = [b + a for b, a in zip(bands, qb.bands(), strict=True)]
     lf = bands[0]
     details = bands[1:]
     for j in range(k, h.levels):

@@ -18,6 +18,7 @@ from typing import Any
 
 from codec.errors import FormatError
 from codec.format import (
+    HEADER_FLAG_BASIS,
     MAGIC,
     SCHEME_NAMES,
     VERSION_MAJOR,
@@ -54,6 +55,7 @@ class StreamHeader:
     scheme_id: Scheme
     levels: int
     spatial: SpatialMode
+    basis: bool = False
     version: str = f"{VERSION_MAJOR}.{VERSION_MINOR}"
 
     @property
@@ -110,6 +112,7 @@ class StreamInfo:
             "scheme": h.scheme,
             "levels": h.levels,
             "spatial": h.spatial.name.lower(),
+            "basis": h.basis,
             "bytes": self.size,
             "chunks": [
                 {
@@ -172,7 +175,7 @@ def write_header(h: StreamHeader) -> bytes:
         int(h.scheme_id),
         h.levels,
         int(h.spatial),
-        0,
+        HEADER_FLAG_BASIS if h.basis else 0,
     )
 
 
@@ -212,10 +215,18 @@ def read_header(payload: bytes, offset: int) -> StreamHeader:
         raise FormatError(
             f"unknown spatial mode {spatial}", chunk=where, offset=offset + 26
         ) from None
-    if flags != 0:
+    if flags & ~HEADER_FLAG_BASIS:
         raise FormatError(f"unknown header flags {flags:#x}", chunk=where, offset=offset + 27)
     return StreamHeader(
-        frames, vertices, faces, corners, fps, scheme_id, levels, spatial_mode
+        frames,
+        vertices,
+        faces,
+        corners,
+        fps,
+        scheme_id,
+        levels,
+        spatial_mode,
+        basis=bool(flags & HEADER_FLAG_BASIS),
     )
 
 

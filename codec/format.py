@@ -65,6 +65,10 @@ class ConnectivityMethod(IntEnum):
     ADJACENCY = 1  # adjacency-predicted, entropy-coded (codec/connectivity.py)
 
 
+HEADER_FLAG_BASIS = 0x01
+"""HEADER flags bit: the stream carries a trajectory basis (codec/basis.py)."""
+
+
 class BandMode(IntEnum):
     """How a subband's coefficients are represented before quantization."""
 
