@@ -154,10 +154,8 @@ def test_default_target_is_a_kg_target(tube_t2):
 def _reachable(anim: Animation, target: float) -> bool:
     """True when `target` bpvf leaves well over the fixed overhead (headers, connectivity,
     chunk framing and band headers) for the coefficients."""
-    from codec.coder import BAND_HEADER
-
     info = read_stream_info(encode(anim, max_error=float(np.ptp(anim.positions))))
-    overhead = info.chunks[2].offset + len(info.levels) * (12 + BAND_HEADER.size + 8)
+    overhead = info.chunks[2].offset + len(info.levels) * 64  # framing + band header + counts
     return target * anim.frames * anim.vertices / 8 > 2 * overhead
 
 
