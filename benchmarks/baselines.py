@@ -29,13 +29,13 @@ import zstandard
 from scipy.sparse.csgraph import breadth_first_order
 
 from benchmarks.entropy import (
-    XZ_PRESET,
     ZSTD_LEVEL,
     Method,
     pack_ints,
     read_uvarint,
     unpack_ints,
     write_uvarint,
+    xz_compress,
 )
 from codec.animation import Animation, Faces
 from codec.metrics import kg_error
@@ -411,7 +411,10 @@ class PCAModel:
         if len(b):
             mb = m @ b.T  # (rows, k)
             gram = b @ b.T
-            c = np.linalg.solve(gram, mb.T).T
+            try:
+                c = np.linalg.solve(gram, mb.T).T
+            except np.linalg.LinAlgError:  # coarse steps made two basis vectors dependent
+                c = np.linalg.lstsq(gram, mb.T, rcond=None)[0].T
             pc = np.rint(c / p.q_coef)
             cq = pc * p.q_coef
             err2 = m2 - 2 * float(np.vdot(cq, mb)) + float(np.vdot(cq.T @ cq, gram))
@@ -770,7 +773,7 @@ def delta_encode(anim: Animation, rel_step: float, compressor: str = "xz",
         if d.min() < info.min or d.max() > info.max:
             continue
         raw = _layout_bytes(d, dt, order, bp)
-        comp = lzma.compress(raw, preset=XZ_PRESET) if compressor == "xz" else \
+        comp = xz_compress(raw) if compressor == "xz" else \
             zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(raw)
         body = bytes([li]) + struct.pack("<d", step) + lo.astype("<f4").tobytes() + comp
         sizes[li] = len(body)
@@ -806,6 +809,12 @@ def delta_decode(data: bytes) -> np.ndarray:
         d = arr.reshape(3, t, v).transpose(1, 2, 0)
     qi = np.cumsum(d, axis=0)
     return (qi * step + lo).astype(np.float32)
+
+
+def delta_best_layout(anim: Animation, compressor: str) -> int | None:
+    """Best layout index found so far for `anim` and `compressor` (None before any encode)."""
+    hit = _DELTA_RANK.get((id(anim), compressor))
+    return hit[1][0] if hit is not None and hit[0] is anim else None
 
 
 def delta_baseline(anim: Animation, rel_step: float, compressor: str = "xz") -> tuple[int,

@@ -12,6 +12,7 @@ side info is inside the returned bytes.
 from __future__ import annotations
 
 import lzma
+import math
 import struct
 from collections.abc import Sequence
 from enum import IntEnum
@@ -29,6 +30,19 @@ class Method(IntEnum):
 
 XZ_PRESET = 9 | lzma.PRESET_EXTREME
 ZSTD_LEVEL = 19
+
+
+def xz_compress(raw: bytes) -> bytes:
+    """xz (LZMA2, preset 9 | extreme) of `raw`, the dictionary capped at the input size.
+
+    A dictionary larger than the input cannot find more matches, so the output equals plain
+    `lzma.compress(raw, preset=9 | PRESET_EXTREME)` up to the header's dictionary-size field;
+    the cap only saves allocating preset 9's 64 MiB dictionary (~0.7 GB of match finder).
+    """
+    dict_size = max(1 << 12, 1 << max(len(raw) - 1, 1).bit_length())
+    dict_size = min(dict_size, 64 << 20)
+    filt = [{"id": lzma.FILTER_LZMA2, "preset": XZ_PRESET, "dict_size": dict_size}]
+    return lzma.compress(raw, format=lzma.FORMAT_XZ, filters=filt)
 
 
 # ---------------------------------------------------------------- varints and small ints
@@ -97,22 +111,40 @@ def _hist_bits(vals: np.ndarray, counts: np.ndarray, mean: float, scale: float) 
     return float(-np.sum(counts * np.log2(np.maximum(p, 2.0**-24))))
 
 
+def _histogram(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distinct values, counts) of ints `x`."""
+    x = np.asarray(x, dtype=np.int64)
+    lo, hi = int(x.min()), int(x.max())
+    if hi - lo < 4 * x.size + 1024:
+        c = np.bincount(x - lo)
+        nz = np.nonzero(c)[0]
+        return nz + lo, c[nz]
+    return np.unique(x, return_counts=True)
+
+
 def fit_laplace(x: np.ndarray) -> tuple[float, float]:
-    """(mean, scale): integer median and a float16 scale minimising the code length of `x`."""
+    """(mean, scale): integer median and a float16 scale minimising the code length of `x`.
+
+    Starts from the two-sided-geometric MLE `theta = (sqrt(1 + m^2) - 1) / m`, `m` the mean
+    absolute deviation, `scale = -1 / ln theta`, and keeps the best of three scales near it.
+    """
     if x.size == 0:
         return 0.0, 1.0
-    vals, counts = np.unique(np.asarray(x, dtype=np.int64), return_counts=True)
+    vals, counts = _histogram(x)
     cum = np.cumsum(counts)
     median = float(vals[np.searchsorted(cum, (cum[-1] + 1) // 2)])
-    mean = median  # an integer, coded as a varint
-    b0 = max(float(np.sum(counts * np.abs(vals - mean)) / cum[-1]), 0.05)
+    m = float(np.sum(counts * np.abs(vals - median)) / cum[-1])
+    if m <= 1e-6:
+        return median, 0.02
+    theta = (math.sqrt(1 + m * m) - 1) / m
+    b0 = -1.0 / math.log(theta) if theta > 1e-12 else 0.02
     best = (np.inf, b0)
-    for f in (0.6, 0.75, 0.9, 1.0, 1.1, 1.25):
+    for f in (0.85, 1.0, 1.18):
         s = float(np.float16(min(max(b0 * f, 0.02), 65000.0)))
-        bits = _hist_bits(vals, counts, mean, s)
+        bits = _hist_bits(vals, counts, median, s)
         if bits < best[0]:
             best = (bits, s)
-    return mean, best[1]
+    return median, best[1]
 
 
 # ---------------------------------------------------------------- the three methods
@@ -220,7 +252,7 @@ def _pack_generic(vectors: Sequence[np.ndarray], method: Method) -> bytes:
     code, arr = _narrow(flat)
     raw = arr.astype(arr.dtype.newbyteorder("<")).tobytes()
     comp = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(raw) if method == Method.ZSTD \
-        else lzma.compress(raw, preset=XZ_PRESET)
+        else xz_compress(raw)
     return bytes([code]) + comp
 
 

@@ -1,0 +1,64 @@
+"""Peak-memory probe, run in a fresh subprocess by `benchmarks.run`.
+
+    python -m benchmarks.memprobe encode IN.npz OUT.mwv --kg 0.1 --scheme 4,2 [--no-spatial]
+    python -m benchmarks.memprobe decode IN.mwv
+
+`IN.npz` holds `positions` (T, V, 3) float32, `indices`, `sizes` (the face arrays). Prints one
+JSON line: peak resident set size (ru_maxrss, bytes) after imports, after loading the input
+and at the end, and the wall time of the codec call in seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+
+def _rss() -> int:
+    """Peak RSS of this process so far, bytes (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("mode", choices=["encode", "decode"])
+    ap.add_argument("inp")
+    ap.add_argument("out", nargs="?")
+    ap.add_argument("--kg", type=float, default=0.1)
+    ap.add_argument("--scheme", default="4,2")
+    ap.add_argument("--no-spatial", action="store_true")
+    a = ap.parse_args(argv)
+
+    import numpy as np
+
+    from codec.animation import Animation, Faces
+    from codec.coder import decode, encode
+
+    rss_imports = _rss()
+    if a.mode == "encode":
+        z = np.load(a.inp)
+        anim = Animation(z["positions"], Faces(z["indices"], z["sizes"]))
+        del z
+        rss_loaded = _rss()
+        t0 = time.perf_counter()
+        data = encode(anim, kg=a.kg, scheme=a.scheme, spatial=not a.no_spatial)
+        dt = time.perf_counter() - t0
+        if a.out:
+            Path(a.out).write_bytes(data)
+    else:
+        data = Path(a.inp).read_bytes()
+        rss_loaded = _rss()
+        t0 = time.perf_counter()
+        decode(data)
+        dt = time.perf_counter() - t0
+    print(json.dumps({"rss_imports": rss_imports, "rss_loaded": rss_loaded, "rss_peak": _rss(),
+                      "seconds": dt}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
