@@ -232,7 +232,7 @@ def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
     if prep.basis_bands is not None:
         recon = [r + a for r, a in zip(recon, prep.basis_bands, strict=True)]
     dec = Decomposition(recon[0], recon[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
-    return kg_error(prep.positions, unlift(dec))
+    return kg_error(prep.positions, unlift(dec).astype(np.float32))  # what decode() returns
 
 
 def _scaled(plans: list[BandPlan], factor: float) -> list[BandPlan]:
@@ -415,7 +415,7 @@ def _basis_error(prep: _Prepared, qb: QuantizedBasis) -> float:
     """KG error (percent) of the trajectory basis alone."""
     bands = qb.bands()
     dec = Decomposition(bands[0], bands[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
-    return kg_error(prep.positions, unlift(dec))
+    return kg_error(prep.positions, unlift(dec).astype(np.float32))
 
 
 BASIS_STEP_FACTORS = (1.0, 1.5, 2.5)

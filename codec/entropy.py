@@ -78,8 +78,9 @@ PRIOR = _prior_table()
 PRECISION = 24
 """Probabilities are integers summing to 2^PRECISION (constriction's range coder precision)."""
 
-MAX_ESCAPE = 1 << 40
-"""Largest escaped residual magnitude a decoder accepts."""
+MAX_ESCAPE = 1 << 46
+"""Largest escaped residual magnitude (quantization indices stay below 2^40, and a prediction
+residual below four times that)."""
 
 _FAMILY = constriction.stream.model.Categorical(perfect=False)
 
@@ -185,7 +186,7 @@ class _EscapeReader:
                 shift += 7
                 if not b & 0x80:
                     break
-                if shift > 42:
+                if shift > 49:
                     raise FormatError(f"escape value too long in {self.where}")
             v = (z >> 1) ^ -(z & 1)
             if abs(v) > MAX_ESCAPE:
@@ -249,6 +250,8 @@ def encode_chunks(
     offs = _offsets(n_cols)
     r_all = np.concatenate(residuals, axis=1)
     a_all = np.abs(r_all)
+    if a_all.size and int(a_all.max()) > MAX_ESCAPE:
+        raise ValueError(f"residual magnitude above {MAX_ESCAPE} cannot be coded")
     sym_all = np.where(a_all <= MAX_SYMBOL, r_all + MAX_SYMBOL, ESCAPE)
     ctx_all = _contexts(a_all, st, 0, n_rows) if r_all.shape[1] else sym_all
     acts = [parent_activity(None, n_rows) if activity is None else activity]

@@ -100,20 +100,24 @@ def _central_seeds(adj: sparse.csr_matrix, n: int) -> np.ndarray:
 
 
 def _bfs_order(adj: sparse.csr_matrix, seeds: np.ndarray, n: int) -> np.ndarray:
-    """Breadth-first visiting order from each seed in turn, neighbours by increasing id."""
-    seen = np.zeros(n, dtype=bool)
-    parts = []
-    for s in seeds.tolist():
-        if seen[s]:
-            continue
-        part = sparse.csgraph.breadth_first_order(
-            adj, s, directed=False, return_predecessors=False
-        )
-        seen[part] = True
-        parts.append(part)
-    rest = np.flatnonzero(~seen)
-    parts.append(rest)
-    return np.concatenate(parts).astype(np.int64)
+    """Breadth-first order from a virtual root adjacent to every seed (seeds by increasing id,
+    neighbours by increasing id): one linear-time pass over all components."""
+    coo = adj.tocoo()
+    rows = np.concatenate([coo.row, np.full(len(seeds), n), seeds])
+    cols = np.concatenate([coo.col, seeds, np.full(len(seeds), n)])
+    big = sparse.coo_matrix(
+        (np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n + 1, n + 1)
+    ).tocsr()
+    big.sort_indices()
+    order = sparse.csgraph.breadth_first_order(
+        big, n, directed=False, return_predecessors=False
+    )
+    order = order[order != n].astype(np.int64)
+    if len(order) != n:  # every vertex is in a component with a seed; guard anyway
+        seen = np.zeros(n, dtype=bool)
+        seen[order] = True
+        order = np.concatenate([order, np.flatnonzero(~seen)])
+    return order
 
 
 def _depths(term_ptr: np.ndarray, term_row: np.ndarray) -> np.ndarray:
@@ -223,11 +227,16 @@ def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> St
     )
 
 
+NO_PREDICTION_LAYERS = 32
+"""Without prediction, rows are split in this many runs so that the models still adapt."""
+
+
 def _no_prediction(n: int) -> Stencils:
+    block = max(1, -(-n // NO_PREDICTION_LAYERS))
     return Stencils(
         order=np.arange(n, dtype=np.int64),
         rank=np.arange(n, dtype=np.int64),
-        layer_start=np.array([0, n], dtype=np.int64),
+        layer_start=np.append(np.arange(0, n, block), n).astype(np.int64),
         term_ptr=np.zeros(n + 1, dtype=np.int64),
         term_row=np.zeros(0, dtype=np.int64),
         term_weight=np.zeros(0, dtype=np.int64),

@@ -17,10 +17,9 @@ def quantize(x: np.ndarray, step: float | np.ndarray, deadzone: float = 0.0) -> 
     if not 0.0 <= deadzone < 0.5:
         raise ValueError(f"deadzone must lie in [0, 0.5), got {deadzone}")
     mag = np.floor(np.abs(x) / step + (0.5 - deadzone))
-    q = np.copysign(mag, x).astype(np.int64)
-    if q.size and int(np.abs(q).max()) > MAX_INDEX:
+    if mag.size and not float(np.max(mag)) <= MAX_INDEX:  # also catches inf and NaN
         raise ValueError("quantization step too small for the coefficient range")
-    return q
+    return np.copysign(mag, x).astype(np.int64)
 
 
 def dequantize(q: np.ndarray, step: float | np.ndarray) -> np.ndarray:

@@ -126,11 +126,6 @@ def test_lower_kg_costs_more_bits(tube16):
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: encode(kg=E) near float32 precision misses E: _fit_kg checks the float64 "
-    "reconstruction but decode() returns float32 (tube(16), kg=1e-5 gives KG 1.04e-5)",
-)
 def test_kg_target_met_at_float32_precision(tube16):
     """KG targets of 1e-5..3e-5 % are reachable on this tube (1e-6 % is met), so they must be met
     by what decode() returns, not only by the encoder's float64 model of it."""

@@ -366,12 +366,6 @@ def test_absurd_counts_fail_fast(small_stream, case):
     assert res.seconds < 2.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: build_stencils runs one scipy BFS per connected component (O(V x components)):"
-    " a 595-byte stream whose header claims 12000 vertices (valid CRC, under the 64-vertices-"
-    "per-byte bound) keeps decode() busy for several seconds",
-)
 def test_many_claimed_vertices_fail_fast(small_stream):
     data = _with_header(small_stream, vertices=12_000)
     res = run_isolated(lambda: _decode_outcome(data), timeout=2.0)

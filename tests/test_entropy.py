@@ -127,25 +127,12 @@ def test_coded_size_near_empirical_entropy():
     assert len(encode_residuals(res, s)) * 8 < 1.3 * entropy_bits + 64
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG (efficiency): with spatial=False the stencils have a single layer, so every "
-    "symbol is coded with the fixed prior and nothing adapts: an all-zero 122x6 block costs "
-    "~1.7 bits/symbol (0.13 with the spatial stencils); i.i.d. streams and meshes without "
-    "faces pay this on every zero coefficient",
-)
 def test_iid_layer_adapts():
     s = STENCILS["tube-iid"]
     res = np.zeros((s.vertices, 6), dtype=np.int64)
     assert len(encode_residuals(res, s)) * 8 <= 0.5 * res.size + 96
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: encode_residuals accepts |r| > MAX_ESCAPE (2^40) and writes a payload that "
-    "decode_residuals rejects ('escape value out of range'); quantized indices may reach 2^40 "
-    "and their prediction residuals up to ~2^44, so the encoder should refuse (ValueError)",
-)
 def test_encoder_refuses_what_the_decoder_rejects():
     s = STENCILS["tube"]
     res = np.zeros((s.vertices, 3), dtype=np.int64)

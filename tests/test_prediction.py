@@ -202,11 +202,6 @@ def test_round_trip_on_random_meshes(mesh, seed, spatial):
     np.testing.assert_array_equal(from_residuals(to_residuals(rows, s), s), rows)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: _bfs_order calls scipy breadth_first_order once per connected component, each"
-    " call O(V): 4000 separate triangles (12000 vertices) take ~4 s instead of well under 1 s",
-)
 def test_many_components_build_in_linear_time():
     tris = np.arange(12_000).reshape(-1, 3)
     faces = Faces.from_triangles(tris)

@@ -79,12 +79,6 @@ def test_index_limit():
             quantize(np.array([1.0, x]), 1.0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: indices beyond int64 are not caught: quantize([1e30], 1.0) returns "
-    "-2**63 (the float->int64 cast overflows and abs(-2**63) is negative, so the MAX_INDEX "
-    "check passes) instead of raising ValueError",
-)
 @pytest.mark.parametrize("x", [2.0**63, 1e30, -1e30])
 def test_index_limit_beyond_int64(x):
     with warnings.catch_warnings():
