@@ -129,6 +129,8 @@ def run_pca(anim: Animation, targets: list[float], quick: bool,
             out.append(_point("PCA", t, anim, None, None))
             continue
         p = r.params
+        if r.kg > t:
+            log(f"    PCA KG {t}: decoded KG {r.kg:.5f} exceeds the target (float32 output)")
         pt = _point("PCA", t, anim, r.n_bytes, r.kg,
                     f"{p.layout} center={p.center} K={p.K} qc={p.q_coef:.3g} "
                     f"qb/qc={p.q_basis / p.q_coef:.2g} spatial={p.spatial}")
@@ -436,7 +438,8 @@ def main(argv: list[str] | None = None) -> int:
 
         def done(key: str, pts: dict[str, list[dict[str, Any]]] = pts) -> bool:
             have = {p["target"] for p in pts.get(key, [])}
-            return a.resume and all(t in have for t in targets)
+            need = targets if "iid" not in key else [t for t in targets if t in TABLE_TARGETS]
+            return a.resume and all(t in have for t in need)
 
         def store(key: str, lst: list[RDPoint],
                   pts: dict[str, list[dict[str, Any]]] = pts) -> None:
@@ -460,8 +463,10 @@ def main(argv: list[str] | None = None) -> int:
         if "meshwave" in want and not why:
             for scheme, sp in configs:
                 key = meshwave_name(scheme, sp)
+                # the i.i.d. variants only at the table targets (they are slow and far off)
+                tg = targets if sp or a.quick else [t for t in targets if t in TABLE_TARGETS]
                 if not done(key):
-                    store(key, run_meshwave(anim, targets, scheme, sp, log))
+                    store(key, run_meshwave(anim, tg, scheme, sp, log))
             if not a.no_memory and not (a.resume and "memory" in rec):
                 log("    memory probe (subprocesses) ...")
                 rec["memory"] = memory_probe(anim, out / "tmp")
