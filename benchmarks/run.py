@@ -79,7 +79,15 @@ def machine_info() -> dict[str, str]:
         load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         pass
+    head = "unknown"
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=Path(__file__).resolve().parent,
+                              timeout=10).stdout.strip() or head
+    except (OSError, subprocess.SubprocessError):
+        pass
     return {
+        "git HEAD": head,
         "cpu": cpu,
         "cores": str(os.cpu_count()),
         "ram": ram,
@@ -205,6 +213,27 @@ def _draco_decode_all(frames: list[bytes]) -> list[Any]:
     import DracoPy
 
     return [DracoPy.decode(f) for f in frames]
+
+
+def run_gltfpack(anim: Animation, targets: list[float],
+                 log: Callable[[str], None]) -> tuple[list[RDPoint], list[bl.Point]]:
+    """gltfpack -cc at the smallest integer -vp (position bits, <= 16) meeting each target."""
+    from benchmarks.gltfpack_baseline import gltfpack_baseline
+
+    out, sweep = [], []
+    for t in targets:
+        r = bl.bisect_to_kg(gltfpack_baseline, anim, t, 4, 16, integer=True, log=False, scan=4,
+                            iters=6)
+        sweep += r.evaluated
+        if r.best is None:
+            log(f"    gltfpack    KG<={t}: not reached with -vp <= 16")
+            out.append(_point("gltfpack -cc", t, anim, None, None))
+            continue
+        pt = _point("gltfpack -cc", t, anim, r.best.n_bytes, r.best.kg,
+                    f"-vp {int(r.best.param)}")
+        log(f"    gltfpack    KG<={t:<5} {pt.bpvf:7.3f} bpvf  KG {pt.kg:.4f}  [{pt.param}]")
+        out.append(pt)
+    return out, sweep
 
 
 def meshwave_name(scheme: str, spatial: bool) -> str:
@@ -370,7 +399,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=here.parent.parent / "shared" / "data")
     ap.add_argument("--no-meshwave", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
-    ap.add_argument("--codecs", nargs="*", help="subset: pca delta-xz delta-zstd draco meshwave")
+    ap.add_argument("--codecs", nargs="*",
+                    help="subset of: pca delta-xz delta-zstd draco gltfpack meshwave")
     ap.add_argument("--resume", action="store_true", help="reuse points in results.json")
     ap.add_argument("--merge", nargs="*", type=Path, default=[],
                     help="also read results.json of these output folders (for parallel runs)")
@@ -403,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     configs = [(s, sp) for s in SCHEMES for sp in (True, False)]
     if a.quick:
         configs = [("4,2", True), ("4,2", False)]
-    want = set(a.codecs or ["pca", "delta-xz", "delta-zstd", "draco", "meshwave"])
+    want = set(a.codecs or ["pca", "delta-xz", "delta-zstd", "draco", "gltfpack", "meshwave"])
 
     res_path = out / "results.json"
     results: dict[str, Any] = json.loads(res_path.read_text()) if (a.resume or a.report_only) \
@@ -460,6 +490,16 @@ def main(argv: list[str] | None = None) -> int:
             sweeps["Draco/frame"] = sweep_of(sw)
             rec["draco_matching"] = asdict(bl.DRACO_STATS)
             store("Draco/frame", lst)
+        if "gltfpack" in want and not done("gltfpack -cc"):
+            from benchmarks.gltfpack_baseline import available
+
+            gwhy = available()
+            if gwhy:
+                log(f"    gltfpack skipped: {gwhy}")
+            else:
+                lst, sw = run_gltfpack(anim, targets, log)
+                sweeps["gltfpack -cc"] = sweep_of(sw)
+                store("gltfpack -cc", lst)
         if "meshwave" in want and not why:
             for scheme, sp in configs:
                 key = meshwave_name(scheme, sp)
