@@ -138,6 +138,22 @@ def quantize_basis(
     )
 
 
+def estimated_sse(fit: BasisFit, qb: QuantizedBasis, gains: list[float]) -> float:
+    """Model of the basis alone's squared error (no reconstruction): dropped components,
+    field and mean quantization errors (unit coefficient vectors), and coefficient errors
+    weighted by the component scale and the lifting gains."""
+    k = qb.components
+    frames = sum(c.shape[0] for c in fit.coef_bands)
+    total = float(np.sum(fit.scales[k:].astype(np.float64) ** 2))
+    total += float(np.sum((fit.fields[:k] - dequantize(qb.fields_q, qb.field_step)) ** 2))
+    total += frames * float(np.sum((fit.mean - dequantize(qb.mean_q, qb.mean_step)) ** 2))
+    s2 = fit.scales[:k].astype(np.float64) ** 2
+    for b, (c, q) in enumerate(zip(fit.coef_bands, qb.coefs_q, strict=True)):
+        err = c[:, :, :k] - dequantize(q, qb.coef_steps(b)[None, None, :])
+        total += gains[b] * float(np.einsum("tck,tck,k->", err, err, s2))
+    return total
+
+
 def chain_stencils(rows: int) -> Stencils:
     """Stencils for coefficient blocks: row k's context looks at row k-1; no prediction."""
     idx = np.arange(rows, dtype=np.int64)

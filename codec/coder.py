@@ -28,6 +28,7 @@ from codec.basis import (
     MAX_COMPONENTS,
     BasisFit,
     QuantizedBasis,
+    estimated_sse,
     fit_basis,
     quantize_basis,
     read_basis,
@@ -343,16 +344,9 @@ def encode(
             raise InputError("the animation has no extent (all vertices coincide)")
         best = _encode_kg(prep, model, target_sse, kg)
         if spatial:
-            pure = _pure_basis(prep, kg)
+            pure = _pure_basis(prep, _fit_of(prep), kg)
             if pure is not None and len(pure) < len(best):
                 best = pure
-            for candidate in _basis_candidates(prep, kg):
-                try:
-                    data = _encode_kg(candidate, None, target_sse, kg)
-                except ValueError:
-                    continue
-                if len(data) < len(best):
-                    best = data
         if progress is not None:
             progress(1.0)
         return best
@@ -362,12 +356,10 @@ def encode(
     best = _encode_bpvf(prep, model, target_bytes)
     if spatial:
         best_kg = _stream_kg(prep, best)
-        for candidate in _basis_candidates(prep, best_kg):
-            data = _encode_bpvf(candidate, None, target_bytes)
-            if abs(len(data) - target_bytes) <= 0.02 * target_bytes:
-                err = _stream_kg(candidate, data)
-                if err < best_kg:
-                    best, best_kg = data, err
+        pure = _pure_basis_bytes(prep, _fit_of(prep), target_bytes, best_kg)
+        if pure is not None and abs(len(pure) - target_bytes) <= 0.02 * target_bytes:
+            if _stream_kg(prep, pure) < best_kg:
+                best = pure
     if progress is not None:
         progress(1.0)
     return best
@@ -418,10 +410,6 @@ def _basis_error(prep: _Prepared, qb: QuantizedBasis) -> float:
     return kg_error(prep.positions, unlift(dec).astype(np.float32))
 
 
-BASIS_STEP_FACTORS = (1.0, 1.5, 2.5)
-"""Field steps tried, relative to the one at which the basis alone reaches 97 % of the target."""
-
-
 def _empty_plans(prep: _Prepared) -> list[BandPlan]:
     """Plans that code nothing of any subband (a BASIS band with no field)."""
     v = prep.header.vertices
@@ -440,9 +428,8 @@ def _empty_plans(prep: _Prepared) -> list[BandPlan]:
     ]
 
 
-def _pure_basis(prep: _Prepared, kg: float) -> bytes | None:
+def _pure_basis(prep: _Prepared, fit: BasisFit | None, kg: float) -> bytes | None:
     """The trajectory basis alone, at the coarsest field step meeting `kg` (None: no basis)."""
-    fit = _fit_of(prep)
     if fit is None:
         return None
     step = _basis_step(prep, fit, kg)
@@ -461,43 +448,65 @@ def _fit_of(prep: _Prepared) -> BasisFit | None:
 
 
 def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
-    """The largest field step (bisection in log2) whose basis alone has KG <= goal."""
-    lo, hi = np.log2(float(fit.scales[0])) - 20.0, np.log2(float(fit.scales[0])) + 2.0
-    if _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**lo)) > goal:
+    """The largest field step whose basis alone has KG <= goal: bisection in log2 on the
+    error model, then the exact error, shrinking while the model was optimistic."""
+    norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+    target = (goal / 100.0 * norm) ** 2
+    top = np.log2(float(fit.scales[0]))
+    lo, hi = top - 20.0, top + 2.0
+
+    def model(log_step: float) -> float:
+        return estimated_sse(fit, quantize_basis(fit, prep.gains, 2.0**log_step), prep.gains)
+
+    if model(lo) > target:
         return None
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        if _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**mid)) <= goal:
+        if model(mid) <= target:
             lo = mid
         else:
             hi = mid
         if hi - lo < 0.01:
             break
-    return float(2.0**lo)
+    for _ in range(6):
+        err = _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**lo))
+        if err <= goal:
+            return float(2.0**lo)
+        lo += np.log2(0.995 * goal / err)
+    return None
 
 
-def _basis_candidates(prep: _Prepared, kg: float) -> list[_Prepared]:
-    """Prepared streams with a trajectory basis at a few precisions (empty if it cannot help)."""
-    t, v = prep.header.frames, prep.header.vertices
-    if t < 4 or 3 * t > 4096 and v > 4096:
-        return []
-    fit = fit_basis(prep.positions, prep.dec, min(3 * t, v, MAX_COMPONENTS))
-    if not len(fit.scales):
-        return []
-    lo, hi = np.log2(float(fit.scales[0])) - 20.0, np.log2(float(fit.scales[0])) + 2.0
-    goal = 0.97 * kg
-    for _ in range(24):  # largest field step whose basis alone stays below the goal
-        mid = 0.5 * (lo + hi)
-        if _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**mid)) <= goal:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 0.05:
+def _pure_basis_bytes(
+    prep: _Prepared, fit: BasisFit | None, target_bytes: float, kg_hint: float
+) -> bytes | None:
+    """The trajectory basis alone at the size closest to `target_bytes` (secant search on the
+    field step, starting where the basis meets `kg_hint`)."""
+    if fit is None:
+        return None
+    step = _basis_step(prep, fit, kg_hint)
+    if step is None:
+        return None
+
+    def coded(log_step: float) -> bytes:
+        pure = _with_basis(prep, quantize_basis(fit, prep.gains, 2.0**log_step))
+        return _assemble(pure, _empty_plans(pure), None)
+
+    x0 = float(np.log2(step))
+    best = coded(x0)
+    y0 = np.log(len(best))
+    x1 = x0 + (0.25 if len(best) > target_bytes else -0.25)
+    for _ in range(8):
+        data = coded(x1)
+        if _closer(data, best, target_bytes):
+            best = data
+        if abs(len(data) - target_bytes) <= 0.01 * target_bytes:
             break
-    return [
-        _with_basis(prep, quantize_basis(fit, prep.gains, 2.0**lo * f))
-        for f in BASIS_STEP_FACTORS
-    ]
+        y1 = np.log(len(data))
+        slope = (y1 - y0) / (x1 - x0) if x1 != x0 else -1.0
+        if not slope < -0.05:
+            slope = -1.0
+        x0, y0, x1 = x1, y1, x1 + (np.log(target_bytes) - y1) / slope
+    return best
 
 
 def _closer(a: bytes, b: bytes, target: float) -> bool:
