@@ -129,6 +129,18 @@ def polygon_animation(frames: int = 7, seed: int = 3) -> Animation:
     return Animation(pos, Faces.from_lists(faces), fps=12.0, name="polygons")
 
 
+def lowrank_animation(frames: int = 24, rank: int = 2) -> Animation:
+    """A tube (98 vertices) deformed by `rank` fixed displacement fields with sinusoidal
+    weights: motion of exactly rank `rank`, which the trajectory basis captures."""
+    a = tube(1, rings=8, segments=12)
+    base = a.positions[0].astype(np.float64)
+    t = np.arange(frames, dtype=np.float64)[:, None, None]
+    pos = base[None].repeat(frames, axis=0)
+    for k in range(rank):
+        pos += np.sin(0.3 * (k + 1) * t + k) * (0.2 * np.sin(2.0 * (k + 1) * base))[None]
+    return Animation(pos.astype(np.float32), a.faces, fps=24.0, name=f"rank{rank}")
+
+
 def permuted(anim: Animation, seed: int = 0) -> Animation:
     """The same animation with its vertex ids randomly renumbered (faces remapped)."""
     rng = np.random.default_rng(seed)

@@ -304,7 +304,7 @@ def test_demo_console_script_prints_a_table():
 def test_real_sequence_end_to_end(capsys, work):
     folder = need_data("walking-cat")
     out = work / "cat.mwv"
-    code, _, err = run_cli(capsys, "encode", folder, out, "--kg", "1", "-q")
+    code, _, err = run_cli(capsys, "encode", folder, out, "--max-error", "1e-3", "-q")
     assert code == 0, err
     code, stdout, _ = run_cli(capsys, "info", out, "--json")
     doc = json.loads(stdout)
@@ -315,7 +315,7 @@ def test_real_sequence_end_to_end(capsys, work):
     assert back.faces == read_animation(folder).faces  # the polygons survive as given
     code, stdout, _ = run_cli(capsys, "eval", folder, dec, "--json")
     assert code == 0
-    assert json.loads(stdout)["kg"] <= 1.0 + 1e-3
+    assert json.loads(stdout)["max_error"] <= 1e-3
     coarse = work / "cat_L1.npz"
     assert run_cli(capsys, "decode", out, coarse, "--levels", "1")[0] == 0
     assert read_animation(coarse).frames == doc["chunks"][3]["frames"]

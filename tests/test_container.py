@@ -33,7 +33,7 @@ from codec.container import (
 )
 from codec.errors import FormatError
 from codec.format import MAGIC, VERSION_MAJOR, VERSION_MINOR, ChunkType, Scheme, SpatialMode
-from tests.conftest import run_isolated, tube
+from tests.conftest import lowrank_animation, run_isolated, tube
 
 HEADER_FIELDS = ("frames", "vertices", "faces", "corners", "fps", "scheme", "levels", "spatial")
 
@@ -50,11 +50,15 @@ def small_stream(small_anim) -> bytes:
 
 @pytest.fixture(scope="module")
 def small_streams(small_anim, small_stream) -> list[bytes]:
-    """Streams exercising different payload paths (spatial / i.i.d., KG / max-error)."""
+    """Streams exercising different payload paths (spatial / i.i.d., KG / max-error,
+    trajectory basis)."""
+    basis = encode(lowrank_animation(9, 1), kg=0.5, levels=3)
+    assert read_stream_info(basis).header.basis, "rank-1 motion should use the basis"
     return [
         small_stream,
         encode(small_anim, kg=1.0, levels=2, spatial=False, scheme="2,2"),
         encode(small_anim, max_error=1e-2, levels=3, scheme="2,0"),
+        basis,
     ]
 
 
@@ -396,7 +400,7 @@ def _mutations(draw):
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
-@given(which=st.integers(0, 2), edits=_mutations())
+@given(which=st.integers(0, 3), edits=_mutations())
 def test_mutated_payloads_with_fixed_crcs(small_streams, which, edits):
     """Mutate chunk bytes, then re-frame with valid CRCs so the payload parsers see the damage:
     decode() gives a FormatError or a valid animation, nothing else."""

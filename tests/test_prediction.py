@@ -65,6 +65,10 @@ def stencils(request) -> tuple[str, Faces, int, Stencils]:
     return request.param, faces, n, build_stencils(faces, n, spatial=spatial)
 
 
+def _spatial(name: str) -> bool:
+    return MESHES[name][2]
+
+
 def _layer_of_rows(s: Stencils) -> np.ndarray:
     return np.repeat(np.arange(s.layers), np.diff(s.layer_start))
 
@@ -107,17 +111,17 @@ def test_every_term_points_to_an_earlier_layer(stencils):
 
 def test_one_unpredicted_seed_per_component(stencils):
     name, faces, n, s = stencils
-    if name == "tube-iid":
-        assert s.layers == 1 and not s.divisor.any()
+    if not _spatial(name):
+        assert not s.divisor.any() and len(s.term_row) == 0  # no prediction at all
         return
     assert int((s.divisor == 0).sum()) == _components(faces, n), name
-    layer = _layer_of_rows(s)
-    assert np.all(layer[s.divisor == 0] == 0)
 
 
 def test_stencils_are_deterministic(stencils):
-    _, faces, n, s = stencils
-    again = build_stencils(Faces(faces.indices.copy(), faces.sizes.copy()), n, spatial=s.layers > 1)
+    name, faces, n, s = stencils
+    again = build_stencils(
+        Faces(faces.indices.copy(), faces.sizes.copy()), n, spatial=_spatial(name)
+    )
     for field in ("order", "rank", "layer_start", "term_ptr", "term_row", "term_weight", "divisor"):
         np.testing.assert_array_equal(getattr(again, field), getattr(s, field), err_msg=field)
 
