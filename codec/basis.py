@@ -15,21 +15,23 @@ error of component k reaches the output with weight scale_k^2 and the lifting ga
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from codec.entropy import decode_residuals, encode_residuals
 from codec.errors import FormatError
-from codec.lifting import Decomposition, lift
-from codec.prediction import Stencils, from_residuals, to_residuals
+from codec.lifting import Decomposition, lift, unlift
+from codec.prediction import Stencils, best_residuals, from_residuals
 from codec.quantization import dequantize, quantize
 
 MAX_COMPONENTS = 1024
 """Largest number of basis components a stream may carry."""
 
-BASIS_HEADER = struct.Struct("<I3d")
-"""K, mean step, field step, coefficient step."""
+BASIS_HEADER = struct.Struct("<IB3x3d")
+"""K, flags (bit 0: the spatial block uses the BLEND predictor), mean, field, coefficient steps."""
+
+FLAG_BLEND = 1
 
 COEF_HEADER = struct.Struct("<dI")
 """band factor 1 / sqrt(w_b), coefficient payload length."""
@@ -40,9 +42,10 @@ class BasisFit:
     """The unquantized trajectory basis of an animation."""
 
     mean: np.ndarray  # (V, 3)
+    centred: np.ndarray  # (3T, V): positions minus the mean shape, rows (coordinate, frame)
     fields: np.ndarray  # (K, V): singular value times right singular vector
     scales: np.ndarray  # (K,) singular values
-    coef_bands: list[np.ndarray]  # per subband (n_b, 3, K): lifted unit coefficients
+    like: Decomposition  # scheme, levels and frame count of the stream (arrays unused)
 
 
 @dataclass(frozen=True)
@@ -63,13 +66,20 @@ class QuantizedBasis:
         return int(len(self.scales))
 
     def coef_steps(self, band: int) -> np.ndarray:
-        """(K,) dequantization steps of subband `band`'s coefficients."""
-        return (self.coef_step * self.band_factors[band]) / self.scales.astype(np.float64)
+        """(K + 1,) dequantization steps of subband `band`'s coefficients (the last: the
+        translation, whose field is 1 everywhere: scale sqrt(V))."""
+        scales = np.append(self.scales.astype(np.float64), np.sqrt(self.mean_q.shape[0]))
+        return (self.coef_step * self.band_factors[band]) / scales
+
+    def all_fields(self) -> np.ndarray:
+        """`(K + 1, V)` decoded fields, the translation field of ones last."""
+        fields = dequantize(self.fields_q, self.field_step)
+        return np.concatenate([fields, np.ones((1, self.mean_q.shape[0]))])
 
     def bands(self) -> list[np.ndarray]:
         """The basis approximation of every subband, `(n_b, V, 3)` float64."""
         mean = dequantize(self.mean_q, self.mean_step)
-        fields = dequantize(self.fields_q, self.field_step)
+        fields = self.all_fields()
         out = []
         for b, q in enumerate(self.coefs_q):
             coefs = dequantize(q, self.coef_steps(b)[None, None, :])  # (n, 3, K)
@@ -83,8 +93,9 @@ class QuantizedBasis:
 def fit_basis(positions: np.ndarray, dec_like: Decomposition, max_components: int) -> BasisFit:
     """SVD of the centred `(3T, V)` trajectory matrix; coefficients lifted like `dec_like`."""
     t, v, _ = positions.shape
-    mean = positions.mean(axis=0)
-    m = (positions - mean[None]).transpose(2, 0, 1).reshape(3 * t, v)  # rows (c, t)
+    moved = positions - positions.mean(axis=1, keepdims=True)  # each frame's centroid removed
+    mean = moved.mean(axis=0)
+    m = (moved - mean[None]).transpose(2, 0, 1).reshape(3 * t, v)  # rows (c, t)
     if 3 * t <= v:
         evals, evecs = np.linalg.eigh(m @ m.T)
         order = np.argsort(evals)[::-1]
@@ -99,59 +110,74 @@ def fit_basis(positions: np.ndarray, dec_like: Decomposition, max_components: in
     k = int(min(max_components, np.count_nonzero(scales > scales[0] * 1e-9) if len(scales) else 0))
     u, scales = u[:, :k], scales[:k]
     fields = (u.T @ m) if k else np.zeros((0, v))  # = scales * right singular vectors
-    coefs = u.reshape(3, t, k).transpose(1, 0, 2)  # (T, 3, K)
-    d = lift(coefs, dec_like.scheme, dec_like.levels)
-    return BasisFit(mean, fields, scales, [d.lf, *d.details])
+    centred = (positions - mean[None]).transpose(2, 0, 1).reshape(3 * t, v)  # translation kept
+    return BasisFit(mean, centred, fields, scales, dec_like)
+
+
+def _closed_loop(fit: BasisFit, mean_hat: np.ndarray, fields_hat: np.ndarray) -> np.ndarray:
+    """Coefficients `(3T, K + 1)` best fitting the positions given the decoded mean and the
+    fields `(K + 1, V)` (the last one the translation field of ones)."""
+    t = fit.like.frames
+    m = fit.centred + np.repeat((fit.mean - mean_hat).T, t, axis=0)  # (3T, V)
+    gram = fields_hat @ fields_hat.T
+    rhs = m @ fields_hat.T
+    try:
+        return np.asarray(np.linalg.solve(gram, rhs.T).T)
+    except np.linalg.LinAlgError:  # coarse steps made two fields dependent
+        return np.asarray(np.linalg.lstsq(gram, rhs.T, rcond=None)[0].T)
+
+
+def basis_sse(fit: BasisFit, qb: QuantizedBasis) -> float:
+    """Exact squared error of the basis alone, from the normal equations (no reconstruction)."""
+    t = fit.like.frames
+    mean_hat = dequantize(qb.mean_q, qb.mean_step)
+    fields_hat = qb.all_fields()
+    m = fit.centred + np.repeat((fit.mean - mean_hat).T, t, axis=0)
+    total = float(np.vdot(m, m))
+    bands = [
+        dequantize(q, qb.coef_steps(b)[None, None, :]) for b, q in enumerate(qb.coefs_q)
+    ]
+    d = Decomposition(bands[0], bands[1:], t, fit.like.scheme, fit.like.levels)
+    c = unlift(d).transpose(1, 0, 2).reshape(3 * t, -1)  # (3T, K) rows (coordinate, frame)
+    mb = m @ fields_hat.T
+    gram = fields_hat @ fields_hat.T
+    return max(total - 2.0 * float(np.vdot(c, mb)) + float(np.vdot(c.T @ c, gram)), 0.0)
 
 
 def quantize_basis(
     fit: BasisFit, gains: list[float], field_step: float, coef_ratio: float = 1.0
 ) -> QuantizedBasis:
-    """Quantize a fit: trailing components whose field is all zero are dropped."""
-    t = fit.coef_bands[0].shape[0]  # LF length; the mean's weight is the frame count
-    frames = sum(b.shape[0] for b in fit.coef_bands)
-    del t
+    """Quantize a fit: trailing components whose field is all zero are dropped; the
+    coefficients are refitted to the decoded mean and fields (closed loop) before lifting."""
+    t = fit.like.frames
     fields_q = quantize(fit.fields, field_step)
     alive = np.flatnonzero(np.any(fields_q != 0, axis=1))
     k = int(alive[-1]) + 1 if len(alive) else 0
+    fields_q = fields_q[:k]
     scales = fit.scales[:k].astype(np.float32)
-    mean_step = field_step / np.sqrt(frames)
-    coef_step = field_step * coef_ratio
-    factors = [1.0 / float(np.sqrt(g)) for g in gains]
+    mean_step = field_step / np.sqrt(t)
+    mean_q = quantize(fit.mean, mean_step)
+    v = fit.centred.shape[1]
+    fields_all = np.concatenate([dequantize(fields_q, field_step), np.ones((1, v))])
+    coefs = _closed_loop(fit, dequantize(mean_q, mean_step), fields_all)
+    lifted = lift(
+        coefs.reshape(3, t, k + 1).transpose(1, 0, 2), fit.like.scheme, fit.like.levels
+    )
     qb = QuantizedBasis(
         mean_step=float(mean_step),
         field_step=float(field_step),
-        coef_step=float(coef_step),
+        coef_step=float(field_step * coef_ratio),
         scales=scales,
-        mean_q=quantize(fit.mean, mean_step),
-        fields_q=fields_q[:k],
+        mean_q=mean_q,
+        fields_q=fields_q,
         coefs_q=[],
-        band_factors=factors,
+        band_factors=[1.0 / float(np.sqrt(g)) for g in gains],
     )
     coefs_q = [
-        quantize(c[:, :, :k], qb.coef_steps(b)[None, None, :])
-        for b, c in enumerate(fit.coef_bands)
+        quantize(c, qb.coef_steps(b)[None, None, :])
+        for b, c in enumerate([lifted.lf, *lifted.details])
     ]
-    return QuantizedBasis(
-        qb.mean_step, qb.field_step, qb.coef_step, scales, qb.mean_q, qb.fields_q, coefs_q,
-        factors,
-    )
-
-
-def estimated_sse(fit: BasisFit, qb: QuantizedBasis, gains: list[float]) -> float:
-    """Model of the basis alone's squared error (no reconstruction): dropped components,
-    field and mean quantization errors (unit coefficient vectors), and coefficient errors
-    weighted by the component scale and the lifting gains."""
-    k = qb.components
-    frames = sum(c.shape[0] for c in fit.coef_bands)
-    total = float(np.sum(fit.scales[k:].astype(np.float64) ** 2))
-    total += float(np.sum((fit.fields[:k] - dequantize(qb.fields_q, qb.field_step)) ** 2))
-    total += frames * float(np.sum((fit.mean - dequantize(qb.mean_q, qb.mean_step)) ** 2))
-    s2 = fit.scales[:k].astype(np.float64) ** 2
-    for b, (c, q) in enumerate(zip(fit.coef_bands, qb.coefs_q, strict=True)):
-        err = c[:, :, :k] - dequantize(q, qb.coef_steps(b)[None, None, :])
-        total += gains[b] * float(np.einsum("tck,tck,k->", err, err, s2))
-    return total
+    return replace(qb, coefs_q=coefs_q)
 
 
 def chain_stencils(rows: int) -> Stencils:
@@ -166,6 +192,9 @@ def chain_stencils(rows: int) -> Stencils:
         term_row=np.arange(rows - 1, dtype=np.int64) if rows > 1 else np.zeros(0, np.int64),
         term_weight=np.ones(max(rows - 1, 0), dtype=np.int64),
         divisor=np.zeros(rows, dtype=np.int64),
+        mean_ptr=np.zeros(rows + 1, dtype=np.int64),
+        mean_row=np.zeros(0, dtype=np.int64),
+        mean_div=np.zeros(rows, dtype=np.int64),
     )
 
 
@@ -202,10 +231,14 @@ def read_coefs(
 def write_basis(qb: QuantizedBasis, st: Stencils) -> bytes:
     """The LF chunk's basis section: header, scales, spatial block, LF coefficients."""
     spatial = np.concatenate([qb.mean_q, qb.fields_q.T], axis=1)[st.order]  # (V, 3 + K)
-    payload = encode_residuals(to_residuals(spatial, st), st)
+    resid, blend = best_residuals(spatial, st)
+    payload = encode_residuals(resid, st)
     return b"".join(
         [
-            BASIS_HEADER.pack(qb.components, qb.mean_step, qb.field_step, qb.coef_step),
+            BASIS_HEADER.pack(
+                qb.components, FLAG_BLEND if blend else 0, qb.mean_step, qb.field_step,
+                qb.coef_step,
+            ),
             qb.scales.astype("<f4").tobytes(),
             struct.pack("<I", len(payload)),
             payload,
@@ -221,9 +254,9 @@ def read_basis(
     position after it."""
     if len(data) < BASIS_HEADER.size:
         raise FormatError("basis header truncated", chunk=where, offset=offset)
-    k, mean_step, field_step, coef_step = BASIS_HEADER.unpack_from(data, 0)
+    k, flags, mean_step, field_step, coef_step = BASIS_HEADER.unpack_from(data, 0)
     steps = np.array([mean_step, field_step, coef_step])
-    if k > MAX_COMPONENTS or not np.all(np.isfinite(steps) & (steps > 0)):
+    if k > MAX_COMPONENTS or flags & ~FLAG_BLEND or not np.all(np.isfinite(steps) & (steps > 0)):
         raise FormatError("bad basis header", chunk=where, offset=offset)
     pos = BASIS_HEADER.size
     if pos + 4 * k + 4 > len(data):
@@ -240,11 +273,11 @@ def read_basis(
     if (3 + k) * v > (1 << 22) + (length << 16):
         raise FormatError("basis fields too large for their payload", chunk=where, offset=pos)
     resid = decode_residuals(data[pos : pos + length], st, 3 + k, where=where)
-    rows = from_residuals(resid, st)
+    rows = from_residuals(resid, st, blend=bool(flags & FLAG_BLEND))
     spatial = np.empty_like(rows)
     spatial[st.order] = rows
     pos += length
-    coefs, factor, pos = read_coefs(data, pos, n_lf, k, where, offset)
+    coefs, factor, pos = read_coefs(data, pos, n_lf, k + 1, where, offset)
     qb = QuantizedBasis(
         mean_step=float(mean_step),
         field_step=float(field_step),

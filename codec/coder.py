@@ -28,7 +28,7 @@ from codec.basis import (
     MAX_COMPONENTS,
     BasisFit,
     QuantizedBasis,
-    estimated_sse,
+    basis_sse,
     fit_basis,
     quantize_basis,
     read_basis,
@@ -59,14 +59,17 @@ from codec.lifting import (
     unlift,
 )
 from codec.metrics import kg_error
-from codec.prediction import Stencils, build_stencils, from_residuals, to_residuals
+from codec.prediction import Stencils, best_residuals, build_stencils, from_residuals
 from codec.quantization import dequantize, quantize
 
 DEFAULT_KG = 0.1
 """KG error (percent) aimed at when no target is given."""
 
 BAND_HEADER = struct.Struct("<BBHI3d")
-"""mode, temporal, reserved, K (fields), steps (x, y, z)."""
+"""mode, temporal order, flags, K (fields), steps (x, y, z)."""
+
+BAND_FLAG_BLEND = 1
+"""Band flag: the spatial prediction is the BLEND predictor (docs/format.md 6.4)."""
 
 Progress = Callable[[float], None]
 
@@ -162,15 +165,18 @@ def _band_rows(plan: BandPlan, st: Stencils) -> tuple[bytes, np.ndarray]:
     k, v, _ = q.shape
     q = temporal_residuals(q, rep.temporal)
     rows = q.transpose(1, 0, 2).reshape(v, 3 * k)[st.order]
-    head = BAND_HEADER.pack(int(rep.mode), int(rep.temporal), 0, k, *plan.steps.tolist())
+    resid, blend = best_residuals(rows, st)
+    flags = BAND_FLAG_BLEND if blend else 0
+    head = BAND_HEADER.pack(int(rep.mode), int(rep.temporal), flags, k, *plan.steps.tolist())
     side = basis.astype("<f4").tobytes() if basis is not None else b""
-    return head + side, to_residuals(rows, st)
+    return head + side, resid
 
 
 @dataclass(frozen=True)
 class _BandHead:
     mode: BandMode
     temporal: int
+    blend: bool
     fields: int
     steps: np.ndarray
     basis: np.ndarray | None
@@ -182,12 +188,12 @@ def _parse_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) -
     """The band header, basis and residual stream of one subband chunk payload."""
     if len(payload) < BAND_HEADER.size:
         raise FormatError("band header truncated", chunk=where, offset=offset)
-    mode, temporal, reserved, k, *steps = BAND_HEADER.unpack_from(payload, 0)
+    mode, temporal, flags, k, *steps = BAND_HEADER.unpack_from(payload, 0)
     try:
         band_mode = BandMode(mode)
     except ValueError:
         raise FormatError(f"unknown band mode {mode}", chunk=where, offset=offset) from None
-    if temporal not in (0, 1, 2) or reserved != 0:
+    if temporal not in (0, 1, 2) or flags & ~BAND_FLAG_BLEND:
         raise FormatError("bad band flags", chunk=where, offset=offset + 1)
     if band_mode == BandMode.FRAMES and k != n or band_mode == BandMode.BASIS and k > n:
         raise FormatError(f"{k} fields for a {n}-frame band", chunk=where, offset=offset + 4)
@@ -208,7 +214,10 @@ def _parse_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) -
     # every coded symbol costs some bits: bound the work by the payload size
     if 3 * k * st.vertices > (1 << 22) + (len(rest) << 16):
         raise FormatError("band too large for its payload", chunk=where, offset=offset + pos)
-    return _BandHead(band_mode, temporal, k, steps_arr, basis, rest, offset + pos)
+    return _BandHead(
+        band_mode, temporal, bool(flags & BAND_FLAG_BLEND), k, steps_arr, basis, rest,
+        offset + pos,
+    )
 
 
 def _finish_band(
@@ -456,7 +465,7 @@ def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
     lo, hi = top - 20.0, top + 2.0
 
     def model(log_step: float) -> float:
-        return estimated_sse(fit, quantize_basis(fit, prep.gains, 2.0**log_step), prep.gains)
+        return basis_sse(fit, quantize_basis(fit, prep.gains, 2.0**log_step))
 
     if model(lo) > target:
         return None
@@ -635,7 +644,7 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
             else:
                 assert qb is not None
                 coefs, factor, pos = read_coefs(
-                    c.payload, 0, n, qb.components, name, c.offset + 8
+                    c.payload, 0, n, qb.components + 1, name, c.offset + 8
                 )
                 qb = with_band(qb, coefs, factor)
         heads.append(_parse_band(c.payload[pos:], st, n, name, c.offset + 8 + pos))
@@ -645,10 +654,16 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
         [3 * hd.fields for hd in heads],
         where=[f"{name} (offset {hd.offset})" for name, hd in zip(names, heads, strict=True)],
     )
-    # the spatial inverse runs once over every chunk's columns
-    rows_all = from_residuals(np.concatenate(residuals, axis=1), st)
-    splits = np.cumsum([r.shape[1] for r in residuals])[:-1]
-    parts = np.split(rows_all, splits, axis=1)
+    # the spatial inverse runs once over the columns of all chunks with the same predictor
+    parts: list[np.ndarray] = [np.empty(0)] * len(residuals)
+    for blend in (False, True):
+        group = [i for i, hd in enumerate(heads) if hd.blend == blend]
+        if not group:
+            continue
+        rows_all = from_residuals(np.concatenate([residuals[i] for i in group], axis=1), st, blend)
+        splits = np.cumsum([residuals[i].shape[1] for i in group])[:-1]
+        for i, part in zip(group, np.split(rows_all, splits, axis=1), strict=True):
+            parts[i] = part
     bands = [
         _finish_band(hd, r, st, n, name)
         for hd, r, n, name in zip(heads, parts, lens, names, strict=True)

@@ -36,6 +36,8 @@ class Stencils:
     term_row: rows (processing order) of the vertices each row is predicted from.
     term_weight: `+1` / `-1` weight of each term.
     divisor: `(V,)` number of predictions averaged per row (0 = predicted as 0).
+    mean_ptr, mean_row, mean_div: the same for the plain mean of every earlier neighbour
+    (used by the BLEND predictor; layers respect both).
     """
 
     order: np.ndarray
@@ -45,6 +47,9 @@ class Stencils:
     term_row: np.ndarray
     term_weight: np.ndarray
     divisor: np.ndarray
+    mean_ptr: np.ndarray
+    mean_row: np.ndarray
+    mean_div: np.ndarray
 
     @property
     def layers(self) -> int:
@@ -185,10 +190,11 @@ def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> St
     has_par = np.zeros(n, dtype=bool)
     has_par[par[:, 0]] = True
 
-    # Neighbour-mean fallback for vertices without a parallelogram.
+    # Neighbour-mean fallback for vertices without a parallelogram; every earlier neighbour
+    # for the BLEND predictor.
     d_edges = np.concatenate([edges, edges[:, ::-1]])  # (v, u)
-    keep = (pos[d_edges[:, 1]] < pos[d_edges[:, 0]]) & ~has_par[d_edges[:, 0]]
-    nbr = d_edges[keep]
+    earlier = d_edges[pos[d_edges[:, 1]] < pos[d_edges[:, 0]]]
+    nbr = earlier[~has_par[earlier[:, 0]]]
 
     # Terms in BFS order first, to compute dependency depths (the decoder's layers).
     terms = np.concatenate(
@@ -200,9 +206,10 @@ def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> St
         ]
     )
     divisor_v = np.bincount(par[:, 0], minlength=n) + np.bincount(nbr[:, 0], minlength=n)
+    deps = np.concatenate([terms[:, :2], earlier])
     bptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(pos[terms[:, 0]], minlength=n), out=bptr[1:])
-    tb = terms[np.argsort(pos[terms[:, 0]], kind="stable")]
+    np.cumsum(np.bincount(pos[deps[:, 0]], minlength=n), out=bptr[1:])
+    tb = deps[np.argsort(pos[deps[:, 0]], kind="stable")]
     depth = _depths(bptr, pos[tb[:, 1]])[pos]  # per vertex
 
     order = np.lexsort((pos, depth))
@@ -216,6 +223,10 @@ def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> St
     term_ptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(np.bincount(rank[terms[:, 0]], minlength=n), out=term_ptr[1:])
     divisor = divisor_v[order]
+    mrows = rank[earlier[:, 0]]
+    earlier = earlier[np.lexsort((rank[earlier[:, 1]], mrows))]
+    mean_ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rank[earlier[:, 0]], minlength=n), out=mean_ptr[1:])
     return Stencils(
         order=order,
         rank=rank,
@@ -224,6 +235,9 @@ def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> St
         term_row=rank[terms[:, 1]].astype(np.int64),
         term_weight=terms[:, 2].astype(np.int64),
         divisor=divisor.astype(np.int64),
+        mean_ptr=mean_ptr,
+        mean_row=rank[earlier[:, 1]].astype(np.int64),
+        mean_div=np.diff(mean_ptr),
     )
 
 
@@ -241,6 +255,9 @@ def _no_prediction(n: int) -> Stencils:
         term_row=np.zeros(0, dtype=np.int64),
         term_weight=np.zeros(0, dtype=np.int64),
         divisor=np.zeros(n, dtype=np.int64),
+        mean_ptr=np.zeros(n + 1, dtype=np.int64),
+        mean_row=np.zeros(0, dtype=np.int64),
+        mean_div=np.zeros(n, dtype=np.int64),
     )
 
 
@@ -259,23 +276,68 @@ def _rounded_mean(total: np.ndarray, divisor: np.ndarray) -> np.ndarray:
     return pred
 
 
-def to_residuals(rows: np.ndarray, st: Stencils) -> np.ndarray:
-    """Prediction residuals of `(V, C)` int64 coefficients given in processing order."""
-    gathered = rows[st.term_row] * st.term_weight[:, None]
-    return rows - _rounded_mean(_segment_sums(gathered, st.term_ptr), st.divisor)
+def _predict(rows: np.ndarray, st: Stencils, i0: int, i1: int, blend: bool) -> np.ndarray:
+    """Integer predictions of rows i0..i1 from `rows` (their terms must be filled in)."""
+    t0, t1 = int(st.term_ptr[i0]), int(st.term_ptr[i1])
+    gathered = rows[st.term_row[t0:t1]] * st.term_weight[t0:t1, None]
+    s_par = _segment_sums(gathered, st.term_ptr[i0 : i1 + 1] - t0)
+    n_par = st.divisor[i0:i1]
+    if not blend:
+        return _rounded_mean(s_par, n_par)
+    m0, m1 = int(st.mean_ptr[i0]), int(st.mean_ptr[i1])
+    s_mean = _segment_sums(rows[st.mean_row[m0:m1]], st.mean_ptr[i0 : i1 + 1] - m0)
+    n_mean = st.mean_div[i0:i1]
+    # the mean of the two rounded-free predictions, rounded half up, where both exist
+    a = np.maximum(n_par, 1)[:, None]
+    b = np.maximum(n_mean, 1)[:, None]
+    both = (2 * (s_par * b + s_mean * a) + 2 * a * b) // (4 * a * b)
+    only_mean = _rounded_mean(s_mean, n_mean)
+    pred = np.where(((n_par > 0) & (n_mean > 0))[:, None], both, _rounded_mean(s_par, n_par))
+    return np.where(((n_par == 0) & (n_mean > 0))[:, None], only_mean, pred)
 
 
-def from_residuals(residuals: np.ndarray, st: Stencils) -> np.ndarray:
+def to_residuals(rows: np.ndarray, st: Stencils, blend: bool = False) -> np.ndarray:
+    """Prediction residuals of `(V, C)` int64 coefficients given in processing order.
+
+    blend=False: the parallelogram predictor (neighbour mean where there is none);
+    blend=True: the mean of that and the mean of all earlier neighbours.
+    """
+    return rows - _predict(rows, st, 0, st.vertices, blend)
+
+
+def order0_bits(values: np.ndarray) -> float:
+    """Order-0 entropy (bits) of integer columns grouped by coordinate (column % 3); values
+    beyond +-64 are charged an Elias-gamma-like escape. A cheap rate estimate."""
+    total = 0.0
+    for c in range(min(3, values.shape[1])):
+        raw = values[:, c::3].ravel()
+        big = np.abs(raw) > 64
+        total += float((2.0 * np.log2(np.abs(raw[big])) + 1.0).sum())
+        counts = np.bincount(np.clip(raw, -65, 65) + 65, minlength=131)
+        counts = counts[counts > 0]
+        total -= float((counts * np.log2(counts / counts.sum())).sum())
+    return total
+
+
+def best_residuals(rows: np.ndarray, st: Stencils) -> tuple[np.ndarray, bool]:
+    """Residuals under whichever predictor (parallelogram or BLEND) has the lower order-0
+    entropy; returns (residuals, blend)."""
+    plain = to_residuals(rows, st)
+    if not st.mean_row.size or not rows.size:
+        return plain, False
+    blended = to_residuals(rows, st, blend=True)
+    if order0_bits(blended) < order0_bits(plain):
+        return blended, True
+    return plain, False
+
+
+def from_residuals(residuals: np.ndarray, st: Stencils, blend: bool = False) -> np.ndarray:
     """Inverse of `to_residuals`: one vectorised step per layer."""
-    rows = np.empty_like(residuals)
+    rows = np.zeros_like(residuals)
     ls = st.layer_start
     for k in range(st.layers):
         i0, i1 = int(ls[k]), int(ls[k + 1])
-        t0, t1 = int(st.term_ptr[i0]), int(st.term_ptr[i1])
-        gathered = rows[st.term_row[t0:t1]] * st.term_weight[t0:t1, None]
-        ptr = st.term_ptr[i0 : i1 + 1] - t0
-        total = _segment_sums(gathered, ptr)
-        rows[i0:i1] = residuals[i0:i1] + _rounded_mean(total, st.divisor[i0:i1])
+        rows[i0:i1] = residuals[i0:i1] + _predict(rows, st, i0, i1, blend)
     return rows
 
 
