@@ -38,6 +38,9 @@ STREAM_HEADER = struct.Struct("<IIIIdBBBB")
 MAX_FRAMES = 1 << 24
 MAX_VERTICES = 1 << 26
 MAX_CORNERS = 1 << 28
+VERTEX_FRAMES_PER_BYTE = 1 << 14
+"""Likewise for frames x vertices (+2^22): the decoded positions stay proportional to the input."""
+
 VERTICES_PER_BYTE = 64
 """A stream may not claim more vertices than this per byte of its own size (+4096): bounds
 what a decoder allocates by what it was given."""
@@ -298,6 +301,13 @@ def read_stream_info(data: bytes) -> StreamInfo:
             f"{header.vertices} vertices cannot be coded in {len(data)} bytes",
             chunk="HEADER",
             offset=chunks[0].offset + CHUNK_HEADER.size + 4,
+        )
+    if header.frames * header.vertices > VERTEX_FRAMES_PER_BYTE * len(data) + (1 << 22):
+        raise FormatError(
+            f"{header.frames} x {header.vertices} vertex-frames cannot be coded in {len(data)} "
+            "bytes",
+            chunk="HEADER",
+            offset=chunks[0].offset + CHUNK_HEADER.size,
         )
     levels: list[LevelInfo] = []
     if len(chunks) >= 3:
