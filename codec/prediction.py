@@ -125,17 +125,32 @@ def _bfs_order(adj: sparse.csr_matrix, seeds: np.ndarray, n: int) -> np.ndarray:
     return order
 
 
+DEPTH_BLOCK = 512
+"""Rows relaxed together when computing dependency depths."""
+
+
 def _depths(term_ptr: np.ndarray, term_row: np.ndarray) -> np.ndarray:
-    """Dependency depth of each row, rows given in a topological order (terms point back)."""
+    """Dependency depth of each row, rows given in a topological order (terms point back):
+    0 without terms, else 1 + the largest depth of its terms. Blocks of rows are relaxed
+    together until stable (chains inside a block are short)."""
     n = len(term_ptr) - 1
-    depth = [0] * n
-    ptr = term_ptr.tolist()
-    tr = term_row.tolist()
-    for i in range(n):
-        a, b = ptr[i], ptr[i + 1]
-        if a != b:
-            depth[i] = 1 + max(depth[j] for j in tr[a:b])
-    return np.array(depth, dtype=np.int64)
+    depth = np.zeros(n, dtype=np.int64)
+    counts = np.diff(term_ptr)
+    owner = np.repeat(np.arange(n), counts)
+    for b0 in range(0, n, DEPTH_BLOCK):
+        b1 = min(n, b0 + DEPTH_BLOCK)
+        t0, t1 = int(term_ptr[b0]), int(term_ptr[b1])
+        if t0 == t1:
+            continue
+        rows = owner[t0:t1] - b0
+        src = term_row[t0:t1]
+        for _ in range(b1 - b0 + 1):
+            cand = np.zeros(b1 - b0, dtype=np.int64)
+            np.maximum.at(cand, rows, depth[src] + 1)
+            if np.array_equal(cand, depth[b0:b1]):
+                break
+            depth[b0:b1] = cand
+    return depth
 
 
 def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> Stencils:
