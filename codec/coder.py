@@ -294,6 +294,36 @@ def _max_error_plans(prep: _Prepared, bound: float) -> list[BandPlan]:
     ]
 
 
+def _plans_max_error(prep: _Prepared, plans: list[BandPlan]) -> float:
+    """Largest per-coordinate error of the float32 positions decode() would return."""
+    recon = []
+    for plan, band in zip(plans, prep.bands, strict=True):
+        q, basis = _quantized_fields(plan)
+        recon.append(_reconstruct(q, plan.steps, basis, band.shape[0]))
+    dec = Decomposition(recon[0], recon[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
+    out = unlift(dec).astype(np.float32).astype(np.float64)
+    return float(np.abs(out - prep.positions).max())
+
+
+def _loosen_to_max_error(prep: _Prepared, plans: list[BandPlan], bound: float) -> list[BandPlan]:
+    """Scale up the worst-case-safe steps while the measured error of the actual output stays
+    within `bound` (the decoder computes the same numbers), keeping a float32 margin."""
+    eps = 2.0 * float(np.finfo(np.float32).eps) * float(np.abs(prep.positions).max())
+    limit = bound - eps
+    if _plans_max_error(prep, plans) > limit:
+        return plans
+    lo, hi = 0.0, 6.0  # log2 of the step factor
+    if _plans_max_error(prep, _scaled(plans, 2.0**hi)) <= limit:
+        return _scaled(plans, 2.0**hi)
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        if _plans_max_error(prep, _scaled(plans, 2.0**mid)) <= limit:
+            lo = mid
+        else:
+            hi = mid
+    return _scaled(plans, 2.0**lo)
+
+
 def _synthesis_l1(prep: _Prepared) -> np.ndarray:
     """Per subband, the largest l1 norm of a coefficient's synthesis response (impulses)."""
     dec = prep.dec
@@ -339,7 +369,7 @@ def encode(
     if progress is not None:
         progress(0.1)
     if max_error is not None:
-        plans = _max_error_plans(prep, max_error)
+        plans = _loosen_to_max_error(prep, _max_error_plans(prep, max_error), max_error)
         return _assemble(prep, plans, progress)
 
     model = RateDistortionModel(prep.bands, prep.gains, prep.stencils, allow_basis=spatial)
