@@ -413,9 +413,16 @@ class PCAModel:
             gram = b @ b.T
             try:
                 c = np.linalg.solve(gram, mb.T).T
-            except np.linalg.LinAlgError:  # coarse steps made two basis vectors dependent
+            except np.linalg.LinAlgError:
+                c = np.full(mb.shape, np.nan)
+            if not np.all(np.isfinite(c)):  # coarse steps made basis vectors dependent
                 c = np.linalg.lstsq(gram, mb.T, rcond=None)[0].T
             pc = np.rint(c / p.q_coef)
+            if not np.all(np.abs(pc) < 2**40):  # unusable operating point
+                pc = np.zeros_like(pc)
+                out["steps"], out["basis"], out["coef"] = steps, pb.astype(np.int64), \
+                    pc.astype(np.int64)
+                return out, float("inf")
             cq = pc * p.q_coef
             err2 = m2 - 2 * float(np.vdot(cq, mb)) + float(np.vdot(cq.T @ cq, gram))
         else:

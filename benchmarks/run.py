@@ -467,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
                     if p.n_bytes > 0 and p.kg > 0]
 
         def done(key: str, pts: dict[str, list[dict[str, Any]]] = pts) -> bool:
-            have = {p["target"] for p in pts.get(key, [])}
+            have = {p["target"] for p in pts.get(key, []) if p["n_bytes"] is not None}
             need = targets if "iid" not in key else [t for t in targets if t in TABLE_TARGETS]
             return a.resume and all(t in have for t in need)
 
