@@ -126,20 +126,25 @@ def _point(codec: str, target: float, anim: Animation, n: int | None, kg: float 
 
 
 def run_pca(anim: Animation, targets: list[float], quick: bool,
-            log: Callable[[str], None]) -> list[RDPoint]:
+            log: Callable[[str], None], plain: bool = False) -> list[RDPoint]:
+    """PCA at each target; `plain`: the textbook variant only ((T, 3V) layout, per-frame
+    centroid removed, no basis prediction), to compare with other measurements."""
     models: dict[tuple[str, bool], bl.PCAModel] = {}
+    name = "PCA plain (T,3V)" if plain else "PCA"
+    kw: dict[str, Any] = {"layouts": ["T3V"], "centers": [True], "spatial": False} if plain \
+        else {}
     out = []
     for t in targets:
         try:
-            r, dt = _timed(partial(bl.pca_search, anim, t, models=models, quick=quick))
+            r, dt = _timed(partial(bl.pca_search, anim, t, models=models, quick=quick, **kw))
         except ValueError as e:
-            log(f"    PCA KG {t}: {e}")
-            out.append(_point("PCA", t, anim, None, None))
+            log(f"    {name} KG {t}: {e}")
+            out.append(_point(name, t, anim, None, None))
             continue
         p = r.params
         if r.kg > t:
             log(f"    PCA KG {t}: decoded KG {r.kg:.5f} exceeds the target (float32 output)")
-        pt = _point("PCA", t, anim, r.n_bytes, r.kg,
+        pt = _point(name, t, anim, r.n_bytes, r.kg,
                     f"{p.layout} center={p.center} K={p.K} qc={p.q_coef:.3g} "
                     f"qb/qc={p.q_basis / p.q_coef:.2g} spatial={p.spatial}")
         if t == THROUGHPUT_KG:
@@ -148,7 +153,7 @@ def run_pca(anim: Animation, targets: list[float], quick: bool,
             pt.enc_cpu = _LAST_CPU[0]
             _, pt.dec_s = _timed(partial(bl.pca_decode, data))
             pt.dec_cpu = _LAST_CPU[0]
-        log(f"    PCA        KG<={t:<5} {pt.bpvf:7.3f} bpvf  KG {r.kg:.4f}  "
+        log(f"    {name:<10} KG<={t:<5} {pt.bpvf:7.3f} bpvf  KG {r.kg:.4f}  "
             f"[{pt.param}]  search {dt:.0f}s")
         out.append(pt)
     return out
@@ -400,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-meshwave", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--codecs", nargs="*",
-                    help="subset of: pca delta-xz delta-zstd draco gltfpack meshwave")
+                    help="subset of: pca pca-plain delta-xz delta-zstd draco gltfpack meshwave")
     ap.add_argument("--resume", action="store_true", help="reuse points in results.json")
     ap.add_argument("--merge", nargs="*", type=Path, default=[],
                     help="also read results.json of these output folders (for parallel runs)")
@@ -433,7 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     configs = [(s, sp) for s in SCHEMES for sp in (True, False)]
     if a.quick:
         configs = [("4,2", True), ("4,2", False)]
-    want = set(a.codecs or ["pca", "delta-xz", "delta-zstd", "draco", "gltfpack", "meshwave"])
+    want = set(a.codecs or ["pca", "pca-plain", "delta-xz", "delta-zstd", "draco", "gltfpack",
+                            "meshwave"])
 
     res_path = out / "results.json"
     results: dict[str, Any] = json.loads(res_path.read_text()) if (a.resume or a.report_only) \
@@ -478,6 +484,8 @@ def main(argv: list[str] | None = None) -> int:
 
         if "pca" in want and not done("PCA"):
             store("PCA", run_pca(anim, targets, a.quick, log))
+        if "pca-plain" in want and not done("PCA plain (T,3V)"):
+            store("PCA plain (T,3V)", run_pca(anim, targets, a.quick, log, plain=True))
         for comp in ("xz", "zstd"):
             if f"delta-{comp}" in want and not done(f"delta+{comp}"):
                 lst, sw = run_delta(anim, targets if comp == "xz" or not a.quick else [0.1],
