@@ -483,7 +483,10 @@ def _fit_of(prep: _Prepared) -> BasisFit | None:
     if t < 4 or 3 * t > 4096 and v > 4096:
         return None
     fit = fit_basis(prep.positions, prep.dec, min(3 * t, v, MAX_COMPONENTS))
-    return fit if len(fit.scales) else None
+    extent = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+    if not len(fit.scales) or float(fit.scales[0]) <= 1e-9 * max(extent, 1e-300):
+        return None  # no motion worth a basis
+    return fit
 
 
 def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
@@ -495,7 +498,10 @@ def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
     lo, hi = top - 20.0, top + 2.0
 
     def model(log_step: float) -> float:
-        return basis_sse(fit, quantize_basis(fit, prep.gains, 2.0**log_step))
+        try:
+            return basis_sse(fit, quantize_basis(fit, prep.gains, 2.0**log_step))
+        except ValueError:  # a step too fine for the index range
+            return float("inf")
 
     if model(lo) > target:
         return None
@@ -508,7 +514,10 @@ def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
         if hi - lo < 0.01:
             break
     for _ in range(6):
-        err = _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**lo))
+        try:
+            err = _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**lo))
+        except ValueError:
+            return None
         if err <= goal:
             return float(2.0**lo)
         lo += np.log2(0.995 * goal / err)

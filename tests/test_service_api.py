@@ -175,7 +175,9 @@ def test_levels_one_by_one_decode_progressively(
         ]
     full = decode(prefix)
     assert full.frames == 20
-    kg = kg_error(grid.positions, full.positions)
+    # the server measured against what it parsed: the OBJ text's 6-decimal positions
+    parsed = np.vectorize(lambda x: float(f"{x:.6f}"))(grid.positions).astype(np.float32)
+    kg = kg_error(parsed, full.positions)
     assert kg == pytest.approx(done_grid["status"]["kg"], rel=1e-6, abs=1e-9)
     assert levels[0]["frames"] < 20  # the first chunk alone is a low-frame-rate sequence
 
