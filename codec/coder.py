@@ -467,15 +467,43 @@ def _empty_plans(prep: _Prepared) -> list[BandPlan]:
     ]
 
 
+BASIS_K_FACTORS = (1.1, 1.25, 1.45)
+"""Component counts tried, relative to the fewest whose truncation alone stays within 90 % of
+the error target (more components than needed cost field and coefficient bits)."""
+
+
+def _truncated(fit: BasisFit, k: int) -> BasisFit:
+    return replace(fit, fields=fit.fields[:k], scales=fit.scales[:k])
+
+
+def _component_counts(prep: _Prepared, fit: BasisFit, kg: float) -> list[int]:
+    """Candidate component counts for a KG target (all of them first)."""
+    norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+    energy = fit.scales.astype(np.float64) ** 2
+    tail = np.concatenate([np.cumsum(energy[::-1])[::-1], [0.0]])  # tail[k] = sum_{j>=k}
+    allowed = (0.9 * kg / 100.0 * norm) ** 2
+    kmin = int(np.argmax(tail <= allowed))
+    counts = [len(fit.scales)]
+    counts += [min(len(fit.scales), int(round(kmin * f))) for f in BASIS_K_FACTORS]
+    return sorted(set(counts), reverse=True)
+
+
 def _pure_basis(prep: _Prepared, fit: BasisFit | None, kg: float) -> bytes | None:
-    """The trajectory basis alone, at the coarsest field step meeting `kg` (None: no basis)."""
+    """The trajectory basis alone, at the component count and coarsest field step meeting
+    `kg` that code smallest (None: no basis)."""
     if fit is None:
         return None
-    step = _basis_step(prep, fit, kg)
-    if step is None:
-        return None
-    pure = _with_basis(prep, quantize_basis(fit, prep.gains, step))
-    return _assemble(pure, _empty_plans(pure), None)
+    best: bytes | None = None
+    for k in _component_counts(prep, fit, kg):
+        part = _truncated(fit, k)
+        step = _basis_step(prep, part, kg)
+        if step is None:
+            continue
+        pure = _with_basis(prep, quantize_basis(part, prep.gains, step))
+        data = _assemble(pure, _empty_plans(pure), None)
+        if best is None or len(data) < len(best):
+            best = data
+    return best
 
 
 def _fit_of(prep: _Prepared) -> BasisFit | None:
