@@ -21,17 +21,16 @@ import numpy as np
 
 from codec.entropy import decode_residuals, encode_residuals
 from codec.errors import FormatError
+from codec.format import Predictor
 from codec.lifting import Decomposition, lift, unlift
-from codec.prediction import Stencils, best_residuals, from_residuals
+from codec.prediction import Stencils, column_residuals, from_column_residuals
 from codec.quantization import dequantize, quantize
 
 MAX_COMPONENTS = 1024
 """Largest number of basis components a stream may carry."""
 
 BASIS_HEADER = struct.Struct("<IB3x3d")
-"""K, flags (bit 0: the spatial block uses the BLEND predictor), mean, field, coefficient steps."""
-
-FLAG_BLEND = 1
+"""K, flags (0), mean, field and coefficient steps."""
 
 COEF_HEADER = struct.Struct("<dI")
 """band factor 1 / sqrt(w_b), coefficient payload length."""
@@ -204,11 +203,68 @@ def _coef_rows(q: np.ndarray) -> np.ndarray:
     return q.transpose(2, 0, 1).reshape(k, 3 * n)
 
 
+COEF_MAGNITUDE_BITS = 46
+"""Coefficient indices stay below 2^46 (checked by the quantizer's range limit)."""
+
+
+def split_magnitudes(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exp-Golomb-like split of integers: the signed class `c = sign(r) (1 + floor(log2|r|))`
+    (0 for r = 0), the mantissa `|r| - 2^(|c|-1)` and its width `|c| - 1` in bits."""
+    mag = np.abs(values)
+    cls = np.zeros_like(values)
+    nz = mag > 0
+    cls[nz] = np.floor(np.log2(mag[nz])).astype(np.int64) + 1
+    # float log2 can be off by one at powers of two: fix exactly with integers
+    low = np.where(nz, np.left_shift(1, np.maximum(cls - 1, 0)), 0)
+    cls = np.where(nz & (low > mag), cls - 1, cls)
+    cls = np.where(nz & (np.left_shift(1, np.maximum(cls, 0)) <= mag), cls + 1, cls)
+    width = np.maximum(cls - 1, 0)
+    mant = np.where(nz, mag - np.left_shift(1, width), 0)
+    return np.sign(values) * cls, mant, width
+
+
+def pack_bits(values: np.ndarray, widths: np.ndarray) -> bytes:
+    """Each value's `width` low bits, most significant first, packed MSB-first into bytes."""
+    total = int(widths.sum())
+    if total == 0:
+        return b""
+    owner = np.repeat(np.arange(len(values)), widths)
+    start = np.cumsum(widths) - widths
+    shift = widths[owner] - 1 - (np.arange(total) - start[owner])
+    bits = (values[owner] >> shift) & 1
+    return np.packbits(bits.astype(np.uint8)).tobytes()
+
+
+def unpack_bits(data: bytes, widths: np.ndarray, where: str) -> np.ndarray:
+    """Inverse of `pack_bits`; the data must be exactly the bytes the widths need."""
+    total = int(widths.sum())
+    if len(data) != (total + 7) // 8:
+        raise FormatError(f"mantissa bits: {len(data)} bytes for {total} bits in {where}")
+    if total == 0:
+        return np.zeros(len(widths), dtype=np.int64)
+    bits = np.unpackbits(np.frombuffer(data, np.uint8))
+    if bits[total:].any():
+        raise FormatError(f"nonzero mantissa padding in {where}")
+    owner = np.repeat(np.arange(len(widths)), widths)
+    start = np.cumsum(widths) - widths
+    shift = widths[owner] - 1 - (np.arange(total) - start[owner])
+    out = np.zeros(len(widths), dtype=np.int64)
+    np.add.at(out, owner, bits[:total].astype(np.int64) << shift)
+    return out
+
+
 def write_coefs(qb: QuantizedBasis, band: int) -> bytes:
-    """A chunk's coefficient section."""
+    """A chunk's coefficient section: magnitude classes range-coded, mantissas as raw bits."""
     rows = _coef_rows(qb.coefs_q[band])
-    payload = encode_residuals(rows, chain_stencils(len(rows)))
-    return COEF_HEADER.pack(qb.band_factors[band], len(payload)) + payload
+    cls, mant, width = split_magnitudes(rows)
+    payload = encode_residuals(cls, chain_stencils(len(rows)))
+    raw = pack_bits(mant.ravel(), width.ravel())
+    return (
+        COEF_HEADER.pack(qb.band_factors[band], len(payload))
+        + payload
+        + struct.pack("<I", len(raw))
+        + raw
+    )
 
 
 def read_coefs(
@@ -219,27 +275,36 @@ def read_coefs(
         raise FormatError("basis coefficients truncated", chunk=where, offset=offset + pos)
     factor, length = COEF_HEADER.unpack_from(data, pos)
     pos += COEF_HEADER.size
-    if not (np.isfinite(factor) and factor > 0) or pos + length > len(data):
+    if not (np.isfinite(factor) and factor > 0) or pos + length + 4 > len(data):
         raise FormatError("bad basis coefficient section", chunk=where, offset=offset + pos)
     if 3 * n * k > (1 << 22) + (length << 16):
         raise FormatError("coefficient block too large for its payload", chunk=where, offset=pos)
-    rows = decode_residuals(data[pos : pos + length], chain_stencils(k), 3 * n, where=where)
+    cls = decode_residuals(data[pos : pos + length], chain_stencils(k), 3 * n, where=where)
+    pos += length
+    if np.abs(cls).max(initial=0) > COEF_MAGNITUDE_BITS:
+        raise FormatError("coefficient magnitude class out of range", chunk=where, offset=pos)
+    (n_raw,) = struct.unpack_from("<I", data, pos)
+    pos += 4
+    if pos + n_raw > len(data):
+        raise FormatError("coefficient mantissas truncated", chunk=where, offset=offset + pos)
+    width = np.maximum(np.abs(cls) - 1, 0).ravel()
+    mant = unpack_bits(data[pos : pos + n_raw], width, where).reshape(cls.shape)
+    mag = np.where(cls != 0, np.left_shift(1, width.reshape(cls.shape)) + mant, 0)
+    rows = np.sign(cls) * mag
     q = rows.reshape(k, n, 3).transpose(1, 2, 0)
-    return q, float(factor), pos + length
+    return q, float(factor), pos + n_raw
 
 
 def write_basis(qb: QuantizedBasis, st: Stencils) -> bytes:
     """The LF chunk's basis section: header, scales, spatial block, LF coefficients."""
     spatial = np.concatenate([qb.mean_q, qb.fields_q.T], axis=1)[st.order]  # (V, 3 + K)
-    resid, blend = best_residuals(spatial, st)
+    resid, predictors = column_residuals(spatial, st)
     payload = encode_residuals(resid, st)
     return b"".join(
         [
-            BASIS_HEADER.pack(
-                qb.components, FLAG_BLEND if blend else 0, qb.mean_step, qb.field_step,
-                qb.coef_step,
-            ),
+            BASIS_HEADER.pack(qb.components, 0, qb.mean_step, qb.field_step, qb.coef_step),
             qb.scales.astype("<f4").tobytes(),
+            predictors.astype(np.uint8).tobytes(),
             struct.pack("<I", len(payload)),
             payload,
             write_coefs(qb, 0),
@@ -256,7 +321,7 @@ def read_basis(
         raise FormatError("basis header truncated", chunk=where, offset=offset)
     k, flags, mean_step, field_step, coef_step = BASIS_HEADER.unpack_from(data, 0)
     steps = np.array([mean_step, field_step, coef_step])
-    if k > MAX_COMPONENTS or flags & ~FLAG_BLEND or not np.all(np.isfinite(steps) & (steps > 0)):
+    if k > MAX_COMPONENTS or flags or not np.all(np.isfinite(steps) & (steps > 0)):
         raise FormatError("bad basis header", chunk=where, offset=offset)
     pos = BASIS_HEADER.size
     if pos + 4 * k + 4 > len(data):
@@ -265,6 +330,12 @@ def read_basis(
     if not np.all(np.isfinite(scales) & (scales > 0)):
         raise FormatError("bad basis scales", chunk=where, offset=offset + pos)
     pos += 4 * k
+    if pos + 3 + k + 4 > len(data):
+        raise FormatError("basis predictors truncated", chunk=where, offset=offset + pos)
+    predictors = np.frombuffer(data, np.uint8, 3 + k, pos).astype(np.int64)
+    if int(predictors.max(initial=0)) > Predictor.MEAN:
+        raise FormatError("unknown basis predictor", chunk=where, offset=offset + pos)
+    pos += 3 + k
     (length,) = struct.unpack_from("<I", data, pos)
     pos += 4
     if pos + length > len(data):
@@ -273,7 +344,7 @@ def read_basis(
     if (3 + k) * v > (1 << 22) + (length << 16):
         raise FormatError("basis fields too large for their payload", chunk=where, offset=pos)
     resid = decode_residuals(data[pos : pos + length], st, 3 + k, where=where)
-    rows = from_residuals(resid, st, blend=bool(flags & FLAG_BLEND))
+    rows = from_column_residuals(resid, st, predictors)
     spatial = np.empty_like(rows)
     spatial[st.order] = rows
     pos += length

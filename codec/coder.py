@@ -49,7 +49,7 @@ from codec.container import (
 )
 from codec.entropy import decode_chunks, encode_chunks
 from codec.errors import FormatError, InputError
-from codec.format import BandMode, ChunkType, SpatialMode
+from codec.format import BandMode, ChunkType, Predictor, SpatialMode
 from codec.lifting import (
     Decomposition,
     effective_levels,
@@ -68,8 +68,8 @@ DEFAULT_KG = 0.1
 BAND_HEADER = struct.Struct("<BBHI3d")
 """mode, temporal order, flags, K (fields), steps (x, y, z)."""
 
-BAND_FLAG_BLEND = 1
-"""Band flag: the spatial prediction is the BLEND predictor (docs/format.md 6.4)."""
+BAND_PREDICTOR_MASK = 3
+"""Band flags bits 0-1: the `Predictor` of the spatial prediction (docs/format.md 6.4)."""
 
 Progress = Callable[[float], None]
 
@@ -165,8 +165,8 @@ def _band_rows(plan: BandPlan, st: Stencils) -> tuple[bytes, np.ndarray]:
     k, v, _ = q.shape
     q = temporal_residuals(q, rep.temporal)
     rows = q.transpose(1, 0, 2).reshape(v, 3 * k)[st.order]
-    resid, blend = best_residuals(rows, st)
-    flags = BAND_FLAG_BLEND if blend else 0
+    resid, predictor = best_residuals(rows, st)
+    flags = int(predictor)
     head = BAND_HEADER.pack(int(rep.mode), int(rep.temporal), flags, k, *plan.steps.tolist())
     side = basis.astype("<f4").tobytes() if basis is not None else b""
     return head + side, resid
@@ -176,7 +176,7 @@ def _band_rows(plan: BandPlan, st: Stencils) -> tuple[bytes, np.ndarray]:
 class _BandHead:
     mode: BandMode
     temporal: int
-    blend: bool
+    predictor: int
     fields: int
     steps: np.ndarray
     basis: np.ndarray | None
@@ -193,7 +193,7 @@ def _parse_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) -
         band_mode = BandMode(mode)
     except ValueError:
         raise FormatError(f"unknown band mode {mode}", chunk=where, offset=offset) from None
-    if temporal not in (0, 1, 2) or flags & ~BAND_FLAG_BLEND:
+    if temporal not in (0, 1, 2) or flags & ~BAND_PREDICTOR_MASK or flags > Predictor.MEAN:
         raise FormatError("bad band flags", chunk=where, offset=offset + 1)
     if band_mode == BandMode.FRAMES and k != n or band_mode == BandMode.BASIS and k > n:
         raise FormatError(f"{k} fields for a {n}-frame band", chunk=where, offset=offset + 4)
@@ -215,7 +215,7 @@ def _parse_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) -
     if 3 * k * st.vertices > (1 << 22) + (len(rest) << 16):
         raise FormatError("band too large for its payload", chunk=where, offset=offset + pos)
     return _BandHead(
-        band_mode, temporal, bool(flags & BAND_FLAG_BLEND), k, steps_arr, basis, rest,
+        band_mode, temporal, flags & BAND_PREDICTOR_MASK, k, steps_arr, basis, rest,
         offset + pos,
     )
 
@@ -723,11 +723,12 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     )
     # the spatial inverse runs once over the columns of all chunks with the same predictor
     parts: list[np.ndarray] = [np.empty(0)] * len(residuals)
-    for blend in (False, True):
-        group = [i for i, hd in enumerate(heads) if hd.blend == blend]
+    for predictor in Predictor:
+        group = [i for i, hd in enumerate(heads) if hd.predictor == predictor]
         if not group:
             continue
-        rows_all = from_residuals(np.concatenate([residuals[i] for i in group], axis=1), st, blend)
+        stacked = np.concatenate([residuals[i] for i in group], axis=1)
+        rows_all = from_residuals(stacked, st, predictor)
         splits = np.cumsum([residuals[i].shape[1] for i in group])[:-1]
         for i, part in zip(group, np.split(rows_all, splits, axis=1), strict=True):
             parts[i] = part

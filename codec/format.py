@@ -69,6 +69,14 @@ HEADER_FLAG_BASIS = 0x01
 """HEADER flags bit: the stream carries a trajectory basis (codec/basis.py)."""
 
 
+class Predictor(IntEnum):
+    """Spatial predictor of a band or of a basis field column (docs/format.md 6.4)."""
+
+    PARALLELOGRAM = 0  # multi-parallelogram, neighbour mean where there is none
+    BLEND = 1  # mean of PARALLELOGRAM and MEAN
+    MEAN = 2  # mean of all earlier neighbours
+
+
 class BandMode(IntEnum):
     """How a subband's coefficients are represented before quantization."""
 

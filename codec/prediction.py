@@ -23,6 +23,7 @@ import numpy as np
 from scipy import sparse
 
 from codec.animation import Faces
+from codec.format import Predictor
 
 
 @dataclass(frozen=True)
@@ -291,17 +292,22 @@ def _rounded_mean(total: np.ndarray, divisor: np.ndarray) -> np.ndarray:
     return pred
 
 
-def _predict(rows: np.ndarray, st: Stencils, i0: int, i1: int, blend: bool) -> np.ndarray:
+def _predict(
+    rows: np.ndarray, st: Stencils, i0: int, i1: int, predictor: int
+) -> np.ndarray:
     """Integer predictions of rows i0..i1 from `rows` (their terms must be filled in)."""
+    m0, m1 = int(st.mean_ptr[i0]), int(st.mean_ptr[i1])
+    n_mean = st.mean_div[i0:i1]
+    if predictor == Predictor.MEAN:
+        s_mean = _segment_sums(rows[st.mean_row[m0:m1]], st.mean_ptr[i0 : i1 + 1] - m0)
+        return _rounded_mean(s_mean, n_mean)
     t0, t1 = int(st.term_ptr[i0]), int(st.term_ptr[i1])
     gathered = rows[st.term_row[t0:t1]] * st.term_weight[t0:t1, None]
     s_par = _segment_sums(gathered, st.term_ptr[i0 : i1 + 1] - t0)
     n_par = st.divisor[i0:i1]
-    if not blend:
+    if predictor == Predictor.PARALLELOGRAM:
         return _rounded_mean(s_par, n_par)
-    m0, m1 = int(st.mean_ptr[i0]), int(st.mean_ptr[i1])
     s_mean = _segment_sums(rows[st.mean_row[m0:m1]], st.mean_ptr[i0 : i1 + 1] - m0)
-    n_mean = st.mean_div[i0:i1]
     # the mean of the two rounded-free predictions, rounded half up, where both exist
     a = np.maximum(n_par, 1)[:, None]
     b = np.maximum(n_mean, 1)[:, None]
@@ -311,13 +317,10 @@ def _predict(rows: np.ndarray, st: Stencils, i0: int, i1: int, blend: bool) -> n
     return np.where(((n_par == 0) & (n_mean > 0))[:, None], only_mean, pred)
 
 
-def to_residuals(rows: np.ndarray, st: Stencils, blend: bool = False) -> np.ndarray:
-    """Prediction residuals of `(V, C)` int64 coefficients given in processing order.
-
-    blend=False: the parallelogram predictor (neighbour mean where there is none);
-    blend=True: the mean of that and the mean of all earlier neighbours.
-    """
-    return rows - _predict(rows, st, 0, st.vertices, blend)
+def to_residuals(rows: np.ndarray, st: Stencils, predictor: int = 0) -> np.ndarray:
+    """Prediction residuals of `(V, C)` int64 coefficients given in processing order, with a
+    `Predictor` (PARALLELOGRAM, BLEND or MEAN)."""
+    return rows - _predict(rows, st, 0, st.vertices, predictor)
 
 
 def order0_bits(values: np.ndarray) -> float:
@@ -334,25 +337,52 @@ def order0_bits(values: np.ndarray) -> float:
     return total
 
 
-def best_residuals(rows: np.ndarray, st: Stencils) -> tuple[np.ndarray, bool]:
-    """Residuals under whichever predictor (parallelogram or BLEND) has the lower order-0
-    entropy; returns (residuals, blend)."""
-    plain = to_residuals(rows, st)
+def _column_bits(values: np.ndarray) -> np.ndarray:
+    """Order-0 entropy (bits) of each integer column, escape-charged beyond +-64."""
+    out = np.zeros(values.shape[1])
+    for j in range(values.shape[1]):
+        out[j] = order0_bits(values[:, j : j + 1])
+    return out
+
+
+def best_residuals(rows: np.ndarray, st: Stencils) -> tuple[np.ndarray, int]:
+    """Residuals under whichever `Predictor` has the lowest order-0 entropy over the whole
+    block; returns (residuals, predictor)."""
     if not st.mean_row.size or not rows.size:
-        return plain, False
-    blended = to_residuals(rows, st, blend=True)
-    if order0_bits(blended) < order0_bits(plain):
-        return blended, True
-    return plain, False
+        return to_residuals(rows, st), Predictor.PARALLELOGRAM
+    options = [to_residuals(rows, st, p) for p in Predictor]
+    best = int(np.argmin([order0_bits(r) for r in options]))
+    return options[best], best
 
 
-def from_residuals(residuals: np.ndarray, st: Stencils, blend: bool = False) -> np.ndarray:
+def column_residuals(rows: np.ndarray, st: Stencils) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals with the best `Predictor` per column; returns (residuals, predictors)."""
+    if not st.mean_row.size or not rows.size:
+        return to_residuals(rows, st), np.zeros(rows.shape[1], dtype=np.int64)
+    options = np.stack([to_residuals(rows, st, p) for p in Predictor])  # (3, V, C)
+    choice = np.argmin(np.stack([_column_bits(r) for r in options]), axis=0)
+    return options[choice, :, np.arange(rows.shape[1])].T.copy(), choice.astype(np.int64)
+
+
+def from_column_residuals(
+    residuals: np.ndarray, st: Stencils, predictors: np.ndarray
+) -> np.ndarray:
+    """Inverse of `column_residuals`."""
+    rows = np.zeros_like(residuals)
+    for p in Predictor:
+        cols = np.flatnonzero(predictors == p)
+        if len(cols):
+            rows[:, cols] = from_residuals(residuals[:, cols], st, p)
+    return rows
+
+
+def from_residuals(residuals: np.ndarray, st: Stencils, predictor: int = 0) -> np.ndarray:
     """Inverse of `to_residuals`: one vectorised step per layer."""
     rows = np.zeros_like(residuals)
     ls = st.layer_start
     for k in range(st.layers):
         i0, i1 = int(ls[k]), int(ls[k + 1])
-        rows[i0:i1] = residuals[i0:i1] + _predict(rows, st, i0, i1, blend)
+        rows[i0:i1] = residuals[i0:i1] + _predict(rows, st, i0, i1, predictor)
     return rows
 
 
