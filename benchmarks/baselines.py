@@ -157,6 +157,7 @@ def bisect_to_kg(
     iters: int = 10,
     rel_tol: float = 0.003,
     distortion: Callable[[Animation, float], float] | None = None,
+    memo: dict[float, tuple[Point, np.ndarray | None]] | None = None,
 ) -> SearchResult:
     """Smallest `fn(anim, p)` stream with KG <= `kg_target`, p in [lo, hi].
 
@@ -164,7 +165,9 @@ def bisect_to_kg(
     points, then every infeasible->feasible transition of the scan is bisected (`iters` steps,
     or until KG is within `rel_tol` of the target). If `distortion(anim, p) -> KG %` is given
     it is used for the search and `fn` is called only on the final candidates (for coders
-    whose size falls monotonically with p). Returns all evaluations for R-D plots.
+    whose size falls monotonically with p). `memo` (param -> (point, decoded)) carries
+    full evaluations across calls on the same animation and coder, e.g. several targets.
+    Returns all evaluations for R-D plots.
     """
     res = SearchResult(None)
     cache: dict[float, Point] = {}
@@ -175,6 +178,12 @@ def bisect_to_kg(
             p = float(round(p))
         if p in cache and (cache[p].n_bytes >= 0 or not full):
             return cache[p]
+        if memo is not None and p in memo:
+            pt, dec0 = memo[p]
+            if dec0 is not None:
+                decoded[p] = dec0
+            cache[p] = pt
+            return pt
         if distortion is not None and not full:
             pt = Point(p, -1, float(distortion(anim, p)))
         else:
@@ -182,6 +191,8 @@ def bisect_to_kg(
             pt = Point(p, n, kg_error(anim.positions, dec))
             decoded[p] = dec
             res.evaluated.append(pt)
+            if memo is not None:
+                memo[p] = (pt, dec)
         cache[p] = pt
         return pt
 

@@ -194,9 +194,10 @@ def run_delta(anim: Animation, targets: list[float], compressor: str,
 def run_draco(anim: Animation, targets: list[float],
               log: Callable[[str], None]) -> tuple[list[RDPoint], list[bl.Point]]:
     out, sweep = [], []
+    memo: dict[float, tuple[bl.Point, np.ndarray | None]] = {}
     for t in targets:
         r = bl.bisect_to_kg(bl.draco_baseline, anim, t, 6.0, 22.0, log=False, scan=5,
-                            iters=9, rel_tol=0.01)
+                            iters=9, rel_tol=0.01, memo=memo)
         sweep += r.evaluated
         if r.best is None:
             out.append(_point("Draco/frame", t, anim, None, None))
@@ -226,9 +227,10 @@ def run_gltfpack(anim: Animation, targets: list[float],
     from benchmarks.gltfpack_baseline import gltfpack_baseline
 
     out, sweep = [], []
+    memo: dict[float, tuple[bl.Point, np.ndarray | None]] = {}
     for t in targets:
         r = bl.bisect_to_kg(gltfpack_baseline, anim, t, 4, 16, integer=True, log=False, scan=4,
-                            iters=6)
+                            iters=6, memo=memo)
         sweep += r.evaluated
         if r.best is None:
             log(f"    gltfpack    KG<={t}: not reached with -vp <= 16")
