@@ -45,6 +45,8 @@ class BasisFit:
     fields: np.ndarray  # (K, V): singular value times right singular vector
     scales: np.ndarray  # (K,) singular values
     like: Decomposition  # scheme, levels and frame count of the stream (arrays unused)
+    open_coefs: list[np.ndarray]  # per subband (n_b, 3, K + 1): lifted open-loop coefficients
+    dropped_energy: float = 0.0  # energy of the components left out of `fields`
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,41 @@ def fit_basis(positions: np.ndarray, dec_like: Decomposition, max_components: in
     u, scales = u[:, :k], scales[:k]
     fields = (u.T @ m) if k else np.zeros((0, v))  # = scales * right singular vectors
     centred = (positions - mean[None]).transpose(2, 0, 1).reshape(3 * t, v)  # translation kept
-    return BasisFit(mean, centred, fields, scales, dec_like)
+    shift = (positions.mean(axis=1) - mean.mean(axis=0))[:, :, None]  # (T, 3, 1) translation
+    coefs = np.concatenate([u.reshape(3, t, k).transpose(1, 0, 2), shift], axis=2)
+    d = lift(coefs, dec_like.scheme, dec_like.levels)
+    return BasisFit(mean, centred, fields, scales, dec_like, [d.lf, *d.details])
+
+
+def truncate_fit(fit: BasisFit, k: int) -> BasisFit:
+    """The fit with its first k components only (the translation is kept)."""
+    keep = [*range(k), fit.fields.shape[0]]
+    return replace(
+        fit,
+        fields=fit.fields[:k],
+        scales=fit.scales[:k],
+        open_coefs=[c[:, :, keep] for c in fit.open_coefs],
+        dropped_energy=fit.dropped_energy + float(np.sum(fit.scales[k:].astype(np.float64) ** 2)),
+    )
+
+
+def estimated_sse(fit: BasisFit, gains: list[float], field_step: float) -> float:
+    """A cheap model of the basis alone's squared error at `field_step` (open-loop
+    coefficients, cross terms neglected): dropped components, field, mean and coefficient
+    quantization errors, the latter weighted by the component scale and the lifting gains."""
+    t = fit.like.frames
+    v = fit.fields.shape[1]
+    err_f = fit.fields - dequantize(quantize(fit.fields, field_step), field_step)
+    mean_step = field_step / np.sqrt(t)
+    err_m = fit.mean - dequantize(quantize(fit.mean, mean_step), mean_step)
+    total = fit.dropped_energy + float(np.vdot(err_f, err_f)) + t * float(np.vdot(err_m, err_m))
+    weight = np.append(fit.scales.astype(np.float64) ** 2, float(v))
+    steps = field_step / np.sqrt(weight)
+    for b, c in enumerate(fit.open_coefs):
+        step_b = steps / np.sqrt(gains[b])
+        err = c - dequantize(quantize(c, step_b[None, None, :]), step_b[None, None, :])
+        total += gains[b] * float(np.einsum("tck,tck,k->", err, err, weight))
+    return total
 
 
 def _closed_loop(fit: BasisFit, mean_hat: np.ndarray, fields_hat: np.ndarray) -> np.ndarray:

@@ -28,11 +28,12 @@ from codec.basis import (
     MAX_COMPONENTS,
     BasisFit,
     QuantizedBasis,
-    basis_sse,
+    estimated_sse,
     fit_basis,
     quantize_basis,
     read_basis,
     read_coefs,
+    truncate_fit,
     with_band,
     write_basis,
     write_coefs,
@@ -381,11 +382,20 @@ def encode(
         target_sse = (kg / 100.0 * norm) ** 2
         if target_sse <= 0:
             raise InputError("the animation has no extent (all vertices coincide)")
-        best = _encode_kg(prep, model, target_sse, kg)
-        if spatial:
-            pure = _pure_basis(prep, _fit_of(prep), kg)
-            if pure is not None and len(pure) < len(best):
+        pure = _pure_basis(prep, _fit_of(prep), kg) if spatial else None
+        if progress is not None:
+            progress(0.6)
+        if pure is not None:
+            # the model undercounts the plain stream's bits: skip coding it when even its
+            # model size is well above the basis stream
+            _, model_bits, _ = model.solve(model.lambda_for_distortion(target_sse))
+            if model_bits / 8.0 > 1.25 * len(pure):
                 best = pure
+            else:
+                plain = _encode_kg(prep, model, target_sse, kg)
+                best = pure if len(pure) < len(plain) else plain
+        else:
+            best = _encode_kg(prep, model, target_sse, kg)
         if progress is not None:
             progress(1.0)
         return best
@@ -467,13 +477,9 @@ def _empty_plans(prep: _Prepared) -> list[BandPlan]:
     ]
 
 
-BASIS_K_FACTORS = (1.1, 1.25, 1.45)
+BASIS_K_FACTORS = (1.1, 1.25, 1.4)
 """Component counts tried, relative to the fewest whose truncation alone stays within 90 % of
 the error target (more components than needed cost field and coefficient bits)."""
-
-
-def _truncated(fit: BasisFit, k: int) -> BasisFit:
-    return replace(fit, fields=fit.fields[:k], scales=fit.scales[:k])
 
 
 def _component_counts(prep: _Prepared, fit: BasisFit, kg: float) -> list[int]:
@@ -483,8 +489,9 @@ def _component_counts(prep: _Prepared, fit: BasisFit, kg: float) -> list[int]:
     tail = np.concatenate([np.cumsum(energy[::-1])[::-1], [0.0]])  # tail[k] = sum_{j>=k}
     allowed = (0.9 * kg / 100.0 * norm) ** 2
     kmin = int(np.argmax(tail <= allowed))
-    counts = [len(fit.scales)]
-    counts += [min(len(fit.scales), int(round(kmin * f))) for f in BASIS_K_FACTORS]
+    counts = [min(len(fit.scales), int(round(kmin * f))) for f in BASIS_K_FACTORS]
+    if len(fit.scales) <= 1.6 * kmin:  # keeping every component rarely pays beyond that
+        counts.append(len(fit.scales))
     return sorted(set(counts), reverse=True)
 
 
@@ -495,7 +502,7 @@ def _pure_basis(prep: _Prepared, fit: BasisFit | None, kg: float) -> bytes | Non
         return None
     best: bytes | None = None
     for k in _component_counts(prep, fit, kg):
-        part = _truncated(fit, k)
+        part = truncate_fit(fit, k)
         step = _basis_step(prep, part, kg)
         if step is None:
             continue
@@ -527,7 +534,7 @@ def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
 
     def model(log_step: float) -> float:
         try:
-            return basis_sse(fit, quantize_basis(fit, prep.gains, 2.0**log_step))
+            return estimated_sse(fit, prep.gains, 2.0**log_step)
         except ValueError:  # a step too fine for the index range
             return float("inf")
 
@@ -541,15 +548,31 @@ def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
             hi = mid
         if hi - lo < 0.01:
             break
-    for _ in range(6):
+    def exact(log_step: float) -> float:
         try:
-            err = _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**lo))
+            return _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**log_step))
         except ValueError:
-            return None
+            return float("inf")
+
+    # the model neglects the closed-loop gain: search on the exact error (KG ~ step)
+    good: float | None = None
+    bad: float | None = None
+    x = lo
+    for _ in range(6):
+        err = exact(x)
         if err <= goal:
-            return float(2.0**lo)
-        lo += np.log2(0.995 * goal / err)
-    return None
+            good = x if good is None else max(good, x)
+            if err > 0.99 * goal:
+                break
+        else:
+            bad = x if bad is None else min(bad, x)
+        if good is not None and bad is not None:
+            x = 0.5 * (good + bad)
+        elif np.isfinite(err) and err > 0:
+            x = x + float(np.log2(0.995 * goal / err))
+        else:
+            break
+    return None if good is None else float(2.0**good)
 
 
 def _pure_basis_bytes(
