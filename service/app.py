@@ -14,6 +14,7 @@ from fastapi.routing import APIRoute
 
 from service import problems
 from service.auth import KeyRing, TokenSigner, load_secret
+from service.cache import StreamCache
 from service.deps import Services
 from service.jobs.runner import LocalProcessRunner, upload_prefix
 from service.routers import animations, health, streams
@@ -61,6 +62,7 @@ def start_services(settings: Settings) -> Services:
         runner=runner,
         keys=KeyRing(settings),
         tokens=TokenSigner(load_secret(settings), settings.token_ttl_s),
+        cache=StreamCache(settings.stream_cache_bytes),
     )
 
 

@@ -29,6 +29,7 @@ class KeyRing:
 
     def __init__(self, settings: Settings) -> None:
         self._keys = [k.get_secret_value().encode() for k in settings.api_keys]
+        self._ids = {key: key_id(key.decode()) for key in self._keys}
 
     @property
     def open(self) -> bool:
@@ -43,7 +44,7 @@ class KeyRing:
         for key in self._keys:  # compare against every key: timing does not reveal which one
             if hmac.compare_digest(value, key):
                 found = key
-        return key_id(found.decode()) if found is not None else None
+        return self._ids[found] if found is not None else None
 
 
 def load_secret(settings: Settings) -> bytes:

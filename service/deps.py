@@ -1,14 +1,22 @@
-"""Shared state of the app and the `Annotated` dependencies the routers use."""
+"""Shared state of the app and the `Annotated` dependencies the routers use.
+
+Every dependency is `async def`: FastAPI runs a sync dependency in the thread pool (one hop
+per dependency per request), which cost more than everything they do. None of them blocks:
+the record of a finished animation comes from `StreamCache`; only a miss (first read, or a
+job still running) reads the metadata store, in the thread pool.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated
 
 from fastapi import Depends, Path, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.auth import ANONYMOUS, KeyRing, Principal, TokenSigner
+from service.cache import StreamCache
 from service.jobs.runner import JobRunner
 from service.problems import ProblemError
 from service.settings import Settings
@@ -26,13 +34,19 @@ class Services:
     runner: JobRunner
     keys: KeyRing
     tokens: TokenSigner
+    cache: StreamCache = field(default_factory=StreamCache)
 
 
-def get_services(request: Request) -> Services:
+def services_of(request: Request) -> Services:
+    """The app's `Services` (503 while the app starts or stops)."""
     services: Services | None = getattr(request.app.state, "services", None)
     if services is None:
         raise ProblemError(503, "the service is starting or stopping")
     return services
+
+
+async def get_services(request: Request) -> Services:
+    return services_of(request)
 
 
 ServicesDep = Annotated[Services, Depends(get_services)]
@@ -44,7 +58,7 @@ _bearer = HTTPBearer(
 BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
-def get_principal(services: ServicesDep, cred: BearerDep) -> Principal:
+def principal_of(services: Services, cred: HTTPAuthorizationCredentials | None) -> Principal:
     """The caller if it presented a valid API key; anonymous otherwise (or on an open server)."""
     if services.keys.open:
         return Principal(ANONYMOUS, authenticated=True)
@@ -54,10 +68,14 @@ def get_principal(services: ServicesDep, cred: BearerDep) -> Principal:
     return Principal(owner, authenticated=True)
 
 
+async def get_principal(services: ServicesDep, cred: BearerDep) -> Principal:
+    return principal_of(services, cred)
+
+
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
 
 
-def require_key(principal: PrincipalDep, cred: BearerDep) -> Principal:
+async def require_key(principal: PrincipalDep, cred: BearerDep) -> Principal:
     """Upload, list and delete need an API key (unless the server runs open)."""
     if not principal.authenticated:
         detail = "invalid API key" if cred else "an API key is required (Authorization: Bearer)"
@@ -78,22 +96,26 @@ AnimationId = Annotated[
 ]
 
 
-def readable_animation(
-    id: AnimationId,
-    services: ServicesDep,
-    principal: PrincipalDep,
-    cred: BearerDep,
-    token: TokenQuery = None,
-) -> AnimationRecord:
-    """The animation `id` if the caller may read it (404 if unknown, 401/403 if private).
+async def lookup_animation(services: Services, anim_id: str) -> AnimationRecord | None:
+    """The record of `anim_id`: from the cache when finished, else from the metadata store."""
+    rec = services.cache.record(anim_id)
+    if rec is not None:
+        return rec
+    epoch = services.cache.epoch()
+    rec = await run_in_threadpool(services.store.get, anim_id)
+    if rec is not None:
+        services.cache.put_record(rec, epoch)
+    return rec
 
-    Readable when public, with an API key, or with a valid read token (query `token` or
-    `Authorization: Bearer <token>`).
-    """
-    rec = services.store.get(id)
+
+async def _readable(
+    request: Request, id: str, cred: HTTPAuthorizationCredentials | None, token: str | None
+) -> AnimationRecord:
+    services = services_of(request)
+    rec = await lookup_animation(services, id)
     if rec is None:
         raise ProblemError(404, f"no animation {id!r}")
-    if rec.public or principal.authenticated:
+    if rec.public or principal_of(services, cred).authenticated:
         return rec
     presented = token or (cred.credentials if cred else None)
     if presented and services.tokens.check(id, presented):
@@ -107,11 +129,37 @@ def readable_animation(
     )
 
 
+# The read dependencies below take what they need directly (not via `ServicesDep` and
+# `PrincipalDep`): FastAPI's per-request cost grows with every dependency in the tree, and
+# these are on every stream request.
+
+
+async def readable_animation(
+    request: Request,
+    id: AnimationId,
+    cred: BearerDep,
+    token: TokenQuery = None,
+) -> AnimationRecord:
+    """The animation `id` if the caller may read it (404 if unknown, 401/403 if private).
+
+    Readable when public, with an API key, or with a valid read token (query `token` or
+    `Authorization: Bearer <token>`).
+    """
+    return await _readable(request, id, cred, token)
+
+
 ReadableDep = Annotated[AnimationRecord, Depends(readable_animation)]
 
 
-def done_animation(rec: ReadableDep) -> AnimationRecord:
-    """A readable animation whose encoding has finished (409 otherwise)."""
+async def done_animation(
+    request: Request,
+    id: AnimationId,
+    cred: BearerDep,
+    token: TokenQuery = None,
+) -> AnimationRecord:
+    """A readable animation (see `readable_animation`) whose encoding has finished (409
+    otherwise)."""
+    rec = await _readable(request, id, cred, token)
     if rec.status != "done" or rec.result is None:
         why = f": {rec.error}" if rec.status == "failed" and rec.error else ""
         raise ProblemError(409, f"animation {rec.id} is {rec.status}, not done{why}")

@@ -95,3 +95,9 @@ class Ready(BaseModel):
     metadata: bool
     workers: bool
     open_mode: bool
+
+
+def json_body(model: BaseModel) -> bytes:
+    """`model` as JSON, the bytes FastAPI sends for a `response_model` (Pydantic's serializer),
+    for bodies built once and cached."""
+    return model.model_dump_json(by_alias=True).encode()

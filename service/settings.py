@@ -72,6 +72,9 @@ class Settings(BaseSettings):
     """HMAC secret for read tokens; default: random, kept in `<data_dir>/token_secret`."""
     token_ttl_s: int = Field(default=7 * 24 * 3600, ge=1)
 
+    stream_cache_bytes: int = Field(default=64 << 20, ge=0)
+    """Memory for the bytes of recently streamed levels (LRU; 0 = read each from the blob)."""
+
     cors_origins: Annotated[list[str], NoDecode] = []
     """Comma-separated origins allowed to read from browsers (`*` for any)."""
 

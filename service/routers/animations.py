@@ -9,10 +9,11 @@ from fastapi import APIRouter, Query, Request, Response
 from starlette.requests import ClientDisconnect
 
 from service import problems
-from service.deps import AnimationId, KeyDep, ReadableDep, Services, ServicesDep
+from service.cache import TERMINAL
+from service.deps import AnimationId, KeyDep, ReadableDep, Services, ServicesDep, services_of
 from service.jobs.runner import upload_prefix
 from service.problems import ProblemError
-from service.schemas import AnimationList, AnimationStatus, Created, LevelSummary
+from service.schemas import AnimationList, AnimationStatus, Created, LevelSummary, json_body
 from service.storage.meta import AnimationRecord
 from service.uploads import receive_multipart, upload_openapi
 
@@ -134,9 +135,13 @@ def list_animations(
 
 
 @router.get("/{id}", response_model=AnimationStatus, responses=problems.responses(401, 403, 404))
-def read_animation(rec: ReadableDep) -> AnimationStatus:
+async def read_animation(rec: ReadableDep, request: Request) -> Response:
     """Job status and progress; when done, the stream's facts and per-level sizes."""
-    return to_status(rec)
+    if rec.status in TERMINAL:  # final: rendered once
+        body = services_of(request).cache.derived(rec, "status", lambda: json_body(to_status(rec)))
+    else:
+        body = json_body(to_status(rec))
+    return Response(body, media_type="application/json")
 
 
 @router.delete(
@@ -151,5 +156,7 @@ def delete_animation(id: AnimationId, services: ServicesDep, principal: KeyDep) 
         raise ProblemError(404, f"no animation {id!r}")
     services.runner.cancel(id)
     services.store.delete(id)
+    services.cache.invalidate(id)  # no request finds the record any more ...
     services.blobs.delete_prefix(f"animations/{id}")
+    services.cache.invalidate(id)  # ... nor level bytes read while the blobs were going
     return Response(status_code=204)

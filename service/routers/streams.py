@@ -1,10 +1,17 @@
-"""The stream of a finished animation: manifest, levels, bitstream (Range) and server decode."""
+"""The stream of a finished animation: manifest, levels, bitstream (Range) and server decode.
+
+The hot path (manifest and levels of a finished animation, many clients at once) runs on the
+event loop without a thread-pool hop: the record and the manifest body come from
+`StreamCache`, a level's bytes too after its first read, and each answer is one `Response`.
+Storage is read in the thread pool, once per level, or in 1 MiB chunks for large bodies.
+"""
 
 from __future__ import annotations
 
 import re
 import tempfile
 import threading
+from collections.abc import AsyncIterator
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -15,10 +22,10 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response, StreamingResponse
 
 from service import problems
-from service.deps import DoneDep, ServicesDep
+from service.deps import DoneDep, Services, ServicesDep, services_of
 from service.jobs.runner import stream_key
 from service.problems import ProblemError
-from service.schemas import Manifest, ManifestLevel
+from service.schemas import Manifest, ManifestLevel, json_body
 from service.storage.meta import AnimationRecord
 
 router = APIRouter(prefix="/v1/animations/{id}", tags=["streams"])
@@ -28,6 +35,10 @@ IMMUTABLE = "max-age=31536000, immutable"
 _BINARY: dict[int | str, dict[str, Any]] = {
     200: {"content": {MWV_TYPE: {"schema": {"type": "string", "format": "binary"}}}}
 }
+CHUNK = 1 << 20
+"""Bodies up to this size are read at once and sent as one `Response`; larger ones stream."""
+LEVEL_INLINE_MAX = 8 << 20
+"""A level up to this size is read (and cached) whole."""
 
 
 def _cache_control(rec: AnimationRecord) -> str:
@@ -50,9 +61,50 @@ def _levels(rec: AnimationRecord) -> list[dict[str, Any]]:
     return levels
 
 
-@router.get("/manifest", response_model=Manifest, responses=problems.responses(401, 403, 404, 409))
-def read_manifest(rec: DoneDep) -> Manifest:
-    """Byte ranges of the levels in stream order and the frames each prefix decodes to."""
+def _read_blob(services: Services, rec: AnimationRecord, key: str, start: int, n: int) -> bytes:
+    """Bytes `[start, start + n)` of a blob of `rec` (in the thread pool): all of them, or 404
+    when the animation was deleted meanwhile."""
+    try:
+        data = services.blobs.read_bytes(key, start, n)
+    except FileNotFoundError:
+        raise ProblemError(404, f"no animation {rec.id!r}") from None
+    if len(data) != n:
+        raise RuntimeError(f"blob {key} is shorter than its record says ({start}+{n})")
+    return data
+
+
+async def _blob_response(
+    services: Services,
+    rec: AnimationRecord,
+    key: str,
+    start: int,
+    length: int,
+    headers: dict[str, str],
+    media_type: str,
+    status_code: int = 200,
+) -> Response:
+    """Bytes `[start, start + length)` of `key`: one `Response` when small, else streamed in
+    `CHUNK`s read in the thread pool (the first read before answering: a missing blob is a
+    404 problem, not a broken body)."""
+    headers["Content-Length"] = str(length)
+    first = await run_in_threadpool(_read_blob, services, rec, key, start, min(length, CHUNK))
+    if len(first) == length:
+        return Response(first, status_code=status_code, headers=headers, media_type=media_type)
+
+    async def chunks() -> AsyncIterator[bytes]:
+        yield first
+        pos, end = start + len(first), start + length
+        while pos < end:
+            n = min(CHUNK, end - pos)
+            yield await run_in_threadpool(_read_blob, services, rec, key, pos, n)
+            pos += n
+
+    return StreamingResponse(
+        chunks(), status_code=status_code, headers=headers, media_type=media_type
+    )
+
+
+def _manifest(rec: AnimationRecord) -> Manifest:
     r = rec.result
     assert r is not None
     base = f"/v1/animations/{rec.id}"
@@ -78,6 +130,15 @@ def read_manifest(rec: DoneDep) -> Manifest:
     )
 
 
+@router.get("/manifest", response_model=Manifest, responses=problems.responses(401, 403, 404, 409))
+async def read_manifest(rec: DoneDep, request: Request) -> Response:
+    """Byte ranges of the levels in stream order and the frames each prefix decodes to."""
+    # (`services_of(request)` rather than `ServicesDep` on the hot routes: one dependency
+    # less for FastAPI to solve per request)
+    body = services_of(request).cache.derived(rec, "manifest", lambda: json_body(_manifest(rec)))
+    return Response(body, media_type="application/json")
+
+
 LevelIndex = Annotated[int, PathParam(ge=0, le=64, description="0 = header, connectivity, LF")]
 IfNoneMatch = Annotated[str | None, Header(include_in_schema=False)]
 
@@ -91,10 +152,11 @@ IfNoneMatch = Annotated[str | None, Header(include_in_schema=False)]
         **problems.responses(401, 403, 404, 409),
     },
 )
-def read_level(
-    rec: DoneDep, k: LevelIndex, services: ServicesDep, if_none_match: IfNoneMatch = None
+async def read_level(
+    rec: DoneDep, k: LevelIndex, request: Request, if_none_match: IfNoneMatch = None
 ) -> Response:
     """The bytes of level k alone; levels 0..k concatenated are a valid `.mwv` prefix."""
+    services = services_of(request)
     levels = _levels(rec)
     if k >= len(levels):
         raise ProblemError(404, f"animation {rec.id} has levels 0..{len(levels) - 1}, not {k}")
@@ -103,9 +165,20 @@ def read_level(
     headers = {"ETag": etag, "Cache-Control": _cache_control(rec)}
     if _etag_matches(if_none_match, etag):
         return Response(status_code=304, headers=headers)
-    headers["Content-Length"] = str(lv["length"])
-    body = services.blobs.read(stream_key(rec.id), lv["offset"], lv["length"])
-    return StreamingResponse(body, media_type=MWV_TYPE, headers=headers)
+    offset, length = int(lv["offset"]), int(lv["length"])
+    if length > LEVEL_INLINE_MAX:
+        return await _blob_response(
+            services, rec, stream_key(rec.id), offset, length, headers, MWV_TYPE
+        )
+    body = services.cache.level(rec.id, k)
+    if body is None:
+        epoch = services.cache.epoch()
+        body = await run_in_threadpool(
+            _read_blob, services, rec, stream_key(rec.id), offset, length
+        )
+        services.cache.put_level(rec.id, k, body, epoch)
+    headers["Content-Length"] = str(length)
+    return Response(body, media_type=MWV_TYPE, headers=headers)
 
 
 _RANGE = re.compile(r"^\s*bytes\s*=\s*(\d*)\s*-\s*(\d*)\s*$")
@@ -150,7 +223,7 @@ def _parse_range(value: str, size: int) -> tuple[int, int] | None:
         **problems.responses(401, 403, 404, 409, 416),
     },
 )
-def read_bitstream(
+async def read_bitstream(
     rec: DoneDep,
     services: ServicesDep,
     range_: Annotated[str | None, Header(alias="range", include_in_schema=False)] = None,
@@ -170,16 +243,11 @@ def read_bitstream(
         span = _parse_range(range_, size)
     key = stream_key(rec.id)
     if span is None:
-        headers["Content-Length"] = str(size)
-        return StreamingResponse(services.blobs.read(key), media_type=MWV_TYPE, headers=headers)
+        return await _blob_response(services, rec, key, 0, size, headers, MWV_TYPE)
     start, end = span
-    headers["Content-Length"] = str(end - start)
     headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
-    return StreamingResponse(
-        services.blobs.read(key, start, end - start),
-        status_code=206,
-        media_type=MWV_TYPE,
-        headers=headers,
+    return await _blob_response(
+        services, rec, key, start, end - start, headers, MWV_TYPE, status_code=206
     )
 
 
@@ -258,11 +326,14 @@ async def read_decoded(
     if not services.blobs.exists(key):
         await run_in_threadpool(_decode_to_blob, services, rec, k, full_rate, format, key)
     name = f"{rec.id}-L{k}{ext}"
+    try:
+        size = services.blobs.size(key)
+    except FileNotFoundError:  # deleted meanwhile
+        raise ProblemError(404, f"no animation {rec.id!r}") from None
     headers = {
-        "Content-Length": str(services.blobs.size(key)),
         "Content-Disposition": f'attachment; filename="{name}"',
         "Cache-Control": _cache_control(rec),
         "ETag": f'"{rec.result["sha256"][:40] if rec.result else ""}-{k}-{format.value}'
         f'-{int(full_rate)}"',
     }
-    return StreamingResponse(services.blobs.read(key), media_type=media, headers=headers)
+    return await _blob_response(services, rec, key, 0, size, headers, media)

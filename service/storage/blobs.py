@@ -32,6 +32,10 @@ class BlobStore(Protocol):
         """The bytes `[start, start + length)` of `key`, in chunks."""
         ...
 
+    def read_bytes(self, key: str, start: int = 0, length: int | None = None) -> bytes:
+        """The bytes `[start, start + length)` of `key` at once (for small ranges)."""
+        ...
+
     def local_path(self, key: str) -> Path:
         """A local filesystem path of `key` (the local job runner hands these to workers)."""
         ...
@@ -116,6 +120,21 @@ class LocalBlobStore:
                 if remaining is not None:
                     remaining -= len(data)
                 yield data
+
+    def read_bytes(self, key: str, start: int = 0, length: int | None = None) -> bytes:
+        with open(self._path(key), "rb", buffering=0) as fh:
+            if length is None:
+                fh.seek(start)
+                return fh.read()
+            parts: list[bytes] = []
+            got = 0
+            while got < length:  # pread returns less only at the end of the file (or > 2 GiB)
+                data = os.pread(fh.fileno(), length - got, start + got)
+                if not data:
+                    break
+                parts.append(data)
+                got += len(data)
+            return parts[0] if len(parts) == 1 else b"".join(parts)
 
     def local_path(self, key: str) -> Path:
         return self._path(key)

@@ -133,12 +133,19 @@ def _row(row: sqlite3.Row) -> AnimationRecord:
 
 
 class SQLiteMetadataStore:
-    """Metadata in one SQLite file (WAL mode); safe to share between threads."""
+    """Metadata in one SQLite file (WAL mode); safe to share between threads.
+
+    Two connections: writes take the write lock up front (`BEGIN IMMEDIATE`) on one; reads
+    run on the other without any write lock, so that a read never waits for a writer (WAL
+    readers see the last committed state) and never blocks one.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self._lock = threading.Lock()
         self._conn: sqlite3.Connection | None = None
+        self._rlock = threading.Lock()
+        self._rconn: sqlite3.Connection | None = None
 
     def init(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -148,13 +155,37 @@ class SQLiteMetadataStore:
         conn.execute("PRAGMA synchronous=NORMAL")
         conn.executescript(_SCHEMA)
         conn.commit()
-        self._conn = conn
+        # Autocommit (isolation_level=None): a SELECT is its own short read transaction, and
+        # nothing ever opens a write transaction on this connection.
+        rconn = sqlite3.connect(
+            self.path, check_same_thread=False, timeout=30.0, isolation_level=None
+        )
+        rconn.row_factory = sqlite3.Row
+        rconn.execute("PRAGMA query_only=ON")
+        self._conn, self._rconn = conn, rconn
 
     def close(self) -> None:
         with self._lock:
             if self._conn is not None:
                 self._conn.close()
                 self._conn = None
+        with self._rlock:
+            if self._rconn is not None:
+                self._rconn.close()
+                self._rconn = None
+
+    @contextmanager
+    def _read(self) -> Iterator[sqlite3.Connection]:
+        """The read connection; statements in the block share one snapshot."""
+        with self._rlock:
+            if self._rconn is None:
+                raise RuntimeError("metadata store is not initialised")
+            conn = self._rconn
+            conn.execute("BEGIN")  # deferred: a read transaction, no write lock
+            try:
+                yield conn
+            finally:
+                conn.execute("COMMIT")
 
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
@@ -184,14 +215,16 @@ class SQLiteMetadataStore:
             )  # fmt: skip
 
     def get(self, anim_id: str) -> AnimationRecord | None:
-        with self._tx() as c:
-            row = c.execute(
+        with self._rlock:
+            if self._rconn is None:
+                raise RuntimeError("metadata store is not initialised")
+            rows = self._rconn.execute(
                 f"SELECT {_COLUMNS} FROM animations WHERE id = ?", (anim_id,)
-            ).fetchone()
-        return _row(row) if row else None
+            ).fetchall()  # fetchall: the statement is finished, no read snapshot stays open
+        return _row(rows[0]) if rows else None
 
     def page(self, offset: int, limit: int) -> tuple[list[AnimationRecord], int]:
-        with self._tx() as c:
+        with self._read() as c:
             total = c.execute("SELECT COUNT(*) FROM animations").fetchone()[0]
             rows = c.execute(
                 f"SELECT {_COLUMNS} FROM animations ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
@@ -204,7 +237,7 @@ class SQLiteMetadataStore:
             return c.execute("DELETE FROM animations WHERE id = ?", (anim_id,)).rowcount > 0
 
     def count_active(self, owner: str) -> int:
-        with self._tx() as c:
+        with self._read() as c:
             row = c.execute(
                 "SELECT COUNT(*) FROM animations WHERE owner = ? AND status IN (?, ?)",
                 (owner, *ACTIVE),
