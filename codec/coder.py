@@ -234,8 +234,8 @@ def _finish_band(
     return _reconstruct(q, head.steps, head.basis, n)
 
 
-def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
-    """Exact KG error (percent) of quantizing with `plans` (no entropy coding needed)."""
+def _decoded_positions(prep: _Prepared, plans: list[BandPlan]) -> np.ndarray:
+    """The float32 positions `(T, V, 3)` decode() returns for `plans` (no entropy coding)."""
     recon = []
     for plan, band in zip(plans, prep.bands, strict=True):
         q, basis = _quantized_fields(plan)
@@ -243,7 +243,23 @@ def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
     if prep.basis_bands is not None:
         recon = [r + a for r, a in zip(recon, prep.basis_bands, strict=True)]
     dec = Decomposition(recon[0], recon[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
-    return kg_error(prep.positions, unlift(dec).astype(np.float32))  # what decode() returns
+    return unlift(dec).astype(np.float32)
+
+
+def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
+    """Exact KG error (percent) of quantizing with `plans`."""
+    return kg_error(prep.positions, _decoded_positions(prep, plans))
+
+
+def _largest_passing(ok: Callable[[float], bool], lo: float, hi: float, steps: int) -> float:
+    """Bisection for the largest x in [lo, hi] with ok(x), given ok(lo) and not ok(hi)."""
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 def _scaled(plans: list[BandPlan], factor: float) -> list[BandPlan]:
@@ -297,12 +313,7 @@ def _max_error_plans(prep: _Prepared, bound: float) -> list[BandPlan]:
 
 def _plans_max_error(prep: _Prepared, plans: list[BandPlan]) -> float:
     """Largest per-coordinate error of the float32 positions decode() would return."""
-    recon = []
-    for plan, band in zip(plans, prep.bands, strict=True):
-        q, basis = _quantized_fields(plan)
-        recon.append(_reconstruct(q, plan.steps, basis, band.shape[0]))
-    dec = Decomposition(recon[0], recon[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
-    out = unlift(dec).astype(np.float32).astype(np.float64)
+    out = _decoded_positions(prep, plans).astype(np.float64)
     return float(np.abs(out - prep.positions).max())
 
 
@@ -313,16 +324,12 @@ def _loosen_to_max_error(prep: _Prepared, plans: list[BandPlan], bound: float) -
     limit = bound - eps
     if _plans_max_error(prep, plans) > limit:
         return plans
-    lo, hi = 0.0, 6.0  # log2 of the step factor
-    if _plans_max_error(prep, _scaled(plans, 2.0**hi)) <= limit:
-        return _scaled(plans, 2.0**hi)
-    for _ in range(10):
-        mid = 0.5 * (lo + hi)
-        if _plans_max_error(prep, _scaled(plans, 2.0**mid)) <= limit:
-            lo = mid
-        else:
-            hi = mid
-    return _scaled(plans, 2.0**lo)
+    def ok(x: float) -> bool:  # x: log2 of the step factor
+        return _plans_max_error(prep, _scaled(plans, 2.0**x)) <= limit
+
+    if ok(6.0):
+        return _scaled(plans, 2.0**6.0)
+    return _scaled(plans, 2.0 ** _largest_passing(ok, 0.0, 6.0, 10))
 
 
 def _synthesis_l1(prep: _Prepared) -> np.ndarray:
@@ -647,16 +654,13 @@ def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]
             return _scaled(plans, factor)
         factor *= 0.999 * kg / err
     # the model was far off (e.g. subbands that barely code): bisect on the exact error
-    lo, hi = np.log2(factor) - 30.0, np.log2(factor)
-    if _plans_error(prep, _scaled(plans, 2.0**lo)) > kg:
+    def ok(x: float) -> bool:
+        return _plans_error(prep, _scaled(plans, 2.0**x)) <= kg
+
+    hi = float(np.log2(factor))
+    if not ok(hi - 30.0):
         raise ValueError(f"KG target {kg} % is not reachable")
-    for _ in range(12):
-        mid = 0.5 * (lo + hi)
-        if _plans_error(prep, _scaled(plans, 2.0**mid)) <= kg:
-            lo = mid
-        else:
-            hi = mid
-    return _scaled(plans, 2.0**lo)
+    return _scaled(plans, 2.0 ** _largest_passing(ok, hi - 30.0, hi, 12))
 
 
 def _fit_bytes(
