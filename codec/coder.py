@@ -637,25 +637,44 @@ def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]
     """
     norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
     target = np.log((kg / 100.0 * norm) ** 2)
-    x0, y0 = 0.0, np.log(max(_weighted_sse(prep, plans), 1e-300))
-    x1 = 0.5 * (target - y0) / np.log(2.0)  # error ~ step^2
+
+    def log_sse(x: float) -> float:
+        try:
+            return float(np.log(max(_weighted_sse(prep, _scaled(plans, 2.0**x)), 1e-300)))
+        except ValueError:  # steps too fine for the index range
+            return -np.inf
+
+    def exact(factor: float) -> float:
+        try:
+            return _plans_error(prep, _scaled(plans, factor))
+        except ValueError:
+            return 0.0  # finer than the index range allows: the final encode will say so
+
+    x0, y0 = 0.0, log_sse(0.0)
+    if not np.isfinite(y0):
+        raise ValueError("quantization steps too fine for the coefficient range")
+    x1 = float(np.clip(0.5 * (target - y0) / np.log(2.0), -8.0, 8.0))  # error ~ step^2
     for _ in range(8):
-        y1 = np.log(max(_weighted_sse(prep, _scaled(plans, 2.0**x1)), 1e-300))
+        y1 = log_sse(x1)
+        if not np.isfinite(y1):
+            x1 = 0.5 * (x0 + x1)
+            continue
         if abs(y1 - target) < 0.002:
             break
         slope = (y1 - y0) / (x1 - x0) if x1 != x0 else 2.0 * np.log(2.0)
         if not slope > 0.1:
             slope = 2.0 * np.log(2.0)
-        x0, y0, x1 = x1, y1, x1 + (target - y1) / slope
+        step = float(np.clip((target - y1) / slope, -8.0, 8.0))
+        x0, y0, x1 = x1, y1, x1 + step
     factor = 2.0**x1
     for _ in range(4):
-        err = _plans_error(prep, _scaled(plans, factor))
+        err = exact(factor)
         if err <= kg:
             return _scaled(plans, factor)
         factor *= 0.999 * kg / err
     # the model was far off (e.g. subbands that barely code): bisect on the exact error
     def ok(x: float) -> bool:
-        return _plans_error(prep, _scaled(plans, 2.0**x)) <= kg
+        return exact(2.0**x) <= kg
 
     hi = float(np.log2(factor))
     if not ok(hi - 30.0):
