@@ -14,6 +14,7 @@ import constriction  # type: ignore[import-untyped]
 import numpy as np
 
 from codec.errors import FormatError
+from codec.varint import read_uvarint, write_uvarint
 
 PRECISION = 24
 """Fixed-point precision of every categorical model: probabilities are integers / 2**24."""
@@ -37,37 +38,12 @@ def fail(msg: str, offset: int) -> FormatError:
 
 def write_varint(out: bytearray, value: int) -> None:
     """Append unsigned LEB128 `value` (7 bits per byte, low group first)."""
-    if value < 0:
-        raise ValueError("varint must be non-negative")
-    while True:
-        b = value & 0x7F
-        value >>= 7
-        if value:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return
+    write_uvarint(out, value)
 
 
 def read_varint(buf: bytes, pos: int, limit: int = (1 << 63) - 1) -> tuple[int, int]:
     """Read an unsigned LEB128 of at most 9 bytes at `pos`; return (value, new pos)."""
-    start = pos
-    value = 0
-    shift = 0
-    while True:
-        if pos >= len(buf):
-            raise fail("truncated varint", start)
-        b = buf[pos]
-        pos += 1
-        value |= (b & 0x7F) << shift
-        if not b & 0x80:
-            break
-        shift += 7
-        if shift >= 63:
-            raise fail("varint longer than 9 bytes", start)
-    if value > limit:
-        raise fail(f"value {value} exceeds the limit {limit}", start)
-    return value, pos
+    return read_uvarint(buf, pos, limit=limit, max_bytes=9, chunk=CHUNK)
 
 
 # ---------------------------------------------------------------- frequency tables

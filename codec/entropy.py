@@ -22,6 +22,7 @@ import numpy as np
 
 from codec.errors import FormatError
 from codec.prediction import Stencils
+from codec.varint import read_uvarint, unzigzag, write_uvarint, zigzag
 
 MAX_SYMBOL = 20
 """Residuals in [-MAX_SYMBOL, MAX_SYMBOL] are coded directly; others escape."""
@@ -151,15 +152,7 @@ def _rows(counts: np.ndarray, models: np.ndarray) -> np.ndarray:
 def _zigzag_varints(values: np.ndarray) -> bytes:
     out = bytearray()
     for v in values.tolist():
-        z = (v << 1) ^ (v >> 63)
-        while True:
-            byte = z & 0x7F
-            z >>= 7
-            if z:
-                out.append(byte | 0x80)
-            else:
-                out.append(byte)
-                break
+        write_uvarint(out, zigzag(v))
     return bytes(out)
 
 
@@ -173,25 +166,12 @@ class _EscapeReader:
 
     def take(self, count: int) -> np.ndarray:
         values = np.empty(count, dtype=np.int64)
-        data, pos = self.data, self.pos
+        pos = self.pos
         for i in range(count):
-            z = 0
-            shift = 0
-            while True:
-                if pos >= len(data):
-                    raise FormatError(f"escape stream truncated in {self.where}")
-                b = data[pos]
-                pos += 1
-                z |= (b & 0x7F) << shift
-                shift += 7
-                if not b & 0x80:
-                    break
-                if shift > 49:
-                    raise FormatError(f"escape value too long in {self.where}")
-            v = (z >> 1) ^ -(z & 1)
-            if abs(v) > MAX_ESCAPE:
-                raise FormatError(f"escape value out of range in {self.where}")
-            values[i] = v
+            z, pos = read_uvarint(
+                self.data, pos, limit=2 * MAX_ESCAPE, max_bytes=8, chunk=self.where
+            )
+            values[i] = unzigzag(z)
         self.pos = pos
         return values
 
