@@ -5,7 +5,7 @@
 
 `IN.npz` holds `positions` (T, V, 3) float32, `indices`, `sizes` (the face arrays). Prints one
 JSON line: peak resident set size (ru_maxrss, bytes) after imports, after loading the input
-and at the end, and the wall time of the codec call in seconds.
+and at the end, and the wall and CPU time of the codec call in seconds (cold process).
 """
 
 from __future__ import annotations
@@ -21,6 +21,11 @@ from pathlib import Path
 def _rss() -> int:
     """Peak RSS of this process so far, bytes (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,19 +49,19 @@ def main(argv: list[str] | None = None) -> int:
         anim = Animation(z["positions"], Faces(z["indices"], z["sizes"]))
         del z
         rss_loaded = _rss()
-        t0 = time.perf_counter()
+        c0, t0 = _cpu(), time.perf_counter()
         data = encode(anim, kg=a.kg, scheme=a.scheme, spatial=not a.no_spatial)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, _cpu() - c0
         if a.out:
             Path(a.out).write_bytes(data)
     else:
         data = Path(a.inp).read_bytes()
         rss_loaded = _rss()
-        t0 = time.perf_counter()
+        c0, t0 = _cpu(), time.perf_counter()
         decode(data)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, _cpu() - c0
     print(json.dumps({"rss_imports": rss_imports, "rss_loaded": rss_loaded, "rss_peak": _rss(),
-                      "seconds": dt}))
+                      "seconds": dt, "cpu_seconds": dc}))
     return 0
 
 

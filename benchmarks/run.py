@@ -251,7 +251,13 @@ def run_meshwave(anim: Animation, targets: list[float], scheme: str, spatial: bo
                  log: Callable[[str], None]) -> list[RDPoint]:
     """`encode(anim, kg=target)`; if the decoded KG overshoots, the request is lowered by the
     overshoot ratio (at most 4 tries) and the best feasible stream kept."""
+    import codec.coder
     from codec.coder import decode, encode
+
+    def cold() -> None:  # time every call with empty memo caches (e.g. decoded connectivity)
+        for f in vars(codec.coder).values():
+            if callable(getattr(f, "cache_clear", None)):
+                f.cache_clear()
 
     name = meshwave_name(scheme, spatial)
     out = []
@@ -261,9 +267,11 @@ def run_meshwave(anim: Animation, targets: list[float], scheme: str, spatial: bo
         tries = []
         for _ in range(4):
             try:
+                cold()
                 data, te = _timed(partial(encode, anim, kg=req, scheme=scheme,
                                           spatial=spatial))
                 ce = _LAST_CPU[0]
+                cold()
                 dec, td = _timed(partial(decode, data))
                 cd = _LAST_CPU[0]
             except Exception as e:  # noqa: BLE001 - record and go on with the other points
