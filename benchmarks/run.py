@@ -608,14 +608,17 @@ def make_report(results: dict[str, Any], targets: list[float]) -> str:
                 rows.append([seq, k, f"{inp / 2**20:.1f}", f"{r['rss_imports'] / 2**20:.0f}",
                              f"{r['rss_loaded'] / 2**20:.0f}",
                              f"{r['rss_peak'] / 2**20:.0f}", f"{goal / 2**20:.0f}",
-                             "yes" if r["rss_peak"] <= goal else "NO"])
+                             "yes" if r["rss_peak"] <= goal else "NO",
+                             rate(rec["frames"] * rec["vertices"], r.get("cpu_seconds"))])
             else:
-                rows.append([seq, k, f"{inp / 2**20:.1f}", "", "", r.get("error", "?"), "", ""])
+                rows.append([seq, k, f"{inp / 2**20:.1f}", "", "", r.get("error", "?"), "", "",
+                             ""])
     if rows:
         lines += ["## meshwave peak memory ([4,2] spatial, KG 0.1 %; ru_maxrss of a fresh "
                   "process, MiB)", "",
                   md_table(["sequence", "step", "input f32", "after imports", "after load",
-                            "peak", "goal 4x+200", "within"], rows), ""]
+                            "peak", "goal 4x+200", "within", "cold-process vf/s (CPU)"],
+                           rows), ""]
     return "\n".join(lines)
 
 
