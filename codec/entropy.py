@@ -233,16 +233,8 @@ def encode_chunks(
     if a_all.size and int(a_all.max()) > MAX_ESCAPE:
         raise ValueError(f"residual magnitude above {MAX_ESCAPE} cannot be coded")
     sym_all = np.where(a_all <= MAX_SYMBOL, r_all + MAX_SYMBOL, ESCAPE)
-    ctx_all = _contexts(a_all, st, 0, n_rows) if r_all.shape[1] else sym_all
     acts = [parent_activity(None, n_rows) if activity is None else activity]
     acts += [parent_activity(r, n_rows) for r in residuals[:-1]]
-    model_all = np.concatenate(
-        [
-            b * MODELS + _model_ids(ctx_all[:, offs[b] : offs[b + 1]], acts[b])
-            for b in range(len(residuals))
-        ],
-        axis=1,
-    )
     n_chunks = len(residuals)
     counts = initial_counts(n_chunks)
     encoders = [constriction.stream.queue.RangeEncoder() for _ in residuals]
@@ -252,7 +244,14 @@ def encode_chunks(
         i0, i1 = int(ls[k]), int(ls[k + 1])
         if i1 == i0 or r_all.shape[1] == 0:
             continue
-        models = model_all[i0:i1]
+        ctx = _contexts(a_all, st, i0, i1)  # per layer: bounded memory
+        models = np.concatenate(
+            [
+                b * MODELS + _model_ids(ctx[:, offs[b] : offs[b + 1]], acts[b][i0:i1])
+                for b in range(n_chunks)
+            ],
+            axis=1,
+        )
         sym = sym_all[i0:i1]
         used, inverse = np.unique(models, return_inverse=True)
         probs = probability_tables(counts[used])

@@ -317,10 +317,18 @@ def _predict(
     return np.where(((n_par == 0) & (n_mean > 0))[:, None], only_mean, pred)
 
 
+COLUMN_BLOCK = 24
+"""Columns predicted together by the whole-array (encoder) paths: bounds their memory."""
+
+
 def to_residuals(rows: np.ndarray, st: Stencils, predictor: int = 0) -> np.ndarray:
     """Prediction residuals of `(V, C)` int64 coefficients given in processing order, with a
     `Predictor` (PARALLELOGRAM, BLEND or MEAN)."""
-    return rows - _predict(rows, st, 0, st.vertices, predictor)
+    out = np.empty_like(rows)
+    for c0 in range(0, rows.shape[1], COLUMN_BLOCK):
+        block = rows[:, c0 : c0 + COLUMN_BLOCK]
+        out[:, c0 : c0 + COLUMN_BLOCK] = block - _predict(block, st, 0, st.vertices, predictor)
+    return out
 
 
 def order0_bits(values: np.ndarray) -> float:
@@ -388,7 +396,10 @@ def from_residuals(residuals: np.ndarray, st: Stencils, predictor: int = 0) -> n
 
 def float_residuals(rows: np.ndarray, st: Stencils) -> np.ndarray:
     """Unquantized prediction residuals `(V, C)` float64 (for rate estimation)."""
-    gathered = rows[st.term_row] * st.term_weight[:, None]
-    total = _segment_sums(gathered, st.term_ptr)
-    pred = total / np.maximum(st.divisor, 1)[:, None]
-    return rows - pred
+    out = np.empty(rows.shape, dtype=np.float64)
+    for c0 in range(0, rows.shape[1], COLUMN_BLOCK):
+        block = rows[:, c0 : c0 + COLUMN_BLOCK]
+        gathered = block[st.term_row] * st.term_weight[:, None]
+        total = _segment_sums(gathered, st.term_ptr)
+        out[:, c0 : c0 + COLUMN_BLOCK] = block - total / np.maximum(st.divisor, 1)[:, None]
+    return out
