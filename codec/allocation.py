@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from codec.basis import symmetric_eigh
 from codec.format import BandMode
 from codec.prediction import Stencils, float_residuals
 
@@ -56,7 +57,7 @@ def representations(band: np.ndarray, *, is_lf: bool) -> list[Representation]:
         out.append(Representation(BandMode.FRAMES, 2, band, None))
     if n >= 3:
         m = band.reshape(n, -1)
-        evals, evecs = np.linalg.eigh(m @ m.T)  # temporal KLT via the small Gram matrix
+        evals, evecs = symmetric_eigh(m @ m.T)  # temporal KLT via the small Gram matrix
         basis = evecs[:, np.argsort(evals)[::-1]].astype(np.float32)
         fields = (basis.astype(np.float64).T @ m).reshape(band.shape)
         peaks = np.abs(fields).max(axis=1)

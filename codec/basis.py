@@ -18,6 +18,7 @@ import struct
 from dataclasses import dataclass, replace
 
 import numpy as np
+import scipy.linalg
 
 from codec.entropy import decode_residuals, encode_residuals
 from codec.errors import FormatError
@@ -25,6 +26,14 @@ from codec.format import Predictor
 from codec.lifting import Decomposition, lift, unlift
 from codec.prediction import Stencils, column_residuals, from_column_residuals
 from codec.quantization import dequantize, quantize
+
+
+def symmetric_eigh(gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (ascending) and eigenvectors of a symmetric matrix (LAPACK syevr: numpy's
+    eigh is an order of magnitude slower on these sizes here)."""
+    evals, evecs = scipy.linalg.eigh(gram, driver="evr")
+    return np.asarray(evals), np.asarray(evecs)
+
 
 MAX_COMPONENTS = 1024
 """Largest number of basis components a stream may carry."""
@@ -98,12 +107,12 @@ def fit_basis(positions: np.ndarray, dec_like: Decomposition, max_components: in
     mean = moved.mean(axis=0)
     m = (moved - mean[None]).transpose(2, 0, 1).reshape(3 * t, v)  # rows (c, t)
     if 3 * t <= v:
-        evals, evecs = np.linalg.eigh(m @ m.T)
+        evals, evecs = symmetric_eigh(m @ m.T)
         order = np.argsort(evals)[::-1]
         u = evecs[:, order]
         scales = np.sqrt(np.maximum(evals[order], 0.0))
     else:
-        evals, evecs = np.linalg.eigh(m.T @ m)
+        evals, evecs = symmetric_eigh(m.T @ m)
         order = np.argsort(evals)[::-1]
         w = evecs[:, order]
         scales = np.sqrt(np.maximum(evals[order], 0.0))
