@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import signal
 import threading
 import time
@@ -63,7 +64,14 @@ class _Running:
     cancelled: bool = False
 
 
+WORKER_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""One BLAS thread per encoding worker: there is one worker per core already, and idle BLAS
+threads spinning on a busy machine tripled the encoder's CPU time in measurements."""
+
+
 def _context() -> Any:
+    for var in WORKER_THREAD_VARS:  # inherited by the forkserver and every worker it forks
+        os.environ.setdefault(var, "1")
     try:
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(["service.jobs.worker", "codec.coder", "codec.io"])
