@@ -23,7 +23,7 @@ import scipy.linalg
 from codec.entropy import decode_residuals, encode_residuals
 from codec.errors import FormatError
 from codec.format import Predictor
-from codec.lifting import Decomposition, lift, unlift
+from codec.lifting import Decomposition, lift
 from codec.prediction import Stencils, column_residuals, from_column_residuals
 from codec.quantization import dequantize, quantize
 
@@ -169,23 +169,6 @@ def _closed_loop(fit: BasisFit, mean_hat: np.ndarray, fields_hat: np.ndarray) ->
         return np.asarray(np.linalg.solve(gram, rhs.T).T)
     except np.linalg.LinAlgError:  # coarse steps made two fields dependent
         return np.asarray(np.linalg.lstsq(gram, rhs.T, rcond=None)[0].T)
-
-
-def basis_sse(fit: BasisFit, qb: QuantizedBasis) -> float:
-    """Exact squared error of the basis alone, from the normal equations (no reconstruction)."""
-    t = fit.like.frames
-    mean_hat = dequantize(qb.mean_q, qb.mean_step)
-    fields_hat = qb.all_fields()
-    m = fit.centred + np.repeat((fit.mean - mean_hat).T, t, axis=0)
-    total = float(np.vdot(m, m))
-    bands = [
-        dequantize(q, qb.coef_steps(b)[None, None, :]) for b, q in enumerate(qb.coefs_q)
-    ]
-    d = Decomposition(bands[0], bands[1:], t, fit.like.scheme, fit.like.levels)
-    c = unlift(d).transpose(1, 0, 2).reshape(3 * t, -1)  # (3T, K) rows (coordinate, frame)
-    mb = m @ fields_hat.T
-    gram = fields_hat @ fields_hat.T
-    return max(total - 2.0 * float(np.vdot(c, mb)) + float(np.vdot(c.T @ c, gram)), 0.0)
 
 
 def quantize_basis(

@@ -41,7 +41,6 @@ from codec.basis import (
 from codec.connectivity import decode_connectivity, encode_connectivity
 from codec.container import (
     StreamHeader,
-    read_header,
     read_stream_info,
     subband_frame_counts,
     write_chunk,
@@ -799,9 +798,3 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     if not np.all(np.isfinite(out)):
         raise FormatError("decoded positions are not finite", chunk="LF", offset=lf_chunk.offset)
     return Animation(positions=out, faces=faces, fps=fps)
-
-
-def header_of(data: bytes) -> StreamHeader:
-    """The stream header alone (cheap)."""
-    info = read_stream_info(data)
-    return read_header(info.chunks[0].payload, info.chunks[0].offset + 8)
