@@ -4,7 +4,7 @@
     python -m benchmarks.memprobe decode IN.mwv
 
 `IN.npz` holds `positions` (T, V, 3) float32, `indices`, `sizes` (the face arrays). Prints one
-JSON line: peak resident set size (ru_maxrss, bytes) after imports, after loading the input
+JSON line: peak resident set size (VmHWM, bytes) after imports, after loading the input
 and at the end, and the wall and CPU time of the codec call in seconds (cold process).
 """
 
@@ -19,7 +19,17 @@ from pathlib import Path
 
 
 def _rss() -> int:
-    """Peak RSS of this process so far, bytes (Linux reports KiB)."""
+    """Peak RSS of this process image so far, bytes.
+
+    Linux `VmHWM` from /proc/self/status. Not ru_maxrss: Linux carries the parent's peak RSS
+    at fork over execve into the child's ru_maxrss, so a child started by a big parent would
+    report the parent's size. Elsewhere falls back to ru_maxrss (KiB on Linux)."""
+    try:
+        for ln in Path("/proc/self/status").read_text().splitlines():
+            if ln.startswith("VmHWM:"):
+                return int(ln.split()[1]) * 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 

@@ -415,7 +415,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-meshwave", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--codecs", nargs="*",
-                    help="subset of: pca pca-plain delta-xz delta-zstd draco gltfpack meshwave")
+                    help="subset of: pca pca-plain delta-xz delta-zstd draco gltfpack meshwave "
+                         "memory (meshwave peak memory only)")
     ap.add_argument("--resume", action="store_true", help="reuse points in results.json")
     ap.add_argument("--merge", nargs="*", type=Path, default=[],
                     help="also read results.json of these output folders (for parallel runs)")
@@ -525,10 +526,11 @@ def main(argv: list[str] | None = None) -> int:
                 tg = targets if sp or a.quick else [t for t in targets if t in TABLE_TARGETS]
                 if not done(key):
                     store(key, run_meshwave(anim, tg, scheme, sp, log))
-            if not a.no_memory and not (a.resume and "memory" in rec):
-                log("    memory probe (subprocesses) ...")
-                rec["memory"] = memory_probe(anim, out / "tmp")
-                save()
+        if ("meshwave" in want or "memory" in want) and not why and not a.no_memory and \
+                not (a.resume and "memory" in rec):
+            log("    memory probe (subprocesses) ...")
+            rec["memory"] = memory_probe(anim, out / "tmp")
+            save()
         save()
         del anim
 
@@ -614,8 +616,8 @@ def make_report(results: dict[str, Any], targets: list[float]) -> str:
                 rows.append([seq, k, f"{inp / 2**20:.1f}", "", "", r.get("error", "?"), "", "",
                              ""])
     if rows:
-        lines += ["## meshwave peak memory ([4,2] spatial, KG 0.1 %; ru_maxrss of a fresh "
-                  "process, MiB)", "",
+        lines += ["## meshwave peak memory ([4,2] spatial, KG 0.1 %; peak RSS (VmHWM) of a "
+                  "fresh process, MiB)", "",
                   md_table(["sequence", "step", "input f32", "after imports", "after load",
                             "peak", "goal 4x+200", "within", "cold-process vf/s (CPU)"],
                            rows), ""]
