@@ -365,9 +365,13 @@ def plot_rd(seq: str, points: list[RDPoint], sweeps: dict[str, list[list[float]]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig, ax = plt.subplots(figsize=(8, 5.5))
     codecs = list(dict.fromkeys(p.codec for p in points))
-    for c in codecs:
+    colors: dict[str, Any] = {}
+    kgs = [p.kg for p in points if p.kg]
+    lo, hi = (min(kgs) / 1.5, max(kgs) * 1.5) if kgs else (1e-2, 3.0)
+    cmap = plt.get_cmap("tab20")
+    for i, c in enumerate(codecs):
         pts = sorted((p.bpvf, p.kg) for p in points if p.codec == c and p.bpvf is not None
                      and p.kg is not None)
         if not pts:
@@ -375,18 +379,24 @@ def plot_rd(seq: str, points: list[RDPoint], sweeps: dict[str, list[list[float]]
         style = "-o" if c.startswith("meshwave") else "--s"
         if c.startswith("meshwave") and "iid" in c:
             style = ":^"
-        ax.plot([x for x, _ in pts], [y for _, y in pts], style, label=c, ms=4)
+        (line,) = ax.plot([x for x, _ in pts], [y for _, y in pts], style, label=c, ms=4,
+                          color=cmap(i % 20), lw=1.2)
+        colors[c] = line.get_color()
     for c, sw in sweeps.items():
+        sw = [q for q in sw if lo <= q[1] <= hi]
         if sw:
-            ax.scatter([x for x, _ in sw], [y for _, y in sw], s=6, alpha=0.3,
-                       label=f"{c} (sweep)")
+            ax.scatter([x for x, _ in sw], [y for _, y in sw], s=8, alpha=0.35,
+                       color=colors.get(c, "gray"))
     ax.set_xscale("log")
     ax.set_yscale("log")
+    ax.set_ylim(lo, hi)
     ax.set_xlabel("rate (bits per vertex per frame, everything counted)")
     ax.set_ylabel("KG error (%)")
     ax.set_title(f"{seq}  (T={frames}, V={vertices})")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, ncol=2)
+    ax.text(0.99, 0.01, "dots: other evaluated points of the searches", fontsize=6,
+            ha="right", va="bottom", transform=ax.transAxes)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -549,6 +559,11 @@ def merge_results(base: dict[str, Any], other: dict[str, Any]) -> None:
                 b[k] = v
     base.setdefault("machine", other.get("machine", {}))
     base.setdefault("connectivity", other.get("connectivity", "?"))
+    codecs = sorted({k for rec in other.get("sequences", {}).values()
+                     for k in rec.get("points", {})} |
+                    ({"memory"} if any("memory" in r for r in
+                                       other.get("sequences", {}).values()) else set()))
+    base.setdefault("runs", []).append({"codecs": codecs, **other.get("machine", {})})
 
 
 def finish(results: dict[str, Any], out: Path, log: Callable[[str], None]) -> None:
@@ -569,7 +584,11 @@ def make_report(results: dict[str, Any], targets: list[float]) -> str:
     info = results["machine"]
     tt = tuple(t for t in TABLE_TARGETS if t in targets) or tuple(targets)
     lines = ["# meshwave benchmark report", "",
-             "Machine: " + "; ".join(f"{k}: {v}" for k, v in info.items()), "",
+             "Machine: " + "; ".join(f"{k}: {v}" for k, v in info.items()), ""]
+    for run in results.get("runs", []):
+        lines += [f"* merged run at git HEAD {run.get('git HEAD', '?')}, load average at start "
+                  f"{run.get('load average at start', '?')}: {', '.join(run['codecs'])}"]
+    lines += ["",
              f"Baselines' connectivity coder: `{results['connectivity']}`. Sizes count every "
              "byte (header, connectivity, side info); KG from the decoded bytes.", ""]
     lines += ["## bpvf at KG target (smallest stream with KG <= target; — = not reached)", ""]
