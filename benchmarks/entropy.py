@@ -21,6 +21,9 @@ import constriction
 import numpy as np
 import zstandard
 
+from codec.varint import read_uvarint as _read_uvarint
+from codec.varint import unzigzag, write_uvarint, zigzag
+
 
 class Method(IntEnum):
     LAPLACE = 0
@@ -46,39 +49,9 @@ def xz_compress(raw: bytes) -> bytes:
 
 
 # ---------------------------------------------------------------- varints and small ints
-def write_uvarint(out: bytearray, value: int) -> None:
-    """Append an unsigned LEB128 varint."""
-    if value < 0:
-        raise ValueError("uvarint must be non-negative")
-    while True:
-        b = value & 0x7F
-        value >>= 7
-        if value:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return
-
-
 def read_uvarint(buf: bytes | memoryview, pos: int) -> tuple[int, int]:
     """Read an unsigned LEB128 varint at `pos`; return (value, new pos)."""
-    shift = 0
-    value = 0
-    while True:
-        b = buf[pos]
-        pos += 1
-        value |= (b & 0x7F) << shift
-        if not b & 0x80:
-            return value, pos
-        shift += 7
-
-
-def zigzag(v: int) -> int:
-    return 2 * v if v >= 0 else -2 * v - 1
-
-
-def unzigzag(u: int) -> int:
-    return u // 2 if u % 2 == 0 else -(u + 1) // 2
+    return _read_uvarint(bytes(buf), pos, limit=(1 << 63) - 1, max_bytes=9, chunk="baseline")
 
 
 def write_svarint(out: bytearray, value: int) -> None:
