@@ -19,7 +19,8 @@ import numpy as np
 
 from codec.basis import symmetric_eigh
 from codec.format import BandMode
-from codec.prediction import Stencils, float_residuals
+from codec.prediction import float_residuals
+from codec.stencils import Stencils
 
 GRID_RATIO = 2.0 ** (1.0 / 3.0)
 """Ratio between neighbouring candidate steps."""

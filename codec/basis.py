@@ -24,8 +24,9 @@ from codec.entropy import decode_residuals, encode_residuals
 from codec.errors import FormatError
 from codec.format import Predictor
 from codec.lifting import Decomposition, lift
-from codec.prediction import Stencils, column_residuals, from_column_residuals
+from codec.prediction import column_residuals, from_column_residuals
 from codec.quantization import dequantize, quantize
+from codec.stencils import Stencils
 
 
 def symmetric_eigh(gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -93,7 +94,8 @@ class QuantizedBasis:
         out = []
         for b, q in enumerate(self.coefs_q):
             coefs = dequantize(q, self.coef_steps(b)[None, None, :])  # (n, 3, K)
-            band = np.einsum("nck,kv->nvc", coefs, fields)
+            n = coefs.shape[0]
+            band = (coefs.reshape(n * 3, -1) @ fields).reshape(n, 3, -1).transpose(0, 2, 1)
             if b == 0:
                 band = band + mean[None]
             out.append(band)

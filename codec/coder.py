@@ -59,8 +59,9 @@ from codec.lifting import (
     unlift,
 )
 from codec.metrics import kg_error
-from codec.prediction import Stencils, best_residuals, build_stencils, from_residuals
+from codec.prediction import best_residuals, from_residuals
 from codec.quantization import dequantize, quantize
+from codec.stencils import Stencils, build_stencils
 
 DEFAULT_KG = 0.1
 """KG error (percent) aimed at when no target is given."""

@@ -21,7 +21,7 @@ import constriction
 import numpy as np
 
 from codec.errors import FormatError
-from codec.prediction import Stencils
+from codec.stencils import Stencils
 from codec.varint import read_uvarint, unzigzag, write_uvarint, zigzag
 
 MAX_SYMBOL = 20

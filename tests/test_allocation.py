@@ -14,7 +14,7 @@ from codec.allocation import (
 )
 from codec.format import BandMode
 from codec.lifting import lift, synthesis_gains
-from codec.prediction import build_stencils
+from codec.stencils import build_stencils
 from tests.conftest import grid_animation, tube
 
 LAMBDAS = [1e-9, 1e-7, 1e-5, 1e-3]

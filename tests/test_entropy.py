@@ -21,7 +21,7 @@ from codec.entropy import (
     probability_tables,
 )
 from codec.errors import FormatError
-from codec.prediction import build_stencils
+from codec.stencils import build_stencils
 from tests.conftest import grid_animation, polygon_animation, tube
 
 _T = tube(1, rings=10, segments=12)

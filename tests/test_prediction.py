@@ -9,13 +9,8 @@ from hypothesis import strategies as st
 from scipy import sparse
 
 from codec.animation import Faces
-from codec.prediction import (
-    Stencils,
-    build_stencils,
-    float_residuals,
-    from_residuals,
-    to_residuals,
-)
+from codec.prediction import float_residuals, from_residuals, to_residuals
+from codec.stencils import Stencils, build_stencils
 from tests.conftest import (
     disconnected_animation,
     grid_animation,
