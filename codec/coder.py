@@ -92,9 +92,11 @@ class _Prepared:
 def _with_basis(prep: _Prepared, qb: QuantizedBasis) -> _Prepared:
     """`prep` coding the residual of the trajectory basis `qb` instead of the subbands."""
     approx = qb.bands()
-    plain = prep.bands if prep.basis_bands is None else [
-        b + a for b, a in zip(prep.bands, prep.basis_bands, strict=True)
-    ]
+    plain = (
+        prep.bands
+        if prep.basis_bands is None
+        else [b + a for b, a in zip(prep.bands, prep.basis_bands, strict=True)]
+    )
     return replace(
         prep,
         bands=[b - a for b, a in zip(plain, approx, strict=True)],
@@ -216,14 +218,18 @@ def _parse_band(payload: bytes, st: Stencils, n: int, where: str, offset: int) -
     if 3 * k * st.vertices > (1 << 22) + (len(rest) << 16):
         raise FormatError("band too large for its payload", chunk=where, offset=offset + pos)
     return _BandHead(
-        band_mode, temporal, flags & BAND_PREDICTOR_MASK, k, steps_arr, basis, rest,
+        band_mode,
+        temporal,
+        flags & BAND_PREDICTOR_MASK,
+        k,
+        steps_arr,
+        basis,
+        rest,
         offset + pos,
     )
 
 
-def _finish_band(
-    head: _BandHead, rows: np.ndarray, st: Stencils, n: int, where: str
-) -> np.ndarray:
+def _finish_band(head: _BandHead, rows: np.ndarray, st: Stencils, n: int, where: str) -> np.ndarray:
     """`(n, V, 3)` float64 subband from its decoded index rows (processing order)."""
     v, k = st.vertices, head.fields
     q = np.empty_like(rows)
@@ -324,6 +330,7 @@ def _loosen_to_max_error(prep: _Prepared, plans: list[BandPlan], bound: float) -
     limit = bound - eps
     if _plans_max_error(prep, plans) > limit:
         return plans
+
     def ok(x: float) -> bool:  # x: log2 of the step factor
         return _plans_max_error(prep, _scaled(plans, 2.0**x)) <= limit
 
@@ -426,9 +433,7 @@ def _stream_kg(prep: _Prepared, data: bytes) -> float:
     return kg_error(prep.positions, decode(data).positions)
 
 
-def _encode_bpvf(
-    prep: _Prepared, model: RateDistortionModel | None, target_bytes: float
-) -> bytes:
+def _encode_bpvf(prep: _Prepared, model: RateDistortionModel | None, target_bytes: float) -> bytes:
     """The stream of `prep` whose size is closest to `target_bytes` (within 1-2 % if it can)."""
     if model is None:
         model = RateDistortionModel(prep.bands, prep.gains, prep.stencils)
@@ -555,6 +560,7 @@ def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
             hi = mid
         if hi - lo < 0.01:
             break
+
     def exact(log_step: float) -> float:
         try:
             return _basis_error(prep, quantize_basis(fit, prep.gains, 2.0**log_step))
@@ -672,6 +678,7 @@ def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]
         if err <= kg:
             return _scaled(plans, factor)
         factor *= 0.999 * kg / err
+
     # the model was far off (e.g. subbands that barely code): bisect on the exact error
     def ok(x: float) -> bool:
         return exact(2.0**x) <= kg
@@ -682,9 +689,7 @@ def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]
     return _scaled(plans, 2.0 ** _largest_passing(ok, hi - 30.0, hi, 12))
 
 
-def _fit_bytes(
-    prep: _Prepared, plans: list[BandPlan], target: float, best: bytes
-) -> bytes:
+def _fit_bytes(prep: _Prepared, plans: list[BandPlan], target: float, best: bytes) -> bytes:
     """Secant search on a common step factor for the real coded size."""
     x0, y0 = 0.0, np.log(len(_assemble(prep, plans, None)))
     x1 = 0.25 if y0 > np.log(target) else -0.25
@@ -725,9 +730,7 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     info = read_stream_info(data)
     h = info.header
     if len(info.chunks) < 3:
-        raise FormatError(
-            "stream prefix ends before the LF chunk", chunk="LF", offset=len(data)
-        )
+        raise FormatError("stream prefix ends before the LF chunk", chunk="LF", offset=len(data))
     available = len(info.chunks) - 3
     k = available if levels is None else levels
     if not 0 <= k <= h.levels:
@@ -767,17 +770,13 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
         [3 * hd.fields for hd in heads],
         where=[f"{name} (offset {hd.offset})" for name, hd in zip(names, heads, strict=True)],
     )
-    # the spatial inverse runs once over the columns of all chunks with the same predictor
-    parts: list[np.ndarray] = [np.empty(0)] * len(residuals)
-    for predictor in Predictor:
-        group = [i for i, hd in enumerate(heads) if hd.predictor == predictor]
-        if not group:
-            continue
-        stacked = np.concatenate([residuals[i] for i in group], axis=1)
-        rows_all = from_residuals(stacked, st, predictor)
-        splits = np.cumsum([residuals[i].shape[1] for i in group])[:-1]
-        for i, part in zip(group, np.split(rows_all, splits, axis=1), strict=True):
-            parts[i] = part
+    # the spatial inverse runs once over the columns of all chunks, each with its predictor
+    stacked = np.concatenate(residuals, axis=1)
+    predictors = np.concatenate(
+        [np.full(r.shape[1], hd.predictor) for r, hd in zip(residuals, heads, strict=True)]
+    )
+    rows_all = from_residuals(stacked, st, predictors.astype(np.int64))
+    parts = np.split(rows_all, np.cumsum([r.shape[1] for r in residuals])[:-1], axis=1)
     bands = [
         _finish_band(hd, r, st, n, name)
         for hd, r, n, name in zip(heads, parts, lens, names, strict=True)

@@ -18,11 +18,12 @@ from __future__ import annotations
 import struct
 
 import constriction
+import numba
 import numpy as np
 
 from codec.errors import FormatError
 from codec.stencils import Stencils
-from codec.varint import read_uvarint, unzigzag, write_uvarint, zigzag
+from codec.varint import write_uvarint, zigzag
 
 MAX_SYMBOL = 20
 """Residuals in [-MAX_SYMBOL, MAX_SYMBOL] are coded directly; others escape."""
@@ -143,41 +144,11 @@ def _model_ids(ctx: np.ndarray, activity: np.ndarray) -> np.ndarray:
     return activity[:, coord] * CONTEXTS + ctx
 
 
-def _rows(counts: np.ndarray, models: np.ndarray) -> np.ndarray:
-    """Per-symbol probability rows for the models used in one layer."""
-    used, inverse = np.unique(models, return_inverse=True)
-    return probability_tables(counts[used])[inverse]
-
-
 def _zigzag_varints(values: np.ndarray) -> bytes:
     out = bytearray()
     for v in values.tolist():
         write_uvarint(out, zigzag(v))
     return bytes(out)
-
-
-class _EscapeReader:
-    """Sequential reader of the zig-zag varint side stream."""
-
-    def __init__(self, data: bytes, where: str):
-        self.data = data
-        self.pos = 0
-        self.where = where
-
-    def take(self, count: int) -> np.ndarray:
-        values = np.empty(count, dtype=np.int64)
-        pos = self.pos
-        for i in range(count):
-            z, pos = read_uvarint(
-                self.data, pos, limit=2 * MAX_ESCAPE, max_bytes=8, chunk=self.where
-            )
-            values[i] = unzigzag(z)
-        self.pos = pos
-        return values
-
-    def finish(self) -> None:
-        if self.pos != len(self.data):
-            raise FormatError(f"{len(self.data) - self.pos} unused escape bytes in {self.where}")
 
 
 def _pack(words: np.ndarray, escapes: list[np.ndarray]) -> bytes:
@@ -271,6 +242,198 @@ def encode_chunks(
     return [_pack(e.get_compressed(), esc) for e, esc in zip(encoders, escapes, strict=True)]
 
 
+_ERR_RANGE = 1
+_ERR_ESC_TRUNCATED = 2
+_ERR_ESC_LONG = 3
+_ERR_ESC_LIMIT = 4
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_cdf(counts: np.ndarray, m: int, cdf: np.ndarray) -> None:
+    """cdf[m] (ALPHABET + 1 entries) from counts[m], exactly as `probability_tables`."""
+    width = counts.shape[1]
+    free = (1 << PRECISION) - width
+    total = 0
+    top = 0
+    for j in range(width):
+        total += counts[m, j]
+        if counts[m, j] > counts[m, top]:
+            top = j
+    acc = 0
+    cdf[m, 0] = 0
+    for j in range(width):
+        acc += 1 + (counts[m, j] * free) // total
+        cdf[m, j + 1] = acc
+    extra = (1 << PRECISION) - acc
+    for j in range(top + 1, width + 1):
+        cdf[m, j] += extra
+
+
+@numba.njit(cache=True, nogil=True)
+def _decode_kernel(
+    words: np.ndarray,
+    word_ptr: np.ndarray,
+    esc: np.ndarray,
+    esc_ptr: np.ndarray,
+    layer_start: np.ndarray,
+    term_ptr: np.ndarray,
+    term_row: np.ndarray,
+    offs: np.ndarray,
+    act0: np.ndarray,
+    counts: np.ndarray,
+    ctx_lut: np.ndarray,
+    act_thresholds: np.ndarray,
+    out: np.ndarray,
+    err: np.ndarray,
+) -> None:
+    """Range-decode every chunk layer by layer into `out` `(V, offs[-1])` (docs/format.md
+    6.5, 7.2.3). On failure sets err = (code, chunk, byte position) and returns."""
+    n_chunks = len(offs) - 1
+    n_models = counts.shape[0]
+    width = counts.shape[1]
+    cdf = np.empty((n_models, width + 1), dtype=np.int64)
+    for m in range(n_models):
+        _fill_cdf(counts, m, cdf)
+    mask32 = np.uint64(0xFFFFFFFF)
+    sh32 = np.uint64(32)
+    sh24 = np.uint64(PRECISION)
+    lower = np.zeros(n_chunks, dtype=np.uint64)
+    rng = np.zeros(n_chunks, dtype=np.uint64)
+    point = np.zeros(n_chunks, dtype=np.uint64)
+    wpos = np.zeros(n_chunks, dtype=np.int64)
+    epos = np.zeros(n_chunks, dtype=np.int64)
+    for b in range(n_chunks):
+        w0, w1 = word_ptr[b], word_ptr[b + 1]
+        hi = np.uint64(words[w0]) if w0 < w1 else np.uint64(0)
+        lo = np.uint64(words[w0 + 1]) if w0 + 1 < w1 else np.uint64(0)
+        point[b] = (hi << sh32) | lo
+        wpos[b] = w0 + 2
+        rng[b] = np.uint64(0xFFFFFFFFFFFFFFFF)
+        epos[b] = esc_ptr[b]
+    n_cols = offs[n_chunks]
+    max_layer = 0
+    for k in range(len(layer_start) - 1):
+        max_layer = max(max_layer, layer_start[k + 1] - layer_start[k])
+    keys = np.empty(max_layer * n_cols, dtype=np.int64)
+    changed = np.zeros(n_models, dtype=np.bool_)
+    act = np.zeros(3, dtype=np.int64)
+    acc = np.zeros(n_cols, dtype=np.int64)
+    n_lut = len(ctx_lut)
+    for k in range(len(layer_start) - 1):
+        i0, i1 = layer_start[k], layer_start[k + 1]
+        n_keys = 0
+        for b in range(n_chunks):
+            c0, c1 = offs[b], offs[b + 1]
+            if c0 == c1:
+                continue
+            w1 = word_ptr[b + 1]
+            e1 = esc_ptr[b + 1]
+            p0 = offs[b - 1] if b > 0 else c0
+            kf = (c0 - p0) // 3
+            for i in range(i0, i1):
+                for c in range(3):
+                    if b == 0:
+                        act[c] = act0[i, c]
+                    elif kf == 0:
+                        act[c] = 0
+                    else:
+                        tot = 0
+                        for f in range(kf):
+                            tot += abs(out[i, p0 + 3 * f + c])
+                        level = (16 * tot) // kf
+                        a = 0
+                        while a < len(act_thresholds) and act_thresholds[a] <= level:
+                            a += 1
+                        act[c] = a
+                t0, t1 = term_ptr[i], term_ptr[i + 1]
+                cnt = t1 - t0
+                if cnt > 0:
+                    for j in range(c0, c1):
+                        acc[j] = 0
+                    for t in range(t0, t1):
+                        r = term_row[t]
+                        for j in range(c0, c1):
+                            acc[j] += abs(out[r, j])
+                for j in range(c0, c1):
+                    ctx = 0
+                    if cnt > 0:
+                        ctx = ctx_lut[min((16 * acc[j]) // cnt, n_lut - 1)]
+                    m = b * MODELS + act[(j - c0) % 3] * CONTEXTS + ctx
+                    # one symbol of the range decoder (docs/format.md 7.2.3)
+                    scale = rng[b] >> sh24
+                    quantile = (point[b] - lower[b]) // scale
+                    if quantile >= np.uint64(1 << PRECISION):
+                        err[0] = _ERR_RANGE
+                        err[1] = b
+                        err[2] = 4 * (wpos[b] - word_ptr[b])
+                        return
+                    qv = np.int64(quantile)
+                    lo_s = 0
+                    hi_s = width
+                    while hi_s - lo_s > 1:  # cdf[lo_s] <= qv < cdf[hi_s]
+                        mid = (lo_s + hi_s) >> 1
+                        if cdf[m, mid] <= qv:
+                            lo_s = mid
+                        else:
+                            hi_s = mid
+                    sym = lo_s
+                    lower[b] = lower[b] + scale * np.uint64(cdf[m, sym])
+                    rng[b] = scale * np.uint64(cdf[m, sym + 1] - cdf[m, sym])
+                    if rng[b] < np.uint64(1 << 32):
+                        lower[b] = lower[b] << sh32
+                        rng[b] = rng[b] << sh32
+                        nxt = np.uint64(words[wpos[b]]) if wpos[b] < w1 else np.uint64(0)
+                        point[b] = (point[b] << sh32) | (nxt & mask32)
+                        wpos[b] += 1
+                    keys[n_keys] = m * width + sym
+                    n_keys += 1
+                    if sym != ESCAPE:
+                        out[i, j] = sym - MAX_SYMBOL
+                        continue
+                    # escape value: zig-zag LEB128, at most 8 bytes, |r| <= MAX_ESCAPE
+                    start = epos[b]
+                    z = np.int64(0)
+                    shift = 0
+                    while True:
+                        if epos[b] >= e1:
+                            err[0] = _ERR_ESC_TRUNCATED
+                            err[1] = b
+                            err[2] = start - esc_ptr[b]
+                            return
+                        byte = np.int64(esc[epos[b]])
+                        epos[b] += 1
+                        z |= (byte & 0x7F) << shift
+                        if byte & 0x80 == 0:
+                            break
+                        shift += 7
+                        if shift >= 56:
+                            err[0] = _ERR_ESC_LONG
+                            err[1] = b
+                            err[2] = start - esc_ptr[b]
+                            return
+                    if z > 2 * MAX_ESCAPE:
+                        err[0] = _ERR_ESC_LIMIT
+                        err[1] = b
+                        err[2] = start - esc_ptr[b]
+                        return
+                    out[i, j] = (z >> 1) ^ -(z & 1)
+        for n in range(n_keys):
+            key = keys[n]
+            m = key // width
+            counts[m, key - m * width] += COUNT_STEP
+            changed[m] = True
+        for m in range(n_models):
+            if changed[m]:
+                _fill_cdf(counts, m, cdf)
+                changed[m] = False
+    for b in range(n_chunks):
+        if epos[b] != esc_ptr[b + 1]:
+            err[0] = -1  # unused escape bytes
+            err[1] = b
+            err[2] = esc_ptr[b + 1] - epos[b]
+            return
+
+
 def decode_chunks(
     payloads: list[bytes],
     st: Stencils,
@@ -283,54 +446,44 @@ def decode_chunks(
     unpacked = [_unpack(p, w) for p, w in zip(payloads, names, strict=True)]
     n_rows = st.vertices
     n_chunks = len(payloads)
-    offs = _offsets(n_cols)
-    r_all = np.zeros((n_rows, offs[-1]), dtype=np.int64)
-    a_all = np.zeros((n_rows, offs[-1]), dtype=np.int64)
+    offs = np.array(_offsets(n_cols), dtype=np.int64)
+    out = np.zeros((n_rows, int(offs[-1])), dtype=np.int64)
+    if n_chunks == 0:
+        return []
     act0 = parent_activity(None, n_rows) if activity is None else activity
-    counts = initial_counts(n_chunks)
-    decoders = [constriction.stream.queue.RangeDecoder(w) for w, _ in unpacked]
-    escapes = [_EscapeReader(e, w) for (_, e), w in zip(unpacked, names, strict=True)]
-    ls = st.layer_start
-    probs = probability_tables(counts)
-    for k in range(st.layers):
-        i0, i1 = int(ls[k]), int(ls[k + 1])
-        if i1 == i0 or offs[-1] == 0:
-            continue
-        ctx = _contexts(a_all, st, i0, i1)
-        keys = []
-        for b in range(n_chunks):
-            c0, c1 = offs[b], offs[b + 1]
-            if c0 == c1:
-                continue
-            if b == 0:
-                act = act0[i0:i1]
-            else:
-                act = parent_activity(r_all[i0:i1, offs[b - 1] : c0], i1 - i0)
-            models = b * MODELS + _model_ids(ctx[:, c0:c1], act)
-            try:
-                sym = decoders[b].decode(_FAMILY, probs[models.ravel()]).astype(np.int64)
-            except (KeyboardInterrupt, SystemExit):
-                raise
-            except BaseException as exc:  # constriction raises on invalid data
-                raise FormatError(f"invalid range-coded data in {names[b]}: {exc}") from None
-            keys.append(models.ravel() * ALPHABET + sym)
-            block = sym - MAX_SYMBOL
-            esc = np.flatnonzero(sym == ESCAPE)
-            if len(esc):
-                block[esc] = escapes[b].take(len(esc))
-            block = block.reshape(i1 - i0, c1 - c0)
-            r_all[i0:i1, c0:c1] = block
-            a_all[i0:i1, c0:c1] = np.abs(block)
-        if keys:
-            all_keys = np.concatenate(keys)
-            counts += COUNT_STEP * np.bincount(
-                all_keys, minlength=n_chunks * MODELS * ALPHABET
-            ).reshape(n_chunks * MODELS, ALPHABET)
-            changed = np.flatnonzero(np.bincount(all_keys // ALPHABET, minlength=len(probs)))
-            probs[changed] = probability_tables(counts[changed])
-    for e in escapes:
-        e.finish()
-    return [r_all[:, offs[b] : offs[b + 1]] for b in range(n_chunks)]
+    words = np.concatenate([w for w, _ in unpacked]) if n_chunks else np.zeros(0, np.uint32)
+    word_ptr = np.cumsum([0] + [len(w) for w, _ in unpacked]).astype(np.int64)
+    esc = np.frombuffer(b"".join(e for _, e in unpacked), dtype=np.uint8)
+    esc_ptr = np.cumsum([0] + [len(e) for _, e in unpacked]).astype(np.int64)
+    err = np.zeros(3, dtype=np.int64)
+    _decode_kernel(
+        words.astype(np.uint32),
+        word_ptr,
+        esc,
+        esc_ptr,
+        st.layer_start,
+        st.term_ptr,
+        st.term_row,
+        offs,
+        np.ascontiguousarray(act0, dtype=np.int64),
+        initial_counts(n_chunks).copy(),
+        _CONTEXT_OF_LEVEL,
+        ACTIVITY_THRESHOLDS,
+        out,
+        err,
+    )
+    code, b, pos = (int(x) for x in err)
+    if code == _ERR_RANGE:
+        raise FormatError(f"invalid range-coded data in {names[b]} (word byte {pos})")
+    if code == _ERR_ESC_TRUNCATED:
+        raise FormatError(f"truncated escape varint in {names[b]} at escape byte {pos}")
+    if code == _ERR_ESC_LONG:
+        raise FormatError(f"escape varint longer than 8 bytes in {names[b]} at escape byte {pos}")
+    if code == _ERR_ESC_LIMIT:
+        raise FormatError(f"escape value above 2^47 in {names[b]} at escape byte {pos}")
+    if code == -1:
+        raise FormatError(f"{pos} unused escape bytes in {names[b]}")
+    return [out[:, offs[b] : offs[b + 1]] for b in range(n_chunks)]
 
 
 def encode_residuals(

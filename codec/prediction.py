@@ -2,8 +2,8 @@
 
 The stencils (`codec/stencils.py`) say which earlier vertices predict each vertex. Prediction
 works on integers, exactly: `pred = floor((2 S + n) / (2 n))` for a weighted term sum `S` over
-`n` predictions. The encoder computes every residual at once; the decoder runs one vectorised
-step per layer.
+`n` predictions. Compiled kernels run over the rows in processing order (the
+decoder's terms always point to rows it has already rebuilt).
 
 Arrays of coefficients are handled as rows (vertices in processing order) by columns (fields x
 coordinates), int64.
@@ -11,64 +11,113 @@ coordinates), int64.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from codec.format import Predictor
 from codec.stencils import Stencils
 
-
-def _segment_sums(values: np.ndarray, ptr: np.ndarray) -> np.ndarray:
-    """Sum of `values[ptr[i]:ptr[i+1]]` for each i (empty segments give 0), along axis 0."""
-    csum = np.zeros((len(values) + 1,) + values.shape[1:], dtype=values.dtype)
-    np.cumsum(values, axis=0, out=csum[1:])
-    return csum[ptr[1:]] - csum[ptr[:-1]]
+_PARALLELOGRAM = int(Predictor.PARALLELOGRAM)
+_BLEND = int(Predictor.BLEND)
+_MEAN = int(Predictor.MEAN)
 
 
-def _rounded_mean(total: np.ndarray, divisor: np.ndarray) -> np.ndarray:
-    """`floor((2 total + n) / (2 n))` row-wise; 0 where n == 0."""
-    nd = np.maximum(divisor, 1)[:, None]
-    pred = (2 * total + nd) // (2 * nd)
-    pred[divisor == 0] = 0
-    return pred
+@numba.njit(cache=True, nogil=True)
+def _predict_kernel(
+    rows: np.ndarray,
+    residuals: np.ndarray,
+    term_ptr: np.ndarray,
+    term_row: np.ndarray,
+    term_weight: np.ndarray,
+    divisor: np.ndarray,
+    mean_ptr: np.ndarray,
+    mean_row: np.ndarray,
+    predictors: np.ndarray,
+    inverse: bool,
+) -> None:
+    """Row by row in processing order, each column j with its `Predictor` predictors[j]:
+    `residuals = rows - pred` (forward) or `rows = residuals + pred` (inverse; the terms point
+    to earlier rows, already rebuilt)."""
+    n, n_cols = rows.shape
+    s_par = np.zeros(n_cols, dtype=np.int64)
+    s_mean = np.zeros(n_cols, dtype=np.int64)
+    need_par = False
+    need_mean = False
+    for j in range(n_cols):
+        need_par |= predictors[j] != _MEAN
+        need_mean |= predictors[j] != _PARALLELOGRAM
+    for i in range(n):
+        t0, t1 = term_ptr[i], term_ptr[i + 1]
+        m0, m1 = mean_ptr[i], mean_ptr[i + 1]
+        n_par = divisor[i]
+        n_mean = m1 - m0
+        s_par[:] = 0
+        s_mean[:] = 0
+        if need_par:
+            for t in range(t0, t1):
+                r, w = term_row[t], term_weight[t]
+                for j in range(n_cols):
+                    s_par[j] += w * rows[r, j]
+        if need_mean:
+            for t in range(m0, m1):
+                r = mean_row[t]
+                for j in range(n_cols):
+                    s_mean[j] += rows[r, j]
+        for j in range(n_cols):
+            p = predictors[j]
+            if p == _PARALLELOGRAM or (p == _BLEND and n_mean == 0):
+                pred = (2 * s_par[j] + n_par) // (2 * n_par) if n_par > 0 else 0
+            elif p == _MEAN or n_par == 0:
+                pred = (2 * s_mean[j] + n_mean) // (2 * n_mean) if n_mean > 0 else 0
+            else:
+                ab = n_par * n_mean
+                pred = (2 * (s_par[j] * n_mean + s_mean[j] * n_par) + 2 * ab) // (4 * ab)
+            if inverse:
+                rows[i, j] = residuals[i, j] + pred
+            else:
+                residuals[i, j] = rows[i, j] - pred
 
 
-def _predict(
-    rows: np.ndarray, st: Stencils, i0: int, i1: int, predictor: int
-) -> np.ndarray:
-    """Integer predictions of rows i0..i1 from `rows` (their terms must be filled in)."""
-    m0, m1 = int(st.mean_ptr[i0]), int(st.mean_ptr[i1])
-    n_mean = st.mean_div[i0:i1]
-    if predictor == Predictor.MEAN:
-        s_mean = _segment_sums(rows[st.mean_row[m0:m1]], st.mean_ptr[i0 : i1 + 1] - m0)
-        return _rounded_mean(s_mean, n_mean)
-    t0, t1 = int(st.term_ptr[i0]), int(st.term_ptr[i1])
-    gathered = rows[st.term_row[t0:t1]] * st.term_weight[t0:t1, None]
-    s_par = _segment_sums(gathered, st.term_ptr[i0 : i1 + 1] - t0)
-    n_par = st.divisor[i0:i1]
-    if predictor == Predictor.PARALLELOGRAM:
-        return _rounded_mean(s_par, n_par)
-    s_mean = _segment_sums(rows[st.mean_row[m0:m1]], st.mean_ptr[i0 : i1 + 1] - m0)
-    # the mean of the two rounded-free predictions, rounded half up, where both exist
-    a = np.maximum(n_par, 1)[:, None]
-    b = np.maximum(n_mean, 1)[:, None]
-    both = (2 * (s_par * b + s_mean * a) + 2 * a * b) // (4 * a * b)
-    only_mean = _rounded_mean(s_mean, n_mean)
-    pred = np.where(((n_par > 0) & (n_mean > 0))[:, None], both, _rounded_mean(s_par, n_par))
-    return np.where(((n_par == 0) & (n_mean > 0))[:, None], only_mean, pred)
+def _run(
+    rows: np.ndarray,
+    residuals: np.ndarray,
+    st: Stencils,
+    predictor: int | np.ndarray,
+    inverse: bool,
+) -> None:
+    n_cols = rows.shape[1]
+    per_column = np.broadcast_to(np.asarray(predictor, dtype=np.int64), (n_cols,))
+    if np.any((per_column < 0) | (per_column >= len(Predictor))):
+        raise ValueError(f"unknown predictor in {predictor}")
+    _predict_kernel(
+        rows,
+        residuals,
+        st.term_ptr,
+        st.term_row,
+        st.term_weight,
+        st.divisor,
+        st.mean_ptr,
+        st.mean_row,
+        np.ascontiguousarray(per_column),
+        inverse,
+    )
 
 
-COLUMN_BLOCK = 24
-"""Columns predicted together by the whole-array (encoder) paths: bounds their memory."""
-
-
-def to_residuals(rows: np.ndarray, st: Stencils, predictor: int = 0) -> np.ndarray:
+def to_residuals(rows: np.ndarray, st: Stencils, predictor: int | np.ndarray = 0) -> np.ndarray:
     """Prediction residuals of `(V, C)` int64 coefficients given in processing order, with a
-    `Predictor` (PARALLELOGRAM, BLEND or MEAN)."""
-    out = np.empty_like(rows)
-    for c0 in range(0, rows.shape[1], COLUMN_BLOCK):
-        block = rows[:, c0 : c0 + COLUMN_BLOCK]
-        out[:, c0 : c0 + COLUMN_BLOCK] = block - _predict(block, st, 0, st.vertices, predictor)
+    `Predictor` (PARALLELOGRAM, BLEND or MEAN), or one per column (`(C,)` array)."""
+    out = np.empty(rows.shape, dtype=np.int64)
+    _run(np.ascontiguousarray(rows, dtype=np.int64), out, st, predictor, False)
     return out
+
+
+def from_residuals(
+    residuals: np.ndarray, st: Stencils, predictor: int | np.ndarray = 0
+) -> np.ndarray:
+    """Inverse of `to_residuals`: rows rebuilt one by one in processing order."""
+    rows = np.zeros(residuals.shape, dtype=np.int64)
+    _run(rows, np.ascontiguousarray(residuals, dtype=np.int64), st, predictor, True)
+    return rows
 
 
 def order0_bits(values: np.ndarray) -> float:
@@ -116,30 +165,38 @@ def from_column_residuals(
     residuals: np.ndarray, st: Stencils, predictors: np.ndarray
 ) -> np.ndarray:
     """Inverse of `column_residuals`."""
-    rows = np.zeros_like(residuals)
-    for p in Predictor:
-        cols = np.flatnonzero(predictors == p)
-        if len(cols):
-            rows[:, cols] = from_residuals(residuals[:, cols], st, p)
-    return rows
+    return from_residuals(residuals, st, predictors)
 
 
-def from_residuals(residuals: np.ndarray, st: Stencils, predictor: int = 0) -> np.ndarray:
-    """Inverse of `to_residuals`: one vectorised step per layer."""
-    rows = np.zeros_like(residuals)
-    ls = st.layer_start
-    for k in range(st.layers):
-        i0, i1 = int(ls[k]), int(ls[k + 1])
-        rows[i0:i1] = residuals[i0:i1] + _predict(rows, st, i0, i1, predictor)
-    return rows
+@numba.njit(cache=True, nogil=True)
+def _float_kernel(
+    rows: np.ndarray,
+    out: np.ndarray,
+    term_ptr: np.ndarray,
+    term_row: np.ndarray,
+    term_weight: np.ndarray,
+    divisor: np.ndarray,
+) -> None:
+    n, n_cols = rows.shape
+    for i in range(n):
+        t0, t1 = term_ptr[i], term_ptr[i + 1]
+        d = max(divisor[i], 1)
+        for j in range(n_cols):
+            total = 0.0
+            for t in range(t0, t1):
+                total += term_weight[t] * rows[term_row[t], j]
+            out[i, j] = rows[i, j] - total / d
 
 
 def float_residuals(rows: np.ndarray, st: Stencils) -> np.ndarray:
-    """Unquantized prediction residuals `(V, C)` float64 (for rate estimation)."""
+    """Unquantized parallelogram prediction residuals `(V, C)` float64 (for rate estimation)."""
     out = np.empty(rows.shape, dtype=np.float64)
-    for c0 in range(0, rows.shape[1], COLUMN_BLOCK):
-        block = rows[:, c0 : c0 + COLUMN_BLOCK]
-        gathered = block[st.term_row] * st.term_weight[:, None]
-        total = _segment_sums(gathered, st.term_ptr)
-        out[:, c0 : c0 + COLUMN_BLOCK] = block - total / np.maximum(st.divisor, 1)[:, None]
+    _float_kernel(
+        np.ascontiguousarray(rows, dtype=np.float64),
+        out,
+        st.term_ptr,
+        st.term_row,
+        st.term_weight,
+        st.divisor,
+    )
     return out
