@@ -183,6 +183,192 @@ def _offsets(n_cols: list[int]) -> list[int]:
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _model_kernel(
+    vals: np.ndarray,
+    sym: np.ndarray,
+    layer_start: np.ndarray,
+    term_ptr: np.ndarray,
+    term_row: np.ndarray,
+    offs: np.ndarray,
+    act0: np.ndarray,
+    counts: np.ndarray,
+    ctx_lut: np.ndarray,
+    act_thresholds: np.ndarray,
+    want_rows: bool,
+    row_ids: np.ndarray,
+    tables: np.ndarray,
+    bits: np.ndarray,
+) -> int:
+    """The encoder's side of `_decode_kernel`: the model of every symbol of `sym` `(V, C)`
+    (symbol indices of residuals `vals`), layer by layer with the same adaptation.
+
+    bits[b]: ideal code length of chunk b (sum of -log2 q / 2^24). With want_rows, row_ids[i, j]
+    is the row of `tables` (q - 1 as float32) holding the model used for symbol (i, j); returns
+    the number of table rows written.
+    """
+    n_chunks = len(offs) - 1
+    n_models, width = counts.shape
+    cdf = np.empty((n_models, width + 1), dtype=np.int64)
+    logq = np.empty((n_models, width), dtype=np.float64)
+    current = np.empty(n_models, dtype=np.int64)
+    n_rows = 0
+    for m in range(n_models):
+        _fill_cdf(counts, m, cdf)
+        for j in range(width):
+            q = cdf[m, j + 1] - cdf[m, j]
+            logq[m, j] = PRECISION - np.log2(q)
+            if want_rows:
+                tables[n_rows, j] = q - 1
+        current[m] = n_rows
+        n_rows += 1
+    n_cols = offs[n_chunks]
+    act = np.zeros(3, dtype=np.int64)
+    acc = np.zeros(n_cols, dtype=np.int64)
+    mrow = np.zeros(n_cols, dtype=np.int64)
+    changed = np.zeros(n_models, dtype=np.bool_)
+    for k in range(len(layer_start) - 1):
+        i0, i1 = layer_start[k], layer_start[k + 1]
+        for b in range(n_chunks):
+            c0, c1 = offs[b], offs[b + 1]
+            if c0 == c1:
+                continue
+            for i in range(i0, i1):
+                _row_models(
+                    vals,
+                    i,
+                    b,
+                    offs,
+                    term_ptr,
+                    term_row,
+                    act0,
+                    ctx_lut,
+                    act_thresholds,
+                    acc,
+                    act,
+                    mrow,
+                )
+                for j in range(c0, c1):
+                    m = mrow[j]
+                    bits[b] += logq[m, sym[i, j]]
+                    if want_rows:
+                        row_ids[i, j] = current[m]
+        for i in range(i0, i1):  # adapt after the layer
+            for b in range(n_chunks):
+                c0, c1 = offs[b], offs[b + 1]
+                if c0 == c1:
+                    continue
+                _row_models(
+                    vals,
+                    i,
+                    b,
+                    offs,
+                    term_ptr,
+                    term_row,
+                    act0,
+                    ctx_lut,
+                    act_thresholds,
+                    acc,
+                    act,
+                    mrow,
+                )
+                for j in range(c0, c1):
+                    counts[mrow[j], sym[i, j]] += COUNT_STEP
+                    changed[mrow[j]] = True
+        for m in range(n_models):
+            if not changed[m]:
+                continue
+            changed[m] = False
+            _fill_cdf(counts, m, cdf)
+            for j in range(width):
+                q = cdf[m, j + 1] - cdf[m, j]
+                logq[m, j] = PRECISION - np.log2(q)
+                if want_rows:
+                    tables[n_rows, j] = q - 1
+            if want_rows:
+                current[m] = n_rows
+                n_rows += 1
+    return n_rows
+
+
+ENCODE_BATCH = 1 << 16
+"""Symbols handed to the range coder per call (bounds the per-symbol probability rows)."""
+
+
+def _symbols(residuals: list[np.ndarray], st: Stencils) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    n_rows = st.vertices
+    for r in residuals:
+        if r.shape[0] != n_rows:
+            raise ValueError("residual rows do not match the stencils")
+    n_cols = [r.shape[1] for r in residuals]
+    r_all = np.ascontiguousarray(np.concatenate(residuals, axis=1), dtype=np.int64)
+    a_all = np.abs(r_all)
+    if a_all.size and int(a_all.max()) > MAX_ESCAPE:
+        raise ValueError(f"residual magnitude above {MAX_ESCAPE} cannot be coded")
+    sym_all = np.where(a_all <= MAX_SYMBOL, r_all + MAX_SYMBOL, ESCAPE)
+    return r_all, sym_all, n_cols
+
+
+def _run_models(
+    r_all: np.ndarray,
+    sym_all: np.ndarray,
+    st: Stencils,
+    n_cols: list[int],
+    activity: np.ndarray | None,
+    want_rows: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n_chunks = len(n_cols)
+    offs = np.array(_offsets(n_cols), dtype=np.int64)
+    n_models = n_chunks * MODELS
+    act0 = parent_activity(None, st.vertices) if activity is None else activity
+    if want_rows:
+        per_layer = np.diff(st.layer_start) * int(offs[-1])
+        n_tables = n_models + int(np.minimum(per_layer, n_models).sum())
+        row_ids = np.empty(r_all.shape, dtype=np.int64)
+    else:
+        n_tables = 0
+        row_ids = np.empty((0, 0), dtype=np.int64)
+    tables = np.empty((n_tables, ALPHABET), dtype=np.float32)
+    bits = np.zeros(n_chunks)
+    used = _model_kernel(
+        r_all,
+        sym_all,
+        st.layer_start,
+        st.term_ptr,
+        st.term_row,
+        offs,
+        np.ascontiguousarray(act0, dtype=np.int64),
+        initial_counts(n_chunks).copy(),
+        _CONTEXT_OF_LEVEL,
+        ACTIVITY_THRESHOLDS,
+        want_rows,
+        row_ids,
+        tables,
+        bits,
+    )
+    return bits, row_ids, tables[:used]
+
+
+def coded_bits(
+    residuals: list[np.ndarray], st: Stencils, activity: np.ndarray | None = None
+) -> np.ndarray:
+    """`(chunks,)` ideal code lengths (bits, escapes included) of what `encode_chunks` would
+    write: the range coder's output is within a few words of this (for rate searches)."""
+    if not residuals:
+        return np.zeros(0)
+    r_all, sym_all, n_cols = _symbols(residuals, st)
+    bits, _, _ = _run_models(r_all, sym_all, st, n_cols, activity, False)
+    offs = _offsets(n_cols)
+    for b in range(len(n_cols)):
+        vals = r_all[:, offs[b] : offs[b + 1]]
+        esc = np.abs(vals[np.abs(vals) > MAX_SYMBOL])
+        if esc.size:  # zig-zag LEB128 bytes
+            zz = 2 * esc.astype(np.float64)
+            bits[b] += 8.0 * np.maximum(1, np.ceil((np.floor(np.log2(zz)) + 1) / 7)).sum()
+        bits[b] += 64 + 32  # framing and the coder's final words
+    return bits
+
+
 def encode_chunks(
     residuals: list[np.ndarray], st: Stencils, activity: np.ndarray | None = None
 ) -> list[bytes]:
@@ -190,56 +376,25 @@ def encode_chunks(
 
     Chunk b's parent activity comes from chunk b-1 (`activity` for chunk 0, default 0). The
     chunks are coded in one pass over the layers; each gets its own range coder and models.
+    Symbols are coded in row-major order of each chunk (layers are runs of rows).
     """
-    n_rows = st.vertices
-    for r in residuals:
-        if r.shape[0] != n_rows:
-            raise ValueError("residual rows do not match the stencils")
-    n_cols = [r.shape[1] for r in residuals]
     if not residuals:
         return []
+    r_all, sym_all, n_cols = _symbols(residuals, st)
+    _, row_ids, tables = _run_models(r_all, sym_all, st, n_cols, activity, True)
     offs = _offsets(n_cols)
-    r_all = np.concatenate(residuals, axis=1)
-    a_all = np.abs(r_all)
-    if a_all.size and int(a_all.max()) > MAX_ESCAPE:
-        raise ValueError(f"residual magnitude above {MAX_ESCAPE} cannot be coded")
-    sym_all = np.where(a_all <= MAX_SYMBOL, r_all + MAX_SYMBOL, ESCAPE)
-    acts = [parent_activity(None, n_rows) if activity is None else activity]
-    acts += [parent_activity(r, n_rows) for r in residuals[:-1]]
-    n_chunks = len(residuals)
-    counts = initial_counts(n_chunks)
-    encoders = [constriction.stream.queue.RangeEncoder() for _ in residuals]
-    escapes: list[list[np.ndarray]] = [[] for _ in residuals]
-    ls = st.layer_start
-    for k in range(st.layers):
-        i0, i1 = int(ls[k]), int(ls[k + 1])
-        if i1 == i0 or r_all.shape[1] == 0:
-            continue
-        ctx = _contexts(a_all, st, i0, i1)  # per layer: bounded memory
-        models = np.concatenate(
-            [
-                b * MODELS + _model_ids(ctx[:, offs[b] : offs[b + 1]], acts[b][i0:i1])
-                for b in range(n_chunks)
-            ],
-            axis=1,
-        )
-        sym = sym_all[i0:i1]
-        used, inverse = np.unique(models, return_inverse=True)
-        probs = probability_tables(counts[used])
-        inverse = inverse.reshape(models.shape)
-        for b in range(n_chunks):
-            c0, c1 = offs[b], offs[b + 1]
-            if c0 == c1:
-                continue
-            sb = sym[:, c0:c1].ravel()
-            encoders[b].encode(sb.astype(np.int32), _FAMILY, probs[inverse[:, c0:c1].ravel()])
-            esc = sb == ESCAPE
-            if esc.any():
-                escapes[b].append(r_all[i0:i1, c0:c1].ravel()[esc])
-        counts += COUNT_STEP * np.bincount(
-            (models * ALPHABET + sym).ravel(), minlength=n_chunks * MODELS * ALPHABET
-        ).reshape(n_chunks * MODELS, ALPHABET)
-    return [_pack(e.get_compressed(), esc) for e, esc in zip(encoders, escapes, strict=True)]
+    out = []
+    for b in range(len(n_cols)):
+        c0, c1 = offs[b], offs[b + 1]
+        enc = constriction.stream.queue.RangeEncoder()
+        syms = sym_all[:, c0:c1].ravel().astype(np.int32)
+        rows = row_ids[:, c0:c1].ravel()
+        for s0 in range(0, len(syms), ENCODE_BATCH):
+            s1 = s0 + ENCODE_BATCH
+            enc.encode(syms[s0:s1], _FAMILY, tables[rows[s0:s1]])
+        vals = r_all[:, c0:c1].ravel()
+        out.append(_pack(enc.get_compressed(), [vals[syms == ESCAPE]]))
+    return out
 
 
 _ERR_RANGE = 1
@@ -267,6 +422,58 @@ def _fill_cdf(counts: np.ndarray, m: int, cdf: np.ndarray) -> None:
     extra = (1 << PRECISION) - acc
     for j in range(top + 1, width + 1):
         cdf[m, j] += extra
+
+
+@numba.njit(cache=True, nogil=True)
+def _row_models(
+    vals: np.ndarray,
+    i: int,
+    b: int,
+    offs: np.ndarray,
+    term_ptr: np.ndarray,
+    term_row: np.ndarray,
+    act0: np.ndarray,
+    ctx_lut: np.ndarray,
+    act_thresholds: np.ndarray,
+    acc: np.ndarray,
+    act: np.ndarray,
+    models: np.ndarray,
+) -> None:
+    """Model ids of row i's symbols in chunk b into models[c0:c1] (docs/format.md 6.5): the
+    neighbour context from |vals| of the row's term rows, the parent activity from the
+    previous chunk's columns of the same row (both already coded)."""
+    c0, c1 = offs[b], offs[b + 1]
+    p0 = offs[b - 1] if b > 0 else c0
+    kf = (c0 - p0) // 3
+    for c in range(3):
+        if b == 0:
+            act[c] = act0[i, c]
+        elif kf == 0:
+            act[c] = 0
+        else:
+            tot = 0
+            for f in range(kf):
+                tot += abs(vals[i, p0 + 3 * f + c])
+            level = (16 * tot) // kf
+            a = 0
+            while a < len(act_thresholds) and act_thresholds[a] <= level:
+                a += 1
+            act[c] = a
+    t0, t1 = term_ptr[i], term_ptr[i + 1]
+    cnt = t1 - t0
+    if cnt > 0:
+        for j in range(c0, c1):
+            acc[j] = 0
+        for t in range(t0, t1):
+            r = term_row[t]
+            for j in range(c0, c1):
+                acc[j] += abs(vals[r, j])
+    n_lut = len(ctx_lut)
+    for j in range(c0, c1):
+        ctx = 0
+        if cnt > 0:
+            ctx = ctx_lut[min((16 * acc[j]) // cnt, n_lut - 1)]
+        models[j] = b * MODELS + act[(j - c0) % 3] * CONTEXTS + ctx
 
 
 @numba.njit(cache=True, nogil=True)
@@ -318,7 +525,7 @@ def _decode_kernel(
     changed = np.zeros(n_models, dtype=np.bool_)
     act = np.zeros(3, dtype=np.int64)
     acc = np.zeros(n_cols, dtype=np.int64)
-    n_lut = len(ctx_lut)
+    mrow = np.zeros(n_cols, dtype=np.int64)
     for k in range(len(layer_start) - 1):
         i0, i1 = layer_start[k], layer_start[k + 1]
         n_keys = 0
@@ -328,37 +535,23 @@ def _decode_kernel(
                 continue
             w1 = word_ptr[b + 1]
             e1 = esc_ptr[b + 1]
-            p0 = offs[b - 1] if b > 0 else c0
-            kf = (c0 - p0) // 3
             for i in range(i0, i1):
-                for c in range(3):
-                    if b == 0:
-                        act[c] = act0[i, c]
-                    elif kf == 0:
-                        act[c] = 0
-                    else:
-                        tot = 0
-                        for f in range(kf):
-                            tot += abs(out[i, p0 + 3 * f + c])
-                        level = (16 * tot) // kf
-                        a = 0
-                        while a < len(act_thresholds) and act_thresholds[a] <= level:
-                            a += 1
-                        act[c] = a
-                t0, t1 = term_ptr[i], term_ptr[i + 1]
-                cnt = t1 - t0
-                if cnt > 0:
-                    for j in range(c0, c1):
-                        acc[j] = 0
-                    for t in range(t0, t1):
-                        r = term_row[t]
-                        for j in range(c0, c1):
-                            acc[j] += abs(out[r, j])
+                _row_models(
+                    out,
+                    i,
+                    b,
+                    offs,
+                    term_ptr,
+                    term_row,
+                    act0,
+                    ctx_lut,
+                    act_thresholds,
+                    acc,
+                    act,
+                    mrow,
+                )
                 for j in range(c0, c1):
-                    ctx = 0
-                    if cnt > 0:
-                        ctx = ctx_lut[min((16 * acc[j]) // cnt, n_lut - 1)]
-                    m = b * MODELS + act[(j - c0) % 3] * CONTEXTS + ctx
+                    m = mrow[j]
                     # one symbol of the range decoder (docs/format.md 7.2.3)
                     scale = rng[b] >> sh24
                     quantile = (point[b] - lower[b]) // scale

@@ -15,8 +15,12 @@ from codec.entropy import (
     ACTIVITY_CLASSES,
     MAX_ESCAPE,
     MAX_SYMBOL,
+    coded_bits,
+    decode_chunks,
     decode_residuals,
+    encode_chunks,
     encode_residuals,
+    initial_counts,
     parent_activity,
     probability_tables,
 )
@@ -63,8 +67,18 @@ def test_round_trip_huge_escapes(stencil):
     _, s = stencil
     rng = np.random.default_rng(1)
     res = rng.integers(-3, 4, size=(s.vertices, 6)).astype(np.int64)
-    specials = [2**39, -(2**39), MAX_ESCAPE, -MAX_ESCAPE, MAX_SYMBOL, -MAX_SYMBOL,
-                MAX_SYMBOL + 1, -MAX_SYMBOL - 1, 2**32, -(2**32) - 1]
+    specials = [
+        2**39,
+        -(2**39),
+        MAX_ESCAPE,
+        -MAX_ESCAPE,
+        MAX_SYMBOL,
+        -MAX_SYMBOL,
+        MAX_SYMBOL + 1,
+        -MAX_SYMBOL - 1,
+        2**32,
+        -(2**32) - 1,
+    ]
     flat = res.reshape(-1)
     at = rng.choice(flat.size, size=min(flat.size, len(specials)), replace=False)
     flat[at] = specials[: len(at)]
@@ -118,9 +132,7 @@ def test_smaller_residuals_code_smaller():
 def test_coded_size_near_empirical_entropy():
     """With many layers the adaptive models get within ~30 % of the order-0 entropy."""
     s = STENCILS["tube"]
-    res = np.rint(np.random.default_rng(8).laplace(scale=3, size=(s.vertices, 9))).astype(
-        np.int64
-    )
+    res = np.rint(np.random.default_rng(8).laplace(scale=3, size=(s.vertices, 9))).astype(np.int64)
     _, counts = np.unique(res, return_counts=True)
     p = counts / counts.sum()
     entropy_bits = -(counts * np.log2(p)).sum()
@@ -144,6 +156,46 @@ def test_encoder_refuses_what_the_decoder_rejects():
     np.testing.assert_array_equal(decode_residuals(payload, s, 3), res)
 
 
+@pytest.mark.parametrize("scale", [0.2, 3.0, 60.0])
+def test_coded_bits_predicts_the_coded_size(scale):
+    """The size estimate the encoder's searches use is within a few words of the real size."""
+    s = STENCILS["tube"]
+    rng = np.random.default_rng(int(scale * 7))
+    chunks = [
+        np.rint(rng.laplace(scale=scale * f, size=(s.vertices, 3 * k))).astype(np.int64)
+        for f, k in ((1.0, 4), (0.3, 2), (2.0, 1))
+    ]
+    real = np.array([8 * len(p) for p in encode_chunks(chunks, s)])
+    est = coded_bits(chunks, s)
+    assert np.all(np.abs(est - real) <= 0.01 * real + 96), (est, real)
+
+
+def test_multi_chunk_round_trip_with_parent_activity():
+    s = STENCILS["grid-isolated"]
+    rng = np.random.default_rng(5)
+    chunks = [
+        np.rint(rng.laplace(scale=f, size=(s.vertices, 3 * k))).astype(np.int64)
+        for f, k in ((4.0, 2), (1.0, 0), (30.0, 3), (0.5, 1))
+    ]
+    payloads = encode_chunks(chunks, s)
+    out = decode_chunks(payloads, s, [c.shape[1] for c in chunks])
+    for a, b in zip(out, chunks, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_kernel_tables_match_probability_tables():
+    """The compiled coder's cdf rows are exactly `probability_tables` (the documented
+    arithmetic) for the priors and for adapted counts."""
+    from codec.entropy import _fill_cdf
+
+    rng = np.random.default_rng(2)
+    counts = np.concatenate([initial_counts(1), rng.integers(1, 1 << 30, size=(20, 42))])
+    cdf = np.zeros((len(counts), 43), dtype=np.int64)
+    for m in range(len(counts)):
+        _fill_cdf(counts, m, cdf)
+    np.testing.assert_array_equal(np.diff(cdf, axis=1), probability_tables(counts) + 1)
+
+
 def test_probability_tables_are_exact():
     counts = np.array([[1, 1, 1, 5], [100, 0, 3, 1], [7, 7, 7, 7]], dtype=np.int64)
     q = probability_tables(counts) + 1
@@ -157,9 +209,7 @@ def test_probability_tables_are_exact():
 
 def test_malformed_framing_rejected():
     s = STENCILS["tube"]
-    res = np.rint(np.random.default_rng(0).laplace(scale=40, size=(s.vertices, 3))).astype(
-        np.int64
-    )
+    res = np.rint(np.random.default_rng(0).laplace(scale=40, size=(s.vertices, 3))).astype(np.int64)
     good = encode_residuals(res, s)
     (n_words,) = struct.unpack_from("<I", good)
     assert len(good) > 8 + 4 * n_words  # there are escapes
