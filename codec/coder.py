@@ -701,9 +701,10 @@ def _fit_bytes(prep: _Prepared, plans: list[BandPlan], target: float, best: byte
             break
         y1 = np.log(len(data))
         slope = (y1 - y0) / (x1 - x0) if x1 != x0 else -1.0
-        if slope >= 0:
+        if not slope < -0.05:  # flat or wrong way (fixed overhead dominates): a bounded guess
             slope = -0.5
-        x0, y0, x1 = x1, y1, x1 + (np.log(target) - y1) / slope
+        move = float(np.clip((np.log(target) - y1) / slope, -4.0, 4.0))
+        x0, y0, x1 = x1, y1, float(np.clip(x1 + move, -40.0, 40.0))
     return best
 
 

@@ -22,14 +22,18 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    MESHWAVE_DATA_DIR=/data
+    MESHWAVE_DATA_DIR=/data \
+    NUMBA_CACHE_DIR=/var/cache/meshwave/numba
 RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
     pip install --no-index --find-links=/wheels meshwave \
  && groupadd --system --gid 10001 meshwave \
  && useradd --system --uid 10001 --gid meshwave --home-dir /data --no-create-home meshwave \
- && mkdir -p /data \
- && chown meshwave:meshwave /data
+ && mkdir -p /data "$NUMBA_CACHE_DIR" \
+ && chown meshwave:meshwave /data "$NUMBA_CACHE_DIR"
 USER meshwave:meshwave
+# compile the codec's numba kernels once, into the image (site-packages is read-only for the
+# service user; without this every new worker process would compile them again)
+RUN python -c "from codec.jit import warm_up; warm_up()"
 WORKDIR /data
 VOLUME ["/data"]
 EXPOSE 8000

@@ -28,6 +28,15 @@ DATA_DIR = Path(os.environ.get("MESHWAVE_DATA", _DEFAULT_DATA))
 SCHEMES = ("2,0", "2,2", "4,2", "6,2")
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile the codec's numba kernels once, in this process, before any test: the server
+    and worker processes the service tests start then load them from the on-disk cache
+    instead of each compiling them again (tens of seconds on a fresh clone)."""
+    from codec.jit import warm_up
+
+    warm_up()
+
+
 def need_data(seq: str) -> Path:
     """The folder of a real sequence, or skip the calling test saying why."""
     folder = DATA_DIR / seq
