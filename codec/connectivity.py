@@ -19,6 +19,7 @@ payload) on any inconsistency.
 
 from __future__ import annotations
 
+import numba  # type: ignore[import-untyped]
 import numpy as np
 
 from codec.animation import Faces
@@ -209,98 +210,46 @@ def _eg_stream(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return eg_split(np.asarray(values, dtype=np.int64))
 
 
+def _rot_counts(sizes: np.ndarray) -> np.ndarray:
+    """`(MAX_ROT + 1,)`: entry k (3..MAX_ROT) = number of faces with exactly k corners."""
+    return np.bincount(np.minimum(sizes, MAX_ROT + 1), minlength=MAX_ROT + 2)[: MAX_ROT + 1]
+
+
 def encode_adjacency(faces: Faces, n_vertices: int) -> bytes:
     """ADJACENCY payload (docs/format.md §7.3); the encoder's choices are heuristic."""
-    sizes_l = faces.sizes.tolist()
-    idx_l = faces.indices.tolist()
-    nv = n_vertices
-    oin = [-1] * nv
-    oout = [-1] * nv
-    last = [-(1 << 40)] * nv  # flat position of each vertex's latest corner
-    seen = [False] * nv
-    opn: dict[int, int] = {}  # open half-edges a -> b, keyed a * nv + b
-    rots: list[list[int]] = [[] for _ in range(MAX_ROT - 2)]
-    kinds: list[list[int]] = [[] for _ in range(N_KIND_CTX)]
-    news: list[int] = []
-    far0: list[int] = []
-    far1: list[int] = []
-    prevnew = -1
-    base = 0
-    prev = -1  # H[-1]
-    lnew = False  # was the previous face's last coded corner NEW?
-    for k in sizes_l:
-        f = idx_l[base : base + k]
-        r = 0
-        if k <= MAX_ROT:
-            best = -1
-            for rr in range(k):
-                a = f[rr]
-                if not seen[a]:
-                    continue
-                b = f[rr + 1] if rr + 1 < k else f[0]
-                near = base - last[a] <= NEAR
-                score = (2 if oin[a] == b else 0) + (1 if near else 0)
-                if score > best:
-                    best, r = score, rr
-            rots[k - 3].append(r)
-        g = f[r:] + f[:r] if r else f
-        first = -1
-        pnew = True
-        off = 5 if lnew else 0
-        for j in range(k):
-            x = g[j]
-            c = base + j
-            ctx = off + (0 if j == 0 else (1 if j < k - 1 else 3) + (0 if pnew else 1))
-            if not seen[x]:
-                kinds[ctx].append(K_NEW)
-                news.append(x - prevnew - 1)
-                prevnew = x
-                seen[x] = True
-                pnew = True
-            else:
-                pnew = False
-                if prev >= 0 and oin[prev] == x:
-                    kinds[ctx].append(K_IN)
-                elif j and oout[first] == x:
-                    kinds[ctx].append(K_OUT)
-                elif c - last[x] <= NEAR:
-                    kinds[ctx].append(K_FAR + c - last[x])
-                else:
-                    kinds[ctx].append(K_FAR)
-                    (far1 if j else far0).append(x - (prev if prev >= 0 else 0))
-            if j == 0:
-                first = x
-            last[x] = c
-            prev = x
-        for j in range(k):
-            a = f[j]
-            last[a] = base + j
-            b = f[j + 1] if j + 1 < k else f[0]
-            if opn.pop(b * nv + a, 0):
-                if oout[b] == a:
-                    oout[b] = -1
-                if oin[a] == b:
-                    oin[a] = -1
-            else:
-                opn[a * nv + b] = 1
-                oout[a] = b
-                oin[b] = a
-        prev = f[-1]
-        lnew = pnew
-        base += k
+    _check_faces(faces, n_vertices)  # the walk kernel indexes without bounds checks
+    sizes = np.ascontiguousarray(faces.sizes, dtype=np.int64)
+    indices = np.ascontiguousarray(faces.indices, dtype=np.int64)
+    streams = _encode_walk(n_vertices, sizes, indices, _open_set(len(indices)))
+    return _adjacency_payload(sizes, *streams)
 
-    size_b, size_r, size_w = _eg_stream(np.asarray(sizes_l, dtype=np.int64) - 3)
-    new_b, new_r, new_w = _eg_stream(zigzag(np.asarray(news, dtype=np.int64)))
-    f0_b, f0_r, f0_w = _eg_stream(zigzag(np.asarray(far0, dtype=np.int64)))
-    f1_b, f1_r, f1_w = _eg_stream(zigzag(np.asarray(far1, dtype=np.int64)))
-    symbols: list[np.ndarray] = [size_b]
-    symbols += [np.asarray(x, dtype=np.int64) for x in rots]
-    symbols += [np.asarray(x, dtype=np.int64) for x in kinds]
-    symbols += [new_b, f0_b, f1_b]
+
+def _adjacency_payload(
+    sizes: np.ndarray,
+    rot: np.ndarray,
+    kind: np.ndarray,
+    kind_counts: np.ndarray,
+    new_deltas: np.ndarray,
+    far0: np.ndarray,
+    far1: np.ndarray,
+) -> bytes:
+    """The ADJACENCY bytes of given walk streams (layout of `_encode_walk`'s outputs).
+
+    sizes `(F,)`; rot: ROT_3..ROT_8 back to back; kind `(C,)`: KIND_0..KIND_9 back to back,
+    `kind_counts` `(10,)` symbols each; new_deltas: NEW label deltas (label - previous - 1);
+    far0, far1: FAR label deltas.
+    """
+    rots = np.split(rot, np.cumsum(_rot_counts(sizes)[3:MAX_ROT]))
+    kinds = np.split(kind, np.cumsum(kind_counts[:-1]))
+    size_b, size_r, size_w = _eg_stream(sizes - 3)
+    new_b, new_r, new_w = _eg_stream(zigzag(new_deltas))
+    f0_b, f0_r, f0_w = _eg_stream(zigzag(far0))
+    f1_b, f1_r, f1_w = _eg_stream(zigzag(far1))
+    symbols: list[np.ndarray] = [size_b, *rots, *kinds, new_b, f0_b, f1_b]
 
     out = bytearray([ConnectivityMethod.ADJACENCY, 0])
-    for ks in kinds:
-        write_varint(out, len(ks))
+    for n in kind_counts.tolist():
+        write_varint(out, n)
     streams: list[tuple[np.ndarray, np.ndarray | None]] = []
     for s, sym in enumerate(symbols):
         counts = np.bincount(sym, minlength=_alphabet(s))
@@ -339,7 +288,6 @@ def decode_adjacency(payload: bytes, n_vertices: int, n_faces: int, n_corners: i
         table_pos.append(pos)
         t, pos = read_table(payload, pos, _alphabet(s))
         tables.append(None if t is None else quantize(t))
-    at = pos
     nbytes, pos = read_varint(payload, pos, len(payload))
     dec = range_decoder(payload, pos, nbytes)
     range_pos = pos
@@ -351,13 +299,14 @@ def decode_adjacency(payload: bytes, n_vertices: int, n_faces: int, n_corners: i
             raise fail("decoded symbol outside its alphabet", range_pos)
         return sym
 
-    del at
     size_b = get(S_SIZE, n_faces)
     sizes = 3 + eg_merge(size_b, bits.read(size_b))
+    if n_faces and int(sizes.max()) > n_corners:  # also keeps the sum below from overflowing
+        raise fail(f"decoded face size {int(sizes.max())} exceeds {n_corners} corners", range_pos)
     if n_faces and int(sizes.sum()) != n_corners:
         raise fail(f"decoded face sizes add up to {int(sizes.sum())}, not {n_corners}", range_pos)
-    rot_counts = np.bincount(np.minimum(sizes, MAX_ROT + 1), minlength=MAX_ROT + 2)
-    rots = [get(S_ROT + k - 3, int(rot_counts[k])) for k in range(3, MAX_ROT + 1)]
+    rot_counts = _rot_counts(sizes)
+    rot = np.concatenate([get(S_ROT + k - 3, int(rot_counts[k])) for k in range(3, MAX_ROT + 1)])
     kinds = [get(S_KIND + c, kind_counts[c]) for c in range(N_KIND_CTX)]
     n_new = sum(int(np.count_nonzero(kd == K_NEW)) for kd in kinds)
     n_far = [int(np.count_nonzero(kd == K_FAR)) for kd in kinds]
@@ -374,200 +323,309 @@ def decode_adjacency(payload: bytes, n_vertices: int, n_faces: int, n_corners: i
     if len(new_labels) and (int(new_labels.min()) < 0 or int(new_labels.max()) >= n_vertices):
         raise fail("a new-vertex label lies outside the vertex range", range_pos)
 
-    streams = (rots, kinds, new_labels.tolist(), far0.tolist(), far1.tolist())
-    try:
-        if bool(np.all(sizes == 3)):
-            flat = _walk_triangles(n_vertices, *streams)
-        else:
-            flat = _walk_polygons(n_vertices, sizes.tolist(), *streams)
-    except (IndexError, StopIteration, KeyError) as exc:
-        raise fail(f"corrupt corner stream ({type(exc).__name__})", range_pos) from None
-    indices = np.asarray(flat, dtype=np.int64)
-    if len(indices) != n_corners:
-        raise fail("corner streams do not cover every corner", range_pos)
-    if n_corners and (int(indices.min()) < 0 or int(indices.max()) >= n_vertices):
-        raise fail("a decoded index lies outside the vertex range", range_pos)
-    return Faces(indices, sizes.astype(np.int64))
+    out = np.empty(n_corners, dtype=np.int64)
+    err, face = _decode_walk(
+        n_vertices,
+        sizes,
+        rot,
+        np.concatenate(kinds),
+        np.asarray(kind_counts, dtype=np.int64),
+        new_labels,
+        far0,
+        far1,
+        _open_set(n_corners),
+        out,
+    )
+    if err:
+        raise fail(f"{_WALK_ERRORS[err]} (face {face})", range_pos)
+    return Faces(out, sizes)
 
 
-def _exhausted(*its: object) -> None:
-    for it in its:
-        if next(it, None) is not None:  # type: ignore[call-overload]
-            raise StopIteration
+# ------------------------------------------------------------------------------ corner walk
+#
+# numba kernels over plain arrays. The set of open half-edges (a, b) is an open-addressing
+# hash table of int64 keys a * V + b with linear probing (-1 = empty, -2 = removed): at most
+# one key is inserted per corner, so a table of >= 2 C slots is never more than half full
+# and every probe sequence ends.
+
+_EMPTY = -1
+_GONE = -2
+_HASH_MUL = np.uint64(0x9E3779B97F4A7C15)
 
 
-def _walk_polygons(
-    nv: int,
-    sizes: list[int],
-    rots: list[np.ndarray],
-    kinds: list[np.ndarray],
-    new_labels: list[int],
-    far0: list[int],
-    far1: list[int],
-) -> list[int]:
-    """Reference corner walk (docs §3.4) for any face sizes."""
-    oin = [-1] * nv
-    oout = [-1] * nv
-    opn: dict[int, int] = {}  # open half-edges a -> b, keyed a * nv + b
-    out: list[int] = []
-    rot_it = [iter(r.tolist()) for r in rots]
-    kind_it = [iter(kd.tolist()) for kd in kinds]
-    new_it = iter(new_labels)
-    f0_it = iter(far0)
-    f1_it = iter(far1)
-    lnew = False
-    for k in sizes:
-        r = next(rot_it[k - 3]) if k <= MAX_ROT else 0
-        g: list[int] = []
-        pnew = True
-        off = 5 if lnew else 0
-        for j in range(k):
-            ctx = off + (0 if j == 0 else (1 if j < k - 1 else 3) + (0 if pnew else 1))
-            s = next(kind_it[ctx])
-            pnew = s == K_NEW
-            if s == K_NEW:
-                x = next(new_it)
-            elif s == K_IN:
-                x = oin[g[-1] if g else out[-1]]
-            elif s == K_OUT:
-                if not j:
-                    raise IndexError
-                x = oout[g[0]]
-            elif s == K_FAR:
-                p = g[-1] if g else (out[-1] if out else 0)
-                x = p + next(f1_it if j else f0_it)
-            else:
-                d = s - K_FAR
-                x = g[j - d] if d <= j else out[j - d]
-            g.append(x)
-        lnew = pnew
-        if r:
-            g = g[k - r :] + g[: k - r]
-        out.extend(g)
-        for j in range(k):
-            a = g[j]
-            b = g[j + 1] if j + 1 < k else g[0]
-            if opn.pop(b * nv + a, 0):
-                if oout[b] == a:
-                    oout[b] = -1
-                if oin[a] == b:
-                    oin[a] = -1
-            else:
-                opn[a * nv + b] = 1
-                oout[a] = b
-                oin[b] = a
-    _exhausted(*rot_it, *kind_it, new_it, f0_it, f1_it)
-    return out
+def _open_set(n_corners: int) -> np.ndarray:
+    """`(2**m,)` int64 empty hash table with 2**m >= 2 * n_corners (at least 16)."""
+    return np.full(max(16, 1 << (2 * n_corners - 1).bit_length()), _EMPTY, dtype=np.int64)
 
 
-def _walk_triangles(
-    nv: int,
-    rots: list[np.ndarray],
-    kinds: list[np.ndarray],
-    new_labels: list[int],
-    far0: list[int],
-    far1: list[int],
-) -> list[int]:
-    """The same walk as _walk_polygons, unrolled for all-triangle meshes (speed)."""
-    oin = [-1] * nv
-    oout = [-1] * nv
-    opn: dict[int, int] = {}
-    pop = opn.pop
-    out: list[int] = []
-    ext = out.extend
-    kit = [iter(kd.tolist()) for kd in kinds]
-    ka = tuple(it.__next__ for it in kit[:5])
-    kb = tuple(it.__next__ for it in kit[5:])
-    lnew = False
-    nit = iter(new_labels)
-    nn = nit.__next__
-    f0i = iter(far0)
-    f1i = iter(far1)
-    f0 = f0i.__next__
-    f1 = f1i.__next__
-    rot_list = rots[0].tolist()
-    last = 0
-    for r in rot_list:
-        k0, k1, k2, k3, k4 = kb if lnew else ka
-        s = k0()
-        if s == 0:
-            a = nn()
-            s = k1()
-        else:
-            if s == 1:
-                a = oin[out[-1]]
-            elif s == 3:
-                a = last + f0()
-            elif s == 2:
-                raise IndexError
-            else:
-                a = out[3 - s]
-            s = k2()
-        if s == 0:
-            b = nn()
-            s = k3()
-        else:
-            if s == 1:
-                b = oin[a]
-            elif s == 2:
-                b = oout[a]
-            elif s == 3:
-                b = a + f1()
-            elif s == 4:
-                b = a
-            else:
-                b = out[4 - s]
-            s = k4()
-        if s == 0:
-            c = nn()
-        elif s == 1:
-            c = oin[b]
-        elif s == 2:
-            c = oout[a]
-        elif s == 3:
-            c = b + f1()
-        elif s == 4:
-            c = b
-        elif s == 5:
-            c = a
-        else:
-            c = out[5 - s]
-        lnew = s == 0
-        if r == 1:
-            a, b, c = c, a, b
-        elif r == 2:
-            a, b, c = b, c, a
-        ext((a, b, c))
-        last = c
-        an = a * nv
-        bn = b * nv
-        cn = c * nv
-        if pop(bn + a, 0):
+@numba.njit(cache=True, nogil=True)
+def _close_or_open(table: np.ndarray, nv: int, a: int, b: int) -> bool:
+    """Half-edge (a, b) of a new face: remove the open (b, a) and return True if there is
+    one, else add (a, b) to the open set and return False. table: `_open_set`."""
+    mask = len(table) - 1
+    rev = b * nv + a
+    h = np.uint64(rev) * _HASH_MUL
+    i = np.int64(h ^ (h >> np.uint64(29))) & mask
+    while table[i] != _EMPTY:
+        if table[i] == rev:
+            table[i] = _GONE
+            return True
+        i = (i + 1) & mask
+    key = a * nv + b
+    h = np.uint64(key) * _HASH_MUL
+    i = np.int64(h ^ (h >> np.uint64(29))) & mask
+    while table[i] != _EMPTY and table[i] != key:
+        i = (i + 1) & mask
+    table[i] = key
+    return False
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_face(
+    table: np.ndarray, oin: np.ndarray, oout: np.ndarray, nv: int, face: np.ndarray
+) -> None:
+    """Step 4 of docs §7.3.3 for the corners `face` `(k,)`: update the open set `table`
+    and the boundary maps oin, oout `(nv,)`."""
+    k = len(face)
+    for i in range(k):
+        a = face[i]
+        b = face[i + 1] if i + 1 < k else face[0]
+        if _close_or_open(table, nv, a, b):
             if oout[b] == a:
                 oout[b] = -1
             if oin[a] == b:
                 oin[a] = -1
         else:
-            opn[an + b] = 1
             oout[a] = b
             oin[b] = a
-        if pop(cn + b, 0):
-            if oout[c] == b:
-                oout[c] = -1
-            if oin[b] == c:
-                oin[b] = -1
-        else:
-            opn[bn + c] = 1
-            oout[b] = c
-            oin[c] = b
-        if pop(an + c, 0):
-            if oout[a] == c:
-                oout[a] = -1
-            if oin[c] == a:
-                oin[c] = -1
-        else:
-            opn[cn + a] = 1
-            oout[c] = a
-            oin[a] = c
-    _exhausted(*kit, nit, f0i, f1i)
-    return out
+
+
+_WALK_ERRORS = {
+    1: "corrupt corner stream: a symbol stream ends early",
+    2: "corrupt corner stream: IN before any corner",
+    3: "corrupt corner stream: OUT at the first corner of a face",
+    4: "corrupt corner stream: NEAR reaches before the first corner",
+    5: "a decoded index lies outside the vertex range",
+    6: "corrupt corner stream: symbols left over after the last face",
+    7: "corrupt corner stream: faces overrun the corner count",
+    8: "corrupt corner stream: rotation outside the face",
+}
+
+
+@numba.njit(cache=True, nogil=True)
+def _decode_walk(
+    nv: int,
+    sizes: np.ndarray,
+    rot: np.ndarray,
+    kind: np.ndarray,
+    kind_counts: np.ndarray,
+    new_labels: np.ndarray,
+    far0: np.ndarray,
+    far1: np.ndarray,
+    table: np.ndarray,
+    out: np.ndarray,
+) -> tuple[int, int]:
+    """The corner walk of docs §7.3.3: the faces' corners, in input order, into `out` `(C,)`.
+
+    sizes `(F,)`; rot: ROT_3..ROT_8 back to back (one per face with k <= MAX_ROT); kind
+    `(C,)`: KIND_0..KIND_9 back to back, `kind_counts` `(10,)` symbols each; new_labels,
+    far0, far1: NEW labels, FAR0 and FAR1 deltas; table: empty `_open_set(C)`. Returns
+    (0, 0), or (error code, face index) with the code a key of `_WALK_ERRORS`. Every index
+    read from an input is checked first, so corrupt streams never index out of bounds.
+    """
+    oin = np.full(nv, -1, dtype=np.int64)
+    oout = np.full(nv, -1, dtype=np.int64)
+    rot_pos = np.zeros(MAX_ROT + 1, dtype=np.int64)  # ROT_k starts after ROT_3..ROT_(k-1)
+    for f in range(len(sizes)):
+        if sizes[f] < MAX_ROT:
+            rot_pos[sizes[f] + 1] += 1
+    for k in range(4, MAX_ROT + 1):
+        rot_pos[k] += rot_pos[k - 1]
+    kind_pos = np.zeros(N_KIND_CTX, dtype=np.int64)
+    kind_end = np.cumsum(kind_counts)
+    kind_pos[1:] = kind_end[:-1]
+    g = np.empty(MAX_ROT, dtype=np.int64)
+    i_new = 0
+    i_far0 = 0
+    i_far1 = 0
+    base = 0
+    lnew = False
+    for f in range(len(sizes)):
+        k = sizes[f]
+        if base + k > len(out):
+            return 7, f
+        r = 0
+        if k <= MAX_ROT:
+            if rot_pos[k] >= len(rot):
+                return 1, f
+            r = rot[rot_pos[k]]
+            rot_pos[k] += 1
+            if r < 0 or r >= k:
+                return 8, f
+        pnew = True
+        off = 5 if lnew else 0
+        for j in range(k):
+            c = base + j
+            ctx = off if j == 0 else off + (1 if j < k - 1 else 3) + (0 if pnew else 1)
+            if kind_pos[ctx] >= kind_end[ctx]:
+                return 1, f
+            s = kind[kind_pos[ctx]]
+            kind_pos[ctx] += 1
+            pnew = s == K_NEW
+            if s == K_NEW:
+                if i_new >= len(new_labels):
+                    return 1, f
+                x = new_labels[i_new]
+                i_new += 1
+            elif s == K_IN:
+                if c == 0:
+                    return 2, f
+                x = oin[out[c - 1]]
+            elif s == K_OUT:
+                if j == 0:
+                    return 3, f
+                x = oout[out[base]]
+            elif s == K_FAR:
+                if j == 0:
+                    if i_far0 >= len(far0):
+                        return 1, f
+                    d = far0[i_far0]
+                    i_far0 += 1
+                else:
+                    if i_far1 >= len(far1):
+                        return 1, f
+                    d = far1[i_far1]
+                    i_far1 += 1
+                x = (out[c - 1] if c else 0) + d
+            else:
+                if s - K_FAR > c:
+                    return 4, f
+                x = out[c - (s - K_FAR)]
+            if x < 0 or x >= nv:
+                return 5, f
+            out[c] = x
+        lnew = pnew
+        if r:  # the coded corners g are the face rotated left by r: f[i] = g[(i - r) mod k]
+            g[:k] = out[base : base + k]
+            for i in range(k):
+                out[base + i] = g[i - r + (k if i < r else 0)]
+        _add_face(table, oin, oout, nv, out[base : base + k])
+        base += k
+    if base != len(out) or i_new != len(new_labels):
+        return 6, len(sizes)
+    if i_far0 != len(far0) or i_far1 != len(far1):
+        return 6, len(sizes)
+    for c in range(N_KIND_CTX):
+        if kind_pos[c] != kind_end[c]:
+            return 6, len(sizes)
+    return 0, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _encode_walk(
+    nv: int, sizes: np.ndarray, indices: np.ndarray, table: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The encoder's side of the corner walk (docs §7.3.3, choices of §7.3.4).
+
+    sizes `(F,)`, indices `(C,)`: valid faces; table: empty `_open_set(C)`. Returns the
+    streams in the layout `_adjacency_payload` takes: rot (ROT_3..ROT_8 back to back), kind
+    `(C,)` (KIND_0..KIND_9 back to back), kind_counts `(10,)`, NEW label deltas, FAR0 and
+    FAR1 deltas.
+    """
+    n = len(indices)
+    oin = np.full(nv, -1, dtype=np.int64)
+    oout = np.full(nv, -1, dtype=np.int64)
+    last = np.full(nv, -(1 << 40), dtype=np.int64)  # position of each vertex's latest corner
+    seen = np.zeros(nv, dtype=np.bool_)
+    rot_face = np.zeros(len(sizes), dtype=np.int64)
+    kind_corner = np.empty(n, dtype=np.int64)
+    ctx_corner = np.empty(n, dtype=np.int64)
+    news = np.empty(n, dtype=np.int64)
+    far0 = np.empty(n, dtype=np.int64)
+    far1 = np.empty(n, dtype=np.int64)
+    n_new = 0
+    n_far0 = 0
+    n_far1 = 0
+    prevnew = -1
+    prev = -1  # the last corner in coding order, -1 before the first
+    base = 0
+    lnew = False  # was the previous face's last coded corner NEW?
+    for fi in range(len(sizes)):
+        k = sizes[fi]
+        r = 0
+        if k <= MAX_ROT:  # prefer an IN hit at corner 1, then a first corner among the NEAR
+            best = -1
+            for rr in range(k):
+                a = indices[base + rr]
+                if not seen[a]:
+                    continue
+                b = indices[base + rr + 1] if rr + 1 < k else indices[base]
+                score = (2 if oin[a] == b else 0) + (1 if base - last[a] <= NEAR else 0)
+                if score > best:
+                    best = score
+                    r = rr
+            rot_face[fi] = r
+        first = -1
+        pnew = True
+        off = 5 if lnew else 0
+        for j in range(k):
+            x = indices[base + j + r] if j + r < k else indices[base + j + r - k]
+            c = base + j
+            ctx = off if j == 0 else off + (1 if j < k - 1 else 3) + (0 if pnew else 1)
+            ctx_corner[c] = ctx
+            if not seen[x]:
+                kind_corner[c] = K_NEW
+                news[n_new] = x - prevnew - 1
+                n_new += 1
+                prevnew = x
+                seen[x] = True
+                pnew = True
+            else:
+                pnew = False
+                if prev >= 0 and oin[prev] == x:
+                    kind_corner[c] = K_IN
+                elif j and oout[first] == x:
+                    kind_corner[c] = K_OUT
+                elif c - last[x] <= NEAR:
+                    kind_corner[c] = K_FAR + c - last[x]
+                elif j:
+                    kind_corner[c] = K_FAR
+                    far1[n_far1] = x - prev
+                    n_far1 += 1
+                else:
+                    kind_corner[c] = K_FAR
+                    far0[n_far0] = x - (prev if prev >= 0 else 0)
+                    n_far0 += 1
+            if j == 0:
+                first = x
+            last[x] = c
+            prev = x
+        for j in range(k):
+            last[indices[base + j]] = base + j
+        _add_face(table, oin, oout, nv, indices[base : base + k])
+        prev = indices[base + k - 1]
+        lnew = pnew
+        base += k
+    # group by stream, keeping the coding order inside each (stable counting sort)
+    rot_at = np.zeros(MAX_ROT + 2, dtype=np.int64)
+    for fi in range(len(sizes)):
+        if sizes[fi] <= MAX_ROT:
+            rot_at[sizes[fi] + 1] += 1
+    for k in range(4, MAX_ROT + 2):
+        rot_at[k] += rot_at[k - 1]
+    rot = np.empty(rot_at[MAX_ROT + 1], dtype=np.int64)
+    for fi in range(len(sizes)):
+        k = sizes[fi]
+        if k <= MAX_ROT:
+            rot[rot_at[k]] = rot_face[fi]
+            rot_at[k] += 1
+    kind_counts = np.zeros(N_KIND_CTX, dtype=np.int64)
+    for c in range(n):
+        kind_counts[ctx_corner[c]] += 1
+    kind_at = np.zeros(N_KIND_CTX, dtype=np.int64)
+    kind_at[1:] = np.cumsum(kind_counts)[:-1]
+    kind = np.empty(n, dtype=np.int64)
+    for c in range(n):
+        kind[kind_at[ctx_corner[c]]] = kind_corner[c]
+        kind_at[ctx_corner[c]] += 1
+    return rot, kind, kind_counts, news[:n_new], far0[:n_far0], far1[:n_far1]

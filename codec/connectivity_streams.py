@@ -1,9 +1,13 @@
 """Byte-level building blocks of the connectivity payload (see docs/format.md §7).
 
 Varints, static frequency tables turned into exact 24-bit integer probabilities, one
-constriction range-coded section holding several i.i.d. symbol streams, exp-Golomb
-integers (bucket symbol + raw bits) and the MSB-first raw-bit section. Every reader takes
-untrusted bytes and raises `FormatError` with the byte offset within the payload.
+range-coded section holding several i.i.d. symbol streams, exp-Golomb integers (bucket
+symbol + raw bits) and the MSB-first raw-bit section. Every reader takes untrusted bytes and
+raises `FormatError` with the byte offset within the payload.
+
+The range-coded section is written by constriction's `RangeEncoder` and read by a numba
+kernel implementing the decoder arithmetic of §7.2.3 (the same u64/u32/24-bit coder, so it
+decodes constriction's output symbol for symbol without constriction's per-call cost).
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import constriction  # type: ignore[import-untyped]
+import numba  # type: ignore[import-untyped]
 import numpy as np
 
 from codec.errors import FormatError
@@ -168,29 +173,40 @@ def pack_bits(values: np.ndarray, widths: np.ndarray) -> bytes:
     return np.packbits(bits.astype(np.uint8)).tobytes()
 
 
+@numba.njit(cache=True, nogil=True)
+def _read_bits(data: np.ndarray, bit: int, widths: np.ndarray, out: np.ndarray) -> int:
+    """Read value i of `widths[i]` bits MSB first from `data` (uint8) at bit `bit` into `out[i]`.
+
+    The caller checks that `bit + sum(widths)` bits exist; returns the bit position after.
+    """
+    for i in range(len(widths)):
+        v = 0
+        for _ in range(widths[i]):
+            v = (v << 1) | ((data[bit >> 3] >> (7 - (bit & 7))) & 1)
+            bit += 1
+        out[i] = v
+    return bit
+
+
 class BitReader:
     """Sequential reader of the raw-bit section `buf[pos:]` (MSB first, groups of widths)."""
 
     def __init__(self, buf: bytes, pos: int):
         self.pos = pos
-        self.nbytes = len(buf) - pos
-        self.bits = np.unpackbits(np.frombuffer(buf, dtype=np.uint8, offset=pos)).astype(np.int64)
+        self.data = np.frombuffer(buf, dtype=np.uint8, offset=pos)
+        self.nbytes = len(self.data)
         self.used = 0
 
     def read(self, widths: np.ndarray) -> np.ndarray:
-        """The next len(widths) values, value i taking widths[i] bits."""
-        w = np.asarray(widths, dtype=np.int64)
+        """`(n,)` int64: the next n = len(widths) values, value i taking widths[i] bits."""
+        w = np.ascontiguousarray(widths, dtype=np.int64)
         out = np.zeros(len(w), dtype=np.int64)
         total = int(w.sum())
         if total == 0:
             return out
-        if self.used + total > len(self.bits):
+        if self.used + total > 8 * self.nbytes:
             raise fail("raw-bit section is truncated", self.pos + self.nbytes)
-        start = self.used + np.cumsum(w) - w
-        for k in range(int(w.max())):
-            m = w > k
-            out[m] = (out[m] << 1) | self.bits[start[m] + k]
-        self.used += total
+        self.used = _read_bits(self.data, self.used, w, out)
         return out
 
     def finish(self) -> None:
@@ -198,7 +214,7 @@ class BitReader:
         need = (self.used + 7) // 8
         if self.nbytes != need:
             raise fail(f"raw-bit section has {self.nbytes} bytes, expected {need}", self.pos)
-        if self.bits[self.used :].any():
+        if self.used % 8 and int(self.data[need - 1]) & ((1 << (8 - self.used % 8)) - 1):
             raise fail("non-zero padding bits in the raw-bit section", self.pos + need - 1)
 
 
@@ -216,26 +232,82 @@ def range_encode(streams: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> byt
     return np.asarray(words, dtype="<u4").tobytes()
 
 
-def range_decoder(buf: bytes, pos: int, nbytes: int) -> constriction.stream.queue.RangeDecoder:
+_U24 = np.uint64(PRECISION)
+_U32 = np.uint64(32)
+_ONE24 = np.uint64(1 << PRECISION)
+_ONE32 = np.uint64(1 << 32)
+
+
+@numba.njit(cache=True, nogil=True)
+def _range_decode(
+    words: np.ndarray, state: np.ndarray, cdf: np.ndarray, count: int, out: np.ndarray
+) -> int:
+    """Decode `count` symbols into `out` (docs §7.2.3), updating `state` in place.
+
+    words: `(W,)` uint32, the section; state: `(4,)` uint64 = point, lower, range, index of
+    the next word (words past the end read as 0); cdf: `(n + 1,)` uint64, cdf[0] = 0,
+    cdf[n] = 2**24; out: `(>= count,)` int64. Returns the number of symbols decoded: less
+    than `count` only when the data is invalid (quantile >= 2**24).
+    """
+    point, lower, rng, nxt = state[0], state[1], state[2], state[3]
+    nwords = np.uint64(len(words))
+    n = len(cdf) - 1
+    done = 0
+    while done < count:
+        scale = rng >> _U24
+        quantile = (point - lower) // scale
+        if quantile >= _ONE24:
+            break
+        lo = 0
+        hi = n
+        while hi - lo > 1:  # cdf[lo] <= quantile < cdf[hi]
+            mid = (lo + hi) >> 1
+            if cdf[mid] <= quantile:
+                lo = mid
+            else:
+                hi = mid
+        out[done] = lo
+        done += 1
+        lower = lower + scale * cdf[lo]
+        rng = scale * (cdf[lo + 1] - cdf[lo])
+        if rng < _ONE32:
+            lower = lower << _U32
+            rng = rng << _U32
+            point = point << _U32
+            if nxt < nwords:
+                point = point | np.uint64(words[nxt])
+                nxt += np.uint64(1)
+    state[0], state[1], state[2], state[3] = point, lower, rng, nxt
+    return done
+
+
+class RangeDecoder:
+    """Decoder state over one range-coded section (docs §7.2.3)."""
+
+    def __init__(self, words: np.ndarray):
+        self.words = np.ascontiguousarray(words, dtype=np.uint32)
+        w = [int(x) for x in self.words[:2]] + [0, 0]
+        self.state = np.array([(w[0] << 32) | w[1], 0, (1 << 64) - 1, 2], dtype=np.uint64)
+
+
+def range_decoder(buf: bytes, pos: int, nbytes: int) -> RangeDecoder:
     """A decoder over the little-endian u32 words `buf[pos:pos + nbytes]`."""
     if nbytes % 4:
         raise fail(f"range-coded section length {nbytes} is not a multiple of 4", pos)
     if pos + nbytes > len(buf):
         raise fail("range-coded section runs past the end of the payload", pos)
-    words = np.frombuffer(buf, dtype="<u4", count=nbytes // 4, offset=pos).astype(np.uint32)
-    return constriction.stream.queue.RangeDecoder(words)
+    return RangeDecoder(np.frombuffer(buf, dtype="<u4", count=nbytes // 4, offset=pos))
 
 
-def range_decode(
-    dec: constriction.stream.queue.RangeDecoder, q: np.ndarray | None, count: int, pos: int
-) -> np.ndarray:
-    """Decode `count` i.i.d. symbols with the integer probabilities `q`."""
+def range_decode(dec: RangeDecoder, q: np.ndarray | None, count: int, pos: int) -> np.ndarray:
+    """`(count,)` int64: the next `count` i.i.d. symbols with integer probabilities `q`."""
     if count == 0:
         return np.zeros(0, dtype=np.int64)
     if q is None:
         raise fail(f"{count} symbols to decode but the frequency table is empty", pos)
-    try:
-        sym = dec.decode(model_of(q), count)
-    except Exception as exc:  # constriction: "invalid compressed data" (quantile >= 2**24)
-        raise fail(f"invalid range-coded data ({exc})", pos) from None
-    return np.asarray(sym, dtype=np.int64)
+    cdf = np.zeros(len(q) + 1, dtype=np.uint64)
+    cdf[1:] = np.cumsum(q)
+    out = np.empty(count, dtype=np.int64)
+    if _range_decode(dec.words, dec.state, cdf, count, out) < count:
+        raise fail("invalid range-coded data (quantile outside the model)", pos)
+    return out

@@ -122,21 +122,283 @@ def test_random_soups() -> None:
     both_methods(soup, 800)
 
 
-def test_triangle_fast_path_matches_polygon_walk(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The unrolled triangle walk and the reference walk implement the same spec."""
-    faces, nv = grid(12, 9)
-    rng = np.random.default_rng(3)
-    shuffled = Faces.from_triangles(rng.permutation(faces.indices.reshape(-1, 3)))
-    for f in (faces, shuffled):
-        payload = conn.encode_adjacency(f, nv)
-        fast = decode_connectivity(payload, nv, f.count, len(f.indices))
+# ------------------------------------------------------------------------ walk kernels
 
-        def slow(nv_: int, *streams: object, nf: int = f.count) -> list[int]:
-            return conn._walk_polygons(nv_, [3] * nf, *streams)  # type: ignore[arg-type]
 
-        monkeypatch.setattr(conn, "_walk_triangles", slow)
-        assert decode_connectivity(payload, nv, f.count, len(f.indices)) == fast == f
-        monkeypatch.undo()
+def reference_encode_walk(
+    faces: Faces, nv: int
+) -> tuple[list[list[int]], list[list[int]], list[int], list[int], list[int]]:
+    """Pure-Python encoder walk (docs §7.3.3 with the choices of §7.3.4): the streams
+    ROT_3..ROT_8, KIND_0..KIND_9, NEW deltas, FAR0, FAR1 (the pre-numba encoder's loop)."""
+    sizes_l = faces.sizes.tolist()
+    idx_l = faces.indices.tolist()
+    oin, oout = [-1] * nv, [-1] * nv
+    last = [-(1 << 40)] * nv
+    seen = [False] * nv
+    opn: dict[int, int] = {}
+    rots: list[list[int]] = [[] for _ in range(conn.MAX_ROT - 2)]
+    kinds: list[list[int]] = [[] for _ in range(conn.N_KIND_CTX)]
+    news: list[int] = []
+    far0: list[int] = []
+    far1: list[int] = []
+    prevnew, base, prev, lnew = -1, 0, -1, False
+    for k in sizes_l:
+        f = idx_l[base : base + k]
+        r = 0
+        if k <= conn.MAX_ROT:
+            best = -1
+            for rr in range(k):
+                a = f[rr]
+                if not seen[a]:
+                    continue
+                b = f[rr + 1] if rr + 1 < k else f[0]
+                score = (2 if oin[a] == b else 0) + (1 if base - last[a] <= conn.NEAR else 0)
+                if score > best:
+                    best, r = score, rr
+            rots[k - 3].append(r)
+        g = f[r:] + f[:r]
+        first, pnew, off = -1, True, 5 if lnew else 0
+        for j in range(k):
+            x, c = g[j], base + j
+            ctx = off + (0 if j == 0 else (1 if j < k - 1 else 3) + (0 if pnew else 1))
+            if not seen[x]:
+                kinds[ctx].append(conn.K_NEW)
+                news.append(x - prevnew - 1)
+                prevnew, seen[x], pnew = x, True, True
+            else:
+                pnew = False
+                if prev >= 0 and oin[prev] == x:
+                    kinds[ctx].append(conn.K_IN)
+                elif j and oout[first] == x:
+                    kinds[ctx].append(conn.K_OUT)
+                elif c - last[x] <= conn.NEAR:
+                    kinds[ctx].append(conn.K_FAR + c - last[x])
+                else:
+                    kinds[ctx].append(conn.K_FAR)
+                    (far1 if j else far0).append(x - (prev if prev >= 0 else 0))
+            if j == 0:
+                first = x
+            last[x] = c
+            prev = x
+        for j in range(k):
+            a, b = f[j], f[(j + 1) % k]
+            last[a] = base + j
+            if opn.pop(b * nv + a, 0):
+                if oout[b] == a:
+                    oout[b] = -1
+                if oin[a] == b:
+                    oin[a] = -1
+            else:
+                opn[a * nv + b] = 1
+                oout[a] = b
+                oin[b] = a
+        prev, lnew, base = f[-1], pnew, base + k
+    return rots, kinds, news, far0, far1
+
+
+def reference_decode_walk(
+    nv: int,
+    sizes: list[int],
+    rots: list[list[int]],
+    kinds: list[list[int]],
+    new_labels: list[int],
+    far0: list[int],
+    far1: list[int],
+) -> list[int] | None:
+    """Pure-Python corner walk exactly as docs §7.3.3 says; None when it must fail."""
+    oin, oout = [-1] * nv, [-1] * nv
+    opn: set[tuple[int, int]] = set()
+    hist: list[int] = []
+    rot_it = [iter(r) for r in rots]
+    kind_it = [iter(kd) for kd in kinds]
+    new_it, f0_it, f1_it = iter(new_labels), iter(far0), iter(far1)
+    lnew = False
+    try:
+        for k in sizes:
+            r = next(rot_it[k - 3]) if k <= conn.MAX_ROT else 0
+            g: list[int] = []
+            pnew, off = True, 5 if lnew else 0
+            for j in range(k):
+                ctx = off + (0 if j == 0 else (1 if j < k - 1 else 3) + (0 if pnew else 1))
+                s = next(kind_it[ctx])
+                pnew = s == conn.K_NEW
+                seq = hist + g  # H ++ g[0..j-1]
+                if s == conn.K_NEW:
+                    x = next(new_it)
+                elif s == conn.K_IN:
+                    if not seq:
+                        return None
+                    x = oin[seq[-1]]
+                elif s == conn.K_OUT:
+                    if j == 0:
+                        return None
+                    x = oout[g[0]]
+                elif s == conn.K_FAR:
+                    x = (seq[-1] if seq else 0) + next(f1_it if j else f0_it)
+                else:
+                    d = s - conn.K_FAR
+                    if d > len(seq):
+                        return None
+                    x = seq[-d]
+                if not 0 <= x < nv:
+                    return None
+                g.append(x)
+            lnew = pnew
+            f = [g[(i - r) % k] for i in range(k)]
+            hist += f
+            for i in range(k):
+                a, b = f[i], f[(i + 1) % k]
+                if (b, a) in opn:
+                    opn.remove((b, a))
+                    if oout[b] == a:
+                        oout[b] = -1
+                    if oin[a] == b:
+                        oin[a] = -1
+                else:
+                    opn.add((a, b))
+                    oout[a] = b
+                    oin[b] = a
+    except StopIteration:
+        return None
+    if any(next(it, None) is not None for it in (*rot_it, *kind_it, new_it, f0_it, f1_it)):
+        return None
+    return hist
+
+
+def kernel_streams(faces: Faces, nv: int) -> tuple[np.ndarray, ...]:
+    sizes = faces.sizes.astype(np.int64)
+    idx = faces.indices.astype(np.int64)
+    return conn._encode_walk(nv, sizes, idx, conn._open_set(len(idx)))
+
+
+def split_streams(
+    sizes: np.ndarray, rot: np.ndarray, kind: np.ndarray, kind_counts: np.ndarray
+) -> tuple[list[list[int]], list[list[int]]]:
+    rots = np.split(rot, np.cumsum(conn._rot_counts(sizes)[3 : conn.MAX_ROT]))
+    kinds = np.split(kind, np.cumsum(kind_counts[:-1]))
+    return [r.tolist() for r in rots], [kd.tolist() for kd in kinds]
+
+
+def kernel_decode_walk(
+    nv: int, sizes: np.ndarray, rot: np.ndarray, kind: np.ndarray, kind_counts: np.ndarray,
+    labels: np.ndarray, far0: np.ndarray, far1: np.ndarray,
+) -> tuple[int, np.ndarray]:  # fmt: skip
+    out = np.empty(int(kind_counts.sum()), dtype=np.int64)
+    err, _ = conn._decode_walk(
+        nv, sizes, rot, kind, kind_counts, labels, far0, far1, conn._open_set(len(out)), out
+    )
+    return err, out
+
+
+def test_encode_walk_kernel_matches_reference() -> None:
+    rng = np.random.default_rng(4)
+    g, gnv = grid(9, 7)
+    meshes = [(g, gnv), quad_grid(5, 6), *small_meshes()]
+    meshes.append((Faces.from_triangles(rng.permutation(g.indices.reshape(-1, 3))), gnv))
+    for nv in (3, 30, 400):
+        sizes = rng.integers(3, 12, 150)
+        meshes.append((Faces(rng.integers(0, nv, int(sizes.sum())), sizes), nv))
+    for faces, nv in meshes:
+        rot, kind, kind_counts, news, far0, far1 = kernel_streams(faces, nv)
+        rots, kinds = split_streams(faces.sizes, rot, kind, kind_counts)
+        assert (rots, kinds, news.tolist(), far0.tolist(), far1.tolist()) == reference_encode_walk(
+            faces, nv
+        )
+
+
+def test_decode_walk_kernel_matches_reference_on_corrupt_streams() -> None:
+    """The kernel and the spec-literal walk agree, symbol streams intact or corrupted."""
+    rng = np.random.default_rng(8)
+    g, gnv = grid(6, 5)
+    base = [(g, gnv), quad_grid(4, 3), *small_meshes()]
+    base.append((Faces.from_triangles(rng.permutation(g.indices.reshape(-1, 3))), gnv))
+    n_ok = 0
+    for trial in range(600):
+        faces, nv = base[trial % len(base)]
+        sizes = faces.sizes.astype(np.int64)
+        rot, kind, kind_counts, news, far0, far1 = kernel_streams(faces, nv)
+        rot, kind, far0, far1 = rot.copy(), kind.copy(), far0.copy(), far1.copy()
+        labels = np.cumsum(news + 1) - 1
+        for _ in range(int(rng.integers(0, 3))):
+            what = int(rng.integers(0, 5))
+            if what == 0 and len(rot):
+                i = int(rng.integers(len(rot)))
+                rot[i] = rng.integers(0, 3)  # a valid rotation for every face size
+            elif what in (1, 2):
+                kind[int(rng.integers(len(kind)))] = rng.integers(0, conn.KIND_ALPHABET)
+            elif what == 3 and len(labels):
+                labels[int(rng.integers(len(labels)))] = rng.integers(0, nv)
+            elif len(far1):
+                far1[int(rng.integers(len(far1)))] += rng.integers(-3, 4)
+        rots, kinds = split_streams(sizes, rot, kind, kind_counts)
+        ref = reference_decode_walk(
+            nv, sizes.tolist(), rots, kinds, labels.tolist(), far0.tolist(), far1.tolist()
+        )
+        err, out = kernel_decode_walk(nv, sizes, rot, kind, kind_counts, labels, far0, far1)
+        assert (err == 0) == (ref is not None), trial
+        if ref is not None:
+            n_ok += 1
+            assert out.tolist() == ref
+    assert 100 < n_ok < 550  # both outcomes are exercised
+
+
+def craft(
+    sizes: list[int], rot: list[int], kinds: dict[int, list[int]], labels: list[int],
+    far0: list[int] = (), far1: list[int] = (),  # type: ignore[assignment]
+) -> bytes:  # fmt: skip
+    """An ADJACENCY payload with exactly these walk streams (kinds: context -> symbols)."""
+    kc = np.array([len(kinds.get(c, [])) for c in range(conn.N_KIND_CTX)], dtype=np.int64)
+    kind = np.array(sum((kinds.get(c, []) for c in range(conn.N_KIND_CTX)), []), dtype=np.int64)
+    lab = np.asarray(labels, dtype=np.int64)
+    deltas = lab - np.concatenate([[-1], lab[:-1]]) - 1
+    return conn._adjacency_payload(
+        np.asarray(sizes, dtype=np.int64), np.asarray(rot, dtype=np.int64), kind, kc, deltas,
+        np.asarray(far0, dtype=np.int64), np.asarray(far1, dtype=np.int64),
+    )  # fmt: skip
+
+
+def test_crafted_corner_streams_raise_format_errors() -> None:
+    ok = craft([3, 3], [0, 0], {0: [0], 1: [0], 3: [0], 5: [1], 7: [7], 9: [0]}, [0, 1, 2, 3])
+    assert decode_connectivity(ok, 4, 2, 6).as_lists() == [[0, 1, 2], [1, 0, 3]]
+    cases = [
+        ({0: [1], 1: [0], 3: [0]}, [0, 1], (), "IN before any corner"),
+        ({0: [2], 1: [0], 3: [0]}, [0, 1], (), "OUT at the first corner"),
+        ({0: [5], 1: [0], 3: [0]}, [0, 1], (), "NEAR reaches before the first corner"),
+        ({0: [3], 1: [0], 3: [0]}, [0, 1], [9], "outside the vertex range"),
+        ({0: [0], 2: [0], 3: [0]}, [0, 1, 2], (), "ends early"),
+        ({0: [0], 1: [0], 3: [0]}, [0, 1, 7], (), "new-vertex label"),
+    ]
+    for kinds, labels, far0, message in cases:
+        payload = craft([3], [0], kinds, labels, far0)
+        with pytest.raises(FormatError, match=message) as exc:
+            decode_connectivity(payload, 4, 1, 3)
+        assert exc.value.offset is not None and 0 < exc.value.offset < len(payload)
+    # a face larger than the whole mesh is rejected before the sizes are summed (no overflow)
+    huge = craft([3, 2**38, 2**38], [0], {0: [0], 1: [0], 3: [0]}, [0, 1, 2])
+    pos, head = 2, bytearray()
+    for _ in range(conn.N_KIND_CTX):
+        pos = cs.read_varint(huge, pos)[1]
+    cs.write_varint(head, 1000)
+    huge = huge[:2] + bytes(head) + bytes(conn.N_KIND_CTX - 1) + huge[pos:]  # kinds claim 1000
+    with pytest.raises(FormatError, match="face size 274877906944 exceeds 1000 corners"):
+        decode_connectivity(huge, 4, 3, 1000)
+
+
+def test_decode_walk_kernel_rejects_bad_rotation_and_overrun() -> None:
+    one = np.array([3], dtype=np.int64)
+    kc = np.array([1, 1, 0, 1, 0, 0, 0, 0, 0, 0], dtype=np.int64)
+    zeros = np.zeros(3, dtype=np.int64)
+    labels = np.arange(3, dtype=np.int64)
+    empty = np.zeros(0, dtype=np.int64)
+    args = (zeros, kc, labels, empty, empty)
+    assert kernel_decode_walk(3, one, np.array([0]), *args)[0] == 0
+    assert kernel_decode_walk(3, one, np.array([3]), *args)[0] == 8
+    assert kernel_decode_walk(3, one, np.array([-1]), *args)[0] == 8
+    out = np.empty(3, dtype=np.int64)
+    err, face = conn._decode_walk(
+        3, np.array([3, 3]), np.zeros(2, np.int64), *args, conn._open_set(3), out
+    )
+    assert (err, face) == (7, 1)
 
 
 def test_encoder_picks_the_smaller_method() -> None:
@@ -328,6 +590,55 @@ def test_spec_quantization_and_range_decoder_match_constriction() -> None:
     dec = cs.range_decoder(blob, 0, len(blob))
     got = [cs.range_decode(dec, q, c, 0).tolist() for q, c in tables]
     assert sum(got, []) == expected
+
+
+def test_range_decoder_kernel_matches_constriction_on_random_data() -> None:
+    """The numba decoder of §7.2.3 against constriction's own RangeDecoder: random tables and
+    symbols (streams split over several calls), bit-flipped sections and random words,
+    including the point at which constriction reports invalid data."""
+    import constriction  # type: ignore[import-untyped]
+
+    rng = np.random.default_rng(6)
+    n_invalid = 0
+    for trial in range(400):
+        tables = []
+        for _ in range(int(rng.integers(1, 5))):
+            n = int(rng.integers(2, 41))
+            counts = rng.integers(0, 10 ** int(rng.integers(1, 6)), n)
+            counts[int(rng.integers(n))] += 1
+            tables.append((cs.quantize(cs.scale_counts(counts)), int(rng.integers(0, 200))))
+        if trial % 3 == 2:
+            words = rng.integers(0, 2**32, int(rng.integers(0, 6)), dtype=np.uint64)
+        else:
+            streams = [(rng.integers(0, len(q), c), q) for q, c in tables]
+            words = np.frombuffer(cs.range_encode(streams), dtype="<u4").astype(np.uint64)
+            if trial % 3 == 1 and len(words):
+                words[int(rng.integers(len(words)))] ^= 1 << int(rng.integers(32))
+            else:
+                assert reference_range_decode(words, tables) == sum(
+                    (s.tolist() for s, _ in streams), []
+                )
+        words = words.astype(np.uint32)
+        ref: list[list[int] | None] = []
+        dec = constriction.stream.queue.RangeDecoder(words)
+        for q, c in tables:
+            try:
+                ref.append(np.asarray(dec.decode(cs.model_of(q), c)).tolist() if c else [])
+            except Exception:
+                ref.append(None)
+                break
+        got: list[list[int] | None] = []
+        kdec = cs.range_decoder(words.tobytes(), 0, 4 * len(words))
+        for q, c in tables:
+            try:
+                got.append(cs.range_decode(kdec, q, c, 0).tolist())
+            except FormatError as exc:
+                assert "invalid range-coded data" in str(exc)
+                got.append(None)
+                break
+        assert got == ref, trial
+        n_invalid += ref[-1] is None
+    assert n_invalid >= 3  # (4 with this seed)
 
 
 def test_spec_varint_eg_zigzag_bits() -> None:
