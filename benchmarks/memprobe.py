@@ -4,8 +4,11 @@
     python -m benchmarks.memprobe decode IN.mwv
 
 `IN.npz` holds `positions` (T, V, 3) float32, `indices`, `sizes` (the face arrays). Prints one
-JSON line: peak resident set size (VmHWM, bytes) after imports, after loading the input
-and at the end, and the wall and CPU time of the codec call in seconds (cold process).
+JSON line: peak resident set size (VmHWM, bytes) after imports (and the numba kernels'
+warm-up: loading them from the cache is a per-process cost, not per call), after loading the
+input and at the end; the file-backed resident pages at the end (`RssFile`: shared libraries,
+mostly LLVM's ~100 MB; shared between processes and reclaimable, so `rss_peak - rss_file` is
+the private peak); and the wall and CPU time of the codec call in seconds (cold caches).
 """
 
 from __future__ import annotations
@@ -33,6 +36,17 @@ def _rss() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
+def _rss_file() -> int:
+    """File-backed resident pages now (Linux `RssFile`), bytes; 0 where unknown."""
+    try:
+        for ln in Path("/proc/self/status").read_text().splitlines():
+            if ln.startswith("RssFile:"):
+                return int(ln.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
 def _cpu() -> float:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return ru.ru_utime + ru.ru_stime
@@ -52,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from codec.animation import Animation, Faces
     from codec.coder import decode, encode
+    from codec.jit import warm_up
 
+    warm_up()
     rss_imports = _rss()
     if a.mode == "encode":
         z = np.load(a.inp)
@@ -71,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         decode(data)
         dt, dc = time.perf_counter() - t0, _cpu() - c0
     print(json.dumps({"rss_imports": rss_imports, "rss_loaded": rss_loaded, "rss_peak": _rss(),
-                      "seconds": dt, "cpu_seconds": dc}))
+                      "rss_file": _rss_file(), "seconds": dt, "cpu_seconds": dc}))
     return 0
 
 

@@ -626,19 +626,24 @@ def make_report(results: dict[str, Any], targets: list[float]) -> str:
         for k in ("encode", "decode"):
             r = m.get(k, {})
             if "rss_peak" in r:
+                private = r["rss_peak"] - r.get("rss_file", 0)
                 rows.append([seq, k, f"{inp / 2**20:.1f}", f"{r['rss_imports'] / 2**20:.0f}",
                              f"{r['rss_loaded'] / 2**20:.0f}",
-                             f"{r['rss_peak'] / 2**20:.0f}", f"{goal / 2**20:.0f}",
-                             "yes" if r["rss_peak"] <= goal else "NO",
+                             f"{r['rss_peak'] / 2**20:.0f}", f"{private / 2**20:.0f}",
+                             f"{goal / 2**20:.0f}",
+                             "yes" if r["rss_peak"] <= goal else
+                             ("private only" if private <= goal else "NO"),
                              rate(rec["frames"] * rec["vertices"], r.get("cpu_seconds"))])
             else:
                 rows.append([seq, k, f"{inp / 2**20:.1f}", "", "", r.get("error", "?"), "", "",
-                             ""])
+                             "", ""])
     if rows:
         lines += ["## meshwave peak memory ([4,2] spatial, KG 0.1 %; peak RSS (VmHWM) of a "
-                  "fresh process, MiB)", "",
+                  "fresh process, MiB; private = peak minus the file-backed pages of shared "
+                  "libraries, ~100 MB of them LLVM's for numba)", "",
                   md_table(["sequence", "step", "input f32", "after imports", "after load",
-                            "peak", "goal 4x+200", "within", "cold-process vf/s (CPU)"],
+                            "peak", "private peak", "goal 4x+200", "within",
+                            "fresh-process vf/s (CPU)"],
                            rows), ""]
     return "\n".join(lines)
 

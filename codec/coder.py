@@ -85,6 +85,7 @@ class _Prepared:
     stencils: Stencils
     header: StreamHeader
     connectivity: bytes
+    extent: float  # ||A - E(A)||, the KG error's denominator
     basis: QuantizedBasis | None = None
     basis_bands: list[np.ndarray] | None = None  # the basis approximation of each subband
 
@@ -137,6 +138,7 @@ def _prepare(anim: Animation, scheme: str, levels: int, spatial: bool) -> _Prepa
         stencils=st,
         header=header,
         connectivity=encode_connectivity(faces, v),
+        extent=float(np.linalg.norm(positions - positions.mean(axis=1, keepdims=True))),
     )
 
 
@@ -252,9 +254,14 @@ def _decoded_positions(prep: _Prepared, plans: list[BandPlan]) -> np.ndarray:
     return unlift(dec).astype(np.float32)
 
 
+def _kg(prep: _Prepared, decoded: np.ndarray) -> float:
+    """KG error (percent) of `(T, V, 3)` decoded positions against the prepared input."""
+    return kg_error(prep.positions, decoded, extent=prep.extent)
+
+
 def _plans_error(prep: _Prepared, plans: list[BandPlan]) -> float:
     """Exact KG error (percent) of quantizing with `plans`."""
-    return kg_error(prep.positions, _decoded_positions(prep, plans))
+    return _kg(prep, _decoded_positions(prep, plans))
 
 
 def _largest_passing(ok: Callable[[float], bool], lo: float, hi: float, steps: int) -> float:
@@ -392,7 +399,7 @@ def encode(
         progress(0.3)
     t, v = prep.header.frames, prep.header.vertices
     if kg is not None:
-        norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+        norm = prep.extent
         target_sse = (kg / 100.0 * norm) ** 2
         if target_sse <= 0:
             raise InputError("the animation has no extent (all vertices coincide)")
@@ -430,7 +437,7 @@ def encode(
 
 def _stream_kg(prep: _Prepared, data: bytes) -> float:
     """KG error (percent) of a coded stream against the prepared input."""
-    return kg_error(prep.positions, decode(data).positions)
+    return _kg(prep, decode(data).positions)
 
 
 def _encode_bpvf(prep: _Prepared, model: RateDistortionModel | None, target_bytes: float) -> bytes:
@@ -468,7 +475,7 @@ def _basis_error(prep: _Prepared, qb: QuantizedBasis) -> float:
     """KG error (percent) of the trajectory basis alone."""
     bands = qb.bands()
     dec = Decomposition(bands[0], bands[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
-    return kg_error(prep.positions, unlift(dec).astype(np.float32))
+    return _kg(prep, unlift(dec).astype(np.float32))
 
 
 def _empty_plans(prep: _Prepared) -> list[BandPlan]:
@@ -496,7 +503,7 @@ the error target (more components than needed cost field and coefficient bits)."
 
 def _component_counts(prep: _Prepared, fit: BasisFit, kg: float) -> list[int]:
     """Candidate component counts for a KG target (all of them first)."""
-    norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+    norm = prep.extent
     energy = fit.scales.astype(np.float64) ** 2
     tail = np.concatenate([np.cumsum(energy[::-1])[::-1], [0.0]])  # tail[k] = sum_{j>=k}
     allowed = (0.9 * kg / 100.0 * norm) ** 2
@@ -530,7 +537,7 @@ def _fit_of(prep: _Prepared) -> BasisFit | None:
     if t < 4 or 3 * t > 4096 and v > 4096:
         return None
     fit = fit_basis(prep.positions, prep.dec, min(3 * t, v, MAX_COMPONENTS))
-    extent = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+    extent = prep.extent
     if not len(fit.scales) or float(fit.scales[0]) <= 1e-9 * max(extent, 1e-300):
         return None  # no motion worth a basis
     return fit
@@ -539,7 +546,7 @@ def _fit_of(prep: _Prepared) -> BasisFit | None:
 def _basis_step(prep: _Prepared, fit: BasisFit, goal: float) -> float | None:
     """The largest field step whose basis alone has KG <= goal: bisection in log2 on the
     error model, then the exact error, shrinking while the model was optimistic."""
-    norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+    norm = prep.extent
     target = (goal / 100.0 * norm) ** 2
     top = np.log2(float(fit.scales[0]))
     lo, hi = top - 20.0, top + 2.0
@@ -641,7 +648,7 @@ def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]
     A secant search on log(error) against log(step factor) using the gain-weighted model of
     the error, then the exact error, shrinking when the model was optimistic.
     """
-    norm = float(np.linalg.norm(prep.positions - prep.positions.mean(axis=1, keepdims=True)))
+    norm = prep.extent
     target = np.log((kg / 100.0 * norm) ** 2)
 
     def log_sse(x: float) -> float:

@@ -25,16 +25,23 @@ def _pair(original: np.ndarray, decoded: np.ndarray) -> tuple[np.ndarray, np.nda
     return a, b
 
 
-def kg_error(original: np.ndarray, decoded: np.ndarray) -> float:
+def kg_error(
+    original: np.ndarray, decoded: np.ndarray, *, extent: float | None = None
+) -> float:
     """Karni-Gotsman error in percent.
 
     `100 * ||A - A~||_F / ||A - E(A)||_F` over the `(T, 3V)` matrices, where `E(A)` repeats each
     frame's centroid (per frame, per coordinate mean over the V vertices). Returns 0.0 for
     identical inputs and `inf` if `original` has no spatial extent but `decoded` differs.
+    `extent`: `||A - E(A)||_F` if already known (repeated evaluations against one original).
     """
     a, b = _pair(original, decoded)
-    num = float(np.sqrt(np.sum((a - b) ** 2)))
-    den = float(np.sqrt(np.sum((a - a.mean(axis=1, keepdims=True)) ** 2)))
+    d = (a - b).ravel()
+    num = float(np.sqrt(d @ d))
+    if extent is None:
+        c = (a - a.mean(axis=1, keepdims=True)).ravel()
+        extent = float(np.sqrt(c @ c))
+    den = float(extent)
     if num == 0.0:
         return 0.0
     if den == 0.0:

@@ -74,7 +74,9 @@ def _context() -> Any:
         os.environ.setdefault(var, "1")
     try:
         ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["service.jobs.worker", "codec.coder", "codec.io"])
+        ctx.set_forkserver_preload(
+            ["service.jobs.worker", "codec.coder", "codec.io", "service.jobs.preload"]
+        )
         return ctx
     except ValueError:  # no forkserver on this platform
         return mp.get_context("spawn")
