@@ -8,14 +8,19 @@ vertex, found by a double sweep), and a vertex is predicted only from vertices o
 - otherwise by the rounded mean of its earlier-layer neighbours;
 - otherwise (layer 0, isolated vertices) by 0.
 Polygons are fan-triangulated for this purpose only. `codec/prediction.py` applies them.
+
+docs/format.md §6.4 is normative: the arrays decide the bitstream. They are built by numba
+kernels over CSR arrays in time linear in the mesh size (plus small per-vertex sorts), each
+kernel naming the step of §6.4 it implements; tests/test_stencils.py checks them against the
+original scipy/numpy implementation.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from scipy import sparse
 
 from codec.animation import Faces
 
@@ -24,7 +29,7 @@ from codec.animation import Faces
 class Stencils:
     """Prediction structure of a mesh.
 
-    order: `(V,)` vertex ids in processing order (layer by layer, increasing id within a layer).
+    order: `(V,)` vertex ids in processing order (layer by layer, visiting order within one).
     rank: `(V,)` position of each vertex in `order`.
     layer_start: `(L + 1,)` row offsets of each layer in processing order.
     term_ptr: `(V + 1,)` CSR pointers: row i's terms are `term_row[term_ptr[i]:term_ptr[i+1]]`.
@@ -55,200 +60,459 @@ class Stencils:
         return int(len(self.order))
 
 
-def _edges(tri: np.ndarray) -> np.ndarray:
-    """Undirected unique edges `(E, 2)` (min, max) of a triangle array."""
-    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    e = np.sort(e, axis=1)
-    e = e[e[:, 0] != e[:, 1]]
-    if not len(e):
-        return e.reshape(0, 2)
-    n = int(e.max()) + 1
-    key = np.unique(e[:, 0] * n + e[:, 1])
-    return np.stack([key // n, key % n], axis=1)
+MAX_PARTNERS = 8
+"""Corners per edge that serve as parallelogram partners (the first ones in corner order)."""
 
 
-def _distances(adj: sparse.csr_matrix, seeds: np.ndarray) -> np.ndarray:
-    """Hop distance to the nearest seed (-1 where unreachable)."""
-    d = sparse.csgraph.dijkstra(adj, directed=False, indices=seeds, unweighted=True, min_only=True)
-    out = np.where(np.isfinite(d), d, -1).astype(np.int64)
+@numba.njit(cache=True, nogil=True)
+def _sort_run(a: np.ndarray, s: int, e: int) -> None:
+    """Sort `a[s:e]` in place (insertion sort for the usual short runs)."""
+    if e - s > 32:
+        a[s:e].sort()
+        return
+    for i in range(s + 1, e):
+        x = a[i]
+        j = i
+        while j > s and a[j - 1] > x:
+            a[j] = a[j - 1]
+            j -= 1
+        a[j] = x
+
+
+@numba.njit(cache=True, nogil=True)
+def _edges(tri: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """The undirected edges `{a, b}` (a != b) of the triangles `(F, 3)`, sorted by
+    `(min, max)` and without duplicates: `lo (E,)`, `hi (E,)`, and `tedge (F, 3)`, the id of
+    edge `(tri[t, k], tri[t, (k + 1) % 3])` (-1 if both ends are equal). False if an edge has a
+    vertex outside `[0, n)` (then nothing else is meaningful)."""
+    f = tri.shape[0]
+    tedge = np.full((f, 3), -1, np.int64)
+    cnt = np.zeros(n + 1, np.int64)
+    for t in range(f):
+        for k in range(3):
+            a, b = tri[t, k], tri[t, (k + 1) % 3]
+            if a != b:
+                if a < 0 or b < 0 or a >= n or b >= n:
+                    return cnt[:0], cnt[:0], tedge, False
+                cnt[min(a, b) + 1] += 1
+    for v in range(n):
+        cnt[v + 1] += cnt[v]
+    far = np.empty(cnt[n], np.int64)  # the larger end, by the smaller end
+    origin = np.empty(cnt[n], np.int64)  # 3 t + k
+    fill = cnt[:-1].copy()
+    for t in range(f):
+        for k in range(3):
+            a, b = tri[t, k], tri[t, (k + 1) % 3]
+            if a != b:
+                i = fill[min(a, b)]
+                far[i] = max(a, b)
+                origin[i] = 3 * t + k
+                fill[min(a, b)] = i + 1
+    lo = np.empty(cnt[n], np.int64)
+    hi = np.empty(cnt[n], np.int64)
+    flat = tedge.reshape(-1)
+    m = 0
+    for v in range(n):
+        s, e = cnt[v], cnt[v + 1]
+        if e - s > 32:
+            o = np.argsort(far[s:e])
+            far[s:e], origin[s:e] = far[s:e][o], origin[s:e][o]
+        else:  # insertion sort: a vertex has a few edges
+            for i in range(s + 1, e):
+                x, y = far[i], origin[i]
+                j = i
+                while j > s and far[j - 1] > x:
+                    far[j], origin[j] = far[j - 1], origin[j - 1]
+                    j -= 1
+                far[j], origin[j] = x, y
+        for i in range(s, e):
+            if i == s or far[i] != far[i - 1]:
+                lo[m], hi[m] = v, far[i]
+                m += 1
+            flat[origin[i]] = m - 1
+    return lo[:m].copy(), hi[:m].copy(), tedge, True
+
+
+@numba.njit(cache=True, nogil=True)
+def _adjacency(lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Neighbour lists of the sorted unique edges: CSR `ptr (n + 1,)`, `nbr (2E,)`, each row
+    increasing (filling in edge order puts a row's smaller neighbours first, both runs
+    increasing)."""
+    ptr = np.zeros(n + 1, np.int64)
+    for e in range(len(lo)):
+        ptr[lo[e] + 1] += 1
+        ptr[hi[e] + 1] += 1
+    for v in range(n):
+        ptr[v + 1] += ptr[v]
+    nbr = np.empty(ptr[n], np.int64)
+    fill = ptr[:-1].copy()
+    for e in range(len(lo)):
+        a, b = lo[e], hi[e]
+        nbr[fill[a]] = b
+        fill[a] += 1
+        nbr[fill[b]] = a
+        fill[b] += 1
+    return ptr, nbr
+
+
+@numba.njit(cache=True, nogil=True)
+def _bfs_distances(
+    ptr: np.ndarray, nbr: np.ndarray, sources: np.ndarray, dist: np.ndarray, queue: np.ndarray
+) -> None:
+    """Hop distance to the nearest of `sources` into `dist (V,)` (-1 where unreachable);
+    `queue (V,)` is scratch."""
+    dist[:] = -1
+    tail = 0
+    for s in sources:
+        if dist[s] < 0:
+            dist[s] = 0
+            queue[tail] = s
+            tail += 1
+    head = 0
+    while head < tail:
+        v = queue[head]
+        head += 1
+        d = dist[v] + 1
+        for j in range(ptr[v], ptr[v + 1]):
+            u = nbr[j]
+            if dist[u] < 0:
+                dist[u] = d
+                queue[tail] = u
+                tail += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _farthest(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
+    """Per component, the vertex farthest from the sources (lowest id on ties)."""
+    far = np.full(ncomp, -1, np.int64)
+    best = np.full(ncomp, -1, np.int64)
+    for v in range(len(dist)):
+        c = comp[v]
+        if dist[v] > best[c]:
+            best[c] = dist[v]
+            far[c] = v
+    return far
+
+
+@numba.njit(cache=True, nogil=True)
+def _central_seeds(ptr: np.ndarray, nbr: np.ndarray) -> np.ndarray:
+    """One central vertex per connected component (double sweep, §6.4 step 3), increasing."""
+    n = len(ptr) - 1
+    comp = np.full(n, -1, np.int64)
+    dist = np.empty(n, np.int64)
+    queue = np.empty(n, np.int64)
+    ncomp = 0
+    for f in range(n):  # components in order of their lowest id; dist from that id
+        if comp[f] >= 0:
+            continue
+        comp[f] = ncomp
+        dist[f] = 0
+        head, tail = 0, 1
+        queue[0] = f
+        while head < tail:
+            v = queue[head]
+            head += 1
+            for j in range(ptr[v], ptr[v + 1]):
+                u = nbr[j]
+                if comp[u] < 0:
+                    comp[u] = ncomp
+                    dist[u] = dist[v] + 1
+                    queue[tail] = u
+                    tail += 1
+        ncomp += 1
+    end_a = _farthest(dist, comp, ncomp)
+    dist_a = np.empty(n, np.int64)
+    _bfs_distances(ptr, nbr, end_a, dist_a, queue)
+    end_b = _farthest(dist_a, comp, ncomp)
+    _bfs_distances(ptr, nbr, end_b, dist, queue)
+    seeds = np.full(ncomp, -1, np.int64)
+    best = np.empty(ncomp, np.int64)
+    for v in range(n):
+        c = comp[v]
+        ecc = max(dist_a[v], dist[v])
+        if seeds[c] < 0 or ecc < best[c]:
+            best[c] = ecc
+            seeds[c] = v
+    seeds.sort()
+    return seeds
+
+
+@numba.njit(cache=True, nogil=True)
+def _visit_order(ptr: np.ndarray, nbr: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """`pos (V,)`: place of each vertex in the breadth-first order from a virtual root whose
+    neighbours are the seeds (FIFO, neighbours in increasing id; §6.4 step 4)."""
+    n = len(ptr) - 1
+    pos = np.full(n, -1, np.int64)
+    queue = np.empty(n, np.int64)
+    tail = 0
+    for s in seeds:
+        pos[s] = tail
+        queue[tail] = s
+        tail += 1
+    head = 0
+    while head < tail:
+        v = queue[head]
+        head += 1
+        for j in range(ptr[v], ptr[v + 1]):
+            u = nbr[j]
+            if pos[u] < 0:
+                pos[u] = tail
+                queue[tail] = u
+                tail += 1
+    return pos
+
+
+@numba.njit(cache=True, nogil=True)
+def _row_less(x: np.ndarray, i: int, j: int) -> bool:
+    """Row i of `x (K, 3)` before row j, lexicographically."""
+    for c in range(3):
+        if x[i, c] != x[j, c]:
+            return x[i, c] < x[j, c]
+    return False
+
+
+@numba.njit(cache=True, nogil=True)
+def _unique_rows(x: np.ndarray, s: int, e: int) -> int:
+    """Sort the rows `x[s:e]` of `x (K, 3)` lexicographically in place and drop repeats;
+    returns the new end."""
+    if e - s <= 32:  # insertion sort: the usual few tuples per vertex
+        for i in range(s + 1, e):
+            j = i
+            while j > s and _row_less(x, j, j - 1):
+                for c in range(3):
+                    x[j, c], x[j - 1, c] = x[j - 1, c], x[j, c]
+                j -= 1
+    else:  # stable sorts by the last column, then the middle, then the first
+        o = np.argsort(x[s:e, 2], kind="mergesort")
+        o = o[np.argsort(x[s:e, 1][o], kind="mergesort")]
+        o = o[np.argsort(x[s:e, 0][o], kind="mergesort")]
+        x[s:e] = x[s:e][o]
+    out = s
+    for i in range(s, e):
+        if i == s or _row_less(x, out - 1, i):
+            for c in range(3):
+                x[out, c] = x[i, c]
+            out += 1
     return out
 
 
-def _farthest(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
-    """Per component, the vertex farthest from the seeds (lowest id on ties)."""
-    n = len(dist)
-    key = dist * (n + 1) + (n - np.arange(n))
-    far = np.full(ncomp, -1, dtype=np.int64)
-    np.maximum.at(far, comp, key)
-    return np.asarray(n - far % (n + 1), dtype=np.int64)
-
-
-def _central_seeds(adj: sparse.csr_matrix, n: int) -> np.ndarray:
-    """One central vertex per connected component (double-sweep approximation), sorted."""
-    ncomp, comp = sparse.csgraph.connected_components(adj, directed=False)
-    first = np.full(ncomp, n, dtype=np.int64)
-    np.minimum.at(first, comp, np.arange(n))
-    end_a = _farthest(_distances(adj, first), comp, ncomp)
-    dist_a = _distances(adj, end_a)
-    end_b = _farthest(dist_a, comp, ncomp)
-    dist_b = _distances(adj, end_b)
-    ecc = np.maximum(dist_a, dist_b)
-    key = ecc * (n + 1) + np.arange(n)
-    best = np.full(ncomp, np.iinfo(np.int64).max, dtype=np.int64)
-    np.minimum.at(best, comp, key)
-    return np.sort(best % (n + 1))
-
-
-def _bfs_order(adj: sparse.csr_matrix, seeds: np.ndarray, n: int) -> np.ndarray:
-    """Breadth-first order from a virtual root adjacent to every seed (seeds by increasing id,
-    neighbours by increasing id): one linear-time pass over all components."""
-    coo = adj.tocoo()
-    rows = np.concatenate([coo.row, np.full(len(seeds), n), seeds])
-    cols = np.concatenate([coo.col, seeds, np.full(len(seeds), n)])
-    big = sparse.coo_matrix(
-        (np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n + 1, n + 1)
-    ).tocsr()
-    big.sort_indices()
-    order = sparse.csgraph.breadth_first_order(
-        big, n, directed=False, return_predecessors=False
-    )
-    order = order[order != n].astype(np.int64)
-    if len(order) != n:  # every vertex is in a component with a seed; guard anyway
-        seen = np.zeros(n, dtype=bool)
-        seen[order] = True
-        order = np.concatenate([order, np.flatnonzero(~seen)])
-    return order
-
-
-DEPTH_BLOCK = 512
-"""Rows relaxed together when computing dependency depths."""
-
-
-def _depths(term_ptr: np.ndarray, term_row: np.ndarray) -> np.ndarray:
-    """Dependency depth of each row, rows given in a topological order (terms point back):
-    0 without terms, else 1 + the largest depth of its terms. Blocks of rows are relaxed
-    together until stable (chains inside a block are short)."""
-    n = len(term_ptr) - 1
-    depth = np.zeros(n, dtype=np.int64)
-    counts = np.diff(term_ptr)
-    owner = np.repeat(np.arange(n), counts)
-    for b0 in range(0, n, DEPTH_BLOCK):
-        b1 = min(n, b0 + DEPTH_BLOCK)
-        t0, t1 = int(term_ptr[b0]), int(term_ptr[b1])
-        if t0 == t1:
+@numba.njit(cache=True, nogil=True)
+def _parallelograms(
+    tri: np.ndarray, tedge: np.ndarray, n_edges: int, pos: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each vertex's distinct tuples `(v, a, b, c)` (§6.4 step 5): CSR by v, `tptr (V + 1,)`
+    and `cab (P, 3)` holding `(c, a, b)`, each row sorted."""
+    n = len(pos)
+    good = np.empty(tri.shape[0], np.int64)  # triangles without a repeated vertex
+    m = 0
+    for t in range(tri.shape[0]):
+        x, y, z = tri[t, 0], tri[t, 1], tri[t, 2]
+        if x != y and y != z and x != z:
+            good[m] = t
+            m += 1
+    corners = np.empty((3 * m, 3), np.int64)  # rotation r of good triangle i at r * m + i
+    k_edge = np.empty(3 * m, np.int64)  # the edge opposite each corner
+    eptr = np.zeros(n_edges + 1, np.int64)
+    for r in range(3):
+        for i in range(m):
+            t = good[i]
+            k = r * m + i
+            corners[k, 0] = tri[t, r]
+            corners[k, 1] = tri[t, (r + 1) % 3]
+            corners[k, 2] = tri[t, (r + 2) % 3]
+            e = tedge[t, (r + 1) % 3]
+            k_edge[k] = e
+            if eptr[e + 1] < MAX_PARTNERS:
+                eptr[e + 1] += 1
+    for e in range(n_edges):
+        eptr[e + 1] += eptr[e]
+    partner = np.empty(eptr[-1], np.int64)  # vertex of each edge's first corners
+    efill = eptr[:-1].copy()
+    size = 0  # candidate tuples: the partner lists' lengths, summed over the corners
+    for k in range(3 * m):
+        e = k_edge[k]
+        if efill[e] < eptr[e + 1]:
+            partner[efill[e]] = corners[k, 0]
+            efill[e] += 1
+        size += eptr[e + 1] - eptr[e]
+    owner = np.empty(size, np.int64)  # the tuples in corner order: v, then (c, a, b)
+    found = np.empty((size, 3), np.int64)
+    tptr = np.zeros(n + 1, np.int64)
+    p = 0
+    for k in range(3 * m):
+        v, a, b = corners[k, 0], corners[k, 1], corners[k, 2]
+        pv = pos[v]
+        if pos[a] >= pv or pos[b] >= pv:
             continue
-        rows = owner[t0:t1] - b0
-        src = term_row[t0:t1]
-        for _ in range(b1 - b0 + 1):
-            cand = np.zeros(b1 - b0, dtype=np.int64)
-            np.maximum.at(cand, rows, depth[src] + 1)
-            if np.array_equal(cand, depth[b0:b1]):
-                break
-            depth[b0:b1] = cand
-    return depth
+        e = k_edge[k]
+        for j in range(eptr[e], eptr[e + 1]):
+            c = partner[j]
+            if c != v and pos[c] < pv:
+                owner[p] = v
+                found[p, 0], found[p, 1], found[p, 2] = c, a, b
+                p += 1
+                tptr[v + 1] += 1
+    for v in range(n):
+        tptr[v + 1] += tptr[v]
+    cab = np.empty((p, 3), np.int64)  # grouped by v
+    fill = tptr[:-1].copy()
+    for i in range(p):
+        q = fill[owner[i]]
+        cab[q, 0], cab[q, 1], cab[q, 2] = found[i, 0], found[i, 1], found[i, 2]
+        fill[owner[i]] = q + 1
+    out = 0
+    e = 0
+    for v in range(n):  # sort and deduplicate each vertex's tuples, compact in place
+        s, e = e, tptr[v + 1]
+        stop = _unique_rows(cab, s, e)
+        for i in range(s, stop):
+            for c in range(3):
+                cab[out, c] = cab[i, c]
+            out += 1
+        tptr[v + 1] = out
+    return tptr, cab[:out].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _layers(
+    ptr: np.ndarray, nbr: np.ndarray, pos: np.ndarray, tptr: np.ndarray, cab: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Dependency depths (§6.4 step 7) in one pass over the visiting order: `order (V,)`
+    sorted by `(depth, pos)`, `rank (V,)`, `layer_start (L + 1,)`; and each vertex's earlier
+    neighbours, CSR in visiting order: `eptr (V + 1,)`, `earlier (E,)` (one end per edge)."""
+    n = len(ptr) - 1
+    bfs = np.empty(n, np.int64)
+    bfs[pos] = np.arange(n)
+    depth = np.zeros(n, np.int64)
+    eptr = np.zeros(n + 1, np.int64)
+    earlier = np.empty(len(nbr) // 2, np.int64)
+    q = 0
+    top = 0
+    for i in range(n):  # dependencies come earlier in this order
+        v = bfs[i]
+        d = -1
+        for j in range(ptr[v], ptr[v + 1]):  # mean terms and fallback terms
+            u = nbr[j]
+            if pos[u] < i:
+                earlier[q] = u
+                q += 1
+                d = max(d, depth[u])
+        eptr[i + 1] = q
+        for j in range(tptr[v], tptr[v + 1]):  # a and b are neighbours; c may not be
+            d = max(d, depth[cab[j, 0]])
+        depth[v] = d + 1
+        top = max(top, d + 1)
+    layer_start = np.zeros(top + 2, np.int64)
+    for v in range(n):
+        layer_start[depth[v] + 1] += 1
+    for d in range(top + 1):
+        layer_start[d + 1] += layer_start[d]
+    fill = layer_start[:-1].copy()
+    order = np.empty(n, np.int64)
+    rank = np.empty(n, np.int64)
+    for v in bfs:  # counting sort by depth, stable in pos
+        i = fill[depth[v]]
+        order[i] = v
+        rank[v] = i
+        fill[depth[v]] = i + 1
+    return order, rank, layer_start, eptr, earlier
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows(
+    order: np.ndarray,
+    rank: np.ndarray,
+    pos: np.ndarray,
+    eptr: np.ndarray,
+    earlier: np.ndarray,
+    tptr: np.ndarray,
+    cab: np.ndarray,
+) -> tuple[np.ndarray, ...]:
+    """Rows in processing order (§6.4 steps 5, 6, 8): `term_ptr (V + 1,)`, `term_row`,
+    `term_weight`, `divisor (V,)`, `mean_ptr (V + 1,)`, `mean_row`, `mean_div (V,)`;
+    a row's terms by increasing rank, `+1` before `-1` on a tie."""
+    n = len(order)
+    term_ptr = np.zeros(n + 1, np.int64)
+    mean_ptr = np.zeros(n + 1, np.int64)
+    divisor = np.empty(n, np.int64)
+    mean_div = np.empty(n, np.int64)
+    for i in range(n):
+        v = order[i]
+        ne = eptr[pos[v] + 1] - eptr[pos[v]]
+        nt = tptr[v + 1] - tptr[v]
+        mean_div[i] = ne
+        divisor[i] = nt if nt else ne
+        term_ptr[i + 1] = term_ptr[i] + (3 * nt if nt else ne)
+        mean_ptr[i + 1] = mean_ptr[i] + ne
+    key = np.empty(term_ptr[n], np.int64)  # 2 * rank, + 1 for a -1 weight
+    mean_row = np.empty(mean_ptr[n], np.int64)
+    for i in range(n):
+        v = order[i]
+        q = mean_ptr[i]
+        for j in range(eptr[pos[v]], eptr[pos[v] + 1]):
+            mean_row[q] = rank[earlier[j]]
+            q += 1
+        _sort_run(mean_row, mean_ptr[i], q)
+        q = term_ptr[i]
+        if tptr[v + 1] > tptr[v]:
+            for j in range(tptr[v], tptr[v + 1]):
+                key[q] = 2 * rank[cab[j, 1]]
+                key[q + 1] = 2 * rank[cab[j, 2]]
+                key[q + 2] = 2 * rank[cab[j, 0]] + 1
+                q += 3
+            _sort_run(key, term_ptr[i], q)
+        else:  # the mean terms, already sorted
+            for j in range(mean_ptr[i], mean_ptr[i + 1]):
+                key[q] = 2 * mean_row[j]
+                q += 1
+    term_row = key >> 1
+    term_weight = 1 - 2 * (key & 1)
+    return term_ptr, term_row, term_weight, divisor, mean_ptr, mean_row, mean_div
+
+
+@numba.njit(cache=True, nogil=True)
+def _stencil_arrays(tri: np.ndarray, n: int) -> tuple[int, tuple[np.ndarray, ...]]:
+    """Steps 2-8 of §6.4 on the triangles `(F, 3)`: status 0 and the ten Stencils arrays in
+    field order; status 1 if an edge has a vertex outside `[0, n)`, 2 without edges (then
+    the arrays are empty)."""
+    lo, hi, tedge, ok = _edges(tri, n)
+    if not ok or len(lo) == 0:
+        e = np.zeros(0, np.int64)
+        return (1 if not ok else 2), (e, e, e, e, e, e, e, e, e, e)
+    ptr, nbr = _adjacency(lo, hi, n)
+    pos = _visit_order(ptr, nbr, _central_seeds(ptr, nbr))
+    tptr, cab = _parallelograms(tri, tedge, len(lo), pos)
+    order, rank, layer_start, eptr, earlier = _layers(ptr, nbr, pos, tptr, cab)
+    term_ptr, term_row, term_weight, divisor, mean_ptr, mean_row, mean_div = _rows(
+        order, rank, pos, eptr, earlier, tptr, cab
+    )
+    return 0, (
+        order,
+        rank,
+        layer_start,
+        term_ptr,
+        term_row,
+        term_weight,
+        divisor,
+        mean_ptr,
+        mean_row,
+        mean_div,
+    )
 
 
 def build_stencils(faces: Faces, n_vertices: int, *, spatial: bool = True) -> Stencils:
-    """The prediction structure of a mesh; `spatial=False` gives no prediction at all."""
+    """The prediction structure of a mesh (docs/format.md §6.4); `spatial=False` gives no
+    prediction at all. Raises ValueError if an edge has a vertex outside `[0, n_vertices)`."""
     n = int(n_vertices)
     if not spatial or faces.count == 0 or n == 0:
         return _no_prediction(n)
-    tri = faces.triangulate().astype(np.int64)
-    edges = _edges(tri)
-    if len(edges) == 0:
+    tri = np.ascontiguousarray(faces.triangulate(), dtype=np.int64)
+    status, arrays = _stencil_arrays(tri, n)
+    if status == 1:
+        raise ValueError(f"a face has a vertex outside [0, {n})")
+    if status == 2:
         return _no_prediction(n)
-    adj = sparse.coo_matrix(
-        (np.ones(2 * len(edges), dtype=np.int8), (edges.ravel(), edges[:, ::-1].ravel())),
-        shape=(n, n),
-    ).tocsr()
-    seeds = _central_seeds(adj, n)
-    bfs = _bfs_order(adj, seeds, n)
-    pos = np.empty(n, dtype=np.int64)
-    pos[bfs] = np.arange(n)
-
-    # Parallelogram candidates: for each triangle corner v with opposite edge (a, b), every
-    # other triangle corner c on edge (a, b); usable when a, b, c all come before v.
-    corners = np.concatenate([tri, tri[:, [1, 2, 0]], tri[:, [2, 0, 1]]])  # (v, a, b)
-    ok = (corners[:, 0] != corners[:, 1]) & (corners[:, 1] != corners[:, 2])
-    ok &= corners[:, 0] != corners[:, 2]
-    corners = corners[ok]
-    lo = np.minimum(corners[:, 1], corners[:, 2])
-    hi = np.maximum(corners[:, 1], corners[:, 2])
-    ekey = lo * n + hi
-    srt = np.argsort(ekey, kind="stable")
-    ekey_s = ekey[srt]
-    start = np.searchsorted(ekey_s, ekey, side="left")
-    counts = np.minimum(np.searchsorted(ekey_s, ekey, side="right") - start, 8)
-    rep = np.repeat(np.arange(len(corners)), counts)
-    offs = np.arange(len(rep)) - np.repeat(np.cumsum(counts) - counts, counts)
-    partner = srt[start[rep] + offs]
-    v, a, b = corners[rep, 0], corners[rep, 1], corners[rep, 2]
-    c = corners[partner, 0]
-    pv = pos[v]
-    good = (c != v) & (pos[a] < pv) & (pos[b] < pv) & (pos[c] < pv)
-    par = np.stack([v[good], a[good], b[good], c[good]], axis=1)
-    if len(par):
-        k1 = par[:, 0] * n + par[:, 3]
-        k2 = par[:, 1] * n + par[:, 2]
-        srt_p = np.lexsort((k2, k1))
-        k1, k2, par = k1[srt_p], k2[srt_p], par[srt_p]
-        first = np.ones(len(par), dtype=bool)
-        first[1:] = (k1[1:] != k1[:-1]) | (k2[1:] != k2[:-1])
-        par = par[first]
-    else:
-        par = par.reshape(0, 4)
-    has_par = np.zeros(n, dtype=bool)
-    has_par[par[:, 0]] = True
-
-    # Neighbour-mean fallback for vertices without a parallelogram; every earlier neighbour
-    # for the BLEND predictor.
-    d_edges = np.concatenate([edges, edges[:, ::-1]])  # (v, u)
-    earlier = d_edges[pos[d_edges[:, 1]] < pos[d_edges[:, 0]]]
-    nbr = earlier[~has_par[earlier[:, 0]]]
-
-    # Terms in BFS order first, to compute dependency depths (the decoder's layers).
-    terms = np.concatenate(
-        [
-            np.stack([par[:, 0], par[:, 1], np.ones(len(par), np.int64)], axis=1),
-            np.stack([par[:, 0], par[:, 2], np.ones(len(par), np.int64)], axis=1),
-            np.stack([par[:, 0], par[:, 3], -np.ones(len(par), np.int64)], axis=1),
-            np.stack([nbr[:, 0], nbr[:, 1], np.ones(len(nbr), np.int64)], axis=1),
-        ]
-    )
-    divisor_v = np.bincount(par[:, 0], minlength=n) + np.bincount(nbr[:, 0], minlength=n)
-    deps = np.concatenate([terms[:, :2], earlier])
-    bptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(pos[deps[:, 0]], minlength=n), out=bptr[1:])
-    tb = deps[np.argsort(pos[deps[:, 0]], kind="stable")]
-    depth = _depths(bptr, pos[tb[:, 1]])[pos]  # per vertex
-
-    order = np.lexsort((pos, depth))
-    rank = np.empty(n, dtype=np.int64)
-    rank[order] = np.arange(n)
-    n_layers = int(depth.max()) + 1
-    layer_start = np.searchsorted(depth[order], np.arange(n_layers + 1), side="left")
-    rows = rank[terms[:, 0]]
-    srt_t = np.lexsort((rank[terms[:, 1]], rows))
-    terms = terms[srt_t]
-    term_ptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rank[terms[:, 0]], minlength=n), out=term_ptr[1:])
-    divisor = divisor_v[order]
-    mrows = rank[earlier[:, 0]]
-    earlier = earlier[np.lexsort((rank[earlier[:, 1]], mrows))]
-    mean_ptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rank[earlier[:, 0]], minlength=n), out=mean_ptr[1:])
-    return Stencils(
-        order=order,
-        rank=rank,
-        layer_start=layer_start.astype(np.int64),
-        term_ptr=term_ptr,
-        term_row=rank[terms[:, 1]].astype(np.int64),
-        term_weight=terms[:, 2].astype(np.int64),
-        divisor=divisor.astype(np.int64),
-        mean_ptr=mean_ptr,
-        mean_row=rank[earlier[:, 1]].astype(np.int64),
-        mean_div=np.diff(mean_ptr),
-    )
+    return Stencils(*arrays)
 
 
 NO_PREDICTION_LAYERS = 32

@@ -307,6 +307,9 @@ def _generated() -> dict[str, tuple[Faces, int, bool]]:
     )
     out["edge-with-12-triangles"] = (Faces.from_lists([[0, 1, k] for k in range(2, 14)]), 15, True)
     out["isolated-first"] = (Faces.from_lists([[5, 6, 7], [6, 8, 7], [9, 10, 11]]), 12, True)
+    rng = np.random.default_rng(0)  # a dense soup: hundreds of tuples and edges per vertex
+    soup = [rng.integers(0, 12, int(rng.choice([3, 4, 5]))).tolist() for _ in range(400)]
+    out["dense-soup"] = (Faces.from_lists(soup), 14, True)
     for seed in range(160):
         f, n = _random_mesh(seed)
         out[f"random-{seed}"] = (f, n, True)
