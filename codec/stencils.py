@@ -156,29 +156,38 @@ def _adjacency(lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.n
 
 
 @numba.njit(cache=True, nogil=True)
-def _bfs_distances(
-    ptr: np.ndarray, nbr: np.ndarray, sources: np.ndarray, dist: np.ndarray, queue: np.ndarray
-) -> None:
-    """Hop distance to the nearest of `sources` into `dist (V,)` (-1 where unreachable);
-    `queue (V,)` is scratch."""
-    dist[:] = -1
-    tail = 0
-    for s in sources:
-        if dist[s] < 0:
-            dist[s] = 0
-            queue[tail] = s
-            tail += 1
-    head = 0
+def _bfs(
+    ptr: np.ndarray, nbr: np.ndarray, dist: np.ndarray, queue: np.ndarray, head: int, tail: int
+) -> int:
+    """Run a FIFO breadth-first search until its queue `queue[head:tail]` is empty: each
+    unvisited neighbour (`dist == -1`, neighbours in row order) gets `dist + 1` and is
+    appended. Returns the new tail. `queue` has a spare slot: appends are branch-free (the
+    slot is written every time, the tail advances only for a new vertex)."""
     while head < tail:
         v = queue[head]
         head += 1
         d = dist[v] + 1
         for j in range(ptr[v], ptr[v + 1]):
             u = nbr[j]
-            if dist[u] < 0:
-                dist[u] = d
-                queue[tail] = u
-                tail += 1
+            du = dist[u]
+            fresh = du < 0
+            queue[tail] = u
+            dist[u] = d if fresh else du
+            tail += fresh
+    return tail
+
+
+@numba.njit(cache=True, nogil=True)
+def _distances(
+    ptr: np.ndarray, nbr: np.ndarray, sources: np.ndarray, dist: np.ndarray, queue: np.ndarray
+) -> None:
+    """Hop distance to the nearest of `sources` (distinct) into `dist (V,)`, -1 where
+    unreachable; `queue (V + 1,)` is scratch."""
+    dist[:] = -1
+    for i in range(len(sources)):
+        dist[sources[i]] = 0
+        queue[i] = sources[i]
+    _bfs(ptr, nbr, dist, queue, 0, len(sources))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -198,33 +207,26 @@ def _farthest(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
 def _central_seeds(ptr: np.ndarray, nbr: np.ndarray) -> np.ndarray:
     """One central vertex per connected component (double sweep, §6.4 step 3), increasing."""
     n = len(ptr) - 1
-    comp = np.full(n, -1, np.int64)
-    dist = np.empty(n, np.int64)
-    queue = np.empty(n, np.int64)
+    comp = np.empty(n, np.int64)
+    dist = np.full(n, -1, np.int64)  # from each component's lowest id
+    queue = np.empty(n + 1, np.int64)
     ncomp = 0
-    for f in range(n):  # components in order of their lowest id; dist from that id
-        if comp[f] >= 0:
+    tail = 0
+    for f in range(n):  # components in order of their lowest id
+        if dist[f] >= 0:
             continue
-        comp[f] = ncomp
+        head = tail
         dist[f] = 0
-        head, tail = 0, 1
-        queue[0] = f
-        while head < tail:
-            v = queue[head]
-            head += 1
-            for j in range(ptr[v], ptr[v + 1]):
-                u = nbr[j]
-                if comp[u] < 0:
-                    comp[u] = ncomp
-                    dist[u] = dist[v] + 1
-                    queue[tail] = u
-                    tail += 1
+        queue[tail] = f
+        tail = _bfs(ptr, nbr, dist, queue, head, tail + 1)
+        for i in range(head, tail):
+            comp[queue[i]] = ncomp
         ncomp += 1
     end_a = _farthest(dist, comp, ncomp)
     dist_a = np.empty(n, np.int64)
-    _bfs_distances(ptr, nbr, end_a, dist_a, queue)
+    _distances(ptr, nbr, end_a, dist_a, queue)
     end_b = _farthest(dist_a, comp, ncomp)
-    _bfs_distances(ptr, nbr, end_b, dist, queue)
+    _distances(ptr, nbr, end_b, dist, queue)
     seeds = np.full(ncomp, -1, np.int64)
     best = np.empty(ncomp, np.int64)
     for v in range(n):
@@ -242,23 +244,14 @@ def _visit_order(ptr: np.ndarray, nbr: np.ndarray, seeds: np.ndarray) -> np.ndar
     """`pos (V,)`: place of each vertex in the breadth-first order from a virtual root whose
     neighbours are the seeds (FIFO, neighbours in increasing id; §6.4 step 4)."""
     n = len(ptr) - 1
-    pos = np.full(n, -1, np.int64)
-    queue = np.empty(n, np.int64)
-    tail = 0
-    for s in seeds:
-        pos[s] = tail
-        queue[tail] = s
-        tail += 1
-    head = 0
-    while head < tail:
-        v = queue[head]
-        head += 1
-        for j in range(ptr[v], ptr[v + 1]):
-            u = nbr[j]
-            if pos[u] < 0:
-                pos[u] = tail
-                queue[tail] = u
-                tail += 1
+    dist = np.full(n, -1, np.int64)
+    queue = np.empty(n + 1, np.int64)
+    for i in range(len(seeds)):
+        dist[seeds[i]] = 0
+        queue[i] = seeds[i]
+    _bfs(ptr, nbr, dist, queue, 0, len(seeds))
+    pos = np.empty(n, np.int64)
+    pos[queue[:n]] = np.arange(n)
     return pos
 
 
@@ -310,62 +303,60 @@ def _parallelograms(
         if x != y and y != z and x != z:
             good[m] = t
             m += 1
-    corners = np.empty((3 * m, 3), np.int64)  # rotation r of good triangle i at r * m + i
-    k_edge = np.empty(3 * m, np.int64)  # the edge opposite each corner
+    # Partners: the vertices of each edge's first corners, corners in §6.4 order (rotation r
+    # of every good triangle, r = 0, 1, 2); corner (v, a, b) = rotation r is opposite the
+    # triangle's edge (r + 1) % 3.
     eptr = np.zeros(n_edges + 1, np.int64)
     for r in range(3):
         for i in range(m):
-            t = good[i]
-            k = r * m + i
-            corners[k, 0] = tri[t, r]
-            corners[k, 1] = tri[t, (r + 1) % 3]
-            corners[k, 2] = tri[t, (r + 2) % 3]
-            e = tedge[t, (r + 1) % 3]
-            k_edge[k] = e
+            e = tedge[good[i], (r + 1) % 3]
             if eptr[e + 1] < MAX_PARTNERS:
                 eptr[e + 1] += 1
     for e in range(n_edges):
         eptr[e + 1] += eptr[e]
-    partner = np.empty(eptr[-1], np.int64)  # vertex of each edge's first corners
+    partner = np.empty(eptr[-1], np.int64)
     efill = eptr[:-1].copy()
-    size = 0  # candidate tuples: the partner lists' lengths, summed over the corners
-    for k in range(3 * m):
-        e = k_edge[k]
-        if efill[e] < eptr[e + 1]:
-            partner[efill[e]] = corners[k, 0]
-            efill[e] += 1
-        size += eptr[e + 1] - eptr[e]
-    owner = np.empty(size, np.int64)  # the tuples in corner order: v, then (c, a, b)
-    found = np.empty((size, 3), np.int64)
-    tptr = np.zeros(n + 1, np.int64)
-    p = 0
-    for k in range(3 * m):
-        v, a, b = corners[k, 0], corners[k, 1], corners[k, 2]
+    for r in range(3):
+        for i in range(m):
+            t = good[i]
+            e = tedge[t, (r + 1) % 3]
+            if efill[e] < eptr[e + 1]:
+                partner[efill[e]] = tri[t, r]
+                efill[e] += 1
+    # Only the corner at a triangle's last-visited vertex has a and b earlier: its rotation,
+    # and room for its tuples (partner list + 1 spare row for branch-free appends) at v.
+    last = np.empty(m, np.int64)
+    room = np.zeros(n + 1, np.int64)
+    for i in range(m):
+        t = good[i]
+        r = 0
+        if pos[tri[t, 1]] > pos[tri[t, r]]:
+            r = 1
+        if pos[tri[t, 2]] > pos[tri[t, r]]:
+            r = 2
+        last[i] = r
+        e = tedge[t, (r + 1) % 3]
+        room[tri[t, r] + 1] += eptr[e + 1] - eptr[e]
+    for v in range(n):
+        room[v + 1] += room[v] + (room[v + 1] > 0)
+    cab = np.empty((room[n] + 1, 3), np.int64)
+    fill = room[:-1].copy()
+    for i in range(m):
+        t, r = good[i], last[i]
+        v, a, b = tri[t, r], tri[t, (r + 1) % 3], tri[t, (r + 2) % 3]
         pv = pos[v]
-        if pos[a] >= pv or pos[b] >= pv:
-            continue
-        e = k_edge[k]
+        e = tedge[t, (r + 1) % 3]
+        q = fill[v]
         for j in range(eptr[e], eptr[e + 1]):
             c = partner[j]
-            if c != v and pos[c] < pv:
-                owner[p] = v
-                found[p, 0], found[p, 1], found[p, 2] = c, a, b
-                p += 1
-                tptr[v + 1] += 1
-    for v in range(n):
-        tptr[v + 1] += tptr[v]
-    cab = np.empty((p, 3), np.int64)  # grouped by v
-    fill = tptr[:-1].copy()
-    for i in range(p):
-        q = fill[owner[i]]
-        cab[q, 0], cab[q, 1], cab[q, 2] = found[i, 0], found[i, 1], found[i, 2]
-        fill[owner[i]] = q + 1
+            cab[q, 0], cab[q, 1], cab[q, 2] = c, a, b
+            q += (c != v) & (pos[c] < pv)
+        fill[v] = q
+    tptr = np.zeros(n + 1, np.int64)
     out = 0
-    e = 0
     for v in range(n):  # sort and deduplicate each vertex's tuples, compact in place
-        s, e = e, tptr[v + 1]
-        stop = _unique_rows(cab, s, e)
-        for i in range(s, stop):
+        stop = _unique_rows(cab, room[v], fill[v])
+        for i in range(room[v], stop):
             for c in range(3):
                 cab[out, c] = cab[i, c]
             out += 1
@@ -385,7 +376,7 @@ def _layers(
     bfs[pos] = np.arange(n)
     depth = np.zeros(n, np.int64)
     eptr = np.zeros(n + 1, np.int64)
-    earlier = np.empty(len(nbr) // 2, np.int64)
+    earlier = np.empty(len(nbr) // 2 + 1, np.int64)  # + 1: branch-free appends
     q = 0
     top = 0
     for i in range(n):  # dependencies come earlier in this order
@@ -393,10 +384,11 @@ def _layers(
         d = -1
         for j in range(ptr[v], ptr[v + 1]):  # mean terms and fallback terms
             u = nbr[j]
-            if pos[u] < i:
-                earlier[q] = u
-                q += 1
-                d = max(d, depth[u])
+            before = pos[u] < i
+            earlier[q] = u
+            q += before
+            du = depth[u]
+            d = du if before & (du > d) else d
         eptr[i + 1] = q
         for j in range(tptr[v], tptr[v + 1]):  # a and b are neighbours; c may not be
             d = max(d, depth[cab[j, 0]])
@@ -415,7 +407,7 @@ def _layers(
         order[i] = v
         rank[v] = i
         fill[depth[v]] = i + 1
-    return order, rank, layer_start, eptr, earlier
+    return order, rank, layer_start, eptr, earlier[:q]
 
 
 @numba.njit(cache=True, nogil=True)
