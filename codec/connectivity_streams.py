@@ -123,17 +123,26 @@ def read_table(buf: bytes, pos: int, alphabet: int) -> tuple[np.ndarray | None, 
 # ---------------------------------------------------------------- exp-Golomb split / merge
 
 
+@numba.njit(cache=True, nogil=True)
+def _eg_buckets(x: np.ndarray, b: np.ndarray) -> None:
+    """b[i] = floor(log2(x[i])) for x `(n,)` int64 >= 1, exactly (integer bit length - 1)."""
+    for i in range(len(x)):
+        v = x[i] >> 1
+        n = 0
+        while v:
+            v >>= 1
+            n += 1
+        b[i] = n
+
+
 def eg_split(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Non-negative ints -> (bucket b = floor(log2(x + 1)), raw payload x + 1 - 2**b, width b)."""
-    x = np.asarray(values, dtype=np.int64) + 1
-    if len(x) and int(x.max()) >= (1 << (EG_ALPHABET - 1)):
-        raise ValueError("value too large for the exp-Golomb alphabet")
-    b = np.zeros(len(x), dtype=np.int64)
-    if len(x):
-        # exact integer floor(log2(x)) without float rounding
-        b = np.floor(np.log2(x.astype(np.float64))).astype(np.int64)
-        b -= (np.left_shift(1, b) > x).astype(np.int64)
-        b += (np.left_shift(1, b + 1) <= x).astype(np.int64)
+    """Non-negative ints `(n,)` -> (bucket b = floor(log2(x + 1)), raw payload x + 1 - 2**b,
+    width b), each `(n,)` int64."""
+    x = np.ascontiguousarray(values, dtype=np.int64) + 1
+    if len(x) and (int(x.max()) >= (1 << (EG_ALPHABET - 1)) or int(x.min()) < 1):
+        raise ValueError("value outside the exp-Golomb alphabet")
+    b = np.empty(len(x), dtype=np.int64)
+    _eg_buckets(x, b)
     return b, x - np.left_shift(1, b), b
 
 
@@ -157,34 +166,60 @@ def unzigzag(z: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------- raw bits (MSB first)
 
 
+@numba.njit(cache=True, nogil=True)
+def _write_bits(values: np.ndarray, widths: np.ndarray, out: np.ndarray) -> None:
+    """Write value i's widths[i] (<= 56) low bits, MSB first, into `out` (uint8, sized for
+    all bits), bytes in order; a last partial byte is zero-padded."""
+    acc = 0  # the pending nacc < 8 bits
+    nacc = 0
+    pos = 0
+    for i in range(len(values)):
+        w = widths[i]
+        acc = (acc << w) | (values[i] & ((1 << w) - 1))
+        nacc += w
+        while nacc >= 8:
+            nacc -= 8
+            out[pos] = (acc >> nacc) & 0xFF
+            pos += 1
+        acc &= (1 << nacc) - 1
+    if nacc:
+        out[pos] = (acc << (8 - nacc)) & 0xFF
+
+
 def pack_bits(values: np.ndarray, widths: np.ndarray) -> bytes:
-    """Concatenate each value's `width` low bits, most significant first, zero-padded bytes."""
-    w = np.asarray(widths, dtype=np.int64)
-    total = int(w.sum())
-    if total == 0:
-        return b""
-    v = np.asarray(values, dtype=np.int64)
-    keep = w > 0
-    v, w = v[keep], w[keep]
-    owner = np.repeat(np.arange(len(w)), w)
-    start = np.cumsum(w) - w
-    k = np.arange(total) - start[owner]  # bit index inside its value, 0 = most significant
-    bits = (v[owner] >> (w[owner] - 1 - k)) & 1
-    return np.packbits(bits.astype(np.uint8)).tobytes()
+    """Concatenate each value's `width` (0..56) low bits, most significant first, zero-padded
+    bytes. values, widths: `(n,)` ints."""
+    w = np.ascontiguousarray(widths, dtype=np.int64)
+    if len(w) and not 0 <= int(w.min()) <= int(w.max()) <= 56:
+        raise ValueError("bit widths must lie in [0, 56]")
+    out = np.zeros((int(w.sum()) + 7) // 8, dtype=np.uint8)
+    _write_bits(np.ascontiguousarray(values, dtype=np.int64), w, out)
+    return out.tobytes()
 
 
 @numba.njit(cache=True, nogil=True)
 def _read_bits(data: np.ndarray, bit: int, widths: np.ndarray, out: np.ndarray) -> int:
-    """Read value i of `widths[i]` bits MSB first from `data` (uint8) at bit `bit` into `out[i]`.
-
-    The caller checks that `bit + sum(widths)` bits exist; returns the bit position after.
-    """
+    """Read value i of `widths[i]` (<= 56) bits MSB first from `data` (uint8) at bit `bit`
+    into `out[i]`. The caller checks that `bit + sum(widths)` bits exist; returns the bit
+    position after."""
+    pos = bit >> 3
+    nacc = 8 - (bit & 7)  # unread bits of data[pos - 1] held in acc
+    acc = 0
+    if bit & 7:
+        acc = data[pos] & ((1 << nacc) - 1)
+        pos += 1
+    else:
+        nacc = 0
     for i in range(len(widths)):
-        v = 0
-        for _ in range(widths[i]):
-            v = (v << 1) | ((data[bit >> 3] >> (7 - (bit & 7))) & 1)
-            bit += 1
-        out[i] = v
+        w = widths[i]
+        while nacc < w:
+            acc = (acc << 8) | data[pos]
+            pos += 1
+            nacc += 8
+        nacc -= w
+        out[i] = acc >> nacc
+        acc &= (1 << nacc) - 1
+        bit += w
     return bit
 
 
@@ -198,12 +233,14 @@ class BitReader:
         self.used = 0
 
     def read(self, widths: np.ndarray) -> np.ndarray:
-        """`(n,)` int64: the next n = len(widths) values, value i taking widths[i] bits."""
+        """`(n,)` int64: the next n = len(widths) values, value i taking widths[i] (0..56) bits."""
         w = np.ascontiguousarray(widths, dtype=np.int64)
         out = np.zeros(len(w), dtype=np.int64)
         total = int(w.sum())
         if total == 0:
             return out
+        if not 0 <= int(w.min()) <= int(w.max()) <= 56:
+            raise ValueError("bit widths must lie in [0, 56]")
         if self.used + total > 8 * self.nbytes:
             raise fail("raw-bit section is truncated", self.pos + self.nbytes)
         self.used = _read_bits(self.data, self.used, w, out)
@@ -245,9 +282,9 @@ def _range_decode(
     """Decode `count` symbols into `out` (docs §7.2.3), updating `state` in place.
 
     words: `(W,)` uint32, the section; state: `(4,)` uint64 = point, lower, range, index of
-    the next word (words past the end read as 0); cdf: `(n + 1,)` uint64, cdf[0] = 0,
-    cdf[n] = 2**24; out: `(>= count,)` int64. Returns the number of symbols decoded: less
-    than `count` only when the data is invalid (quantile >= 2**24).
+    the next word (words past the end read as 0); cdf: `(n + 1,)` uint64, increasing,
+    cdf[0] = 0, cdf[n] = 2**24; out: `(>= count,)` int64. Returns the number of symbols
+    decoded: less than `count` only when the data is invalid (quantile >= 2**24).
     """
     point, lower, rng, nxt = state[0], state[1], state[2], state[3]
     nwords = np.uint64(len(words))

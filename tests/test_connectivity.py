@@ -662,3 +662,29 @@ def test_spec_varint_eg_zigzag_bits() -> None:
     r = cs.BitReader(packed, 0)
     assert r.read(np.array([1, 3, 0, 2])).tolist() == [1, 5, 0, 3]
     r.finish()
+
+
+def test_eg_split_pack_bits_and_reader_match_python_reference() -> None:
+    rng = np.random.default_rng(12)
+    x = np.concatenate([np.arange(70), rng.integers(0, 2 ** rng.integers(1, 39, 500))])
+    x = np.concatenate([x, [2**39 - 2, 2**38 - 1, 2**38, 1]])  # 1: a partial last byte
+    b, raw, w = cs.eg_split(x)
+    assert b.tolist() == [(int(v) + 1).bit_length() - 1 for v in x]
+    assert np.array_equal(cs.eg_merge(b, raw), x)
+    with pytest.raises(ValueError):
+        cs.eg_split(np.array([2**39 - 1]))
+    bits = "".join(format(int(v), f"0{n}b") if n else "" for v, n in zip(raw, w, strict=True))
+    bits += "0" * (-len(bits) % 8)
+    packed = cs.pack_bits(raw, w)
+    assert packed == bytes(int(bits[i : i + 8], 2) for i in range(0, len(bits), 8))
+    reader = cs.BitReader(b"\x07" + packed, 1)
+    assert np.array_equal(reader.read(w[:100]), raw[:100])
+    assert np.array_equal(reader.read(w[100:]), raw[100:])
+    reader.finish()
+    with pytest.raises(FormatError, match="truncated"):
+        cs.BitReader(packed[:-1], 0).read(w)
+    assert int(w.sum()) % 8
+    reader = cs.BitReader(packed[:-1] + bytes([packed[-1] | 1]), 0)
+    reader.read(w)
+    with pytest.raises(FormatError, match="padding"):
+        reader.finish()
