@@ -306,6 +306,7 @@ def _generated() -> dict[str, tuple[Faces, int, bool]]:
         True,
     )
     out["edge-with-12-triangles"] = (Faces.from_lists([[0, 1, k] for k in range(2, 14)]), 15, True)
+    out["degenerate-out-of-range"] = (Faces.from_lists([[0, 1, 2], [9, 9, 9], [1, 3, 2]]), 4, True)
     out["isolated-first"] = (Faces.from_lists([[5, 6, 7], [6, 8, 7], [9, 10, 11]]), 12, True)
     rng = np.random.default_rng(0)  # a dense soup: hundreds of tuples and edges per vertex
     soup = [rng.integers(0, 12, int(rng.choice([3, 4, 5]))).tolist() for _ in range(400)]
@@ -364,3 +365,11 @@ def test_same_as_reference_real(seq: str) -> None:
     """Real connectivity (first frame of each sequence in DATA_DIR); skips when it is absent."""
     faces, n = _first_frame_faces(seq)
     _assert_same(build_stencils(faces, n), _reference_build_stencils(faces, n))
+
+
+@pytest.mark.parametrize("faces", [[[0, 1, 2], [1, 9, 2]], [[0, 1, 2], [1, 2, -1]], [[1, 1, 7]]])
+def test_vertex_out_of_range(faces: list[list[int]]) -> None:
+    """An edge with a vertex outside [0, V) is a ValueError, as it was (scipy's)."""
+    for build in (build_stencils, _reference_build_stencils):
+        with pytest.raises(ValueError):
+            build(Faces.from_lists(faces), 5)
