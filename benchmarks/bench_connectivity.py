@@ -4,7 +4,8 @@ Usage: python -m benchmarks.bench_connectivity [DATA_DIR] [--repeat N]
 
 For each sequence folder present it reads the first frame (`v` and `f` lines, `v/vt` faces
 taken by their vertex index), and reports for the chosen payload and for RAW: bytes, bits per
-vertex, best-of-N encode and decode wall time. For comparison (triangle meshes, DracoPy
+vertex, encode and decode CPU time (time.process_time, best of N after one untimed call, so
+the numba kernels' compilation or cache load is excluded). For comparison (triangle meshes, DracoPy
 installed): Draco's edgebreaker at compression level 10 with 1-bit positions (so the bytes are
 almost all connectivity; Draco reorders vertices and faces), Draco with preserve_order=True,
 and log2(V!) + log2(F!) + F*log2(3): what restoring input order after a canonical coder costs
@@ -64,12 +65,13 @@ def grid(n: int) -> tuple[np.ndarray, Faces]:
 
 
 def timed(fn, repeat: int) -> tuple[object, float]:  # type: ignore[no-untyped-def]
+    """fn()'s result and its best CPU milliseconds over `repeat` calls after a warm-up call."""
+    out = fn()  # compiles the kernels or loads them from the cache
     times = []
-    out = None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t)
+        times.append(time.process_time() - t)
     return out, 1e3 * min(times)  # best of N: least disturbed by other load on the machine
 
 
@@ -131,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     print(
-        "| mesh | V | F | method | bytes | bits/vertex | RAW bits/vertex | encode ms | decode ms "
+        "| mesh | V | F | method | bytes | bits/vertex | RAW bits/vertex | encode CPU ms "
+        "| decode CPU ms "
         "| Draco canonical bpv | Draco preserve_order bpv | uncoded-permutation bpv |"
     )
     print("|" + "---|" * 12)
