@@ -15,6 +15,10 @@ Vertex labels and face order are the input's, so no permutation is needed: the c
 input order is part of the rate. `decode_connectivity` validates everything against the
 counts of the container header and raises `FormatError` (with the byte offset in the
 payload) on any inconsistency.
+
+The per-corner walks of both sides are numba kernels over plain arrays (`_encode_walk`,
+`_decode_walk`); the decoder's kernel checks every index it reads and reports errors as
+codes, which `decode_adjacency` raises as `FormatError`.
 """
 
 from __future__ import annotations
@@ -128,12 +132,14 @@ def _check_faces(faces: Faces, n_vertices: int) -> None:
     idx = np.asarray(faces.indices)
     if sizes.ndim != 1 or idx.ndim != 1:
         raise ValueError("faces.sizes and faces.indices must be 1-D")
-    if len(sizes) and int(sizes.min()) < 3:
-        raise ValueError("every face needs at least 3 corners")
-    if int(sizes.sum()) != len(idx):
-        raise ValueError("face sizes do not add up to the index count")
+    if not (np.issubdtype(sizes.dtype, np.integer) and np.issubdtype(idx.dtype, np.integer)):
+        raise ValueError("faces.sizes and faces.indices must be integer arrays")
     if len(idx) > MAX_CORNERS:
         raise ValueError(f"more than {MAX_CORNERS} corners")
+    if len(sizes) and (int(sizes.min()) < 3 or int(sizes.max()) > len(idx)):
+        raise ValueError("every face needs at least 3 corners, and at most all of them")
+    if int(sizes.sum()) != len(idx):  # cannot overflow now: every size is <= len(idx)
+        raise ValueError("face sizes do not add up to the index count")
     if len(idx) and (int(idx.min()) < 0 or int(idx.max()) >= n_vertices):
         raise ValueError(f"a face index lies outside [0, {n_vertices})")
 
