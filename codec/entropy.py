@@ -535,6 +535,8 @@ def _decode_kernel(
                 continue
             w1 = word_ptr[b + 1]
             e1 = esc_ptr[b + 1]
+            # this chunk's coder state in locals (kept in registers)
+            lo_b, rng_b, pt_b, wp_b, ep_b = lower[b], rng[b], point[b], wpos[b], epos[b]
             for i in range(i0, i1):
                 _row_models(
                     out,
@@ -553,48 +555,49 @@ def _decode_kernel(
                 for j in range(c0, c1):
                     m = mrow[j]
                     # one symbol of the range decoder (docs/format.md 7.2.3)
-                    scale = rng[b] >> sh24
-                    quantile = (point[b] - lower[b]) // scale
+                    scale = rng_b >> sh24
+                    quantile = (pt_b - lo_b) // scale
                     if quantile >= np.uint64(1 << PRECISION):
                         err[0] = _ERR_RANGE
                         err[1] = b
-                        err[2] = 4 * (wpos[b] - word_ptr[b])
+                        err[2] = 4 * (wp_b - word_ptr[b])
                         return
                     qv = np.int64(quantile)
-                    lo_s = 0
-                    hi_s = width
-                    while hi_s - lo_s > 1:  # cdf[lo_s] <= qv < cdf[hi_s]
-                        mid = (lo_s + hi_s) >> 1
-                        if cdf[m, mid] <= qv:
-                            lo_s = mid
-                        else:
-                            hi_s = mid
-                    sym = lo_s
-                    lower[b] = lower[b] + scale * np.uint64(cdf[m, sym])
-                    rng[b] = scale * np.uint64(cdf[m, sym + 1] - cdf[m, sym])
-                    if rng[b] < np.uint64(1 << 32):
-                        lower[b] = lower[b] << sh32
-                        rng[b] = rng[b] << sh32
-                        nxt = np.uint64(words[wpos[b]]) if wpos[b] < w1 else np.uint64(0)
-                        point[b] = (point[b] << sh32) | (nxt & mask32)
-                        wpos[b] += 1
+                    # the symbol with cdf[sym] <= qv < cdf[sym + 1]: residuals are mostly
+                    # small, so walk out from the zero residual's symbol
+                    sym = MAX_SYMBOL
+                    if qv < cdf[m, sym]:
+                        sym -= 1
+                        while qv < cdf[m, sym]:
+                            sym -= 1
+                    else:
+                        while qv >= cdf[m, sym + 1]:
+                            sym += 1
+                    lo_b = lo_b + scale * np.uint64(cdf[m, sym])
+                    rng_b = scale * np.uint64(cdf[m, sym + 1] - cdf[m, sym])
+                    if rng_b < np.uint64(1 << 32):
+                        lo_b = lo_b << sh32
+                        rng_b = rng_b << sh32
+                        nxt = np.uint64(words[wp_b]) if wp_b < w1 else np.uint64(0)
+                        pt_b = (pt_b << sh32) | (nxt & mask32)
+                        wp_b += 1
                     keys[n_keys] = m * width + sym
                     n_keys += 1
                     if sym != ESCAPE:
                         out[i, j] = sym - MAX_SYMBOL
                         continue
                     # escape value: zig-zag LEB128, at most 8 bytes, |r| <= MAX_ESCAPE
-                    start = epos[b]
+                    start = ep_b
                     z = np.int64(0)
                     shift = 0
                     while True:
-                        if epos[b] >= e1:
+                        if ep_b >= e1:
                             err[0] = _ERR_ESC_TRUNCATED
                             err[1] = b
                             err[2] = start - esc_ptr[b]
                             return
-                        byte = np.int64(esc[epos[b]])
-                        epos[b] += 1
+                        byte = np.int64(esc[ep_b])
+                        ep_b += 1
                         z |= (byte & 0x7F) << shift
                         if byte & 0x80 == 0:
                             break
@@ -610,6 +613,7 @@ def _decode_kernel(
                         err[2] = start - esc_ptr[b]
                         return
                     out[i, j] = (z >> 1) ^ -(z & 1)
+            lower[b], rng[b], point[b], wpos[b], epos[b] = lo_b, rng_b, pt_b, wp_b, ep_b
         for n in range(n_keys):
             key = keys[n]
             m = key // width
