@@ -87,6 +87,17 @@ class QuantizedBasis:
         fields = dequantize(self.fields_q, self.field_step)
         return np.concatenate([fields, np.ones((1, self.mean_q.shape[0]))])
 
+    def mean(self) -> np.ndarray:
+        """`(V, 3)` decoded mean shape."""
+        return dequantize(self.mean_q, self.mean_step)
+
+    def coefficient_bands(self) -> list[np.ndarray]:
+        """Decoded coefficients of every subband, `(n_b, 3, K + 1)` float64 (the translation
+        component last)."""
+        return [
+            dequantize(q, self.coef_steps(b)[None, None, :]) for b, q in enumerate(self.coefs_q)
+        ]
+
     def bands(self) -> list[np.ndarray]:
         """The basis approximation of every subband, `(n_b, V, 3)` float64."""
         mean = dequantize(self.mean_q, self.mean_step)
@@ -189,9 +200,7 @@ def quantize_basis(
     v = fit.centred.shape[1]
     fields_all = np.concatenate([dequantize(fields_q, field_step), np.ones((1, v))])
     coefs = _closed_loop(fit, dequantize(mean_q, mean_step), fields_all)
-    lifted = lift(
-        coefs.reshape(3, t, k + 1).transpose(1, 0, 2), fit.like.scheme, fit.like.levels
-    )
+    lifted = lift(coefs.reshape(3, t, k + 1).transpose(1, 0, 2), fit.like.scheme, fit.like.levels)
     qb = QuantizedBasis(
         mean_step=float(mean_step),
         field_step=float(field_step),

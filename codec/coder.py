@@ -715,6 +715,25 @@ def _fit_bytes(prep: _Prepared, plans: list[BandPlan], target: float, best: byte
     return best
 
 
+def _synthesize(
+    bands: list[np.ndarray],
+    detail_lens: list[int],
+    k: int,
+    full_rate: bool,
+    h: StreamHeader,
+    skip_zero: bool = False,
+) -> np.ndarray | None:
+    """Temporal synthesis of the LF band and `k` detail bands (`(n_b, ...)` each; the missing
+    finer details are zero): `(T, ...)` with full_rate, else the level's frames. With
+    skip_zero, None when every band is zero (nothing to add)."""
+    if skip_zero and not any(b.any() for b in bands):
+        return None
+    tail = bands[0].shape[1:]
+    details = list(bands[1:]) + [np.zeros((n, *tail)) for n in detail_lens[k:]]
+    dec = Decomposition(bands[0], details, h.frames, h.scheme_id, h.levels)
+    return unlift(dec) if full_rate else unlift(dec, levels=k)
+
+
 @lru_cache(maxsize=8)
 def _mesh_of(
     payload: bytes, vertices: int, faces: int, corners: int, spatial: bool
@@ -789,19 +808,19 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
         _finish_band(hd, r, st, n, name)
         for hd, r, n, name in zip(heads, parts, lens, names, strict=True)
     ]
+    fps = h.fps if full_rate else h.fps / (1 << (h.levels - k))
+    positions = _synthesize(bands, detail_lens, k, full_rate, h, skip_zero=qb is not None)
     if qb is not None:
-        bands = [b + a for b, a in zip(bands, qb.bands(), strict=True)]
-    lf = bands[0]
-    details = bands[1:]
-    for j in range(k, h.levels):
-        details.append(np.zeros((detail_lens[j], h.vertices, 3)))
-    dec = Decomposition(lf, details, h.frames, h.scheme_id, h.levels)
-    if full_rate:
-        positions = unlift(dec)
-        fps = h.fps
-    else:
-        positions = unlift(dec, levels=k)
-        fps = h.fps / (1 << (h.levels - k))
+        # synthesis is linear along t: lift the basis coefficients (tiny) and project them
+        # onto the fields once, instead of synthesizing every band's (n, V, 3) basis part
+        basis_part = _synthesize(qb.coefficient_bands(), detail_lens, k, full_rate, h)
+        assert basis_part is not None  # (T', 3, K + 1)
+        n_out = basis_part.shape[0]
+        proj = basis_part.reshape(n_out * 3, -1) @ qb.all_fields()
+        proj = proj.reshape(n_out, 3, h.vertices).transpose(0, 2, 1)
+        proj += qb.mean()[None]
+        positions = proj if positions is None else positions + proj
+    assert positions is not None
     out = positions.astype(np.float32)
     if not np.all(np.isfinite(out)):
         raise FormatError("decoded positions are not finite", chunk="LF", offset=lf_chunk.offset)
