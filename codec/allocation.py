@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from codec.basis import symmetric_eigh
@@ -98,6 +99,46 @@ def basis_fields_kept(rep: Representation, steps: np.ndarray) -> int:
     return int(idx[-1]) + 1 if len(idx) else 0
 
 
+HISTOGRAM_CLIP = 2048
+"""Rounded values beyond +-HISTOGRAM_CLIP are charged an Elias-gamma-like length instead."""
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_kernel(values: np.ndarray, grid: np.ndarray, live: np.ndarray, out: np.ndarray) -> None:
+    """out[g] = order-0 entropy (bits) of rint(values / grid[g]) for the live steps."""
+    clip = HISTOGRAM_CLIP
+    hist = np.zeros(2 * clip + 1, dtype=np.int64)
+    n = len(values)
+    for g in range(len(grid)):
+        if not live[g]:
+            continue
+        step = grid[g]
+        hist[:] = 0
+        extra = 0.0
+        for i in range(n):
+            r = np.rint(values[i] / step)
+            if abs(r) > clip:
+                extra += 2.0 * np.log2(abs(r)) + 1.0
+                r = clip if r > 0 else -clip
+            hist[np.int64(r) + clip] += 1
+        bits = 0.0
+        for c in hist:
+            if c > 0:
+                bits -= c * np.log2(c / n)
+        out[g] = bits + extra
+
+
+@numba.njit(cache=True, nogil=True)
+def _error_kernel(values: np.ndarray, grid: np.ndarray, out: np.ndarray) -> None:
+    for g in range(len(grid)):
+        step = grid[g]
+        total = 0.0
+        for i in range(len(values)):
+            d = values[i] - step * np.rint(values[i] / step)
+            total += d * d
+        out[g] = total
+
+
 def _entropy_bits_grid(values: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """Order-0 entropy (bits, summed) of round(values / step) for every step of `grid`.
 
@@ -110,29 +151,15 @@ def _entropy_bits_grid(values: np.ndarray, grid: np.ndarray) -> np.ndarray:
     tiny = grid < peak / 65536.0
     out[tiny] = values.size * (np.log2(peak / grid[tiny]) + 2.0)
     if live.any():
-        out[live] = _entropy_bits_live(values, grid[live])
+        _grid_kernel(np.ascontiguousarray(values, dtype=np.float64), grid, live, out)
     return out
-
-
-def _entropy_bits_live(values: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    clip = 2048
-    raw = np.rint(values[None, :] / grid[:, None])
-    big = np.abs(raw) > clip  # out of the histogram: charge an Elias-gamma-like length
-    extra = np.where(big, 2.0 * np.log2(np.maximum(np.abs(raw), 1.0)) + 1.0, 0.0).sum(axis=1)
-    q = np.clip(raw, -clip, clip).astype(np.int64)
-    width = 2 * clip + 1
-    q += clip + width * np.arange(len(grid))[:, None]
-    counts = np.bincount(q.ravel(), minlength=width * len(grid)).reshape(len(grid), width)
-    total = counts.sum(axis=1, keepdims=True).astype(np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        terms = np.where(counts > 0, counts * np.log2(counts / total), 0.0)
-    return np.asarray(-terms.sum(axis=1) + extra)
 
 
 def _error_energy_grid(values: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """Sum of squared rounding errors of `values` at every step of `grid`."""
-    err = values[None, :] - grid[:, None] * np.rint(values[None, :] / grid[:, None])
-    return np.asarray(np.einsum("gi,gi->g", err, err))
+    out = np.zeros(len(grid))
+    _error_kernel(np.ascontiguousarray(values, dtype=np.float64), grid, out)
+    return out
 
 
 class RateDistortionModel:

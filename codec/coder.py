@@ -473,9 +473,8 @@ def _encode_kg(
 
 def _basis_error(prep: _Prepared, qb: QuantizedBasis) -> float:
     """KG error (percent) of the trajectory basis alone."""
-    bands = qb.bands()
-    dec = Decomposition(bands[0], bands[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
-    return _kg(prep, unlift(dec).astype(np.float32))
+    h = prep.header
+    return _kg(prep, _basis_positions(qb, h, h.levels, False).astype(np.float32))
 
 
 def _empty_plans(prep: _Prepared) -> list[BandPlan]:
@@ -734,6 +733,20 @@ def _synthesize(
     return unlift(dec) if full_rate else unlift(dec, levels=k)
 
 
+def _basis_positions(qb: QuantizedBasis, h: StreamHeader, k: int, full_rate: bool) -> np.ndarray:
+    """`(T', V, 3)` float64 positions of the trajectory basis alone with `k` detail levels.
+
+    Synthesis is linear along t: the `(n, 3, K + 1)` coefficients are synthesized (tiny) and
+    projected onto the fields once, instead of synthesizing every band's `(n, V, 3)` part."""
+    _, detail_lens = subband_frame_counts(h)
+    part = _synthesize(qb.coefficient_bands(), detail_lens, k, full_rate, h)
+    assert part is not None  # (T', 3, K + 1)
+    n_out = part.shape[0]
+    proj = (part.reshape(n_out * 3, -1) @ qb.all_fields()).reshape(n_out, 3, h.vertices)
+    out = proj.transpose(0, 2, 1) + qb.mean()[None]
+    return np.asarray(out)
+
+
 @lru_cache(maxsize=8)
 def _mesh_of(
     payload: bytes, vertices: int, faces: int, corners: int, spatial: bool
@@ -811,14 +824,7 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     fps = h.fps if full_rate else h.fps / (1 << (h.levels - k))
     positions = _synthesize(bands, detail_lens, k, full_rate, h, skip_zero=qb is not None)
     if qb is not None:
-        # synthesis is linear along t: lift the basis coefficients (tiny) and project them
-        # onto the fields once, instead of synthesizing every band's (n, V, 3) basis part
-        basis_part = _synthesize(qb.coefficient_bands(), detail_lens, k, full_rate, h)
-        assert basis_part is not None  # (T', 3, K + 1)
-        n_out = basis_part.shape[0]
-        proj = basis_part.reshape(n_out * 3, -1) @ qb.all_fields()
-        proj = proj.reshape(n_out, 3, h.vertices).transpose(0, 2, 1)
-        proj += qb.mean()[None]
+        proj = _basis_positions(qb, h, k, full_rate)
         positions = proj if positions is None else positions + proj
     assert positions is not None
     out = positions.astype(np.float32)
