@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.linalg
 
-from codec.entropy import decode_residuals, encode_residuals
+from codec.entropy import coded_bits, decode_residuals, encode_residuals
 from codec.errors import FormatError
 from codec.format import Predictor
 from codec.lifting import Decomposition, lift
@@ -292,6 +292,14 @@ def unpack_bits(data: bytes, widths: np.ndarray, where: str) -> np.ndarray:
     return out
 
 
+def coefs_bits(qb: QuantizedBasis, band: int) -> float:
+    """Estimated size (bits) of `write_coefs(qb, band)` (ideal code lengths, for searches)."""
+    rows = _coef_rows(qb.coefs_q[band])
+    cls, _, width = split_magnitudes(rows)
+    coded = coded_bits([cls], chain_stencils(len(rows)))[0]
+    return 8.0 * (COEF_HEADER.size + 4) + coded + float(width.sum())
+
+
 def write_coefs(qb: QuantizedBasis, band: int) -> bytes:
     """A chunk's coefficient section: magnitude classes range-coded, mantissas as raw bits."""
     rows = _coef_rows(qb.coefs_q[band])
@@ -334,10 +342,22 @@ def read_coefs(
     return q, float(factor), pos + n_raw
 
 
+def _spatial_block(qb: QuantizedBasis, st: Stencils) -> tuple[np.ndarray, np.ndarray]:
+    """The basis section's `(V, 3 + K)` spatial residuals and per-column predictors."""
+    spatial = np.concatenate([qb.mean_q, qb.fields_q.T], axis=1)[st.order]  # (V, 3 + K)
+    return column_residuals(spatial, st)
+
+
+def basis_bits(qb: QuantizedBasis, st: Stencils) -> float:
+    """Estimated size (bits) of `write_basis(qb, st)` (ideal code lengths, for searches)."""
+    resid, predictors = _spatial_block(qb, st)
+    fixed = BASIS_HEADER.size + 4 * len(qb.scales) + len(predictors) + 4
+    return 8.0 * fixed + coded_bits([resid], st)[0] + coefs_bits(qb, 0)
+
+
 def write_basis(qb: QuantizedBasis, st: Stencils) -> bytes:
     """The LF chunk's basis section: header, scales, spatial block, LF coefficients."""
-    spatial = np.concatenate([qb.mean_q, qb.fields_q.T], axis=1)[st.order]  # (V, 3 + K)
-    resid, predictors = column_residuals(spatial, st)
+    resid, predictors = _spatial_block(qb, st)
     payload = encode_residuals(resid, st)
     return b"".join(
         [

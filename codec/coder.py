@@ -28,6 +28,8 @@ from codec.basis import (
     MAX_COMPONENTS,
     BasisFit,
     QuantizedBasis,
+    basis_bits,
+    coefs_bits,
     estimated_sse,
     fit_basis,
     quantize_basis,
@@ -518,17 +520,24 @@ def _pure_basis(prep: _Prepared, fit: BasisFit | None, kg: float) -> bytes | Non
     `kg` that code smallest (None: no basis)."""
     if fit is None:
         return None
-    best: bytes | None = None
+    best: tuple[float, QuantizedBasis] | None = None
     for k in _component_counts(prep, fit, kg):
         part = truncate_fit(fit, k)
         step = _basis_step(prep, part, kg)
         if step is None:
             continue
-        pure = _with_basis(prep, quantize_basis(part, prep.gains, step))
-        data = _assemble(pure, _empty_plans(pure), None)
-        if best is None or len(data) < len(best):
-            best = data
-    return best
+        qb = quantize_basis(part, prep.gains, step)
+        # the candidates differ only in their basis sections: compare those sizes (ideal code
+        # lengths, within a few bytes of the coder's) and entropy-code the winner alone
+        size = basis_bits(qb, prep.stencils) + sum(
+            coefs_bits(qb, b) for b in range(1, len(prep.bands))
+        )
+        if best is None or size < best[0]:
+            best = (size, qb)
+    if best is None:
+        return None
+    pure = _with_basis(prep, best[1])
+    return _assemble(pure, _empty_plans(pure), None)
 
 
 def _fit_of(prep: _Prepared) -> BasisFit | None:
