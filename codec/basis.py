@@ -17,6 +17,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 import scipy.linalg
 
@@ -158,17 +159,40 @@ def estimated_sse(fit: BasisFit, gains: list[float], field_step: float) -> float
     quantization errors, the latter weighted by the component scale and the lifting gains."""
     t = fit.like.frames
     v = fit.fields.shape[1]
-    err_f = fit.fields - dequantize(quantize(fit.fields, field_step), field_step)
     mean_step = field_step / np.sqrt(t)
-    err_m = fit.mean - dequantize(quantize(fit.mean, mean_step), mean_step)
-    total = fit.dropped_energy + float(np.vdot(err_f, err_f)) + t * float(np.vdot(err_m, err_m))
+    one = np.ones(1)
+    total = fit.dropped_energy
+    total += _rounding_energy(fit.fields.reshape(-1, 1), one * field_step, one)
+    total += t * _rounding_energy(fit.mean.reshape(-1, 1), one * mean_step, one)
     weight = np.append(fit.scales.astype(np.float64) ** 2, float(v))
     steps = field_step / np.sqrt(weight)
     for b, c in enumerate(fit.open_coefs):
         step_b = steps / np.sqrt(gains[b])
-        err = c - dequantize(quantize(c, step_b[None, None, :]), step_b[None, None, :])
-        total += gains[b] * float(np.einsum("tck,tck,k->", err, err, weight))
+        total += gains[b] * _rounding_energy(c.reshape(-1, c.shape[-1]), step_b, weight)
     return total
+
+
+@numba.njit(cache=True, nogil=True)
+def _rounding_kernel(x: np.ndarray, steps: np.ndarray, weight: np.ndarray) -> float:
+    total = 0.0
+    for i in range(x.shape[0]):
+        for k in range(x.shape[1]):
+            a = abs(x[i, k])
+            d = a - np.floor(a / steps[k] + 0.5) * steps[k]
+            total += weight[k] * d * d
+    return total
+
+
+def _rounding_energy(x: np.ndarray, steps: np.ndarray, weight: np.ndarray) -> float:
+    """sum_i,k weight[k] (x[i,k] - step[k] * q[i,k])^2 for `(N, K)` x, with q the indices
+    `quantize` gives (no index array is built: the basis step search calls this often)."""
+    return float(
+        _rounding_kernel(
+            np.ascontiguousarray(x, dtype=np.float64),
+            np.ascontiguousarray(steps, dtype=np.float64),
+            np.ascontiguousarray(weight, dtype=np.float64),
+        )
+    )
 
 
 def _closed_loop(fit: BasisFit, mean_hat: np.ndarray, fields_hat: np.ndarray) -> np.ndarray:

@@ -134,11 +134,30 @@ def order0_bits(values: np.ndarray) -> float:
     return total
 
 
+@numba.njit(cache=True, nogil=True)
+def _column_bits_kernel(values: np.ndarray, out: np.ndarray) -> None:
+    n, n_cols = values.shape
+    hist = np.zeros((n_cols, 131), dtype=np.int64)
+    extra = np.zeros(n_cols)
+    for i in range(n):
+        for j in range(n_cols):
+            v = values[i, j]
+            if v > 64 or v < -64:
+                extra[j] += 2.0 * np.log2(abs(v)) + 1.0
+            hist[j, min(max(v, -65), 65) + 65] += 1
+    for j in range(n_cols):
+        bits = 0.0
+        for c in hist[j]:
+            if c > 0:
+                bits -= c * np.log2(c / n)
+        out[j] = bits + extra[j]
+
+
 def _column_bits(values: np.ndarray) -> np.ndarray:
     """Order-0 entropy (bits) of each integer column, escape-charged beyond +-64."""
     out = np.zeros(values.shape[1])
-    for j in range(values.shape[1]):
-        out[j] = order0_bits(values[:, j : j + 1])
+    if values.shape[0]:
+        _column_bits_kernel(np.ascontiguousarray(values, dtype=np.int64), out)
     return out
 
 
