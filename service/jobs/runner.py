@@ -148,6 +148,13 @@ class LocalProcessRunner:
     # -- supervisor -------------------------------------------------------------------------
 
     def _loop(self) -> None:
+        if self._ctx.get_start_method() == "forkserver":
+            try:  # start it now: it loads (or first compiles) the codec kernels meanwhile
+                from multiprocessing import forkserver
+
+                forkserver.ensure_running()
+            except Exception:
+                log.exception("could not start the worker forkserver early")
         while not self._stop.is_set():
             try:
                 self._step()
