@@ -214,18 +214,14 @@ def _model_kernel(
     current = np.empty(n_models, dtype=np.int64)
     n_rows = 0
     for m in range(n_models):
-        _fill_cdf(counts, m, cdf)
-        for j in range(width):
-            q = cdf[m, j + 1] - cdf[m, j]
-            logq[m, j] = PRECISION - np.log2(q)
-            if want_rows:
-                tables[n_rows, j] = q - 1
-        current[m] = n_rows
-        n_rows += 1
+        n_rows = _publish(counts, m, cdf, logq, want_rows, tables, current, n_rows)
     n_cols = offs[n_chunks]
     act = np.zeros(3, dtype=np.int64)
     acc = np.zeros(n_cols, dtype=np.int64)
-    mrow = np.zeros(n_cols, dtype=np.int64)
+    max_layer = 0
+    for k in range(len(layer_start) - 1):
+        max_layer = max(max_layer, layer_start[k + 1] - layer_start[k])
+    mods = np.zeros((max_layer, n_cols), dtype=np.int64)  # the layer's model ids
     changed = np.zeros(n_models, dtype=np.bool_)
     for k in range(len(layer_start) - 1):
         i0, i1 = layer_start[k], layer_start[k + 1]
@@ -234,6 +230,7 @@ def _model_kernel(
             if c0 == c1:
                 continue
             for i in range(i0, i1):
+                mrow = mods[i - i0]
                 _row_models(
                     vals,
                     i,
@@ -254,40 +251,39 @@ def _model_kernel(
                     if want_rows:
                         row_ids[i, j] = current[m]
         for i in range(i0, i1):  # adapt after the layer
-            for b in range(n_chunks):
-                c0, c1 = offs[b], offs[b + 1]
-                if c0 == c1:
-                    continue
-                _row_models(
-                    vals,
-                    i,
-                    b,
-                    offs,
-                    term_ptr,
-                    term_row,
-                    act0,
-                    ctx_lut,
-                    act_thresholds,
-                    acc,
-                    act,
-                    mrow,
-                )
-                for j in range(c0, c1):
-                    counts[mrow[j], sym[i, j]] += COUNT_STEP
-                    changed[mrow[j]] = True
+            for j in range(n_cols):
+                m = mods[i - i0, j]
+                counts[m, sym[i, j]] += COUNT_STEP
+                changed[m] = True
         for m in range(n_models):
-            if not changed[m]:
-                continue
-            changed[m] = False
-            _fill_cdf(counts, m, cdf)
-            for j in range(width):
-                q = cdf[m, j + 1] - cdf[m, j]
-                logq[m, j] = PRECISION - np.log2(q)
-                if want_rows:
-                    tables[n_rows, j] = q - 1
-            if want_rows:
-                current[m] = n_rows
-                n_rows += 1
+            if changed[m]:
+                changed[m] = False
+                n_rows = _publish(counts, m, cdf, logq, want_rows, tables, current, n_rows)
+    return n_rows
+
+
+@numba.njit(cache=True, nogil=True)
+def _publish(
+    counts: np.ndarray,
+    m: int,
+    cdf: np.ndarray,
+    logq: np.ndarray,
+    want_rows: bool,
+    tables: np.ndarray,
+    current: np.ndarray,
+    n_rows: int,
+) -> int:
+    """Model m's cdf and code lengths from its counts; with want_rows also a new table row
+    (q - 1) that its next symbols use. Returns the table rows written so far."""
+    _fill_cdf(counts, m, cdf)
+    for j in range(counts.shape[1]):
+        q = cdf[m, j + 1] - cdf[m, j]
+        logq[m, j] = PRECISION - np.log2(q)
+        if want_rows:
+            tables[n_rows, j] = q - 1
+    if want_rows:
+        current[m] = n_rows
+        return n_rows + 1
     return n_rows
 
 
