@@ -15,11 +15,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from codec.basis import symmetric_eigh
 from codec.format import BandMode
+from codec.jit import kernel
 from codec.prediction import float_residuals
 from codec.stencils import Stencils
 
@@ -103,7 +103,7 @@ HISTOGRAM_CLIP = 2048
 """Rounded values beyond +-HISTOGRAM_CLIP are charged an Elias-gamma-like length instead."""
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _grid_kernel(values: np.ndarray, grid: np.ndarray, live: np.ndarray, out: np.ndarray) -> None:
     """out[g] = order-0 entropy (bits) of rint(values / grid[g]) for the live steps."""
     clip = HISTOGRAM_CLIP
@@ -128,7 +128,7 @@ def _grid_kernel(values: np.ndarray, grid: np.ndarray, live: np.ndarray, out: np
         out[g] = bits + extra
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _error_kernel(values: np.ndarray, grid: np.ndarray, out: np.ndarray) -> None:
     for g in range(len(grid)):
         step = grid[g]

@@ -17,13 +17,13 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass, replace
 
-import numba
 import numpy as np
 import scipy.linalg
 
 from codec.entropy import coded_bits, decode_residuals, encode_residuals
 from codec.errors import FormatError
 from codec.format import Predictor
+from codec.jit import kernel
 from codec.lifting import Decomposition, lift
 from codec.prediction import column_residuals, from_column_residuals
 from codec.quantization import dequantize, quantize
@@ -172,7 +172,7 @@ def estimated_sse(fit: BasisFit, gains: list[float], field_step: float) -> float
     return total
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _rounding_kernel(x: np.ndarray, steps: np.ndarray, weight: np.ndarray) -> float:
     total = 0.0
     for i in range(x.shape[0]):

@@ -23,7 +23,6 @@ codes, which `decode_adjacency` raises as `FormatError`.
 
 from __future__ import annotations
 
-import numba  # type: ignore[import-untyped]
 import numpy as np
 
 from codec.animation import Faces
@@ -47,6 +46,7 @@ from codec.connectivity_streams import (
     zigzag,
 )
 from codec.format import ConnectivityMethod
+from codec.jit import kernel
 
 MAX_VERTICES = 1 << 28
 """Largest vertex count either coder accepts (the decoder allocates O(V) state)."""
@@ -364,7 +364,7 @@ def _open_set(n_corners: int) -> np.ndarray:
     return np.full(max(16, 1 << (2 * n_corners - 1).bit_length()), _EMPTY, dtype=np.int64)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _close_or_open(table: np.ndarray, nv: int, a: int, b: int) -> bool:
     """Half-edge (a, b) of a new face: remove the open (b, a) and return True if there is
     one, else add (a, b) to the open set and return False. table: `_open_set`."""
@@ -386,7 +386,7 @@ def _close_or_open(table: np.ndarray, nv: int, a: int, b: int) -> bool:
     return False
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _add_face(
     table: np.ndarray, oin: np.ndarray, oout: np.ndarray, nv: int, face: np.ndarray
 ) -> None:
@@ -418,7 +418,7 @@ _WALK_ERRORS = {
 }
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _decode_walk(
     nv: int,
     sizes: np.ndarray,
@@ -527,7 +527,7 @@ def _decode_walk(
     return 0, 0
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _encode_walk(
     nv: int, sizes: np.ndarray, indices: np.ndarray, table: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -15,10 +15,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import constriction  # type: ignore[import-untyped]
-import numba  # type: ignore[import-untyped]
 import numpy as np
 
 from codec.errors import FormatError
+from codec.jit import kernel
 from codec.varint import read_uvarint, write_uvarint
 
 PRECISION = 24
@@ -123,7 +123,7 @@ def read_table(buf: bytes, pos: int, alphabet: int) -> tuple[np.ndarray | None, 
 # ---------------------------------------------------------------- exp-Golomb split / merge
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _eg_buckets(x: np.ndarray, b: np.ndarray) -> None:
     """b[i] = floor(log2(x[i])) for x `(n,)` int64 >= 1, exactly (integer bit length - 1)."""
     for i in range(len(x)):
@@ -166,7 +166,7 @@ def unzigzag(z: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------- raw bits (MSB first)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _write_bits(values: np.ndarray, widths: np.ndarray, out: np.ndarray) -> None:
     """Write value i's widths[i] (<= 56) low bits, MSB first, into `out` (uint8, sized for
     all bits), bytes in order; a last partial byte is zero-padded."""
@@ -197,7 +197,7 @@ def pack_bits(values: np.ndarray, widths: np.ndarray) -> bytes:
     return out.tobytes()
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _read_bits(data: np.ndarray, bit: int, widths: np.ndarray, out: np.ndarray) -> int:
     """Read value i of `widths[i]` (<= 56) bits MSB first from `data` (uint8) at bit `bit`
     into `out[i]`. The caller checks that `bit + sum(widths)` bits exist; returns the bit
@@ -275,7 +275,7 @@ _ONE24 = np.uint64(1 << PRECISION)
 _ONE32 = np.uint64(1 << 32)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _range_decode(
     words: np.ndarray, state: np.ndarray, cdf: np.ndarray, count: int, out: np.ndarray
 ) -> int:

@@ -18,10 +18,10 @@ from __future__ import annotations
 import struct
 
 import constriction
-import numba
 import numpy as np
 
 from codec.errors import FormatError
+from codec.jit import kernel
 from codec.stencils import Stencils
 from codec.varint import write_uvarint, zigzag
 
@@ -183,7 +183,7 @@ def _offsets(n_cols: list[int]) -> list[int]:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _model_kernel(
     vals: np.ndarray,
     sym: np.ndarray,
@@ -262,7 +262,7 @@ def _model_kernel(
     return n_rows
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _publish(
     counts: np.ndarray,
     m: int,
@@ -399,7 +399,7 @@ _ERR_ESC_LONG = 3
 _ERR_ESC_LIMIT = 4
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _fill_cdf(counts: np.ndarray, m: int, cdf: np.ndarray) -> None:
     """cdf[m] (ALPHABET + 1 entries) from counts[m], exactly as `probability_tables`."""
     width = counts.shape[1]
@@ -420,7 +420,7 @@ def _fill_cdf(counts: np.ndarray, m: int, cdf: np.ndarray) -> None:
         cdf[m, j] += extra
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _row_models(
     vals: np.ndarray,
     i: int,
@@ -472,7 +472,7 @@ def _row_models(
         models[j] = b * MODELS + act[(j - c0) % 3] * CONTEXTS + ctx
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _decode_kernel(
     words: np.ndarray,
     word_ptr: np.ndarray,

@@ -8,7 +8,25 @@ happen now, e.g. before a test session or a server starts its worker processes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numba
+
 from codec.sample import sample_animation
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def kernel(fn: F) -> F:
+    """Compile `fn` with numba (nopython, GIL released), cached on disk when a cache location
+    is writable; without one (read-only install, no writable home or NUMBA_CACHE_DIR) it still
+    compiles, only in memory, instead of failing at import."""
+    try:
+        compiled: Any = numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        compiled = numba.njit(nogil=True)(fn)
+    return compiled  # type: ignore[no-any-return]
 
 
 def warm_up() -> None:

@@ -11,10 +11,10 @@ coordinates), int64.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from codec.format import Predictor
+from codec.jit import kernel
 from codec.stencils import Stencils
 
 _PARALLELOGRAM = int(Predictor.PARALLELOGRAM)
@@ -22,7 +22,7 @@ _BLEND = int(Predictor.BLEND)
 _MEAN = int(Predictor.MEAN)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _predict_kernel(
     rows: np.ndarray,
     residuals: np.ndarray,
@@ -134,7 +134,7 @@ def order0_bits(values: np.ndarray) -> float:
     return total
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _column_bits_kernel(values: np.ndarray, out: np.ndarray) -> None:
     n, n_cols = values.shape
     hist = np.zeros((n_cols, 131), dtype=np.int64)
@@ -187,7 +187,7 @@ def from_column_residuals(
     return from_residuals(residuals, st, predictors)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _float_kernel(
     rows: np.ndarray,
     out: np.ndarray,

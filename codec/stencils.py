@@ -19,10 +19,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from codec.animation import Faces
+from codec.jit import kernel
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ MAX_PARTNERS = 8
 """Corners per edge that serve as parallelogram partners (the first ones in corner order)."""
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _sort_run(a: np.ndarray, s: int, e: int) -> None:
     """Sort `a[s:e]` in place (insertion sort for the usual short runs)."""
     if e - s > 32:
@@ -79,7 +79,7 @@ def _sort_run(a: np.ndarray, s: int, e: int) -> None:
         a[j] = x
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _edges(tri: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """The undirected edges `{a, b}` (a != b) of the triangles `(F, 3)`, sorted by
     `(min, max)` and without duplicates: `lo (E,)`, `hi (E,)`, and `tedge (F, 3)`, the id of
@@ -133,7 +133,7 @@ def _edges(tri: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     return lo[:m].copy(), hi[:m].copy(), tedge, True
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _adjacency(lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Neighbour lists of the sorted unique edges: CSR `ptr (n + 1,)`, `nbr (2E,)`, each row
     increasing (filling in edge order puts a row's smaller neighbours first, both runs
@@ -155,7 +155,7 @@ def _adjacency(lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.n
     return ptr, nbr
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _bfs(
     ptr: np.ndarray, nbr: np.ndarray, dist: np.ndarray, queue: np.ndarray, head: int, tail: int
 ) -> int:
@@ -177,7 +177,7 @@ def _bfs(
     return tail
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _distances(
     ptr: np.ndarray, nbr: np.ndarray, sources: np.ndarray, dist: np.ndarray, queue: np.ndarray
 ) -> None:
@@ -190,7 +190,7 @@ def _distances(
     _bfs(ptr, nbr, dist, queue, 0, len(sources))
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _farthest(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
     """Per component, the vertex farthest from the sources (lowest id on ties)."""
     far = np.full(ncomp, -1, np.int64)
@@ -203,7 +203,7 @@ def _farthest(dist: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
     return far
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _central_seeds(ptr: np.ndarray, nbr: np.ndarray) -> np.ndarray:
     """One central vertex per connected component (double sweep, §6.4 step 3), increasing."""
     n = len(ptr) - 1
@@ -239,7 +239,7 @@ def _central_seeds(ptr: np.ndarray, nbr: np.ndarray) -> np.ndarray:
     return seeds
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _visit_order(ptr: np.ndarray, nbr: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     """`pos (V,)`: place of each vertex in the breadth-first order from a virtual root whose
     neighbours are the seeds (FIFO, neighbours in increasing id; §6.4 step 4)."""
@@ -255,7 +255,7 @@ def _visit_order(ptr: np.ndarray, nbr: np.ndarray, seeds: np.ndarray) -> np.ndar
     return pos
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _row_less(x: np.ndarray, i: int, j: int) -> bool:
     """Row i of `x (K, 3)` before row j, lexicographically."""
     for c in range(3):
@@ -264,7 +264,7 @@ def _row_less(x: np.ndarray, i: int, j: int) -> bool:
     return False
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _unique_rows(x: np.ndarray, s: int, e: int) -> int:
     """Sort the rows `x[s:e]` of `x (K, 3)` lexicographically in place and drop repeats;
     returns the new end."""
@@ -289,7 +289,7 @@ def _unique_rows(x: np.ndarray, s: int, e: int) -> int:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _parallelograms(
     tri: np.ndarray, tedge: np.ndarray, n_edges: int, pos: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -364,7 +364,7 @@ def _parallelograms(
     return tptr, cab[:out].copy()
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _layers(
     ptr: np.ndarray, nbr: np.ndarray, pos: np.ndarray, tptr: np.ndarray, cab: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -410,7 +410,7 @@ def _layers(
     return order, rank, layer_start, eptr, earlier[:q]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _rows(
     order: np.ndarray,
     rank: np.ndarray,
@@ -462,7 +462,7 @@ def _rows(
     return term_ptr, term_row, term_weight, divisor, mean_ptr, mean_row, mean_div
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _stencil_arrays(tri: np.ndarray, n: int) -> tuple[int, tuple[np.ndarray, ...]]:
     """Steps 2-8 of §6.4 on the triangles `(F, 3)`: status 0 and the ten Stencils arrays in
     field order; status 1 if an edge has a vertex outside `[0, n)`, 2 without edges (then
