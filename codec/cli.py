@@ -16,6 +16,9 @@ from typing import Any
 
 from codec.errors import MeshwaveError
 
+ENCODER_EFFORTS = ("fast", "medium", "slow")
+"""`codec.coder.EFFORTS`, default first (repeated: the parser must not import the codec)."""
+
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -53,6 +56,7 @@ def _cmd_encode(args: argparse.Namespace) -> int:
             scheme=args.scheme,
             levels=args.levels,
             spatial=not args.iid,
+            effort=args.effort,
             progress=update,
         )
     finally:
@@ -160,6 +164,13 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     p.add_argument("--scheme", default="4,2", help="lifting scheme: 2,0 | 2,2 | 4,2 | 6,2")
     p.add_argument("--levels", type=int, default=4, help="temporal decomposition levels")
     p.add_argument("--iid", action="store_true", help="the paper's i.i.d. subband coding")
+    p.add_argument(
+        "--effort",
+        choices=ENCODER_EFFORTS,
+        default=ENCODER_EFFORTS[0],
+        help="encoder search (with --kg): fast (default) | medium (+ plain wavelet stream, "
+        "0-0.6 %% smaller, ~2x slower) | slow",
+    )
     p.add_argument("--fps", type=float, help="frame rate (or sampling rate for glTF)")
     p.add_argument("--mesh", help="connectivity file for .pc2/.mdd input")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

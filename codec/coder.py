@@ -66,6 +66,11 @@ from codec.quantization import dequantize, quantize
 from codec.stencils import Stencils, build_stencils
 
 DEFAULT_KG = 0.1
+
+EFFORTS = ("fast", "medium", "slow")
+"""Encoder search levels (see `encode`)."""
+
+DEFAULT_EFFORT = "fast"
 """KG error (percent) aimed at when no target is given."""
 
 BAND_HEADER = struct.Struct("<BBHI3d")
@@ -372,6 +377,7 @@ def encode(
     scheme: str = "4,2",
     levels: int = 4,
     spatial: bool = True,
+    effort: str = DEFAULT_EFFORT,
     progress: Progress | None = None,
 ) -> bytes:
     """Compress `anim` (positions `(T, V, 3)`) to a `.mwv` stream.
@@ -380,7 +386,16 @@ def encode(
     reachable). kg: the fewest bits whose KG error (percent) is <= kg. max_error: an absolute
     bound on every coordinate's reconstruction error (in position units). At most one; none
     means kg = DEFAULT_KG. spatial=False is the seed paper's i.i.d. subband coding.
+    effort (`EFFORTS`, for kg): how much of the encoder's search to run. "fast" codes the
+    trajectory basis at one component count (the plain wavelet stream only when there is no
+    basis, or for small inputs, `FAST_SMALL_INPUT`); "medium" also codes the plain stream
+    when the rate model says it may be smaller; "slow" tries three component counts and the
+    plain stream more often. Measured on the six real sequences at KG 0.1 / 0.3 %: "medium"
+    is 0-0.6 % smaller than "fast" (one sequence of six) for 1.7-2.8x the time, "slow" within
+    0.1 % of "medium" for 1.4-2.3x more.
     """
+    if effort not in EFFORTS:
+        raise ValueError(f"effort must be one of {', '.join(EFFORTS)}, got {effort!r}")
     given = [x is not None for x in (bpvf, kg, max_error)]
     if sum(given) > 1:
         raise ValueError("give at most one of bpvf, kg, max_error")
@@ -396,32 +411,38 @@ def encode(
         plans = _loosen_to_max_error(prep, _max_error_plans(prep, max_error), max_error)
         return _assemble(prep, plans, progress)
 
-    model = RateDistortionModel(prep.bands, prep.gains, prep.stencils, allow_basis=spatial)
-    if progress is not None:
-        progress(0.3)
     t, v = prep.header.frames, prep.header.vertices
     if kg is not None:
         norm = prep.extent
         target_sse = (kg / 100.0 * norm) ** 2
         if target_sse <= 0:
             raise InputError("the animation has no extent (all vertices coincide)")
-        pure = _pure_basis(prep, _fit_of(prep), kg) if spatial else None
+        factors = BASIS_K_FACTORS if effort == "slow" else BASIS_K_FACTORS[1:2]
+        pure = _pure_basis(prep, _fit_of(prep), kg, factors) if spatial else None
         if progress is not None:
-            progress(0.6)
-        if pure is not None:
-            # the model undercounts the plain stream's bits: skip coding it when even its
-            # model size is well above the basis stream
-            _, model_bits, _ = model.solve(model.lambda_for_distortion(target_sse))
-            if model_bits / 8.0 > 1.25 * len(pure):
-                best = pure
-            else:
-                plain = _encode_kg(prep, model, target_sse, kg)
-                best = pure if len(pure) < len(plain) else plain
+            progress(0.5)
+        if pure is not None and effort == "fast" and t * v > FAST_SMALL_INPUT:
+            best = pure
         else:
-            best = _encode_kg(prep, model, target_sse, kg)
+            model = RateDistortionModel(prep.bands, prep.gains, prep.stencils, allow_basis=spatial)
+            if progress is not None:
+                progress(0.7)
+            best = pure if pure is not None else _encode_kg(prep, model, target_sse, kg)
+            if pure is not None:
+                # the model undercounts the plain stream's bits (by 5-45 % at KG 0.05-0.1 %,
+                # more at coarse rates): code it only when its model size is near the basis'
+                _, model_bits, _ = model.solve(model.lambda_for_distortion(target_sse))
+                ratio = PLAIN_MODEL_RATIO["medium" if effort == "fast" else effort]
+                if model_bits / 8.0 <= ratio * len(pure):
+                    plain = _encode_kg(prep, model, target_sse, kg)
+                    best = pure if len(pure) < len(plain) else plain
         if progress is not None:
             progress(1.0)
         return best
+
+    model = RateDistortionModel(prep.bands, prep.gains, prep.stencils, allow_basis=spatial)
+    if progress is not None:
+        progress(0.3)
 
     assert bpvf is not None
     target_bytes = bpvf * t * v / 8.0
@@ -498,30 +519,48 @@ def _empty_plans(prep: _Prepared) -> list[BandPlan]:
 
 
 BASIS_K_FACTORS = (1.1, 1.25, 1.4)
-"""Component counts tried, relative to the fewest whose truncation alone stays within 90 % of
-the error target (more components than needed cost field and coefficient bits)."""
+"""Component counts tried (effort "slow"; the others try the middle one first), relative to
+the fewest whose truncation alone stays within 90 % of the error target (more components than
+needed cost field and coefficient bits)."""
+
+PLAIN_MODEL_RATIO = {"medium": 1.0, "slow": 1.25}
+"""The plain wavelet stream is coded when its model size is at most this times the basis
+stream's size."""
+
+FAST_SMALL_INPUT = 1 << 17
+"""Effort "fast" searches like "medium" on inputs of at most this many vertex-frames (where
+the search costs little time and the plain stream wins more often: small meshes)."""
 
 
-def _component_counts(prep: _Prepared, fit: BasisFit, kg: float) -> list[int]:
+def _component_counts(
+    prep: _Prepared, fit: BasisFit, kg: float, factors: tuple[float, ...] = BASIS_K_FACTORS
+) -> list[int]:
     """Candidate component counts for a KG target (all of them first)."""
     norm = prep.extent
     energy = fit.scales.astype(np.float64) ** 2
     tail = np.concatenate([np.cumsum(energy[::-1])[::-1], [0.0]])  # tail[k] = sum_{j>=k}
     allowed = (0.9 * kg / 100.0 * norm) ** 2
     kmin = int(np.argmax(tail <= allowed))
-    counts = [min(len(fit.scales), int(round(kmin * f))) for f in BASIS_K_FACTORS]
-    if len(fit.scales) <= 1.6 * kmin:  # keeping every component rarely pays beyond that
+    counts = [min(len(fit.scales), int(round(kmin * f))) for f in factors]
+    if len(factors) > 1 and len(fit.scales) <= 1.6 * kmin:  # rarely pays beyond that
         counts.append(len(fit.scales))
     return sorted(set(counts), reverse=True)
 
 
-def _pure_basis(prep: _Prepared, fit: BasisFit | None, kg: float) -> bytes | None:
-    """The trajectory basis alone, at the component count and coarsest field step meeting
-    `kg` that code smallest (None: no basis)."""
+def _pure_basis(
+    prep: _Prepared, fit: BasisFit | None, kg: float, factors: tuple[float, ...] = BASIS_K_FACTORS
+) -> bytes | None:
+    """The trajectory basis alone, at the component count (of `factors`, else of all the
+    BASIS_K_FACTORS if none of those meets `kg`) and coarsest field step meeting `kg` that
+    codes smallest (None: no basis)."""
     if fit is None:
         return None
     best: tuple[float, QuantizedBasis] | None = None
-    for k in _component_counts(prep, fit, kg):
+    counts = _component_counts(prep, fit, kg, factors)
+    counts += [k for k in _component_counts(prep, fit, kg) if k not in counts]
+    for i, k in enumerate(counts):
+        if best is not None and i >= len(factors):
+            break
         part = truncate_fit(fit, k)
         step = _basis_step(prep, part, kg)
         if step is None:

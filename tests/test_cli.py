@@ -95,6 +95,18 @@ def test_encode_iid_and_max_error(capsys, work, npz_file):
     assert max_error(src.positions, decode(out.read_bytes()).positions) <= 1e-3
 
 
+def test_encode_effort(capsys, work, npz_file):
+    out = work / "grid_slow.mwv"
+    code, _, err = run_cli(capsys, "encode", npz_file, out, "--kg", "0.5", "--effort", "slow", "-q")
+    assert code == 0, err
+    src = read_animation(npz_file)
+    assert kg_error(src.positions, decode(out.read_bytes()).positions) <= 0.5
+    with pytest.raises(SystemExit) as exc:  # argparse: unknown effort
+        main(["encode", str(npz_file), str(out), "--effort", "ultra"])
+    assert exc.value.code != 0
+    capsys.readouterr()
+
+
 def test_info_json(capsys, encoded):
     code, stdout, err = run_cli(capsys, "info", encoded, "--json")
     assert code == 0, err

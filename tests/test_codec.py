@@ -122,6 +122,33 @@ def test_kg_target_met_and_not_wasted(name, target):
     assert err >= 0.5 * target, f"{name}: KG {err} wastes bits for target {target}"
 
 
+@pytest.mark.parametrize("name", ["tube16", "rank2", "polygons"])
+def test_effort_levels(name, monkeypatch):
+    """Every effort meets the target; "medium" codes the same basis as "fast" and keeps the
+    plain stream only if smaller, so it is never larger. The "fast" search is forced on these
+    small inputs (it runs like "medium" below FAST_SMALL_INPUT vertex-frames)."""
+    import codec.coder
+
+    monkeypatch.setattr(codec.coder, "FAST_SMALL_INPUT", 0)
+    anim = ANIMATIONS[name]()
+    sizes = {}
+    for effort in codec.coder.EFFORTS:
+        data = encode(anim, kg=0.5, effort=effort)
+        assert kg_error(anim.positions, decode(data).positions) <= 0.5, effort
+        sizes[effort] = len(data)
+    assert sizes["medium"] <= sizes["fast"]
+    with pytest.raises(ValueError, match="effort"):
+        encode(anim, kg=0.5, effort="ultra")
+
+
+def test_cli_knows_the_encoder_efforts():
+    import codec.cli
+    import codec.coder
+
+    assert codec.cli.ENCODER_EFFORTS == codec.coder.EFFORTS
+    assert codec.cli.ENCODER_EFFORTS[0] == codec.coder.DEFAULT_EFFORT
+
+
 def test_lower_kg_costs_more_bits(tube16):
     assert len(_encode_cached("tube16", tube16, kg=0.2)) > len(
         _encode_cached("tube16", tube16, kg=1.0)
