@@ -36,8 +36,9 @@ def test_crash_restart_serves_old_and_requeues_interrupted(tmp_path: Path) -> No
             man = c.get(f"/v1/animations/{done['id']}/manifest").json()
             levels = [c.get(lv["url"]).content for lv in man["levels"]]
             etags = [c.get(lv["url"]).headers["etag"] for lv in man["levels"]]
-            slow_part = npz_upload(grid_animation(nx=40, ny=40, frames=40, seed=6), tmp_path)
-            slow = upload(c, [slow_part], kg=0.5).json()["id"]
+            # a job of several seconds (a high-rate bpvf search on 0.8 M vertex-frames)
+            slow_part = npz_upload(grid_animation(nx=100, ny=100, frames=80, seed=6), tmp_path)
+            slow = upload(c, [slow_part], bpvf=12, levels=3).json()["id"]
             queued = upload(c, obj_frames(grid_animation(nx=6, ny=7, frames=9)), levels=2)
             queued_id = queued.json()["id"]
             pid, _ = wait_running(srv, c, slow)

@@ -29,7 +29,11 @@ from tests.service_helpers import (
 )
 
 pytestmark = needs_codec
-LIMIT_S = 6.0  # far above the small jobs (< 1 s), far below the slow one (> 30 s)
+LIMIT_S = 6.0  # far above the small jobs (< 1 s), far below the slow one (~17 s unloaded)
+
+SLOW_JOB = {"bpvf": 12, "levels": 3}
+"""Parameters that make the `slow` upload a long job: a high-rate bpvf search on 3.6 M
+vertex-frames (its kg=0.5 encode takes under 2 s since the codec's compiled kernels)."""
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +56,8 @@ def client(srv: Server) -> Iterator[httpx.Client]:
 
 @pytest.fixture(scope="module")
 def slow(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, bytes]:
-    """An animation that takes many seconds to encode (22500 vertices x 160 frames)."""
+    """An animation that takes many seconds to encode with SLOW_JOB (22500 vertices x 160
+    frames)."""
     return npz_upload(grid_animation(nx=150, ny=150, frames=160, seed=1),
                       tmp_path_factory.mktemp("slow"))  # fmt: skip
 
@@ -75,7 +80,7 @@ def _unharmed(client: httpx.Client, baseline: dict[str, Any]) -> None:
 def test_killed_worker_fails_job_and_service_goes_on(
     srv: Server, client: httpx.Client, baseline: dict[str, Any], slow: tuple[str, bytes]
 ) -> None:
-    r = upload(client, [slow], kg=0.5, levels=3)
+    r = upload(client, [slow], **SLOW_JOB)
     assert r.status_code == 202, r.text
     aid = r.json()["id"]
     pid, progress = wait_running(srv, client, aid, min_progress=0.05)
@@ -96,7 +101,7 @@ def test_killed_worker_fails_job_and_service_goes_on(
 def test_time_limit_stops_the_job(
     srv: Server, client: httpx.Client, baseline: dict[str, Any], slow: tuple[str, bytes]
 ) -> None:
-    r = upload(client, [slow], kg=0.5, levels=3)
+    r = upload(client, [slow], **SLOW_JOB)
     aid = r.json()["id"]
     pid, _ = wait_running(srv, client, aid)
     st = wait_job(client, aid, timeout=30)
@@ -113,7 +118,7 @@ def test_time_limit_stops_the_job(
 def test_delete_running_job_stops_worker(
     srv: Server, client: httpx.Client, slow: tuple[str, bytes], tmp_path: Path
 ) -> None:
-    aid = upload(client, [slow], kg=0.5).json()["id"]
+    aid = upload(client, [slow], **SLOW_JOB).json()["id"]
     pid, _ = wait_running(srv, client, aid)
     assert client.delete(f"/v1/animations/{aid}").status_code == 204
     assert wait_gone(pid)
