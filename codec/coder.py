@@ -555,27 +555,29 @@ def _pure_basis(
     codes smallest (None: no basis)."""
     if fit is None:
         return None
-    best: tuple[float, QuantizedBasis] | None = None
     counts = _component_counts(prep, fit, kg, factors)
     counts += [k for k in _component_counts(prep, fit, kg) if k not in counts]
+    found: list[QuantizedBasis] = []
     for i, k in enumerate(counts):
-        if best is not None and i >= len(factors):
+        if found and i >= len(factors):
             break
         part = truncate_fit(fit, k)
         step = _basis_step(prep, part, kg)
-        if step is None:
-            continue
-        qb = quantize_basis(part, prep.gains, step)
-        # the candidates differ only in their basis sections: compare those sizes (ideal code
-        # lengths, within a few bytes of the coder's) and entropy-code the winner alone
-        size = basis_bits(qb, prep.stencils) + sum(
-            coefs_bits(qb, b) for b in range(1, len(prep.bands))
-        )
-        if best is None or size < best[0]:
-            best = (size, qb)
-    if best is None:
+        if step is not None:
+            found.append(quantize_basis(part, prep.gains, step))
+    if not found:
         return None
-    pure = _with_basis(prep, best[1])
+    # the candidates differ only in their basis sections: compare those sizes (ideal code
+    # lengths, within a few bytes of the coder's) and entropy-code the winner alone
+    best = found[0]
+    if len(found) > 1:
+        sizes = [
+            basis_bits(qb, prep.stencils)
+            + sum(coefs_bits(qb, b) for b in range(1, len(prep.bands)))
+            for qb in found
+        ]
+        best = found[int(np.argmin(sizes))]
+    pure = _with_basis(prep, best)
     return _assemble(pure, _empty_plans(pure), None)
 
 

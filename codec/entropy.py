@@ -23,7 +23,7 @@ import numpy as np
 from codec.errors import FormatError
 from codec.jit import kernel
 from codec.stencils import Stencils
-from codec.varint import write_uvarint, zigzag
+from codec.varint import zigzag_varints
 
 MAX_SYMBOL = 20
 """Residuals in [-MAX_SYMBOL, MAX_SYMBOL] are coded directly; others escape."""
@@ -144,15 +144,8 @@ def _model_ids(ctx: np.ndarray, activity: np.ndarray) -> np.ndarray:
     return activity[:, coord] * CONTEXTS + ctx
 
 
-def _zigzag_varints(values: np.ndarray) -> bytes:
-    out = bytearray()
-    for v in values.tolist():
-        write_uvarint(out, zigzag(v))
-    return bytes(out)
-
-
 def _pack(words: np.ndarray, escapes: list[np.ndarray]) -> bytes:
-    esc_bytes = _zigzag_varints(np.concatenate(escapes)) if escapes else b""
+    esc_bytes = zigzag_varints(np.concatenate(escapes)) if escapes else b""
     w = words.astype("<u4")
     return b"".join(
         [struct.pack("<I", len(w)), w.tobytes(), struct.pack("<I", len(esc_bytes)), esc_bytes]

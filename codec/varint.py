@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from codec.errors import FormatError
+from codec.jit import kernel
 
 
 def write_uvarint(out: bytearray, value: int) -> None:
@@ -58,3 +61,25 @@ def zigzag(value: int) -> int:
 def unzigzag(value: int) -> int:
     """Inverse of `zigzag`."""
     return (value >> 1) ^ -(value & 1)
+
+
+@kernel
+def _zigzag_leb128_kernel(values: np.ndarray, out: np.ndarray) -> int:
+    n = 0
+    for v in values:
+        z = np.uint64((v << 1) ^ (v >> 63))
+        while z >= np.uint64(0x80):
+            out[n] = np.uint8((z & np.uint64(0x7F)) | np.uint64(0x80))
+            z >>= np.uint64(7)
+            n += 1
+        out[n] = np.uint8(z)
+        n += 1
+    return n
+
+
+def zigzag_varints(values: np.ndarray) -> bytes:
+    """`(N,)` int64 values as consecutive zig-zag LEB128 varints (`write_uvarint(zigzag(v))`
+    for each, in one compiled pass)."""
+    vals = np.ascontiguousarray(values, dtype=np.int64)
+    out = np.empty(10 * len(vals), dtype=np.uint8)
+    return out[: _zigzag_leb128_kernel(vals, out)].tobytes()
