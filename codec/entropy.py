@@ -507,17 +507,12 @@ def _decode_kernel(
         rng[b] = np.uint64(0xFFFFFFFFFFFFFFFF)
         epos[b] = esc_ptr[b]
     n_cols = offs[n_chunks]
-    max_layer = 0
-    for k in range(len(layer_start) - 1):
-        max_layer = max(max_layer, layer_start[k + 1] - layer_start[k])
-    keys = np.empty(max_layer * n_cols, dtype=np.int64)
     changed = np.zeros(n_models, dtype=np.bool_)
     act = np.zeros(3, dtype=np.int64)
     acc = np.zeros(n_cols, dtype=np.int64)
     mrow = np.zeros(n_cols, dtype=np.int64)
     for k in range(len(layer_start) - 1):
         i0, i1 = layer_start[k], layer_start[k + 1]
-        n_keys = 0
         for b in range(n_chunks):
             c0, c1 = offs[b], offs[b + 1]
             if c0 == c1:
@@ -570,8 +565,9 @@ def _decode_kernel(
                         nxt = np.uint64(words[wp_b]) if wp_b < w1 else np.uint64(0)
                         pt_b = (pt_b << sh32) | (nxt & mask32)
                         wp_b += 1
-                    keys[n_keys] = m * width + sym
-                    n_keys += 1
+                    # adapt after the layer: cdf stays as it was until then
+                    counts[m, sym] += COUNT_STEP
+                    changed[m] = True
                     if sym != ESCAPE:
                         out[i, j] = sym - MAX_SYMBOL
                         continue
@@ -603,11 +599,6 @@ def _decode_kernel(
                         return
                     out[i, j] = (z >> 1) ^ -(z & 1)
             lower[b], rng[b], point[b], wpos[b], epos[b] = lo_b, rng_b, pt_b, wp_b, ep_b
-        for n in range(n_keys):
-            key = keys[n]
-            m = key // width
-            counts[m, key - m * width] += COUNT_STEP
-            changed[m] = True
         for m in range(n_models):
             if changed[m]:
                 _fill_cdf(counts, m, cdf)
