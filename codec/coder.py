@@ -791,10 +791,14 @@ def _basis_positions(qb: QuantizedBasis, h: StreamHeader, k: int, full_rate: boo
     _, detail_lens = subband_frame_counts(h)
     part = _synthesize(qb.coefficient_bands(), detail_lens, k, full_rate, h)
     assert part is not None  # (T', 3, K + 1)
-    n_out = part.shape[0]
-    proj = (part.reshape(n_out * 3, -1) @ qb.all_fields()).reshape(n_out, 3, h.vertices)
-    out = proj.transpose(0, 2, 1) + qb.mean()[None]
-    return np.asarray(out)
+    n_out, v = part.shape[0], h.vertices
+    fields = dequantize(qb.fields_q, qb.field_step)  # (K, V); the translation field is 1
+    proj = (part[:, :, :-1].reshape(n_out * 3, -1) @ fields).reshape(n_out, 3, v)
+    out = np.empty((n_out, v, 3))
+    mean = qb.mean()
+    for c in range(3):  # one pass per coordinate: mean + translation + basis
+        np.add(proj[:, c, :], (mean[:, c][None, :] + part[:, c, -1:]), out=out[:, :, c])
+    return out
 
 
 @lru_cache(maxsize=8)
