@@ -660,20 +660,36 @@ def _pure_basis_bytes(
         return _assemble(pure, _empty_plans(pure), None)
 
     x0 = float(np.log2(step))
-    best = coded(x0)
-    y0 = np.log(len(best))
-    x1 = x0 + (0.25 if len(best) > target_bytes else -0.25)
+    first = coded(x0)
+    return _secant_to_size(coded, x0, first, first, target_bytes, flat_slope=-1.0)
+
+
+def _secant_to_size(
+    coded: Callable[[float], bytes],
+    x0: float,
+    first: bytes,
+    best: bytes,
+    target: float,
+    flat_slope: float,
+) -> bytes:
+    """Secant search on x (log2 of a step or step factor; `first` = coded(x0)) for the stream
+    closest in size to `target`, starting from `best`; stops within 1 %. A flat or wrong-way
+    slope (fixed overhead dominates) is replaced by `flat_slope`, and the moves are bounded."""
+    y0 = np.log(len(first))
+    x1 = x0 + (0.25 if len(first) > target else -0.25)
+    lo, hi = x0 - 40.0, x0 + 40.0
     for _ in range(8):
         data = coded(x1)
-        if _closer(data, best, target_bytes):
+        if _closer(data, best, target):
             best = data
-        if abs(len(data) - target_bytes) <= 0.01 * target_bytes:
+        if abs(len(data) - target) <= 0.01 * target:
             break
         y1 = np.log(len(data))
         slope = (y1 - y0) / (x1 - x0) if x1 != x0 else -1.0
         if not slope < -0.05:
-            slope = -1.0
-        x0, y0, x1 = x1, y1, x1 + (np.log(target_bytes) - y1) / slope
+            slope = flat_slope
+        move = float(np.clip((np.log(target) - y1) / slope, -4.0, 4.0))
+        x0, y0, x1 = x1, y1, float(np.clip(x1 + move, lo, hi))
     return best
 
 
@@ -747,21 +763,11 @@ def _fit_kg(prep: _Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]
 
 def _fit_bytes(prep: _Prepared, plans: list[BandPlan], target: float, best: bytes) -> bytes:
     """Secant search on a common step factor for the real coded size."""
-    x0, y0 = 0.0, np.log(len(_assemble(prep, plans, None)))
-    x1 = 0.25 if y0 > np.log(target) else -0.25
-    for _ in range(8):
-        data = _assemble(prep, _scaled(plans, 2.0**x1), None)
-        if _closer(data, best, target):
-            best = data
-        if abs(len(data) - target) <= 0.01 * target:
-            break
-        y1 = np.log(len(data))
-        slope = (y1 - y0) / (x1 - x0) if x1 != x0 else -1.0
-        if not slope < -0.05:  # flat or wrong way (fixed overhead dominates): a bounded guess
-            slope = -0.5
-        move = float(np.clip((np.log(target) - y1) / slope, -4.0, 4.0))
-        x0, y0, x1 = x1, y1, float(np.clip(x1 + move, -40.0, 40.0))
-    return best
+
+    def coded(x: float) -> bytes:
+        return _assemble(prep, _scaled(plans, 2.0**x), None)
+
+    return _secant_to_size(coded, 0.0, coded(0.0), best, target, flat_slope=-0.5)
 
 
 def _synthesize(
