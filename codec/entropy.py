@@ -93,20 +93,6 @@ _CONTEXT_OF_LEVEL = 1 + np.searchsorted(
 """Lookup table level -> context (levels beyond the last threshold map to the last entry)."""
 
 
-def _contexts(abs_rows: np.ndarray, st: Stencils, i0: int, i1: int) -> np.ndarray:
-    """Context of every symbol of rows i0..i1, from |residuals| of their term rows."""
-    t0, t1 = int(st.term_ptr[i0]), int(st.term_ptr[i1])
-    gathered = abs_rows[st.term_row[t0:t1]]
-    csum = np.zeros((t1 - t0 + 1, abs_rows.shape[1]), dtype=np.int64)
-    np.cumsum(gathered, axis=0, out=csum[1:])
-    ptr = st.term_ptr[i0 : i1 + 1] - t0
-    total = csum[ptr[1:]] - csum[ptr[:-1]]
-    cnt = np.diff(ptr)[:, None]
-    level = (16 * total) // np.maximum(cnt, 1)
-    ctx = _CONTEXT_OF_LEVEL[np.minimum(level, len(_CONTEXT_OF_LEVEL) - 1)]
-    return np.where(cnt > 0, ctx, 0)
-
-
 def parent_activity(previous: np.ndarray | None, n_rows: int) -> np.ndarray:
     """`(V, 3)` activity classes from the previous chunk's `(V, 3K)` residuals (0 if none)."""
     if previous is None or previous.shape[1] == 0:
@@ -126,22 +112,15 @@ def probability_tables(counts: np.ndarray) -> np.ndarray:
     """Exact integer probabilities q (each >= 1, rows summing to 2^24) from `(M, A)` counts.
 
     q = 1 + floor(c * (2^24 - A) / sum(c)); the rounding remainder goes to the first largest
-    count. Returned as float64 `q - 1`: constriction's fast quantizer (perfect=False) then
-    reproduces q exactly (its scale factor is exactly 1, see docs/format.md).
+    count (the coder's own arithmetic, `_fill_cdf`). Returned as float32 `q - 1`:
+    constriction's fast quantizer (perfect=False) then reproduces q exactly (its scale factor
+    is exactly 1, see docs/format.md).
     """
-    width = counts.shape[1]
-    free = (1 << PRECISION) - width
-    total = counts.sum(axis=1, keepdims=True)
-    q = 1 + (counts * free) // total
-    top = np.argmax(counts, axis=1)
-    q[np.arange(len(q)), top] += (1 << PRECISION) - q.sum(axis=1)
-    return (q - 1).astype(np.float32)
-
-
-def _model_ids(ctx: np.ndarray, activity: np.ndarray) -> np.ndarray:
-    """Model of each symbol: activity class of its vertex and coordinate, neighbour context."""
-    coord = np.arange(ctx.shape[1]) % 3
-    return activity[:, coord] * CONTEXTS + ctx
+    c = np.ascontiguousarray(counts, dtype=np.int64)
+    cdf = np.zeros((c.shape[0], c.shape[1] + 1), dtype=np.int64)
+    for m in range(c.shape[0]):
+        _fill_cdf(c, m, cdf)
+    return (np.diff(cdf, axis=1) - 1).astype(np.float32)
 
 
 def _pack(words: np.ndarray, escapes: list[np.ndarray]) -> bytes:
@@ -394,7 +373,7 @@ _ERR_ESC_LIMIT = 4
 
 @kernel
 def _fill_cdf(counts: np.ndarray, m: int, cdf: np.ndarray) -> None:
-    """cdf[m] (ALPHABET + 1 entries) from counts[m], exactly as `probability_tables`."""
+    """cdf[m] (ALPHABET + 1 entries) from counts[m] (docs/format.md 6.5, integers only)."""
     width = counts.shape[1]
     free = (1 << PRECISION) - width
     total = 0
@@ -628,13 +607,13 @@ def decode_chunks(
     if n_chunks == 0:
         return []
     act0 = parent_activity(None, n_rows) if activity is None else activity
-    words = np.concatenate([w for w, _ in unpacked]) if n_chunks else np.zeros(0, np.uint32)
+    words = np.concatenate([w for w, _ in unpacked])
     word_ptr = np.cumsum([0] + [len(w) for w, _ in unpacked]).astype(np.int64)
     esc = np.frombuffer(b"".join(e for _, e in unpacked), dtype=np.uint8)
     esc_ptr = np.cumsum([0] + [len(e) for _, e in unpacked]).astype(np.int64)
     err = np.zeros(3, dtype=np.int64)
     _decode_kernel(
-        words.astype(np.uint32),
+        words,
         word_ptr,
         esc,
         esc_ptr,

@@ -183,17 +183,22 @@ def test_multi_chunk_round_trip_with_parent_activity():
         np.testing.assert_array_equal(a, b)
 
 
-def test_kernel_tables_match_probability_tables():
-    """The compiled coder's cdf rows are exactly `probability_tables` (the documented
-    arithmetic) for the priors and for adapted counts."""
-    from codec.entropy import _fill_cdf
+def _reference_tables(counts: np.ndarray) -> np.ndarray:
+    """docs/format.md 6.5's integer probabilities, written out with numpy: q - 1."""
+    width = counts.shape[1]
+    free = (1 << 24) - width
+    q = 1 + (counts * free) // counts.sum(axis=1, keepdims=True)
+    top = np.argmax(counts, axis=1)
+    q[np.arange(len(q)), top] += (1 << 24) - q.sum(axis=1)
+    return q - 1
 
+
+def test_kernel_tables_match_probability_tables():
+    """The compiled coder's tables are exactly the documented arithmetic, for the priors and
+    for adapted counts."""
     rng = np.random.default_rng(2)
     counts = np.concatenate([initial_counts(1), rng.integers(1, 1 << 30, size=(20, 42))])
-    cdf = np.zeros((len(counts), 43), dtype=np.int64)
-    for m in range(len(counts)):
-        _fill_cdf(counts, m, cdf)
-    np.testing.assert_array_equal(np.diff(cdf, axis=1), probability_tables(counts) + 1)
+    np.testing.assert_array_equal(probability_tables(counts), _reference_tables(counts))
 
 
 def test_probability_tables_are_exact():
