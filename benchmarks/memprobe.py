@@ -21,30 +21,30 @@ import time
 from pathlib import Path
 
 
-def _rss() -> int:
-    """Peak RSS of this process image so far, bytes.
-
-    Linux `VmHWM` from /proc/self/status. Not ru_maxrss: Linux carries the parent's peak RSS
-    at fork over execve into the child's ru_maxrss, so a child started by a big parent would
-    report the parent's size. Elsewhere falls back to ru_maxrss (KiB on Linux)."""
+def _status_bytes(field: str) -> int | None:
+    """A size field of Linux /proc/self/status (`VmHWM`, `RssFile`...), bytes; None if absent."""
     try:
         for ln in Path("/proc/self/status").read_text().splitlines():
-            if ln.startswith("VmHWM:"):
+            if ln.startswith(field + ":"):
                 return int(ln.split()[1]) * 1024
     except OSError:
         pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return None
+
+
+def _rss() -> int:
+    """Peak RSS of this process image so far, bytes.
+
+    Linux `VmHWM`. Not ru_maxrss: Linux carries the parent's peak RSS at fork over execve into
+    the child's ru_maxrss, so a child started by a big parent would report the parent's size.
+    Elsewhere falls back to ru_maxrss (KiB on Linux)."""
+    peak = _status_bytes("VmHWM")
+    return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def _rss_file() -> int:
     """File-backed resident pages now (Linux `RssFile`), bytes; 0 where unknown."""
-    try:
-        for ln in Path("/proc/self/status").read_text().splitlines():
-            if ln.startswith("RssFile:"):
-                return int(ln.split()[1]) * 1024
-    except OSError:
-        pass
-    return 0
+    return _status_bytes("RssFile") or 0
 
 
 def _cpu() -> float:

@@ -13,8 +13,6 @@ from typing import Any, TypeVar
 
 import numba
 
-from codec.sample import sample_animation
-
 F = TypeVar("F", bound=Callable[..., Any])
 
 
@@ -33,6 +31,7 @@ def warm_up() -> None:
     """Compile (or load from the cache) every kernel of the encoder and the decoder by coding
     a tiny animation in each mode that reaches a distinct kernel signature."""
     from codec.coder import decode, encode
+    from codec.sample import sample_animation
 
     anim = sample_animation(frames=9, rings=5, segments=6)
     for kwargs in ({"kg": 1.0}, {"bpvf": 4.0}, {"kg": 1.0, "spatial": False}):

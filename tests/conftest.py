@@ -48,6 +48,16 @@ def need_data(seq: str) -> Path:
 # ------------------------------------------------------------------------------ generators
 
 
+def regular_grid(nx: int, ny: int) -> Faces:
+    """Triangles of an nx x ny vertex grid, two per cell (vertex id i * ny + j)."""
+    tris = []
+    for i in range(nx - 1):
+        for j in range(ny - 1):
+            a, b, c, d = i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1
+            tris += [[a, b, c], [a, c, d]]
+    return Faces.from_lists(tris)
+
+
 def tube(frames: int = 16, rings: int = 8, segments: int = 12, fps: float = 24.0) -> Animation:
     """The built-in bending tube (`rings * segments + 2` vertices, triangles)."""
     return sample_animation(frames=frames, rings=rings, segments=segments, fps=fps)

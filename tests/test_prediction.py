@@ -15,18 +15,10 @@ from tests.conftest import (
     disconnected_animation,
     grid_animation,
     polygon_animation,
+    regular_grid,
     run_isolated,
     tube,
 )
-
-
-def _regular_grid(nx: int, ny: int) -> Faces:
-    tris = []
-    for i in range(nx - 1):
-        for j in range(ny - 1):
-            a, b, c, d = i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1
-            tris += [[a, b, c], [a, c, d]]
-    return Faces.from_lists(tris)
 
 
 def _meshes() -> dict[str, tuple[Faces, int, bool]]:
@@ -35,7 +27,7 @@ def _meshes() -> dict[str, tuple[Faces, int, bool]]:
     d = disconnected_animation(frames=1)
     t = tube(1, rings=5, segments=7)
     return {
-        "grid": (_regular_grid(8, 6), 48, True),
+        "grid": (regular_grid(8, 6), 48, True),
         "grid-polygons-isolated": (g.faces, g.vertices, True),
         "polygons": (p.faces, p.vertices, True),
         "two-components": (d.faces, d.vertices, True),
@@ -159,7 +151,7 @@ def test_constant_field_leaves_only_the_seeds(stencils):
 
 def test_parallelogram_rule_is_exact_on_an_affine_grid_field():
     nx, ny = 8, 6
-    s = build_stencils(_regular_grid(nx, ny), nx * ny)
+    s = build_stencils(regular_grid(nx, ny), nx * ny)
     i, j = np.divmod(np.arange(nx * ny), ny)
     field = np.stack([3 * i - 2 * j + 5, 7 * j, -i], axis=1).astype(np.int64)[s.order]
     res = to_residuals(field, s)

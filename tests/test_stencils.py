@@ -23,6 +23,7 @@ from tests.conftest import (
     need_data,
     permuted,
     polygon_animation,
+    regular_grid,
     tube,
 )
 
@@ -268,15 +269,6 @@ def _random_mesh(seed: int) -> tuple[Faces, int]:
     return Faces.from_lists([perm[f].tolist() for f in faces]), n + extra
 
 
-def _regular_grid(nx: int, ny: int) -> Faces:
-    tris = []
-    for i in range(nx - 1):
-        for j in range(ny - 1):
-            a, b, c, d = i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1
-            tris += [[a, b, c], [a, c, d]]
-    return Faces.from_lists(tris)
-
-
 def _generated() -> dict[str, tuple[Faces, int, bool]]:
     out: dict[str, tuple[Faces, int, bool]] = {}
     anims = {
@@ -295,7 +287,7 @@ def _generated() -> dict[str, tuple[Faces, int, bool]]:
         out[name] = (a.faces, a.vertices, True)
     t = tube(1, rings=5, segments=7)
     out["tube-iid"] = (t.faces, t.vertices, False)
-    out["regular-grid"] = (_regular_grid(8, 6), 48, True)
+    out["regular-grid"] = (regular_grid(8, 6), 48, True)
     out["single-triangle+isolated"] = (Faces.from_lists([[2, 0, 1]]), 6, True)
     out["no-faces"] = (Faces.from_lists([]), 5, True)
     out["no-vertices"] = (Faces.from_lists([]), 0, True)
