@@ -1,0 +1,158 @@
+"""Trajectory-basis stream policy: when to fit a basis, which component counts to try and
+the field step that meets a KG target or a size (the basis alone, docs/format.md 6.6).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from codec.assembly import Prepared, assemble, basis_error, empty_plans, with_basis
+from codec.basis import (
+    MAX_COMPONENTS,
+    BasisFit,
+    QuantizedBasis,
+    basis_bits,
+    coefs_bits,
+    estimated_sse,
+    fit_basis,
+    quantize_basis,
+    truncate_fit,
+)
+from codec.rate import secant_to_size
+
+BASIS_K_FACTORS = (1.1, 1.25, 1.4)
+"""Component counts tried (effort "slow"; the others try the middle one first), relative to
+the fewest whose truncation alone stays within 90 % of the error target (more components than
+needed cost field and coefficient bits)."""
+
+
+def fit_of(prep: Prepared) -> BasisFit | None:
+    t, v = prep.header.frames, prep.header.vertices
+    if t < 4 or 3 * t > 4096 and v > 4096:
+        return None
+    fit = fit_basis(prep.positions, prep.dec, min(3 * t, v, MAX_COMPONENTS))
+    extent = prep.extent
+    if not len(fit.scales) or float(fit.scales[0]) <= 1e-9 * max(extent, 1e-300):
+        return None  # no motion worth a basis
+    return fit
+
+
+def component_counts(
+    prep: Prepared, fit: BasisFit, kg: float, factors: tuple[float, ...] = BASIS_K_FACTORS
+) -> list[int]:
+    """Candidate component counts for a KG target (all of them first)."""
+    norm = prep.extent
+    energy = fit.scales.astype(np.float64) ** 2
+    tail = np.concatenate([np.cumsum(energy[::-1])[::-1], [0.0]])  # tail[k] = sum_{j>=k}
+    allowed = (0.9 * kg / 100.0 * norm) ** 2
+    kmin = int(np.argmax(tail <= allowed))
+    counts = [min(len(fit.scales), int(round(kmin * f))) for f in factors]
+    if len(factors) > 1 and len(fit.scales) <= 1.6 * kmin:  # rarely pays beyond that
+        counts.append(len(fit.scales))
+    return sorted(set(counts), reverse=True)
+
+
+def basis_step(prep: Prepared, fit: BasisFit, goal: float) -> float | None:
+    """The largest field step whose basis alone has KG <= goal: bisection in log2 on the
+    error model, then the exact error, shrinking while the model was optimistic."""
+    norm = prep.extent
+    target = (goal / 100.0 * norm) ** 2
+    top = np.log2(float(fit.scales[0]))
+    lo, hi = top - 20.0, top + 2.0
+
+    def model(log_step: float) -> float:
+        try:
+            return estimated_sse(fit, prep.gains, 2.0**log_step)
+        except ValueError:  # a step too fine for the index range
+            return float("inf")
+
+    if model(lo) > target:
+        return None
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if model(mid) <= target:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 0.01:
+            break
+
+    def exact(log_step: float) -> float:
+        try:
+            return basis_error(prep, quantize_basis(fit, prep.gains, 2.0**log_step))
+        except ValueError:
+            return float("inf")
+
+    # the model neglects the closed-loop gain: search on the exact error (KG ~ step)
+    good: float | None = None
+    bad: float | None = None
+    x = lo
+    for _ in range(6):
+        err = exact(x)
+        if err <= goal:
+            good = x if good is None else max(good, x)
+            if err > 0.99 * goal:
+                break
+        else:
+            bad = x if bad is None else min(bad, x)
+        if good is not None and bad is not None:
+            x = 0.5 * (good + bad)
+        elif np.isfinite(err) and err > 0:
+            x = x + float(np.log2(0.995 * goal / err))
+        else:
+            break
+    return None if good is None else float(2.0**good)
+
+
+def pure_basis(
+    prep: Prepared, fit: BasisFit | None, kg: float, factors: tuple[float, ...] = BASIS_K_FACTORS
+) -> bytes | None:
+    """The trajectory basis alone, at the component count (of `factors`, else of all the
+    BASIS_K_FACTORS if none of those meets `kg`) and coarsest field step meeting `kg` that
+    codes smallest (None: no basis)."""
+    if fit is None:
+        return None
+    counts = component_counts(prep, fit, kg, factors)
+    counts += [k for k in component_counts(prep, fit, kg) if k not in counts]
+    found: list[QuantizedBasis] = []
+    for i, k in enumerate(counts):
+        if found and i >= len(factors):
+            break
+        part = truncate_fit(fit, k)
+        step = basis_step(prep, part, kg)
+        if step is not None:
+            found.append(quantize_basis(part, prep.gains, step))
+    if not found:
+        return None
+    # the candidates differ only in their basis sections: compare those sizes (ideal code
+    # lengths, within a few bytes of the coder's) and entropy-code the winner alone
+    best = found[0]
+    if len(found) > 1:
+        sizes = [
+            basis_bits(qb, prep.stencils)
+            + sum(coefs_bits(qb, b) for b in range(1, len(prep.bands)))
+            for qb in found
+        ]
+        best = found[int(np.argmin(sizes))]
+    pure = with_basis(prep, best)
+    return assemble(pure, empty_plans(pure), None)
+
+
+def pure_basis_bytes(
+    prep: Prepared, fit: BasisFit | None, target_bytes: float, kg_hint: float
+) -> bytes | None:
+    """The trajectory basis alone at the size closest to `target_bytes` (secant search on the
+    field step, starting where the basis meets `kg_hint`)."""
+    if fit is None:
+        return None
+    step = basis_step(prep, fit, kg_hint)
+    if step is None:
+        return None
+
+    def coded(log_step: float) -> bytes:
+        pure = with_basis(prep, quantize_basis(fit, prep.gains, 2.0**log_step))
+        return assemble(pure, empty_plans(pure), None)
+
+    x0 = float(np.log2(step))
+    first = coded(x0)
+    return secant_to_size(coded, x0, first, first, target_bytes, flat_slope=-1.0)

@@ -1,0 +1,226 @@
+"""Rate searches for the plain wavelet stream: steps for a KG target, a byte size or a
+maximum error, from the allocation model's plans (codec/allocation.py) and exact measures.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from codec.allocation import (
+    BandPlan,
+    RateDistortionModel,
+    Representation,
+)
+from codec.assembly import Prepared, assemble, decoded_positions, plans_error, scaled
+from codec.band import BAND_HEADER, quantized_fields, reconstruct
+from codec.format import BandMode
+from codec.lifting import (
+    Decomposition,
+    unlift,
+)
+
+
+def largest_passing(ok: Callable[[float], bool], lo: float, hi: float, steps: int) -> float:
+    """Bisection for the largest x in [lo, hi] with ok(x), given ok(lo) and not ok(hi)."""
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def closer(a: bytes, b: bytes, target: float) -> bool:
+    return abs(len(a) - target) < abs(len(b) - target)
+
+
+def secant_to_size(
+    coded: Callable[[float], bytes],
+    x0: float,
+    first: bytes,
+    best: bytes,
+    target: float,
+    flat_slope: float,
+) -> bytes:
+    """Secant search on x (log2 of a step or step factor; `first` = coded(x0)) for the stream
+    closest in size to `target`, starting from `best`; stops within 1 %. A flat or wrong-way
+    slope (fixed overhead dominates) is replaced by `flat_slope`, and the moves are bounded."""
+    y0 = np.log(len(first))
+    x1 = x0 + (0.25 if len(first) > target else -0.25)
+    lo, hi = x0 - 40.0, x0 + 40.0
+    for _ in range(8):
+        data = coded(x1)
+        if closer(data, best, target):
+            best = data
+        if abs(len(data) - target) <= 0.01 * target:
+            break
+        y1 = np.log(len(data))
+        slope = (y1 - y0) / (x1 - x0) if x1 != x0 else -1.0
+        if not slope < -0.05:
+            slope = flat_slope
+        move = float(np.clip((np.log(target) - y1) / slope, -4.0, 4.0))
+        x0, y0, x1 = x1, y1, float(np.clip(x1 + move, lo, hi))
+    return best
+
+
+def weighted_sse(prep: Prepared, plans: list[BandPlan]) -> float:
+    """Quantization error energy weighted by synthesis gains (the model of the output SSE)."""
+    total = 0.0
+    for plan, band, gain in zip(plans, prep.bands, prep.gains, strict=True):
+        q, basis = quantized_fields(plan)
+        err = reconstruct(q, plan.steps, basis, band.shape[0]) - band
+        total += gain * float(np.einsum("ijk,ijk->", err, err))
+    return total
+
+
+def fit_kg(prep: Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]:
+    """Scale all steps so the exact KG error is just below `kg`.
+
+    A secant search on log(error) against log(step factor) using the gain-weighted model of
+    the error, then the exact error, shrinking when the model was optimistic.
+    """
+    norm = prep.extent
+    target = np.log((kg / 100.0 * norm) ** 2)
+
+    def log_sse(x: float) -> float:
+        try:
+            return float(np.log(max(weighted_sse(prep, scaled(plans, 2.0**x)), 1e-300)))
+        except ValueError:  # steps too fine for the index range
+            return -np.inf
+
+    def exact(factor: float) -> float:
+        try:
+            return plans_error(prep, scaled(plans, factor))
+        except ValueError:
+            return 0.0  # finer than the index range allows: the final encode will say so
+
+    x0, y0 = 0.0, log_sse(0.0)
+    if not np.isfinite(y0):
+        raise ValueError("quantization steps too fine for the coefficient range")
+    x1 = float(np.clip(0.5 * (target - y0) / np.log(2.0), -8.0, 8.0))  # error ~ step^2
+    for _ in range(8):
+        y1 = log_sse(x1)
+        if not np.isfinite(y1):
+            x1 = 0.5 * (x0 + x1)
+            continue
+        if abs(y1 - target) < 0.002:
+            break
+        slope = (y1 - y0) / (x1 - x0) if x1 != x0 else 2.0 * np.log(2.0)
+        if not slope > 0.1:
+            slope = 2.0 * np.log(2.0)
+        step = float(np.clip((target - y1) / slope, -8.0, 8.0))
+        x0, y0, x1 = x1, y1, x1 + step
+    factor = 2.0**x1
+    for _ in range(4):
+        err = exact(factor)
+        if err <= kg:
+            return scaled(plans, factor)
+        factor *= 0.999 * kg / err
+
+    # the model was far off (e.g. subbands that barely code): bisect on the exact error
+    def ok(x: float) -> bool:
+        return exact(2.0**x) <= kg
+
+    hi = float(np.log2(factor))
+    if not ok(hi - 30.0):
+        raise ValueError(f"KG target {kg} % is not reachable")
+    return scaled(plans, 2.0 ** largest_passing(ok, hi - 30.0, hi, 12))
+
+
+def fit_bytes(prep: Prepared, plans: list[BandPlan], target: float, best: bytes) -> bytes:
+    """Secant search on a common step factor for the real coded size."""
+
+    def coded(x: float) -> bytes:
+        return assemble(prep, scaled(plans, 2.0**x), None)
+
+    return secant_to_size(coded, 0.0, coded(0.0), best, target, flat_slope=-0.5)
+
+
+def encode_kg(
+    prep: Prepared, model: RateDistortionModel | None, target_sse: float, kg: float
+) -> bytes:
+    """The stream of `prep` whose KG error is just below `kg`."""
+    if model is None:
+        model = RateDistortionModel(prep.bands, prep.gains, prep.stencils)
+    plans, _, _ = model.solve(model.lambda_for_distortion(target_sse))
+    return assemble(prep, fit_kg(prep, plans, kg), None)
+
+
+def encode_bpvf(prep: Prepared, model: RateDistortionModel | None, target_bytes: float) -> bytes:
+    """The stream of `prep` whose size is closest to `target_bytes` (within 1-2 % if it can)."""
+    if model is None:
+        model = RateDistortionModel(prep.bands, prep.gains, prep.stencils)
+    fixed = 8 + 3 * 12 + len(prep.connectivity) + 28 + len(prep.bands) * (12 + BAND_HEADER.size)
+    calib = 1.0
+    best: bytes | None = None
+    for _ in range(4):
+        budget_bits = max((target_bytes - fixed) * 8.0 / calib, 1.0)
+        plans, model_bits, _ = model.solve(model.lambda_for_bits(budget_bits))
+        data = assemble(prep, plans, None)
+        best = data if best is None or closer(data, best, target_bytes) else best
+        if abs(len(data) - target_bytes) <= 0.01 * target_bytes:
+            break
+        calib = max((len(data) - fixed) * 8.0, 1.0) / max(model_bits, 1.0)
+    assert best is not None
+    if abs(len(best) - target_bytes) > 0.015 * target_bytes:
+        best = fit_bytes(prep, plans, target_bytes, best)
+    return best
+
+
+def max_error_plans(prep: Prepared, bound: float) -> list[BandPlan]:
+    """Steps whose worst-case synthesis error stays within `bound` per coordinate."""
+    l1 = synthesis_l1(prep)
+    counts = np.array([b.shape[0] for b in prep.bands], dtype=np.float64)
+    # output error <= sum_b l1_b * step_b / 2; rate ~ -sum_b n_b log(step_b): step_b ~ n_b / l1_b
+    shape = counts / l1
+    margin = 1.0 - 1e-6
+    eps32 = float(np.finfo(np.float32).eps)
+    float_slack: float = 4.0 * eps32 * float(np.abs(prep.positions).max())
+    budget: float = max(float(bound) - float_slack, 0.0) * margin
+    if budget <= 0:
+        raise ValueError(f"max error {bound} is below float32 precision of the positions")
+    factor = 2.0 * budget / float((l1 * shape).sum())
+    return [
+        BandPlan(Representation(BandMode.FRAMES, 0, band, None), np.full(3, s * factor))
+        for band, s in zip(prep.bands, shape, strict=True)
+    ]
+
+
+def plans_max_error(prep: Prepared, plans: list[BandPlan]) -> float:
+    """Largest per-coordinate error of the float32 positions decode() would return."""
+    out = decoded_positions(prep, plans).astype(np.float64)
+    return float(np.abs(out - prep.positions).max())
+
+
+def loosen_to_max_error(prep: Prepared, plans: list[BandPlan], bound: float) -> list[BandPlan]:
+    """Scale up the worst-case-safe steps while the measured error of the actual output stays
+    within `bound` (the decoder computes the same numbers), keeping a float32 margin."""
+    eps = 2.0 * float(np.finfo(np.float32).eps) * float(np.abs(prep.positions).max())
+    limit = bound - eps
+    if plans_max_error(prep, plans) > limit:
+        return plans
+
+    def ok(x: float) -> bool:  # x: log2 of the step factor
+        return plans_max_error(prep, scaled(plans, 2.0**x)) <= limit
+
+    if ok(6.0):
+        return scaled(plans, 2.0**6.0)
+    return scaled(plans, 2.0 ** largest_passing(ok, 0.0, 6.0, 10))
+
+
+def synthesis_l1(prep: Prepared) -> np.ndarray:
+    """Per subband, the largest l1 norm of a coefficient's synthesis response (impulses)."""
+    dec = prep.dec
+    shapes = [b.shape[0] for b in prep.bands]
+    out = np.zeros(len(shapes))
+    for b, n in enumerate(shapes):
+        idx = np.unique(np.concatenate([np.arange(min(n, 40)), np.arange(max(0, n - 40), n)]))
+        idx = np.unique(np.concatenate([idx, np.linspace(0, n - 1, min(n, 16)).astype(int)]))
+        subbands = [np.zeros((m, len(idx))) for m in shapes]
+        subbands[b][idx, np.arange(len(idx))] = 1.0
+        imp = Decomposition(subbands[0], subbands[1:], dec.frames, dec.scheme, dec.levels)
+        out[b] = float(np.abs(unlift(imp)).sum(axis=0).max())
+    return out
