@@ -57,7 +57,8 @@ def basis_step(prep: Prepared, fit: BasisFit, goal: float) -> float | None:
     error model, then the exact error, shrinking while the model was optimistic."""
     norm = prep.extent
     target = (goal / 100.0 * norm) ** 2
-    top = np.log2(float(fit.scales[0]))
+    # the largest component's scale (without components: the mean shape's, ~ the extent)
+    top = np.log2(float(fit.scales[0]) if len(fit.scales) else max(norm, 1e-300))
     lo, hi = top - 20.0, top + 2.0
 
     def model(log_step: float) -> float:

@@ -141,6 +141,18 @@ def test_effort_levels(name, monkeypatch):
         encode(anim, kg=0.5, effort="ultra")
 
 
+@pytest.mark.parametrize("target", [45.0, 100.0, 1e4])
+def test_coarse_kg_targets_give_a_valid_stream(target):
+    """Targets above ~40 % leave no basis component: the stream codes the mean shape and the
+    translation alone (this used to fail with an IndexError), at an error within the target."""
+    anim = tube(16)
+    data = encode(anim, kg=target, effort="slow")
+    out = decode(data)
+    _check_same_structure(anim, out)
+    assert kg_error(anim.positions, out.positions) <= target
+    assert len(data) <= len(_encode_cached("tube16", anim, kg=1.0))
+
+
 def test_cli_knows_the_encoder_efforts():
     import codec.cli
     import codec.coder
