@@ -18,10 +18,19 @@ ANONYMOUS = "anonymous"
 
 @dataclass(frozen=True)
 class Principal:
-    """Who is calling: `owner` is a key id, or "anonymous" on an open server."""
+    """Who is calling: `owner` is a key id, or "anonymous" (no key, or an open server).
+
+    `admin`: may list, read and delete every tenant's animations (an admin key id, or the open
+    server, where every caller is the same anonymous tenant anyway).
+    """
 
     owner: str
     authenticated: bool
+    admin: bool = False
+
+    def owns(self, owner: str) -> bool:
+        """True when this caller may manage (list, read, delete) what `owner` uploaded."""
+        return self.authenticated and (self.admin or owner == self.owner)
 
 
 class KeyRing:
@@ -30,6 +39,7 @@ class KeyRing:
     def __init__(self, settings: Settings) -> None:
         self._keys = [k.get_secret_value().encode() for k in settings.api_keys]
         self._ids = {key: key_id(key.decode()) for key in self._keys}
+        self.admin_ids = frozenset(settings.admin_key_ids)
 
     @property
     def open(self) -> bool:

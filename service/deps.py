@@ -61,11 +61,11 @@ BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 def principal_of(services: Services, cred: HTTPAuthorizationCredentials | None) -> Principal:
     """The caller if it presented a valid API key; anonymous otherwise (or on an open server)."""
     if services.keys.open:
-        return Principal(ANONYMOUS, authenticated=True)
+        return Principal(ANONYMOUS, authenticated=True, admin=True)
     owner = services.keys.match(cred.credentials if cred else None)
     if owner is None:
         return Principal(ANONYMOUS, authenticated=False)
-    return Principal(owner, authenticated=True)
+    return Principal(owner, authenticated=True, admin=owner in services.keys.admin_ids)
 
 
 async def get_principal(services: ServicesDep, cred: BearerDep) -> Principal:
@@ -108,23 +108,39 @@ async def lookup_animation(services: Services, anim_id: str) -> AnimationRecord 
     return rec
 
 
+def _not_found(anim_id: str) -> ProblemError:
+    return ProblemError(404, f"no animation {anim_id!r}")
+
+
 async def _readable(
     request: Request, id: str, cred: HTTPAuthorizationCredentials | None, token: str | None
 ) -> AnimationRecord:
+    """The record if the caller may read it. Tenancy: a key reads what it uploaded (an admin
+    key everything); a read token its one animation; anyone a public one. No answer tells
+    whether an animation the caller may not read exists: with a key, another tenant's and an
+    unknown id are both 404; without credentials both 401; with a bad token both 403."""
     services = services_of(request)
     rec = await lookup_animation(services, id)
-    if rec is None:
-        raise ProblemError(404, f"no animation {id!r}")
-    if rec.public or principal_of(services, cred).authenticated:
+    if rec is not None and rec.public:
         return rec
+    principal = principal_of(services, cred)
+    if principal.authenticated:
+        if rec is not None and (
+            principal.owns(rec.owner) or (token and services.tokens.check(id, token))
+        ):
+            return rec
+        raise _not_found(id)
     presented = token or (cred.credentials if cred else None)
-    if presented and services.tokens.check(id, presented):
-        return rec
     if presented:
-        raise ProblemError(403, "the API key or read token is invalid or has expired")
+        if not services.tokens.check(id, presented):
+            raise ProblemError(403, "the API key or read token is invalid or has expired")
+        if rec is None:  # deleted since the token was issued
+            raise _not_found(id)
+        return rec
     raise ProblemError(
         401,
-        f"animation {id} is private: send an API key or its read token (?token=)",
+        f"animation {id!r} is private or does not exist: send an API key or its read token "
+        "(?token=)",
         headers={"WWW-Authenticate": "Bearer"},
     )
 
@@ -140,10 +156,12 @@ async def readable_animation(
     cred: BearerDep,
     token: TokenQuery = None,
 ) -> AnimationRecord:
-    """The animation `id` if the caller may read it (404 if unknown, 401/403 if private).
+    """The animation `id` if the caller may read it.
 
-    Readable when public, with an API key, or with a valid read token (query `token` or
-    `Authorization: Bearer <token>`).
+    Readable when public, with the API key that uploaded it (or an admin key), or with a
+    valid read token (query `token`, or `Authorization: Bearer <token>` without a key).
+    Refusals do not reveal existence: another tenant's key gets 404 like an unknown id, no
+    credentials 401, an invalid or expired token 403.
     """
     return await _readable(request, id, cred, token)
 

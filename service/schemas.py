@@ -58,7 +58,7 @@ class AnimationStatus(BaseModel):
 class AnimationList(BaseModel):
     data: list[AnimationStatus]
     count: int
-    """Total number of animations."""
+    """Total number of the caller's animations (every tenant's for an admin key)."""
     offset: int
     limit: int
 

@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import hashlib
 import os
+import tempfile
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BaseModel, Field, SecretStr, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    Field,
+    SecretStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1", "ip6-localhost"})
@@ -32,6 +40,40 @@ class KeyLimits(BaseModel):
     max_upload_bytes: int | None = Field(default=None, ge=1)
 
 
+_SECRET_FIELDS = frozenset({"api_keys", "token_secret"})
+
+
+def describe_errors(exc: ValidationError) -> list[str]:
+    """One line per invalid setting: `MESHWAVE_<FIELD>=<value>: <reason>` (secrets not shown)."""
+    lines = []
+    for err in exc.errors():
+        loc = [str(part) for part in err.get("loc", ())]
+        field = loc[0] if loc else ""
+        name = f"MESHWAVE_{field.upper()}" if field else "settings"
+        if field and field not in _SECRET_FIELDS and "input" in err:
+            value = err["input"]
+            name += f"={value}" if isinstance(value, str | int | float | Path) else ""
+        reason = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        lines.append(f"{name}: {reason}")
+    return lines
+
+
+def check_data_dir(path: Path) -> None:
+    """Create `path` (and its parents) if needed and check that files can be written in it;
+    raises ValueError saying why not (used at start-up, before the server binds)."""
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot create the directory {path}: {exc.strerror or exc}") from None
+    try:
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise ValueError(f"cannot write in {path}: {exc.strerror or exc}") from None
+
+
 def _split_csv(value: Any) -> Any:
     if isinstance(value, str):
         return [part.strip() for part in value.split(",") if part.strip()]
@@ -54,6 +96,9 @@ class Settings(BaseSettings):
     """JSON object: key id (see `key_id`, first 16 hex of sha256 of the key) -> limits."""
     key_max_concurrent_jobs: int = Field(default=4, ge=1)
     """Default number of queued + running jobs one key (or the open server) may have."""
+    admin_key_ids: Annotated[list[str], NoDecode] = []
+    """Comma-separated key ids (as in `key_limits`) that list, read and delete every tenant's
+    animations; every other key sees only its own (and public ones, and read tokens)."""
 
     workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=256)
     """Encoder worker processes."""
@@ -80,7 +125,7 @@ class Settings(BaseSettings):
 
     log_level: str = "info"
 
-    @field_validator("api_keys", "cors_origins", mode="before")
+    @field_validator("api_keys", "cors_origins", "admin_key_ids", mode="before")
     @classmethod
     def _csv(cls, value: Any) -> Any:
         return _split_csv(value)
@@ -99,6 +144,9 @@ class Settings(BaseSettings):
         unknown = sorted(set(self.key_limits) - known)
         if unknown:
             raise ValueError(f"key_limits names unknown key ids: {', '.join(unknown)}")
+        unknown = sorted(set(self.admin_key_ids) - known)
+        if unknown:
+            raise ValueError(f"admin_key_ids names unknown key ids: {', '.join(unknown)}")
         return self
 
     @property

@@ -269,8 +269,8 @@ def test_private_needs_key_or_token(
                     headers={"Authorization": f"Bearer {token}"}).status_code == 200  # fmt: skip
     bad = token[:-2] + ("AA" if not token.endswith("AA") else "BB")
     _problem(anon.get(f"/v1/animations/{aid}/manifest", params={"token": bad}), 403)
-    with srv.client(key=OTHER_KEY) as other:
-        assert other.get(f"/v1/animations/{aid}/manifest").status_code == 200
+    with srv.client(key=OTHER_KEY) as other:  # another tenant: as if it did not exist
+        _problem(other.get(f"/v1/animations/{aid}/manifest"), 404, "no animation")
     assert token not in srv.log()  # tokens are redacted from the access log
 
 

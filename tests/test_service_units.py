@@ -41,6 +41,11 @@ def test_settings_rejected(monkeypatch: pytest.MonkeyPatch) -> None:
         Settings(workers=0)
     with pytest.raises(ValidationError, match="unknown key ids"):
         Settings(api_keys="alpha-key-1", key_limits={"0000": {"max_concurrent_jobs": 1}})  # type: ignore[arg-type,dict-item]
+    with pytest.raises(ValidationError, match="admin_key_ids names unknown key ids: 0000"):
+        Settings(api_keys="alpha-key-1", admin_key_ids="0000")  # type: ignore[arg-type]
+    admin = Settings(api_keys="alpha-key-1,beta-key-22",  # type: ignore[arg-type]
+                     admin_key_ids=f" {key_id('beta-key-22')} ,")  # type: ignore[arg-type]
+    assert admin.admin_key_ids == [key_id("beta-key-22")]
 
 
 def test_per_key_limits() -> None:
@@ -118,6 +123,11 @@ def test_sqlite_store_job_lifecycle(tmp_path: Path) -> None:
     assert not store.fail("a0", "late")  # done stays done
     items, total = store.page(0, 2)
     assert total == 3 and [r.id for r in items] == ["a2", "a1"]
+    store.create(_rec(7, owner="other"))
+    assert [r.id for r in store.page(0, 10, "other")[0]] == ["a7"]
+    assert store.page(0, 10, "other")[1] == 1 and store.page(0, 10, "k")[1] == 3
+    assert store.page(0, 10, "nobody") == ([], 0)
+    assert store.page(0, 10)[1] == 4
     assert store.delete("a2") and not store.delete("a2")
     store.close()
 

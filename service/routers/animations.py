@@ -129,8 +129,9 @@ def list_animations(
     offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
 ) -> AnimationList:
-    """Every animation, newest first, a page at a time."""
-    recs, total = services.store.page(offset, limit)
+    """The caller's animations (an admin key's: everyone's), newest first, a page at a time."""
+    owner = None if principal.admin else principal.owner
+    recs, total = services.store.page(offset, limit, owner)
     return AnimationList(data=[to_status(r) for r in recs], count=total, offset=offset, limit=limit)
 
 
@@ -151,8 +152,12 @@ async def read_animation(rec: ReadableDep, request: Request) -> Response:
     responses=problems.responses(401, 404),
 )
 def delete_animation(id: AnimationId, services: ServicesDep, principal: KeyDep) -> Response:
-    """Delete an animation (stopping its job if running) and all its blobs."""
-    if services.store.get(id) is None:
+    """Delete one of the caller's animations (stopping its job if running) and all its blobs.
+
+    Another tenant's animation answers 404, like an unknown id (an admin key may delete any).
+    """
+    rec = services.store.get(id)
+    if rec is None or not principal.owns(rec.owner):
         raise ProblemError(404, f"no animation {id!r}")
     services.runner.cancel(id)
     services.store.delete(id)

@@ -48,8 +48,11 @@ class MetadataStore(Protocol):
 
     def get(self, anim_id: str) -> AnimationRecord | None: ...
 
-    def page(self, offset: int, limit: int) -> tuple[list[AnimationRecord], int]:
-        """A page in creation order (newest first), and the total count."""
+    def page(
+        self, offset: int, limit: int, owner: str | None = None
+    ) -> tuple[list[AnimationRecord], int]:
+        """A page in creation order (newest first), and the total count; only `owner`'s
+        records when given."""
         ...
 
     def delete(self, anim_id: str) -> bool: ...
@@ -104,6 +107,7 @@ CREATE TABLE IF NOT EXISTS animations (
 );
 CREATE INDEX IF NOT EXISTS animations_status ON animations (status, created_at);
 CREATE INDEX IF NOT EXISTS animations_created ON animations (created_at);
+CREATE INDEX IF NOT EXISTS animations_owner ON animations (owner, created_at);
 """
 
 _COLUMNS = (
@@ -223,12 +227,16 @@ class SQLiteMetadataStore:
             ).fetchall()  # fetchall: the statement is finished, no read snapshot stays open
         return _row(rows[0]) if rows else None
 
-    def page(self, offset: int, limit: int) -> tuple[list[AnimationRecord], int]:
+    def page(
+        self, offset: int, limit: int, owner: str | None = None
+    ) -> tuple[list[AnimationRecord], int]:
+        where, args = ("WHERE owner = ?", (owner,)) if owner is not None else ("", ())
         with self._read() as c:
-            total = c.execute("SELECT COUNT(*) FROM animations").fetchone()[0]
+            total = c.execute(f"SELECT COUNT(*) FROM animations {where}", args).fetchone()[0]
             rows = c.execute(
-                f"SELECT {_COLUMNS} FROM animations ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-                (limit, offset),
+                f"SELECT {_COLUMNS} FROM animations {where} "
+                "ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                (*args, limit, offset),
             ).fetchall()
         return [_row(r) for r in rows], int(total)
 
