@@ -16,8 +16,9 @@ from service import problems
 from service.auth import KeyRing, TokenSigner, load_secret
 from service.cache import StreamCache
 from service.deps import Services
+from service.refusals import DrainRefusedBodies
 from service.jobs.runner import LocalProcessRunner, upload_prefix
-from service.routers import animations, health, streams
+from service.routers import animations, health, pages, streams
 from service.settings import Settings
 from service.storage.blobs import LocalBlobStore
 from service.storage.meta import SQLiteMetadataStore
@@ -118,6 +119,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.services = None
     problems.install(app)
+    app.add_middleware(DrainRefusedBodies)  # refusals readable before the body is read
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -129,6 +131,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(animations.router)
     app.include_router(streams.router)
+    pages.mount_web(app)  # index, player, /web/ assets (not in the OpenAPI document)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:

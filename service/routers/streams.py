@@ -15,6 +15,7 @@ from collections.abc import AsyncIterator
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
+from urllib.parse import quote
 
 from fastapi import APIRouter, Header, Query, Request
 from fastapi import Path as PathParam
@@ -104,7 +105,7 @@ async def _blob_response(
     )
 
 
-def _manifest(rec: AnimationRecord) -> Manifest:
+def _manifest(rec: AnimationRecord, query: str = "") -> Manifest:
     r = rec.result
     assert r is not None
     base = f"/v1/animations/{rec.id}"
@@ -122,17 +123,21 @@ def _manifest(rec: AnimationRecord) -> Manifest:
                 offset=lv["offset"],
                 length=lv["length"],
                 frames=lv["frames"],
-                url=f"{base}/levels/{lv['index']}",
+                url=f"{base}/levels/{lv['index']}{query}",
             )
             for lv in _levels(rec)
         ],
-        bitstream_url=f"{base}/bitstream",
+        bitstream_url=f"{base}/bitstream{query}",
     )
 
 
 @router.get("/manifest", response_model=Manifest, responses=problems.responses(401, 403, 404, 409))
 async def read_manifest(rec: DoneDep, request: Request) -> Response:
     """Byte ranges of the levels in stream order and the frames each prefix decodes to."""
+    token = request.query_params.get("token")
+    if token and not rec.public:  # the URLs carry the read token (a browser player has no key)
+        body = json_body(_manifest(rec, "?token=" + quote(token, safe="")))
+        return Response(body, media_type="application/json")
     # (`services_of(request)` rather than `ServicesDep` on the hot routes: one dependency
     # less for FastAPI to solve per request)
     body = services_of(request).cache.derived(rec, "manifest", lambda: json_body(_manifest(rec)))

@@ -1,0 +1,94 @@
+// The player page: /v1/animations/{id}/player[?token=...&synthesis=auto|cpu|gpu&fetch=stream|levels]
+// Exposes `window.meshwave` for scripts and tests: {player, animation, stats(), positions(),
+// positionsBase64(), ready}.
+
+import { MeshwavePlayer } from '../src/player/MeshwavePlayer.js';
+
+const $ = (id) => document.getElementById(id);
+const params = new URLSearchParams(location.search);
+const m = location.pathname.match(/\/v1\/animations\/([^/]+)\/player\/?$/);
+const id = m ? decodeURIComponent(m[1]) : params.get('id');
+const token = params.get('token');
+
+function fmtBytes(n) {
+  if (!n) return '0 B';
+  if (n < 1024) return `${n} B`;
+  if (n < 1 << 20) return `${(n / 1024).toFixed(1)} KiB`;
+  return `${(n / (1 << 20)).toFixed(2)} MiB`;
+}
+const ms = (x) => (x === null || x === undefined ? '–' : `${x.toFixed(0)} ms`);
+
+function fail(err) {
+  const box = $('error');
+  box.textContent = String(err && err.message ? err.message : err);
+  box.style.display = 'flex';
+  window.meshwave.error = box.textContent;
+}
+
+const state = { seeking: false };
+window.meshwave = { id, error: null, firstDraw: null };
+
+function hud(player) {
+  const anim = player.animation;
+  if (!anim) return;
+  const s = anim.stats;
+  const N = s.totalLevels;
+  $('level').textContent = s.level < 0 ? '–' : `${s.level} / ${N}${s.level === N ? ' (full)' : ''}`;
+  $('level').dataset.level = String(s.level);
+  $('level').dataset.total = String(N);
+  $('fps').textContent = s.level < 0 ? '–'
+    : `${s.levelFps.toFixed(2)} fps${s.level < N ? ` (shown at ${s.fps} fps)` : ''}`;
+  $('bytes').textContent = `${fmtBytes(s.bytesLoaded)} / ${fmtBytes(s.bytesTotal)}`;
+  $('decode').textContent = `${s.decodeMs.toFixed(1)} ms`;
+  $('first').textContent = ms(s.firstDrawMs);
+  $('complete').textContent = ms(s.completeMs);
+  const c = anim.controller;
+  $('frame').textContent = `${c.frame + 1} / ${c.frames}${c.available < c.frames ? ` (${c.available} here)` : ''}`;
+  const iv = player.meanFrameInterval();
+  $('draw').textContent = `${iv ? (1000 / iv).toFixed(0) : '–'} fps, ${player.renderMs.toFixed(1)} ms`;
+  $('path').textContent = `synthesis: ${anim.path}`;
+  const seek = $('seek');
+  seek.max = String(c.frames - 1);
+  if (!state.seeking) seek.value = String(c.frame);
+  $('play').textContent = c.playing ? 'Pause' : 'Play';
+}
+
+async function main() {
+  if (!id) throw new Error('no animation id in the page address');
+  $('title').textContent = id;
+  const canvas = $('canvas');
+  const player = new MeshwavePlayer(canvas, {
+    token,
+    synthesis: params.get('synthesis') || 'auto',
+    fetchMode: params.get('fetch') || 'stream',
+    onUpdate: hud,
+  });
+  const base = `/v1/animations/${encodeURIComponent(id)}`;
+  const opened = performance.now();
+  const anim = await player.open(base);
+  Object.assign(window.meshwave, {
+    player,
+    animation: anim,
+    firstDraw: performance.now() - opened,
+    ready: anim.ready,
+    stats: () => ({ ...anim.stats, frames: anim.controller.frames, available: anim.controller.available,
+      frame: anim.controller.frame, drawn: player.frames, meanFrameMs: player.meanFrameInterval(),
+      renderMs: player.renderMs, pathTimes: { ...player.pathTimes }, path: anim.path }),
+    positions: () => anim.positions(),
+    positionsBase64: () => {
+      const b = new Uint8Array(anim.positions().buffer);
+      let s = '';
+      for (let i = 0; i < b.length; i += 0x8000) s += String.fromCharCode.apply(null, b.subarray(i, i + 0x8000));
+      return btoa(s);
+    },
+  });
+  anim.ready.catch(fail);
+  const c = anim.controller;
+  $('play').onclick = () => (c.playing ? c.pause() : c.play());
+  $('seek').oninput = (e) => { state.seeking = true; c.seek(Number(e.target.value)); };
+  $('seek').onchange = () => { state.seeking = false; };
+  $('loop').onchange = (e) => c.setLoop(e.target.checked);
+  $('speed').onchange = (e) => c.setSpeed(Number(e.target.value));
+}
+
+main().catch(fail);
