@@ -19,6 +19,7 @@ from codec.animation import Animation
 from codec.assembly import Prepared, Progress, assemble, plans_error, prepare, stream_kg
 from codec.band import BAND_HEADER, BAND_PREDICTOR_MASK, band_rows
 from codec.basis_policy import BASIS_K_FACTORS, fit_of, pure_basis, pure_basis_bytes
+from codec.blas import single_threaded_blas
 from codec.decoder import decode, mesh_of
 from codec.errors import InputError
 from codec.rate import encode_bpvf, encode_kg, fit_kg, loosen_to_max_error, max_error_plans
@@ -87,7 +88,25 @@ def encode(
     plain stream more often. Measured on the six real sequences at KG 0.1 / 0.3 %: "medium"
     is 0-0.6 % smaller than "fast" (one sequence of six) for 1.7-2.8x the time, "slow" within
     0.1 % of "medium" for 1.4-2.3x more.
+
+    The bytes depend only on the input and the arguments: BLAS runs on one thread meanwhile
+    (codec/blas.py), whatever the process's thread settings.
     """
+    with single_threaded_blas():
+        return _encode(anim, bpvf, kg, max_error, scheme, levels, spatial, effort, progress)
+
+
+def _encode(
+    anim: Animation,
+    bpvf: float | None,
+    kg: float | None,
+    max_error: float | None,
+    scheme: str,
+    levels: int,
+    spatial: bool,
+    effort: str,
+    progress: Progress | None,
+) -> bytes:
     if effort not in EFFORTS:
         raise ValueError(f"effort must be one of {', '.join(EFFORTS)}, got {effort!r}")
     given = [x is not None for x in (bpvf, kg, max_error)]

@@ -466,6 +466,38 @@ def test_encoding_is_deterministic(poly_anim):
         assert encode(polygon_animation(), **kw) == _encode_cached("polygons", poly_anim, **kw)
 
 
+_ENCODE_SAMPLE = """
+import hashlib, sys
+from codec.coder import encode
+from codec.sample import sample_animation
+data = encode(sample_animation(), kg=0.1)
+sys.stdout.write(f"{len(data)} {hashlib.sha256(data).hexdigest()}")
+"""
+
+
+def test_stream_bytes_do_not_depend_on_blas_threads():
+    """The same input gave different bytes with one and two BLAS threads (service workers vs
+    the CLI): encode in fresh processes with each setting and compare (on this sample the
+    bytes differed before BLAS was held to one thread inside encode)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = []
+    for threads in ("1", "2"):
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads)
+        env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+        run = subprocess.run(
+            [sys.executable, "-c", _ENCODE_SAMPLE], cwd=root, env=env, capture_output=True,
+            text=True, timeout=300,
+        )
+        assert run.returncode == 0, run.stderr[-2000:]
+        out.append(run.stdout)
+    assert out[0] == out[1], f"1 thread: {out[0]}; 2 threads: {out[1]}"
+
+
 @pytest.mark.parametrize("target", [{"kg": 1.0}, {"bpvf": 8.0}, {"max_error": 1e-2}])
 def test_progress_reports_climb_to_one(tube_t2, target):
     seen: list[float] = []
