@@ -38,52 +38,160 @@ def _progress_bar(desc: str, quiet: bool) -> tuple[Callable[[float], None], Call
     return update, bar.close
 
 
-def _cmd_encode(args: argparse.Namespace) -> int:
-    from codec.coder import decode, encode
-    from codec.container import read_stream_info
+def _open_source(args: argparse.Namespace) -> Any:
+    """The input as a frame source: codec.io's incremental reader when it has one, else the
+    whole animation read into memory."""
+    try:
+        from codec.io.registry import open_frames  # type: ignore[attr-defined]
+    except ImportError:
+        open_frames = None
+    if open_frames is not None:
+        return open_frames(args.input, fps=args.fps, mesh=args.mesh)
     from codec.io import read_animation
-    from codec.metrics import bpvf, kg_error
+    from codec.segments import AnimationSource
 
-    anim = read_animation(args.input, fps=args.fps, mesh=args.mesh)
+    return AnimationSource(read_animation(args.input, fps=args.fps, mesh=args.mesh))
+
+
+def _parse_frames(text: str | None) -> tuple[int, int] | None:
+    """`A:B` (B exclusive; either side may be omitted) -> (A, B) with B = -1 for the end."""
+    if text is None:
+        return None
+    lo, sep, hi = text.partition(":")
+    try:
+        a = int(lo) if lo.strip() else 0
+        b = int(hi) if hi.strip() else -1
+    except ValueError:
+        raise ValueError(f"--frames {text!r}: expected A:B with integer frame numbers") from None
+    if not sep:
+        raise ValueError(f"--frames {text!r}: expected A:B (B exclusive), e.g. 0:100")
+    return a, b
+
+
+def _cmd_encode(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from codec.segments import default_jobs, encode_to, iter_decode
+
+    src = _open_source(args)
+    jobs = default_jobs() if args.jobs is None else args.jobs
     update, close = _progress_bar("encode", args.quiet)
     t0 = time.perf_counter()
+    out = Path(args.output)
+    tmp = out.with_name(out.name + ".part")
     try:
-        data = encode(
-            anim,
-            bpvf=args.bpvf,
-            kg=args.kg,
-            max_error=args.max_error,
-            scheme=args.scheme,
-            levels=args.levels,
-            spatial=not args.iid,
-            effort=args.effort,
-            progress=update,
-        )
+        with open(tmp, "wb") as f:
+            size = encode_to(
+                src,
+                f,
+                bpvf=args.bpvf,
+                kg=args.kg,
+                max_error=args.max_error,
+                scheme=args.scheme,
+                levels=args.levels,
+                spatial=not args.iid,
+                effort=args.effort,
+                segment_frames=args.segment_frames,
+                jobs=jobs,
+                progress=update,
+            )
+        tmp.replace(out)
     finally:
         close()
+        tmp.unlink(missing_ok=True)
     seconds = time.perf_counter() - t0
-    Path(args.output).write_bytes(data)
+    from codec.container import read_stream_info
+
+    data = out.read_bytes()
     info = read_stream_info(data)
-    decoded = decode(data)
-    kg = kg_error(anim.positions, decoded.positions)
-    rate = bpvf(len(data), anim.frames, anim.vertices)
+    # KG over the whole animation, segment by segment: sum of squared errors over the sum of
+    # per-frame-centred energies (the KG normalization is a sum over frames)
+    sse = energy = 0.0
+    for seg, dec in zip(info.segments, iter_decode(data, full_rate=True), strict=True):
+        ref = np.asarray(src.read(seg.first, seg.stop), dtype=np.float64)
+        d = ref - dec
+        sse += float(np.einsum("ijk,ijk->", d, d))
+        c = ref - ref.mean(axis=1, keepdims=True)
+        energy += float(np.einsum("ijk,ijk->", c, c))
+    kg = 100.0 * np.sqrt(sse / energy) if energy > 0 else float("inf")
+    t, v = info.header.frames, info.header.vertices
     print(
-        f"{args.output}: {len(data)} bytes, {rate:.3f} bpvf, KG {kg:.4f} %, "
-        f"{anim.frames} frames x {anim.vertices} vertices, scheme [{info.header.scheme}], "
+        f"{args.output}: {size} bytes, {8.0 * size / (t * v):.3f} bpvf, KG {kg:.4f} %, "
+        f"{t} frames x {v} vertices, {len(info.segments)} segment(s) of "
+        f"{info.header.segment_frames}, scheme [{info.header.scheme}], "
         f"{info.header.levels} levels, {seconds:.2f} s "
-        f"({anim.frames * anim.vertices / max(seconds, 1e-9) / 1e6:.2f} M vertex-frames/s)"
+        f"({t * v / max(seconds, 1e-9) / 1e6:.2f} M vertex-frames/s, {jobs} job(s))"
     )
     return 0
 
 
+def _write_streamed(
+    data: bytes, output: str, levels: int | None, full_rate: bool, frames: tuple[int, int] | None
+) -> tuple[int, float, int] | None:
+    """Decode segment by segment straight into an OBJ folder or a .pc2 file (memory bounded by
+    one segment); None for the other formats (they are written whole)."""
+    import numpy as np
+
+    from codec.io.registry import output_format
+    from codec.segments import decode_segment, plan_decode
+
+    fmt = output_format(output)
+    if fmt not in ("obj-folder", "pc2"):
+        return None
+    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames)
+    v = plan.info.header.vertices
+    n = plan.frames
+    parts = (
+        decode_segment(data, plan.info, seg, levels=plan.level, full_rate=full_rate)
+        for seg in plan.segments
+    )
+    if fmt == "pc2":
+        from codec.io.pc2 import HEADER, MAGIC
+
+        with open(output, "wb") as f:
+            f.write(HEADER.pack(MAGIC, 1, v, 0.0, 1.0, n))
+            for anim, keep in zip(parts, plan.keep, strict=True):
+                f.write(np.ascontiguousarray(anim.positions[keep], dtype="<f4").tobytes())
+        return n, plan.fps, v
+    from codec.errors import InputError
+    from codec.io.obj import format_faces, format_vertices
+    from codec.io.obj_sequence import frame_names
+
+    d = Path(output)
+    d.mkdir(parents=True, exist_ok=True)
+    names = frame_names(n)
+    ours = set(names)
+    others = sorted(p.name for p in d.glob("*.obj") if p.name not in ours)
+    if others:
+        raise InputError(f"{d}: folder already holds other .obj files ({others[0]}, ...)")
+    i = 0
+    tail = b""
+    for anim, keep in zip(parts, plan.keep, strict=True):
+        if not tail:
+            tail = format_faces(anim.faces)
+        for frame in anim.positions[keep]:
+            (d / names[i]).write_bytes(format_vertices(frame) + tail)
+            i += 1
+    return n, plan.fps, v
+
+
 def _cmd_decode(args: argparse.Namespace) -> int:
-    from codec.coder import decode
+    from codec.container import read_stream_info
     from codec.io import write_animation
+    from codec.segments import decode
 
     data = Path(args.input).read_bytes()
-    anim = decode(data, levels=args.levels, full_rate=args.full_rate)
-    write_animation(anim, args.output)
-    print(f"{args.output}: {anim.frames} frames at {anim.fps:g} fps, {anim.vertices} vertices")
+    frames = _parse_frames(args.frames)
+    if frames is not None and frames[1] < 0:
+        frames = (frames[0], read_stream_info(data).header.frames)
+    done = _write_streamed(data, args.output, args.levels, args.full_rate, frames)
+    if done is None:
+        anim = decode(data, levels=args.levels, full_rate=args.full_rate, frames=frames)
+        write_animation(anim, args.output)
+        done = (anim.frames, anim.fps, anim.vertices)
+    n, fps, v = done
+    where = "" if frames is None else f" (original frames {frames[0]}:{frames[1]})"
+    print(f"{args.output}: {n} frames at {fps:g} fps, {v} vertices{where}")
     return 0
 
 
@@ -101,6 +209,16 @@ def _cmd_info(args: argparse.Namespace) -> int:
         f"meshwave stream v{h['version']}: {h['frames']} frames, {h['vertices']} vertices, "
         f"{h['faces']} faces, {h['fps']:g} fps, scheme [{h['scheme']}], {h['levels']} levels"
     )
+    segs = h["segments"]
+    if h["version"] != "1.0":
+        print(f"{len(segs)} segment(s) of nominal length {h['segment_frames']} frames")
+        for sg in segs:
+            print(
+                f"  segment {sg['index']}: frames {sg['first_frame']}:"
+                f"{sg['first_frame'] + sg['frames']} ({sg['start_time']:.3f}-"
+                f"{sg['end_time']:.3f} s), {sg['details']} details"
+                + (", trajectory basis" if sg["basis"] else "")
+            )
     print(f"{'chunk':<14}{'level':>6}{'offset':>10}{'length':>10}{'frames':>8}")
     for c in h["chunks"]:
         print(f"{c['type']:<14}{c['level']:>6}{c['offset']:>10}{c['length']:>10}{c['frames']:>8}")
@@ -171,6 +289,16 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
         help="encoder search (with --kg): fast (default) | medium (+ plain wavelet stream, "
         "0-0.6 %% smaller, ~2x slower) | slow",
     )
+    p.add_argument(
+        "--segment-frames",
+        type=int,
+        metavar="S",
+        help="frames per segment (a multiple of 2^levels; default 256: one segment up to 256 "
+        "frames)",
+    )
+    p.add_argument(
+        "--jobs", type=int, metavar="N", help="encode segments in N processes (default: cores)"
+    )
     p.add_argument("--fps", type=float, help="frame rate (or sampling rate for glTF)")
     p.add_argument("--mesh", help="connectivity file for .pc2/.mdd input")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -181,6 +309,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     p.add_argument("output", help="folder of OBJ frames, .zip, .npz, .glb, .pc2, .mdd")
     p.add_argument("--levels", type=int, help="detail levels to apply (0 = LF only)")
     p.add_argument("--full-rate", action="store_true", help="synthesize all frames")
+    p.add_argument(
+        "--frames",
+        metavar="A:B",
+        help="only original frames A..B-1 (decodes only the segments they need)",
+    )
     p.set_defaults(func=_cmd_decode)
 
     p = sub.add_parser("info", help="show the header and chunk table")

@@ -6,14 +6,16 @@ Layout (little-endian, see docs/format.md):
     chunk         type u8 | level u8 | reserved u16 (0) | length u32 | payload | crc32 u32
 
 The CRC32 (zlib polynomial) covers the chunk's 8 header bytes and its payload. Chunks come in
-stream order: HEADER, CONNECTIVITY, LF (level 0), then DETAIL levels 1..N (coarse to fine).
+stream order. v1.0: HEADER, CONNECTIVITY, LF (level 0), then DETAIL levels 1..N (coarse to
+fine). v1.1 (segments): HEADER (32 bytes, with the nominal segment length S), CONNECTIVITY,
+then per segment s = 0, 1, ...: SEGMENT s, LF, DETAIL 1..N. `read_stream_info` reads both.
 """
 
 from __future__ import annotations
 
 import struct
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from codec.errors import FormatError
@@ -21,6 +23,7 @@ from codec.format import (
     HEADER_FLAG_BASIS,
     MAGIC,
     SCHEME_NAMES,
+    SEGMENT_FLAG_BASIS,
     VERSION_MAJOR,
     VERSION_MINOR,
     ChunkType,
@@ -33,7 +36,13 @@ FILE_HEADER = struct.Struct("<4sBBH")
 CHUNK_HEADER = struct.Struct("<BBHI")
 CRC = struct.Struct("<I")
 STREAM_HEADER = struct.Struct("<IIIIdBBBB")
-"""frames, vertices, faces, corners, fps, scheme, levels, spatial mode, flags."""
+"""frames, vertices, faces, corners, fps, scheme, levels, spatial mode, flags (v1.0, 28 bytes)."""
+
+STREAM_HEADER_V11 = struct.Struct("<IIIIdBBBBI")
+"""v1.1 (32 bytes): the v1.0 fields, then u32 S, the nominal segment length in frames."""
+
+SEGMENT_PAYLOAD = struct.Struct("<IIIB3s")
+"""v1.1 SEGMENT chunk: index, first frame, frame count, flags, 3 reserved bytes (16 bytes)."""
 
 MAX_FRAMES = 1 << 24
 MAX_VERTICES = 1 << 26
@@ -59,11 +68,18 @@ class StreamHeader:
     levels: int
     spatial: SpatialMode
     basis: bool = False
-    version: str = f"{VERSION_MAJOR}.{VERSION_MINOR}"
+    version: str = "1.0"
+    segment_frames: int | None = None
+    """v1.1: the nominal segment length S in frames (docs/format.md 3); None for v1.0."""
 
     @property
     def scheme(self) -> str:
         return SCHEME_NAMES[self.scheme_id]
+
+    @property
+    def segmented(self) -> bool:
+        """True for a v1.1 (segmented) header."""
+        return self.segment_frames is not None
 
     def frames_after(self, detail_levels: int) -> int:
         """Frames decoded from the LF plus the `detail_levels` coarsest detail levels."""
@@ -92,19 +108,82 @@ class LevelInfo:
 
 
 @dataclass(frozen=True)
+class UnitInfo:
+    """A streaming unit (docs/format.md 8): level 0 = the segment's SEGMENT and LF chunks
+    (v1.0: the LF chunk alone), level k = its DETAIL k chunk; `frames`: what the segment
+    decodes to with the LF and details 1..level, at fps / 2^(N - level)."""
+
+    segment: int
+    level: int
+    offset: int
+    length: int
+    frames: int
+
+
+@dataclass(frozen=True)
+class SegmentInfo:
+    """One segment: original frames [first, first + frames), its chunks (SEGMENT (v1.1), LF,
+    DETAIL 1..details) and streaming units."""
+
+    index: int
+    first: int
+    frames: int
+    basis: bool
+    chunks: list[Chunk]
+    units: list[UnitInfo]
+
+    @property
+    def details(self) -> int:
+        """Detail levels present (-1 when the LF chunk is missing)."""
+        return len(self.units) - 1
+
+    @property
+    def stop(self) -> int:
+        return self.first + self.frames
+
+
+@dataclass(frozen=True)
 class StreamInfo:
-    """Header and chunk table of a stream (or of a prefix ending on a chunk boundary)."""
+    """Header and chunk table of a stream (or of a prefix ending on a chunk boundary).
+
+    `levels` are the v1.0 streaming levels; for a v1.1 stream they are those of segment 0
+    (for one segment: the same meaning as v1.0, level 0 = bytes [0, end of LF)). `segments`
+    lists every segment present with its units (a v1.0 stream is one segment); `head` is the
+    byte length of file header + HEADER + CONNECTIVITY (what every segment needs)."""
 
     header: StreamHeader
     chunks: list[Chunk]
     levels: list[LevelInfo]
     size: int
+    segments: list[SegmentInfo] = field(default_factory=list)
+    head: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         h = self.header
-        frames_of = {0: h.frames_after(0)}
-        for k in range(1, h.levels + 1):
-            frames_of[k] = h.frames_after(k)
+        frames_of: dict[tuple[int, int], int] = {}
+        seg_of: dict[int, int] = {}
+        for sg in self.segments:
+            for c in sg.chunks:
+                seg_of[c.offset] = sg.index
+            for u in sg.units:
+                frames_of[(sg.index, u.level)] = u.frames
+        chunks = []
+        for c in self.chunks:
+            doc: dict[str, Any] = {
+                "type": c.type.name,
+                "level": c.level,
+                "offset": c.offset,
+                "length": c.length,
+                "frames": 0,
+            }
+            if c.offset in seg_of:
+                s = seg_of[c.offset]
+                if c.type in (ChunkType.LF, ChunkType.DETAIL):
+                    doc["frames"] = frames_of.get((s, c.level), 0)
+                if h.segmented:
+                    doc["segment"] = s
+            chunks.append(doc)
+        fine = 1 << h.levels
         return {
             "version": h.version,
             "frames": h.frames,
@@ -115,25 +194,43 @@ class StreamInfo:
             "scheme": h.scheme,
             "levels": h.levels,
             "spatial": h.spatial.name.lower(),
-            "basis": h.basis,
+            "basis": h.basis if not h.segmented else any(s.basis for s in self.segments),
             "bytes": self.size,
-            "chunks": [
-                {
-                    "type": c.type.name,
-                    "level": c.level,
-                    "offset": c.offset,
-                    "length": c.length,
-                    "frames": frames_of[c.level] if c.type >= ChunkType.LF else 0,
-                }
-                for c in self.chunks
-            ],
+            "segment_frames": h.segment_frames if h.segmented else h.frames,
+            "head": {"offset": 0, "length": self.head},
+            "chunks": chunks,
             "streaming_levels": [asdict(lv) for lv in self.levels],
+            "segments": [
+                {
+                    "index": sg.index,
+                    "first_frame": sg.first,
+                    "frames": sg.frames,
+                    "start_time": sg.first / h.fps,
+                    "end_time": sg.stop / h.fps,
+                    "basis": sg.basis,
+                    "details": sg.details,
+                    "units": [
+                        {
+                            "level": u.level,
+                            "offset": u.offset,
+                            "length": u.length,
+                            "frames": u.frames,
+                            "fps": h.fps * (1 << u.level) / fine,
+                        }
+                        for u in sg.units
+                    ],
+                }
+                for sg in self.segments
+            ],
         }
 
 
-def write_file_header() -> bytes:
-    """The 8-byte file header of the newest format version."""
-    return FILE_HEADER.pack(MAGIC, VERSION_MAJOR, VERSION_MINOR, 0)
+def write_file_header(minor: int = 0) -> bytes:
+    """The 8-byte file header of version 1.`minor` (default 1.0: codec.coder's one-segment
+    form; codec.segments writes 1.1)."""
+    if not 0 <= minor <= VERSION_MINOR:
+        raise ValueError(f"no format version 1.{minor}")
+    return FILE_HEADER.pack(MAGIC, VERSION_MAJOR, minor, 0)
 
 
 def read_file_header(data: bytes) -> tuple[int, int]:
@@ -168,8 +265,8 @@ def write_chunk(kind: ChunkType, level: int, payload: bytes) -> bytes:
 
 
 def write_header(h: StreamHeader) -> bytes:
-    """The HEADER chunk payload."""
-    return STREAM_HEADER.pack(
+    """The HEADER chunk payload: 28 bytes (v1.0), or 32 with the segment length (v1.1)."""
+    fields = (
         h.frames,
         h.vertices,
         h.faces,
@@ -180,20 +277,27 @@ def write_header(h: StreamHeader) -> bytes:
         int(h.spatial),
         HEADER_FLAG_BASIS if h.basis else 0,
     )
+    if h.segment_frames is None:
+        return STREAM_HEADER.pack(*fields)
+    if h.basis:
+        raise ValueError("a v1.1 HEADER has no basis flag (it is per segment)")
+    return STREAM_HEADER_V11.pack(*fields, h.segment_frames)
 
 
-def read_header(payload: bytes, offset: int) -> StreamHeader:
-    """Parse and validate the HEADER chunk payload (`offset`: where the payload starts)."""
+def read_header(payload: bytes, offset: int, minor: int = 0) -> StreamHeader:
+    """Parse and validate the HEADER chunk payload of a version 1.`minor` stream (`offset`:
+    where the payload starts)."""
     where = "HEADER"
-    if len(payload) != STREAM_HEADER.size:
+    layout = STREAM_HEADER_V11 if minor >= 1 else STREAM_HEADER
+    if len(payload) != layout.size:
         raise FormatError(
-            f"header payload is {len(payload)} bytes, expected {STREAM_HEADER.size}",
+            f"header payload is {len(payload)} bytes, expected {layout.size}",
             chunk=where,
             offset=offset,
         )
-    frames, vertices, faces, corners, fps, scheme, levels, spatial, flags = (
-        STREAM_HEADER.unpack(payload)
-    )
+    values = layout.unpack(payload)
+    frames, vertices, faces, corners, fps, scheme, levels, spatial, flags = values[:9]
+    segment_frames: int | None = values[9] if minor >= 1 else None
     if not 1 <= frames <= MAX_FRAMES:
         raise FormatError(f"frame count {frames} out of range", chunk=where, offset=offset)
     if not 1 <= vertices <= MAX_VERTICES:
@@ -218,8 +322,18 @@ def read_header(payload: bytes, offset: int) -> StreamHeader:
         raise FormatError(
             f"unknown spatial mode {spatial}", chunk=where, offset=offset + 26
         ) from None
-    if flags & ~HEADER_FLAG_BASIS:
+    allowed = HEADER_FLAG_BASIS if segment_frames is None else 0
+    if flags & ~allowed:
         raise FormatError(f"unknown header flags {flags:#x}", chunk=where, offset=offset + 27)
+    if segment_frames is not None and (
+        segment_frames < 1 or (segment_frames < frames and segment_frames % (1 << levels))
+    ):
+        raise FormatError(
+            f"segment length {segment_frames} is not a positive multiple of 2^{levels} "
+            f"(or >= the {frames} frames)",
+            chunk=where,
+            offset=offset + 28,
+        )
     return StreamHeader(
         frames,
         vertices,
@@ -230,7 +344,33 @@ def read_header(payload: bytes, offset: int) -> StreamHeader:
         levels,
         spatial_mode,
         basis=bool(flags & HEADER_FLAG_BASIS),
+        version=f"{VERSION_MAJOR}.{min(minor, VERSION_MINOR)}",
+        segment_frames=segment_frames,
     )
+
+
+def plan_segments(frames: int, segment_frames: int) -> list[tuple[int, int]]:
+    """The segments (first frame, frame count) of a v1.1 stream of `frames` frames and nominal
+    length S = `segment_frames` (docs/format.md 4): one segment when frames <= S, else
+    floor(frames / S) segments of S frames, the last one taking the remainder."""
+    if frames < 1 or segment_frames < 1:
+        raise ValueError(f"frames {frames} and segment length {segment_frames} must be >= 1")
+    if frames <= segment_frames:
+        return [(0, frames)]
+    n = frames // segment_frames
+    out = [(s * segment_frames, segment_frames) for s in range(n)]
+    out[-1] = (out[-1][0], frames - out[-1][0])
+    return out
+
+
+def segment_count(frames: int, segment_frames: int) -> int:
+    """Number of segments `plan_segments` gives (without building the list)."""
+    return 1 if frames <= segment_frames else frames // segment_frames
+
+
+def write_segment(index: int, first: int, frames: int, basis: bool) -> bytes:
+    """A SEGMENT chunk payload (16 bytes)."""
+    return SEGMENT_PAYLOAD.pack(index, first, frames, SEGMENT_FLAG_BASIS if basis else 0, bytes(3))
 
 
 def read_chunks(data: bytes) -> list[Chunk]:
@@ -288,34 +428,189 @@ def _expect_order(chunks: list[Chunk], header: StreamHeader | None) -> None:
             )
 
 
+def _check_size_bounds(header: StreamHeader, data_len: int, offset: int) -> None:
+    if header.vertices > VERTICES_PER_BYTE * data_len + 4096:
+        raise FormatError(
+            f"{header.vertices} vertices cannot be coded in {data_len} bytes",
+            chunk="HEADER",
+            offset=offset + 4,
+        )
+
+
+def _check_vertex_frames(frames: int, vertices: int, nbytes: int, chunk: str, offset: int) -> None:
+    if frames * vertices > VERTEX_FRAMES_PER_BYTE * nbytes + (1 << 22):
+        raise FormatError(
+            f"{frames} x {vertices} vertex-frames cannot be coded in {nbytes} bytes",
+            chunk=chunk,
+            offset=offset,
+        )
+
+
+def _frames_at(frames: int, levels: int, k: int) -> int:
+    return -(-frames // (1 << (levels - k)))
+
+
 def read_stream_info(data: bytes) -> StreamInfo:
-    """Header, chunk table and streaming levels of a stream or of a chunk-aligned prefix."""
+    """Header, chunk table, segments and streaming levels of a stream or of a chunk-aligned
+    prefix (v1.0 or v1.1). Raises FormatError naming the chunk and byte offset."""
+    _, minor = read_file_header(data)
     chunks = read_chunks(data)
     if not chunks:
         raise FormatError("stream has no chunks", chunk="HEADER", offset=FILE_HEADER.size)
     _expect_order(chunks[:1], None)
-    header = read_header(chunks[0].payload, chunks[0].offset + CHUNK_HEADER.size)
+    payload_at = chunks[0].offset + CHUNK_HEADER.size
+    header = read_header(chunks[0].payload, payload_at, minor)
+    _check_size_bounds(header, len(data), payload_at)
+    if minor >= 1:
+        return _read_segmented(data, chunks, header)
     _expect_order(chunks, header)
-    if header.vertices > VERTICES_PER_BYTE * len(data) + 4096:
-        raise FormatError(
-            f"{header.vertices} vertices cannot be coded in {len(data)} bytes",
-            chunk="HEADER",
-            offset=chunks[0].offset + CHUNK_HEADER.size + 4,
-        )
-    if header.frames * header.vertices > VERTEX_FRAMES_PER_BYTE * len(data) + (1 << 22):
-        raise FormatError(
-            f"{header.frames} x {header.vertices} vertex-frames cannot be coded in {len(data)} "
-            "bytes",
-            chunk="HEADER",
-            offset=chunks[0].offset + CHUNK_HEADER.size,
-        )
+    _check_vertex_frames(header.frames, header.vertices, len(data), "HEADER", payload_at)
     levels: list[LevelInfo] = []
+    segments: list[SegmentInfo] = []
     if len(chunks) >= 3:
         end0 = chunks[2].offset + chunks[2].length
         levels.append(LevelInfo(0, 0, end0, header.frames_after(0)))
         for c in chunks[3:]:
             levels.append(LevelInfo(c.level, c.offset, c.length, header.frames_after(c.level)))
-    return StreamInfo(header=header, chunks=chunks, levels=levels, size=len(data))
+        units = [
+            UnitInfo(0, c.level, c.offset, c.length, header.frames_after(c.level))
+            for c in chunks[2:]
+        ]
+        segments.append(SegmentInfo(0, 0, header.frames, header.basis, chunks[2:], units))
+    head = chunks[1].offset + chunks[1].length if len(chunks) >= 2 else len(data)
+    return StreamInfo(
+        header=header, chunks=chunks, levels=levels, size=len(data), segments=segments, head=head
+    )
+
+
+def _read_segmented(data: bytes, chunks: list[Chunk], header: StreamHeader) -> StreamInfo:
+    """The v1.1 chunk order (docs/format.md 5-7): HEADER, CONNECTIVITY, then per segment
+    SEGMENT s, LF, DETAIL 1..N; a stream may end early but not skip or repeat."""
+    if len(chunks) >= 2 and chunks[1].type != ChunkType.CONNECTIVITY:
+        c = chunks[1]
+        raise FormatError(
+            f"expected CONNECTIVITY, found {c.type.name} level {c.level}",
+            chunk="#1",
+            offset=c.offset,
+        )
+    assert header.segment_frames is not None
+    n_levels = header.levels
+    n_segments = segment_count(header.frames, header.segment_frames)
+    s_len = header.segment_frames
+    head = chunks[1].offset + chunks[1].length if len(chunks) >= 2 else len(data)
+    segments: list[SegmentInfo] = []
+    seg_chunks: list[Chunk] = []
+    units: list[UnitInfo] = []
+    cur: tuple[int, int, int, bool] | None = None  # index, first, frames, basis
+
+    def close() -> None:
+        if cur is None:
+            return
+        s, first, count, basis = cur
+        nbytes = head + sum(c.length for c in seg_chunks)
+        _check_vertex_frames(count, header.vertices, nbytes, f"SEGMENT {s}", seg_chunks[0].offset)
+        segments.append(SegmentInfo(s, first, count, basis, list(seg_chunks), list(units)))
+
+    for i, c in enumerate(chunks[2:], start=2):
+        name = f"{c.type.name}" + (f" {c.level}" if c.type == ChunkType.DETAIL else "")
+        if cur is not None:
+            name += f" of segment {cur[0]}"
+        if c.type == ChunkType.SEGMENT:
+            if c.level != 0:
+                raise FormatError(
+                    f"SEGMENT chunk with level {c.level}", chunk=name, offset=c.offset
+                )
+            if len(c.payload) != SEGMENT_PAYLOAD.size:
+                raise FormatError(
+                    f"SEGMENT payload is {len(c.payload)} bytes, expected {SEGMENT_PAYLOAD.size}",
+                    chunk=name,
+                    offset=c.offset,
+                )
+            index, first, count, flags, reserved = SEGMENT_PAYLOAD.unpack(c.payload)
+            want = 0 if cur is None else cur[0] + 1
+            if cur is not None and len(units) < n_levels + 1:
+                missing = "its LF chunk" if not units else f"DETAIL {len(units)}"
+                raise FormatError(
+                    f"SEGMENT {index} before segment {cur[0]}'s {missing} (a stream may only "
+                    "end early, not skip chunks)",
+                    chunk=f"#{i}",
+                    offset=c.offset,
+                )
+            if index != want:
+                what = "duplicated" if cur is not None and index <= cur[0] else "out of order"
+                raise FormatError(
+                    f"SEGMENT index {index} {what}: expected segment {want}",
+                    chunk=f"SEGMENT {index}",
+                    offset=c.offset + CHUNK_HEADER.size,
+                )
+            if index >= n_segments:
+                raise FormatError(
+                    f"segment {index} beyond the {n_segments} segments of {header.frames} frames "
+                    f"in segments of {s_len}",
+                    chunk=f"SEGMENT {index}",
+                    offset=c.offset + CHUNK_HEADER.size,
+                )
+            want_first = index * s_len
+            want_count = s_len if index < n_segments - 1 else header.frames - want_first
+            if (first, count) != (want_first, want_count):
+                raise FormatError(
+                    f"segment {index} covers frames [{first}, {first + count}), the header's "
+                    f"segmentation gives [{want_first}, {want_first + want_count}) (overlap or "
+                    "hole)",
+                    chunk=f"SEGMENT {index}",
+                    offset=c.offset + CHUNK_HEADER.size + 4,
+                )
+            if flags & ~SEGMENT_FLAG_BASIS or reserved != bytes(3):
+                raise FormatError(
+                    f"unknown SEGMENT flags {flags:#x} or reserved bytes set",
+                    chunk=f"SEGMENT {index}",
+                    offset=c.offset + CHUNK_HEADER.size + 12,
+                )
+            close()
+            cur = (index, first, count, bool(flags & SEGMENT_FLAG_BASIS))
+            seg_chunks, units = [c], []
+            continue
+        if cur is None:
+            raise FormatError(
+                f"{c.type.name} chunk before the first SEGMENT chunk",
+                chunk=f"#{i}",
+                offset=c.offset,
+            )
+        if c.type == ChunkType.LF and not units and c.level == 0:
+            start = seg_chunks[0].offset
+            units.append(
+                UnitInfo(
+                    cur[0], 0, start, c.offset + c.length - start,
+                    _frames_at(cur[2], n_levels, 0),
+                )
+            )
+        elif c.type == ChunkType.DETAIL and units and c.level == len(units):
+            if c.level > n_levels:
+                raise FormatError(
+                    f"detail level {c.level} beyond the header's {n_levels} levels",
+                    chunk=name,
+                    offset=c.offset,
+                )
+            units.append(
+                UnitInfo(cur[0], c.level, c.offset, c.length, _frames_at(cur[2], n_levels, c.level))
+            )
+        else:
+            expected = "LF" if not units else f"DETAIL {len(units)} or the next SEGMENT"
+            raise FormatError(
+                f"expected {expected}, found {c.type.name} level {c.level}",
+                chunk=f"#{i} ({name})",
+                offset=c.offset,
+            )
+        seg_chunks.append(c)
+    close()
+    levels: list[LevelInfo] = []
+    if segments and segments[0].units:
+        u0 = segments[0].units
+        levels.append(LevelInfo(0, 0, u0[0].offset + u0[0].length, u0[0].frames))
+        levels.extend(LevelInfo(u.level, u.offset, u.length, u.frames) for u in u0[1:])
+    return StreamInfo(
+        header=header, chunks=chunks, levels=levels, size=len(data), segments=segments, head=head
+    )
 
 
 def subband_frame_counts(header: StreamHeader) -> tuple[int, list[int]]:

@@ -91,6 +91,10 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     """
     info = read_stream_info(data)
     h = info.header
+    if h.segmented:  # format 1.1: segment by segment (codec/segments.py, docs/format.md 10)
+        from codec.segments import decode as decode_segmented
+
+        return decode_segmented(data, levels=levels, full_rate=full_rate)
     if len(info.chunks) < 3:
         raise FormatError("stream prefix ends before the LF chunk", chunk="LF", offset=len(data))
     available = len(info.chunks) - 3

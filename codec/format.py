@@ -14,8 +14,9 @@ MAGIC = b"MWV1"
 VERSION_MAJOR = 1
 """Incompatible changes bump the major version; a decoder rejects any other major."""
 
-VERSION_MINOR = 0
-"""Compatible additions bump the minor; a decoder rejects a minor newer than its own."""
+VERSION_MINOR = 1
+"""Compatible additions bump the minor; a decoder rejects a minor newer than its own.
+1.1 added segments (ChunkType.SEGMENT, the 32-byte HEADER); 1.0 streams still decode."""
 
 
 class ChunkType(IntEnum):
@@ -25,6 +26,7 @@ class ChunkType(IntEnum):
     CONNECTIVITY = 2
     LF = 3
     DETAIL = 4
+    SEGMENT = 5  # v1.1: starts a segment (index, first frame, frame count, flags)
 
 
 class Scheme(IntEnum):
@@ -66,7 +68,10 @@ class ConnectivityMethod(IntEnum):
 
 
 HEADER_FLAG_BASIS = 0x01
-"""HEADER flags bit: the stream carries a trajectory basis (codec/basis.py)."""
+"""HEADER flags bit (v1.0 only; 0 in v1.1): the stream carries a trajectory basis."""
+
+SEGMENT_FLAG_BASIS = 0x01
+"""SEGMENT flags bit (v1.1): this segment carries a trajectory basis (codec/basis.py)."""
 
 
 class Predictor(IntEnum):

@@ -117,7 +117,9 @@ def test_info_json(capsys, encoded):
     assert (doc["frames"], doc["vertices"], doc["faces"]) == (16, 98, info.header.faces)
     assert doc["scheme"] == "4,2" and doc["levels"] == 3
     assert doc["fps"] == info.header.fps
-    assert [c["type"] for c in doc["chunks"]] == ["HEADER", "CONNECTIVITY", "LF"] + ["DETAIL"] * 3
+    assert [c["type"] for c in doc["chunks"]] == [
+        "HEADER", "CONNECTIVITY", "SEGMENT", "LF", *["DETAIL"] * 3
+    ]
     assert [c["offset"] for c in doc["chunks"]] == [c.offset for c in info.chunks]
 
 
@@ -330,4 +332,4 @@ def test_real_sequence_end_to_end(capsys, work):
     assert json.loads(stdout)["max_error"] <= 1e-3
     coarse = work / "cat_L1.npz"
     assert run_cli(capsys, "decode", out, coarse, "--levels", "1")[0] == 0
-    assert read_animation(coarse).frames == doc["chunks"][3]["frames"]
+    assert read_animation(coarse).frames == doc["segments"][0]["units"][1]["frames"]

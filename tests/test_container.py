@@ -100,10 +100,13 @@ def _decode_outcome(data: bytes, **kw) -> tuple[str, str]:
 
 
 def test_file_header_round_trip():
-    head = write_file_header()
+    head = write_file_header()  # the v1.0 form codec.coder writes
     assert len(head) == FILE_HEADER.size == 8
     assert head[:4] == MAGIC
-    assert read_file_header(head) == (VERSION_MAJOR, VERSION_MINOR)
+    assert read_file_header(head) == (VERSION_MAJOR, 0)
+    assert read_file_header(write_file_header(VERSION_MINOR)) == (VERSION_MAJOR, VERSION_MINOR)
+    with pytest.raises(ValueError):
+        write_file_header(VERSION_MINOR + 1)
 
 
 def test_chunk_framing_and_crc():
@@ -133,7 +136,7 @@ def test_stream_info_of_an_encoded_stream(small_anim, small_stream):
     assert h.corners == len(small_anim.faces.indices)
     assert h.fps == small_anim.fps
     assert (h.scheme, h.levels, h.spatial) == ("4,2", 3, SpatialMode.PARALLELOGRAM)
-    assert h.version == f"{VERSION_MAJOR}.{VERSION_MINOR}"
+    assert h.version == "1.0"  # codec.coder writes the one-segment v1.0 form
     kinds = [(c.type, c.level) for c in info.chunks]
     assert kinds == [
         (ChunkType.HEADER, 0),

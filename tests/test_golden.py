@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from codec.coder import decode
 from codec.container import read_stream_info
 from codec.format import VERSION_MAJOR, VERSION_MINOR
 from codec.metrics import kg_error, max_error
+from codec.segments import decode
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 CURRENT = GOLDEN / f"v{VERSION_MAJOR}.{VERSION_MINOR}"
@@ -53,6 +53,7 @@ def _stored(name: str) -> bytes:
 
 def test_there_are_golden_cases():
     assert 2 <= len(CASES) <= 5
+    assert any("segment_frames" in c.options for c in CASES.values()), "no multi-segment case"
     assert CURRENT.is_dir(), f"no golden folder {CURRENT.name}: run `{REGENERATE}`"
     assert sorted(p.stem for p in CURRENT.glob("*.mwv")) == sorted(CASES)
 
@@ -95,6 +96,22 @@ def test_golden_stream_decodes_within_its_target(name):
         assert info.header.scheme == opts["scheme"]
     for lv in info.levels:  # every streaming level of the stored file decodes
         assert decode(data[: lv.offset + lv.length]).frames == lv.frames
+    n = info.header.levels
+    for seg in info.segments:  # every unit-aligned prefix decodes to its segments' frames
+        for u in seg.units:
+            prefix = data[: u.offset + u.length]
+            step = 1 << (n - u.level)  # the common level is that of the last segment
+            want = sum(-(-s.frames // step) for s in info.segments[: seg.index + 1])
+            assert decode(prefix).frames == want
+            assert decode(prefix, full_rate=True).frames == seg.stop
+
+
+def test_multi_segment_golden_has_plain_and_basis_segments():
+    info = read_stream_info(_stored("tube-segments-s16-kg1"))
+    assert info.header.segment_frames == 16
+    assert [(s.first, s.frames) for s in info.segments] == [(0, 16), (16, 16), (32, 28)]
+    flags = [s.basis for s in info.segments]
+    assert any(flags) and not all(flags)
 
 
 def _all_golden_files() -> list[Path]:

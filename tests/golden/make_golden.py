@@ -1,7 +1,8 @@
 """Regenerate the golden `.mwv` streams: `python tests/golden/make_golden.py`.
 
 Writes `tests/golden/v<major>.<minor>/<name>.mwv` for every case in CASES, with the format
-version the encoder writes today (codec.format). Run it whenever the encoder's output changes
+version the encoder writes today (codec.format; since 1.1 the segmented encoder,
+codec.segments.encode). Run it whenever the encoder's output changes
 on purpose, and commit the result; tests/test_golden.py then pins these exact bytes. A new
 format version gets a new folder: older folders are kept, and the test checks that the
 current decoder still reads them.
@@ -78,11 +79,17 @@ CASES: dict[str, Case] = {
         lambda: sample_animation(frames=9, rings=4, segments=6, fps=30.0),
         {"kg": 1.0, "scheme": "2,2", "levels": 2, "spatial": False},
     ),
+    # v1.1: three segments of 16, 16 and 28 frames (the last takes the remainder); the first
+    # two plain wavelet, the third with a trajectory basis
+    "tube-segments-s16-kg1": Case(
+        lambda: sample_animation(frames=60, rings=6, segments=8, fps=24.0),
+        {"kg": 1.0, "segment_frames": 16},
+    ),
 }
 
 
 def encode_case(case: Case) -> bytes:
-    from codec.coder import encode
+    from codec.segments import encode
 
     return encode(case.animation(), **case.options)
 

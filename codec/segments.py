@@ -1,0 +1,593 @@
+"""Format v1.1: an animation as a series of independently decodable segments.
+
+A stream is one head (file header, 32-byte HEADER, CONNECTIVITY) and, per segment s (frames
+`[s*S, s*S + T_s)`, the last one taking the remainder, docs/format.md 4), a SEGMENT chunk and
+the segment's own LF and DETAIL 1..N chunks, exactly the v1.0 band payloads of the segment's
+frames. Built on codec.coder: each segment is encoded by `codec.coder.encode` as a v1.0 stream
+whose LF/DETAIL chunks are copied verbatim (same framing, same CRC); a segment decodes through
+`codec.coder.decode` of the v1.0 stream head + its chunks. Encoding and decoding run segment by
+segment (memory bounded by one segment; `jobs` > 1 encodes segments in worker processes).
+
+Rate targets per segment: `kg` is applied to every segment with the segment's own KG
+normalization; since `||A - E(A)||^2` (per-frame centring) is a sum over frames, segments
+that each meet KG <= kg make the whole stream meet it too. `max_error` is per coordinate and
+holds segment by segment. `bpvf`: every segment gets the same bpvf (its share of the head
+counted), so the whole stream lands near the target, but bits are not moved between segments.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from typing import Any, BinaryIO, Protocol
+from zlib import crc32 as zlib_crc
+
+import numpy as np
+
+from codec.animation import Animation, Faces
+from codec.container import (
+    CHUNK_HEADER,
+    CRC,
+    FILE_HEADER,
+    STREAM_HEADER,
+    STREAM_HEADER_V11,
+    SegmentInfo,
+    StreamHeader,
+    StreamInfo,
+    plan_segments,
+    read_chunks,
+    read_stream_info,
+    write_chunk,
+    write_file_header,
+    write_header,
+    write_segment,
+)
+from codec.errors import FormatError
+from codec.format import VERSION_MINOR, ChunkType, SpatialMode
+from codec.lifting import effective_levels, parse_scheme
+
+DEFAULT_SEGMENT_FRAMES = 256
+"""Nominal segment length (frames) when none is asked for; a multiple of 2^N for N <= 8
+(rounded up to a multiple of 2^N otherwise). Measured by benchmarks/bench_segments.py: see
+docs/format.md 10."""
+
+SEGMENT_CHUNK_BYTES = CHUNK_HEADER.size + 16 + CRC.size
+"""Framed size of a SEGMENT chunk."""
+
+Progress = Callable[[float], None]
+
+
+class FrameSource(Protocol):
+    """Frames read on demand: `read(start, stop)` gives float32 `(stop - start, V, 3)`."""
+
+    @property
+    def frames(self) -> int: ...
+
+    @property
+    def vertices(self) -> int: ...
+
+    @property
+    def faces(self) -> Faces: ...
+
+    @property
+    def fps(self) -> float: ...
+
+    def read(self, start: int, stop: int) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class AnimationSource:
+    """A FrameSource over an in-memory Animation."""
+
+    anim: Animation
+
+    @property
+    def frames(self) -> int:
+        return self.anim.frames
+
+    @property
+    def vertices(self) -> int:
+        return self.anim.vertices
+
+    @property
+    def faces(self) -> Faces:
+        return self.anim.faces
+
+    @property
+    def fps(self) -> float:
+        return float(self.anim.fps)
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        return np.asarray(self.anim.positions[start:stop])
+
+
+def segment_length(frames: int, levels: int, requested: int | None = None) -> int:
+    """The nominal segment length S for `frames` frames and `levels` temporal levels.
+
+    requested=None: DEFAULT_SEGMENT_FRAMES rounded up to a multiple of 2^N (N the effective
+    levels). A requested S must be >= 1 and, when it splits the animation (S < frames), a
+    multiple of 2^N (ValueError otherwise)."""
+    n = effective_levels(frames, levels)
+    unit = 1 << n
+    if requested is None:
+        return -(-DEFAULT_SEGMENT_FRAMES // unit) * unit
+    if requested < 1:
+        raise ValueError(f"segment length must be >= 1 frame, got {requested}")
+    if requested < frames and requested % unit:
+        raise ValueError(
+            f"segment length {requested} must be a multiple of 2^{n} = {unit} frames "
+            f"({n} temporal levels), e.g. {-(-requested // unit) * unit}"
+        )
+    return requested
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What a worker needs to encode one segment (picklable)."""
+
+    index: int
+    first: int
+    positions: np.ndarray  # (T_s, V, 3)
+    faces: Faces
+    fps: float
+    options: dict[str, Any]
+
+
+def _encode_segment(job: _Job) -> tuple[int, bool, bytes]:
+    """(index, basis flag, the segment's SEGMENT + LF + DETAIL chunks) of one segment."""
+    from codec.coder import encode
+
+    anim = Animation(positions=job.positions, faces=job.faces, fps=job.fps)
+    data = encode(anim, **job.options)
+    info = read_stream_info(data)
+    h = info.header
+    if h.levels != job.options["levels"]:
+        raise AssertionError(f"segment {job.index}: coded {h.levels} levels")
+    body = data[info.chunks[2].offset :]
+    seg = write_chunk(
+        ChunkType.SEGMENT, 0, write_segment(job.index, job.first, job.positions.shape[0], h.basis)
+    )
+    return job.index, h.basis, seg + body
+
+
+def encode_to(
+    source: FrameSource | Animation,
+    out: BinaryIO,
+    *,
+    bpvf: float | None = None,
+    kg: float | None = None,
+    max_error: float | None = None,
+    scheme: str = "4,2",
+    levels: int = 4,
+    spatial: bool = True,
+    effort: str | None = None,
+    segment_frames: int | None = None,
+    jobs: int = 1,
+    progress: Progress | None = None,
+) -> int:
+    """Encode `source` as a v1.1 stream written to `out` segment by segment; returns its size.
+
+    Rate options as codec.coder.encode (at most one of bpvf, kg, max_error; see the module
+    docstring for how they apply per segment). segment_frames: nominal segment length S (None:
+    DEFAULT_SEGMENT_FRAMES; one segment when the animation is not longer). jobs: worker
+    processes (1: in this process); at most jobs + 1 segments are in flight, so memory stays
+    bounded by a few segments whatever the length.
+    """
+    from codec.connectivity import encode_connectivity
+
+    src: FrameSource = AnimationSource(source) if isinstance(source, Animation) else source
+    t, v = int(src.frames), int(src.vertices)
+    if t < 1 or v < 1:
+        raise ValueError(f"nothing to encode: {t} frames x {v} vertices")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if levels < 0:
+        raise ValueError(f"levels must be >= 0, got {levels}")
+    n_levels = effective_levels(t, levels)
+    s_len = segment_length(t, levels, segment_frames)
+    plan = plan_segments(t, s_len)
+    faces = src.faces
+    header = StreamHeader(
+        frames=t,
+        vertices=v,
+        faces=faces.count,
+        corners=int(len(faces.indices)),
+        fps=float(src.fps),
+        scheme_id=parse_scheme(scheme),
+        levels=n_levels,
+        spatial=SpatialMode.PARALLELOGRAM if spatial else SpatialMode.NONE,
+        version=f"1.{VERSION_MINOR}",
+        segment_frames=s_len,
+    )
+    connectivity = encode_connectivity(faces, v)
+    head = _head_bytes(header, connectivity)
+    options: dict[str, Any] = {
+        "kg": kg,
+        "max_error": max_error,
+        "scheme": scheme,
+        "levels": n_levels,
+        "spatial": spatial,
+    }
+    if effort is not None:
+        options["effort"] = effort
+    # bpvf: each segment's v1.0 stream counts its own file header, HEADER and CONNECTIVITY;
+    # here the segment pays a SEGMENT chunk and its share (by frames) of the one head.
+    own_fixed = FILE_HEADER.size + 2 * (CHUNK_HEADER.size + CRC.size)
+    own_fixed += STREAM_HEADER.size + len(connectivity)
+    whole_fixed = len(head)
+
+    def seg_options(count: int) -> dict[str, Any]:
+        if bpvf is None:
+            return options
+        target = bpvf * count * v / 8.0 - whole_fixed * count / t + own_fixed
+        target -= SEGMENT_CHUNK_BYTES
+        floor = own_fixed + 64.0
+        return {**options, "bpvf": max(target, floor) * 8.0 / (count * v)}
+
+    out.write(head)
+    written = len(head)
+    done = 0
+
+    def finish(result: tuple[int, bool, bytes]) -> None:
+        nonlocal written, done
+        out.write(result[2])
+        written += len(result[2])
+        done += 1
+        if progress is not None:
+            progress(done / len(plan))
+
+    def job(index: int) -> _Job:
+        first, count = plan[index]
+        pos = np.asarray(src.read(first, first + count))
+        if pos.shape != (count, v, 3):
+            raise ValueError(
+                f"frame source gave {pos.shape} for frames [{first}, {first + count}), "
+                f"expected {(count, v, 3)}"
+            )
+        return _Job(index, first, pos, faces, float(src.fps), seg_options(count))
+
+    if jobs == 1 or len(plan) == 1:
+        for s in range(len(plan)):
+            finish(_encode_segment(job(s)))
+        return written
+    import multiprocessing as mp
+
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context(method)) as pool:
+        pending: deque[Future[tuple[int, bool, bytes]]] = deque()
+        nxt = 0
+        while nxt < len(plan) or pending:
+            while nxt < len(plan) and len(pending) < jobs + 1:
+                pending.append(pool.submit(_encode_segment, job(nxt)))
+                nxt += 1
+            finish(pending.popleft().result())
+    return written
+
+
+def encode(
+    anim: Animation | FrameSource,
+    *,
+    bpvf: float | None = None,
+    kg: float | None = None,
+    max_error: float | None = None,
+    scheme: str = "4,2",
+    levels: int = 4,
+    spatial: bool = True,
+    effort: str | None = None,
+    segment_frames: int | None = None,
+    jobs: int = 1,
+    progress: Progress | None = None,
+) -> bytes:
+    """`encode_to` into memory: the v1.1 `.mwv` stream of `anim` (positions `(T, V, 3)`)."""
+    buf = io.BytesIO()
+    encode_to(
+        anim,
+        buf,
+        bpvf=bpvf,
+        kg=kg,
+        max_error=max_error,
+        scheme=scheme,
+        levels=levels,
+        spatial=spatial,
+        effort=effort,
+        segment_frames=segment_frames,
+        jobs=jobs,
+        progress=progress,
+    )
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------------------------------------
+# decoding
+
+
+def is_segmented(data: bytes) -> bool:
+    """True when `data` starts with a v1.1 (segmented) file header."""
+    return len(data) >= FILE_HEADER.size and data[5] >= 1 and data[:4] == b"MWV1"
+
+
+def _substream(data: bytes, info: StreamInfo, seg: SegmentInfo, k: int) -> tuple[bytes, int]:
+    """The v1.0 stream holding segment `seg` with `k` detail levels, and where its first
+    band chunk (the LF) sits in it."""
+    h = info.header
+    sub = replace(h, frames=seg.frames, basis=seg.basis, segment_frames=None, version="1.0")
+    conn = info.chunks[1]
+    parts = [
+        write_file_header(0),
+        write_chunk(ChunkType.HEADER, 0, write_header(sub)),
+        data[conn.offset : conn.offset + conn.length],
+    ]
+    lf_at = sum(len(p) for p in parts)
+    for c in seg.chunks[1 : 2 + k]:
+        parts.append(data[c.offset : c.offset + c.length])
+    return b"".join(parts), lf_at
+
+
+def _relocated(exc: FormatError, info: StreamInfo, seg: SegmentInfo, lf_at: int) -> FormatError:
+    """`exc` raised on a segment's v1.0 sub-stream, with chunk and offset of the real stream."""
+    msg = str(exc)
+    where = []
+    if exc.chunk is not None:
+        where.append(f"chunk {exc.chunk}")
+    if exc.offset is not None:
+        where.append(f"byte offset {exc.offset}")
+    suffix = f" ({', '.join(where)})"
+    if where and msg.endswith(suffix):
+        msg = msg[: -len(suffix)]
+    offset = exc.offset
+    if offset is not None:
+        conn = info.chunks[1]
+        conn_at = FILE_HEADER.size + CHUNK_HEADER.size + STREAM_HEADER.size + CRC.size
+        if offset >= lf_at:
+            offset = offset - lf_at + seg.chunks[1].offset
+        elif offset >= conn_at:
+            offset = offset - conn_at + conn.offset
+        else:
+            offset = seg.chunks[0].offset
+    chunk = f"{exc.chunk or 'band'} of segment {seg.index}"
+    return FormatError(msg, chunk=chunk, offset=offset)
+
+
+def decode_segment(
+    data: bytes, info: StreamInfo, seg: SegmentInfo, *, levels: int, full_rate: bool
+) -> Animation:
+    """Segment `seg` of the stream `data` (read by read_stream_info into `info`) with
+    `levels` detail levels: `(T_s, V, 3)` with full_rate, else ceil(T_s / 2^(N - levels))
+    frames at fps / 2^(N - levels)."""
+    from codec.coder import decode
+
+    if seg.details < levels:
+        raise FormatError(
+            f"segment {seg.index} holds {max(seg.details, 0)} detail levels, {levels} asked for",
+            chunk=f"DETAIL {seg.details + 1} of segment {seg.index}",
+            offset=seg.chunks[-1].offset + seg.chunks[-1].length,
+        )
+    if not info.header.segmented:  # v1.0: the stream itself, cut after `levels` details
+        end = seg.chunks[levels]
+        return decode(data[: end.offset + end.length], levels=levels, full_rate=full_rate)
+    sub, lf_at = _substream(data, info, seg, levels)
+    try:
+        return decode(sub, levels=levels, full_rate=full_rate)
+    except FormatError as exc:
+        raise _relocated(exc, info, seg, lf_at) from None
+
+
+def decode_units(
+    head: bytes, units: list[bytes], *, levels: int | None = None, full_rate: bool = False
+) -> Animation:
+    """Decode one segment from the stream head (bytes [0, end of CONNECTIVITY)) and its units
+    `(s, 0), (s, 1), ...` (docs/format.md 10.7), e.g. as fetched one by one by a client.
+    The SEGMENT chunk is checked against the segmentation for its own index."""
+    info = read_stream_info(head)
+    if len(info.chunks) != 2 or not info.header.segmented:
+        raise FormatError(
+            "the head must be a v1.1 file header, HEADER and CONNECTIVITY chunk and nothing "
+            "else",
+            chunk="head",
+            offset=len(head),
+        )
+    if not units:
+        raise FormatError("no units given: unit (s, 0) is needed", chunk="SEGMENT", offset=0)
+    body = b"".join(units)
+    first = read_chunks(write_file_header(VERSION_MINOR) + body[:SEGMENT_CHUNK_BYTES])[0]
+    if first.type != ChunkType.SEGMENT or len(first.payload) != 16:
+        raise FormatError(
+            "unit (s, 0) must start with a SEGMENT chunk", chunk="SEGMENT", offset=len(head)
+        )
+    index = int.from_bytes(first.payload[:4], "little")
+    # re-read as stream: segments 0..s-1 stand in as already checked; patch the index to 0
+    # only for the order check, then restore the real segment
+    h = info.header
+    assert h.segment_frames is not None
+    plan = plan_segments(h.frames, h.segment_frames)
+    if index >= len(plan):
+        raise FormatError(
+            f"segment {index} beyond the {len(plan)} segments", chunk="SEGMENT", offset=len(head)
+        )
+    solo = replace(h, frames=plan[index][1], segment_frames=plan[index][1])
+    fake_head = _head_bytes(solo, info.chunks[1].payload)
+    rebased = bytearray(body)
+    rebased[8:20] = (0).to_bytes(4, "little") + (0).to_bytes(4, "little") + body[16:20]
+    rebased[24:28] = zlib_crc(bytes(rebased[:24])).to_bytes(4, "little")
+    sub = fake_head + bytes(rebased)
+    shift = len(head) - len(fake_head)
+    try:
+        sub_info = read_stream_info(sub)
+        seg0 = sub_info.segments[0]
+        if (int.from_bytes(body[12:16], "little"), int.from_bytes(body[16:20], "little")) != (
+            plan[index][0],
+            plan[index][1],
+        ):
+            raise FormatError(
+                f"segment {index} does not cover frames [{plan[index][0]}, "
+                f"{plan[index][0] + plan[index][1]})",
+                chunk=f"SEGMENT {index}",
+                offset=len(fake_head) + 12,
+            )
+        k = seg0.details if levels is None else levels
+        return decode_segment(sub, sub_info, seg0, levels=k, full_rate=full_rate)
+    except FormatError as exc:
+        off = None if exc.offset is None else exc.offset + shift
+        msg = str(exc).rsplit(" (chunk", 1)[0]
+        raise FormatError(f"{msg} (in segment {index})", chunk=exc.chunk, offset=off) from None
+
+
+def _head_bytes(header: StreamHeader, connectivity: bytes) -> bytes:
+    return b"".join(
+        [
+            write_file_header(VERSION_MINOR),
+            write_chunk(ChunkType.HEADER, 0, write_header(header)),
+            write_chunk(ChunkType.CONNECTIVITY, 0, connectivity),
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class DecodePlan:
+    """Which segments a decode needs and what it yields.
+
+    level: detail levels applied; step: original frames per output frame (1 at full rate);
+    segments: the segments to decode; keep: per segment, the slice of its output frames that
+    falls in the asked frame range."""
+
+    info: StreamInfo
+    level: int
+    step: int
+    full_rate: bool
+    segments: list[SegmentInfo]
+    keep: list[slice]
+
+    @property
+    def frames(self) -> int:
+        return sum(len(range(*k.indices(1 << 62))) for k in self.keep)
+
+    @property
+    def fps(self) -> float:
+        return self.info.header.fps / self.step
+
+
+def plan_decode(
+    data: bytes,
+    *,
+    levels: int | None = None,
+    full_rate: bool = False,
+    frames: tuple[int, int] | None = None,
+    info: StreamInfo | None = None,
+) -> DecodePlan:
+    """Choose the segments and level for decoding original frames `frames = (A, B)` (B
+    exclusive; None: every frame the stream holds). Without full_rate the output holds the
+    level's frames standing at original frames in [A, B). Raises ValueError for a range
+    outside the animation and FormatError when the stream (a prefix) lacks a needed chunk."""
+    info = read_stream_info(data) if info is None else info
+    h = info.header
+    present = [s for s in info.segments if s.details >= 0]
+    if not info.segments or info.segments[-1].details < 0:
+        last = max(len(info.segments) - 1, 0)
+        raise FormatError(
+            f"stream prefix ends before segment {last}'s LF chunk (a prefix must end on a "
+            "unit boundary)",
+            chunk=f"LF of segment {last}",
+            offset=len(data),
+        )
+    if frames is None:
+        lo, hi = 0, present[-1].stop
+    else:
+        lo, hi = frames
+        if not 0 <= lo < hi <= h.frames:
+            raise ValueError(
+                f"frames {lo}:{hi} lie outside the animation's frames 0:{h.frames} "
+                "(A:B with 0 <= A < B <= frames)"
+            )
+    needed = [s for s in info.segments if s.first < hi and s.stop > lo]
+    if not needed or needed[-1].stop < hi or needed[-1].details < 0:
+        have = present[-1].stop
+        raise FormatError(
+            f"frames {lo}:{hi} asked for, this stream (prefix) holds frames 0:{have}",
+            chunk=f"SEGMENT {len(present)}",
+            offset=len(data),
+        )
+    available = min(s.details for s in needed)
+    k = available if levels is None else levels
+    if not 0 <= k <= h.levels:
+        raise ValueError(f"levels must lie in [0, {h.levels}], got {k}")
+    if k > available:
+        worst = min(needed, key=lambda s: s.details)
+        raise FormatError(
+            f"{k} detail levels asked for, segment {worst.index} holds {available}",
+            chunk=f"DETAIL {available + 1} of segment {worst.index}",
+            offset=worst.chunks[-1].offset + worst.chunks[-1].length,
+        )
+    step = 1 if full_rate else 1 << (h.levels - k)
+    keep = []
+    for s in needed:
+        a = max(lo, s.first) - s.first
+        b = min(hi, s.stop) - s.first
+        keep.append(slice(-(-a // step), -(-b // step)))
+    return DecodePlan(info, k, step, full_rate, needed, keep)
+
+
+def iter_decode(
+    data: bytes,
+    *,
+    levels: int | None = None,
+    full_rate: bool = False,
+    frames: tuple[int, int] | None = None,
+) -> Iterator[np.ndarray]:
+    """Decode segment by segment (see plan_decode): yields float32 `(n_s, V, 3)` positions,
+    in order; memory holds one segment at a time."""
+    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames)
+    for seg, keep in zip(plan.segments, plan.keep, strict=True):
+        anim = decode_segment(data, plan.info, seg, levels=plan.level, full_rate=full_rate)
+        yield anim.positions[keep]
+
+
+def decode(
+    data: bytes,
+    *,
+    levels: int | None = None,
+    full_rate: bool = False,
+    frames: tuple[int, int] | None = None,
+) -> Animation:
+    """Decode a v1.0 or v1.1 stream or a chunk-aligned prefix of one (codec.coder.decode's
+    contract), optionally only original frames `frames = (A, B)` (only the segments they
+    need are decoded)."""
+    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames)
+    h = plan.info.header
+    out = np.empty((plan.frames, h.vertices, 3), dtype=np.float32)
+    pos = 0
+    faces = None
+    for seg, keep in zip(plan.segments, plan.keep, strict=True):
+        anim = decode_segment(data, plan.info, seg, levels=plan.level, full_rate=full_rate)
+        part = anim.positions[keep]
+        out[pos : pos + len(part)] = part
+        pos += len(part)
+        faces = anim.faces
+    assert faces is not None and pos == len(out)
+    return Animation(positions=out, faces=faces, fps=plan.fps)
+
+
+__all__ = [
+    "DEFAULT_SEGMENT_FRAMES",
+    "STREAM_HEADER_V11",
+    "AnimationSource",
+    "FrameSource",
+    "decode",
+    "decode_segment",
+    "encode",
+    "encode_to",
+    "iter_decode",
+    "plan_decode",
+    "segment_length",
+]
+
+
+def default_jobs() -> int:
+    """Worker processes for `--jobs` by default: the usable cores."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
