@@ -16,8 +16,8 @@ from service import problems
 from service.auth import KeyRing, TokenSigner, load_secret
 from service.cache import StreamCache
 from service.deps import Services
-from service.refusals import DrainRefusedBodies
 from service.jobs.runner import LocalProcessRunner, upload_prefix
+from service.refusals import DrainRefusedBodies
 from service.routers import animations, health, pages, streams
 from service.settings import Settings
 from service.storage.blobs import LocalBlobStore
