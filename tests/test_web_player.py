@@ -1,0 +1,300 @@
+"""The web pages and the three.js player, end to end in a real headless Chromium.
+
+A real server (tests/service_helpers.py) with an API key; Debian's chromium driven by
+playwright (never a downloaded browser). The index page uploads a real sequence (a generated
+one when ../shared/data is absent), the player opens with the read-token link, and the test
+checks the drawn canvas, the level indicator and the positions the page decoded against the
+Python decoder. Screenshots are kept under the test's tmp dir (and MESHWAVE_SCREENSHOTS).
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+import shutil
+import struct
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.service_helpers import (
+    DATA,
+    KEY,
+    Server,
+    grid_animation,
+    needs_codec,
+    obj_frames,
+    running_server,
+    upload,
+    wait_job,
+)
+
+CHROMIUM = os.environ.get("MESHWAVE_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+]  # fmt: skip
+SEQUENCE = "horse-gallop"
+
+pytestmark = needs_codec
+
+
+def _playwright() -> Any:
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed (pip install -e '.[dev]')")
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"{CHROMIUM} is missing (apt-get install -y chromium)")
+    return sync_playwright
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    """An 8-bit RGB/RGBA PNG as a `(height, width, channels)` uint8 array."""
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", "not a PNG"
+    pos, idat, width, height, channels = 8, b"", 0, 0, 0
+    while pos < len(data):
+        (n,) = struct.unpack(">I", data[pos : pos + 4])
+        kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + n]
+        pos += 12 + n
+        if kind == b"IHDR":
+            width, height, depth, color = struct.unpack(">IIBB", body[:10])
+            assert depth == 8 and color in (2, 6), (depth, color)
+            channels = 3 if color == 2 else 4
+        elif kind == b"IDAT":
+            idat += body
+    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(height, 1 + width * channels)
+    out = np.zeros((height, width * channels), np.int32)
+    bpp = channels
+    for y in range(height):
+        f, line = raw[y, 0], raw[y, 1:].astype(np.int32)
+        prev = out[y - 1] if y else np.zeros(width * channels, np.int32)
+        if f == 0:
+            out[y] = line
+        elif f == 2:
+            out[y] = (line + prev) & 255
+        else:  # 1 (sub), 3 (average), 4 (Paeth) depend on the decoded left neighbour
+            row = np.zeros(width * channels, np.int32)
+            for x in range(width * channels):
+                a = row[x - bpp] if x >= bpp else 0
+                b = prev[x]
+                c = prev[x - bpp] if x >= bpp else 0
+                if f == 1:
+                    pred = a
+                elif f == 3:
+                    pred = (a + b) // 2
+                else:
+                    p = a + b - c
+                    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+                    pred = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
+                row[x] = (line[x] + pred) & 255
+            out[y] = row
+    return out.reshape(height, width, channels).astype(np.uint8)
+
+
+def keep_screenshot(path: Path) -> None:
+    target = os.environ.get("MESHWAVE_SCREENSHOTS")
+    if target:
+        Path(target).mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, Path(target) / path.name)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    with running_server(tmp_path_factory.mktemp("web") / "data", workers=1, api_keys=KEY) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def frames_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """OBJ frames to upload: the real sequence, or a generated grid when the data is absent."""
+    real = DATA / SEQUENCE
+    if real.is_dir():
+        return real
+    out = tmp_path_factory.mktemp("frames")
+    for name, data in obj_frames(grid_animation(nx=12, ny=24, frames=32)):
+        (out / name).write_bytes(data)
+    return out
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    sync_playwright = _playwright()
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def _done_private(server: Server) -> tuple[str, str]:
+    with server.client() as c:
+        r = upload(c, obj_frames(grid_animation(frames=16)), kg=0.5)
+        assert r.status_code == 202, r.text
+        created = r.json()
+        assert wait_job(c, created["id"])["status"] == "done"
+    return created["id"], created["read_token"]
+
+
+def test_manifest_urls_carry_the_read_token(server: Server) -> None:
+    """A browser holding only a read token can follow every URL of the manifest."""
+    anim_id, token = _done_private(server)
+    with httpx.Client(base_url=server.url, timeout=30) as anon:
+        m = anon.get(f"/v1/animations/{anim_id}/manifest", params={"token": token})
+        assert m.status_code == 200, m.text
+        manifest = m.json()
+        levels = b""
+        for lv in manifest["levels"]:
+            assert "token=" in lv["url"]
+            r = anon.get(lv["url"])
+            assert r.status_code == 200, (lv["url"], r.text)
+            levels += r.content
+        whole = anon.get(manifest["bitstream_url"])
+        assert whole.status_code == 200
+        assert levels == whole.content
+        # without the token the same URLs are refused
+        bare = manifest["bitstream_url"].split("?")[0]
+        assert anon.get(bare).status_code == 401
+    with server.client() as c:  # a key holder's manifest has plain URLs
+        plain = c.get(f"/v1/animations/{anim_id}/manifest").json()
+        assert all("token=" not in lv["url"] for lv in plain["levels"])
+
+
+def test_player_link_and_pages(server: Server) -> None:
+    anim_id, _ = _done_private(server)
+    with httpx.Client(base_url=server.url, timeout=30) as anon:
+        assert anon.get(f"/v1/animations/{anim_id}/player_link").status_code == 401
+        assert anon.get(f"/v1/animations/{anim_id}/player").status_code == 401
+        bad = anon.get(f"/v1/animations/{anim_id}/player", params={"token": "1.abc"})
+        assert bad.status_code == 403
+        index = anon.get("/")
+        assert index.status_code == 200 and "upload" in index.text.lower()
+        three = anon.get("/web/vendor/three/three.module.js")
+        assert three.status_code == 200 and "javascript" in three.headers["content-type"]
+        assert anon.get("/web/vendor/three/LICENSE").status_code == 200
+        assert anon.get("/web/pages/../../pyproject.toml").status_code == 404
+    with server.client() as c:
+        link = c.get(f"/v1/animations/{anim_id}/player_link").json()
+    with httpx.Client(base_url=server.url, timeout=30) as anon:
+        page = anon.get(link["url"])
+        assert page.status_code == 200 and "<canvas" in page.text
+
+
+def _python_positions(server: Server, anim_id: str) -> np.ndarray:
+    from codec.coder import decode
+
+    with server.client() as c:
+        data = c.get(f"/v1/animations/{anim_id}/bitstream").content
+    return np.asarray(decode(data).positions, dtype=np.float64)
+
+
+def _page_positions(page: Any, frames: int, vertices: int) -> np.ndarray:
+    b64 = page.evaluate("window.meshwave.positionsBase64()")
+    arr = np.frombuffer(base64.b64decode(b64), dtype="<f4")
+    return arr.reshape(frames, vertices, 3).astype(np.float64)
+
+
+def _canvas_variance(page: Any, path: Path) -> float:
+    page.locator("#canvas").screenshot(path=str(path))
+    keep_screenshot(path)
+    img = decode_png(path.read_bytes())[..., :3].astype(np.float64)
+    return float(img.var(axis=(0, 1)).sum())
+
+
+def _wait_full(page: Any, timeout_ms: int = 60_000) -> dict[str, Any]:
+    page.wait_for_function(
+        "window.meshwave && (window.meshwave.error || (window.meshwave.stats &&"
+        " window.meshwave.stats().completeMs !== null))",
+        timeout=timeout_ms,
+    )
+    err = page.evaluate("window.meshwave.error")
+    assert not err, err
+    page.wait_for_function(
+        "document.getElementById('level').dataset.level === "
+        "document.getElementById('level').dataset.total",
+        timeout=timeout_ms,
+    )
+    stats: dict[str, Any] = page.evaluate("window.meshwave.stats()")
+    return stats
+
+
+def test_upload_through_the_index_and_play(
+    server: Server, browser: Any, frames_dir: Path, tmp_path: Path
+) -> None:
+    ctx = browser.new_context(viewport={"width": 900, "height": 640})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.goto(server.url + "/")
+    page.fill("#key", KEY)
+    page.dispatch_event("#key", "change")
+    files = sorted(frames_dir.glob("*.obj"))
+    page.set_input_files("#files", [str(f) for f in files])
+    page.select_option("#target", "kg")
+    page.fill("#value", "0.1")
+    page.click("#upload")
+    page.wait_for_selector("#player-link", timeout=120_000)
+    assert page.evaluate("document.getElementById('upbar').value") == 1
+    assert page.evaluate("document.getElementById('jobbar').value") == 1
+    href = page.get_attribute("#player-link", "href")
+    assert href and "token=" in href
+    anim_id = href.split("/v1/animations/")[1].split("/")[0]
+    page.wait_for_selector(f"tr[data-id='{anim_id}'] a.play")
+
+    # the shared link works in a fresh context without the key
+    viewer = browser.new_context(viewport={"width": 900, "height": 640}).new_page()
+    viewer.on("pageerror", lambda e: errors.append(str(e)))
+    viewer.goto(server.url + href)
+    stats = _wait_full(viewer)
+    assert stats["level"] == stats["totalLevels"] and stats["totalLevels"] >= 1
+    assert stats["bytesLoaded"] == stats["bytesTotal"] > 0
+    assert stats["decodeMs"] > 0
+    viewer.wait_for_function("window.meshwave.player.frames > 10")
+    var = _canvas_variance(viewer, tmp_path / f"player-{SEQUENCE}.png")
+    assert var > 50.0, f"canvas looks blank (pixel variance {var:.1f})"
+
+    expected = _python_positions(server, anim_id)
+    got = _page_positions(viewer, *expected.shape[:2])
+    diag = float(np.linalg.norm(expected.max(axis=(0, 1)) - expected.min(axis=(0, 1))))
+    err = float(np.abs(got - expected).max())
+    assert err <= 1e-6 * diag, (
+        f"page positions differ from the Python decode by {err / diag:.2e} diag"
+    )
+    assert not errors, errors
+
+
+@pytest.fixture(scope="module")
+def sequence_link(server: Server, frames_dir: Path) -> str:
+    """The player link of `frames_dir` uploaded through the API (private, KG 0.1 %)."""
+    files = [(f.name, f.read_bytes()) for f in sorted(frames_dir.glob("*.obj"))]
+    with server.client() as c:
+        r = upload(c, files, kg=0.1)
+        assert r.status_code == 202, r.text
+        anim_id = r.json()["id"]
+        assert wait_job(c, anim_id, timeout=120)["status"] == "done"
+        url: str = c.get(f"/v1/animations/{anim_id}/player_link").json()["url"]
+    return url
+
+
+@pytest.mark.parametrize("synthesis", ["cpu", "gpu"])
+def test_player_synthesis_paths_draw(
+    server: Server, browser: Any, tmp_path: Path, synthesis: str, sequence_link: str
+) -> None:
+    """Both synthesis paths draw frames (the GPU one only differs on basis-coded streams)."""
+    link = sequence_link
+    page = browser.new_context(viewport={"width": 640, "height": 480}).new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(server.url + link + f"&synthesis={synthesis}")
+    _wait_full(page)
+    page.wait_for_function("window.meshwave.player.frames > 10")
+    var = _canvas_variance(page, tmp_path / f"player-{synthesis}.png")
+    assert var > 50.0, f"canvas looks blank with {synthesis} synthesis (variance {var:.1f})"
+    assert not errors, errors
