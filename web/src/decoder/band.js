@@ -1,0 +1,328 @@
+/**
+ * LF / DETAIL payloads (docs/format.md §6): band header, spatial inverse (§6.4), temporal
+ * inverse (§6.3), fields (§6.1); the trajectory basis sections (§6.6).
+ * @module
+ */
+import { FormatError } from './errors.js';
+import { u16, u32, f64, f32 } from './bytes.js';
+import { decodeResiduals } from './residuals.js';
+import { chainStencils } from './stencils.js';
+
+const BAND_HEADER = 32;
+const MAX_Q = 2 ** 52;
+const MAX_COMPONENTS = 1024;
+const COEF_MAGNITUDE_BITS = 46;
+const PARALLELOGRAM = 0;
+const BLEND = 1;
+const MEAN = 2;
+
+/**
+ * Inverse spatial prediction in place: `rows[i][j] = resid[i][j] + pred`, rows in processing
+ * order, column j with predictor `pred[j]` (§6.4).
+ * @param {Float64Array} rows residuals on input, indices on output `(V, C)`
+ * @param {import('./stencils.js').Stencils} st
+ * @param {number} C columns
+ * @param {Uint8Array} predictors `(C,)`
+ * @param {string} chunk
+ * @param {number} offset
+ */
+export function unpredict(rows, st, C, predictors, chunk, offset) {
+  const { termPtr, termRow, termWeight, divisor, meanPtr, meanRow } = st;
+  const V = st.vertices;
+  const sPar = new Float64Array(C);
+  const sMean = new Float64Array(C);
+  let needPar = false;
+  let needMean = false;
+  for (let j = 0; j < C; j++) {
+    if (predictors[j] !== MEAN) needPar = true;
+    if (predictors[j] !== PARALLELOGRAM) needMean = true;
+  }
+  for (let i = 0; i < V; i++) {
+    const t0 = termPtr[i];
+    const t1 = termPtr[i + 1];
+    const m0 = meanPtr[i];
+    const m1 = meanPtr[i + 1];
+    if (t1 === t0 && m1 === m0) {
+      for (let j = 0; j < C; j++) if (Math.abs(rows[i * C + j]) > MAX_Q) throw outOfRange(chunk, offset);
+      continue;
+    }
+    const nPar = divisor[i];
+    const nMean = m1 - m0;
+    if (needPar) {
+      sPar.fill(0);
+      for (let t = t0; t < t1; t++) {
+        const r = termRow[t] * C;
+        if (termWeight[t] > 0) for (let j = 0; j < C; j++) sPar[j] += rows[r + j];
+        else for (let j = 0; j < C; j++) sPar[j] -= rows[r + j];
+      }
+    }
+    if (needMean) {
+      sMean.fill(0);
+      for (let t = m0; t < m1; t++) {
+        const r = meanRow[t] * C;
+        for (let j = 0; j < C; j++) sMean[j] += rows[r + j];
+      }
+    }
+    const row = i * C;
+    for (let j = 0; j < C; j++) {
+      const p = predictors[j];
+      let pred;
+      if (p === PARALLELOGRAM || (p === BLEND && nMean === 0)) {
+        pred = nPar > 0 ? fdiv(2 * sPar[j] + nPar, 2 * nPar) : 0;
+      } else if (p === MEAN || nPar === 0) {
+        pred = nMean > 0 ? fdiv(2 * sMean[j] + nMean, 2 * nMean) : 0;
+      } else {
+        const ab = nPar * nMean;
+        pred = fdiv(2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab, 4 * ab);
+      }
+      const v = rows[row + j] + pred;
+      if (!(Math.abs(v) <= MAX_Q)) throw outOfRange(chunk, offset);
+      rows[row + j] = v;
+    }
+  }
+}
+
+/**
+ * @param {string} chunk
+ * @param {number} offset
+ * @returns {FormatError}
+ */
+function outOfRange(chunk, offset) {
+  return new FormatError('coefficient out of range', chunk, offset);
+}
+
+/**
+ * Exact floor(a / b), b > 0, |a| < 2^53.
+ * @param {number} a
+ * @param {number} b
+ * @returns {number}
+ */
+function fdiv(a, b) {
+  let q = Math.floor(a / b);
+  const r = a - q * b;
+  if (r < 0) q -= 1;
+  else if (r >= b) q += 1;
+  return q;
+}
+
+/**
+ * @typedef {object} BandData
+ * @property {number} mode 0 FRAMES, 1 BASIS
+ * @property {number} fields K
+ * @property {Float64Array} values `(n, V * 3)` the subband, frame-major (float64)
+ * @property {Float64Array} residuals `(V, 3K)` decoded residuals (processing order), for the next chunk's contexts
+ * @property {boolean} zero every value is 0
+ */
+
+/**
+ * Parse and decode the band part (§6) of a LF / DETAIL payload.
+ * @param {Uint8Array} p the band bytes (after any basis / coefficient section)
+ * @param {import('./stencils.js').Stencils} st mesh stencils
+ * @param {number} n subband length
+ * @param {Uint8Array|null} act parent activity
+ * @param {string} chunk
+ * @param {number} offset stream offset of p[0]
+ * @returns {BandData}
+ */
+export function decodeBand(p, st, n, act, chunk, offset) {
+  if (p.length < BAND_HEADER) throw new FormatError('band header truncated', chunk, offset);
+  const mode = p[0];
+  const temporal = p[1];
+  const flags = u16(p, 2);
+  const K = u32(p, 4);
+  if (mode !== 0 && mode !== 1) throw new FormatError(`unknown band mode ${mode}`, chunk, offset);
+  if (temporal > 2 || flags > MEAN) throw new FormatError('bad band flags', chunk, offset + 1);
+  if ((mode === 0 && K !== n) || (mode === 1 && K > n)) throw new FormatError(`${K} fields for a ${n}-frame band`, chunk, offset + 4);
+  const steps = [f64(p, 8), f64(p, 16), f64(p, 24)];
+  for (const s of steps) if (!(Number.isFinite(s) && s > 0)) throw new FormatError('quantizer steps must be finite and positive', chunk, offset);
+  let pos = BAND_HEADER;
+  /** @type {Float64Array|null} */
+  let basis = null;
+  if (mode === 1) {
+    const need = 4 * n * K;
+    if (pos + need > p.length) throw new FormatError('basis truncated', chunk, offset + pos);
+    basis = new Float64Array(n * K);
+    for (let i = 0; i < n * K; i++) {
+      const b = f32(p, pos + 4 * i);
+      if (!Number.isFinite(b)) throw new FormatError('non-finite basis value', chunk, offset + pos);
+      basis[i] = b;
+    }
+    pos += need;
+  }
+  const V = st.vertices;
+  const rest = p.subarray(pos);
+  if (3 * K * V > 2 ** 22 + rest.length * 65536) throw new FormatError('band too large for its payload', chunk, offset + pos);
+  const C = 3 * K;
+  const resid = decodeResiduals(rest, st, C, act, chunk, offset + pos);
+  const rows = resid.slice();
+  unpredict(rows, st, C, new Uint8Array(C).fill(flags), chunk, offset + pos);
+  // rows (processing order) -> q[k][v][c], temporal inverse along k
+  const W = 3 * V;
+  const q = new Float64Array(K * W);
+  const order = st.order;
+  for (let i = 0; i < V; i++) {
+    const v = order[i];
+    for (let k = 0; k < K; k++) {
+      const src = i * C + 3 * k;
+      const dst = k * W + 3 * v;
+      q[dst] = rows[src];
+      q[dst + 1] = rows[src + 1];
+      q[dst + 2] = rows[src + 2];
+    }
+  }
+  if (temporal > 0 && K >= 2) {
+    // order 2 (K >= 3): d[0] = r[0], d[k] = r[1] + ... + r[k]; then q = cumsum(d) (§6.3)
+    if (temporal === 2 && K >= 3) for (let k = 2; k < K; k++) for (let x = 0; x < W; x++) q[k * W + x] += q[(k - 1) * W + x];
+    for (let k = 1; k < K; k++) for (let x = 0; x < W; x++) q[k * W + x] += q[(k - 1) * W + x];
+  }
+  let zero = true;
+  for (let i = 0; i < q.length; i++) {
+    if (!(Math.abs(q[i]) <= MAX_Q)) throw outOfRange(chunk, offset + pos);
+    if (q[i] !== 0) zero = false;
+  }
+  // fields -> subband frames
+  const values = new Float64Array(n * W);
+  if (mode === 0) {
+    for (let k = 0; k < K; k++) for (let x = 0; x < W; x += 3) {
+      values[k * W + x] = q[k * W + x] * steps[0];
+      values[k * W + x + 1] = q[k * W + x + 1] * steps[1];
+      values[k * W + x + 2] = q[k * W + x + 2] * steps[2];
+    }
+  } else if (K > 0 && basis) {
+    const f = new Float64Array(W);
+    for (let k = 0; k < K; k++) {
+      for (let x = 0; x < W; x += 3) {
+        f[x] = q[k * W + x] * steps[0];
+        f[x + 1] = q[k * W + x + 1] * steps[1];
+        f[x + 2] = q[k * W + x + 2] * steps[2];
+      }
+      for (let t = 0; t < n; t++) {
+        const b = basis[t * K + k];
+        const o = t * W;
+        for (let x = 0; x < W; x++) values[o + x] += b * f[x];
+      }
+    }
+  }
+  return { mode, fields: K, values, residuals: resid, zero };
+}
+
+/**
+ * @typedef {object} BasisSection
+ * @property {number} components K
+ * @property {Float64Array} mean `(V * 3)` decoded mean shape
+ * @property {Float64Array} fields `(K * V)` decoded fields
+ * @property {Float32Array} scales `(K,)`
+ * @property {number} coefStep
+ * @property {number} end position after the section (LF coefficients included)
+ * @property {Float64Array} coefs `(n, 3, K + 1)` decoded LF coefficients
+ */
+
+/**
+ * The LF payload's basis section (§6.6).
+ * @param {Uint8Array} p LF payload
+ * @param {import('./stencils.js').Stencils} st
+ * @param {number} n LF length
+ * @param {string} chunk
+ * @param {number} offset stream offset of p[0]
+ * @returns {BasisSection}
+ */
+export function readBasis(p, st, n, chunk, offset) {
+  if (p.length < 32) throw new FormatError('basis header truncated', chunk, offset);
+  const K = u32(p, 0);
+  const flags = p[4];
+  const meanStep = f64(p, 8);
+  const fieldStep = f64(p, 16);
+  const coefStep = f64(p, 24);
+  const okStep = (/** @type {number} */ s) => Number.isFinite(s) && s > 0;
+  if (K > MAX_COMPONENTS || flags || !okStep(meanStep) || !okStep(fieldStep) || !okStep(coefStep)) {
+    throw new FormatError('bad basis header', chunk, offset);
+  }
+  let pos = 32;
+  if (pos + 4 * K + 4 > p.length) throw new FormatError('basis scales truncated', chunk, offset + pos);
+  const scales = new Float32Array(K);
+  for (let k = 0; k < K; k++) {
+    scales[k] = f32(p, pos + 4 * k);
+    if (!(Number.isFinite(scales[k]) && scales[k] > 0)) throw new FormatError('bad basis scales', chunk, offset + pos);
+  }
+  pos += 4 * K;
+  if (pos + 3 + K + 4 > p.length) throw new FormatError('basis predictors truncated', chunk, offset + pos);
+  const predictors = p.slice(pos, pos + 3 + K);
+  for (const x of predictors) if (x > MEAN) throw new FormatError('unknown basis predictor', chunk, offset + pos);
+  pos += 3 + K;
+  const length = u32(p, pos);
+  pos += 4;
+  if (pos + length > p.length) throw new FormatError('basis fields truncated', chunk, offset + pos);
+  const V = st.vertices;
+  if ((3 + K) * V > 2 ** 22 + length * 65536) throw new FormatError('basis fields too large for their payload', chunk, offset + pos);
+  const C = 3 + K;
+  const rows = decodeResiduals(p.subarray(pos, pos + length), st, C, null, chunk, offset + pos);
+  unpredict(rows, st, C, predictors, chunk, offset + pos);
+  pos += length;
+  const mean = new Float64Array(3 * V);
+  const fields = new Float64Array(K * V);
+  for (let i = 0; i < V; i++) {
+    const v = st.order[i];
+    for (let c = 0; c < 3; c++) mean[3 * v + c] = rows[i * C + c] * meanStep;
+    for (let k = 0; k < K; k++) fields[k * V + v] = rows[i * C + 3 + k] * fieldStep;
+  }
+  const sec = readCoefs(p, pos, n, K, scales, V, coefStep, chunk, offset);
+  return { components: K, mean, fields, scales, coefStep, end: sec.end, coefs: sec.coefs };
+}
+
+/**
+ * A coefficient section (§6.6) at `pos`: the decoded `(n, 3, K + 1)` coefficients.
+ * @param {Uint8Array} p payload
+ * @param {number} pos
+ * @param {number} n band length
+ * @param {number} K components
+ * @param {Float32Array} scales
+ * @param {number} V vertices
+ * @param {number} coefStep g
+ * @param {string} chunk
+ * @param {number} offset stream offset of p[0]
+ * @returns {{coefs: Float64Array, end: number}}
+ */
+export function readCoefs(p, pos, n, K, scales, V, coefStep, chunk, offset) {
+  if (pos + 12 > p.length) throw new FormatError('basis coefficients truncated', chunk, offset + pos);
+  const factor = f64(p, pos);
+  const length = u32(p, pos + 8);
+  pos += 12;
+  if (!(Number.isFinite(factor) && factor > 0) || pos + length + 4 > p.length) {
+    throw new FormatError('bad basis coefficient section', chunk, offset + pos);
+  }
+  const R = K + 1;
+  const cols = 3 * n;
+  if (cols * R > 2 ** 22 + length * 65536) throw new FormatError('coefficient block too large for its payload', chunk, offset + pos);
+  const cls = decodeResiduals(p.subarray(pos, pos + length), chainStencils(R), cols, null, chunk, offset + pos);
+  pos += length;
+  let total = 0;
+  for (let i = 0; i < cls.length; i++) {
+    const a = Math.abs(cls[i]);
+    if (a > COEF_MAGNITUDE_BITS) throw new FormatError('coefficient magnitude class out of range', chunk, offset + pos);
+    if (a >= 2) total += a - 1;
+  }
+  const nRaw = u32(p, pos);
+  pos += 4;
+  if (pos + nRaw > p.length) throw new FormatError('coefficient mantissas truncated', chunk, offset + pos);
+  if (nRaw !== Math.ceil(total / 8)) throw new FormatError(`mantissa bits: ${nRaw} bytes for ${total} bits`, chunk, offset + pos);
+  let bit = 0;
+  const steps = new Float64Array(R);
+  for (let k = 0; k < K; k++) steps[k] = (coefStep * factor) / scales[k];
+  steps[K] = (coefStep * factor) / Math.sqrt(V);
+  const coefs = new Float64Array(n * 3 * R);
+  for (let k = 0; k < R; k++) {
+    for (let j = 0; j < cols; j++) {
+      const c = cls[k * cols + j];
+      if (c === 0) continue;
+      const w = Math.abs(c) - 1;
+      let mant = 0;
+      for (let b = 0; b < w; b++, bit++) mant = mant * 2 + ((p[pos + (bit >> 3)] >> (7 - (bit & 7))) & 1);
+      const mag = 2 ** w + mant;
+      const t = Math.floor(j / 3);
+      const cc = j % 3;
+      coefs[(t * 3 + cc) * R + k] = (c < 0 ? -mag : mag) * steps[k];
+    }
+  }
+  if (total % 8 && p[pos + nRaw - 1] & ((1 << (8 - (total % 8))) - 1)) throw new FormatError('nonzero mantissa padding', chunk, offset + pos);
+  return { coefs, end: pos + nRaw };
+}

@@ -1,0 +1,482 @@
+/**
+ * CONNECTIVITY payload (docs/format.md §7): RAW and ADJACENCY methods. Errors name the byte
+ * offset inside the payload.
+ * @module
+ */
+import { FormatError } from './errors.js';
+import { readVarint, floorDiv } from './bytes.js';
+import { RangeDecoder } from './rangecoder.js';
+
+const CHUNK = 'CONNECTIVITY';
+const MAX_VERTICES = 2 ** 28;
+const MAX_CORNERS = 2 ** 30;
+const CORNERS_PER_BYTE = 1024;
+const EG_ALPHABET = 40;
+const MAX_FREQ = 4095;
+const NEAR = 16;
+const MAX_ROT = 8;
+const N_KIND_CTX = 10;
+const KIND_ALPHABET = 4 + NEAR;
+const S_SIZE = 0;
+const S_ROT = 1;
+const S_KIND = S_ROT + MAX_ROT - 2;
+const S_NEW = S_KIND + N_KIND_CTX;
+const S_FAR0 = S_NEW + 1;
+const S_FAR1 = S_NEW + 2;
+const N_STREAMS = S_FAR1 + 1;
+
+/**
+ * @param {string} msg
+ * @param {number} offset
+ * @returns {FormatError}
+ */
+function fail(msg, offset) {
+  return new FormatError(msg, CHUNK, offset);
+}
+
+/**
+ * @typedef {object} Faces
+ * @property {Uint32Array} sizes corners of each face `(F,)`
+ * @property {Uint32Array} indices vertex index of every corner `(C,)`, faces in input order
+ */
+
+/**
+ * Decode a CONNECTIVITY payload against the header's counts.
+ * @param {Uint8Array} payload
+ * @param {number} nv vertices V
+ * @param {number} nf faces F
+ * @param {number} nc corners C
+ * @returns {Faces}
+ */
+export function decodeConnectivity(payload, nv, nf, nc) {
+  if (!(nv >= 0 && nv <= MAX_VERTICES)) throw fail(`vertex count ${nv} outside [0, ${MAX_VERTICES}]`, 0);
+  if (!(nc >= 0 && nc <= MAX_CORNERS)) throw fail(`corner count ${nc} outside [0, ${MAX_CORNERS}]`, 0);
+  if (nf < 0 || 3 * nf > nc || (nf === 0 && nc > 0)) throw fail(`${nf} faces cannot have ${nc} corners in total`, 0);
+  if (nc > 0 && nv === 0) throw fail('faces over an empty vertex set', 0);
+  if (payload.length === 0) throw fail('empty connectivity payload', 0);
+  const method = payload[0];
+  if (method === 0) return decodeRaw(payload, nv, nf, nc);
+  if (method === 1) return decodeAdjacency(payload, nv, nf, nc);
+  throw fail(`unknown connectivity method ${method}`, 0);
+}
+
+/**
+ * @param {Uint8Array} p
+ * @param {number} pos
+ * @param {number} w
+ * @returns {number}
+ */
+function uint(p, pos, w) {
+  if (w === 1) return p[pos];
+  if (w === 2) return p[pos] | (p[pos + 1] << 8);
+  return (p[pos] | (p[pos + 1] << 8) | (p[pos + 2] << 16)) + p[pos + 3] * 16777216;
+}
+
+/**
+ * §7.4 RAW.
+ * @param {Uint8Array} p
+ * @param {number} nv
+ * @param {number} nf
+ * @param {number} nc
+ * @returns {Faces}
+ */
+function decodeRaw(p, nv, nf, nc) {
+  if (p.length < 3) throw fail('truncated RAW header', p.length);
+  const sw = p[1];
+  const iw = p[2];
+  if (sw !== 0 && sw !== 1 && sw !== 2 && sw !== 4) throw fail(`bad RAW size width ${sw}`, 1);
+  if (iw !== 1 && iw !== 2 && iw !== 4) throw fail(`bad RAW index width ${iw}`, 2);
+  const need = 3 + sw * nf + iw * nc;
+  if (p.length !== need) throw fail(`RAW payload has ${p.length} bytes, expected ${need}`, Math.min(p.length, need));
+  let pos = 3;
+  const sizes = new Uint32Array(nf);
+  if (sw) {
+    let sum = 0;
+    for (let f = 0; f < nf; f++) {
+      const s = uint(p, pos + sw * f, sw);
+      if (s < 3) throw fail(`face ${f} has ${s} corners`, pos + sw * f);
+      sizes[f] = s;
+      sum += s;
+    }
+    if (sum !== nc) throw fail(`face sizes add up to ${sum}, not ${nc}`, pos);
+    pos += sw * nf;
+  } else {
+    if (3 * nf !== nc) throw fail('RAW says all triangles but the corner count disagrees', 1);
+    sizes.fill(3);
+  }
+  const indices = new Uint32Array(nc);
+  for (let c = 0; c < nc; c++) {
+    const x = uint(p, pos + iw * c, iw);
+    if (x >= nv) throw fail(`index ${x} >= vertex count ${nv}`, pos + iw * c);
+    indices[c] = x;
+  }
+  return { sizes, indices };
+}
+
+/**
+ * @param {number} s stream id
+ * @returns {number} its alphabet size
+ */
+function alphabet(s) {
+  if (s === S_SIZE || s >= S_NEW) return EG_ALPHABET;
+  if (s < S_KIND) return s - S_ROT + 3;
+  return KIND_ALPHABET;
+}
+
+/**
+ * §7.2.2: a sparse frequency table turned into a cdf, or null when empty.
+ * @param {Uint8Array} buf
+ * @param {number} pos
+ * @param {number} n alphabet
+ * @returns {[Int32Array|null, number]}
+ */
+function readTable(buf, pos, n) {
+  let k;
+  [k, pos] = readVarint(buf, pos, n, 9, CHUNK);
+  if (k === 0) return [null, pos];
+  const freq = new Float64Array(n);
+  let idx = -1;
+  for (let i = 0; i < k; i++) {
+    let at = pos;
+    let gap;
+    [gap, pos] = readVarint(buf, pos, n, 9, CHUNK);
+    idx += gap + 1;
+    if (idx >= n) throw fail(`frequency table index ${idx} outside alphabet ${n}`, at);
+    at = pos;
+    let f;
+    [f, pos] = readVarint(buf, pos, MAX_FREQ, 9, CHUNK);
+    if (f === 0) throw fail('zero frequency in a sparse table', at);
+    freq[idx] = f;
+  }
+  const free = 16777216 - n;
+  let total = 0;
+  let top = 0;
+  for (let i = 0; i < n; i++) {
+    total += freq[i];
+    if (freq[i] > freq[top]) top = i;
+  }
+  const cdf = new Int32Array(n + 1);
+  let acc = 0;
+  for (let i = 0; i < n; i++) {
+    acc += 1 + floorDiv(freq[i] * free, total);
+    cdf[i + 1] = acc;
+  }
+  const extra = 16777216 - acc;
+  for (let i = top + 1; i <= n; i++) cdf[i] += extra;
+  return [cdf, pos];
+}
+
+/** MSB-first raw-bit reader (§7.2.4). */
+class BitReader {
+  /**
+   * @param {Uint8Array} buf
+   * @param {number} pos start of the section (to the end of buf)
+   */
+  constructor(buf, pos) {
+    this.buf = buf;
+    this.start = pos;
+    this.nbytes = buf.length - pos;
+    this.used = 0;
+  }
+
+  /**
+   * @param {number} w bits (<= 40)
+   * @returns {number}
+   */
+  read(w) {
+    if (this.used + w > 8 * this.nbytes) throw fail('raw-bit section is truncated', this.start + this.nbytes);
+    let v = 0;
+    for (let i = 0; i < w; i++) {
+      const bit = this.used + i;
+      v = v * 2 + ((this.buf[this.start + (bit >> 3)] >> (7 - (bit & 7))) & 1);
+    }
+    this.used += w;
+    return v;
+  }
+
+  finish() {
+    const need = Math.ceil(this.used / 8);
+    if (this.nbytes !== need) throw fail(`raw-bit section has ${this.nbytes} bytes, expected ${need}`, this.start);
+    if (this.used % 8 && this.buf[this.start + need - 1] & ((1 << (8 - (this.used % 8))) - 1)) {
+      throw fail('non-zero padding bits in the raw-bit section', this.start + need - 1);
+    }
+  }
+}
+
+/**
+ * §7.3 ADJACENCY.
+ * @param {Uint8Array} p
+ * @param {number} nv
+ * @param {number} nf
+ * @param {number} nc
+ * @returns {Faces}
+ */
+function decodeAdjacency(p, nv, nf, nc) {
+  if (nc > CORNERS_PER_BYTE * p.length) throw fail(`${nc} corners cannot come from a ${p.length}-byte ADJACENCY payload`, 0);
+  if (p.length < 2) throw fail('truncated ADJACENCY header', p.length);
+  if (p[1] !== 0) throw fail(`unknown ADJACENCY flags ${p[1]}`, 1);
+  let pos = 2;
+  const kindCounts = new Float64Array(N_KIND_CTX);
+  let sum = 0;
+  for (let c = 0; c < N_KIND_CTX; c++) {
+    [kindCounts[c], pos] = readVarint(p, pos, nc, 9, CHUNK);
+    sum += kindCounts[c];
+  }
+  if (sum !== nc) throw fail(`kind counts add up to ${sum}, not ${nc}`, 2);
+  /** @type {(Int32Array|null)[]} */
+  const tables = [];
+  const tablePos = [];
+  for (let s = 0; s < N_STREAMS; s++) {
+    tablePos.push(pos);
+    let t;
+    [t, pos] = readTable(p, pos, alphabet(s));
+    tables.push(t);
+  }
+  let nbytes;
+  [nbytes, pos] = readVarint(p, pos, p.length, 9, CHUNK);
+  if (nbytes % 4) throw fail(`range-coded section length ${nbytes} is not a multiple of 4`, pos);
+  if (pos + nbytes > p.length) throw fail('range-coded section runs past the end of the payload', pos);
+  const words = new Uint32Array(nbytes / 4);
+  for (let i = 0; i < words.length; i++) {
+    const q = pos + 4 * i;
+    words[i] = (p[q] | (p[q + 1] << 8) | (p[q + 2] << 16) | (p[q + 3] << 24)) >>> 0;
+  }
+  const rangePos = pos;
+  const dec = new RangeDecoder(words);
+  const bits = new BitReader(p, pos + nbytes);
+
+  /**
+   * @param {number} s stream
+   * @param {number} count symbols
+   * @returns {Int32Array}
+   */
+  const get = (s, count) => {
+    const out = new Int32Array(count);
+    if (count === 0) return out;
+    const cdf = tables[s];
+    if (cdf === null) throw fail(`${count} symbols to decode but the frequency table is empty`, tablePos[s]);
+    const n = alphabet(s);
+    for (let i = 0; i < count; i++) {
+      const sym = dec.decode(cdf, 0, n);
+      if (sym < 0) throw fail('invalid range-coded data (quantile outside the model)', tablePos[s]);
+      out[i] = sym;
+    }
+    return out;
+  };
+  /**
+   * Exp-Golomb values of bucket symbols, raw bits from the raw-bit section.
+   * @param {Int32Array} b
+   * @returns {Float64Array}
+   */
+  const merge = (b) => {
+    const out = new Float64Array(b.length);
+    for (let i = 0; i < b.length; i++) out[i] = 2 ** b[i] - 1 + bits.read(b[i]);
+    return out;
+  };
+  /**
+   * @param {Float64Array} z
+   * @returns {Float64Array}
+   */
+  const unzigzag = (z) => {
+    for (let i = 0; i < z.length; i++) z[i] = z[i] % 2 === 0 ? z[i] / 2 : -(z[i] + 1) / 2;
+    return z;
+  };
+
+  const sizeB = get(S_SIZE, nf);
+  const sizeV = merge(sizeB);
+  const sizes = new Uint32Array(nf);
+  let total = 0;
+  const rotCounts = new Float64Array(MAX_ROT + 1);
+  for (let f = 0; f < nf; f++) {
+    const s = 3 + sizeV[f];
+    if (s > nc) throw fail(`decoded face size ${s} exceeds ${nc} corners`, rangePos);
+    sizes[f] = s;
+    total += s;
+    if (s <= MAX_ROT) rotCounts[s]++;
+  }
+  if (nf && total !== nc) throw fail(`decoded face sizes add up to ${total}, not ${nc}`, rangePos);
+  /** @type {Int32Array[]} */
+  const rots = [];
+  for (let k = 3; k <= MAX_ROT; k++) rots.push(get(S_ROT + k - 3, rotCounts[k]));
+  /** @type {Int32Array[]} */
+  const kinds = [];
+  let nNew = 0;
+  const nFar = new Float64Array(N_KIND_CTX);
+  for (let c = 0; c < N_KIND_CTX; c++) {
+    const kd = get(S_KIND + c, kindCounts[c]);
+    kinds.push(kd);
+    for (let i = 0; i < kd.length; i++) {
+      if (kd[i] === 0) nNew++;
+      else if (kd[i] === 3) nFar[c]++;
+    }
+  }
+  const nFar0 = nFar[0] + nFar[5];
+  let nFar1 = 0;
+  for (let c = 0; c < N_KIND_CTX; c++) nFar1 += nFar[c];
+  nFar1 -= nFar0;
+  const newB = get(S_NEW, nNew);
+  const f0B = get(S_FAR0, nFar0);
+  const f1B = get(S_FAR1, nFar1);
+  const newD = unzigzag(merge(newB));
+  const far0 = unzigzag(merge(f0B));
+  const far1 = unzigzag(merge(f1B));
+  bits.finish();
+  const newLabels = new Float64Array(nNew);
+  let label = -1;
+  for (let i = 0; i < nNew; i++) {
+    label += 1 + newD[i];
+    if (label < 0 || label >= nv) throw fail('a new-vertex label lies outside the vertex range', rangePos);
+    newLabels[i] = label;
+  }
+  const indices = walk(nv, sizes, rots, kinds, newLabels, far0, far1, nc, rangePos);
+  return { sizes, indices };
+}
+
+/**
+ * The corner walk of §7.3.3.
+ * @param {number} nv
+ * @param {Uint32Array} sizes
+ * @param {Int32Array[]} rots ROT_3 .. ROT_8 symbols
+ * @param {Int32Array[]} kinds KIND_0 .. KIND_9 symbols
+ * @param {Float64Array} newLabels
+ * @param {Float64Array} far0
+ * @param {Float64Array} far1
+ * @param {number} nc
+ * @param {number} errPos offset for errors
+ * @returns {Uint32Array}
+ */
+function walk(nv, sizes, rots, kinds, newLabels, far0, far1, nc, errPos) {
+  const oin = new Int32Array(nv).fill(-1);
+  const oout = new Int32Array(nv).fill(-1);
+  const open = new OpenSet(nc);
+  const out = new Uint32Array(nc);
+  const rotPos = new Int32Array(MAX_ROT + 1);
+  const kindPos = new Int32Array(N_KIND_CTX);
+  const g = new Uint32Array(MAX_ROT);
+  let iNew = 0;
+  let iFar0 = 0;
+  let iFar1 = 0;
+  let base = 0;
+  let lnew = false;
+  /**
+   * @param {string} m
+   * @param {number} f
+   * @returns {FormatError}
+   */
+  const err = (m, f) => fail(`corrupt corner stream: ${m} (face ${f})`, errPos);
+  for (let f = 0; f < sizes.length; f++) {
+    const k = sizes[f];
+    if (base + k > nc) throw err('faces overrun the corner count', f);
+    let r = 0;
+    if (k <= MAX_ROT) {
+      const rs = rots[k - 3];
+      if (rotPos[k] >= rs.length) throw err('a symbol stream ends early', f);
+      r = rs[rotPos[k]++];
+      if (r < 0 || r >= k) throw err('rotation outside the face', f);
+    }
+    let pnew = true;
+    const off = lnew ? 5 : 0;
+    for (let j = 0; j < k; j++) {
+      const c = base + j;
+      const ctx = j === 0 ? off : off + (j < k - 1 ? 1 : 3) + (pnew ? 0 : 1);
+      const kd = kinds[ctx];
+      if (kindPos[ctx] >= kd.length) throw err('a symbol stream ends early', f);
+      const s = kd[kindPos[ctx]++];
+      pnew = s === 0;
+      let x;
+      if (s === 0) {
+        if (iNew >= newLabels.length) throw err('a symbol stream ends early', f);
+        x = newLabels[iNew++];
+      } else if (s === 1) {
+        if (c === 0) throw err('IN before any corner', f);
+        x = oin[out[c - 1]];
+      } else if (s === 2) {
+        if (j === 0) throw err('OUT at the first corner of a face', f);
+        x = oout[out[base]];
+      } else if (s === 3) {
+        let d;
+        if (j === 0) {
+          if (iFar0 >= far0.length) throw err('a symbol stream ends early', f);
+          d = far0[iFar0++];
+        } else {
+          if (iFar1 >= far1.length) throw err('a symbol stream ends early', f);
+          d = far1[iFar1++];
+        }
+        x = (c ? out[c - 1] : 0) + d;
+      } else {
+        if (s - 3 > c) throw err('NEAR reaches before the first corner', f);
+        x = out[c - (s - 3)];
+      }
+      if (!(x >= 0 && x < nv)) throw fail(`a decoded index lies outside the vertex range (face ${f})`, errPos);
+      out[c] = x;
+    }
+    lnew = pnew;
+    if (r) {
+      for (let i = 0; i < k; i++) g[i] = out[base + i];
+      for (let i = 0; i < k; i++) out[base + i] = g[(i - r + k) % k];
+    }
+    for (let i = 0; i < k; i++) {
+      const a = out[base + i];
+      const b = out[base + (i + 1 < k ? i + 1 : 0)];
+      if (open.closeOrOpen(a, b, nv)) {
+        if (oout[b] === a) oout[b] = -1;
+        if (oin[a] === b) oin[a] = -1;
+      } else {
+        oout[a] = b;
+        oin[b] = a;
+      }
+    }
+    base += k;
+  }
+  let left = base !== nc || iNew !== newLabels.length || iFar0 !== far0.length || iFar1 !== far1.length;
+  for (let c = 0; c < N_KIND_CTX; c++) if (kindPos[c] !== kinds[c].length) left = true;
+  if (left) throw err('symbols left over after the last face', sizes.length);
+  return out;
+}
+
+/** Set of open directed half-edges (a, b): open addressing on two u32 keys. */
+class OpenSet {
+  /**
+   * @param {number} nc corners (at most one insertion each)
+   */
+  constructor(nc) {
+    let size = 16;
+    while (size < 2 * nc) size *= 2;
+    this.mask = size - 1;
+    this.ka = new Int32Array(size).fill(-1); // -1 empty, -2 removed
+    this.kb = new Int32Array(size);
+  }
+
+  /**
+   * @param {number} a
+   * @param {number} b
+   * @returns {number}
+   */
+  slot(a, b) {
+    return (Math.imul(a, 0x9e3779b1) ^ Math.imul(b + 0x7f4a7c15, 0x85ebca6b)) >>> 0 & this.mask;
+  }
+
+  /**
+   * Remove (b, a) and return true if present, else add (a, b) and return false.
+   * @param {number} a
+   * @param {number} b
+   * @param {number} _nv
+   * @returns {boolean}
+   */
+  closeOrOpen(a, b, _nv) {
+    const { ka, kb, mask } = this;
+    let i = this.slot(b, a);
+    while (ka[i] !== -1) {
+      if (ka[i] === b && kb[i] === a) {
+        ka[i] = -2;
+        return true;
+      }
+      i = (i + 1) & mask;
+    }
+    i = this.slot(a, b);
+    while (ka[i] !== -1 && !(ka[i] === a && kb[i] === b)) i = (i + 1) & mask;
+    ka[i] = a;
+    kb[i] = b;
+    return false;
+  }
+}

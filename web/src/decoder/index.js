@@ -1,0 +1,89 @@
+/**
+ * meshwave `.mwv` decoder (docs/format.md): `decode(bytes)` and the incremental `StreamDecoder`.
+ * ES module, typed arrays only; runs in Node >= 20, browsers and Web Workers.
+ * @module
+ */
+import { FormatError } from './errors.js';
+import { StreamDecoder, triangulate } from './stream.js';
+
+export { FormatError, StreamDecoder, triangulate };
+
+/**
+ * @typedef {import('./stream.js').SegmentInfo} SegmentInfo
+ * @typedef {import('./stream.js').StreamHeader} StreamHeader
+ * @typedef {import('./stream.js').DecoderEvent} DecoderEvent
+ */
+
+/**
+ * @typedef {object} DecodedAnimation
+ * @property {[number, number]} version [major, minor]
+ * @property {number} frames decoded frame count
+ * @property {number} vertices V
+ * @property {number} fps of the decoded frames
+ * @property {number} levels detail levels applied (the common level of the segments)
+ * @property {number} totalLevels N
+ * @property {number} totalFrames T
+ * @property {Uint32Array} faceSizes `(F,)`
+ * @property {Uint32Array} faceIndices `(C,)` polygon corners, input order
+ * @property {Uint32Array} indices fan-triangulated, 3 per triangle
+ * @property {Float32Array} positions `(frames, V, 3)` frame-major
+ * @property {SegmentInfo[]} segments the segments decoded
+ */
+
+/**
+ * Decode a `.mwv` stream, or a prefix ending on a chunk boundary (at or after the first LF).
+ * levels: detail levels to apply (default: all present; for several segments, the smallest
+ * number any decoded segment holds); fullRate: all frames of every decoded segment, the
+ * missing finer details taken as zero. Throws FormatError on malformed input.
+ * @param {Uint8Array} bytes
+ * @param {{levels?: number, fullRate?: boolean}} [opts]
+ * @returns {DecodedAnimation}
+ */
+export function decode(bytes, opts = {}) {
+  const sd = new StreamDecoder();
+  sd.push(bytes);
+  sd.finish();
+  const h = /** @type {StreamHeader} */ (sd.header);
+  const faces = sd.faces;
+  if (!faces) throw new FormatError('connectivity not decoded', 'CONNECTIVITY', 8);
+  const segs = sd.segments.filter((s) => s.levelsAvailable >= 0);
+  let common = h.levels;
+  for (const s of segs) common = Math.min(common, s.levelsAvailable);
+  const k = opts.levels ?? common;
+  if (!(Number.isInteger(k) && k >= 0 && k <= h.levels)) throw new RangeError(`levels must lie in [0, ${h.levels}], got ${k}`);
+  const fullRate = !!opts.fullRate;
+  /** @type {Float32Array[]} */
+  const parts = [];
+  let frames = 0;
+  for (const s of segs) {
+    // full rate without an explicit level count: each segment with all the details it holds
+    const levels = fullRate && opts.levels === undefined ? s.levelsAvailable : k;
+    const r = sd.positions(s.index, { fullRate, levels });
+    parts.push(r.positions);
+    frames += r.frames;
+  }
+  let positions;
+  if (parts.length === 1) positions = parts[0];
+  else {
+    positions = new Float32Array(frames * 3 * h.vertices);
+    let o = 0;
+    for (const p of parts) {
+      positions.set(p, o);
+      o += p.length;
+    }
+  }
+  return {
+    version: h.version,
+    frames,
+    vertices: h.vertices,
+    fps: fullRate ? h.fps : h.fps / 2 ** (h.levels - k),
+    levels: k,
+    totalLevels: h.levels,
+    totalFrames: h.frames,
+    faceSizes: faces.sizes,
+    faceIndices: faces.indices,
+    indices: faces.triangles,
+    positions,
+    segments: segs.map((s) => ({ ...s })),
+  };
+}

@@ -1,0 +1,532 @@
+/**
+ * The `.mwv` container (docs/format.md §2, §3, v1.1 segments) and the incremental decoder.
+ * @module
+ */
+import { FormatError } from './errors.js';
+import { crc32, u16, u32, f64 } from './bytes.js';
+import { decodeConnectivity } from './connectivity.js';
+import { buildStencils, noPrediction } from './stencils.js';
+import { parentActivity } from './residuals.js';
+import { decodeBand, readBasis, readCoefs } from './band.js';
+import { subbandLengths, synthesize } from './lifting.js';
+
+const MAGIC = [0x4d, 0x57, 0x56, 0x31];
+const VERSION_MAJOR = 1;
+const VERSION_MINOR = 1;
+const HEADER = 1;
+const CONNECTIVITY = 2;
+const LF = 3;
+const DETAIL = 4;
+const SEGMENT = 5;
+const TYPE_NAMES = ['', 'HEADER', 'CONNECTIVITY', 'LF', 'DETAIL', 'SEGMENT'];
+const SCHEMES = ['', '2,0', '2,2', '4,2', '6,2'];
+const MAX_FRAMES = 2 ** 24;
+const MAX_VERTICES = 2 ** 26;
+const MAX_CORNERS = 2 ** 28;
+
+/**
+ * @typedef {object} StreamHeader
+ * @property {[number, number]} version [major, minor]
+ * @property {number} frames T
+ * @property {number} vertices V
+ * @property {number} faces F
+ * @property {number} corners C
+ * @property {number} fps
+ * @property {number} schemeId 1..4
+ * @property {string} scheme "2,0" | "2,2" | "4,2" | "6,2"
+ * @property {number} levels N
+ * @property {string} spatial "none" | "parallelogram"
+ * @property {boolean} basis v1.0 HEADER basis flag (v1.1: false, see each segment)
+ * @property {number} segmentLength S (v1.0: T)
+ */
+
+/**
+ * @typedef {object} SegmentInfo
+ * @property {number} index
+ * @property {number} firstFrame
+ * @property {number} frames T_s
+ * @property {boolean} basis the segment carries a trajectory basis
+ * @property {number} levelsAvailable detail levels at hand (-1: not even its LF)
+ */
+
+/**
+ * @typedef {{type: 'header', header: StreamHeader}
+ *   | {type: 'connectivity', indices: Uint32Array, faceSizes: Uint32Array, faceIndices: Uint32Array}
+ *   | {type: 'unit', segment: number, level: number}} DecoderEvent
+ */
+
+/**
+ * @typedef {object} SegmentState
+ * @property {SegmentInfo} info
+ * @property {number[]} lens subband lengths, LF then details
+ * @property {Float64Array[]} bands decoded subbands `(n_b, 3V)`
+ * @property {boolean} zero every residual band so far is zero
+ * @property {Uint8Array|null} act parent activity for the next band
+ * @property {import('./band.js').BasisSection|null} basis
+ * @property {Float64Array[]} coefs per band `(n_b, 3, K + 1)` basis coefficients
+ */
+
+/**
+ * The number of levels `min(N, ceil(log2 T))`.
+ * @param {number} T
+ * @param {number} N
+ * @returns {number}
+ */
+function effectiveLevels(T, N) {
+  let bits = 0;
+  while (2 ** bits < T) bits++;
+  return Math.min(N, bits);
+}
+
+/**
+ * Fan triangulation of polygons (as codec Faces.triangulate).
+ * @param {Uint32Array} sizes
+ * @param {Uint32Array} indices
+ * @returns {Uint32Array}
+ */
+export function triangulate(sizes, indices) {
+  let n = 0;
+  for (let f = 0; f < sizes.length; f++) n += sizes[f] - 2;
+  const out = new Uint32Array(3 * n);
+  let t = 0;
+  let c = 0;
+  for (let f = 0; f < sizes.length; f++) {
+    for (let i = 0; i < sizes[f] - 2; i++) {
+      out[t++] = indices[c];
+      out[t++] = indices[c + i + 1];
+      out[t++] = indices[c + i + 2];
+    }
+    c += sizes[f];
+  }
+  return out;
+}
+
+/** Incremental decoder: push the stream's bytes in file order, in pieces of any size. */
+export class StreamDecoder {
+  constructor() {
+    /** @type {Uint8Array} */
+    this.buf = new Uint8Array(1024);
+    this.len = 0;
+    this.pos = 0;
+    this.chunks = 0;
+    /** @type {StreamHeader|null} */
+    this.header = null;
+    /** @type {SegmentInfo[]} */
+    this.segments = [];
+    this.done = false;
+    /** @type {{sizes: Uint32Array, indices: Uint32Array, triangles: Uint32Array}|null} */
+    this.faces = null;
+    /** @type {import('./stencils.js').Stencils|null} */
+    this.stencils = null;
+    /** @type {SegmentState[]} */
+    this.state = [];
+    /** @type {{type: number, level: number, offset: number, payload: Uint8Array, name: string, segment: number}[]} */
+    this.queue = [];
+    /** @type {FormatError|null} */
+    this.failed = null;
+    // order state
+    this.expect = HEADER;
+    this.segment = -1;
+    this.level = -1;
+    this.nSegments = 1;
+    this.minor = 0;
+  }
+
+  /**
+   * Append bytes; returns the events of the chunks they completed.
+   * @param {Uint8Array} bytes
+   * @returns {DecoderEvent[]}
+   */
+  push(bytes) {
+    if (this.failed) throw this.failed;
+    try {
+      return this._push(bytes);
+    } catch (e) {
+      if (e instanceof FormatError) this.failed = e;
+      throw e;
+    }
+  }
+
+  /**
+   * @param {Uint8Array} bytes
+   * @returns {DecoderEvent[]}
+   */
+  _push(bytes) {
+    if (this.len + bytes.length > this.buf.length) {
+      let cap = this.buf.length;
+      while (cap < this.len + bytes.length) cap *= 2;
+      const nb = new Uint8Array(cap);
+      nb.set(this.buf.subarray(0, this.len));
+      this.buf = nb;
+    }
+    this.buf.set(bytes, this.len);
+    this.len += bytes.length;
+    /** @type {DecoderEvent[]} */
+    const events = [];
+    const b = this.buf;
+    if (this.pos === 0) {
+      if (this.len < 8) return events;
+      this._fileHeader();
+      this.pos = 8;
+    }
+    while (this.len - this.pos >= 8) {
+      const at = this.pos;
+      const type = b[at];
+      const known = this.header && this.header.version[1] >= 1 ? SEGMENT : DETAIL;
+      if (type < 1 || type > known) throw new FormatError(`unknown chunk type ${type}`, `#${this.chunks}`, at);
+      const length = u32(b, at + 4);
+      if (this.len - at < 12 + length) break;
+      const name = this._name(type, b[at + 1]);
+      const crc = u32(b, at + 8 + length);
+      if (crc32(b, at, at + 8 + length) !== crc) throw new FormatError('CRC mismatch', name, at);
+      if (u16(b, at + 2) !== 0) throw new FormatError('reserved chunk bits set', name, at + 2);
+      const payload = b.subarray(at + 8, at + 8 + length);
+      this._order(type, b[at + 1], payload, at, name);
+      this.queue.push({ type, level: b[at + 1], offset: at, payload, name, segment: this.segment });
+      this.pos = at + 12 + length;
+      this.chunks++;
+    }
+    this._process(events);
+    return events;
+  }
+
+  /**
+   * @param {number} type
+   * @param {number} level
+   * @returns {string}
+   */
+  _name(type, level) {
+    const multi = this.header !== null && this.header.version[1] >= 1;
+    if (type === DETAIL) return multi ? `DETAIL ${level} (segment ${this.segment})` : `DETAIL ${level}`;
+    if (type === LF) return multi ? `LF (segment ${this.segment})` : 'LF';
+    if (type === SEGMENT) return `SEGMENT ${this.segment + 1}`;
+    return TYPE_NAMES[type];
+  }
+
+  _fileHeader() {
+    const b = this.buf;
+    for (let i = 0; i < 4; i++) if (b[i] !== MAGIC[i]) throw new FormatError('bad magic, not a .mwv stream', 'file header', 0);
+    if (b[4] !== VERSION_MAJOR) throw new FormatError(`unsupported major version ${b[4]} (this decoder reads ${VERSION_MAJOR})`, 'file header', 4);
+    if (b[5] > VERSION_MINOR) throw new FormatError(`stream minor version ${b[5]} is newer than this decoder's ${VERSION_MINOR}`, 'file header', 5);
+    if (u16(b, 6) !== 0) throw new FormatError(`unknown file flags ${u16(b, 6)}`, 'file header', 6);
+    this.minor = b[5];
+  }
+
+  /**
+   * Check a chunk's place in the order of §1 / v1.1 and parse HEADER / SEGMENT.
+   * @param {number} type
+   * @param {number} level
+   * @param {Uint8Array} payload
+   * @param {number} at chunk offset
+   * @param {string} name
+   */
+  _order(type, level, payload, at, name) {
+    const h = this.header;
+    const bad = (/** @type {string} */ want) => new FormatError(`expected ${want}, found ${TYPE_NAMES[type]} level ${level}`, `#${this.chunks}`, at);
+    if (this.expect === HEADER) {
+      if (type !== HEADER || level !== 0) throw bad('HEADER');
+      this.header = this._parseHeader(payload, at + 8);
+      this.expect = CONNECTIVITY;
+      return;
+    }
+    if (!h) throw bad('HEADER');
+    if (this.expect === CONNECTIVITY) {
+      if (type !== CONNECTIVITY || level !== 0) throw bad('CONNECTIVITY');
+      if (h.version[1] === 0) {
+        this.expect = LF;
+        this.segment = 0;
+        const T = h.frames;
+        this._addSegment({ index: 0, firstFrame: 0, frames: T, basis: h.basis, levelsAvailable: -1 });
+      } else {
+        this.expect = SEGMENT;
+      }
+      return;
+    }
+    const N = h.levels;
+    if (this.expect === SEGMENT && type === SEGMENT) {
+      if (level !== 0) throw bad('SEGMENT level 0');
+      const s = this.segment + 1;
+      if (s >= this.nSegments) throw new FormatError(`segment ${s} beyond the stream's ${this.nSegments} segments`, name, at);
+      if (payload.length !== 16) throw new FormatError(`SEGMENT payload is ${payload.length} bytes, expected 16`, name, at + 8);
+      const index = u32(payload, 0);
+      const first = u32(payload, 4);
+      const count = u32(payload, 8);
+      const flags = payload[12];
+      const S = h.segmentLength;
+      const wantCount = s === this.nSegments - 1 ? h.frames - s * S : S;
+      if (index !== s) throw new FormatError(`segment index ${index}, expected ${s}`, name, at + 8);
+      if (first !== s * S) throw new FormatError(`segment first frame ${first}, expected ${s * S}`, name, at + 12);
+      if (count !== wantCount) throw new FormatError(`segment frame count ${count}, expected ${wantCount}`, name, at + 16);
+      if (flags & ~1 || payload[13] || payload[14] || payload[15]) throw new FormatError('unknown segment flags or reserved bytes set', name, at + 20);
+      this.segment = s;
+      this.expect = LF;
+      this._addSegment({ index: s, firstFrame: first, frames: count, basis: (flags & 1) === 1, levelsAvailable: -1 });
+      return;
+    }
+    if (this.expect === LF) {
+      if (type !== LF || level !== 0) throw bad(`LF of segment ${this.segment}`);
+      this.level = 0;
+      this.expect = N > 0 ? DETAIL : SEGMENT;
+      this._afterUnit();
+      return;
+    }
+    if (this.expect === DETAIL && type === DETAIL && level === this.level + 1) {
+      this.level = level;
+      if (level === N) this.expect = SEGMENT;
+      this._afterUnit();
+      return;
+    }
+    if (type === DETAIL && level > N) throw new FormatError(`detail level ${level} beyond the header's ${N} levels`, name, at);
+    if (this.expect === SEGMENT && h.version[1] === 0) throw new FormatError('chunk after the last detail level', name, at);
+    if (this.expect === SEGMENT && this.segment + 1 >= this.nSegments) throw new FormatError('chunk after the last segment', name, at);
+    if (this.expect === SEGMENT) throw bad(`SEGMENT ${this.segment + 1}`);
+    throw bad(`DETAIL ${this.level + 1}`);
+  }
+
+  _afterUnit() {
+    const h = /** @type {StreamHeader} */ (this.header);
+    if (this.level === h.levels && this.segment === this.nSegments - 1) this.done = true;
+  }
+
+  /**
+   * @param {SegmentInfo} info
+   */
+  _addSegment(info) {
+    const h = /** @type {StreamHeader} */ (this.header);
+    this.segments.push(info);
+    this.state.push({
+      info,
+      lens: subbandLengths(info.frames, h.levels),
+      bands: [],
+      zero: true,
+      act: null,
+      basis: null,
+      coefs: [],
+    });
+  }
+
+  /**
+   * HEADER payload (§3; v1.1: + u32 S).
+   * @param {Uint8Array} p
+   * @param {number} off stream offset of p
+   * @returns {StreamHeader}
+   */
+  _parseHeader(p, off) {
+    const where = 'HEADER';
+    const minor = this.minor ?? 0;
+    const size = minor >= 1 ? 32 : 28;
+    if (p.length !== size) throw new FormatError(`header payload is ${p.length} bytes, expected ${size}`, where, off);
+    const T = u32(p, 0);
+    const V = u32(p, 4);
+    const F = u32(p, 8);
+    const C = u32(p, 12);
+    const fps = f64(p, 16);
+    const scheme = p[24];
+    const N = p[25];
+    const spatial = p[26];
+    const flags = p[27];
+    if (!(T >= 1 && T <= MAX_FRAMES)) throw new FormatError(`frame count ${T} out of range`, where, off);
+    if (!(V >= 1 && V <= MAX_VERTICES)) throw new FormatError(`vertex count ${V} out of range`, where, off + 4);
+    if (F * 3 > C || C > MAX_CORNERS) throw new FormatError(`face/corner counts ${F}/${C} inconsistent`, where, off + 8);
+    if (!(fps > 0 && fps < 1e6)) throw new FormatError(`fps ${fps} out of range`, where, off + 16);
+    if (scheme < 1 || scheme > 4) throw new FormatError(`unknown scheme id ${scheme}`, where, off + 24);
+    if (N !== effectiveLevels(T, N) || N > 24) throw new FormatError(`${N} levels impossible for ${T} frames`, where, off + 25);
+    if (spatial > 1) throw new FormatError(`unknown spatial mode ${spatial}`, where, off + 26);
+    if (flags & ~1) throw new FormatError(`unknown header flags ${flags}`, where, off + 27);
+    let S = T;
+    if (minor >= 1) {
+      if (flags & 1) throw new FormatError('v1.1 HEADER with the basis flag set (it belongs to each segment)', where, off + 27);
+      S = u32(p, 28);
+      if (S < 1) throw new FormatError('segment length 0', where, off + 28);
+      if (S < T && S % 2 ** N !== 0) throw new FormatError(`segment length ${S} is not a multiple of 2^${N}`, where, off + 28);
+      this.nSegments = T <= S ? 1 : Math.floor(T / S);
+    }
+    return {
+      version: [VERSION_MAJOR, minor],
+      frames: T,
+      vertices: V,
+      faces: F,
+      corners: C,
+      fps,
+      schemeId: scheme,
+      scheme: SCHEMES[scheme],
+      levels: N,
+      spatial: spatial ? 'parallelogram' : 'none',
+      basis: (flags & 1) === 1,
+      segmentLength: S,
+    };
+  }
+
+  /**
+   * Decode the queued chunks that can be decoded now.
+   * @param {DecoderEvent[]} events
+   */
+  _process(events) {
+    while (this.queue.length) {
+      const c = this.queue[0];
+      const h = /** @type {StreamHeader} */ (this.header);
+      if (c.type === HEADER) {
+        events.push({ type: 'header', header: h });
+      } else if (c.type === CONNECTIVITY) {
+        if (h.vertices > 64 * this.len + 4096) return; // not decodable yet (§3 bound): wait for bytes
+        const f = decodeConnectivity(c.payload, h.vertices, h.faces, h.corners);
+        const triangles = triangulate(f.sizes, f.indices);
+        this.faces = { sizes: f.sizes, indices: f.indices, triangles };
+        this.stencils = h.spatial === 'parallelogram' ? buildStencils(f.sizes, f.indices, h.vertices) : noPrediction(h.vertices);
+        events.push({ type: 'connectivity', indices: triangles, faceSizes: f.sizes, faceIndices: f.indices });
+      } else if (c.type === LF || c.type === DETAIL) {
+        this._unit(c.segment, c.level, c.payload, c.offset, c.name);
+        events.push({ type: 'unit', segment: c.segment, level: c.level });
+      }
+      this.queue.shift();
+    }
+  }
+
+  /**
+   * Decode one LF / DETAIL chunk of a segment.
+   * @param {number} s
+   * @param {number} level
+   * @param {Uint8Array} payload
+   * @param {number} at chunk offset
+   * @param {string} name
+   */
+  _unit(s, level, payload, at, name) {
+    const seg = this.state[s];
+    const st = /** @type {import('./stencils.js').Stencils} */ (this.stencils);
+    const n = seg.lens[level];
+    const off = at + 8;
+    let pos = 0;
+    if (seg.info.basis) {
+      if (level === 0) {
+        seg.basis = readBasis(payload, st, n, name, off);
+        seg.coefs.push(seg.basis.coefs);
+        pos = seg.basis.end;
+      } else {
+        const b = /** @type {import('./band.js').BasisSection} */ (seg.basis);
+        const r = readCoefs(payload, 0, n, b.components, b.scales, st.vertices, b.coefStep, name, off);
+        seg.coefs.push(r.coefs);
+        pos = r.end;
+      }
+    }
+    const band = decodeBand(payload.subarray(pos), st, n, seg.act, name, off + pos);
+    seg.act = parentActivity(band.residuals, st.vertices, band.fields);
+    seg.bands.push(band.values);
+    if (!band.zero) seg.zero = false;
+    seg.info.levelsAvailable = level;
+  }
+
+  /**
+   * Complete-stream checks (decode()): no partial chunk at the end, an LF present, §3 bounds.
+   */
+  finish() {
+    if (this.failed) throw this.failed;
+    if (this.len < 8) throw new FormatError('stream shorter than the file header', 'file header', 0);
+    if (this.pos < this.len) {
+      const rest = this.len - this.pos;
+      if (rest < 8) throw new FormatError('truncated chunk header', `#${this.chunks}`, this.pos);
+      throw new FormatError(`chunk claims ${u32(this.buf, this.pos + 4)} payload bytes, only ${rest - 8} remain`, `#${this.chunks}`, this.pos);
+    }
+    const h = this.header;
+    if (!h) throw new FormatError('stream has no chunks', 'HEADER', 8);
+    if (h.vertices > 64 * this.len + 4096) throw new FormatError(`${h.vertices} vertices cannot be coded in ${this.len} bytes`, 'HEADER', 16);
+    this._checkSize();
+    if (!this.segments.length || this.segments[0].levelsAvailable < 0) throw new FormatError('stream prefix ends before the LF chunk', 'LF', this.len);
+  }
+
+  _checkSize() {
+    const h = /** @type {StreamHeader} */ (this.header);
+    if (h.frames * h.vertices > 2 ** 14 * this.len + 2 ** 22) {
+      throw new FormatError(`${h.frames} x ${h.vertices} vertex-frames cannot be coded in ${this.len} bytes`, 'HEADER', 12);
+    }
+  }
+
+  /**
+   * Synthesize one segment from the units at hand (missing details zero with fullRate).
+   * @param {number} segment
+   * @param {{fullRate?: boolean, levels?: number}} [opts]
+   * @returns {{frames: number, fps: number, firstFrame: number, positions: Float32Array, levels: number}}
+   */
+  positions(segment, opts = {}) {
+    const h = this.header;
+    const seg = this.state[segment];
+    if (!h || !seg || seg.info.levelsAvailable < 0) throw new FormatError(`segment ${segment} has no LF yet`, 'LF', this.len);
+    this._checkSize();
+    const avail = seg.info.levelsAvailable;
+    const k = opts.levels ?? avail;
+    if (!(k >= 0 && k <= h.levels)) throw new RangeError(`levels must lie in [0, ${h.levels}], got ${k}`);
+    if (k > avail) throw new FormatError(`${k} detail levels asked for, segment ${segment} holds ${avail}`, `DETAIL ${avail + 1}`, this.len);
+    const fullRate = !!opts.fullRate;
+    const V = h.vertices;
+    const W = 3 * V;
+    /** @type {Float64Array|null} */
+    let acc = null;
+    let frames = 0;
+    if (!(seg.info.basis && seg.zero)) {
+      const r = synthesize(seg.bands, seg.lens, k, fullRate, W, h.schemeId);
+      acc = r.values;
+      frames = r.frames;
+    }
+    if (seg.info.basis && seg.basis) {
+      const b = seg.basis;
+      const R = b.components + 1;
+      const r = synthesize(seg.coefs, seg.lens, k, fullRate, 3 * R, h.schemeId);
+      frames = r.frames;
+      const cf = r.values;
+      if (!acc) acc = new Float64Array(frames * W);
+      const K = b.components;
+      const proj = new Float64Array(V);
+      for (let t = 0; t < frames; t++) {
+        for (let c = 0; c < 3; c++) {
+          const cb = (t * 3 + c) * R;
+          proj.fill(0);
+          for (let kk = 0; kk < K; kk++) {
+            const w = cf[cb + kk];
+            const fo = kk * V;
+            for (let v = 0; v < V; v++) proj[v] += w * b.fields[fo + v];
+          }
+          const tr = cf[cb + K];
+          const o = t * W + c;
+          for (let v = 0; v < V; v++) acc[o + 3 * v] += proj[v] + (b.mean[3 * v + c] + tr);
+        }
+      }
+    }
+    const values = /** @type {Float64Array} */ (acc);
+    const out = new Float32Array(values.length);
+    for (let i = 0; i < values.length; i++) {
+      out[i] = values[i];
+      if (!Number.isFinite(out[i])) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
+    }
+    const fps = fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
+    return { frames, fps, firstFrame: seg.info.firstFrame, positions: out, levels: k };
+  }
+
+  /**
+   * The GPU path's data of a basis-coded segment whose residual bands are all zero, else null.
+   * @param {number} segment
+   * @returns {null | {components: number, mean: Float32Array, fields: Float32Array,
+   *   coefficients: (opts?: {fullRate?: boolean, levels?: number}) => Float32Array}}
+   */
+  basis(segment) {
+    const h = this.header;
+    const seg = this.state[segment];
+    if (!h || !seg || !seg.info.basis || !seg.zero || !seg.basis) return null;
+    const b = seg.basis;
+    const V = h.vertices;
+    const K = b.components;
+    const fields = new Float32Array((K + 1) * V);
+    fields.set(b.fields);
+    fields.fill(1, K * V);
+    return {
+      components: K,
+      mean: Float32Array.from(b.mean),
+      fields,
+      coefficients: (opts = {}) => {
+        const avail = seg.info.levelsAvailable;
+        const k = opts.levels ?? avail;
+        if (!(k >= 0 && k <= avail)) throw new RangeError(`levels must lie in [0, ${avail}], got ${k}`);
+        const r = synthesize(seg.coefs, seg.lens, k, !!opts.fullRate, 3 * (K + 1), h.schemeId);
+        return Float32Array.from(r.values);
+      },
+    };
+  }
+}
