@@ -42,11 +42,73 @@ def _bar(
     return update, bar.close
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
-    from service.server import run
+def _int_in(low: int, high: int) -> Callable[[str], int]:
+    """An argparse type: an integer in [low, high], else a one-line error."""
 
-    data_dir = Path(args.data_dir) if args.data_dir else None
-    run(args.host, args.port, data_dir, args.workers)
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, not {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value} is out of range {low}-{high}")
+        return value
+
+    return parse
+
+
+def _check_listen(host: str, port: int) -> None:
+    """Bind (host, port) once and release it, so that a busy port or an unknown host is a
+    one-line error before start-up instead of uvicorn's log after it."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise ValueError(f"--host {host}: cannot resolve it ({exc.strerror})") from None
+    family, _, _, _, addr = infos[0]
+    try:
+        with socket.socket(family, socket.SOCK_STREAM) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind(addr)
+    except OSError as exc:
+        raise ValueError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from service.server import run
+    from service.settings import Settings, check_data_dir, describe_errors, is_loopback
+
+    overrides: dict[str, Any] = {}
+    if args.data_dir:
+        overrides["data_dir"] = Path(args.data_dir)
+    if args.workers is not None:
+        overrides["workers"] = args.workers
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        raise ValueError("invalid settings: " + "; ".join(describe_errors(exc))) from None
+    where = "--data-dir" if args.data_dir else "MESHWAVE_DATA_DIR"
+    try:
+        check_data_dir(settings.data_dir)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    if settings.open_mode and not is_loopback(args.host):
+        raise ValueError(
+            f"refusing to listen on {args.host!r} without API keys; set MESHWAVE_API_KEYS "
+            "or bind to 127.0.0.1"
+        )
+    port = args.port
+    if port is None:
+        env_port = os.environ.get("MESHWAVE_PORT", "8000")
+        try:
+            port = _int_in(1, 65535)(env_port)
+        except argparse.ArgumentTypeError as exc:
+            raise ValueError(f"MESHWAVE_PORT={env_port}: {exc}") from None
+    _check_listen(args.host, port)
+    run(args.host, port, settings.data_dir, settings.workers)
     return 0
 
 
@@ -203,9 +265,11 @@ def add_service_commands(sub: Any) -> None:
     """Add serve, upload and fetch to the codec CLI's subparsers."""
     p = sub.add_parser("serve", help="run the HTTP service (uvicorn)")
     p.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs API keys)")
-    p.add_argument("--port", type=int, default=8000)
+    p.add_argument(
+        "--port", type=_int_in(1, 65535), help="TCP port (default: MESHWAVE_PORT, else 8000)"
+    )
     p.add_argument("--data-dir", help="where animations are stored (default: MESHWAVE_DATA_DIR)")
-    p.add_argument("--workers", type=int, help="encode worker processes")
+    p.add_argument("--workers", type=_int_in(1, 256), help="encode worker processes (1-256)")
     p.set_defaults(func=_cmd_serve)
 
     server_default = os.environ.get("MESHWAVE_SERVER", DEFAULT_SERVER)
