@@ -225,6 +225,7 @@ function decodeAdjacency(p, nv, nf, nc) {
   if (sum !== nc) throw fail(`kind counts add up to ${sum}, not ${nc}`, 2);
   /** @type {(Int32Array|null)[]} */
   const tables = [];
+  /** @type {number[]} */
   const tablePos = [];
   for (let s = 0; s < N_STREAMS; s++) {
     tablePos.push(pos);
@@ -357,6 +358,7 @@ function walk(nv, sizes, rots, kinds, newLabels, far0, far1, nc, errPos) {
   let iFar0 = 0;
   let iFar1 = 0;
   let base = 0;
+  /** @type {boolean} */
   let lnew = false;
   /**
    * @param {string} m
@@ -375,12 +377,16 @@ function walk(nv, sizes, rots, kinds, newLabels, far0, far1, nc, errPos) {
       if (r < 0 || r >= k) throw err('rotation outside the face', f);
     }
     let pnew = true;
+    /** @type {number} */
     const off = lnew ? 5 : 0;
     for (let j = 0; j < k; j++) {
       const c = base + j;
+      /** @type {number} */
       const ctx = j === 0 ? off : off + (j < k - 1 ? 1 : 3) + (pnew ? 0 : 1);
+      /** @type {Int32Array} */
       const kd = kinds[ctx];
       if (kindPos[ctx] >= kd.length) throw err('a symbol stream ends early', f);
+      /** @type {number} */
       const s = kd[kindPos[ctx]++];
       pnew = s === 0;
       let x;

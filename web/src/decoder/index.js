@@ -56,9 +56,9 @@ export function decode(bytes, opts = {}) {
   const parts = [];
   let frames = 0;
   for (const s of segs) {
-    // full rate without an explicit level count: each segment with all the details it holds
-    const levels = fullRate && opts.levels === undefined ? s.levelsAvailable : k;
-    const r = sd.positions(s.index, { fullRate, levels });
+    // every segment at the common level k, also at full rate (as the reference decoder;
+    // StreamDecoder.positions synthesizes one segment with all its details)
+    const r = sd.positions(s.index, { fullRate, levels: k });
     parts.push(r.positions);
     frames += r.frames;
   }

@@ -64,6 +64,7 @@ const MAX_CORNERS = 2 ** 28;
  * @property {Uint8Array|null} act parent activity for the next band
  * @property {import('./band.js').BasisSection|null} basis
  * @property {Float64Array[]} coefs per band `(n_b, 3, K + 1)` basis coefficients
+ * @property {number[]} bytes framed size of each LF / DETAIL chunk
  */
 
 /**
@@ -130,6 +131,7 @@ export class StreamDecoder {
     this.level = -1;
     this.nSegments = 1;
     this.minor = 0;
+    this.connBytes = 0;
   }
 
   /**
@@ -302,6 +304,7 @@ export class StreamDecoder {
       act: null,
       basis: null,
       coefs: [],
+      bytes: [],
     });
   }
 
@@ -372,6 +375,7 @@ export class StreamDecoder {
         const f = decodeConnectivity(c.payload, h.vertices, h.faces, h.corners);
         const triangles = triangulate(f.sizes, f.indices);
         this.faces = { sizes: f.sizes, indices: f.indices, triangles };
+        this.connBytes = c.payload.length + 12;
         this.stencils = h.spatial === 'parallelogram' ? buildStencils(f.sizes, f.indices, h.vertices) : noPrediction(h.vertices);
         events.push({ type: 'connectivity', indices: triangles, faceSizes: f.sizes, faceIndices: f.indices });
       } else if (c.type === LF || c.type === DETAIL) {
@@ -412,6 +416,7 @@ export class StreamDecoder {
     seg.act = parentActivity(band.residuals, st.vertices, band.fields);
     seg.bands.push(band.values);
     if (!band.zero) seg.zero = false;
+    seg.bytes.push(payload.length + 12);
     seg.info.levelsAvailable = level;
   }
 
@@ -430,13 +435,32 @@ export class StreamDecoder {
     if (!h) throw new FormatError('stream has no chunks', 'HEADER', 8);
     if (h.vertices > 64 * this.len + 4096) throw new FormatError(`${h.vertices} vertices cannot be coded in ${this.len} bytes`, 'HEADER', 16);
     this._checkSize();
-    if (!this.segments.length || this.segments[0].levelsAvailable < 0) throw new FormatError('stream prefix ends before the LF chunk', 'LF', this.len);
+    const last = this.segments.length - 1;
+    if (last < 0 || this.segments[last].levelsAvailable < 0) {
+      const name = h.version[1] >= 1 ? `LF of segment ${Math.max(last, 0)}` : 'LF';
+      throw new FormatError(`stream prefix ends before ${name} (a prefix must end on a unit boundary)`, name, this.len);
+    }
   }
 
-  _checkSize() {
+  /**
+   * The §3 size bounds: v1.0 on the stream received; v1.1 (§10.1) per segment on the bytes of
+   * the file header, a 28-byte HEADER, CONNECTIVITY and the segment's chunks up to DETAIL k.
+   * @param {number} [segment]
+   * @param {number} [k]
+   */
+  _checkSize(segment, k) {
     const h = /** @type {StreamHeader} */ (this.header);
-    if (h.frames * h.vertices > 2 ** 14 * this.len + 2 ** 22) {
-      throw new FormatError(`${h.frames} x ${h.vertices} vertex-frames cannot be coded in ${this.len} bytes`, 'HEADER', 12);
+    if (h.version[1] === 0 || segment === undefined || k === undefined) {
+      if (h.version[1] === 0 && h.frames * h.vertices > 2 ** 14 * this.len + 2 ** 22) {
+        throw new FormatError(`${h.frames} x ${h.vertices} vertex-frames cannot be coded in ${this.len} bytes`, 'HEADER', 12);
+      }
+      return;
+    }
+    const seg = this.state[segment];
+    let size = 48 + this.connBytes;
+    for (let j = 0; j <= k; j++) size += seg.bytes[j];
+    if (h.vertices > 64 * size + 4096 || seg.info.frames * h.vertices > 2 ** 14 * size + 2 ** 22) {
+      throw new FormatError(`${seg.info.frames} x ${h.vertices} vertex-frames cannot be coded in segment ${segment}'s ${size} bytes`, `LF of segment ${segment}`, 0);
     }
   }
 
@@ -450,11 +474,11 @@ export class StreamDecoder {
     const h = this.header;
     const seg = this.state[segment];
     if (!h || !seg || seg.info.levelsAvailable < 0) throw new FormatError(`segment ${segment} has no LF yet`, 'LF', this.len);
-    this._checkSize();
     const avail = seg.info.levelsAvailable;
     const k = opts.levels ?? avail;
     if (!(k >= 0 && k <= h.levels)) throw new RangeError(`levels must lie in [0, ${h.levels}], got ${k}`);
     if (k > avail) throw new FormatError(`${k} detail levels asked for, segment ${segment} holds ${avail}`, `DETAIL ${avail + 1}`, this.len);
+    this._checkSize(segment, k);
     const fullRate = !!opts.fullRate;
     const V = h.vertices;
     const W = 3 * V;
