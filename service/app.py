@@ -16,6 +16,7 @@ from service import problems
 from service.auth import KeyRing, TokenSigner, load_secret
 from service.cache import StreamCache
 from service.deps import Services
+from service.docs import mount_docs
 from service.jobs.runner import LocalProcessRunner, upload_prefix
 from service.refusals import DrainRefusedBodies
 from service.routers import animations, health, pages, streams
@@ -116,6 +117,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         "progressively: the coarse low-frame-rate level first, then each detail level.",
         generate_unique_id_function=operation_id,
         lifespan=lifespan,
+        docs_url=None,  # mount_docs: Swagger UI from the package's files, not a CDN
+        redoc_url=None,  # ReDoc only loads from a CDN: not offered
     )
     app.state.services = None
     problems.install(app)
@@ -131,6 +134,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(animations.router)
     app.include_router(streams.router)
+    mount_docs(app)
     pages.mount_web(app)  # index, player, /web/ assets (not in the OpenAPI document)
 
     def openapi() -> dict[str, Any]:
