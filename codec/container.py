@@ -390,8 +390,10 @@ def read_chunks(data: bytes) -> list[Chunk]:
             raise FormatError(f"unknown chunk type {kind}", chunk=name, offset=pos) from None
         end = pos + CHUNK_HEADER.size + length
         if end + CRC.size > len(data):
+            after_header = len(data) - pos - CHUNK_HEADER.size
             raise FormatError(
-                f"chunk claims {length} payload bytes, only {len(data) - pos - 8} remain",
+                f"truncated chunk: it claims {length} payload bytes + {CRC.size} CRC bytes, "
+                f"only {after_header} remain after its {CHUNK_HEADER.size}-byte header",
                 chunk=name,
                 offset=pos,
             )
