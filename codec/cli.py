@@ -142,8 +142,8 @@ def _write_streamed(
     v = plan.info.header.vertices
     n = plan.frames
     parts = (
-        decode_segment(data, plan.info, seg, levels=plan.level, full_rate=full_rate)
-        for seg in plan.segments
+        decode_segment(data, plan.info, seg, levels=k, full_rate=full_rate)
+        for seg, k in zip(plan.segments, plan.seg_levels, strict=True)
     )
     if fmt == "pc2":
         from codec.io.pc2 import HEADER, MAGIC

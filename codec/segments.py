@@ -450,9 +450,10 @@ def _head_bytes(header: StreamHeader, connectivity: bytes) -> bytes:
 class DecodePlan:
     """Which segments a decode needs and what it yields.
 
-    level: detail levels applied; step: original frames per output frame (1 at full rate);
-    segments: the segments to decode; keep: per segment, the slice of its output frames that
-    falls in the asked frame range."""
+    level: detail levels applied (the common level; at full rate each segment applies
+    `seg_levels`, all the details it holds unless levels were asked for); step: original
+    frames per output frame (1 at full rate); segments: the segments to decode; keep: per
+    segment, the slice of its output frames that falls in the asked frame range."""
 
     info: StreamInfo
     level: int
@@ -460,6 +461,7 @@ class DecodePlan:
     full_rate: bool
     segments: list[SegmentInfo]
     keep: list[slice]
+    seg_levels: list[int]
 
     @property
     def frames(self) -> int:
@@ -527,7 +529,9 @@ def plan_decode(
         a = max(lo, s.first) - s.first
         b = min(hi, s.stop) - s.first
         keep.append(slice(-(-a // step), -(-b // step)))
-    return DecodePlan(info, k, step, full_rate, needed, keep)
+    own = full_rate and levels is None
+    seg_levels = [s.details if own else k for s in needed]
+    return DecodePlan(info, k, step, full_rate, needed, keep, seg_levels)
 
 
 def iter_decode(
@@ -540,8 +544,8 @@ def iter_decode(
     """Decode segment by segment (see plan_decode): yields float32 `(n_s, V, 3)` positions,
     in order; memory holds one segment at a time."""
     plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames)
-    for seg, keep in zip(plan.segments, plan.keep, strict=True):
-        anim = decode_segment(data, plan.info, seg, levels=plan.level, full_rate=full_rate)
+    for seg, keep, k in zip(plan.segments, plan.keep, plan.seg_levels, strict=True):
+        anim = decode_segment(data, plan.info, seg, levels=k, full_rate=full_rate)
         yield anim.positions[keep]
 
 
@@ -560,8 +564,8 @@ def decode(
     out = np.empty((plan.frames, h.vertices, 3), dtype=np.float32)
     pos = 0
     faces = None
-    for seg, keep in zip(plan.segments, plan.keep, strict=True):
-        anim = decode_segment(data, plan.info, seg, levels=plan.level, full_rate=full_rate)
+    for seg, keep, k in zip(plan.segments, plan.keep, plan.seg_levels, strict=True):
+        anim = decode_segment(data, plan.info, seg, levels=k, full_rate=full_rate)
         part = anim.positions[keep]
         out[pos : pos + len(part)] = part
         pos += len(part)

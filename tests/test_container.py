@@ -16,6 +16,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from codec.animation import Animation, Faces
+from codec import segments
 from codec.coder import BAND_HEADER, decode, encode
 from codec.connectivity import encode_connectivity
 from codec.container import (
@@ -59,6 +60,9 @@ def small_streams(small_anim, small_stream) -> list[bytes]:
         encode(small_anim, kg=1.0, levels=2, spatial=False, scheme="2,2"),
         encode(small_anim, max_error=1e-2, levels=3, scheme="2,0"),
         basis,
+        # v1.1: three segments (4, 4, 6 frames at 2 levels), and one segment
+        segments.encode(tube(14, rings=3, segments=5), kg=1.0, levels=2, segment_frames=4),
+        segments.encode(small_anim, kg=1.0, levels=3),
     ]
 
 
@@ -207,8 +211,10 @@ def test_empty_and_tiny_inputs_rejected(small_stream):
 def test_truncation_at_every_byte(small_streams):
     for data in small_streams:
         info = read_stream_info(data)
-        lf_end = info.chunks[2].offset + info.chunks[2].length
-        boundaries = {c.offset + c.length for c in info.chunks if c.offset + c.length >= lf_end}
+        # valid prefixes end after an LF or DETAIL chunk (v1.1: not between SEGMENT and LF)
+        boundaries = {
+            c.offset + c.length for c in info.chunks if c.type in (ChunkType.LF, ChunkType.DETAIL)
+        }
         decoded = set()
         for n in range(len(data)):
             kind, msg = _decode_outcome(data[:n])
@@ -403,11 +409,12 @@ def _mutations(draw):
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
-@given(which=st.integers(0, 3), edits=_mutations())
+@given(which=st.integers(0, 5), edits=_mutations())
 def test_mutated_payloads_with_fixed_crcs(small_streams, which, edits):
     """Mutate chunk bytes, then re-frame with valid CRCs so the payload parsers see the damage:
-    decode() gives a FormatError or a valid animation, nothing else."""
-    chunks = [list(c) for c in _chunk_list(small_streams[which])]
+    decode() gives a FormatError or a valid animation, nothing else (v1.0 and v1.1 streams)."""
+    original = small_streams[which]
+    chunks = [list(c) for c in _chunk_list(original)]
     for ci, op, pos, byte in edits:
         c = chunks[ci % len(chunks)]
         p = bytearray(c[2])
@@ -423,29 +430,29 @@ def test_mutated_payloads_with_fixed_crcs(small_streams, which, edits):
         elif op == "truncate":
             del p[i:]
         elif op == "kind":
-            c[byte % 2] = byte % 6  # chunk type or level
+            c[byte % 2] = byte % 7  # chunk type or level
         c[2] = bytes(p)
     head = chunks[0][2]
-    if len(head) == STREAM_HEADER.size and chunks[0][0] == ChunkType.HEADER:
-        frames, vertices = STREAM_HEADER.unpack(head)[:2]
+    if len(head) >= 8 and chunks[0][0] == ChunkType.HEADER:
+        frames, vertices = struct.unpack_from("<II", head)
         # huge outputs and the known-slow many-vertex case are tested above, not fuzzed
         assume(frames * vertices <= 1 << 20 and vertices <= 200)
-    data = _assemble([tuple(c) for c in chunks])
+    data = _assemble([tuple(c) for c in chunks], head=original[:8])
     try:
-        out = decode(data)
+        out = segments.decode(data)
     except FormatError:
         return
     assert isinstance(out, Animation)
     info = read_stream_info(data)
     assert out.positions.dtype == np.float32
     assert out.positions.shape[1:] == (info.header.vertices, 3)
-    assert out.frames == info.levels[-1].frames
+    assert out.frames == segments.plan_decode(data).frames
     assert np.all(np.isfinite(out.positions))
     out.validate()
 
 
 @settings(max_examples=150, deadline=None)
-@given(data=st.binary(min_size=0, max_size=300))
-def test_random_bytes_after_a_valid_file_header(data):
-    kind, msg = _decode_outcome(write_file_header() + data)
+@given(data=st.binary(min_size=0, max_size=300), minor=st.integers(0, VERSION_MINOR))
+def test_random_bytes_after_a_valid_file_header(data, minor):
+    kind, msg = _decode_outcome(write_file_header(minor) + data)
     assert kind == "FormatError", f"{kind}: {msg}"
