@@ -230,8 +230,7 @@ def test_upload_through_the_index_and_play(
     ctx = browser.new_context(viewport={"width": 900, "height": 640})
     page = ctx.new_page()
     errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))  # (the list answers 401 before the key)
     page.goto(server.url + "/")
     page.fill("#key", KEY)
     page.dispatch_event("#key", "change")
@@ -251,6 +250,7 @@ def test_upload_through_the_index_and_play(
     # the shared link works in a fresh context without the key
     viewer = browser.new_context(viewport={"width": 900, "height": 640}).new_page()
     viewer.on("pageerror", lambda e: errors.append(str(e)))
+    viewer.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     viewer.goto(server.url + href)
     stats = _wait_full(viewer)
     assert stats["level"] == stats["totalLevels"] and stats["totalLevels"] >= 1

@@ -18,6 +18,7 @@ import { fieldTexture, patchMaterial } from './basisMaterial.js';
 import { vertexNormals } from './normals.js';
 
 const BLEND_S = 0.25; // cross-fade from the previous level to a finer one, seconds
+const PIECE = 64 * 1024; // largest push to the worker, bytes
 
 /** Worker client: request/answer by id. */
 class DecoderClient {
@@ -199,15 +200,17 @@ export class MeshwaveAnimation extends EventDispatcher {
     }
     const { mean, fields, coefficients, k1 } = s.data;
     const c = coefficients.subarray(t * 3 * k1, (t + 1) * 3 * k1);
-    dst.set(mean);
+    const acc = this._acc && this._acc.length === V * 3 ? this._acc : (this._acc = new Float64Array(V * 3));
+    acc.set(mean); // float64 sums, one rounding at the end (as the decoder does)
     for (let k = 0; k < k1; k++) {
       const cx = c[k], cy = c[k1 + k], cz = c[2 * k1 + k];
       const row = k * V;
       for (let v = 0; v < V; v++) {
         const w = fields[row + v];
-        dst[3 * v] += w * cx; dst[3 * v + 1] += w * cy; dst[3 * v + 2] += w * cz;
+        acc[3 * v] += w * cx; acc[3 * v + 1] += w * cy; acc[3 * v + 2] += w * cz;
       }
     }
+    dst.set(acc);
     return dst;
   }
 
@@ -282,7 +285,10 @@ export class MeshwaveAnimation extends EventDispatcher {
     }
     this._shownFrame = f;
     this.stats.frameMs = performance.now() - t0;
-    if (this.stats.firstFrameMs === null) this.stats.firstFrameMs = performance.now() - this.stats.startedAt;
+    if (this.stats.firstFrameMs === null) {
+      this.stats.firstFrameMs = performance.now() - this.stats.startedAt;
+      this.stats.firstFrameAt = performance.now(); // since the page's navigation start
+    }
   }
 
   dispose() {
@@ -357,7 +363,12 @@ export class MeshwaveLoader extends Loader {
   loadProgressive(url, { onProgress } = {}) {
     const anim = new MeshwaveAnimation(this, new DecoderClient(this.workerUrl));
     this._run(anim, url, onProgress).then(
-      () => { anim.stats.completeMs = performance.now() - anim.stats.startedAt; anim.dispatchEvent({ type: 'complete' }); anim._resolveReady(anim); },
+      () => {
+        anim.stats.completeMs = performance.now() - anim.stats.startedAt;
+        anim.stats.completeAt = performance.now();
+        anim.dispatchEvent({ type: 'complete' });
+        anim._resolveReady(anim);
+      },
       (err) => { anim.error = err; anim.dispatchEvent({ type: 'error', error: err }); anim._rejectReady(err); },
     );
     return anim;
@@ -374,6 +385,22 @@ export class MeshwaveLoader extends Loader {
       sources = this.fetchMode === 'levels' ? manifest.levels.map((l) => l.url) : [manifest.bitstream_url];
     } else sources = [u.href];
     const queue = new PushQueue(anim, this);
+    // Pushes end on level boundaries (the manifest's offsets) or every PIECE bytes, so that
+    // the coarse level is decoded and drawn before the rest, however fast the bytes come.
+    const cuts = anim.manifest ? anim.manifest.levels.map((l) => l.offset + l.length) : [];
+    let received = 0;
+    const feed = (value) => {
+      let start = 0;
+      while (start < value.byteLength) {
+        const at = received + start;
+        let end = Math.min(value.byteLength, start + PIECE);
+        const cut = cuts.find((c) => c > at && c < received + end);
+        if (cut !== undefined) end = cut - received;
+        queue.push(value.subarray(start, end));
+        start = end;
+      }
+      received += value.byteLength;
+    };
     for (const src of sources) {
       const res = await this._fetch(new URL(src, u).href);
       if (!anim.stats.bytesTotal) anim.stats.bytesTotal = Number(res.headers.get('Content-Length')) || 0;
@@ -384,7 +411,7 @@ export class MeshwaveLoader extends Loader {
         anim.stats.bytesLoaded += value.byteLength;
         if (onProgress) onProgress({ loaded: anim.stats.bytesLoaded, total: anim.stats.bytesTotal, lengthComputable: !!anim.stats.bytesTotal });
         anim.dispatchEvent({ type: 'progress', loaded: anim.stats.bytesLoaded, total: anim.stats.bytesTotal });
-        queue.push(value);
+        feed(value);
       }
     }
     await queue.drain();
@@ -417,12 +444,7 @@ class PushQueue {
   async _pump() {
     try {
       while (this.parts.length) {
-        const parts = this.parts; this.parts = [];
-        let bytes = parts[0];
-        if (parts.length > 1) {
-          bytes = new Uint8Array(parts.reduce((n, p) => n + p.byteLength, 0));
-          let o = 0; for (const p of parts) { bytes.set(p, o); o += p.byteLength; }
-        }
+        const bytes = this.parts.shift().slice(); // a copy of its own, to transfer
         const r = await this.anim.client.request({ type: 'push', bytes }, [bytes.buffer]);
         this.anim.stats.decodeMs += r.ms;
         await this._events(r);

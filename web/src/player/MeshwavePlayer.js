@@ -75,6 +75,7 @@ export class MeshwavePlayer {
         this._start();
         this._draw(0);
         anim.stats.firstDrawMs = performance.now() - anim.stats.startedAt;
+        anim.stats.firstDrawAt = performance.now(); // since the page's navigation start
         resolve(anim);
       });
       anim.ready.then(() => {
