@@ -15,8 +15,8 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from codec.animation import Animation, Faces
 from codec import segments
+from codec.animation import Animation, Faces
 from codec.coder import BAND_HEADER, decode, encode
 from codec.connectivity import encode_connectivity
 from codec.container import (
