@@ -77,10 +77,24 @@ def with_basis(prep: Prepared, qb: QuantizedBasis) -> Prepared:
     )
 
 
+MAX_LEVELS = 24
+"""Most temporal levels a stream may have (docs/format.md 3)."""
+
+
+def check_levels(levels: int) -> None:
+    """Refuse a level count outside 0..MAX_LEVELS. Within it, a short animation applies only
+    ceil(log2 T) of them (the halvings until one frame is left): the stream header, and so
+    `read_stream_info` and the CLI's report, say how many were applied."""
+    if not 0 <= levels <= MAX_LEVELS:
+        raise ValueError(
+            f"levels must lie in 0..{MAX_LEVELS} (a T-frame animation applies at most "
+            f"ceil(log2 T) of them), got {levels}"
+        )
+
+
 def prepare(anim: Animation, scheme: str, levels: int, spatial: bool) -> Prepared:
     anim.validate(anim.name or "input")
-    if levels < 0:
-        raise ValueError(f"levels must be >= 0, got {levels}")
+    check_levels(levels)
     sch = parse_scheme(scheme)
     positions = np.asarray(anim.positions, dtype=np.float64)
     t, v, _ = positions.shape

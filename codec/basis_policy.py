@@ -1,5 +1,5 @@
 """Trajectory-basis stream policy: when to fit a basis, which component counts to try and
-the field step that meets a KG target or a size (the basis alone, docs/format.md 6.6).
+the field step that meets a KG target (the basis alone, docs/format.md 6.6).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from codec.basis import (
     quantize_basis,
     truncate_fit,
 )
-from codec.rate import secant_to_size
 
 BASIS_K_FACTORS = (1.1, 1.25, 1.4)
 """Component counts tried (effort "slow"; the others try the middle one first), relative to
@@ -137,23 +136,3 @@ def pure_basis(
         best = found[int(np.argmin(sizes))]
     pure = with_basis(prep, best)
     return assemble(pure, empty_plans(pure), None)
-
-
-def pure_basis_bytes(
-    prep: Prepared, fit: BasisFit | None, target_bytes: float, kg_hint: float
-) -> bytes | None:
-    """The trajectory basis alone at the size closest to `target_bytes` (secant search on the
-    field step, starting where the basis meets `kg_hint`)."""
-    if fit is None:
-        return None
-    step = basis_step(prep, fit, kg_hint)
-    if step is None:
-        return None
-
-    def coded(log_step: float) -> bytes:
-        pure = with_basis(prep, quantize_basis(fit, prep.gains, 2.0**log_step))
-        return assemble(pure, empty_plans(pure), None)
-
-    x0 = float(np.log2(step))
-    first = coded(x0)
-    return secant_to_size(coded, x0, first, first, target_bytes, flat_slope=-1.0)

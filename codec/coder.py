@@ -12,17 +12,21 @@ stream), codec/decoder.py (decode). This module holds the policy choosing betwee
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any, cast
+
 import numpy as np
 
 from codec.allocation import RateDistortionModel
 from codec.animation import Animation
 from codec.assembly import Prepared, Progress, assemble, plans_error, prepare, stream_kg
 from codec.band import BAND_HEADER, BAND_PREDICTOR_MASK, band_rows
-from codec.basis_policy import BASIS_K_FACTORS, fit_of, pure_basis, pure_basis_bytes
+from codec.basis import BasisFit
+from codec.basis_policy import BASIS_K_FACTORS, fit_of, pure_basis
 from codec.blas import single_threaded_blas
 from codec.decoder import decode, mesh_of
 from codec.errors import InputError
-from codec.rate import encode_bpvf, encode_kg, fit_kg, loosen_to_max_error, max_error_plans
+from codec.rate import encode_kg, fit_kg, loosen_to_max_error, max_error_plans
 
 __all__ = [
     "BAND_HEADER",
@@ -77,11 +81,18 @@ def encode(
 ) -> bytes:
     """Compress `anim` (positions `(T, V, 3)`) to a `.mwv` stream.
 
-    bpvf: target size in bits per vertex per frame, everything counted (within 2 % when
-    reachable). kg: the fewest bits whose KG error (percent) is <= kg. max_error: an absolute
-    bound on every coordinate's reconstruction error (in position units). At most one; none
-    means kg = DEFAULT_KG. spatial=False is the seed paper's i.i.d. subband coding.
-    effort (`EFFORTS`, for kg): how much of the encoder's search to run. "fast" codes the
+    bpvf: target size in bits per vertex per frame, everything counted: the kg mode's stream
+    for the KG target whose stream has that size (at most BPVF_TOLERANCE = 0.4 % larger, and
+    usually within it below), so at any size the bpvf mode reaches the kg mode's error. A
+    size below the coarsest stream (headers, connectivity, mean shape) raises ValueError
+    naming the smallest; one above the finest (float32 precision) gives the finest, smaller.
+    kg: the fewest bits whose KG error (percent) is <= kg; any positive value (above ~100 %
+    the stream hardly shrinks further). max_error: an absolute bound on every coordinate's
+    reconstruction error (in position units). At most one; none means kg = DEFAULT_KG.
+    levels: 0..24 (docs/format.md 3); a T-frame animation applies at most ceil(log2 T)
+    (the stream header says how many). spatial=False is the seed paper's i.i.d. subband
+    coding.
+    effort (`EFFORTS`, for kg and bpvf): how much of the encoder's search to run. "fast" codes the
     trajectory basis at one component count (the plain wavelet stream only when there is no
     basis, or for small inputs, `FAST_SMALL_INPUT`); "medium" also codes the plain stream
     when the rate model says it may be smaller; "slow" tries three component counts and the
@@ -123,49 +134,168 @@ def _encode(
     if max_error is not None:
         plans = loosen_to_max_error(prep, max_error_plans(prep, max_error), max_error)
         return assemble(prep, plans, progress)
-
-    t, v = prep.header.frames, prep.header.vertices
+    if prep.extent <= 0:
+        raise InputError("the animation has no extent (all vertices coincide)")
+    search = _KgSearch(prep, spatial, effort)
     if kg is not None:
-        norm = prep.extent
-        target_sse = (kg / 100.0 * norm) ** 2
-        if target_sse <= 0:
-            raise InputError("the animation has no extent (all vertices coincide)")
-        factors = BASIS_K_FACTORS if effort == "slow" else BASIS_K_FACTORS[1:2]
-        pure = pure_basis(prep, fit_of(prep), kg, factors) if spatial else None
-        if progress is not None:
-            progress(0.5)
-        if pure is not None and effort == "fast" and t * v > FAST_SMALL_INPUT:
-            best = pure
-        else:
-            model = RateDistortionModel(prep.bands, prep.gains, prep.stencils, allow_basis=spatial)
-            if progress is not None:
-                progress(0.7)
-            best = pure if pure is not None else encode_kg(prep, model, target_sse, kg)
-            if pure is not None:
-                # the model undercounts the plain stream's bits (by 5-45 % at KG 0.05-0.1 %,
-                # more at coarse rates): code it only when its model size is near the basis'
-                _, model_bits, _ = model.solve(model.lambda_for_distortion(target_sse))
-                ratio = PLAIN_MODEL_RATIO["medium" if effort == "fast" else effort]
-                if model_bits / 8.0 <= ratio * len(pure):
-                    plain = encode_kg(prep, model, target_sse, kg)
-                    best = pure if len(pure) < len(plain) else plain
-        if progress is not None:
-            progress(1.0)
-        return best
-
-    model = RateDistortionModel(prep.bands, prep.gains, prep.stencils, allow_basis=spatial)
-    if progress is not None:
-        progress(0.3)
-
-    assert bpvf is not None
-    target_bytes = bpvf * t * v / 8.0
-    best = encode_bpvf(prep, model, target_bytes)
-    if spatial:
-        best_kg = stream_kg(prep, best)
-        pure = pure_basis_bytes(prep, fit_of(prep), target_bytes, best_kg)
-        if pure is not None and abs(len(pure) - target_bytes) <= 0.02 * target_bytes:
-            if stream_kg(prep, pure) < best_kg:
-                best = pure
+        best = search.stream(kg, progress)
+    else:
+        assert bpvf is not None
+        best = _bpvf_stream(search, bpvf, progress)
     if progress is not None:
         progress(1.0)
     return best
+
+
+_UNSET: Any = object()
+
+
+@dataclass
+class _KgSearch:
+    """The kg mode's search on one prepared input: the trajectory basis (pure, at the
+    component counts of `effort`) and the plain wavelet stream, the smaller meeting the
+    target kept. The basis fit and the rate model do not depend on the target: they are
+    computed once, for all the targets a bpvf search tries."""
+
+    prep: Prepared
+    spatial: bool
+    effort: str
+    _fit: Any = _UNSET
+    _model: RateDistortionModel | None = None
+
+    def fit(self) -> BasisFit | None:
+        if self._fit is _UNSET:
+            self._fit = fit_of(self.prep) if self.spatial else None
+        return cast("BasisFit | None", self._fit)
+
+    def model(self) -> RateDistortionModel:
+        if self._model is None:
+            prep = self.prep
+            self._model = RateDistortionModel(
+                prep.bands, prep.gains, prep.stencils, allow_basis=self.spatial
+            )
+        return self._model
+
+    def stream(self, kg: float, progress: Progress | None = None) -> bytes:
+        """The kg mode's stream: the smallest found whose KG error is <= kg (percent)."""
+        prep, effort = self.prep, self.effort
+        t, v = prep.header.frames, prep.header.vertices
+        target_sse = (kg / 100.0 * prep.extent) ** 2
+        factors = BASIS_K_FACTORS if effort == "slow" else BASIS_K_FACTORS[1:2]
+        pure = pure_basis(prep, self.fit(), kg, factors) if self.spatial else None
+        if progress is not None:
+            progress(0.5)
+        if pure is not None and effort == "fast" and t * v > FAST_SMALL_INPUT:
+            return pure
+        model = self.model()
+        if progress is not None:
+            progress(0.7)
+        if pure is None:
+            return encode_kg(prep, model, target_sse, kg)
+        # the model undercounts the plain stream's bits (by 5-45 % at KG 0.05-0.1 %, more at
+        # coarse rates): code it only when its model size is near the basis'
+        _, model_bits, _ = model.solve(model.lambda_for_distortion(target_sse))
+        ratio = PLAIN_MODEL_RATIO["medium" if effort == "fast" else effort]
+        if model_bits / 8.0 <= ratio * len(pure):
+            plain = encode_kg(prep, model, target_sse, kg)
+            return pure if len(pure) < len(plain) else plain
+        return pure
+
+
+BPVF_TOLERANCE = 0.004
+"""The bpvf mode's streams are at most this fraction above the target size, and it stops
+searching once one is within this fraction below."""
+
+BPVF_SEARCH_ENCODES = 14
+"""kg-mode encodes a bpvf search runs at most (it stops sooner when it lands in the band)."""
+
+COARSEST_KG = 1000.0
+"""KG target (percent) of the smallest stream the bpvf search considers: past ~100 % the
+streams hardly shrink (headers, connectivity and the mean shape remain)."""
+
+FINEST_KG = 1e-7
+"""KG target (percent) of the largest: below float32 precision of any real animation."""
+
+
+def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> bytes:
+    """The kg mode's stream for the KG target whose stream has the size `bpvf` asks for:
+    a search on ln(kg target) against ln(size) (secant, then regula falsi once the target is
+    bracketed), keeping the least-error stream within BPVF_TOLERANCE above the size (so at
+    any size the bpvf mode reaches what the kg mode reaches). Raises ValueError when even
+    the coarsest stream is larger than asked."""
+    prep = search.prep
+    t, v = prep.header.frames, prep.header.vertices
+    target = bpvf * t * v / 8.0
+    limit = target * (1.0 + BPVF_TOLERANCE)
+    tried: dict[float, tuple[bytes, float]] = {}  # ln kg target -> (stream, its KG)
+
+    def at(x: float) -> float:
+        """ln(size / target) of the kg-mode stream for kg target e^x."""
+        if x not in tried:
+            try:
+                data = search.stream(float(np.exp(x)))
+            except ValueError:  # finer than the index range allows
+                data = b""
+            kg = stream_kg(prep, data) if data else float("inf")
+            tried[x] = (data, kg)
+            if progress is not None:
+                progress(0.1 + 0.85 * len(tried) / BPVF_SEARCH_ENCODES)
+        data = tried[x][0]
+        return float(np.log(len(data) / target)) if data else np.inf
+
+    def fitting() -> list[tuple[bytes, float]]:
+        return [(d, k) for d, k in tried.values() if d and len(d) <= limit]
+
+    def done() -> bool:
+        fits = fitting()
+        if not fits:
+            return False
+        best_size = len(min(fits, key=lambda dk: dk[1])[0])
+        return best_size >= target * (1.0 - BPVF_TOLERANCE)
+
+    x_lo, x_hi = float(np.log(FINEST_KG)), float(np.log(COARSEST_KG))
+    # start at the KG 0.1 % stream, then secant steps (size ~ kg^-0.7 as a first guess)
+    x0 = float(np.log(DEFAULT_KG))
+    y0 = at(x0)
+    x1 = float(np.clip(x0 + y0 / 0.7, x_lo, x_hi))
+    y1 = at(x1)
+    while not done() and len(tried) < BPVF_SEARCH_ENCODES:
+        pts = sorted((x, at(x)) for x in tried)
+        big = [(x, y) for x, y in pts if y > 0]  # x -> finer targets are bigger streams
+        small = [(x, y) for x, y in pts if y <= 0]
+        if big and small:
+            xb, yb = max(big)  # coarsest target still too big
+            xs, ys = min((p for p in small if p[0] > xb), default=min(small))
+            if not np.isfinite(yb) or not np.isfinite(ys) or xs <= xb:
+                x_new = 0.5 * (xb + xs)
+            else:
+                x_new = xb + (xs - xb) * yb / (yb - ys)  # regula falsi on ln size
+                width = xs - xb
+                # keep away from the ends (a jumpy size curve stalls regula falsi)
+                x_new = float(np.clip(x_new, xb + 0.1 * width, xs - 0.1 * width))
+            if xs - xb < 1e-4:
+                break
+        else:
+            if not big and x1 >= x_hi - 1e-9 or not small and x1 <= x_lo + 1e-9:
+                break  # the size cannot be reached from this side
+            slope = (y1 - y0) / (x1 - x0) if x1 != x0 and np.isfinite(y1 - y0) else -0.7
+            if not slope < -0.05:
+                slope = -0.7
+            move = float(np.clip(-y1 / slope, -3.0, 3.0))
+            x0, y0 = x1, y1
+            x_new = float(np.clip(x1 + move, x_lo, x_hi))
+        if x_new in tried:
+            break
+        x1, y1 = x_new, at(x_new)
+    fits = fitting()
+    if not fits:
+        data = search.stream(COARSEST_KG)
+        if len(data) > limit:
+            smallest = len(data) * 8.0 / (t * v)
+            raise ValueError(
+                f"bpvf {bpvf:g} is below the smallest stream of this animation, "
+                f"{smallest:.4g} bpvf ({len(data)} bytes, of which {len(prep.connectivity)} "
+                f"are the connectivity)"
+            )
+        return data
+    return min(fits, key=lambda dk: (dk[1], -len(dk[0])))[0]

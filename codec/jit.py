@@ -34,5 +34,5 @@ def warm_up() -> None:
     from codec.sample import sample_animation
 
     anim = sample_animation(frames=9, rings=5, segments=6)
-    for kwargs in ({"kg": 1.0}, {"bpvf": 4.0}, {"kg": 1.0, "spatial": False}):
+    for kwargs in ({"kg": 1.0}, {"bpvf": 24.0}, {"kg": 1.0, "spatial": False}):
         decode(encode(anim, **kwargs))  # type: ignore[arg-type]

@@ -1,5 +1,6 @@
-"""Rate searches for the plain wavelet stream: steps for a KG target, a byte size or a
-maximum error, from the allocation model's plans (codec/allocation.py) and exact measures.
+"""Rate searches for the plain wavelet stream: steps for a KG target or a maximum error,
+from the allocation model's plans (codec/allocation.py) and exact measures. (A size target is
+searched through the KG target, codec/coder.py.)
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from codec.allocation import (
     Representation,
 )
 from codec.assembly import Prepared, assemble, decoded_positions, plans_error, scaled
-from codec.band import BAND_HEADER, quantized_fields, reconstruct
+from codec.band import quantized_fields, reconstruct
 from codec.format import BandMode
 from codec.lifting import (
     Decomposition,
@@ -31,39 +32,6 @@ def largest_passing(ok: Callable[[float], bool], lo: float, hi: float, steps: in
         else:
             hi = mid
     return lo
-
-
-def closer(a: bytes, b: bytes, target: float) -> bool:
-    return abs(len(a) - target) < abs(len(b) - target)
-
-
-def secant_to_size(
-    coded: Callable[[float], bytes],
-    x0: float,
-    first: bytes,
-    best: bytes,
-    target: float,
-    flat_slope: float,
-) -> bytes:
-    """Secant search on x (log2 of a step or step factor; `first` = coded(x0)) for the stream
-    closest in size to `target`, starting from `best`; stops within 1 %. A flat or wrong-way
-    slope (fixed overhead dominates) is replaced by `flat_slope`, and the moves are bounded."""
-    y0 = np.log(len(first))
-    x1 = x0 + (0.25 if len(first) > target else -0.25)
-    lo, hi = x0 - 40.0, x0 + 40.0
-    for _ in range(8):
-        data = coded(x1)
-        if closer(data, best, target):
-            best = data
-        if abs(len(data) - target) <= 0.01 * target:
-            break
-        y1 = np.log(len(data))
-        slope = (y1 - y0) / (x1 - x0) if x1 != x0 else -1.0
-        if not slope < -0.05:
-            slope = flat_slope
-        move = float(np.clip((np.log(target) - y1) / slope, -4.0, 4.0))
-        x0, y0, x1 = x1, y1, float(np.clip(x1 + move, lo, hi))
-    return best
 
 
 def weighted_sse(prep: Prepared, plans: list[BandPlan]) -> float:
@@ -130,15 +98,6 @@ def fit_kg(prep: Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]:
     return scaled(plans, 2.0 ** largest_passing(ok, hi - 30.0, hi, 12))
 
 
-def fit_bytes(prep: Prepared, plans: list[BandPlan], target: float, best: bytes) -> bytes:
-    """Secant search on a common step factor for the real coded size."""
-
-    def coded(x: float) -> bytes:
-        return assemble(prep, scaled(plans, 2.0**x), None)
-
-    return secant_to_size(coded, 0.0, coded(0.0), best, target, flat_slope=-0.5)
-
-
 def encode_kg(
     prep: Prepared, model: RateDistortionModel | None, target_sse: float, kg: float
 ) -> bytes:
@@ -147,27 +106,6 @@ def encode_kg(
         model = RateDistortionModel(prep.bands, prep.gains, prep.stencils)
     plans, _, _ = model.solve(model.lambda_for_distortion(target_sse))
     return assemble(prep, fit_kg(prep, plans, kg), None)
-
-
-def encode_bpvf(prep: Prepared, model: RateDistortionModel | None, target_bytes: float) -> bytes:
-    """The stream of `prep` whose size is closest to `target_bytes` (within 1-2 % if it can)."""
-    if model is None:
-        model = RateDistortionModel(prep.bands, prep.gains, prep.stencils)
-    fixed = 8 + 3 * 12 + len(prep.connectivity) + 28 + len(prep.bands) * (12 + BAND_HEADER.size)
-    calib = 1.0
-    best: bytes | None = None
-    for _ in range(4):
-        budget_bits = max((target_bytes - fixed) * 8.0 / calib, 1.0)
-        plans, model_bits, _ = model.solve(model.lambda_for_bits(budget_bits))
-        data = assemble(prep, plans, None)
-        best = data if best is None or closer(data, best, target_bytes) else best
-        if abs(len(data) - target_bytes) <= 0.01 * target_bytes:
-            break
-        calib = max((len(data) - fixed) * 8.0, 1.0) / max(model_bits, 1.0)
-    assert best is not None
-    if abs(len(best) - target_bytes) > 0.015 * target_bytes:
-        best = fit_bytes(prep, plans, target_bytes, best)
-    return best
 
 
 def max_error_plans(prep: Prepared, bound: float) -> list[BandPlan]:

@@ -226,6 +226,37 @@ def test_bpvf_target_on_real_sequence(real_sequence):
     assert kg_error(cat.positions, out.positions) < 5.0
 
 
+@pytest.mark.parametrize("kg", [0.3, 1.0])
+def test_bpvf_reaches_the_kg_modes_error_at_its_size(real_sequence, kg):
+    """At the size the kg mode reaches for a target, the bpvf mode must reach its error
+    (within 1 %) and that size (within 0.4 % above): it searches what the kg mode searches.
+    The former bpvf search (model allocation, then the basis at the size) was 6-8 % worse
+    here, 54 % on the whole walking-cat at KG 0.3 %."""
+    cat = Animation(real_sequence.positions[:20], real_sequence.faces, fps=real_sequence.fps)
+    by_kg = encode(cat, kg=kg)
+    kg_mode = kg_error(cat.positions, decode(by_kg).positions)
+    rate = bpvf(len(by_kg), cat.frames, cat.vertices)
+    by_rate = encode(cat, bpvf=rate)
+    assert len(by_rate) <= 1.004 * len(by_kg)
+    bpvf_mode = kg_error(cat.positions, decode(by_rate).positions)
+    assert bpvf_mode <= 1.01 * kg_mode, f"bpvf mode KG {bpvf_mode:.4f} vs kg mode {kg_mode:.4f}"
+
+
+def test_unreachable_bpvf_is_refused_with_the_smallest_size(tube16):
+    """Below the coarsest stream (headers, connectivity, mean shape) the target cannot be
+    met: a clear error naming the smallest size, not a silent 30x larger stream."""
+    with pytest.raises(ValueError, match=r"below the smallest stream .* bpvf \(\d+ bytes"):
+        encode(tube16, bpvf=0.01)
+
+
+def test_levels_beyond_the_format_are_refused_fewer_are_applied_on_short_input(tube16):
+    with pytest.raises(ValueError, match=r"levels must lie in 0\.\.24.*got 99"):
+        encode(tube16, kg=1.0, levels=99)
+    data = encode(tube16, kg=1.0, levels=24)  # 16 frames: 4 halvings, said by the header
+    assert read_stream_info(data).header.levels == 4
+    assert data == _encode_cached("tube16", tube16, kg=1.0)
+
+
 def test_higher_bpvf_gives_lower_error():
     anim = tube(40)
     errs = [
@@ -498,7 +529,7 @@ def test_stream_bytes_do_not_depend_on_blas_threads():
     assert out[0] == out[1], f"1 thread: {out[0]}; 2 threads: {out[1]}"
 
 
-@pytest.mark.parametrize("target", [{"kg": 1.0}, {"bpvf": 8.0}, {"max_error": 1e-2}])
+@pytest.mark.parametrize("target", [{"kg": 1.0}, {"bpvf": 32.0}, {"max_error": 1e-2}])
 def test_progress_reports_climb_to_one(tube_t2, target):
     seen: list[float] = []
     encode(tube_t2, progress=seen.append, **target)
