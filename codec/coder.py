@@ -35,6 +35,7 @@ __all__ = [
     "DEFAULT_KG",
     "EFFORTS",
     "Progress",
+    "RateUnreachable",
     "decode",
     "encode",
 ]
@@ -145,6 +146,23 @@ def _encode(
     if progress is not None:
         progress(1.0)
     return best
+
+
+class RateUnreachable(ValueError):
+    """A bpvf target below the smallest stream of the animation (headers, connectivity and
+    the mean shape at the coarsest steps). Carries the numbers, so that a caller coding parts
+    of an animation (codec/segments.py) can restate them for the whole."""
+
+    def __init__(self, bpvf: float, smallest_bytes: int, vertex_frames: int, connectivity: int):
+        self.bpvf = bpvf
+        self.smallest_bytes = smallest_bytes
+        self.smallest_bpvf = smallest_bytes * 8.0 / vertex_frames
+        self.connectivity_bytes = connectivity
+        super().__init__(
+            f"bpvf {bpvf:g} is below the smallest stream of this animation, "
+            f"{self.smallest_bpvf:.4g} bpvf ({smallest_bytes} bytes, of which {connectivity} "
+            f"are the connectivity)"
+        )
 
 
 _UNSET: Any = object()
@@ -291,11 +309,6 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
     if not fits:
         data = search.stream(COARSEST_KG)
         if len(data) > limit:
-            smallest = len(data) * 8.0 / (t * v)
-            raise ValueError(
-                f"bpvf {bpvf:g} is below the smallest stream of this animation, "
-                f"{smallest:.4g} bpvf ({len(data)} bytes, of which {len(prep.connectivity)} "
-                f"are the connectivity)"
-            )
+            raise RateUnreachable(bpvf, len(data), t * v, len(prep.connectivity))
         return data
     return min(fits, key=lambda dk: (dk[1], -len(dk[0])))[0]

@@ -245,8 +245,15 @@ def test_bpvf_reaches_the_kg_modes_error_at_its_size(real_sequence, kg):
 def test_unreachable_bpvf_is_refused_with_the_smallest_size(tube16):
     """Below the coarsest stream (headers, connectivity, mean shape) the target cannot be
     met: a clear error naming the smallest size, not a silent 30x larger stream."""
-    with pytest.raises(ValueError, match=r"below the smallest stream .* bpvf \(\d+ bytes"):
+    from codec.coder import RateUnreachable
+
+    with pytest.raises(ValueError, match=r"below the smallest stream .* bpvf \(\d+ bytes") as err:
         encode(tube16, bpvf=0.01)
+    assert isinstance(err.value, RateUnreachable)
+    smallest = err.value.smallest_bpvf
+    assert smallest > 0.01
+    data = encode(tube16, bpvf=1.01 * smallest)  # just above it: reachable
+    assert len(data) <= 1.004 * 1.01 * err.value.smallest_bytes
 
 
 def test_levels_beyond_the_format_are_refused_fewer_are_applied_on_short_input(tube16):
