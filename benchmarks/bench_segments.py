@@ -1,0 +1,292 @@
+"""Format v1.1 segments: rate against segment length, seams at segment boundaries, and cost and
+memory against length (issue 9).
+
+    python -m benchmarks.bench_segments rate  [--frames 1192] [--kg 0.1]
+    python -m benchmarks.bench_segments seams [--frames 1192] [--segment-frames 64 256]
+    python -m benchmarks.bench_segments scale [--lengths 1600 18000] [--jobs 1 2] [--bpvf 4]
+    python -m benchmarks.bench_segments real  [--kg 0.1 0.3]
+
+The long sequence is chicken-crossing (../shared/data, 150 frames, 3030 vertices) played
+forward and back (frames 0..149, 148..1, 0.. ...), as in the issue.
+
+* rate: bpvf (everything counted) at a KG target for S = 64 ... 1024 and one segment.
+* seams: per-frame KG (`100 ||A_t - D_t|| / ||A_t - E(A_t)||`), per-frame max error and the
+  velocity error `||(D_t - D_{t-1}) - (A_t - A_{t-1})||` (a jump when played) on the frames
+  next to a segment boundary (the last frame before and the first after) against all others.
+* scale: whole-process encode and decode (fresh `python` child each, start-up included) of
+  generated sequences of the given lengths, frames made on demand from the 150 real ones (the
+  input is never whole in memory), encode written segment by segment to a file, decode segment
+  by segment (discarding the frames). Reports wall seconds, M vertex-frames/s and peak RSS of
+  the child (plus its worker processes' with --jobs > 1: ru_maxrss of the children, the largest
+  one) and the CPU seconds of the process and its workers (this 2-core machine is shared: wall
+  time depends on the load, CPU time less). Goals: encode >= 2 M, decode >= 5 M
+  vertex-frames/s, time(18000)/time(1600) <= 12, peak RSS <= 4 x one float32 segment + 250 MB.
+* real: bpvf of the default (v1.1) stream against codec.coder's v1.0 stream on the six
+  real sequences (all shorter than the default S: one segment each).
+
+Writes benchmarks/out/segments_<mode>.json.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import textwrap  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(
+    os.environ.get(
+        "MESHWAVE_DATA",
+        ROOT.parent / "shared" / "data"
+        if (ROOT.parent / "shared" / "data").is_dir()
+        else "/work/shared/data",
+    )
+)
+OUT = ROOT / "benchmarks" / "out"
+SEQ = "chicken-crossing"
+
+
+def _base() -> Any:
+    from benchmarks.objload import load_sequence
+
+    folder = DATA / SEQ
+    if not folder.is_dir():
+        raise SystemExit(f"{folder}: data absent (see shared/data/SOURCES.md)")
+    return load_sequence(folder)
+
+
+def ping_pong(t: np.ndarray, period: int) -> np.ndarray:
+    """Frame index of original frame t when `period` frames are played forward and back."""
+    k = t % (2 * period - 2)
+    return np.where(k < period, k, 2 * period - 2 - k)
+
+
+def long_animation(frames: int) -> Any:
+    from codec.animation import Animation
+
+    base = _base()
+    idx = ping_pong(np.arange(frames), base.frames)
+    return Animation(base.positions[idx], base.faces, fps=30.0, name=f"{SEQ}-x{frames}")
+
+
+def _bpvf(n: int, anim: Any) -> float:
+    return 8.0 * n / (anim.frames * anim.vertices)
+
+
+def cmd_rate(args: argparse.Namespace) -> list[dict[str, Any]]:
+    from codec import segments
+
+    anim = long_animation(args.frames)
+    rows = []
+    for s in [*args.segment_frames, anim.frames]:
+        t0 = time.perf_counter()
+        data = segments.encode(anim, kg=args.kg, segment_frames=s, jobs=args.jobs)
+        sec = time.perf_counter() - t0
+        row = {"S": s if s < anim.frames else "one", "bytes": len(data),
+               "bpvf": _bpvf(len(data), anim), "seconds": sec}
+        rows.append(row)
+        print(f"S={row['S']!s:>5}  {row['bpvf']:.4f} bpvf  {len(data)} bytes  {sec:.1f} s",
+              flush=True)
+    one = rows[-1]["bpvf"]
+    for r in rows:
+        r["vs_one"] = r["bpvf"] / one - 1.0
+    return rows
+
+
+def per_frame_errors(ref: np.ndarray, dec: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame KG (percent), max error and velocity error of `(T, V, 3)` decoded positions."""
+    a = ref.astype(np.float64)
+    d = dec.astype(np.float64)
+    c = a - a.mean(axis=1, keepdims=True)
+    extent = np.sqrt(np.einsum("tvc,tvc->t", c, c))
+    diff = a - d
+    kg = 100.0 * np.sqrt(np.einsum("tvc,tvc->t", diff, diff)) / extent
+    mx = np.abs(diff).max(axis=(1, 2))
+    vel = np.zeros(len(a))
+    dv = np.diff(diff, axis=0)
+    vel[1:] = np.sqrt(np.einsum("tvc,tvc->t", dv, dv)) / extent[1:]
+    return {"kg": kg, "max": mx, "velocity": 100.0 * vel}
+
+
+def cmd_seams(args: argparse.Namespace) -> list[dict[str, Any]]:
+    from codec import segments
+
+    anim = long_animation(args.frames)
+    rows = []
+    for s in args.segment_frames:
+        data = segments.encode(anim, kg=args.kg, segment_frames=s, jobs=args.jobs)
+        dec = segments.decode(data, full_rate=True).positions
+        err = per_frame_errors(anim.positions, dec)
+        firsts = np.arange(s, anim.frames - s + 1, s)  # first frame of every later segment
+        near = np.zeros(anim.frames, dtype=bool)
+        near[firsts] = near[firsts - 1] = True
+        row: dict[str, Any] = {"S": s, "boundaries": int(len(firsts)),
+                               "bpvf": _bpvf(len(data), anim)}
+        for key, v in err.items():
+            inner = v[~near][1:] if key == "velocity" else v[~near]
+            vel_near = v[firsts] if key == "velocity" else v[near]  # jump across the boundary
+            row[key] = {
+                "boundary_mean": float(vel_near.mean()),
+                "boundary_max": float(vel_near.max()),
+                "other_mean": float(inner.mean()),
+                "other_p95": float(np.percentile(inner, 95)),
+                "other_max": float(inner.max()),
+            }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+_CHILD_ENCODE = textwrap.dedent(
+    """
+    import os, resource, sys, time, json
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    t_start = time.perf_counter()
+    import numpy as np
+    from benchmarks.bench_segments import ping_pong, _base
+    from codec import segments
+
+    frames, jobs, rate, value = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+    base = _base()
+    period = base.frames
+
+    class Generated:
+        def __init__(self):
+            self.frames, self.vertices, self.fps = frames, base.vertices, 30.0
+            self.faces = base.faces
+        def read(self, start, stop):
+            return base.positions[ping_pong(np.arange(start, stop), period)]
+
+    with open(sys.argv[5], "wb") as f:
+        size = segments.encode_to(Generated(), f, jobs=jobs, **{rate: value})
+    wall = time.perf_counter() - t_start
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = me.ru_utime + me.ru_stime + ch.ru_utime + ch.ru_stime
+    print(json.dumps({"bytes": size, "wall": wall, "cpu": cpu, "rss": me.ru_maxrss * 1024,
+                      "rss_children": ch.ru_maxrss * 1024}))
+    """
+)
+
+_CHILD_DECODE = textwrap.dedent(
+    """
+    import os, resource, sys, time, json
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    t_start = time.perf_counter()
+    from pathlib import Path
+    from codec import segments
+    data = Path(sys.argv[1]).read_bytes()
+    n = 0
+    for part in segments.iter_decode(data, full_rate=True):
+        n += len(part)
+    wall = time.perf_counter() - t_start
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    print(json.dumps({"frames": n, "wall": wall, "cpu": me.ru_utime + me.ru_stime,
+                      "rss": me.ru_maxrss * 1024}))
+    """
+)
+
+
+def _child(code: str, *argv: str) -> dict[str, Any]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    res = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True,
+                         cwd=ROOT, env=env, timeout=3600)
+    if res.returncode != 0:
+        raise SystemExit(res.stderr[-3000:])
+    out: dict[str, Any] = json.loads(res.stdout.strip().splitlines()[-1])
+    return out
+
+
+def cmd_scale(args: argparse.Namespace) -> list[dict[str, Any]]:
+    from codec.segments import DEFAULT_SEGMENT_FRAMES
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    v = _base().vertices
+    rows = []
+    rates = [("kg", args.kg)] + ([("bpvf", args.bpvf)] if args.bpvf else [])
+    for rate, value in rates:
+        for jobs in args.jobs:
+            for t in args.lengths:
+                path = OUT / f"segments_scale_{t}.mwv"
+                enc = _child(_CHILD_ENCODE, str(t), str(jobs), rate, str(value), str(path))
+                dec = _child(_CHILD_DECODE, str(path))
+                bound = 4 * DEFAULT_SEGMENT_FRAMES * v * 12 + 250 * 2**20
+                row = {
+                    "rate": f"{rate} {value:g}", "jobs": jobs, "frames": t, "vertices": v,
+                    "bpvf": 8.0 * enc["bytes"] / (t * v),
+                    "encode_s": enc["wall"], "encode_Mvfs": t * v / enc["wall"] / 1e6,
+                    "encode_cpu_s": enc["cpu"],
+                    "encode_rss_MB": enc["rss"] / 2**20,
+                    "encode_worker_rss_MB": enc["rss_children"] / 2**20,
+                    "decode_s": dec["wall"], "decode_Mvfs": t * v / dec["wall"] / 1e6,
+                    "decode_cpu_s": dec["cpu"],
+                    "decode_rss_MB": dec["rss"] / 2**20, "rss_bound_MB": bound / 2**20,
+                }
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+                path.unlink(missing_ok=True)
+    return rows
+
+
+def cmd_real(args: argparse.Namespace) -> list[dict[str, Any]]:
+    from benchmarks.objload import load_sequence
+    from benchmarks.run import find_sequences
+    from codec import coder, segments
+
+    rows = []
+    for folder in find_sequences(DATA, args.sequences):
+        anim = load_sequence(folder)
+        for kg in args.kg:
+            v10 = coder.encode(anim, kg=kg)
+            v11 = segments.encode(anim, kg=kg)
+            row = {"sequence": folder.name, "kg": kg, "v1.0_bpvf": _bpvf(len(v10), anim),
+                   "v1.1_bpvf": _bpvf(len(v11), anim), "extra_bytes": len(v11) - len(v10)}
+            row["rise"] = row["v1.1_bpvf"] / row["v1.0_bpvf"] - 1.0
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="mode", required=True)
+    p = sub.add_parser("rate")
+    p.add_argument("--frames", type=int, default=1192)
+    p.add_argument("--kg", type=float, default=0.1)
+    p.add_argument("--segment-frames", type=int, nargs="+", default=[64, 128, 256, 512, 1024])
+    p.add_argument("--jobs", type=int, default=1)
+    p = sub.add_parser("seams")
+    p.add_argument("--frames", type=int, default=1192)
+    p.add_argument("--kg", type=float, default=0.1)
+    p.add_argument("--segment-frames", type=int, nargs="+", default=[64, 256])
+    p.add_argument("--jobs", type=int, default=1)
+    p = sub.add_parser("scale")
+    p.add_argument("--lengths", type=int, nargs="+", default=[1600, 18000])
+    p.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--kg", type=float, default=0.1)
+    p.add_argument("--bpvf", type=float, default=None)
+    p = sub.add_parser("real")
+    p.add_argument("--kg", type=float, nargs="+", default=[0.1, 0.3])
+    p.add_argument("--sequences", nargs="*")
+    args = ap.parse_args(argv)
+    rows = {"rate": cmd_rate, "seams": cmd_seams, "scale": cmd_scale, "real": cmd_real}[
+        args.mode
+    ](args)
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"segments_{args.mode}.json").write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
