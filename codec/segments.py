@@ -450,8 +450,8 @@ def _head_bytes(header: StreamHeader, connectivity: bytes) -> bytes:
 class DecodePlan:
     """Which segments a decode needs and what it yields.
 
-    level: detail levels applied (the common level; at full rate each segment applies
-    `seg_levels`, all the details it holds unless levels were asked for); step: original
+    level: detail levels applied (the common level, also at full rate; `seg_levels` per
+    segment, today all equal to it); step: original
     frames per output frame (1 at full rate); segments: the segments to decode; keep: per
     segment, the slice of its output frames that falls in the asked frame range."""
 
@@ -529,8 +529,7 @@ def plan_decode(
         a = max(lo, s.first) - s.first
         b = min(hi, s.stop) - s.first
         keep.append(slice(-(-a // step), -(-b // step)))
-    own = full_rate and levels is None
-    seg_levels = [s.details if own else k for s in needed]
+    seg_levels = [k] * len(needed)  # docs/format.md 10.6: the common level, also at full rate
     return DecodePlan(info, k, step, full_rate, needed, keep, seg_levels)
 
 

@@ -138,8 +138,8 @@ def test_every_unit_prefix_decodes(stream):
             assert out.frames == frames and out.fps == pytest.approx(24.0 / step)
             full = segments.decode(prefix, full_rate=True)
             assert full.frames == seg.stop
-            # the complete segments before decode as in the whole stream
-            ref = segments.decode(stream, full_rate=True, frames=(0, seg.stop))
+            # at full rate, every segment of the prefix applies the common level's details
+            ref = segments.decode(stream, full_rate=True, levels=u.level, frames=(0, seg.stop))
             assert np.array_equal(full.positions[: seg.first], ref.positions[: seg.first])
             seen += 1
     assert seen == 5 * 4
