@@ -123,6 +123,7 @@ export class MeshwaveAnimation extends EventDispatcher {
       bytesLoaded: 0, bytesTotal: 0, decodeMs: 0, synthMs: 0, level: -1, totalLevels: 0,
       fps: 0, levelFps: 0, startedAt: performance.now(), firstFrameMs: null, completeMs: null,
       frameMs: 0, path: 'cpu',
+      marks: {}, // performance.now() (ms since the page's navigation start) of the milestones
     };
     this._shownFrame = -1;
     this._shownKey = '';
@@ -164,11 +165,26 @@ export class MeshwaveAnimation extends EventDispatcher {
     this.mesh.name = 'meshwave';
   }
 
-  _setBounds(positions) {
-    const pos = this.geometry.getAttribute('position');
-    pos.array.set(positions.subarray(0, this.vertices * 3));
+  /** Bounds of the frames at hand (up to 9 of them sampled): the camera frames these. */
+  _setBounds() {
+    const n = this.controller.available;
+    const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+    const tmp = new Float32Array(this.vertices * 3);
+    for (let i = 0; i < 9; i++) {
+      const p = this.framePositions(Math.min(n - 1, Math.round((i * (n - 1)) / 8)), tmp);
+      for (let j = 0; j < p.length; j += 3) {
+        for (let c = 0; c < 3; c++) {
+          const x = p[j + c];
+          if (x < lo[c]) lo[c] = x;
+          if (x > hi[c]) hi[c] = x;
+        }
+      }
+    }
     this.geometry.computeBoundingBox();
+    this.geometry.boundingBox.min.fromArray(lo);
+    this.geometry.boundingBox.max.fromArray(hi);
     this.geometry.computeBoundingSphere();
+    this.geometry.boundingBox.getBoundingSphere(this.geometry.boundingSphere);
   }
 
   /** 'gpu' (basis segments synthesized in the vertex shader, flat shading from screen-space
@@ -381,6 +397,7 @@ export class MeshwaveLoader extends Loader {
     if (m) {
       const manifest = await (await this._fetch(`${m[1]}/manifest${u.search}`)).json();
       anim.manifest = manifest;
+      anim.stats.marks.manifest = performance.now();
       anim.stats.bytesTotal = manifest.bytes;
       sources = this.fetchMode === 'levels' ? manifest.levels.map((l) => l.url) : [manifest.bitstream_url];
     } else sources = [u.href];
@@ -408,6 +425,7 @@ export class MeshwaveLoader extends Loader {
       for (;;) {
         const { done, value } = await reader.read();
         if (done) break;
+        if (!anim.stats.bytesLoaded) anim.stats.marks.firstBytes = performance.now();
         anim.stats.bytesLoaded += value.byteLength;
         if (onProgress) onProgress({ loaded: anim.stats.bytesLoaded, total: anim.stats.bytesTotal, lengthComputable: !!anim.stats.bytesTotal });
         anim.dispatchEvent({ type: 'progress', loaded: anim.stats.bytesLoaded, total: anim.stats.bytesTotal });
@@ -467,7 +485,10 @@ class PushQueue {
         anim.controller = new AnimationController(ev.header.fps, ev.header.frames);
       } else if (ev.type === 'connectivity') {
         anim._buildMesh(ev);
-      } else if (ev.type === 'unit') changed.add(ev.segment);
+      } else if (ev.type === 'unit') {
+        changed.add(ev.segment);
+        if (!anim.stats.marks.firstUnit) anim.stats.marks.firstUnit = performance.now();
+      }
     }
     const infos = new Map((r.segments || []).map((s) => [s.index, s]));
     for (const index of [...changed].sort((a, b) => a - b)) {
@@ -482,12 +503,17 @@ class PushQueue {
     let data = null;
     let levels = info ? info.levelsAvailable : 0;
     const wantBasis = info ? info.basis : true;
-    if (anim.synthesis !== 'cpu' && wantBasis) {
-      const b = await client.request({ type: 'basis', segment: index });
+    const prevData = anim.segments[index] && anim.segments[index].data;
+    if (wantBasis) {
+      // a basis segment: only its coefficients are synthesized here; the frames are summed
+      // from the fields per drawn frame (vertex shader, or CPU in framePositions)
+      const known = prevData && prevData.kind !== 'frames' ? prevData : null;
+      const b = await client.request({ type: 'basis', segment: index, coefficientsOnly: !!known });
       anim.stats.decodeMs += b.ms;
       if (b.basis) {
         const k1 = b.basis.components + 1;
-        data = { kind: 'basis', mean: b.basis.mean, fields: b.basis.fields,
+        data = { kind: 'basis', mean: known ? known.mean : b.basis.mean,
+          fields: known ? known.fields : b.basis.fields,
           coefficients: b.basis.coefficients, k1, frames: b.basis.frames };
         if (b.levels !== undefined) levels = b.levels;
       }
@@ -519,7 +545,7 @@ class PushQueue {
     anim.stats.levelFps = anim.stats.fps / 2 ** Math.max(0, N - lv);
     anim.stats.path = anim.path;
     if (firstTime) {
-      anim._setBounds(anim.framePositions(0));
+      anim._setBounds();
       anim.update(0);
       anim.dispatchEvent({ type: 'firstframe' });
     }
@@ -529,7 +555,7 @@ class PushQueue {
   _gpuSetup(seg, prev) {
     const anim = this.anim;
     const d = seg.data;
-    if (anim.synthesis === 'cpu') return;
+    if (anim.synthesis === 'cpu') { d.kind = 'basis-cpu'; return; }
     // fields do not change between levels of a segment: reuse the texture
     if (prev && prev.data && prev.data.kind === 'basis' && prev.data.k1 === d.k1 && prev.data.texture) {
       d.texture = prev.data.texture;

@@ -5,8 +5,8 @@
 //   {type:'push', id, bytes: Uint8Array}       -> {type:'pushed', id, events, ms}
 //   {type:'positions', id, segment, levels?}   -> {type:'positions', id, segment, frames, fps,
 //        firstFrame, positions: Float32Array (frames*V*3, transferred), ms}   (full rate)
-//   {type:'basis', id, segment}                -> {type:'basis', id, segment, basis: null |
-//        {components, mean, fields, coefficients: Float32Array(frames*3*(K+1)), frames}, ms}
+//   {type:'basis', id, segment, coefficientsOnly?} -> {type:'basis', id, segment, basis: null |
+//        {components, mean?, fields?, coefficients: Float32Array(frames*3*(K+1)), frames}, ms}
 // A failure answers {type:'error', id, name, message, chunk?, offset?}: a FormatError names the
 // chunk and the byte offset. After an error in 'push' the stream is unusable.
 
@@ -53,9 +53,13 @@ self.onmessage = (e) => {
       if (b) {
         const coefficients = b.coefficients({ fullRate: true }).slice(); // ours to transfer
         const k1 = b.components + 1;
-        basis = { components: b.components, mean: b.mean.slice(), fields: b.fields.slice(),
-          coefficients, frames: coefficients.length / (3 * k1) };
-        transfer.push(basis.mean.buffer, basis.fields.buffer, coefficients.buffer);
+        basis = { components: b.components, coefficients, frames: coefficients.length / (3 * k1) };
+        transfer.push(coefficients.buffer);
+        if (!m.coefficientsOnly) { // the fields do not change between levels of a segment
+          basis.mean = b.mean;
+          basis.fields = b.fields;
+          transfer.push(b.mean.buffer, b.fields.buffer);
+        }
       }
       const info = segmentInfo(m.segment);
       self.postMessage({ type: 'basis', id: m.id, segment: m.segment, basis,

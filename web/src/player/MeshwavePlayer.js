@@ -66,6 +66,7 @@ export class MeshwavePlayer {
   open(url) {
     return new Promise((resolve, reject) => {
       const anim = this.loader.loadProgressive(url);
+      anim.stats.marks.loaderStart = anim.stats.startedAt;
       this.animation = anim;
       anim.addEventListener('error', (e) => reject(e.error));
       anim.addEventListener('firstframe', () => {
