@@ -241,11 +241,13 @@ def cmd_scale(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 def cmd_real(args: argparse.Namespace) -> list[dict[str, Any]]:
     from benchmarks.objload import load_sequence
-    from benchmarks.run import find_sequences
     from codec import coder, segments
 
     rows = []
-    for folder in find_sequences(DATA, args.sequences):
+    folders = sorted(d for d in DATA.iterdir() if d.is_dir() and any(d.glob("*.obj")))
+    for folder in folders:
+        if args.sequences and folder.name not in args.sequences:
+            continue
         anim = load_sequence(folder)
         for kg in args.kg:
             v10 = coder.encode(anim, kg=kg)
