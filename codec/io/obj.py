@@ -4,11 +4,17 @@ The parser keeps the file's vertex order, unreferenced vertices, polygon faces a
 `v`, `v/vt`, `v//vn`, `v/vt/vn` corner form (normals are ignored). It has a vectorised fast
 path for the common layout and falls back to a line-by-line parser, which is also the one that
 names the offending line in every error.
+
+`parse_obj_stream` reads a file as a stream of byte pieces: large files are parsed piece by
+piece (a few MiB at a time), so memory follows the geometry, not the text, and vertex, face
+and corner counts are checked against `Limits` before each piece is parsed.
 """
 
 from __future__ import annotations
 
 import re
+import warnings
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,16 +22,25 @@ import numpy as np
 
 from codec.animation import Faces
 from codec.errors import InputError
+from codec.io.limits import DEFAULT_LIMITS, Limits
 
+PIECE_BYTES = 4 * 1024**2
+"""Text parsed at a time by `parse_obj_stream` (pieces end on a line boundary), in bytes."""
+MAX_LINE_BYTES = 64 * 1024**2
+"""Longest OBJ line accepted, in bytes (a file without newlines is refused past this)."""
+SLOW_PARSE_MAX_BYTES = 32 * 1024**2
+"""Largest OBJ file the line-by-line parser takes (irregular files: relative indices, mixed
+corner forms), in bytes; larger regular files are parsed piece by piece."""
 
 @dataclass
 class ObjMesh:
     """One parsed OBJ file.
 
-    positions: `(V, 3)` float64 in file units, file order. faces: polygon faces (0-based).
+    positions: `(V, 3)` float64 in file units, file order (float32 when parsed piece by piece
+    from a large file). faces: polygon faces (0-based).
     uvs: `(Vt, 2)` float64 or None; uv_indices: `(sum(sizes),)` int64 indices into `uvs`, one
     per face corner, or None (no `vt`, or only some corners have one).
-    face_block: the raw `f` lines, used to compare frames cheaply.
+    face_block: the `f` lines, each newline-terminated, used to compare frames cheaply.
     """
 
     positions: np.ndarray
@@ -86,6 +101,22 @@ def _gather(data: bytes, starts: np.ndarray, ends: np.ndarray, mask: np.ndarray)
     return b"\n".join(data[a:b] for a, b in zip(s, e, strict=True))
 
 
+def _face_text(data: bytes, starts: np.ndarray, ends: np.ndarray, mask: np.ndarray) -> bytes:
+    """The masked (`f`) lines, each ending in one newline, concatenated: the same text for the
+    same face lines wherever the file was cut into pieces."""
+    idx = np.flatnonzero(mask)
+    if len(idx) == 0:
+        return b""
+    brk = np.flatnonzero(np.diff(idx) != 1)
+    run_first = np.concatenate(([idx[0]], idx[brk + 1]))
+    run_last = np.append(idx[brk], idx[-1])
+    s, e = starts[run_first].tolist(), ends[run_last].tolist()
+    out = [data[a:b] for a, b in zip(s, e, strict=True)]
+    if not out[-1].endswith(b"\n"):
+        out[-1] += b"\n"
+    return out[0] if len(out) == 1 else b"".join(out)
+
+
 def parse_obj(
     data: bytes, source: str, *, want_uvs: bool = True, same_faces_as: bytes | None = None
 ) -> ObjMesh:
@@ -99,7 +130,7 @@ def parse_obj(
     data = _normalise(data)
     starts, ends, kinds = _line_kinds(data)
     n_v, n_vt, n_f = (int(k.sum()) for k in kinds)
-    face_block = _gather(data, starts, ends, kinds[2])
+    face_block = _face_text(data, starts, ends, kinds[2])
     try:
         pos = _fast_vertices(_gather(data, starts, ends, kinds[0]), n_v)
         if not (np.abs(pos) <= FLOAT32_MAX).all():  # NaN, inf or beyond float32
@@ -125,6 +156,22 @@ def parse_obj(
 
 def _fast_vertices(block: bytes, count: int) -> np.ndarray:
     """`v x y z` lines, or uniformly `v x y z w` / `v x y z r g b` (extra values dropped)."""
+    buf = np.frombuffer(block, dtype=np.uint8)
+    ws = (buf == 32) | (buf == 10) | (buf == 13) | (buf == 9)
+    start = ~ws
+    start[1:] &= ws[:-1]
+    tok = np.flatnonzero(start)
+    if len(tok) == 4 * count and np.all(buf[tok[::4]] == ord("v")) and \
+            np.count_nonzero(buf[tok] == ord("v")) == count:
+        # every line is `v x y z`: parsed without a list of tokens
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            try:
+                vals = np.fromstring(block.replace(b"v", b" "), dtype=np.float64, sep=" ")
+            except (DeprecationWarning, ValueError):
+                vals = np.zeros(0)
+        if len(vals) == 3 * count:
+            return vals.reshape(-1, 3)
     toks = block.split()
     if len(toks) == 4 * count:
         del toks[::4]
@@ -266,6 +313,184 @@ def _slow_parse(lines: list[bytes], source: str, *, want_uvs: bool, face_block: 
         uv_arr = np.array(uvs, dtype=np.float64).reshape(-1, 2)
         uv_idx = np.array(tidx, dtype=np.int64)
     return ObjMesh(positions, faces, uv_arr, uv_idx, face_block)
+
+
+def _check_counts(source: str, nv: int, nf: int, nc: int, limits: Limits) -> None:
+    if nv > limits.max_vertices:
+        raise InputError(f"{source}: more than {limits.max_vertices} vertices "
+                         "(limit max_vertices)")
+    if nf > limits.max_faces:
+        raise InputError(f"{source}: more than {limits.max_faces} faces (limit max_faces)")
+    if nc > limits.max_corners:
+        raise InputError(f"{source}: more than {limits.max_corners} face corners "
+                         "(limit max_corners)")
+
+
+def line_pieces(chunks: Iterable[bytes], source: str,
+                piece_bytes: int | None = None) -> Iterator[bytes]:
+    """Re-cut a byte stream into pieces of about `piece_bytes` that end on a line boundary
+    (never inside a `\\` continuation); classic Mac `\\r` line ends become `\\n`."""
+    piece_bytes = piece_bytes or PIECE_BYTES
+    buf = bytearray()
+    mac: bool | None = None
+    for chunk in chunks:
+        if mac is None and chunk:
+            mac = chunk.find(b"\n") < 0 and chunk.find(b"\r") >= 0
+        buf += chunk.replace(b"\r", b"\n") if mac else chunk
+        while len(buf) >= piece_bytes:
+            cut = buf.rfind(b"\n", 0, max(piece_bytes, 1))
+            while cut > 0 and buf[cut - 1 : cut] == b"\\" or (
+                    cut > 1 and buf[cut - 2 : cut] == b"\\\r"):
+                cut = buf.rfind(b"\n", 0, cut - 1)
+            if cut < 0:
+                cut = buf.find(b"\n", piece_bytes)
+                if cut < 0:
+                    if len(buf) > MAX_LINE_BYTES:
+                        raise InputError(f"{source}: a line longer than {MAX_LINE_BYTES} bytes")
+                    break
+            yield bytes(buf[: cut + 1])
+            del buf[: cut + 1]
+    if buf:
+        yield bytes(buf)
+
+
+class _Irregular(Exception):
+    """The piecewise fast path cannot take this file: parse it line by line."""
+
+
+def parse_obj_stream(
+    open_chunks: Callable[[], Iterable[bytes]],
+    source: str,
+    *,
+    want_uvs: bool = True,
+    same_faces_as: bytes | None = None,
+    limits: Limits = DEFAULT_LIMITS,
+) -> ObjMesh:
+    """Parse OBJ text given as a stream of byte pieces (`open_chunks()` starts it; it is called
+    again only to re-read an irregular file for the line-by-line parser).
+
+    A file that fits in one piece is `parse_obj`. A larger one is parsed piece by piece: the
+    vertex, face and corner counts are checked against `limits` before each piece is parsed,
+    and memory holds the geometry (float32 positions, int64 faces) and one piece of text. With
+    `same_faces_as` (another frame's `face_block`) the faces are compared as text and not
+    parsed when they are equal (`faces` is then empty, as in `parse_obj`).
+    """
+    pieces = line_pieces(open_chunks(), source)
+    first = next(pieces, b"")
+    second = next(pieces, None)
+    if second is None:
+        mesh = parse_obj(first, source, want_uvs=want_uvs, same_faces_as=same_faces_as)
+        _check_counts(source, len(mesh.positions), mesh.faces.count, len(mesh.faces.indices),
+                      limits)
+        return mesh
+    if b"\x00" in first[:4096]:
+        raise InputError(f"{source}: not a text OBJ file (binary data at the start)")
+
+    def all_pieces() -> Iterator[bytes]:
+        yield first
+        yield second
+        yield from pieces
+
+    try:
+        try:
+            return _parse_pieces(all_pieces(), source, want_uvs, same_faces_as, limits)
+        except _Different:  # faces written differently: parse and compare them by value
+            return _parse_pieces(line_pieces(open_chunks(), source), source, want_uvs, None,
+                                 limits)
+    except _Irregular:
+        pass
+    data = bytearray()
+    for chunk in open_chunks():
+        data += chunk
+        if len(data) > SLOW_PARSE_MAX_BYTES:
+            raise InputError(
+                f"{source}: this OBJ needs the line-by-line parser (irregular vertex lines, "
+                f"relative, mixed or out-of-range face indices) and is over its "
+                f"{SLOW_PARSE_MAX_BYTES}-byte limit")
+    mesh = parse_obj(bytes(data), source, want_uvs=want_uvs)
+    _check_counts(source, len(mesh.positions), mesh.faces.count, len(mesh.faces.indices),
+                  limits)
+    return mesh
+
+
+def _parse_pieces(pieces: Iterable[bytes], source: str, want_uvs: bool,
+                  same_faces_as: bytes | None, limits: Limits) -> ObjMesh:
+    """The piecewise fast path of `parse_obj_stream`; raises _Irregular for anything unusual
+    (the caller then re-reads the file for the line-by-line parser)."""
+    pos_parts: list[np.ndarray] = []
+    uv_parts: list[np.ndarray] = []
+    idx_parts: list[np.ndarray] = []
+    size_parts: list[np.ndarray] = []
+    uvi_parts: list[np.ndarray] = []
+    has_uv: bool | None = None
+    face_text: list[bytes] = []
+    nv = nvt = nf = nc = 0
+    f_at = 0  # bytes of `same_faces_as` matched so far
+    same = same_faces_as is not None
+    try:
+        for raw in pieces:
+            data = _normalise(raw)
+            starts, ends, kinds = _line_kinds(data)
+            n_v, n_vt, n_f = (int(np.count_nonzero(k)) for k in kinds)
+            _check_counts(source, nv + n_v, nf + n_f, nc + 3 * n_f, limits)
+            if n_v:
+                pos = _fast_vertices(_gather(data, starts, ends, kinds[0]), n_v)
+                if not (np.abs(pos) <= FLOAT32_MAX).all():
+                    raise _Irregular
+                pos_parts.append(pos.astype(np.float32))
+            if n_vt and want_uvs:
+                uv = _fast_uvs(_gather(data, starts, ends, kinds[1]), n_vt)
+                if not (np.abs(uv) <= FLOAT32_MAX).all():
+                    raise _Irregular
+                uv_parts.append(uv.astype(np.float32))
+            nv, nvt, nf = nv + n_v, nvt + n_vt, nf + n_f
+            if not n_f:
+                continue
+            text = _face_text(data, starts, ends, kinds[2])
+            if same:
+                assert same_faces_as is not None
+                if same_faces_as[f_at : f_at + len(text)] == text:
+                    f_at += len(text)
+                    continue
+                raise _Different
+            faces, uvi = _fast_faces(text, n_f, np.iinfo(np.int64).max)
+            nc += len(faces.indices)
+            _check_counts(source, nv, nf, nc, limits)
+            piece_uv = uvi is not None
+            if has_uv is None:
+                has_uv = piece_uv
+            elif has_uv != piece_uv:
+                raise _Irregular
+            idx_parts.append(faces.indices)
+            size_parts.append(faces.sizes)
+            if uvi is not None:
+                uvi_parts.append(uvi)
+            face_text.append(text)
+    except (ValueError, IndexError):
+        raise _Irregular from None
+    if same and same_faces_as is not None and f_at != len(same_faces_as):
+        raise _Different
+    positions = np.concatenate(pos_parts) if pos_parts else np.zeros((0, 3), np.float32)
+    del pos_parts
+    if same:
+        empty = Faces(np.zeros(0, np.int64), np.zeros(0, np.int64))
+        assert same_faces_as is not None
+        return ObjMesh(positions, empty, None, None, same_faces_as)
+    indices = np.concatenate(idx_parts) if idx_parts else np.zeros(0, np.int64)
+    sizes = np.concatenate(size_parts) if size_parts else np.zeros(0, np.int64)
+    if len(indices) and (indices.min() < 0 or indices.max() >= nv):
+        raise _Irregular
+    uvs = uv_idx = None
+    if want_uvs and has_uv:
+        uv_idx = np.concatenate(uvi_parts)
+        uvs = np.concatenate(uv_parts) if uv_parts else np.zeros((0, 2), np.float32)
+        if len(uv_idx) and (uv_idx.min() < 0 or uv_idx.max() >= len(uvs)):
+            raise _Irregular
+    return ObjMesh(positions, Faces(indices, sizes), uvs, uv_idx, b"".join(face_text))
+
+
+class _Different(Exception):
+    """A later frame's face text differs from the first frame's."""
 
 
 def read_obj(path: str | Path) -> ObjMesh:

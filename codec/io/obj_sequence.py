@@ -12,8 +12,11 @@ import numpy as np
 from codec.animation import Animation, Faces
 from codec.errors import InputError
 from codec.io.limits import DEFAULT_LIMITS, Limits
-from codec.io.obj import ObjMesh, format_faces, format_uvs, format_vertices, parse_obj
-from codec.io.zip_archive import open_zip, read_entry
+from codec.io.obj import ObjMesh, format_faces, format_uvs, format_vertices, parse_obj_stream
+from codec.io.zip_archive import Inflation, open_zip, stream_entry
+
+Chunks = Callable[[], Iterable[bytes]]
+"""Starts a stream of one OBJ file's bytes (called again to re-read it)."""
 
 DEFAULT_FPS = 30.0
 """Frame rate given to OBJ sequences, which store none, unless the caller passes `fps`."""
@@ -48,14 +51,14 @@ def _first_face_difference(a: Faces, b: Faces) -> str:
 
 
 def read_obj_stream(
-    frames: Iterable[tuple[str, Callable[[], bytes]]],
+    frames: Iterable[tuple[str, Chunks]],
     count: int,
     *,
     fps: float | None = None,
     name: str = "",
     limits: Limits = DEFAULT_LIMITS,
 ) -> Animation:
-    """Build an animation from `count` (frame name, loader) pairs already in frame order.
+    """Build an animation from `count` (frame name, byte-stream opener) pairs in frame order.
 
     Every frame must have the first frame's vertex count and faces (the error names the first
     frame that differs); UVs are taken from the first frame. Positions are float32 `(T, V, 3)`.
@@ -68,9 +71,9 @@ def read_obj_stream(
     positions: np.ndarray | None = None
     first_name = ""
     for t, (frame_name, load) in enumerate(frames):
-        data = load()
         if first is None:
-            first = parse_obj(data, f"{frame_name} (frame 0)" if count > 1 else frame_name)
+            first = parse_obj_stream(
+                load, f"{frame_name} (frame 0)" if count > 1 else frame_name, limits=limits)
             first_name = frame_name
             nbytes = count * first.positions.shape[0] * 12
             if nbytes > limits.max_position_bytes:
@@ -80,8 +83,8 @@ def read_obj_stream(
             positions[0] = first.positions
             continue
         assert positions is not None
-        mesh = parse_obj(data, f"{frame_name} (frame {t})", want_uvs=False,
-                         same_faces_as=first.face_block)
+        mesh = parse_obj_stream(load, f"{frame_name} (frame {t})", want_uvs=False,
+                                same_faces_as=first.face_block, limits=limits)
         if len(mesh.positions) != positions.shape[1]:
             raise InputError(
                 f"{frame_name}: frame {t} has {len(mesh.positions)} vertices, "
@@ -107,18 +110,23 @@ def read_obj_stream(
     return anim
 
 
-def _loader(path: Path, limits: Limits) -> Callable[[], bytes]:
-    def load() -> bytes:
+def file_chunks(path: Path, limits: Limits = DEFAULT_LIMITS,
+                chunk: int = 1 << 20) -> Chunks:
+    """An opener of `path`'s bytes in pieces of `chunk` (size checked against the limit)."""
+
+    def chunks() -> Iterable[bytes]:
         try:
             size = path.stat().st_size
             if size > limits.max_file_bytes:
                 raise InputError(f"{path}: {size} bytes exceeds the limit of "
-                                 f"{limits.max_file_bytes} bytes")
-            return path.read_bytes()
+                                 f"{limits.max_file_bytes} bytes (limit max_file_bytes)")
+            with open(path, "rb") as f:
+                while piece := f.read(chunk):
+                    yield piece
         except OSError as e:
             raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
 
-    return load
+    return chunks
 
 
 def read_obj_frames(
@@ -133,7 +141,7 @@ def read_obj_frames(
     ps.sort(key=lambda p: natural_key(p.name))
     name = ps[0].parent.name if ps else ""
     return read_obj_stream(
-        ((str(p), _loader(p, limits)) for p in ps), len(ps), fps=fps, name=name, limits=limits
+        ((str(p), file_chunks(p, limits)) for p in ps), len(ps), fps=fps, name=name, limits=limits
     )
 
 
@@ -168,8 +176,10 @@ def read_obj_zip(
             raise InputError(f"{p}: no .obj entries in this archive")
         infos.sort(key=lambda i: natural_key(i.filename))
 
-        def loader(info: zipfile.ZipInfo) -> Callable[[], bytes]:
-            return lambda: read_entry(zf, info, p)
+        inflation = Inflation(p, limits)
+
+        def loader(info: zipfile.ZipInfo) -> Chunks:
+            return lambda: stream_entry(p, info, inflation, limits)
 
         return read_obj_stream(
             ((f"{p}:{i.filename}", loader(i)) for i in infos),
