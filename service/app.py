@@ -54,8 +54,9 @@ def start_services(settings: Settings) -> Services:
             len(requeued), len(failed),
         )  # fmt: skip
     runner = LocalProcessRunner(
-        store, blobs, settings.workers, settings.job_timeout_s, settings.max_unpacked_bytes
-    )
+        store, blobs, settings.workers, settings.job_timeout_s, settings.max_unpacked_bytes,
+        settings.worker_memory_bytes, settings.worker_memory_limit_bytes,
+    )  # fmt: skip
     runner.start()
     return Services(
         settings=settings,

@@ -112,6 +112,13 @@ class Settings(BaseSettings):
     max_unpacked_bytes: int = Field(default=4 << 30, ge=1024)
     """Cap on the total uncompressed size of an uploaded archive."""
     max_upload_files: int = Field(default=10_000, ge=1)
+    worker_memory_bytes: int | None = Field(default=None, ge=256 << 20)
+    """Memory one job may need (estimated from the input's real counts before the encode; a
+    job over it fails at once with the reason). Default: 80 % of the machine's memory (or its
+    cgroup limit) less 512 MiB, divided by `workers`."""
+    worker_memory_limit_bytes: int | None = Field(default=None, ge=256 << 20)
+    """Hard cap on one worker's resident memory (killed beyond, the job failed; its address
+    space is capped near it too). Default: `worker_memory_bytes`."""
 
     token_secret: SecretStr | None = None
     """HMAC secret for read tokens; default: random, kept in `<data_dir>/token_secret`."""

@@ -19,6 +19,7 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any, Protocol
 
+from service.jobs.budget import resident_bytes
 from service.storage.blobs import BlobStore
 from service.storage.meta import AnimationRecord, MetadataStore
 
@@ -62,11 +63,16 @@ class _Running:
     last_progress: float = 0.0
     last_write: float = field(default_factory=time.monotonic)
     cancelled: bool = False
+    peak_rss: int = 0
 
 
 WORKER_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 """One BLAS thread per encoding worker: there is one worker per core already, and idle BLAS
 threads spinning on a busy machine tripled the encoder's CPU time in measurements."""
+
+
+WATCH_S = 0.1
+"""How often the supervisor looks at its workers' memory while jobs run, seconds."""
 
 
 def _context() -> Any:
@@ -99,8 +105,17 @@ class LocalProcessRunner:
         workers: int,
         timeout_s: float,
         max_unpacked: int = 4 << 30,
+        memory_budget: int | None = None,
+        memory_limit: int | None = None,
     ) -> None:
+        from service.jobs.budget import default_worker_budget
+
         self.max_unpacked = max_unpacked
+        self.memory_budget = memory_budget or default_worker_budget(workers)
+        """A job whose estimated peak (from the input's real counts) is above this is refused."""
+        self.memory_limit = memory_limit or self.memory_budget
+        """A worker whose resident set passes this is killed (and its address space is capped
+        near it): a misestimate fails the job, it never takes the host's memory."""
         self.store = store
         self.blobs = blobs
         self.workers = workers
@@ -112,10 +127,17 @@ class LocalProcessRunner:
         self._wake_r, self._wake_w = mp.Pipe(duplex=False)
         self._thread: threading.Thread | None = None
         self._cancel: set[str] = set()
+        self._fill_due = 0.0
 
     # -- public interface -------------------------------------------------------------------
 
     def start(self) -> None:
+        log.info(
+            "worker memory: jobs estimated above %d MiB are refused, a worker above %d MiB "
+            "resident is stopped",
+            self.memory_budget >> 20,
+            self.memory_limit >> 20,
+        )
         self._thread = threading.Thread(target=self._loop, name="meshwave-jobs", daemon=True)
         self._thread.start()
 
@@ -163,15 +185,18 @@ class LocalProcessRunner:
                 time.sleep(0.5)
 
     def _step(self) -> None:
-        self._fill()
+        if time.monotonic() >= self._fill_due:  # claim work when woken, done, or twice a second
+            self._fill_due = time.monotonic() + 0.5
+            self._fill()
         with self._lock:
             running = list(self._running.values())
         objs: list[Any] = [self._wake_r]
         for r in running:
             objs.append(r.conn)
             objs.append(r.proc.sentinel)
-        ready = wait(objs, timeout=0.5)
+        ready = wait(objs, timeout=WATCH_S if running else 0.5)
         if self._wake_r in ready:
+            self._fill_due = 0.0
             while self._wake_r.poll():
                 self._wake_r.recv_bytes()
         for r in running:
@@ -179,7 +204,20 @@ class LocalProcessRunner:
         self._handle_cancel()
         now = time.monotonic()
         for r in running:
-            if not r.proc.is_alive() or r.outcome is not None:
+            rss = resident_bytes(r.proc.pid) if r.proc.pid else 0
+            r.peak_rss = max(r.peak_rss, rss)
+            if rss > self.memory_limit and r.outcome is None and r.proc.is_alive():
+                r.proc.kill()  # at once: it may be growing by hundreds of MB a second
+                r.proc.join(timeout=5)
+                self._drain(r)
+                r.outcome = (
+                    "failed",
+                    f"stopped: the worker used {rss >> 20} MiB of memory, over this server's "
+                    f"limit of {self.memory_limit >> 20} MiB per job "
+                    "(MESHWAVE_WORKER_MEMORY_LIMIT_BYTES)",
+                )
+                self._finish(r)
+            elif not r.proc.is_alive() or r.outcome is not None:
                 r.proc.join(timeout=5)
                 self._drain(r)
                 self._finish(r)
@@ -223,6 +261,8 @@ class LocalProcessRunner:
             "out": str(out),
             "upload_dir": str(self.blobs.local_path(upload_prefix(rec.id))),
             "max_unpacked": self.max_unpacked,
+            "memory_budget": self.memory_budget,
+            "memory_limit": self.memory_limit,
         }
         parent, child = self._ctx.Pipe(duplex=False)
         proc = self._ctx.Process(
@@ -267,6 +307,7 @@ class LocalProcessRunner:
         with self._lock:
             if self._running.pop(r.rec.id, None) is None:
                 return
+        self._fill_due = 0.0  # a worker is free
         r.conn.close()
         anim_id = r.rec.id
         out = Path(r.out)
@@ -277,7 +318,7 @@ class LocalProcessRunner:
                 self.blobs.put_file(stream_key(anim_id), out)
                 if self.store.finish(anim_id, r.outcome[1]):
                     self.blobs.delete_prefix(upload_prefix(anim_id))
-                    log.info("job %s done", anim_id)
+                    log.info("job %s done (worker peak ~%d MiB)", anim_id, r.peak_rss >> 20)
                 else:  # deleted while running
                     self.blobs.delete_prefix(f"animations/{anim_id}")
                 return

@@ -27,6 +27,42 @@ def _watch_parent(initial_ppid: int) -> None:
             os._exit(3)
 
 
+AS_MARGIN = 512 << 20
+"""Address space granted above the resident limit: numba/LLVM and malloc reserve more address
+space than they touch (measured: a worker's virtual size stays ~280 MiB above its resident
+size, at start and at peak)."""
+
+
+def _limit_address_space(limit: int) -> None:
+    """Hard cap: the worker's address space may grow by no more than `limit` bytes minus what
+    is resident now (+ `AS_MARGIN`), so that an allocation beyond it fails in this process
+    (MemoryError) instead of taking the host's memory. The supervisor's watchdog kills the
+    worker when its resident set passes `limit` (growth the address space does not show)."""
+    import resource
+
+    from service.jobs.budget import resident_bytes
+
+    with open("/proc/self/statm") as fh:
+        size = int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    cap = size + max(limit - resident_bytes(), 0) + AS_MARGIN
+    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+
+
+def _check_budget(spec: dict[str, Any]) -> Any:
+    """Count the input for real and refuse what the worker's budget cannot encode."""
+    from service.jobs.budget import probe, resident_bytes
+
+    mesh = Path(spec["mesh"]) if spec.get("mesh") else None
+    return probe(
+        [Path(p) for p in spec["frames"]],
+        mesh,
+        budget=int(spec["memory_budget"]),
+        base=resident_bytes(),
+        max_unpacked=int(spec["max_unpacked"]),
+        fps=spec["params"].get("fps"),
+    )
+
+
 def _read(spec: dict[str, Any]) -> Any:
     from codec.io import Limits, read_animation, read_obj_frames
 
@@ -48,6 +84,9 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
     from codec.container import read_stream_info
     from codec.metrics import bpvf, kg_error
 
+    if spec.get("memory_budget"):
+        _check_budget(spec)
+    send(("progress", 0.02))
     anim = _read(spec)
     send(("progress", 0.05))
     params = spec["params"]
@@ -120,14 +159,23 @@ def job_main(conn: Connection, spec: dict[str, Any]) -> None:
     """Process entry point: run one job and send ("done", result) or ("failed", reason)."""
     threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
     upload_dir = str(spec.get("upload_dir", ""))
+    limit = spec.get("memory_limit")
     try:
+        if limit:
+            _limit_address_space(int(limit))
         result = encode_job(spec, conn.send)
     except MeshwaveError as exc:
         conn.send(("failed", _clean_message(exc, upload_dir)))
     except ValueError as exc:
         conn.send(("failed", f"invalid input or parameters: {_clean_message(exc, upload_dir)}"))
     except MemoryError:
-        conn.send(("failed", "out of memory while encoding"))
+        why = (
+            f": it needed more than this server's limit of {int(limit) >> 20} MiB per job "
+            "(MESHWAVE_WORKER_MEMORY_LIMIT_BYTES)"
+            if limit
+            else ""
+        )
+        conn.send(("failed", f"out of memory while encoding{why}"))
     except Exception as exc:  # report, do not crash: the reason goes to the job record
         conn.send(
             ("failed", f"internal error: {type(exc).__name__}: {_clean_message(exc, upload_dir)}")

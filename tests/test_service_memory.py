@@ -1,0 +1,142 @@
+"""Bounded workers on a real server: a zip bomb is refused from its real counts while the whole
+process tree (server, forkserver, worker) stays small; a job whose estimate passes but whose
+worker outgrows the hard limit is killed with the reason; normal jobs are unaffected."""
+
+from __future__ import annotations
+
+import io
+import os
+import threading
+import time
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from service.jobs.budget import resident_bytes
+from tests.service_helpers import (
+    Server,
+    grid_animation,
+    job_row,
+    needs_codec,
+    npz_upload,
+    obj_frames,
+    running_server,
+    upload,
+    wait_gone,
+    wait_job,
+)
+
+pytestmark = needs_codec
+BUDGET = 1 << 30
+LIMIT = 400 << 20
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    with running_server(
+        tmp_path_factory.mktemp("memory") / "data",
+        workers=1,
+        api_keys="service-test-key-0001",
+        worker_memory_bytes=str(BUDGET),
+        worker_memory_limit_bytes=str(LIMIT),
+    ) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def client(srv: Server) -> Iterator[httpx.Client]:
+    with srv.client() as c:
+        yield c
+
+
+def process_tree(pid: int) -> list[int]:
+    """`pid` and all its descendants."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += children.get(p, [])
+    return out
+
+
+class TreeRss:
+    """Samples the summed resident memory of a process tree every 20 ms; `peak` in bytes."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid, self.peak = pid, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, sum(resident_bytes(p) for p in process_tree(self.pid)))
+            time.sleep(0.02)
+
+    def __enter__(self) -> TreeRss:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def _bomb(writes: int) -> bytes:
+    """The issue's zip bomb, smaller: `writes` x 16 MiB of `v 0 0 0` lines in one member."""
+    buf = io.BytesIO()
+    line = b"v 0 0 0\n" * (1 << 21)
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as zf:
+        with zf.open("f.obj", "w", force_zip64=True) as fh:
+            for _ in range(writes):
+                fh.write(line)
+    return buf.getvalue()
+
+
+def test_zip_bomb_refused_with_the_tree_small(srv: Server, client: httpx.Client) -> None:
+    bomb = _bomb(64)  # 1 GiB of OBJ text in ~1.5 MB
+    assert srv.proc is not None
+    with TreeRss(srv.proc.pid) as rss:
+        r = upload(client, [("b.zip", bomb)])
+        assert r.status_code == 202, r.text
+        t0 = time.monotonic()
+        st = wait_job(client, r.json()["id"], timeout=60)
+        seconds = time.monotonic() - t0
+    assert st["status"] == "failed", st
+    assert st["error"].startswith("b.zip: f.obj: too large to encode here"), st["error"]
+    assert "MESHWAVE_WORKER_MEMORY_BYTES" in st["error"] and "1,024 MiB" in st["error"]
+    assert "/" not in st["error"].split(":")[0]
+    assert rss.peak < 1 << 30, rss.peak >> 20  # server + forkserver + worker, all together
+    assert seconds < 20
+    print(f"bomb refused in {seconds:.1f} s, process tree peak {rss.peak >> 20} MiB")
+
+
+def test_worker_over_the_hard_limit_is_killed(
+    srv: Server, client: httpx.Client, tmp_path: Path
+) -> None:
+    """1 M vertex-frames at a high rate: estimated ~650 MiB (under the 1 GiB budget), really
+    ~450 MiB resident, over the 400 MiB limit: stopped, with the reason."""
+    medium = npz_upload(grid_animation(nx=100, ny=100, frames=100, seed=5), tmp_path)
+    r = upload(client, [medium], bpvf=6, levels=3)
+    assert r.status_code == 202, r.text
+    aid = r.json()["id"]
+    st = wait_job(client, aid, timeout=120)
+    assert st["status"] == "failed", st
+    assert "400 MiB" in st["error"] and "MESHWAVE_WORKER_MEMORY_LIMIT_BYTES" in st["error"], st
+    pid = job_row(srv, aid).get("worker_pid")
+    assert pid is None or wait_gone(int(pid))
+    # normal jobs go on
+    small = upload(client, obj_frames(grid_animation(seed=7)), kg=1.0, levels=2)
+    assert wait_job(client, small.json()["id"])["status"] == "done"
+    assert "Traceback" not in srv.log()
