@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.data import data_dir
 from codec.animation import Faces
 from codec.connectivity import decode_connectivity, encode_connectivity, encode_raw
 
@@ -129,7 +130,7 @@ def row(name: str, pts: np.ndarray, faces: Faces, repeat: int) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("data", nargs="?", default="/work/shared/data")
+    ap.add_argument("data", nargs="?", default=str(data_dir()))
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     print(

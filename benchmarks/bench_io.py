@@ -20,6 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.data import data_dir  # noqa: E402
 from codec.io import natural_key, read_animation, write_animation  # noqa: E402
 
 
@@ -68,8 +69,7 @@ def bench_sequence(folder: Path, trimesh_frames: int) -> dict[str, float | int |
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("data", nargs="?", type=Path,
-                    default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    ap.add_argument("data", nargs="?", type=Path, default=data_dir())
     ap.add_argument("--trimesh-frames", type=int, default=8)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()

@@ -44,15 +44,10 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from benchmarks.data import data_dir  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(
-    os.environ.get(
-        "MESHWAVE_DATA",
-        ROOT.parent / "shared" / "data"
-        if (ROOT.parent / "shared" / "data").is_dir()
-        else "/work/shared/data",
-    )
-)
+DATA = data_dir()
 OUT = ROOT / "benchmarks" / "out"
 SEQ = "chicken-crossing"
 

@@ -3,7 +3,7 @@
     python benchmarks/bench_service.py [--clients 50] [--rounds 3] [--max-seconds 60]
 
 1. starts `meshwave serve` on a free loopback port with a temp data dir;
-2. uploads the largest real sequence present (samba or horse-gallop under /work/shared/data,
+2. uploads the largest real sequence present (samba or horse-gallop under ../shared/data,
    else a generated one) and waits for the encode;
 3. time to first decoded frame, unloaded: a fresh connection, GET manifest, GET level 0,
    decode the LF prefix (repeated);
@@ -43,7 +43,9 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-DATA = Path(os.environ.get("MESHWAVE_DATA", "/work/shared/data"))
+from benchmarks.data import data_dir  # noqa: E402
+
+DATA = data_dir()
 CANDIDATES = ("samba", "horse-gallop")
 API_KEY = "bench-key-0123456789"
 GOAL_TTFF_MS = 100.0

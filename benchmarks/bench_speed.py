@@ -28,6 +28,7 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from benchmarks.data import data_dir  # noqa: E402
 from benchmarks.objload import read_animation  # noqa: E402
 from benchmarks.run import find_sequences, machine_info  # noqa: E402
 
@@ -93,7 +94,7 @@ def measure(folder: Path, repeat: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     here = Path(__file__).resolve().parent
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=here.parent.parent / "shared" / "data")
+    ap.add_argument("--data", type=Path, default=data_dir())
     ap.add_argument("--sequences", nargs="*")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--out", type=Path, default=here / "out" / "speed.json")

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import baselines as bl
+from benchmarks.data import data_dir
 from benchmarks.objload import frame_files, natural_key, read_animation
 from codec.animation import Animation
 from codec.metrics import bpvf, kg_error
@@ -421,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="one small sequence, 2 targets")
     ap.add_argument("--sequences", nargs="*", help="sequence folder names (default: all)")
     ap.add_argument("--out", type=Path, default=here / "out")
-    ap.add_argument("--data", type=Path, default=here.parent.parent / "shared" / "data")
+    ap.add_argument("--data", type=Path, default=data_dir())
     ap.add_argument("--no-meshwave", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--codecs", nargs="*",

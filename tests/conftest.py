@@ -2,8 +2,8 @@
 
 Everything generated here is deterministic and small (tens to a few hundred vertices, at most
 ~40 frames) because the encoder's rate allocation is not fast. The real sequences live in
-`../shared/data` beside the repository (override with MESHWAVE_DATA); tests that need them
-skip with the reason when the folder is absent.
+`../shared/data` beside the checkout (override with MESHWAVE_DATA): `real_data_dir()` is the one
+place that says so, for every test; tests that need them skip with the reason when it is absent.
 """
 
 from __future__ import annotations
@@ -21,9 +21,16 @@ import pytest
 from codec.animation import Animation, Faces
 from codec.sample import sample_animation
 
-_DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-DATA_DIR = Path(os.environ.get("MESHWAVE_DATA", _DEFAULT_DATA))
-"""The real public sequences (see shared/data/SOURCES.md)."""
+
+def real_data_dir() -> Path:
+    """The folder of the real public sequences (see shared/data/SOURCES.md): $MESHWAVE_DATA,
+    else `shared/data` in the checkout's parent folder. It may be absent."""
+    env = os.environ.get("MESHWAVE_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+DATA_DIR = real_data_dir()
+"""`real_data_dir()`, for modules that need it at import time."""
 
 SCHEMES = ("2,0", "2,2", "4,2", "6,2")
 
@@ -43,6 +50,14 @@ def need_data(seq: str) -> Path:
     if not folder.is_dir():
         pytest.skip(f"real data folder {folder} is absent (see shared/data/SOURCES.md)")
     return folder
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    """The real sequences' folder (`real_data_dir()`), or skip saying why when it is absent."""
+    if not DATA_DIR.is_dir():
+        pytest.skip(f"real data folder {DATA_DIR} is absent (see shared/data/SOURCES.md)")
+    return DATA_DIR
 
 
 # ------------------------------------------------------------------------------ generators

@@ -10,22 +10,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from codec.animation import Animation, Faces
+from tests.conftest import DATA_DIR
+from tests.conftest import need_data as need_data  # re-exported for the codec.io tests
 
-_DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-DATA = Path(os.environ.get("MESHWAVE_DATA", _DEFAULT_DATA))
-"""The real public sequences (`../shared/data` beside the repo), when present."""
+DATA = DATA_DIR  # the real sequences (tests.conftest.real_data_dir)
 
 SEQUENCES = [
     "horse-gallop", "chicken-crossing", "samba", "horse-collapse", "elastic-cow", "walking-cat"
 ]
-
-
-def need_data(seq: str) -> Path:
-    """The folder of a real sequence, or skip the test saying why."""
-    d = DATA / seq
-    if not d.is_dir():
-        pytest.skip(f"real data folder {d} is absent (see shared/data/SOURCES.md)")
-    return d
 
 
 def polygon_animation(frames: int = 5, seed: int = 0, uvs: bool = True) -> Animation:

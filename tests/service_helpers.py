@@ -21,10 +21,10 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.conftest import DATA_DIR
+
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("MESHWAVE_TEST_DATA", REPO.parent / "shared" / "data"))
-if not DATA.exists():
-    DATA = Path("/work/shared/data")
+DATA = DATA_DIR  # the real sequences (tests.conftest.real_data_dir)
 KEY = "service-test-key-0001"
 OTHER_KEY = "service-test-key-0002"
 

@@ -21,9 +21,11 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.conftest import DATA_DIR
+
 REPO = Path(__file__).resolve().parents[1]
 API_KEY = "test-key-0123456789"
-DATA = Path(os.environ.get("MESHWAVE_TEST_DATA", "/work/shared/data"))
+DATA = DATA_DIR  # the real sequences (tests.conftest.real_data_dir)
 
 
 def require_stack() -> None:

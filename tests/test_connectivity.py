@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import os
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,13 +15,8 @@ from codec.animation import Faces
 from codec.connectivity import decode_connectivity, encode_connectivity
 from codec.errors import FormatError
 from codec.format import ConnectivityMethod
+from tests.conftest import DATA_DIR as DATA  # the real sequences (tests.conftest.real_data_dir)
 
-if "MESHWAVE_DATA" in os.environ:
-    DATA = Path(os.environ["MESHWAVE_DATA"])
-else:
-    DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-    if not DATA.is_dir():
-        DATA = Path("/work/shared/data")
 SEQUENCES = [
     "horse-gallop",
     "chicken-crossing",

@@ -20,10 +20,11 @@ from codec.lifting import (
     synthesis_gains,
     unlift,
 )
+from tests.conftest import DATA_DIR
 
 SCHEMES = list(Scheme)
 LENGTHS = [1, 2, 3, 15, 16, 17, 100]
-DATA = Path("/work/shared/data")
+DATA = DATA_DIR  # the real sequences (tests.conftest.real_data_dir)
 
 # Filters exactly as the brief / paper states them, written independently of the module.
 REF_PREDICT = {
@@ -345,7 +346,7 @@ def _read_vertices(path: Path) -> np.ndarray:
 
 
 @pytest.mark.skipif(
-    not (DATA / "walking-cat").is_dir(), reason="real data /work/shared/data/walking-cat absent"
+    not (DATA / "walking-cat").is_dir(), reason=f"real data {DATA / 'walking-cat'} is absent"
 )
 def test_real_sequence_round_trip_and_energy_compaction() -> None:
     files = sorted((DATA / "walking-cat").glob("*.obj"), key=lambda p: _natural_key(p.name))
