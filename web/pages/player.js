@@ -61,6 +61,8 @@ async function main() {
     token,
     synthesis: params.get('synthesis') || 'auto',
     fetchMode: params.get('fetch') || 'stream',
+    material: params.get('material') || undefined,
+    antialias: params.has('aa') ? params.get('aa') === '1' : undefined,
     onUpdate: hud,
   });
   const base = `/v1/animations/${encodeURIComponent(id)}`;

@@ -9,12 +9,26 @@
 // frames each) and keeps the faster one (`player.pathTimes`).
 
 import {
-  AmbientLight, Color, DirectionalLight, PerspectiveCamera, Scene, WebGLRenderer,
+  AmbientLight, Color, DirectionalLight, MeshLambertMaterial, PerspectiveCamera, Scene, WebGLRenderer,
 } from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { MeshwaveLoader } from '../loader/MeshwaveLoader.js';
 
 const PROBE_FRAMES = 30;
+
+/** True when WebGL runs on a software rasterizer (SwiftShader, llvmpipe): headless browsers,
+ * machines without a GPU. */
+export function isSoftwareGL() {
+  try {
+    const gl = document.createElement('canvas').getContext('webgl2');
+    if (!gl) return false;
+    const ext = gl.getExtension('WEBGL_debug_renderer_info');
+    const name = String(gl.getParameter(ext ? ext.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+    const lose = gl.getExtension('WEBGL_lose_context');
+    if (lose) lose.loseContext();
+    return /swiftshader|llvmpipe|softpipe|software/i.test(name);
+  } catch { return false; }
+}
 
 export class MeshwavePlayer {
   /**
@@ -25,8 +39,11 @@ export class MeshwavePlayer {
   constructor(canvas, opts = {}) {
     this.canvas = canvas;
     this.opts = opts;
-    this.renderer = new WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
-    this.renderer.setPixelRatio(Math.min(2, window.devicePixelRatio || 1));
+    this.software = isSoftwareGL();
+    // On a software rasterizer (headless, no GPU) every sample costs CPU time: no MSAA there.
+    const antialias = opts.antialias ?? !this.software;
+    this.renderer = new WebGLRenderer({ canvas, antialias, preserveDrawingBuffer: true });
+    this.renderer.setPixelRatio(this.software ? 1 : Math.min(2, window.devicePixelRatio || 1));
     this.scene = new Scene();
     this.scene.background = new Color(0x1d2127);
     this.scene.add(new AmbientLight(0xffffff, 0.55));
@@ -38,11 +55,13 @@ export class MeshwavePlayer {
     this.scene.add(fill);
     this.camera = new PerspectiveCamera(40, 1, 0.01, 1000);
     this.controls = new OrbitControls(this.camera, canvas);
+    if (opts.material) this.materialKind = opts.material;
     this.loader = new MeshwaveLoader()
       .setToken(opts.token || null)
       .setSynthesis(opts.synthesis || 'auto')
       .setFetchMode(opts.fetchMode || 'stream');
     if (opts.headers) this.loader.setRequestHeader(opts.headers);
+    if (opts.material === 'lambert') this.loader.setMaterial(new MeshLambertMaterial({ color: 0xb8c4d6 }));
     this.animation = null;
     this.frames = 0; // frames drawn
     this.renderMs = 0; // last update + render, ms
@@ -101,6 +120,10 @@ export class MeshwavePlayer {
     const t0 = performance.now();
     anim.update(dt);
     this.renderer.render(this.scene, this.camera);
+    if (this._probe) { // wait for the frame itself: the GL calls only queue work
+      const gl = this.renderer.getContext();
+      gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, this._px || (this._px = new Uint8Array(4)));
+    }
     this.renderMs = performance.now() - t0;
     this.frames++;
     const p = this._probe;
