@@ -10,11 +10,15 @@ optional static UVs in OBJ convention: v = 0 at the image bottom); every error i
 - `read_obj_frames(paths)`: several OBJ files (e.g. uploaded), natural order by file name.
 - `write_animation(anim, path)`: folder (no extension or trailing `/`), .zip, .npz, .glb,
   .gltf, .pc2, .mdd, by extension. `convert(src, dst, ...)` reads then writes.
+- `open_frames(path, ...)`: a FrameSource reading a frame range at a time (`read(a, b)`);
+  `probe(path, ...)`: real frame/vertex/face/corner counts, cheaply; `open_writer(path, ...)`:
+  an incremental writer (OBJ folder/zip, PC2). See `codec.io.frames`.
 - `Limits` / the `MAX_*` constants bound what untrusted input may make us read or allocate.
 
 OBJ sequences carry no frame rate: `fps` defaults to 30 unless given.
 """
 
+from codec.io.frames import open_writer
 from codec.io.limits import (
     DEFAULT_LIMITS,
     MAX_DECODED_BYTES,
@@ -28,7 +32,15 @@ from codec.io.limits import (
     Limits,
 )
 from codec.io.obj_sequence import natural_key, read_obj_frames
-from codec.io.registry import convert, output_format, read_animation, sniff_format, write_animation
+from codec.io.registry import (
+    convert,
+    open_frames,
+    output_format,
+    probe,
+    read_animation,
+    sniff_format,
+    write_animation,
+)
 
 __all__ = [
     "DEFAULT_LIMITS",
@@ -43,7 +55,10 @@ __all__ = [
     "Limits",
     "convert",
     "natural_key",
+    "open_frames",
+    "open_writer",
     "output_format",
+    "probe",
     "read_animation",
     "read_obj_frames",
     "sniff_format",

@@ -53,6 +53,7 @@ class _Primitive:
     joints: np.ndarray | None  # (V, K) int64
     weights: np.ndarray | None  # (V, K) float32
     extras: dict[str, Any]
+    points: bool = False  # a POINTS (mode 0) primitive: vertices, no faces
 
 
 def _check_required_extensions(doc: GltfDocument) -> None:
@@ -142,8 +143,8 @@ def _read_primitive(doc: GltfDocument, node: int, mesh_i: int, p_i: int,
     mode = prim.get("mode", 4)
     if mode not in (0, 1, 2, 3, 4, 5, 6):
         raise InputError(f"{where}: unknown mode {mode!r}")
-    if mode < 4:
-        return None  # points and lines carry no faces
+    if mode in (1, 2, 3):
+        return None  # lines carry no faces
     targets_json = prim.get("targets", [])
     if not isinstance(targets_json, list):
         raise InputError(f"{where}: targets must be an array")
@@ -186,7 +187,7 @@ def _read_primitive(doc: GltfDocument, node: int, mesh_i: int, p_i: int,
             idx = np.arange(nv, dtype=np.int64)
     if len(idx) and (idx.min() < 0 or idx.max() >= nv):
         raise InputError(f"{where}: an index is outside the {nv} vertices")
-    tris = _triangles(int(mode), idx, where)
+    tris = _triangles(int(mode), idx, where) if mode != 0 else np.zeros((0, 3), np.int64)
     uvs = attrs.get("TEXCOORD_0")
     if uvs is not None:
         uvs = uvs.astype(np.float32) if uvs.shape[1] == 2 else None
@@ -229,7 +230,7 @@ def _read_primitive(doc: GltfDocument, node: int, mesh_i: int, p_i: int,
             raise InputError(f"{where}: WEIGHTS must be finite and non-negative")
     extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
     return _Primitive(node, pos, tris, uvs, targets, weights_default, joints, weights,
-                      extras or {})
+                      extras or {}, points=mode == 0)
 
 
 def _frame_times(channels: list[Channel], fps: float | None, limits: Limits,
@@ -309,106 +310,146 @@ def read_gltf(
             from None
 
 
+class GltfScene:
+    """A glTF scene ready to bake: primitives, skins, channels and frame times, read once;
+    `bake(a, b)` evaluates frames `a..b-1` only (`(b - a, V, 3)` float32 world positions)."""
+
+    def __init__(self, path: str | Path, fps: float | None, limits: Limits,
+                 animation: int) -> None:
+        doc = load_gltf(path, limits)
+        self.doc = doc
+        src = self.source = doc.source
+        _check_required_extensions(doc)
+        nodes = doc.items("nodes")
+        prims: list[_Primitive] = []
+        skins: dict[int, int] = {}
+        instances = 0
+        for n_i in _scene_nodes(doc):
+            node = nodes[n_i]
+            if "mesh" not in node:
+                continue
+            mesh = doc.item("meshes", node["mesh"])
+            skinned = "skin" in node
+            if skinned:
+                doc.item("skins", node["skin"])
+                skins[n_i] = node["skin"]
+            prim_list = mesh.get("primitives", [])
+            instances += len(prim_list) if isinstance(prim_list, list) else 0
+            if instances > limits.max_gltf_items:
+                raise InputError(f"{src}: more than {limits.max_gltf_items} mesh primitive "
+                                 "instances")
+            for p_i in range(len(prim_list)):
+                p = _read_primitive(doc, n_i, node["mesh"], p_i, skinned)
+                if p is not None:
+                    prims.append(p)
+        meshes = [p for p in prims if not p.points]
+        prims = meshes or prims  # a point cloud only when the scene has no triangles
+        if not prims:
+            raise InputError(f"{src}: the scene has no triangle mesh (nor POINTS)")
+        morph_counts = {p.node: len(p.default_weights) for p in prims}
+        anims = doc.items("animations")
+        if anims and not 0 <= animation < len(anims):
+            raise InputError(f"{src}: animation {animation} does not exist ({len(anims)} "
+                             "animations)")
+        self.channels = read_channels(doc, animation, morph_counts) if anims else []
+        self.times, self.rate = _frame_times(self.channels, fps, limits, src)
+        self.vertices = sum(len(p.positions) for p in prims)
+        if self.vertices > limits.max_vertices:
+            raise InputError(f"{src}: {self.vertices} vertices, more than "
+                             f"{limits.max_vertices} (limit max_vertices)")
+        if len(self.times) * self.vertices * 12 > limits.max_position_bytes:
+            raise InputError(f"{src}: {len(self.times)} frames x {self.vertices} vertices "
+                             "exceeds the position-size limit")
+        self.needed = sorted({p.node for p in prims} | {
+            j for s_i in skins.values() for j in _joint_list(doc, s_i)})
+        self.prims, self.skins, self.limits = prims, skins, limits
+        self.triangles = np.concatenate(
+            [p.triangles + at for p, at in zip(prims, self._starts(), strict=True)]
+        ).astype(np.int64)
+        self.uvs: list[np.ndarray | None] = [p.uvs for p in prims]
+
+    def _starts(self) -> list[int]:
+        out, at = [], 0
+        for p in self.prims:
+            out.append(at)
+            at += len(p.positions)
+        return out
+
+    @property
+    def frames(self) -> int:
+        return int(len(self.times))
+
+    def bake(self, start: int, stop: int) -> np.ndarray:
+        """World positions of frames `start..stop-1`: `(stop - start, V, 3)` float32."""
+        doc, src = self.doc, self.source
+        times = self.times[start:stop]
+        world = node_matrices(doc, self.channels, times, self.needed,
+                              self.limits.max_position_bytes)
+        out = np.empty((len(times), self.vertices, 3), dtype=np.float32)
+        for p, at in zip(self.prims, self._starts(), strict=True):
+            w = morph_weights(doc, self.channels, p.node, len(p.default_weights),
+                              p.default_weights, times)
+            nv = len(p.positions)
+            if p.node in self.skins and p.joints is not None and p.weights is not None:
+                s_i = self.skins[p.node]
+                joints = _joint_list(doc, s_i)
+                if p.joints.max() >= len(joints) or p.joints.min() < 0:
+                    raise InputError(f"{src}: a JOINTS index is outside skins[{s_i}]'s "
+                                     f"{len(joints)} joints")
+                jw = np.stack([world[j] for j in joints], axis=1)  # (T, J, 4, 4)
+                jm = jw @ _inverse_binds(doc, s_i, len(joints))[None]
+                out[:, at : at + nv] = skin(_morph(p, w), p.joints, p.weights, jm)
+            else:
+                m = world[p.node]
+                morphed = _morph(p, w)
+                out[:, at : at + nv] = np.einsum("tij,tvj->tvi", m[:, :3, :3], morphed) \
+                    + m[:, None, :3, 3]
+        if not np.isfinite(out).all():
+            t, v, _ = np.argwhere(~np.isfinite(out))[0]
+            raise InputError(f"{src}: animation produces a non-finite position at frame "
+                             f"{start + t}, vertex {v}")
+        return out
+
+    def animation(self, positions: np.ndarray, name: str) -> Animation:
+        """The Animation of baked `positions` (faces and UVs of the scene)."""
+        faces = Faces.from_triangles(self.triangles)
+        anim = Animation(positions, faces, self.rate, name=name)
+        if all(u is not None for u in self.uvs):
+            tex: np.ndarray = np.concatenate([u for u in self.uvs if u is not None])
+            anim.uvs = np.stack([tex[:, 0], 1.0 - tex[:, 1]], axis=1).astype(np.float32)
+            anim.uv_indices = faces.indices.copy()
+        return anim
+
+
 def _read_gltf(path: str | Path, fps: float | None, limits: Limits,
                animation: int) -> Animation:
-    doc = load_gltf(path, limits)
-    src = doc.source
-    _check_required_extensions(doc)
-    nodes = doc.items("nodes")
-    prims: list[_Primitive] = []
-    skins: dict[int, int] = {}
-    instances = 0
-    for n_i in _scene_nodes(doc):
-        node = nodes[n_i]
-        if "mesh" not in node:
-            continue
-        mesh = doc.item("meshes", node["mesh"])
-        skinned = "skin" in node
-        if skinned:
-            doc.item("skins", node["skin"])
-            skins[n_i] = node["skin"]
-        prim_list = mesh.get("primitives", [])
-        instances += len(prim_list) if isinstance(prim_list, list) else 0
-        if instances > limits.max_gltf_items:
-            raise InputError(f"{src}: more than {limits.max_gltf_items} mesh primitive instances")
-        for p_i in range(len(prim_list)):
-            p = _read_primitive(doc, n_i, node["mesh"], p_i, skinned)
-            if p is not None:
-                prims.append(p)
-    if not prims:
-        raise InputError(f"{src}: the scene has no triangle mesh")
-    morph_counts = {p.node: len(p.default_weights) for p in prims}
-    anims = doc.items("animations")
-    if anims and not 0 <= animation < len(anims):
-        raise InputError(f"{src}: animation {animation} does not exist ({len(anims)} animations)")
-    channels = read_channels(doc, animation, morph_counts) if anims else []
-    times, rate = _frame_times(channels, fps, limits, src)
-    total_v = sum(len(p.positions) for p in prims)
-    if len(times) * total_v * 12 > limits.max_position_bytes:
-        raise InputError(f"{src}: {len(times)} frames x {total_v} vertices exceeds the "
-                         "position-size limit")
-    needed = sorted({p.node for p in prims} | {
-        j for s_i in skins.values() for j in _joint_list(doc, s_i)})
-    world = node_matrices(doc, channels, times, needed, limits.max_position_bytes)
-    out = np.empty((len(times), total_v, 3), dtype=np.float32)
-    tris, uvs = [], []
-    at = 0
-    for p in prims:
-        node_w = p.node
-        w = morph_weights(doc, channels, node_w, len(p.default_weights), p.default_weights, times)
-        nv = len(p.positions)
-        if p.node in skins and p.joints is not None and p.weights is not None:
-            s_i = skins[p.node]
-            joints = _joint_list(doc, s_i)
-            if p.joints.max() >= len(joints) or p.joints.min() < 0:
-                raise InputError(f"{src}: a JOINTS index is outside skins[{s_i}]'s "
-                                 f"{len(joints)} joints")
-            jw = np.stack([world[j] for j in joints], axis=1)  # (T, J, 4, 4)
-            jm = jw @ _inverse_binds(doc, s_i, len(joints))[None]
-            out[:, at : at + nv] = skin(_morph(p, w), p.joints, p.weights, jm)
-        else:
-            m = world[p.node]
-            morphed = _morph(p, w)
-            out[:, at : at + nv] = np.einsum("tij,tvj->tvi", m[:, :3, :3], morphed) \
-                + m[:, None, :3, 3]
-        tris.append(p.triangles + at)
-        uvs.append(p.uvs)
-        at += nv
-    if not np.isfinite(out).all():
-        t, v, _ = np.argwhere(~np.isfinite(out))[0]
-        raise InputError(f"{src}: animation produces a non-finite position at frame {t}, "
-                         f"vertex {v}")
-    triangles = np.concatenate(tris).astype(np.int64)
-    faces = Faces.from_triangles(triangles)
-    anim = Animation(out, faces, rate, name=Path(path).stem)
-    if all(u is not None for u in uvs):
-        tex: np.ndarray = np.concatenate([u for u in uvs if u is not None])
-        anim.uvs = np.stack([tex[:, 0], 1.0 - tex[:, 1]], axis=1).astype(np.float32)
-        anim.uv_indices = faces.indices.copy()
-    if len(prims) == 1:
-        anim = _restore_meshwave(doc, prims[0], anim, fps)
-    anim.validate(src)
+    scene = GltfScene(path, fps, limits, animation)
+    anim = scene.animation(scene.bake(0, scene.frames), Path(path).stem)
+    if len(scene.prims) == 1:
+        anim = restore_meshwave(scene.doc, scene.prims[0], anim, fps)[0]
+    anim.validate(scene.source)
     return anim
 
 
-def _restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
-                      fps: float | None) -> Animation:
-    """Undo the writer's seam splitting and triangulation when `extras.meshwave` is present."""
+def restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
+                     fps: float | None) -> tuple[Animation, np.ndarray | None]:
+    """Undo the writer's seam splitting and triangulation when `extras.meshwave` is present:
+    (the animation, and the glTF vertex -> original vertex map it applied, or None)."""
     info = prim.extras.get("meshwave")
     if not isinstance(info, dict):
-        return anim
+        return anim, None
     try:
         vmap = doc.accessor(info["vertexMap"], normalize=False).reshape(-1).astype(np.int64)
         sizes = doc.accessor(info["faceSizes"], normalize=False).reshape(-1).astype(np.int64)
         nverts = int(info["vertices"])
     except (KeyError, TypeError, ValueError, InputError):
-        return anim
+        return anim, None
     g = anim.vertices
     tri = anim.faces.triangulate()
     if (len(vmap) != g or nverts < 1 or vmap.min(initial=0) < 0 or vmap.max(initial=0) >= nverts
             or len(np.unique(vmap)) != nverts or (sizes < 3).any()
             or int((sizes - 2).sum()) != len(tri)):
-        return anim
+        return anim, None
     off = np.zeros(len(sizes) + 1, dtype=np.int64)
     np.cumsum(sizes, out=off[1:])
     first = np.zeros(len(sizes), dtype=np.int64)
@@ -421,7 +462,7 @@ def _restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
     corners[off[face_of] + 2 + j] = tri[:, 2]
     if not (np.array_equal(tri[:, 0], corners[off[face_of]])
             and np.array_equal(tri[:, 1], corners[off[face_of] + 1 + j])):
-        return anim  # not a fan triangulation: the file was rewritten by another tool
+        return anim, None  # not a fan triangulation: the file was rewritten by another tool
     pos = np.empty((anim.frames, nverts, 3), dtype=np.float32)
     pos[:, vmap] = anim.positions
     rate = info.get("fps")
@@ -434,14 +475,14 @@ def _restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
             umap[umap == 0xFFFFFFFF] = -1
             nuv = int(info["uvCount"])
         except (KeyError, TypeError, ValueError, InputError):
-            return out
+            return out, vmap
         if len(umap) == g and nuv >= 1 and umap.min() >= -1 and umap.max() < nuv:
             uvs = np.zeros((nuv, 2), dtype=np.float32)
             ok = umap >= 0
             uvs[umap[ok]] = anim.uvs[ok]
             if (umap[corners] >= 0).all():
                 out.uvs, out.uv_indices = uvs, umap[corners]
-    return out
+    return out, vmap
 
 
 # --------------------------------------------------------------------------- writing

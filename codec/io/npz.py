@@ -8,7 +8,6 @@ sizes before anything is allocated; pickled objects are refused.
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -17,51 +16,23 @@ from codec.animation import Animation, Faces
 from codec.errors import InputError
 from codec.io.limits import DEFAULT_LIMITS, Limits
 from codec.io.obj_sequence import DEFAULT_FPS
-from codec.io.zip_archive import open_zip
-
-
-def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, src: str) -> np.ndarray:
-    where = f"{src}: array {info.filename!r}"
-    try:
-        with zf.open(info) as fp:
-            version = np.lib.format.read_magic(fp)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fp)
-            else:
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fp)
-            if dtype.hasobject:
-                raise InputError(f"{where}: object arrays are not allowed")
-            nbytes = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
-            if nbytes > info.file_size:
-                raise InputError(
-                    f"{where}: header claims {nbytes} bytes but the entry holds {info.file_size}"
-                )
-        with zf.open(info) as fp:
-            return np.lib.format.read_array(fp, allow_pickle=False)
-    except InputError:
-        raise
-    except Exception as e:  # numpy raises ValueError/OSError/EOFError on corrupt members
-        raise InputError(f"{where}: unreadable ({type(e).__name__}: {e})") from None
 
 
 def read_npz(
     path: str | Path, *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS
 ) -> Animation:
-    """Read an `.npz` animation; `fps` overrides a stored one (default 30)."""
-    p = Path(path)
-    src = str(p)
-    with open_zip(p, limits) as zf:
-        arrays = {
-            i.filename[:-4]: i for i in zf.infolist() if i.filename.endswith(".npy")
-        }
-        if "positions" not in arrays:
-            raise InputError(f"{src}: no 'positions' array (keys: {sorted(arrays)})")
-        data = {k: _read_member(zf, arrays[k], src) for k in
-                ("positions", "faces", "face_indices", "face_sizes", "fps", "uvs", "uv_indices")
-                if k in arrays}
-    pos = data["positions"]
-    if pos.ndim != 3 or pos.shape[2] != 3 or not np.issubdtype(pos.dtype, np.floating):
-        raise InputError(f"{src}: positions must be float (T, V, 3), got {pos.dtype} {pos.shape}")
+    """Read an `.npz` animation; `fps` overrides a stored one (default 30). Members stream
+    with bounded memory (`codec.io.frames.NpzSource`)."""
+    from codec.io.frames import NpzSource
+
+    with NpzSource(path, fps=fps, limits=limits) as src:
+        return src.animation()
+
+
+def animation_parts(
+    data: dict[str, np.ndarray], src: str, vertices: int
+) -> tuple[Faces, float, np.ndarray | None, np.ndarray | None]:
+    """(faces, stored fps or 30, uvs, uv_indices) from an npz's small arrays, checked."""
     if "face_indices" in data and "face_sizes" in data:
         fi, fs = data["face_indices"], data["face_sizes"]
         if fi.ndim != 1 or fs.ndim != 1 or not (_is_int(fi) and _is_int(fs)):
@@ -75,13 +46,12 @@ def read_npz(
         faces = Faces(f.reshape(-1).astype(np.int64), np.full(len(f), f.shape[1], np.int64))
     else:
         raise InputError(f"{src}: no faces (need 'faces' or 'face_indices' + 'face_sizes')")
-    if fps is None:
-        fps = DEFAULT_FPS
-        if "fps" in data:
-            a = data["fps"]
-            if a.size != 1 or not np.issubdtype(a.dtype, np.number):
-                raise InputError(f"{src}: fps must be a number")
-            fps = float(a.reshape(-1)[0])
+    fps = DEFAULT_FPS
+    if "fps" in data:
+        a = data["fps"]
+        if a.size != 1 or not np.issubdtype(a.dtype, np.number):
+            raise InputError(f"{src}: fps must be a number")
+        fps = float(a.reshape(-1)[0])
     uvs = uv_idx = None
     if "uvs" in data and "uv_indices" in data:
         uvs, uv_idx = data["uvs"], data["uv_indices"]
@@ -91,9 +61,12 @@ def read_npz(
                 or (len(uv_idx) and (uv_idx.min() < 0 or uv_idx.max() >= len(uvs)))):
             raise InputError(f"{src}: uv_indices must be one index into uvs per face corner")
         uvs, uv_idx = uvs.astype(np.float32), uv_idx.astype(np.int64)
-    anim = Animation(pos.astype(np.float32, copy=False), faces, float(fps), uvs, uv_idx, p.stem)
-    anim.validate(src)
-    return anim
+    if int(faces.sizes.sum()) != len(faces.indices):
+        raise InputError(f"{src}: face sizes do not match the index count")
+    if len(faces.indices) and (int(faces.indices.min()) < 0
+                               or int(faces.indices.max()) >= vertices):
+        raise InputError(f"{src}: a face index lies outside [0, {vertices})")
+    return faces, fps, uvs, uv_idx
 
 
 def _is_int(a: np.ndarray) -> bool:

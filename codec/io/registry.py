@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from codec.animation import Animation
 from codec.errors import InputError
 from codec.io.limits import DEFAULT_LIMITS, Limits
+
+if TYPE_CHECKING:
+    from codec.io.frames import FrameSource, Probe
 
 READ_FORMATS = ("obj-folder", "obj-zip", "obj", "npz", "gltf", "glb", "pc2", "mdd")
 WRITE_FORMATS = ("obj-folder", "obj-zip", "npz", "glb", "gltf", "pc2", "mdd")
@@ -140,6 +144,35 @@ def read_animation(
     if fps is not None and not (fps > 0 and fps < 1e6):
         raise InputError(f"{p}: fps must be positive, got {fps}")
     return _reader(fmt)(p, **kwargs)
+
+
+def open_frames(
+    path: str | Path,
+    *,
+    fps: float | None = None,
+    mesh: str | Path | None = None,
+    limits: Limits | None = None,
+) -> FrameSource:
+    """A `codec.io.frames.FrameSource` over any input `read_animation` takes: `.frames`,
+    `.vertices`, `.faces`, `.fps`, `.read(start, stop)` -> `(stop - start, V, 3)` float32
+    reading only those frames; close it (or use `with`)."""
+    from codec.io.frames import open_frames as _open
+
+    return _open(path, fps=fps, mesh=mesh, limits=limits)
+
+
+def probe(
+    path: str | Path,
+    *,
+    fps: float | None = None,
+    mesh: str | Path | None = None,
+    limits: Limits | None = None,
+) -> Probe:
+    """Real counts of an input (`codec.io.frames.Probe`: frames, vertices, faces, corners,
+    fps, ...), read by streaming the structure and at most the first frame."""
+    from codec.io.frames import probe as _probe
+
+    return _probe(path, fps=fps, mesh=mesh, limits=limits)
 
 
 def output_format(path: str | Path) -> str:
