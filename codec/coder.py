@@ -291,7 +291,9 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
                 width = xs - xb
                 # keep away from the ends (a jumpy size curve stalls regula falsi)
                 x_new = float(np.clip(x_new, xb + 0.1 * width, xs - 0.1 * width))
-            if xs - xb < 1e-4:
+            # next to a target too fine to code, 30 % in kg is close enough: past the finest
+            # stream (float32 precision) more bits buy nothing
+            if xs - xb < (1e-4 if np.isfinite(yb) else 0.3):
                 break
         else:
             if not big and x1 >= x_hi - 1e-9 or not small and x1 <= x_lo + 1e-9:
