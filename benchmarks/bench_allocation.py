@@ -2,6 +2,12 @@
 
 Usage: python -m benchmarks.bench_allocation [--quick] [--sequences S ...] [--targets KG ...]
        [--budget N] [--data DIR] [--out DIR]
+       python -m benchmarks.bench_allocation --bpvf-vs-kg [--sequences S ...] [--targets KG ...]
+
+--bpvf-vs-kg: for every sequence (default: all six) and KG target (default 0.05, 0.1, 0.3 %),
+`encode(kg=target)` gives a stream of some size; `encode(bpvf=that size)` must reach the same
+KG (within 1 %) at that size. Prints both, the ratio and the CPU time of each encode; writes
+benchmarks/out/bench_bpvf_vs_kg.json.
 
 For every sequence (`name` or `name:T` for its first T frames) and KG target, the model
 allocation runs as the kg mode does (`_encode_kg`: model, lambda for the target error,
@@ -453,6 +459,81 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+ALL_SEQUENCES = [
+    "chicken-crossing",
+    "elastic-cow",
+    "horse-collapse",
+    "horse-gallop",
+    "samba",
+    "walking-cat",
+]
+
+
+def bpvf_vs_kg_case(spec: str, anim, kg_target: float) -> dict:  # type: ignore[no-untyped-def]
+    """The kg mode's stream at `kg_target` and the bpvf mode's at the size it reached."""
+    from codec.coder import decode, encode
+    from codec.metrics import kg_error
+
+    t, v = anim.positions.shape[:2]
+    c0, w0 = time.process_time(), time.perf_counter()
+    by_kg = encode(anim, kg=kg_target)
+    cpu_kg, wall_kg = time.process_time() - c0, time.perf_counter() - w0
+    kg_mode = kg_error(anim.positions, decode(by_kg).positions)
+    rate = len(by_kg) * 8.0 / (t * v)
+    c0, w0 = time.process_time(), time.perf_counter()
+    by_rate = encode(anim, bpvf=rate)
+    cpu_bpvf, wall_bpvf = time.process_time() - c0, time.perf_counter() - w0
+    bpvf_mode = kg_error(anim.positions, decode(by_rate).positions)
+    return {
+        "sequence": spec,
+        "frames": t,
+        "vertices": v,
+        "target": kg_target,
+        "kg_bytes": len(by_kg),
+        "kg_bpvf": rate,
+        "kg_mode_kg": kg_mode,
+        "kg_cpu_s": cpu_kg,
+        "kg_wall_s": wall_kg,
+        "bpvf_bytes": len(by_rate),
+        "bpvf_mode_kg": bpvf_mode,
+        "bpvf_cpu_s": cpu_bpvf,
+        "bpvf_wall_s": wall_bpvf,
+        "kg_ratio": bpvf_mode / kg_mode,
+    }
+
+
+BPVF_VS_KG_HEAD = (
+    "| sequence | KG target | kg mode: bytes, bpvf, KG | bpvf mode at that bpvf: bytes, KG | "
+    "KG ratio bpvf / kg | CPU (wall) s, kg / bpvf mode |\n|---|---|---|---|---|---|"
+)
+
+
+def print_bpvf_vs_kg(rows: list[dict]) -> None:
+    for r in rows:
+        print(
+            f"| {r['sequence']} | {r['target']:g} % | {r['kg_bytes']}, {r['kg_bpvf']:.4f}, "
+            f"{r['kg_mode_kg']:.4f} % | {r['bpvf_bytes']}, {r['bpvf_mode_kg']:.4f} % | "
+            f"{r['kg_ratio']:.4f} | {r['kg_cpu_s']:.1f} ({r['kg_wall_s']:.1f}) / "
+            f"{r['bpvf_cpu_s']:.1f} ({r['bpvf_wall_s']:.1f}) |",
+            flush=True,
+        )
+
+
+def bpvf_vs_kg(data: Path, seqs: list[str], targets: list[float], out: Path) -> int:
+    rows = []
+    print(BPVF_VS_KG_HEAD)
+    for spec in seqs:
+        anim = load(data, spec)
+        for kg in targets:
+            rows.append(bpvf_vs_kg_case(spec, anim, kg))
+            print_bpvf_vs_kg(rows[-1:])
+    worst = max(r["kg_ratio"] for r in rows)
+    print(f"\nworst KG ratio {worst:.4f} (the bpvf mode must stay within 1.01)")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_bpvf_vs_kg.json").write_text(json.dumps(rows, indent=1))
+    return 0 if worst <= 1.01 else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     here = Path(__file__).resolve().parent
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -464,9 +545,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=int, default=150, help="encodes per case (search)")
     ap.add_argument("--tol", type=float, default=0.005, help="relative size match")
     ap.add_argument("--no-phase2", action="store_true", help="per-band multipliers only")
-    ap.add_argument("--data", type=Path, default=here.parent.parent / "shared" / "data")
+    ap.add_argument(
+        "--bpvf-vs-kg", action="store_true", help="the bpvf mode against the kg mode's sizes"
+    )
+    default_data = os.environ.get("MESHWAVE_DATA", here.parent.parent / "shared" / "data")
+    ap.add_argument("--data", type=Path, default=Path(default_data))
     ap.add_argument("--out", type=Path, default=here / "out")
     a = ap.parse_args(argv)
+    if a.bpvf_vs_kg:
+        print(machine() + "\n")
+        targets = a.targets or [0.05, 0.1, 0.3]
+        return bpvf_vs_kg(a.data, a.sequences or ALL_SEQUENCES, targets, a.out)
     seqs = a.sequences or (["walking-cat"] if a.quick else DEFAULT_SEQUENCES)
     targets = a.targets or ([0.3] if a.quick else DEFAULT_TARGETS)
     budget = min(a.budget, 120) if a.quick else a.budget
