@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
+from codec.animation import Faces
 from codec.errors import InputError
 from codec.io import read_animation, write_animation
 from codec.io.gltf import read_gltf
@@ -476,3 +477,23 @@ def test_aliasing_and_zero_accessors_are_bounded(tmp_path: Path) -> None:
         g.doc["meshes"][0]["primitives"][0]["targets"] = [{"POSITION": 2}]
     with pytest.raises(InputError, match="without a buffer view claims"):
         read_animation(_fixture_with(tmp_path, zeros))
+
+
+@pytest.mark.parametrize("ext", ["glb", "gltf"])
+def test_animation_without_faces_round_trips_as_points(tmp_path: Path, ext: str) -> None:
+    anim = triangle_animation(frames=6, vertices=40)
+    anim.faces = Faces(np.zeros(0, np.int64), np.zeros(0, np.int64))
+    anim.fps = 12.0
+    write_animation(anim, tmp_path / f"nf.{ext}")
+    doc = load_gltf(tmp_path / f"nf.{ext}")
+    (prim,) = doc.gltf["meshes"][0]["primitives"]
+    assert prim["mode"] == 0 and "indices" not in prim and len(prim["targets"]) == 5
+    back = read_animation(tmp_path / f"nf.{ext}")
+    assert back.faces.count == 0 and back.fps == 12.0
+    np.testing.assert_allclose(back.positions, anim.positions, atol=1e-6)
+    one = triangle_animation(frames=1, vertices=5)
+    one.faces = anim.faces
+    write_animation(one, tmp_path / f"one.{ext}")
+    np.testing.assert_allclose(read_animation(tmp_path / f"one.{ext}").positions, one.positions,
+                               atol=1e-6)
+

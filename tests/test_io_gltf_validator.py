@@ -10,8 +10,10 @@ import json
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from codec.animation import Faces
 from codec.io import read_animation, write_animation
 from tests.fixtures_io import DATA, node_module, polygon_animation, triangle_animation
 
@@ -53,7 +55,11 @@ def test_written_files_have_no_validator_errors_or_warnings(
     write_animation(polygon_animation(frames=8), tmp_path / "poly.glb")
     write_animation(polygon_animation(frames=4), tmp_path / "poly.gltf")
     write_animation(triangle_animation(frames=1), tmp_path / "static.glb")
-    files += [tmp_path / "poly.glb", tmp_path / "poly.gltf", tmp_path / "static.glb"]
+    cloud = triangle_animation(frames=6)
+    cloud.faces = Faces(np.zeros(0, np.int64), np.zeros(0, np.int64))
+    write_animation(cloud, tmp_path / "points.glb")  # POINTS with morph targets
+    files += [tmp_path / "poly.glb", tmp_path / "poly.gltf", tmp_path / "static.glb",
+              tmp_path / "points.glb"]
     if (DATA / "walking-cat").is_dir():
         write_animation(read_animation(DATA / "walking-cat"), tmp_path / "cat.glb")
         files.append(tmp_path / "cat.glb")

@@ -10,7 +10,10 @@ is the base mesh, every later frame one morph target (position and normal deltas
 LINEAR `weights` animation steps through them at the sequence's fps. UV seams are split into
 separate glTF vertices and polygons fan-triangulated; `mesh.extras.meshwave` stores the vertex,
 UV and face-size maps so meshwave reads its own files back with the original vertices, UVs and
-polygons. glTF texture coordinates have v pointing down: they are flipped to OBJ's convention.
+polygons. An animation without faces (a point cloud) is written as one POINTS (mode 0)
+primitive with the same morph-target animation (positions only), and read back as such; a
+scene is read as POINTS only when it has no triangle primitive. glTF texture coordinates
+have v pointing down: they are flipped to OBJ's convention.
 """
 
 from __future__ import annotations
@@ -440,7 +443,8 @@ def restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
         return anim, None
     try:
         vmap = doc.accessor(info["vertexMap"], normalize=False).reshape(-1).astype(np.int64)
-        sizes = doc.accessor(info["faceSizes"], normalize=False).reshape(-1).astype(np.int64)
+        sizes = (doc.accessor(info["faceSizes"], normalize=False).reshape(-1).astype(np.int64)
+                 if "faceSizes" in info or not prim.points else np.zeros(0, np.int64))
         nverts = int(info["vertices"])
     except (KeyError, TypeError, ValueError, InputError):
         return anim, None
@@ -585,39 +589,44 @@ def _gltf_vertices(anim: Animation) -> tuple[np.ndarray, np.ndarray, np.ndarray 
 
 def gltf_json_and_buffer(anim: Animation) -> tuple[dict[str, Any], bytes]:
     """The glTF JSON (without buffer uri) and binary buffer for `anim` (see module docs)."""
-    vmap, corner_g, umap = _gltf_vertices(anim)
-    tri = Faces(corner_g.astype(np.int64), anim.faces.sizes).triangulate()
+    points = anim.faces.count == 0  # a point cloud: POINTS (mode 0), no normals, no UVs
+    if points:
+        vmap, umap = np.arange(anim.vertices), None
+    else:
+        vmap, corner_g, umap = _gltf_vertices(anim)
+        tri = Faces(corner_g.astype(np.int64), anim.faces.sizes).triangulate()
     pos = np.asarray(anim.positions, dtype=np.float32)
-    normals = vertex_normals(pos, anim.faces.triangulate())[:, vmap]
+    normals = None if points else vertex_normals(pos, anim.faces.triangulate())[:, vmap]
     gpos = pos[:, vmap]
     nt, g = gpos.shape[:2]
     b = _Builder()
-    attrs = {
-        "POSITION": b.accessor(gpos[0], "VEC3", target=34962, minmax=True),
-        "NORMAL": b.accessor(normals[0], "VEC3", target=34962),
-    }
+    attrs = {"POSITION": b.accessor(gpos[0], "VEC3", target=34962, minmax=True)}
+    if normals is not None:
+        attrs["NORMAL"] = b.accessor(normals[0], "VEC3", target=34962)
     if umap is not None and anim.uvs is not None:
         uv = np.asarray(anim.uvs, dtype=np.float32)[np.maximum(umap, 0)]
         uv[umap < 0] = 0.0
         tex = np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1).astype(np.float32)
         attrs["TEXCOORD_0"] = b.accessor(tex, "VEC2", target=34962)
-    itype = np.uint16 if g < 65535 else np.uint32
-    prim: dict[str, Any] = {
-        "attributes": attrs, "mode": 4,
-        "indices": b.accessor(tri.reshape(-1).astype(itype), "SCALAR", target=34963),
-    }
+    prim: dict[str, Any] = {"attributes": attrs, "mode": 0 if points else 4}
+    if not points:
+        itype = np.uint16 if g < 65535 else np.uint32
+        prim["indices"] = b.accessor(tri.reshape(-1).astype(itype), "SCALAR", target=34963)
     targets = []
     for t in range(1, nt):
         dp = (gpos[t] - gpos[0]).astype(np.float32)
-        dn = (normals[t] - normals[0]).astype(np.float32)
-        targets.append({"POSITION": b.accessor(dp, "VEC3", target=34962, minmax=True),
-                        "NORMAL": b.accessor(dn, "VEC3", target=34962)})
+        target = {"POSITION": b.accessor(dp, "VEC3", target=34962, minmax=True)}
+        if normals is not None:
+            dn = (normals[t] - normals[0]).astype(np.float32)
+            target["NORMAL"] = b.accessor(dn, "VEC3", target=34962)
+        targets.append(target)
     meshwave: dict[str, Any] = {
         "vertexMap": b.accessor(vmap.astype(np.uint32), "SCALAR"),
-        "faceSizes": b.accessor(anim.faces.sizes.astype(np.uint32), "SCALAR"),
         "vertices": anim.vertices,
         "fps": anim.fps,
     }
+    if not points:  # an accessor cannot be empty: a point cloud has no face sizes
+        meshwave["faceSizes"] = b.accessor(anim.faces.sizes.astype(np.uint32), "SCALAR")
     if umap is not None and anim.uvs is not None:
         meshwave["uvMap"] = b.accessor(np.where(umap < 0, 0xFFFFFFFF, umap).astype(np.uint32),
                                        "SCALAR")
