@@ -83,7 +83,9 @@ def vectors_of(data: bytes, name: str) -> tuple[dict[str, Any], bytes]:
                 "sha256_triangles": _sha(tri),
             }
         available = _levels_of(first, prefix)
-        runs: list[dict[str, Any]] = [{"levels": k, "full_rate": False} for k in range(available + 1)]
+        runs: list[dict[str, Any]] = [
+            {"levels": k, "full_rate": False} for k in range(available + 1)
+        ]
         runs.append({"levels": None, "full_rate": True})
         for run in runs:
             anim = decode(prefix, levels=run["levels"], full_rate=run["full_rate"])

@@ -5,6 +5,7 @@
  */
 import { FormatError } from './errors.js';
 import { StreamDecoder, triangulate } from './stream.js';
+import { u32 } from './bytes.js';
 
 export { FormatError, StreamDecoder, triangulate };
 
@@ -40,6 +41,7 @@ export { FormatError, StreamDecoder, triangulate };
  * @returns {DecodedAnimation}
  */
 export function decode(bytes, opts = {}) {
+  framing(bytes);
   const sd = new StreamDecoder();
   sd.push(bytes);
   sd.finish();
@@ -86,4 +88,21 @@ export function decode(bytes, opts = {}) {
     positions,
     segments: segs.map((s) => ({ ...s })),
   };
+}
+
+/**
+ * Reject a stream whose chunks do not tile the bytes (a partial chunk or garbage at the end)
+ * before decoding anything (the CRCs and the order are checked as the chunks are read).
+ * @param {Uint8Array} b
+ */
+function framing(b) {
+  let pos = 8;
+  let i = 0;
+  while (pos < b.length) {
+    if (pos + 8 > b.length) throw new FormatError('truncated chunk header', `#${i}`, pos);
+    const len = u32(b, pos + 4);
+    if (pos + 12 + len > b.length) throw new FormatError(`chunk claims ${len} payload bytes, only ${b.length - pos - 8} remain`, `#${i}`, pos);
+    pos += 12 + len;
+    i++;
+  }
 }

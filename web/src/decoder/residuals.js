@@ -161,15 +161,26 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
           if (dH >= scale) {
             throw new FormatError(`invalid range-coded data (word byte ${4 * (wp - 2)})`, chunk, offset);
           }
-          const num1 = dH * 4096 + (dL >>> 12);
-          let q1 = Math.floor(num1 / scale);
-          let rem = num1 - q1 * scale;
-          if (rem < 0) { q1--; rem += scale; } else if (rem >= scale) { q1++; rem -= scale; }
-          const num2 = rem * 4096 + (dL & 4095);
-          let q2 = Math.floor(num2 / scale);
-          rem = num2 - q2 * scale;
-          if (rem < 0) { q2--; rem += scale; } else if (rem >= scale) { q2++; rem -= scale; }
-          const quantile = q1 * 4096 + q2;
+          let quantile;
+          let rem;
+          if (dH < 536870912) {
+            // diff < 2^53: one exact division
+            const num = dH * ONE24 + dL;
+            quantile = Math.floor(num / scale);
+            rem = num - quantile * scale;
+            if (rem < 0) { quantile--; rem += scale; } else if (rem >= scale) { quantile++; rem -= scale; }
+          } else {
+            // two 12-bit steps of long division, each below 2^53
+            const num1 = dH * 4096 + (dL >>> 12);
+            let q1 = Math.floor(num1 / scale);
+            rem = num1 - q1 * scale;
+            if (rem < 0) { q1--; rem += scale; } else if (rem >= scale) { q1++; rem -= scale; }
+            const num2 = rem * 4096 + (dL & 4095);
+            let q2 = Math.floor(num2 / scale);
+            rem = num2 - q2 * scale;
+            if (rem < 0) { q2--; rem += scale; } else if (rem >= scale) { q2++; rem -= scale; }
+            quantile = q1 * 4096 + q2;
+          }
           let sym = MAX_SYMBOL;
           if (quantile < cdf[base + sym]) {
             sym--;

@@ -497,29 +497,9 @@ export class StreamDecoder {
       frames = r.frames;
       const cf = r.values;
       if (!acc) acc = new Float64Array(frames * W);
-      const K = b.components;
-      const proj = new Float64Array(V);
-      for (let t = 0; t < frames; t++) {
-        for (let c = 0; c < 3; c++) {
-          const cb = (t * 3 + c) * R;
-          proj.fill(0);
-          for (let kk = 0; kk < K; kk++) {
-            const w = cf[cb + kk];
-            const fo = kk * V;
-            for (let v = 0; v < V; v++) proj[v] += w * b.fields[fo + v];
-          }
-          const tr = cf[cb + K];
-          const o = t * W + c;
-          for (let v = 0; v < V; v++) acc[o + 3 * v] += proj[v] + (b.mean[3 * v + c] + tr);
-        }
-      }
+      project(cf, frames, b.components, b.fieldsT, b.mean, V, acc);
     }
-    const values = /** @type {Float64Array} */ (acc);
-    const out = new Float32Array(values.length);
-    for (let i = 0; i < values.length; i++) {
-      out[i] = values[i];
-      if (!Number.isFinite(out[i])) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
-    }
+    const out = toFloat32(/** @type {Float64Array} */ (acc), segment);
     const fps = fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
     return { frames, fps, firstFrame: seg.info.firstFrame, positions: out, levels: k };
   }
@@ -553,4 +533,80 @@ export class StreamDecoder {
       },
     };
   }
+}
+
+/**
+ * Basis positions added into `acc` `(frames, V, 3)`:
+ * `acc[t][v][c] += sum_k coef[t][c][k] F[k][v] + (mean[v][c] + coef[t][c][K])` (§6.6),
+ * with the fields transposed `(V, K)` so that each output is a dot product in registers, and
+ * blocked over vertices so that a block of fields stays in cache.
+ * @param {Float64Array} cf `(frames, 3, K + 1)` synthesized coefficients
+ * @param {number} frames
+ * @param {number} K
+ * @param {Float64Array} ft `(V, K)` fields, transposed
+ * @param {Float64Array} mean `(V, 3)`
+ * @param {number} V
+ * @param {Float64Array} acc
+ */
+function project(cf, frames, K, ft, mean, V, acc) {
+  const B = Math.max(8, Math.floor(4096 / Math.max(K, 1)));
+  for (let v0 = 0; v0 < V; v0 += B) {
+    const v1 = Math.min(V, v0 + B);
+    for (let t = 0; t < frames; t++) projectBlock(cf, t, K, ft, mean, V, v0, v1, acc);
+  }
+}
+
+/**
+ * One frame of `project` over vertices [v0, v1).
+ * @param {Float64Array} cf
+ * @param {number} t
+ * @param {number} K
+ * @param {Float64Array} ft
+ * @param {Float64Array} mean
+ * @param {number} V
+ * @param {number} v0
+ * @param {number} v1
+ * @param {Float64Array} acc
+ */
+function projectBlock(cf, t, K, ft, mean, V, v0, v1, acc) {
+  const R = K + 1;
+  const cx = t * 3 * R;
+  const cy = cx + R;
+  const cz = cy + R;
+  const tx = cf[cx + K];
+  const ty = cf[cy + K];
+  const tz = cf[cz + K];
+  const o = t * 3 * V;
+  for (let v = v0; v < v1; v++) {
+    let sx = 0;
+    let sy = 0;
+    let sz = 0;
+    const fb = v * K;
+    for (let k = 0; k < K; k++) {
+      const f = ft[fb + k];
+      sx += cf[cx + k] * f;
+      sy += cf[cy + k] * f;
+      sz += cf[cz + k] * f;
+    }
+    const a = o + 3 * v;
+    acc[a] += sx + (mean[3 * v] + tx);
+    acc[a + 1] += sy + (mean[3 * v + 1] + ty);
+    acc[a + 2] += sz + (mean[3 * v + 2] + tz);
+  }
+}
+
+/**
+ * float64 -> float32 positions; non-finite results are a FormatError.
+ * @param {Float64Array} values
+ * @param {number} segment
+ * @returns {Float32Array}
+ */
+function toFloat32(values, segment) {
+  const out = new Float32Array(values.length);
+  for (let i = 0; i < values.length; i++) {
+    const f = Math.fround(values[i]);
+    if (f - f !== 0) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
+    out[i] = f;
+  }
+  return out;
 }
