@@ -67,7 +67,7 @@ async function main() {
   });
   const base = `/v1/animations/${encodeURIComponent(id)}`;
   const opened = performance.now();
-  const anim = await player.open(base);
+  const anim = await player.open(window.meshwaveEarly || base);
   Object.assign(window.meshwave, {
     player,
     animation: anim,

@@ -16,49 +16,11 @@ import {
 } from 'three';
 import { fieldTexture, patchMaterial } from './basisMaterial.js';
 import { vertexNormals } from './normals.js';
+import { StreamSource, openStream } from './source.js';
+
+export { StreamSource, openStream };
 
 const BLEND_S = 0.25; // cross-fade from the previous level to a finer one, seconds
-const PIECE = 64 * 1024; // largest push to the worker, bytes
-
-/** Worker client: request/answer by id. */
-class DecoderClient {
-  constructor(workerUrl) {
-    this.worker = new Worker(workerUrl, { type: 'module' });
-    this.pending = new Map();
-    this.nextId = 1;
-    this.worker.onmessage = (e) => {
-      const m = e.data;
-      const p = this.pending.get(m.id);
-      if (!p) return;
-      this.pending.delete(m.id);
-      if (m.type === 'error') {
-        const err = new Error(m.message);
-        err.name = m.name || 'Error';
-        if (m.chunk !== undefined) err.chunk = m.chunk;
-        if (m.offset !== undefined) err.offset = m.offset;
-        p.reject(err);
-      } else p.resolve(m);
-    };
-    this.worker.onerror = (e) => {
-      const err = new Error(`meshwave decoder worker failed: ${e.message || 'could not start'}`);
-      for (const p of this.pending.values()) p.reject(err);
-      this.pending.clear();
-      this.failed = err;
-    };
-  }
-
-  request(msg, transfer = []) {
-    if (this.failed) return Promise.reject(this.failed);
-    const id = this.nextId++;
-    return new Promise((resolve, reject) => {
-      this.pending.set(id, { resolve, reject });
-      this.worker.postMessage({ ...msg, id }, transfer);
-    });
-  }
-
-  terminate() { this.worker.terminate(); }
-}
-
 /**
  * Playback clock: play, pause, seek, loop, speed; frame = floor(time * fps).
  */
@@ -105,31 +67,97 @@ export class AnimationController extends EventDispatcher {
  * A loaded (or loading) animation: `mesh`, `geometry`, `controller`, `stats`, `ready`.
  */
 export class MeshwaveAnimation extends EventDispatcher {
-  constructor(loader, client) {
+  constructor(loader, source) {
     super();
     this.loader = loader;
-    this.client = client;
+    this.source = source;
     this.manifest = null;
     this.header = null;
     this.indices = null;
     this.vertices = 0;
-    this.segments = []; // per segment: {index, firstFrame, frames, levels, data}
+    this.segments = []; // per segment: {index, firstFrame, frames, levels, data, version}
     this.controller = null;
     this.mesh = null;
     this.geometry = null;
     this.synthesis = loader.synthesis; // 'auto' | 'cpu' | 'gpu'
     this.path = 'cpu'; // the one in use
-    this.stats = {
-      bytesLoaded: 0, bytesTotal: 0, decodeMs: 0, synthMs: 0, level: -1, totalLevels: 0,
-      fps: 0, levelFps: 0, startedAt: performance.now(), firstFrameMs: null, completeMs: null,
+    this.error = null;
+    // the source's counters (bytes, decode time, marks) plus what is shown
+    this.stats = Object.assign(source.stats, {
+      level: -1, totalLevels: 0, fps: 0, levelFps: 0, firstFrameMs: null, completeMs: null,
       frameMs: 0, path: 'cpu',
-      marks: {}, // performance.now() (ms since the page's navigation start) of the milestones
-    };
+    });
     this._shownFrame = -1;
     this._shownKey = '';
     this._blend = null;
     this._uniforms = null;
     this.ready = new Promise((res, rej) => { this._resolveReady = res; this._rejectReady = rej; });
+    this.ready.catch(() => {}); // rejections are reported through 'error' and onError
+    // (next microtask: a source started earlier replays its past events, and the caller's
+    // listeners must be on by then)
+    queueMicrotask(() => source.on((ev) => this._onSource(ev)));
+  }
+
+  _onSource(ev) {
+    const stats = this.stats;
+    if (ev.type === 'header') {
+      this.header = ev.header;
+      this.manifest = this.source.manifest;
+      stats.fps = ev.header.fps;
+      stats.totalLevels = ev.header.levels;
+      this.controller = new AnimationController(ev.header.fps, ev.header.frames);
+    } else if (ev.type === 'connectivity') {
+      this._buildMesh(ev);
+    } else if (ev.type === 'segment') {
+      this._segment(ev.segment, ev.previous);
+    } else if (ev.type === 'progress') {
+      this.dispatchEvent({ type: 'progress', loaded: ev.loaded, total: ev.total });
+    } else if (ev.type === 'complete') {
+      stats.completeMs = performance.now() - stats.startedAt;
+      stats.completeAt = performance.now();
+      this.dispatchEvent({ type: 'complete' });
+      this._resolveReady(this);
+    } else if (ev.type === 'error') {
+      this.error = ev.error;
+      this.dispatchEvent({ type: 'error', error: ev.error });
+      this._rejectReady(ev.error);
+    }
+  }
+
+  _segment(seg, prev) {
+    if (seg.data.kind === 'basis') this._gpuSetup(seg, prev);
+    if (prev && prev.data) this._blend = { segment: seg.index, prev: prev.data, start: performance.now() };
+    this.segments[seg.index] = seg;
+    // frames playable: the segments decoded so far, from the start
+    let n = 0;
+    for (const s of this.segments) { if (!s || !s.data) break; n = s.firstFrame + s.frames; }
+    const firstTime = this.controller.available === 0;
+    this.controller.available = n;
+    const lv = this.levelShown();
+    const N = this.stats.totalLevels;
+    this.stats.level = lv;
+    this.stats.levelFps = this.stats.fps / 2 ** Math.max(0, N - lv);
+    this.stats.path = this.path;
+    if (firstTime) {
+      this._setBounds();
+      this.update(0);
+      this.dispatchEvent({ type: 'firstframe' });
+    }
+    this.dispatchEvent({ type: 'level', segment: seg.index, level: seg.levels, levelShown: lv });
+  }
+
+  _gpuSetup(seg, prev) {
+    const d = seg.data;
+    d.gpu = false;
+    if (this.synthesis === 'cpu') return;
+    const limit = this.loader.maxCoefficients;
+    if (d.k1 > limit) return; // more fields than the uniform array holds: CPU
+    // the fields do not change between the levels of a segment: keep the texture
+    const pd = prev && prev.data;
+    d.texture = pd && pd.texture && pd.fields === d.fields ? pd.texture : fieldTexture(d.fields, d.k1, this.vertices);
+    if (!this._uniforms) this._uniforms = patchMaterial(this.mesh.material, limit);
+    d.gpu = true;
+    if (!prev) this.setPath('gpu');
   }
 
   /** The segment holding frame `f`, or null. */
@@ -266,7 +294,7 @@ export class MeshwaveAnimation extends EventDispatcher {
     if (key === this._shownKey) return;
     this._shownKey = key;
     const V = this.vertices;
-    if (this.path === 'gpu' && s.data.kind === 'basis' && this._uniforms) {
+    if (this.path === 'gpu' && s.data.gpu && this._uniforms) {
       const u = this._uniforms;
       if (u.uFields.value !== s.data.texture.texture) {
         u.uFields.value = s.data.texture.texture;
@@ -276,7 +304,7 @@ export class MeshwaveAnimation extends EventDispatcher {
       }
       u.uBasis.value = 1;
       const coef = this._coefOf(s, f, u.uCoef.value);
-      if (a < 1 && blend.prev && blend.prev.kind === 'basis' && blend.prev.k1 === s.data.k1) {
+      if (a < 1 && blend.prev && blend.prev.kind === 'basis' && blend.prev.k1 === s.data.k1) { // linear in the coefficients
         const old = this._coefOf({ data: blend.prev, firstFrame: s.firstFrame }, f, new Float32Array(coef.length));
         for (let i = 0; i < 3 * s.data.k1; i++) coef[i] = old[i] + (coef[i] - old[i]) * a;
       }
@@ -308,7 +336,7 @@ export class MeshwaveAnimation extends EventDispatcher {
   }
 
   dispose() {
-    this.client.terminate();
+    this.source.terminate();
     if (this.geometry) this.geometry.dispose();
     for (const s of this.segments) if (s && s.data && s.data.texture) s.data.texture.texture.dispose();
   }
@@ -323,6 +351,7 @@ export class MeshwaveLoader extends Loader {
     this.synthesis = 'auto';
     this.fetchMode = 'stream';
     this.material = null;
+    this.maxCoefficients = 200; // K+1 the vertex shader's uniform array holds (vec3 each)
   }
 
   /** Folder holding the decoder worker (`worker.js`), like DRACOLoader.setDecoderPath. */
@@ -357,214 +386,17 @@ export class MeshwaveLoader extends Loader {
     return anim;
   }
 
-  _withToken(url) {
-    const u = new URL(url, location.href);
-    if (this.token && !u.searchParams.has('token')) u.searchParams.set('token', this.token);
-    return u.href;
-  }
-
-  async _fetch(url) {
-    const res = await fetch(this._withToken(url), {
-      headers: this.requestHeader, credentials: this.withCredentials ? 'include' : 'same-origin',
-    });
-    if (!res.ok) {
-      let detail = res.statusText;
-      try { const j = await res.json(); detail = j.detail || j.title || detail; } catch { /* not json */ }
-      throw new Error(`GET ${url}: ${res.status} ${detail}`);
-    }
-    return res;
-  }
-
-  /** Starts loading; returns the MeshwaveAnimation at once (it fills in as bytes arrive). */
+  /** Starts loading; returns the MeshwaveAnimation at once (it fills in as bytes arrive).
+   * `url` may also be a StreamSource already started (openStream). */
   loadProgressive(url, { onProgress } = {}) {
-    const anim = new MeshwaveAnimation(this, new DecoderClient(this.workerUrl));
-    this._run(anim, url, onProgress).then(
-      () => {
-        anim.stats.completeMs = performance.now() - anim.stats.startedAt;
-        anim.stats.completeAt = performance.now();
-        anim.dispatchEvent({ type: 'complete' });
-        anim._resolveReady(anim);
-      },
-      (err) => { anim.error = err; anim.dispatchEvent({ type: 'error', error: err }); anim._rejectReady(err); },
-    );
+    const source = url instanceof StreamSource ? url : openStream(url, {
+      token: this.token, headers: this.requestHeader, withCredentials: this.withCredentials,
+      fetchMode: this.fetchMode, workerUrl: this.workerUrl,
+    });
+    const anim = new MeshwaveAnimation(this, source);
+    if (onProgress) {
+      anim.addEventListener('progress', (e) => onProgress({ loaded: e.loaded, total: e.total, lengthComputable: !!e.total }));
+    }
     return anim;
   }
-
-  async _run(anim, url, onProgress) {
-    const u = new URL(url, location.href);
-    const m = u.pathname.match(/^(.*\/v1\/animations\/[^/]+)(\/manifest)?\/?$/);
-    let sources;
-    if (m) {
-      const manifest = await (await this._fetch(`${m[1]}/manifest${u.search}`)).json();
-      anim.manifest = manifest;
-      anim.stats.marks.manifest = performance.now();
-      anim.stats.bytesTotal = manifest.bytes;
-      sources = this.fetchMode === 'levels' ? manifest.levels.map((l) => l.url) : [manifest.bitstream_url];
-    } else sources = [u.href];
-    const queue = new PushQueue(anim, this);
-    // Pushes end on level boundaries (the manifest's offsets) or every PIECE bytes, so that
-    // the coarse level is decoded and drawn before the rest, however fast the bytes come.
-    const cuts = anim.manifest ? anim.manifest.levels.map((l) => l.offset + l.length) : [];
-    let received = 0;
-    const feed = (value) => {
-      let start = 0;
-      while (start < value.byteLength) {
-        const at = received + start;
-        let end = Math.min(value.byteLength, start + PIECE);
-        const cut = cuts.find((c) => c > at && c < received + end);
-        if (cut !== undefined) end = cut - received;
-        queue.push(value.subarray(start, end));
-        start = end;
-      }
-      received += value.byteLength;
-    };
-    for (const src of sources) {
-      const res = await this._fetch(new URL(src, u).href);
-      if (!anim.stats.bytesTotal) anim.stats.bytesTotal = Number(res.headers.get('Content-Length')) || 0;
-      const reader = res.body.getReader();
-      for (;;) {
-        const { done, value } = await reader.read();
-        if (done) break;
-        if (!anim.stats.bytesLoaded) anim.stats.marks.firstBytes = performance.now();
-        anim.stats.bytesLoaded += value.byteLength;
-        if (onProgress) onProgress({ loaded: anim.stats.bytesLoaded, total: anim.stats.bytesTotal, lengthComputable: !!anim.stats.bytesTotal });
-        anim.dispatchEvent({ type: 'progress', loaded: anim.stats.bytesLoaded, total: anim.stats.bytesTotal });
-        feed(value);
-      }
-    }
-    await queue.drain();
-    if (!anim.controller) throw new Error('the stream ended before its first segment\'s coarse level');
-  }
 }
-
-/** Pushes bytes to the worker in order and turns its events into geometry updates. Bytes
- * arriving while the worker is busy are batched into the next push. */
-class PushQueue {
-  constructor(anim, loader) {
-    this.anim = anim;
-    this.loader = loader;
-    this.parts = [];
-    this.busy = null;
-    this.error = null;
-  }
-
-  push(bytes) {
-    if (this.error) throw this.error;
-    this.parts.push(bytes);
-    if (!this.busy) this.busy = this._pump();
-  }
-
-  async drain() {
-    while (this.busy) await this.busy;
-    if (this.error) throw this.error;
-  }
-
-  async _pump() {
-    try {
-      while (this.parts.length) {
-        const bytes = this.parts.shift().slice(); // a copy of its own, to transfer
-        const r = await this.anim.client.request({ type: 'push', bytes }, [bytes.buffer]);
-        this.anim.stats.decodeMs += r.ms;
-        await this._events(r);
-      }
-    } catch (err) {
-      this.error = err;
-    } finally {
-      this.busy = null;
-    }
-  }
-
-  async _events(r) {
-    const anim = this.anim;
-    const changed = new Set();
-    for (const ev of r.events) {
-      if (ev.type === 'header') {
-        anim.header = ev.header;
-        anim.stats.fps = ev.header.fps;
-        anim.stats.totalLevels = ev.header.levels;
-        anim.controller = new AnimationController(ev.header.fps, ev.header.frames);
-      } else if (ev.type === 'connectivity') {
-        anim._buildMesh(ev);
-      } else if (ev.type === 'unit') {
-        changed.add(ev.segment);
-        if (!anim.stats.marks.firstUnit) anim.stats.marks.firstUnit = performance.now();
-      }
-    }
-    const infos = new Map((r.segments || []).map((s) => [s.index, s]));
-    for (const index of [...changed].sort((a, b) => a - b)) {
-      await this._refresh(index, infos.get(index));
-    }
-  }
-
-  async _refresh(index, info) {
-    const anim = this.anim;
-    const client = anim.client;
-    const t0 = performance.now();
-    let data = null;
-    let levels = info ? info.levelsAvailable : 0;
-    const wantBasis = info ? info.basis : true;
-    const prevData = anim.segments[index] && anim.segments[index].data;
-    if (wantBasis) {
-      // a basis segment: only its coefficients are synthesized here; the frames are summed
-      // from the fields per drawn frame (vertex shader, or CPU in framePositions)
-      const known = prevData && prevData.kind !== 'frames' ? prevData : null;
-      const b = await client.request({ type: 'basis', segment: index, coefficientsOnly: !!known });
-      anim.stats.decodeMs += b.ms;
-      if (b.basis) {
-        const k1 = b.basis.components + 1;
-        data = { kind: 'basis', mean: known ? known.mean : b.basis.mean,
-          fields: known ? known.fields : b.basis.fields,
-          coefficients: b.basis.coefficients, k1, frames: b.basis.frames };
-        if (b.levels !== undefined) levels = b.levels;
-      }
-    }
-    if (!data) {
-      const p = await client.request({ type: 'positions', segment: index });
-      anim.stats.decodeMs += p.ms;
-      data = { kind: 'frames', positions: p.positions, frames: p.frames };
-      if (p.levels !== undefined) levels = p.levels;
-      info = info || { index, firstFrame: p.firstFrame, frames: p.frames };
-    }
-    const prev = anim.segments[index];
-    const seg = {
-      index, firstFrame: info ? info.firstFrame : 0, frames: data.frames, levels,
-      data, version: (prev ? prev.version : 0) + 1,
-    };
-    if (data.kind === 'basis') this._gpuSetup(seg, prev);
-    if (prev && prev.data) anim._blend = { segment: index, prev: prev.data, start: performance.now() };
-    anim.segments[index] = seg;
-    anim.stats.synthMs += performance.now() - t0;
-    // frames playable: the segments decoded so far, from the start
-    let n = 0;
-    for (const s of anim.segments) { if (!s || !s.data) break; n = s.firstFrame + s.frames; }
-    const firstTime = anim.controller.available === 0;
-    anim.controller.available = n;
-    const lv = anim.levelShown();
-    const N = anim.stats.totalLevels;
-    anim.stats.level = lv;
-    anim.stats.levelFps = anim.stats.fps / 2 ** Math.max(0, N - lv);
-    anim.stats.path = anim.path;
-    if (firstTime) {
-      anim._setBounds();
-      anim.update(0);
-      anim.dispatchEvent({ type: 'firstframe' });
-    }
-    anim.dispatchEvent({ type: 'level', segment: index, level: levels, levelShown: lv });
-  }
-
-  _gpuSetup(seg, prev) {
-    const anim = this.anim;
-    const d = seg.data;
-    if (anim.synthesis === 'cpu') { d.kind = 'basis-cpu'; return; }
-    // fields do not change between levels of a segment: reuse the texture
-    if (prev && prev.data && prev.data.kind === 'basis' && prev.data.k1 === d.k1 && prev.data.texture) {
-      d.texture = prev.data.texture;
-    } else d.texture = fieldTexture(d.fields, d.k1, anim.vertices);
-    if (!anim._uniforms) {
-      anim._uniforms = patchMaterial(anim.mesh.material, Math.max(d.k1, anim.loader.maxComponents || 64));
-    }
-    if (d.k1 > anim._uniforms.uCoef.value.length / 3) d.kind = 'basis-cpu';
-    else if (!prev) anim.setPath('gpu');
-  }
-}
-

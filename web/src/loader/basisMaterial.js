@@ -46,6 +46,8 @@ export function fieldTexture(fields, k1, vertices) {
  * @param {number} maxK1 the largest K+1 any segment uses (the uniform array size)
  */
 export function patchMaterial(material, maxK1) {
+  const done = material.userData.meshwaveUniforms;
+  if (done && done.uCoef.value.length >= 3 * maxK1) return done;
   const uniforms = {
     uBasis: { value: 0 },
     uFields: { value: null },
@@ -85,5 +87,6 @@ if (uBasis == 1) transformed = meshwaveBasis(transformed);`);
   };
   material.customProgramCacheKey = () => `meshwave-basis-${maxK1}`;
   material.needsUpdate = true;
+  material.userData.meshwaveUniforms = uniforms;
   return uniforms;
 }

@@ -9,8 +9,10 @@
 // frames each) and keeps the faster one (`player.pathTimes`).
 
 import {
-  AmbientLight, Color, DirectionalLight, MeshLambertMaterial, PerspectiveCamera, Scene, WebGLRenderer,
+  AmbientLight, BufferAttribute, BufferGeometry, Color, DirectionalLight, Mesh, MeshLambertMaterial,
+  MeshStandardMaterial, PerspectiveCamera, Scene, WebGLRenderer,
 } from 'three';
+import { patchMaterial } from '../loader/basisMaterial.js';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { MeshwaveLoader } from '../loader/MeshwaveLoader.js';
 
@@ -61,7 +63,22 @@ export class MeshwavePlayer {
       .setSynthesis(opts.synthesis || 'auto')
       .setFetchMode(opts.fetchMode || 'stream');
     if (opts.headers) this.loader.setRequestHeader(opts.headers);
-    if (opts.material === 'lambert') this.loader.setMaterial(new MeshLambertMaterial({ color: 0xb8c4d6 }));
+    const material = opts.material === 'lambert' ? new MeshLambertMaterial({ color: 0xb8c4d6 })
+      : new MeshStandardMaterial({ color: 0xb8c4d6, roughness: 0.6, metalness: 0.05 });
+    this.loader.setMaterial(material);
+    if (this.loader.synthesis !== 'cpu') {
+      // compile the basis shader now, while the worker decodes the first level
+      patchMaterial(material, this.loader.maxCoefficients);
+      const warm = new BufferGeometry();
+      warm.setAttribute('position', new BufferAttribute(new Float32Array(9), 3));
+      warm.setAttribute('normal', new BufferAttribute(new Float32Array(9), 3));
+      warm.setIndex(new BufferAttribute(new Uint32Array([0, 1, 2]), 1));
+      const mesh = new Mesh(warm, material);
+      this.scene.add(mesh);
+      const done = () => { this.scene.remove(mesh); warm.dispose(); };
+      if (this.renderer.compileAsync) this.renderer.compileAsync(this.scene, this.camera).then(done, done);
+      else { this.renderer.compile(this.scene, this.camera); done(); }
+    }
     this.animation = null;
     this.frames = 0; // frames drawn
     this.renderMs = 0; // last update + render, ms
@@ -81,11 +98,12 @@ export class MeshwavePlayer {
     this.camera.updateProjectionMatrix();
   }
 
-  /** Loads `url` and resolves with the animation when its first frame has been drawn. */
+  /** Loads `url` (or a StreamSource already started) and resolves with the animation when
+   * its first frame has been drawn. */
   open(url) {
     return new Promise((resolve, reject) => {
       const anim = this.loader.loadProgressive(url);
-      anim.stats.marks.loaderStart = anim.stats.startedAt;
+      anim.stats.marks.playerOpen = performance.now();
       this.animation = anim;
       anim.addEventListener('error', (e) => reject(e.error));
       anim.addEventListener('firstframe', () => {

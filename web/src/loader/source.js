@@ -1,0 +1,243 @@
+// StreamSource: fetches a meshwave stream and decodes it in a Web Worker, without three.js,
+// so that a page can start it before three.js has loaded (see web/pages/player.html), and
+// MeshwaveLoader turns what it produces into a Mesh.
+//
+//   const src = openStream('/v1/animations/ID', { token });
+//   src.on((ev) => ...)   // replays past events: header, connectivity, segment, progress,
+//                         // complete, error
+//
+// `url` is an animation (`/v1/animations/{id}`), its manifest (`.../manifest`) or a `.mwv` file.
+// Bytes go to the worker in file order, in pushes that end on the manifest's level boundaries
+// (at most PIECE bytes each), so the coarse level is decoded and shown before the rest however
+// fast the bytes arrive. After each unit, the segment's data is asked for: a basis segment's
+// fields (once) and its per-frame coefficients at the full frame rate, else its positions at
+// the full frame rate (the missing details zero, as the Python `--full-rate`).
+
+const PIECE = 64 * 1024; // largest push to the worker, bytes
+
+/** Worker client: request/answer by id. */
+export class DecoderClient {
+  /** @param {string | URL} workerUrl */
+  constructor(workerUrl) {
+    this.worker = new Worker(workerUrl, { type: 'module' });
+    this.pending = new Map();
+    this.nextId = 1;
+    this.failed = null;
+    this.worker.onmessage = (e) => {
+      const m = e.data;
+      const p = this.pending.get(m.id);
+      if (!p) return;
+      this.pending.delete(m.id);
+      if (m.type === 'error') {
+        const err = new Error(m.message);
+        err.name = m.name || 'Error';
+        if (m.chunk !== undefined) err.chunk = m.chunk;
+        if (m.offset !== undefined) err.offset = m.offset;
+        p.reject(err);
+      } else p.resolve(m);
+    };
+    this.worker.onerror = (e) => {
+      const err = new Error(`meshwave decoder worker failed: ${e.message || 'could not start'}`);
+      for (const p of this.pending.values()) p.reject(err);
+      this.pending.clear();
+      this.failed = err;
+    };
+  }
+
+  request(msg, transfer = []) {
+    if (this.failed) return Promise.reject(this.failed);
+    const id = this.nextId++;
+    return new Promise((resolve, reject) => {
+      this.pending.set(id, { resolve, reject });
+      this.worker.postMessage({ ...msg, id }, transfer);
+    });
+  }
+
+  terminate() { this.worker.terminate(); }
+}
+
+/**
+ * @typedef {object} SourceOptions
+ * @property {string|null} [token] read token, sent as `?token=`
+ * @property {Record<string,string>} [headers] request headers (e.g. Authorization)
+ * @property {boolean} [withCredentials]
+ * @property {'stream'|'levels'} [fetchMode] one streamed request, or one per level
+ * @property {string} [workerUrl]
+ */
+
+export class StreamSource {
+  /** @param {string} url @param {SourceOptions} [opts] */
+  constructor(url, opts = {}) {
+    this.url = url;
+    this.opts = opts;
+    this.client = new DecoderClient(opts.workerUrl || new URL('./worker.js', import.meta.url).href);
+    this.manifest = null;
+    this.header = null;
+    this.connectivity = null;
+    /** per segment index: {index, firstFrame, frames, levels, basis, data, version} */
+    this.segments = [];
+    this.stats = {
+      bytesLoaded: 0, bytesTotal: 0, decodeMs: 0, synthMs: 0, startedAt: performance.now(),
+      marks: { sourceStart: performance.now() }, // ms since the page's navigation start
+    };
+    this.events = [];
+    this.listeners = [];
+    this.parts = [];
+    this.busy = null;
+    this.error = null;
+    this.done = this._run().then(
+      () => { this.stats.marks.decoded = performance.now(); this._emit({ type: 'complete' }); },
+      (err) => { this.error = err; this._emit({ type: 'error', error: err }); },
+    );
+  }
+
+  /** Calls `fn(event)` for every event so far, then for each new one. */
+  on(fn) {
+    for (const ev of this.events) fn(ev);
+    this.listeners.push(fn);
+    return this;
+  }
+
+  _emit(ev) {
+    if (ev.type !== 'progress') this.events.push(ev);
+    for (const fn of this.listeners) fn(ev);
+  }
+
+  _withToken(url) {
+    const u = new URL(url, location.href);
+    if (this.opts.token && !u.searchParams.has('token')) u.searchParams.set('token', this.opts.token);
+    return u.href;
+  }
+
+  async _fetch(url) {
+    const res = await fetch(this._withToken(url), {
+      headers: this.opts.headers || {},
+      credentials: this.opts.withCredentials ? 'include' : 'same-origin',
+    });
+    if (!res.ok) {
+      let detail = res.statusText;
+      try { const j = await res.json(); detail = j.detail || j.title || detail; } catch { /* not JSON */ }
+      throw new Error(`GET ${new URL(url, location.href).pathname}: ${res.status} ${detail}`);
+    }
+    return res;
+  }
+
+  async _run() {
+    const u = new URL(this.url, location.href);
+    const m = u.pathname.match(/^(.*\/v1\/animations\/[^/]+)(\/manifest)?\/?$/);
+    let urls;
+    if (m) {
+      this.manifest = await (await this._fetch(`${m[1]}/manifest${u.search}`)).json();
+      this.stats.marks.manifest = performance.now();
+      this.stats.bytesTotal = this.manifest.bytes;
+      urls = this.opts.fetchMode === 'levels'
+        ? this.manifest.levels.map((l) => l.url) : [this.manifest.bitstream_url];
+    } else urls = [u.href];
+    const cuts = this.manifest ? this.manifest.levels.map((l) => l.offset + l.length) : [];
+    let received = 0;
+    for (const src of urls) {
+      const res = await this._fetch(new URL(src, u).href);
+      if (!this.stats.bytesTotal) this.stats.bytesTotal = Number(res.headers.get('Content-Length')) || 0;
+      const reader = res.body.getReader();
+      for (;;) {
+        const { done, value } = await reader.read();
+        if (done) break;
+        if (this.error) throw this.error;
+        if (!this.stats.bytesLoaded) this.stats.marks.firstBytes = performance.now();
+        this.stats.bytesLoaded += value.byteLength;
+        this._emit({ type: 'progress', loaded: this.stats.bytesLoaded, total: this.stats.bytesTotal });
+        let start = 0;
+        while (start < value.byteLength) {
+          const at = received + start;
+          let end = Math.min(value.byteLength, start + PIECE);
+          const cut = cuts.find((c) => c > at && c < received + end);
+          if (cut !== undefined) end = cut - received;
+          this._push(value.slice(start, end));
+          start = end;
+        }
+        received += value.byteLength;
+      }
+    }
+    while (this.busy) await this.busy;
+    if (this.error) throw this.error;
+    if (!this.segments.length) throw new Error('the stream ended before its first segment\'s coarse level');
+  }
+
+  _push(bytes) {
+    this.parts.push(bytes);
+    if (!this.busy) this.busy = this._pump();
+  }
+
+  async _pump() {
+    try {
+      while (this.parts.length && !this.error) {
+        const bytes = this.parts.shift();
+        const r = await this.client.request({ type: 'push', bytes }, [bytes.buffer]);
+        this.stats.decodeMs += r.ms;
+        await this._events(r);
+      }
+    } catch (err) {
+      this.error = err;
+    } finally {
+      this.busy = null;
+    }
+  }
+
+  async _events(r) {
+    const changed = new Set();
+    for (const ev of r.events) {
+      if (ev.type === 'header') {
+        this.header = ev.header;
+        this._emit({ type: 'header', header: ev.header });
+      } else if (ev.type === 'connectivity') {
+        this.connectivity = ev;
+        this._emit(ev);
+      } else if (ev.type === 'unit') {
+        changed.add(ev.segment);
+        if (!this.stats.marks.firstUnit) this.stats.marks.firstUnit = performance.now();
+      }
+    }
+    const infos = new Map((r.segments || []).map((s) => [s.index, s]));
+    for (const index of [...changed].sort((a, b) => a - b)) await this._refresh(index, infos.get(index));
+  }
+
+  async _refresh(index, info) {
+    const t0 = performance.now();
+    const prev = this.segments[index];
+    const prevData = prev ? prev.data : null;
+    let data = null;
+    let levels = info ? info.levelsAvailable : 0;
+    if (!info || info.basis) {
+      // a basis segment: only its coefficients are synthesized here; the frames are summed
+      // from the fields per drawn frame (vertex shader, or the CPU)
+      const known = prevData && prevData.kind === 'basis' ? prevData : null;
+      const b = await this.client.request({ type: 'basis', segment: index, coefficientsOnly: !!known });
+      this.stats.decodeMs += b.ms;
+      if (b.basis) {
+        data = { kind: 'basis', mean: known ? known.mean : b.basis.mean,
+          fields: known ? known.fields : b.basis.fields, coefficients: b.basis.coefficients,
+          k1: b.basis.components + 1, frames: b.basis.frames };
+        if (b.levels !== undefined) levels = b.levels;
+      }
+    }
+    if (!data) {
+      const p = await this.client.request({ type: 'positions', segment: index });
+      this.stats.decodeMs += p.ms;
+      data = { kind: 'frames', positions: p.positions, frames: p.frames };
+      if (p.levels !== undefined) levels = p.levels;
+      info = info || { index, firstFrame: p.firstFrame, frames: p.frames };
+    }
+    const seg = { index, firstFrame: info ? info.firstFrame : 0, frames: data.frames, levels,
+      data, version: (prev ? prev.version : 0) + 1 };
+    this.segments[index] = seg;
+    this.stats.synthMs += performance.now() - t0;
+    this._emit({ type: 'segment', segment: seg, previous: prev || null });
+  }
+
+  terminate() { this.client.terminate(); }
+}
+
+/** Starts fetching and decoding `url` at once. @param {string} url @param {SourceOptions} [opts] */
+export function openStream(url, opts = {}) {
+  return new StreamSource(url, opts);
+}
