@@ -42,15 +42,13 @@ def _open_source(args: argparse.Namespace) -> Any:
     """The input as a frame source: codec.io's incremental reader when it has one, else the
     whole animation read into memory."""
     try:
-        from codec.io.registry import open_frames  # type: ignore[attr-defined]
-    except ImportError:
-        open_frames = None
-    if open_frames is not None:
-        return open_frames(args.input, fps=args.fps, mesh=args.mesh)
-    from codec.io import read_animation
-    from codec.segments import AnimationSource
+        from codec.io.registry import open_frames
+    except ImportError:  # an older codec.io: read the whole animation
+        from codec.io import read_animation
+        from codec.segments import AnimationSource
 
-    return AnimationSource(read_animation(args.input, fps=args.fps, mesh=args.mesh))
+        return AnimationSource(read_animation(args.input, fps=args.fps, mesh=args.mesh))
+    return open_frames(args.input, fps=args.fps, mesh=args.mesh)
 
 
 def _parse_frames(text: str | None) -> tuple[int, int] | None:
@@ -69,11 +67,20 @@ def _parse_frames(text: str | None) -> tuple[int, int] | None:
 
 
 def _cmd_encode(args: argparse.Namespace) -> int:
+    src = _open_source(args)
+    try:
+        return _encode_source(args, src)
+    finally:
+        close_src = getattr(src, "close", None)
+        if close_src is not None:
+            close_src()
+
+
+def _encode_source(args: argparse.Namespace, src: Any) -> int:
     import numpy as np
 
     from codec.segments import default_jobs, encode_to, iter_decode
 
-    src = _open_source(args)
     jobs = default_jobs() if args.jobs is None else args.jobs
     update, close = _progress_bar("encode", args.quiet)
     t0 = time.perf_counter()
@@ -128,51 +135,27 @@ def _cmd_encode(args: argparse.Namespace) -> int:
 def _write_streamed(
     data: bytes, output: str, levels: int | None, full_rate: bool, frames: tuple[int, int] | None
 ) -> tuple[int, float, int] | None:
-    """Decode segment by segment straight into an OBJ folder or a .pc2 file (memory bounded by
-    one segment); None for the other formats (they are written whole)."""
-    import numpy as np
-
+    """Decode segment by segment straight into an OBJ folder, .zip or .pc2 file (memory
+    bounded by one segment); None for the other formats (they are written whole)."""
+    from codec.io.frames import open_writer
     from codec.io.registry import output_format
     from codec.segments import decode_segment, plan_decode
 
-    fmt = output_format(output)
-    if fmt not in ("obj-folder", "pc2"):
+    if output_format(output) not in ("obj-folder", "obj-zip", "pc2"):
         return None
     plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames)
+    seg0 = decode_segment(data, plan.info, plan.segments[0], levels=plan.seg_levels[0],
+                          full_rate=full_rate)
     v = plan.info.header.vertices
-    n = plan.frames
-    parts = (
-        decode_segment(data, plan.info, seg, levels=k, full_rate=full_rate)
-        for seg, k in zip(plan.segments, plan.seg_levels, strict=True)
-    )
-    if fmt == "pc2":
-        from codec.io.pc2 import HEADER, MAGIC
-
-        with open(output, "wb") as f:
-            f.write(HEADER.pack(MAGIC, 1, v, 0.0, 1.0, n))
-            for anim, keep in zip(parts, plan.keep, strict=True):
-                f.write(np.ascontiguousarray(anim.positions[keep], dtype="<f4").tobytes())
-        return n, plan.fps, v
-    from codec.errors import InputError
-    from codec.io.obj import format_faces, format_vertices
-    from codec.io.obj_sequence import frame_names
-
-    d = Path(output)
-    d.mkdir(parents=True, exist_ok=True)
-    names = frame_names(n)
-    ours = set(names)
-    others = sorted(p.name for p in d.glob("*.obj") if p.name not in ours)
-    if others:
-        raise InputError(f"{d}: folder already holds other .obj files ({others[0]}, ...)")
-    i = 0
-    tail = b""
-    for anim, keep in zip(parts, plan.keep, strict=True):
-        if not tail:
-            tail = format_faces(anim.faces)
-        for frame in anim.positions[keep]:
-            (d / names[i]).write_bytes(format_vertices(frame) + tail)
-            i += 1
-    return n, plan.fps, v
+    with open_writer(output, seg0.faces, v, plan.fps, total=plan.frames) as out:
+        for i, (seg, keep, k) in enumerate(
+            zip(plan.segments, plan.keep, plan.seg_levels, strict=True)
+        ):
+            anim = seg0 if i == 0 else decode_segment(
+                data, plan.info, seg, levels=k, full_rate=full_rate
+            )
+            out.write(anim.positions[keep])
+    return plan.frames, plan.fps, v
 
 
 def _cmd_decode(args: argparse.Namespace) -> int:
