@@ -1,43 +1,52 @@
-# syntax=docker/dockerfile:1
 # meshwave service image. Build from the repository root:
 #   docker build -f docker/Dockerfile -t meshwave .
 #   docker run -e MESHWAVE_API_KEYS=change-me-please -p 8000:8000 -v meshwave-data:/data meshwave
 # The server binds 0.0.0.0 inside the container, so it refuses to start without
-# MESHWAVE_API_KEYS (comma-separated, each >= 8 characters).
+# MESHWAVE_API_KEYS (comma-separated, each >= 8 characters). It listens on MESHWAVE_PORT
+# (default 8000), which the HEALTHCHECK probes too. Dependencies are installed at the versions
+# of constraints.txt (the set CI tests); CI builds and runs this image with docker/smoke.sh.
 
 ARG PYTHON_IMAGE=python:3.11-slim
 
-# ---- build: the meshwave wheel and wheels of every dependency -------------------------------
+# ---- build: a virtualenv with meshwave and its pinned dependencies --------------------------
 FROM ${PYTHON_IMAGE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/meshwave
 WORKDIR /src
-COPY pyproject.toml README* LICENSE* ./
+# the dependencies first: this layer is reused until pyproject.toml or constraints.txt change
+COPY pyproject.toml constraints.txt ./
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > requirements.txt \
+ && /opt/meshwave/bin/pip install -c constraints.txt -r requirements.txt
+COPY README.md ./
 COPY codec ./codec
 COPY service ./service
-RUN pip wheel --wheel-dir /wheels .
+COPY web ./web
+RUN /opt/meshwave/bin/pip install --no-deps . \
+ && /opt/meshwave/bin/pip check
 
-# ---- runtime: slim image, wheels only, non-root ---------------------------------------------
+# ---- runtime: the virtualenv only, non-root, the kernels compiled in ------------------------
 FROM ${PYTHON_IMAGE} AS runtime
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PATH=/opt/meshwave/bin:$PATH \
     MESHWAVE_DATA_DIR=/data \
-    NUMBA_CACHE_DIR=/var/cache/meshwave/numba
-RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
-    pip install --no-index --find-links=/wheels meshwave \
- && groupadd --system --gid 10001 meshwave \
+    MESHWAVE_PORT=8000 \
+    NUMBA_CACHE_DIR=/opt/meshwave/numba-cache
+COPY --from=build /opt/meshwave /opt/meshwave
+COPY docker/entrypoint.sh /usr/local/bin/meshwave-entrypoint
+RUN groupadd --system --gid 10001 meshwave \
  && useradd --system --uid 10001 --gid meshwave --home-dir /data --no-create-home meshwave \
  && mkdir -p /data "$NUMBA_CACHE_DIR" \
- && chown meshwave:meshwave /data "$NUMBA_CACHE_DIR"
+ && chown meshwave:meshwave /data "$NUMBA_CACHE_DIR" \
+ && chmod 0755 /usr/local/bin/meshwave-entrypoint
 USER meshwave:meshwave
-# compile the codec's numba kernels once, into the image (site-packages is read-only for the
-# service user; without this every new worker process would compile them again)
+# compile the codec's numba kernels once, into the image; the entrypoint makes them usable
+# under a read-only root too (numba only loads a cache from a directory it can write)
 RUN python -c "from codec.jit import warm_up; warm_up()"
 WORKDIR /data
 VOLUME ["/data"]
 EXPOSE 8000
-HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
-    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status == 200 else 1)"]
-ENTRYPOINT ["meshwave"]
-CMD ["serve", "--host", "0.0.0.0", "--port", "8000", "--data-dir", "/data"]
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["python", "-c", "import os, sys, urllib.request; url = 'http://127.0.0.1:%s/healthz' % os.environ.get('MESHWAVE_PORT', '8000'); sys.exit(0 if urllib.request.urlopen(url, timeout=4).status == 200 else 1)"]
+ENTRYPOINT ["meshwave-entrypoint"]
+CMD ["serve", "--host", "0.0.0.0", "--data-dir", "/data"]

@@ -1,6 +1,8 @@
 # docker compose -f docker/compose.yaml up --build
 # Needs MESHWAVE_API_KEYS in the environment or in an .env file next to this file:
 # the API binds 0.0.0.0 inside the container and refuses to start without keys.
+# The root filesystem is read-only: the entrypoint copies the codec kernels compiled into the
+# image to the /tmp tmpfs, since numba only loads a cache it can write.
 name: meshwave
 
 services:
@@ -16,7 +18,7 @@ services:
       MESHWAVE_WORKERS: ${MESHWAVE_WORKERS:-2}
       MESHWAVE_CORS_ORIGINS: ${MESHWAVE_CORS_ORIGINS:-}
     ports:
-      - "${MESHWAVE_PORT:-8000}:8000"
+      - "${MESHWAVE_HOST_PORT:-8000}:8000"
     volumes:
       - meshwave-data:/data
     read_only: true

@@ -1,10 +1,11 @@
 """docker/Dockerfile and docker/compose.yaml, checked without a Docker engine.
 
-No engine runs here, so the image is never built. Instead the runtime stage's ENTRYPOINT + CMD
-and ENV are parsed and the same command line is run with the same environment outside Docker
-(the `meshwave` console script replaced by `python -m service.cli`, which is what its entry
-point `service.cli:main` runs; the in-container port, data dir and 0.0.0.0 bind replaced by a
-free loopback port, a temp dir and 127.0.0.1), then /healthz is hit with the HEALTHCHECK command.
+Here the runtime stage's ENTRYPOINT + CMD and ENV are parsed and the same command line is run
+with the same environment outside Docker (the `meshwave` console script replaced by
+`python -m service.cli`, which is what its entry point `service.cli:main` runs; the in-container
+port, data dir and 0.0.0.0 bind replaced by a free loopback port, a temp dir and 127.0.0.1),
+then /healthz is hit with the HEALTHCHECK command. CI also builds and runs the image for real
+(docker/smoke.sh, from .ci/run).
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ from tests.test_client_support import REPO, free_port, require_stack, stop, wait
 
 DOCKERFILE = REPO / "docker" / "Dockerfile"
 COMPOSE = REPO / "docker" / "compose.yaml"
+ENTRYPOINT_SCRIPT = REPO / "docker" / "entrypoint.sh"
+# container-only paths of the image's ENV, not applied outside it
+CONTAINER_ONLY_ENV = ("PATH", "NUMBA_CACHE_DIR")
 
 
 @dataclass
@@ -96,6 +100,18 @@ def exec_form(value: str | None) -> list[str]:
     return out
 
 
+def container_argv(stage: Stage) -> list[str]:
+    """The meshwave command line the image runs: ENTRYPOINT + CMD, through docker/entrypoint.sh
+    (installed as `meshwave-entrypoint`, it ends by exec-ing `meshwave "$@"`)."""
+    entry = exec_form(last(stage, "ENTRYPOINT"))
+    cmd = exec_form(last(stage, "CMD"))
+    if entry == ["meshwave-entrypoint"]:
+        lines = [ln.strip() for ln in ENTRYPOINT_SCRIPT.read_text().splitlines() if ln.strip()]
+        assert lines[-1] == 'exec meshwave "$@"', lines[-1]
+        entry = ["meshwave"]
+    return entry + cmd
+
+
 @pytest.fixture(scope="module")
 def runtime() -> Stage:
     stages = parse_dockerfile(DOCKERFILE)
@@ -106,14 +122,15 @@ def runtime() -> Stage:
 def test_dockerfile_shape(runtime: Stage) -> None:
     stages = parse_dockerfile(DOCKERFILE)
     assert "slim" in runtime.base
-    assert any("pip wheel" in rest for i, rest in stages[0].instructions if i == "RUN")
+    installs = [rest for i, rest in stages[0].instructions if i == "RUN" and "pip install" in rest]
+    assert any("-c constraints.txt" in rest for rest in installs), "pinned dependencies expected"
     user = last(runtime, "USER")
     assert user and user.split(":")[0] not in ("root", "0")
     assert "/data" in (last(runtime, "VOLUME") or "")
     assert runtime.env.get("MESHWAVE_DATA_DIR") == "/data"
     hc = last(runtime, "HEALTHCHECK")
     assert hc and "/healthz" in hc
-    cmd = exec_form(last(runtime, "ENTRYPOINT")) + exec_form(last(runtime, "CMD"))
+    cmd = container_argv(runtime)
     assert cmd[:2] == ["meshwave", "serve"]
     assert cmd[cmd.index("--host") + 1] == "0.0.0.0"
     assert "MESHWAVE_API_KEYS" not in runtime.env, "no key may be baked into the image"
@@ -147,7 +164,7 @@ def _localize(argv: list[str], port: int, data_dir: Path) -> list[str]:
 
 def _env(runtime: Stage, data_dir: Path, **extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MESHWAVE_")}
-    env.update(runtime.env)
+    env.update({k: v for k, v in runtime.env.items() if k not in CONTAINER_ONLY_ENV})
     env["MESHWAVE_DATA_DIR"] = str(data_dir)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     env.update(extra)
@@ -157,10 +174,9 @@ def _env(runtime: Stage, data_dir: Path, **extra: str) -> dict[str, str]:
 def test_container_command_starts_the_server(runtime: Stage, tmp_path: Path) -> None:
     require_stack()
     port = free_port()
-    argv = exec_form(last(runtime, "ENTRYPOINT")) + exec_form(last(runtime, "CMD"))
-    cmd = _localize(argv, port, tmp_path)
+    cmd = _localize(container_argv(runtime), port, tmp_path)
     # compose passes MESHWAVE_API_KEYS; with it the bind is allowed
-    env = _env(runtime, tmp_path, MESHWAVE_API_KEYS="docker-test-key-123")
+    env = _env(runtime, tmp_path, MESHWAVE_API_KEYS="docker-test-key-123", MESHWAVE_PORT=str(port))
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT)  # fmt: skip
     try:
@@ -169,10 +185,10 @@ def test_container_command_starts_the_server(runtime: Stage, tmp_path: Path) -> 
         check = exec_form(hc[hc.index("CMD") + 3 :].strip())
         assert check[0] == "python"
         check = [sys.executable, *check[1:]]
-        here = [a.replace("127.0.0.1:8000", f"127.0.0.1:{port}") for a in check]
-        assert subprocess.run(here, env=env, timeout=20).returncode == 0
-        dead = [a.replace("127.0.0.1:8000", f"127.0.0.1:{free_port()}") for a in check]
-        assert subprocess.run(dead, env=env, timeout=20, capture_output=True).returncode != 0
+        # the HEALTHCHECK probes the configured port (MESHWAVE_PORT), not a fixed one
+        assert subprocess.run(check, env=env, timeout=20).returncode == 0
+        dead = {**env, "MESHWAVE_PORT": str(free_port())}
+        assert subprocess.run(check, env=dead, timeout=20, capture_output=True).returncode != 0
     finally:
         out = stop(proc)
     assert "Traceback" not in out, out
@@ -181,11 +197,11 @@ def test_container_command_starts_the_server(runtime: Stage, tmp_path: Path) -> 
 def test_container_command_refuses_to_start_without_keys(runtime: Stage, tmp_path: Path) -> None:
     """The image binds 0.0.0.0: without MESHWAVE_API_KEYS the server must refuse to start."""
     require_stack()
-    argv = exec_form(last(runtime, "ENTRYPOINT")) + exec_form(last(runtime, "CMD"))
+    argv = container_argv(runtime)
     cmd = [sys.executable, "-m", "service.cli", *argv[1:]]
     cmd[cmd.index("--data-dir") + 1] = str(tmp_path)
-    cmd[cmd.index("--port") + 1] = str(free_port())
-    res = subprocess.run(cmd, cwd=tmp_path, env=_env(runtime, tmp_path), capture_output=True,
+    env = _env(runtime, tmp_path, MESHWAVE_PORT=str(free_port()))
+    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True,
                          text=True, timeout=30)  # fmt: skip
     assert res.returncode != 0
     assert "MESHWAVE_API_KEYS" in res.stderr + res.stdout
