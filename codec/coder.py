@@ -239,8 +239,8 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
     """The kg mode's stream for the KG target whose stream has the size `bpvf` asks for:
     a search on ln(kg target) against ln(size) (secant, then regula falsi once the target is
     bracketed), keeping the least-error stream within BPVF_TOLERANCE above the size (so at
-    any size the bpvf mode reaches what the kg mode reaches). Raises ValueError when even
-    the coarsest stream is larger than asked."""
+    any size the bpvf mode reaches what the kg mode reaches). Raises RateUnreachable when
+    even the coarsest stream is larger than asked."""
     prep = search.prep
     t, v = prep.header.frames, prep.header.vertices
     target = bpvf * t * v / 8.0
@@ -277,6 +277,7 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
     y0 = at(x0)
     x1 = float(np.clip(x0 + y0 / 0.7, x_lo, x_hi))
     y1 = at(x1)
+    bracketed = 0
     while not done() and len(tried) < BPVF_SEARCH_ENCODES:
         pts = sorted((x, at(x)) for x in tried)
         big = [(x, y) for x, y in pts if y > 0]  # x -> finer targets are bigger streams
@@ -284,20 +285,24 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
         if big and small:
             xb, yb = max(big)  # coarsest target still too big
             xs, ys = min((p for p in small if p[0] > xb), default=min(small))
-            if not np.isfinite(yb) or not np.isfinite(ys) or xs <= xb:
+            bracketed += 1
+            if not np.isfinite(yb) or not np.isfinite(ys) or xs <= xb or bracketed % 2 == 0:
+                # bisection every other step: regula falsi alone crawls across a jump
                 x_new = 0.5 * (xb + xs)
             else:
                 x_new = xb + (xs - xb) * yb / (yb - ys)  # regula falsi on ln size
                 width = xs - xb
                 # keep away from the ends (a jumpy size curve stalls regula falsi)
                 x_new = float(np.clip(x_new, xb + 0.1 * width, xs - 0.1 * width))
-            # next to a target too fine to code, 30 % in kg is close enough: past the finest
-            # stream (float32 precision) more bits buy nothing
-            if xs - xb < (1e-4 if np.isfinite(yb) else 0.3):
+            # bracketed within 0.5 % in kg (the KG errors then differ by about as much), the
+            # size jumps past the band (e.g. from the basis to the plain stream): keep the
+            # best below; next to a target too fine to code, 30 % in kg is close enough (past
+            # the finest stream, float32 precision, more bits buy nothing)
+            if xs - xb < (0.005 if np.isfinite(yb) else 0.3):
                 break
         else:
-            if not big and x1 >= x_hi - 1e-9 or not small and x1 <= x_lo + 1e-9:
-                break  # the size cannot be reached from this side
+            if not small and x1 >= x_hi - 1e-9 or not big and x1 <= x_lo + 1e-9:
+                break  # too big at the coarsest target, or too small at the finest
             slope = (y1 - y0) / (x1 - x0) if x1 != x0 and np.isfinite(y1 - y0) else -0.7
             if not slope < -0.05:
                 slope = -0.7
@@ -309,7 +314,8 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
         x1, y1 = x_new, at(x_new)
     fits = fitting()
     if not fits:
-        data = search.stream(COARSEST_KG)
+        at(x_hi)
+        data = tried[x_hi][0]
         if len(data) > limit:
             raise RateUnreachable(bpvf, len(data), t * v, len(prep.connectivity))
         return data
