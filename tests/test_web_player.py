@@ -186,12 +186,24 @@ def test_player_link_and_pages(server: Server) -> None:
         assert page.status_code == 200 and "<canvas" in page.text
 
 
-def _python_positions(server: Server, anim_id: str) -> np.ndarray:
-    from codec.coder import decode
+def _python_positions(server: Server, anim_id: str, levels: int | None) -> np.ndarray:
+    """The Python decode, all levels, or `levels` of them at the full frame rate."""
+    from codec.decoder import decode
 
     with server.client() as c:
         data = c.get(f"/v1/animations/{anim_id}/bitstream").content
-    return np.asarray(decode(data).positions, dtype=np.float64)
+    anim = decode(data) if levels is None else decode(data, levels=levels, full_rate=True)
+    return np.asarray(anim.positions, dtype=np.float64)
+
+
+def _assert_close(got: np.ndarray, expected: np.ndarray) -> None:
+    """Within 1e-6 of the bounding-box diagonal."""
+    assert got.shape == expected.shape
+    diag = float(np.linalg.norm(expected.max(axis=(0, 1)) - expected.min(axis=(0, 1))))
+    err = float(np.abs(got - expected).max())
+    assert err <= 1e-6 * diag, (
+        f"page positions differ from the Python decode by {err / diag:.2e} diag"
+    )
 
 
 def _page_positions(page: Any, frames: int, vertices: int) -> np.ndarray:
@@ -207,7 +219,7 @@ def _canvas_variance(page: Any, path: Path) -> float:
     return float(img.var(axis=(0, 1)).sum())
 
 
-def _wait_full(page: Any, timeout_ms: int = 60_000) -> dict[str, Any]:
+def _wait_full(page: Any, timeout_ms: int = 60_000, top: bool = True) -> dict[str, Any]:
     page.wait_for_function(
         "window.meshwave && (window.meshwave.error || (window.meshwave.stats &&"
         " window.meshwave.stats().completeMs !== null))",
@@ -215,6 +227,8 @@ def _wait_full(page: Any, timeout_ms: int = 60_000) -> dict[str, Any]:
     )
     err = page.evaluate("window.meshwave.error")
     assert not err, err
+    if not top:
+        return dict(page.evaluate("window.meshwave.stats()"))
     page.wait_for_function(
         "document.getElementById('level').dataset.level === "
         "document.getElementById('level').dataset.total",
@@ -256,17 +270,14 @@ def test_upload_through_the_index_and_play(
     assert stats["level"] == stats["totalLevels"] and stats["totalLevels"] >= 1
     assert stats["bytesLoaded"] == stats["bytesTotal"] > 0
     assert stats["decodeMs"] > 0
+    seen = stats["levelsSeen"]  # progressive: coarse first, each finer level swapped in
+    assert seen == sorted(seen) and seen[0] < seen[-1] == stats["totalLevels"], seen
     viewer.wait_for_function("window.meshwave.player.frames > 10")
     var = _canvas_variance(viewer, tmp_path / f"player-{SEQUENCE}.png")
     assert var > 50.0, f"canvas looks blank (pixel variance {var:.1f})"
 
-    expected = _python_positions(server, anim_id)
-    got = _page_positions(viewer, *expected.shape[:2])
-    diag = float(np.linalg.norm(expected.max(axis=(0, 1)) - expected.min(axis=(0, 1))))
-    err = float(np.abs(got - expected).max())
-    assert err <= 1e-6 * diag, (
-        f"page positions differ from the Python decode by {err / diag:.2e} diag"
-    )
+    expected = _python_positions(server, anim_id, None)
+    _assert_close(_page_positions(viewer, *expected.shape[:2]), expected)
     assert not errors, errors
 
 
@@ -298,3 +309,18 @@ def test_player_synthesis_paths_draw(
     var = _canvas_variance(page, tmp_path / f"player-{synthesis}.png")
     assert var > 50.0, f"canvas looks blank with {synthesis} synthesis (variance {var:.1f})"
     assert not errors, errors
+
+
+@pytest.mark.parametrize("levels", [0, 1])
+def test_player_partial_levels_are_the_full_rate_decode(
+    server: Server, browser: Any, sequence_link: str, levels: int
+) -> None:
+    """With `levels` detail levels, the page plays every frame, synthesized as the Python
+    decoder's `full_rate=True` does."""
+    page = browser.new_context(viewport={"width": 480, "height": 360}).new_page()
+    page.goto(server.url + sequence_link + f"&levels={levels}")
+    stats = _wait_full(page, top=False)
+    assert stats["level"] == levels and stats["available"] == stats["frames"]
+    anim_id = sequence_link.split("/v1/animations/")[1].split("/")[0]
+    expected = _python_positions(server, anim_id, levels)
+    _assert_close(_page_positions(page, *expected.shape[:2]), expected)

@@ -1,4 +1,5 @@
-// The player page: /v1/animations/{id}/player[?token=...&synthesis=auto|cpu|gpu&fetch=stream|levels]
+// The player page: /v1/animations/{id}/player[?token=...&synthesis=auto|cpu|gpu&fetch=stream|levels
+// &levels=k (use at most k detail levels)&material=lambert&aa=0|1]
 // Exposes `window.meshwave` for scripts and tests: {player, animation, stats(), positions(),
 // positionsBase64(), ready}.
 
@@ -85,6 +86,7 @@ async function main() {
     },
   });
   anim.ready.catch(fail);
+
   const c = anim.controller;
   $('play').onclick = () => (c.playing ? c.pause() : c.play());
   $('seek').oninput = (e) => { state.seeking = true; c.seek(Number(e.target.value)); };

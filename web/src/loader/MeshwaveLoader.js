@@ -136,6 +136,8 @@ export class MeshwaveAnimation extends EventDispatcher {
     const lv = this.levelShown();
     const N = this.stats.totalLevels;
     this.stats.level = lv;
+    const seen = this.stats.levelsSeen || (this.stats.levelsSeen = []);
+    if (seen[seen.length - 1] !== lv) seen.push(lv); // the levels shown, in order
     this.stats.levelFps = this.stats.fps / 2 ** Math.max(0, N - lv);
     this.stats.path = this.path;
     if (firstTime) {

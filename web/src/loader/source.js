@@ -63,6 +63,7 @@ export class DecoderClient {
  * @property {boolean} [withCredentials]
  * @property {'stream'|'levels'} [fetchMode] one streamed request, or one per level
  * @property {string} [workerUrl]
+ * @property {number} [levels] use at most this many detail levels (default: all that arrive)
  */
 
 export class StreamSource {
@@ -207,11 +208,14 @@ export class StreamSource {
     const prevData = prev ? prev.data : null;
     let data = null;
     let levels = info ? info.levelsAvailable : 0;
+    const cap = this.opts.levels;
+    const want = cap !== undefined && cap !== null && levels > cap ? { levels: cap } : {};
+    if (want.levels !== undefined && prev && prev.levels === cap) return; // capped: nothing new
     if (!info || info.basis) {
       // a basis segment: only its coefficients are synthesized here; the frames are summed
       // from the fields per drawn frame (vertex shader, or the CPU)
       const known = prevData && prevData.kind === 'basis' ? prevData : null;
-      const b = await this.client.request({ type: 'basis', segment: index, coefficientsOnly: !!known });
+      const b = await this.client.request({ type: 'basis', segment: index, coefficientsOnly: !!known, ...want });
       this.stats.decodeMs += b.ms;
       if (b.basis) {
         data = { kind: 'basis', mean: known ? known.mean : b.basis.mean,
@@ -221,7 +225,7 @@ export class StreamSource {
       }
     }
     if (!data) {
-      const p = await this.client.request({ type: 'positions', segment: index });
+      const p = await this.client.request({ type: 'positions', segment: index, ...want });
       this.stats.decodeMs += p.ms;
       data = { kind: 'frames', positions: p.positions, frames: p.frames };
       if (p.levels !== undefined) levels = p.levels;

@@ -44,14 +44,16 @@ self.onmessage = (e) => {
       const info = segmentInfo(m.segment);
       self.postMessage({ type: 'positions', id: m.id, segment: m.segment, frames: r.frames,
         fps: r.fps, firstFrame: r.firstFrame, positions: r.positions,
-        levels: info ? info.levelsAvailable : undefined, ms: performance.now() - t0 },
-      [r.positions.buffer]);
+        levels: m.levels !== undefined ? m.levels : info ? info.levelsAvailable : undefined,
+        ms: performance.now() - t0 }, [r.positions.buffer]);
     } else if (m.type === 'basis') {
       const b = decoder.basis(m.segment);
       let basis = null;
       const transfer = [];
       if (b) {
-        const coefficients = b.coefficients({ fullRate: true }).slice(); // ours to transfer
+        const copts = { fullRate: true };
+        if (m.levels !== undefined) copts.levels = m.levels;
+        const coefficients = b.coefficients(copts).slice(); // ours to transfer
         const k1 = b.components + 1;
         basis = { components: b.components, coefficients, frames: coefficients.length / (3 * k1) };
         transfer.push(coefficients.buffer);
@@ -62,8 +64,9 @@ self.onmessage = (e) => {
         }
       }
       const info = segmentInfo(m.segment);
-      self.postMessage({ type: 'basis', id: m.id, segment: m.segment, basis,
-        levels: info ? info.levelsAvailable : undefined, ms: performance.now() - t0 }, transfer);
+      const levels = m.levels !== undefined ? m.levels : info ? info.levelsAvailable : undefined;
+      self.postMessage({ type: 'basis', id: m.id, segment: m.segment, basis, levels,
+        ms: performance.now() - t0 }, transfer);
     } else {
       throw new Error(`unknown request type ${JSON.stringify(m.type)}`);
     }
