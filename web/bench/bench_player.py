@@ -118,7 +118,8 @@ def main() -> None:
                 }
                 print(f"{name} {mode}: first frame {statistics.median(first):.0f} ms, "
                       f"full quality {statistics.median(full):.0f} ms (median of {args.runs}; "
-                      f"{[round(x) for x in first]} / {[round(x) for x in full]})", flush=True)  # fmt: skip
+                      f"{[round(x) for x in first]} / {[round(x) for x in full]})",
+                      flush=True)  # fmt: skip
             for synthesis in ("cpu", "gpu"):
                 ctx = browser.new_context(viewport={"width": 960, "height": 640})
                 page = ctx.new_page()
