@@ -64,16 +64,22 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
       }
     }
     const row = i * C;
+    const dPar = 2 * nPar;
+    const iPar = 1 / dPar;
+    const dMean = 2 * nMean;
+    const iMean = 1 / dMean;
+    const ab = nPar * nMean;
+    const dBlend = 4 * ab;
+    const iBlend = 1 / dBlend;
     for (let j = 0; j < C; j++) {
       const p = predictors[j];
       let pred;
       if (p === PARALLELOGRAM || (p === BLEND && nMean === 0)) {
-        pred = nPar > 0 ? fdiv(2 * sPar[j] + nPar, 2 * nPar) : 0;
+        pred = nPar > 0 ? fdivr(2 * sPar[j] + nPar, dPar, iPar) : 0;
       } else if (p === MEAN || nPar === 0) {
-        pred = nMean > 0 ? fdiv(2 * sMean[j] + nMean, 2 * nMean) : 0;
+        pred = nMean > 0 ? fdivr(2 * sMean[j] + nMean, dMean, iMean) : 0;
       } else {
-        const ab = nPar * nMean;
-        pred = fdiv(2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab, 4 * ab);
+        pred = fdivr(2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab, dBlend, iBlend);
       }
       const v = rows[row + j] + pred;
       if (!(Math.abs(v) <= MAX_Q)) throw outOfRange(chunk, offset);
@@ -89,6 +95,22 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
  */
 function outOfRange(chunk, offset) {
   return new FormatError('coefficient out of range', chunk, offset);
+}
+
+/**
+ * Exact floor(a / b) for integers |a| < 2^53, 0 < b, given inv ~ 1 / b (the float estimate is
+ * corrected by one step either way).
+ * @param {number} a
+ * @param {number} b
+ * @param {number} inv
+ * @returns {number}
+ */
+function fdivr(a, b, inv) {
+  let q = Math.floor(a * inv);
+  const r = a - q * b;
+  if (r < 0) q -= 1;
+  else if (r >= b) q += 1;
+  return q;
 }
 
 /**

@@ -20,6 +20,7 @@ const PRIOR_DECAY = [128, 23, 40, 78, 104, 132, 161, 184, 203, 217, 229, 238, 24
 const PRIOR_WEIGHT = 8 * COUNT_STEP;
 const MAX_ESCAPE_Z = 2 ** 47; // zig-zag of 2^46
 const ONE24 = 16777216;
+const INV24 = 1 / 16777216; // exact: multiplying by it is dividing by 2^24
 const LUT_MAX = CONTEXT_THRESHOLDS[CONTEXT_THRESHOLDS.length - 1]; // 481
 
 /** Prior counts `(CONTEXTS, ALPHABET)`, integers only. */
@@ -191,14 +192,14 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
           const lo = cdf[base + sym];
           const q = cdf[base + sym + 1] - lo;
           const tq = quantile - lo;
-          const sh = Math.floor(scale / ONE24);
+          const sh = Math.floor(scale * INV24);
           const sl = scale - sh * ONE24;
           const x = q * sl;
-          const xh = Math.floor(x / ONE24);
+          const xh = Math.floor(x * INV24);
           rH = q * sh + xh;
           rL = x - xh * ONE24;
           const y = tq * sl + rem;
-          const yh = Math.floor(y / ONE24);
+          const yh = Math.floor(y * INV24);
           dH = tq * sh + yh;
           dL = y - yh * ONE24;
           if (rH < 256) {

@@ -102,6 +102,43 @@ export function triangulate(sizes, indices) {
   return out;
 }
 
+/**
+ * @typedef {{key: string, payload: Uint8Array, sizes: Uint32Array, indices: Uint32Array,
+ *   triangles: Uint32Array, stencils: import('./stencils.js').Stencils}} Mesh
+ */
+
+/** @type {Mesh[]} the last few meshes decoded (a client decodes prefix after prefix) */
+const MESH_CACHE = [];
+const MESH_CACHE_SIZE = 4;
+
+/**
+ * Faces and stencils of a CONNECTIVITY payload, cached by its bytes and the header's counts.
+ * @param {Uint8Array} payload
+ * @param {StreamHeader} h
+ * @returns {Mesh}
+ */
+function meshOf(payload, h) {
+  const key = `${h.vertices}:${h.faces}:${h.corners}:${h.spatial}:${payload.length}`;
+  for (let i = 0; i < MESH_CACHE.length; i++) {
+    const m = MESH_CACHE[i];
+    if (m.key !== key) continue;
+    let same = true;
+    for (let j = 0; j < payload.length && same; j++) same = m.payload[j] === payload[j];
+    if (same) {
+      MESH_CACHE.splice(i, 1);
+      MESH_CACHE.unshift(m);
+      return m;
+    }
+  }
+  const f = decodeConnectivity(payload, h.vertices, h.faces, h.corners);
+  const stencils = h.spatial === 'parallelogram' ? buildStencils(f.sizes, f.indices, h.vertices) : noPrediction(h.vertices);
+  /** @type {Mesh} */
+  const m = { key, payload: payload.slice(), sizes: f.sizes, indices: f.indices, triangles: triangulate(f.sizes, f.indices), stencils };
+  MESH_CACHE.unshift(m);
+  if (MESH_CACHE.length > MESH_CACHE_SIZE) MESH_CACHE.pop();
+  return m;
+}
+
 /** Incremental decoder: push the stream's bytes in file order, in pieces of any size. */
 export class StreamDecoder {
   constructor() {
@@ -372,12 +409,12 @@ export class StreamDecoder {
         events.push({ type: 'header', header: h });
       } else if (c.type === CONNECTIVITY) {
         if (h.vertices > 64 * this.len + 4096) return; // not decodable yet (§3 bound): wait for bytes
-        const f = decodeConnectivity(c.payload, h.vertices, h.faces, h.corners);
-        const triangles = triangulate(f.sizes, f.indices);
-        this.faces = { sizes: f.sizes, indices: f.indices, triangles };
+        const mesh = meshOf(c.payload, h);
+        // the cache's arrays stay private: callers get their own copies
+        this.faces = { sizes: mesh.sizes.slice(), indices: mesh.indices.slice(), triangles: mesh.triangles.slice() };
         this.connBytes = c.payload.length + 12;
-        this.stencils = h.spatial === 'parallelogram' ? buildStencils(f.sizes, f.indices, h.vertices) : noPrediction(h.vertices);
-        events.push({ type: 'connectivity', indices: triangles, faceSizes: f.sizes, faceIndices: f.indices });
+        this.stencils = mesh.stencils;
+        events.push({ type: 'connectivity', indices: this.faces.triangles, faceSizes: this.faces.sizes, faceIndices: this.faces.indices });
       } else if (c.type === LF || c.type === DETAIL) {
         this._unit(c.segment, c.level, c.payload, c.offset, c.name);
         events.push({ type: 'unit', segment: c.segment, level: c.level });
@@ -549,7 +586,7 @@ export class StreamDecoder {
  * @param {Float64Array} acc
  */
 function project(cf, frames, K, ft, mean, V, acc) {
-  const B = Math.max(8, Math.floor(4096 / Math.max(K, 1)));
+  const B = Math.max(8, Math.floor(8192 / Math.max(K, 1)));
   for (let v0 = 0; v0 < V; v0 += B) {
     const v1 = Math.min(V, v0 + B);
     for (let t = 0; t < frames; t++) projectBlock(cf, t, K, ft, mean, V, v0, v1, acc);
@@ -577,7 +614,39 @@ function projectBlock(cf, t, K, ft, mean, V, v0, v1, acc) {
   const ty = cf[cy + K];
   const tz = cf[cz + K];
   const o = t * 3 * V;
-  for (let v = v0; v < v1; v++) {
+  let v = v0;
+  for (; v + 1 < v1; v += 2) {
+    // two vertices at once: 5 loads for 6 multiply-adds
+    let ax = 0;
+    let ay = 0;
+    let az = 0;
+    let bx = 0;
+    let by = 0;
+    let bz = 0;
+    const fa = v * K;
+    const fb = fa + K;
+    for (let k = 0; k < K; k++) {
+      const x = cf[cx + k];
+      const y = cf[cy + k];
+      const z = cf[cz + k];
+      const f = ft[fa + k];
+      const g = ft[fb + k];
+      ax += x * f;
+      ay += y * f;
+      az += z * f;
+      bx += x * g;
+      by += y * g;
+      bz += z * g;
+    }
+    const p = o + 3 * v;
+    acc[p] += ax + (mean[3 * v] + tx);
+    acc[p + 1] += ay + (mean[3 * v + 1] + ty);
+    acc[p + 2] += az + (mean[3 * v + 2] + tz);
+    acc[p + 3] += bx + (mean[3 * v + 3] + tx);
+    acc[p + 4] += by + (mean[3 * v + 4] + ty);
+    acc[p + 5] += bz + (mean[3 * v + 5] + tz);
+  }
+  for (; v < v1; v++) {
     let sx = 0;
     let sy = 0;
     let sz = 0;
@@ -588,10 +657,10 @@ function projectBlock(cf, t, K, ft, mean, V, v0, v1, acc) {
       sy += cf[cy + k] * f;
       sz += cf[cz + k] * f;
     }
-    const a = o + 3 * v;
-    acc[a] += sx + (mean[3 * v] + tx);
-    acc[a + 1] += sy + (mean[3 * v + 1] + ty);
-    acc[a + 2] += sz + (mean[3 * v + 2] + tz);
+    const p = o + 3 * v;
+    acc[p] += sx + (mean[3 * v] + tx);
+    acc[p + 1] += sy + (mean[3 * v + 1] + ty);
+    acc[p + 2] += sz + (mean[3 * v + 2] + tz);
   }
 }
 
