@@ -135,6 +135,7 @@ class _Job:
     faces: Faces
     fps: float
     options: dict[str, Any]
+    target: str = ""  # the stream's rate target, for error messages
 
 
 def _encode_segment(job: _Job) -> tuple[int, bool, bytes]:
@@ -142,7 +143,13 @@ def _encode_segment(job: _Job) -> tuple[int, bool, bytes]:
     from codec.coder import encode
 
     anim = Animation(positions=job.positions, faces=job.faces, fps=job.fps)
-    data = encode(anim, **job.options)
+    stop = job.first + job.positions.shape[0]
+    try:
+        data = encode(anim, **job.options)
+    except ValueError as exc:  # e.g. an unreachable rate: say which segment
+        raise ValueError(
+            f"segment {job.index} (frames {job.first}:{stop}){job.target}: {exc}"
+        ) from None
     info = read_stream_info(data)
     h = info.header
     if h.levels != job.options["levels"]:
@@ -248,7 +255,12 @@ def encode_to(
                 f"frame source gave {pos.shape} for frames [{first}, {first + count}), "
                 f"expected {(count, v, 3)}"
             )
-        return _Job(index, first, pos, faces, float(src.fps), seg_options(count))
+        opts = seg_options(count)
+        target = "" if bpvf is None else (
+            f" of the --bpvf {bpvf:g} stream (its share, head counted, is "
+            f"{opts['bpvf']:.4g} bpvf of the segment's own v1.0 stream)"
+        )
+        return _Job(index, first, pos, faces, float(src.fps), opts, target)
 
     if jobs == 1 or len(plan) == 1:
         for s in range(len(plan)):

@@ -205,6 +205,8 @@ def test_max_error_and_bpvf_targets(long_anim):
     assert len(read_stream_info(data).segments) == 2
     rate = 8.0 * len(data) / (45 * 26)
     assert rate == pytest.approx(8.0, rel=0.05)
+    with pytest.raises(ValueError, match="segment 0 .frames 0:16. of the --bpvf 0.1 stream"):
+        segments.encode(long_anim, bpvf=0.1, levels=3, segment_frames=16)
 
 
 def test_basis_segments(long_anim):
