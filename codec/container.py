@@ -363,6 +363,16 @@ def plan_segments(frames: int, segment_frames: int) -> list[tuple[int, int]]:
     return out
 
 
+def segment_range(frames: int, segment_frames: int, index: int) -> tuple[int, int] | None:
+    """(first frame, frame count) of segment `index` (None beyond the last), computed without
+    listing the segments (a header may claim 2^24 of them)."""
+    n = segment_count(frames, segment_frames)
+    if not 0 <= index < n:
+        return None
+    first = index * segment_frames if n > 1 else 0
+    return first, (segment_frames if index < n - 1 else frames - first)
+
+
 def segment_count(frames: int, segment_frames: int) -> int:
     """Number of segments `plan_segments` gives (without building the list)."""
     return 1 if frames <= segment_frames else frames // segment_frames

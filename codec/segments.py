@@ -41,6 +41,8 @@ from codec.container import (
     plan_segments,
     read_chunks,
     read_stream_info,
+    segment_count,
+    segment_range,
     write_chunk,
     write_file_header,
     write_header,
@@ -411,16 +413,19 @@ def decode_units(
             "unit (s, 0) must start with a SEGMENT chunk", chunk="SEGMENT", offset=len(head)
         )
     index = int.from_bytes(first.payload[:4], "little")
-    # re-read as stream: segments 0..s-1 stand in as already checked; patch the index to 0
-    # only for the order check, then restore the real segment
+    # checked as the only segment of a stream of its own frames (index and first frame 0,
+    # CRC redone after the CRC of the real chunk was checked above); its real index, first
+    # frame and count are checked against the header's segmentation below
     h = info.header
     assert h.segment_frames is not None
-    plan = plan_segments(h.frames, h.segment_frames)
-    if index >= len(plan):
+    rng = segment_range(h.frames, h.segment_frames, index)
+    if rng is None:
+        n = segment_count(h.frames, h.segment_frames)
         raise FormatError(
-            f"segment {index} beyond the {len(plan)} segments", chunk="SEGMENT", offset=len(head)
+            f"segment {index} beyond the {n} segments", chunk="SEGMENT", offset=len(head)
         )
-    solo = replace(h, frames=plan[index][1], segment_frames=plan[index][1])
+    want_first, want_count = rng
+    solo = replace(h, frames=want_count, segment_frames=want_count)
     fake_head = _head_bytes(solo, info.chunks[1].payload)
     rebased = bytearray(body)
     rebased[8:20] = (0).to_bytes(4, "little") + (0).to_bytes(4, "little") + body[16:20]
@@ -430,13 +435,11 @@ def decode_units(
     try:
         sub_info = read_stream_info(sub)
         seg0 = sub_info.segments[0]
-        if (int.from_bytes(body[12:16], "little"), int.from_bytes(body[16:20], "little")) != (
-            plan[index][0],
-            plan[index][1],
-        ):
+        got = (int.from_bytes(body[12:16], "little"), int.from_bytes(body[16:20], "little"))
+        if got != rng:
             raise FormatError(
-                f"segment {index} does not cover frames [{plan[index][0]}, "
-                f"{plan[index][0] + plan[index][1]})",
+                f"segment {index} covers frames [{got[0]}, {got[0] + got[1]}), the header's "
+                f"segmentation gives [{want_first}, {want_first + want_count})",
                 chunk=f"SEGMENT {index}",
                 offset=len(fake_head) + 12,
             )

@@ -27,7 +27,7 @@ from codec.container import (
 from codec.errors import FormatError
 from codec.format import ChunkType
 from codec.metrics import kg_error, max_error
-from tests.conftest import lowrank_animation, tube
+from tests.conftest import lowrank_animation, run_isolated, tube
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -332,6 +332,30 @@ def test_decode_units_checks_its_segment(stream):
     wrong[24:28] = struct.pack("<I", zlib.crc32(bytes(wrong[:24])))
     with pytest.raises(FormatError, match="segment 3"):
         segments.decode_units(head, [bytes(wrong), *units[1:]])
+
+
+def test_a_head_claiming_millions_of_segments_fails_fast(stream):
+    """2^24 frames in segments of 1 (0 levels): decode_units must not list the segments."""
+    info = read_stream_info(stream)
+    ch = _chunks(stream)
+    values = list(STREAM_HEADER_V11.unpack(ch[0][2]))
+    values[0], values[6], values[9] = 1 << 24, 0, 1  # frames, levels, S
+    head = _assemble([(1, 0, STREAM_HEADER_V11.pack(*values)), ch[1]], stream[:8])
+    seg = info.segments[3]
+    units = [stream[u.offset : u.offset + u.length] for u in seg.units]
+    res = run_isolated(lambda: _outcome(lambda: segments.decode_units(head, units)), timeout=5)
+    assert res.kind == "returned", res.message
+    assert res.value[0] == "FormatError", res.value
+
+
+def _outcome(fn):
+    try:
+        fn()
+    except FormatError as exc:
+        return "FormatError", str(exc)
+    except Exception as exc:
+        return type(exc).__name__, str(exc)
+    return "ok", ""
 
 
 # ------------------------------------------------------------------------------ command line
