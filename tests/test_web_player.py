@@ -238,11 +238,11 @@ def _wait_full(page: Any, timeout_ms: int = 60_000, top: bool = True) -> dict[st
     return stats
 
 
-def test_upload_through_the_index_and_play(
-    server: Server, browser: Any, frames_dir: Path, tmp_path: Path
-) -> None:
-    ctx = browser.new_context(viewport={"width": 900, "height": 640})
-    page = ctx.new_page()
+@pytest.fixture(scope="module")
+def uploaded(server: Server, browser: Any, frames_dir: Path) -> str:
+    """`frames_dir` uploaded through the index page (key typed in, files chosen, KG 0.1 %):
+    the shareable player link the page shows once the job is done."""
+    page = browser.new_context(viewport={"width": 900, "height": 640}).new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))  # (the list answers 401 before the key)
     page.goto(server.url + "/")
@@ -259,13 +259,22 @@ def test_upload_through_the_index_and_play(
     href = page.get_attribute("#player-link", "href")
     assert href and "token=" in href
     anim_id = href.split("/v1/animations/")[1].split("/")[0]
-    page.wait_for_selector(f"tr[data-id='{anim_id}'] a.play")
+    page.wait_for_selector(f"tr[data-id='{anim_id}'] a.play")  # listed, with its player link
+    page.context.close()
+    assert not errors, errors
+    return href
 
-    # the shared link works in a fresh context without the key
+
+def test_upload_through_the_index_and_play(
+    server: Server, browser: Any, uploaded: str, tmp_path: Path
+) -> None:
+    """The shared link works in a fresh context without the key: every level arrives and is
+    shown, the canvas is drawn, the positions are the Python decoder's."""
+    errors: list[str] = []
     viewer = browser.new_context(viewport={"width": 900, "height": 640}).new_page()
     viewer.on("pageerror", lambda e: errors.append(str(e)))
     viewer.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    viewer.goto(server.url + href)
+    viewer.goto(server.url + uploaded)
     stats = _wait_full(viewer)
     assert stats["level"] == stats["totalLevels"] and stats["totalLevels"] >= 1
     assert stats["bytesLoaded"] == stats["bytesTotal"] > 0
@@ -276,51 +285,69 @@ def test_upload_through_the_index_and_play(
     var = _canvas_variance(viewer, tmp_path / f"player-{SEQUENCE}.png")
     assert var > 50.0, f"canvas looks blank (pixel variance {var:.1f})"
 
+    anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
     expected = _python_positions(server, anim_id, None)
     _assert_close(_page_positions(viewer, *expected.shape[:2]), expected)
+    viewer.context.close()
     assert not errors, errors
 
 
-@pytest.fixture(scope="module")
-def sequence_link(server: Server, frames_dir: Path) -> str:
-    """The player link of `frames_dir` uploaded through the API (private, KG 0.1 %)."""
-    files = [(f.name, f.read_bytes()) for f in sorted(frames_dir.glob("*.obj"))]
-    with server.client() as c:
-        r = upload(c, files, kg=0.1)
-        assert r.status_code == 202, r.text
-        anim_id = r.json()["id"]
-        assert wait_job(c, anim_id, timeout=120)["status"] == "done"
-        url: str = c.get(f"/v1/animations/{anim_id}/player_link").json()["url"]
-    return url
-
-
-@pytest.mark.parametrize("synthesis", ["cpu", "gpu"])
-def test_player_synthesis_paths_draw(
-    server: Server, browser: Any, tmp_path: Path, synthesis: str, sequence_link: str
-) -> None:
-    """Both synthesis paths draw frames (the GPU one only differs on basis-coded streams)."""
-    link = sequence_link
+def _still(browser: Any, url: str, frame: int, path: Path) -> np.ndarray:
+    """The canvas (HUD hidden) showing `frame`, paused, as an RGB array."""
     page = browser.new_context(viewport={"width": 640, "height": 480}).new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(server.url + link + f"&synthesis={synthesis}")
+    page.goto(url)
     _wait_full(page)
-    page.wait_for_function("window.meshwave.player.frames > 10")
-    var = _canvas_variance(page, tmp_path / f"player-{synthesis}.png")
-    assert var > 50.0, f"canvas looks blank with {synthesis} synthesis (variance {var:.1f})"
+    page.evaluate(
+        "(f) => { const c = window.meshwave.animation.controller; c.pause(); c.seek(f);"
+        " document.getElementById('hud').style.display = 'none'; }",
+        frame,
+    )
+    page.wait_for_function(
+        "(f) => window.meshwave.animation._shownFrame === f && (window.meshwave.n0 ??="
+        " window.meshwave.player.frames) + 3 < window.meshwave.player.frames",
+        arg=frame,
+    )
+    page.locator("#canvas").screenshot(path=str(path))
+    keep_screenshot(path)
+    path_used = page.evaluate("window.meshwave.animation.path")
+    page.context.close()
     assert not errors, errors
+    img = decode_png(path.read_bytes())[..., :3].astype(np.float64)
+    assert float(img.var(axis=(0, 1)).sum()) > 50.0, f"{path.name}: the canvas looks blank"
+    if "synthesis=gpu" in url and path_used != "gpu":
+        pytest.skip("this stream has no basis-coded segment: nothing for the GPU path")
+    return img
+
+
+def test_gpu_synthesis_draws_what_the_cpu_computes(
+    server: Server, browser: Any, tmp_path: Path, uploaded: str
+) -> None:
+    """The vertex-shader synthesis of a basis stream draws the frame the CPU computes (both
+    shaded flat, same camera): the two pictures differ far less than two frames apart."""
+    base = server.url + uploaded
+    gpu = _still(browser, base + "&synthesis=gpu", 10, tmp_path / "frame10-gpu.png")
+    cpu = _still(browser, base + "&synthesis=cpu&flat=1", 10, tmp_path / "frame10-cpu.png")
+    other = _still(browser, base + "&synthesis=cpu&flat=1", 20, tmp_path / "frame20-cpu.png")
+    same = float(np.abs(gpu - cpu).mean())
+    apart = float(np.abs(other - cpu).mean())
+    assert apart > 0.5, f"frames 10 and 20 look alike ({apart:.2f}): the test would prove nothing"
+    assert same < 0.1 * apart, (
+        f"GPU and CPU frame 10 differ by {same:.3f} (frames apart: {apart:.3f})"
+    )
 
 
 @pytest.mark.parametrize("levels", [0, 1])
 def test_player_partial_levels_are_the_full_rate_decode(
-    server: Server, browser: Any, sequence_link: str, levels: int
+    server: Server, browser: Any, uploaded: str, levels: int
 ) -> None:
     """With `levels` detail levels, the page plays every frame, synthesized as the Python
     decoder's `full_rate=True` does."""
     page = browser.new_context(viewport={"width": 480, "height": 360}).new_page()
-    page.goto(server.url + sequence_link + f"&levels={levels}")
+    page.goto(server.url + uploaded + f"&levels={levels}")
     stats = _wait_full(page, top=False)
     assert stats["level"] == levels and stats["available"] == stats["frames"]
-    anim_id = sequence_link.split("/v1/animations/")[1].split("/")[0]
+    anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
     expected = _python_positions(server, anim_id, levels)
     _assert_close(_page_positions(page, *expected.shape[:2]), expected)

@@ -1,5 +1,5 @@
 // The player page: /v1/animations/{id}/player[?token=...&synthesis=auto|cpu|gpu&fetch=stream|levels
-// &levels=k (use at most k detail levels)&material=lambert&aa=0|1]
+// &levels=k (use at most k detail levels)&material=lambert&aa=0|1&flat=1]
 // Exposes `window.meshwave` for scripts and tests: {player, animation, stats(), positions(),
 // positionsBase64(), ready}.
 
@@ -63,6 +63,7 @@ async function main() {
     synthesis: params.get('synthesis') || 'auto',
     fetchMode: params.get('fetch') || 'stream',
     material: params.get('material') || undefined,
+    flat: params.get('flat') === '1',
     antialias: params.has('aa') ? params.get('aa') === '1' : undefined,
     onUpdate: hud,
   });

@@ -54,9 +54,23 @@ export function fillCdf(c, at, n, cdf, out) {
   }
   let acc = 0;
   cdf[out] = 0;
-  for (let j = 0; j < n; j++) {
-    acc += 1 + scaledCount(c[at + j], free, total);
-    cdf[out + j + 1] = acc;
+  if (total * free < 4503599627370496) {
+    // every product c * free and k * total below 2^52: float estimate, exact correction
+    const inv = 1 / total;
+    for (let j = 0; j < n; j++) {
+      const num = c[at + j] * free;
+      let k = Math.floor(num * inv);
+      const r = num - k * total;
+      if (r < 0) k -= 1;
+      else if (r >= total) k += 1;
+      acc += 1 + k;
+      cdf[out + j + 1] = acc;
+    }
+  } else {
+    for (let j = 0; j < n; j++) {
+      acc += 1 + scaledCount(c[at + j], free, total);
+      cdf[out + j + 1] = acc;
+    }
   }
   const extra = ONE24 - acc;
   for (let j = top + 1; j <= n; j++) cdf[out + j] += extra;

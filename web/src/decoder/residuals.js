@@ -141,9 +141,17 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
             for (let j = 0; j < C; j++) acc[j] += Math.abs(out[r + j]);
           }
           const cap = LUT_MAX * cnt;
+          const inv = 1 / cnt;
           for (let j = 0; j < C; j++) {
             const lev = 16 * acc[j];
-            const ctx = lev >= cap ? CTX_LUT[LUT_MAX] : CTX_LUT[Math.floor(lev / cnt)];
+            let ctx;
+            if (lev >= cap) ctx = CTX_LUT[LUT_MAX];
+            else {
+              let l = Math.floor(lev * inv); // exact floor(lev / cnt) after one correction
+              if (l * cnt > lev) l--;
+              else if ((l + 1) * cnt <= lev) l++;
+              ctx = CTX_LUT[l];
+            }
             const c3 = j % 3;
             mrow[j] = (c3 === 0 ? a0 : c3 === 1 ? a1 : a2) + ctx;
           }

@@ -224,7 +224,7 @@ export class MeshwaveAnimation extends EventDispatcher {
     this.path = gpu ? 'gpu' : 'cpu';
     this.stats.path = this.path;
     if (this.mesh && this._uniforms) {
-      this.mesh.material.flatShading = gpu;
+      this.mesh.material.flatShading = gpu || this.loader.flatShading;
       this.mesh.material.needsUpdate = true;
       if (!gpu) this._uniforms.uBasis.value = 0;
     }
@@ -353,6 +353,7 @@ export class MeshwaveLoader extends Loader {
     this.synthesis = 'auto';
     this.fetchMode = 'stream';
     this.material = null;
+    this.flatShading = false;
     this.maxCoefficients = 200; // K+1 the vertex shader's uniform array holds (vec3 each)
   }
 
@@ -370,6 +371,8 @@ export class MeshwaveLoader extends Loader {
   setSynthesis(mode) { this.synthesis = mode; return this; }
   /** 'stream' (one request, parsed as bytes arrive) or 'levels' (one request per level). */
   setFetchMode(mode) { this.fetchMode = mode; return this; }
+  /** Flat shading on the CPU path too (the GPU path always shades flat). */
+  setFlatShading(flat) { this.flatShading = !!flat; return this; }
   /** The material of the mesh (default a MeshStandardMaterial). */
   setMaterial(material) { this.material = material; return this; }
 

@@ -65,7 +65,8 @@ export class MeshwavePlayer {
     if (opts.headers) this.loader.setRequestHeader(opts.headers);
     const material = opts.material === 'lambert' ? new MeshLambertMaterial({ color: 0xb8c4d6 })
       : new MeshStandardMaterial({ color: 0xb8c4d6, roughness: 0.6, metalness: 0.05 });
-    this.loader.setMaterial(material);
+    this.loader.setMaterial(material).setFlatShading(!!opts.flat);
+    material.flatShading = !!opts.flat;
     if (this.loader.synthesis !== 'cpu') {
       // compile the basis shader now, while the worker decodes the first level
       patchMaterial(material, this.loader.maxCoefficients);
@@ -126,7 +127,7 @@ export class MeshwavePlayer {
     const sphere = anim.geometry.boundingSphere;
     const r = sphere.radius || 1;
     this.controls.target.copy(sphere.center);
-    const d = r / Math.sin((this.camera.fov * Math.PI) / 360);
+    const d = (0.85 * r) / Math.sin((this.camera.fov * Math.PI) / 360); // (the box sphere is loose)
     this.camera.position.set(sphere.center.x + 0.35 * d, sphere.center.y + 0.25 * d, sphere.center.z + 0.9 * d);
     this.camera.near = d / 100; this.camera.far = d * 100;
     this.camera.updateProjectionMatrix();
