@@ -200,7 +200,10 @@ class _KgSearch:
         t, v = prep.header.frames, prep.header.vertices
         target_sse = (kg / 100.0 * prep.extent) ** 2
         factors = BASIS_K_FACTORS if effort == "slow" else BASIS_K_FACTORS[1:2]
-        pure = pure_basis(prep, self.fit(), kg, factors) if self.spatial else None
+        fit = self.fit()
+        if progress is not None:
+            progress(0.3)
+        pure = pure_basis(prep, fit, kg, factors) if self.spatial else None
         if progress is not None:
             progress(0.5)
         if pure is not None and effort == "fast" and t * v > FAST_SMALL_INPUT:
@@ -222,7 +225,7 @@ class _KgSearch:
 
 BPVF_TOLERANCE = 0.004
 """The bpvf mode's streams are at most this fraction above the target size, and it stops
-searching once one is within this fraction below."""
+searching once one is within this fraction below (1 % after 6 encodes, 2 % after 10)."""
 
 BPVF_SEARCH_ENCODES = 14
 """kg-mode encodes a bpvf search runs at most (it stops sooner when it lands in the band)."""
@@ -250,8 +253,14 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
     def at(x: float) -> float:
         """ln(size / target) of the kg-mode stream for kg target e^x."""
         if x not in tried:
+            done_before = len(tried)
+
+            def inner(p: float) -> None:  # the stages of this kg-mode encode
+                assert progress is not None
+                progress(0.1 + 0.85 * (done_before + p) / BPVF_SEARCH_ENCODES)
+
             try:
-                data = search.stream(float(np.exp(x)))
+                data = search.stream(float(np.exp(x)), None if progress is None else inner)
             except ValueError:  # finer than the index range allows
                 data = b""
             kg = stream_kg(prep, data) if data else float("inf")
@@ -269,7 +278,11 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
         if not fits:
             return False
         best_size = len(min(fits, key=lambda dk: dk[1])[0])
-        return best_size >= target * (1.0 - BPVF_TOLERANCE)
+        # a size that jitters with the target (small meshes: component counts, predictor
+        # choices) may never land in the band: accept more below it as the encodes add up
+        n = len(tried)
+        below = BPVF_TOLERANCE if n < 6 else 0.01 if n < 10 else 0.02
+        return best_size >= target * (1.0 - below)
 
     x_lo, x_hi = float(np.log(FINEST_KG)), float(np.log(COARSEST_KG))
     # start at the KG 0.1 % stream, then secant steps (size ~ kg^-0.7 as a first guess)
