@@ -7,7 +7,9 @@ Pipeline: temporal lifting (codec/lifting.py) -> per-subband representation and 
 
 Modules: codec/assembly.py (prepared input, stream assembly), codec/band.py (band payloads),
 codec/rate.py (the plain stream's rate searches), codec/basis_policy.py (the trajectory basis
-stream), codec/decoder.py (decode). This module holds the policy choosing between them.
+stream), codec/decoder.py (decode), codec/blas.py (one BLAS thread while encoding). This
+module holds the policy: the kg mode's search over the basis and plain streams, and the bpvf
+mode's search for the KG target whose stream has the size asked.
 """
 
 from __future__ import annotations
