@@ -615,6 +615,8 @@ def _read_segmented(data: bytes, chunks: list[Chunk], header: StreamHeader) -> S
             )
         seg_chunks.append(c)
     close()
+    present = sum(sg.frames for sg in segments)
+    _check_vertex_frames(present, header.vertices, len(data), "HEADER", chunks[0].offset + 8)
     levels: list[LevelInfo] = []
     if segments and segments[0].units:
         u0 = segments[0].units

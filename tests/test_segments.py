@@ -348,6 +348,31 @@ def test_a_head_claiming_millions_of_segments_fails_fast(stream):
     assert res.value[0] == "FormatError", res.value
 
 
+def test_many_tiny_segments_cannot_claim_a_huge_output():
+    """100 segments of 1024 frames x 4096 vertices, each a zero band (a few dozen bytes): every
+    segment passes its own size bound, the frames present do not (docs/format.md 10.1)."""
+    from codec.animation import Faces
+    from codec.coder import BAND_HEADER
+    from codec.connectivity import encode_connectivity
+    from codec.container import StreamHeader, write_file_header, write_header, write_segment
+    from codec.format import Scheme, SpatialMode
+
+    n, t_s, v = 100, 1024, 4096
+    h = StreamHeader(n * t_s, v, 0, 0, 30.0, Scheme.S42, 0, SpatialMode.NONE, version="1.1",
+                     segment_frames=t_s)
+    lf = BAND_HEADER.pack(1, 0, 0, 0, 1.0, 1.0, 1.0) + struct.pack("<II", 0, 0)  # BASIS, K = 0
+    chunks = [(1, 0, write_header(h)), (2, 0, encode_connectivity(Faces.from_lists([]), 1))]
+    for i in range(n):
+        chunks += [(5, 0, write_segment(i, i * t_s, t_s, False)), (3, 0, lf)]
+    data = _assemble(chunks, write_file_header(1))
+    assert len(data) < 10_000
+    one = _assemble(chunks[:4], write_file_header(1))  # the prefix holding segment 0
+    assert segments.decode(one).frames == t_s  # a single such segment is fine
+    res = run_isolated(lambda: _outcome(lambda: segments.decode(data)), timeout=5)
+    assert res.kind == "returned", res.message
+    assert res.value[0] == "FormatError" and "vertex-frames" in res.value[1], res.value
+
+
 def _outcome(fn):
     try:
         fn()
