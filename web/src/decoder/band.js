@@ -31,19 +31,28 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
   const V = st.vertices;
   const sPar = new Float64Array(C);
   const sMean = new Float64Array(C);
-  let needPar = false;
-  let needMean = false;
+  // columns by predictor, so that the per-row loops do not branch on it
+  const par = [];
+  const mean = [];
+  const blend = [];
   for (let j = 0; j < C; j++) {
-    if (predictors[j] !== MEAN) needPar = true;
-    if (predictors[j] !== PARALLELOGRAM) needMean = true;
+    if (predictors[j] === PARALLELOGRAM) par.push(j);
+    else if (predictors[j] === MEAN) mean.push(j);
+    else blend.push(j);
   }
+  const parCols = Int32Array.from(par);
+  const meanCols = Int32Array.from(mean);
+  const blendCols = Int32Array.from(blend);
+  const needPar = par.length + blend.length > 0;
+  const needMean = mean.length + blend.length > 0;
   for (let i = 0; i < V; i++) {
     const t0 = termPtr[i];
     const t1 = termPtr[i + 1];
     const m0 = meanPtr[i];
     const m1 = meanPtr[i + 1];
+    const row = i * C;
     if (t1 === t0 && m1 === m0) {
-      for (let j = 0; j < C; j++) if (Math.abs(rows[i * C + j]) > MAX_Q) throw outOfRange(chunk, offset);
+      for (let j = 0; j < C; j++) if (!(Math.abs(rows[row + j]) <= MAX_Q)) throw outOfRange(chunk, offset);
       continue;
     }
     const nPar = divisor[i];
@@ -63,28 +72,53 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
         for (let j = 0; j < C; j++) sMean[j] += rows[r + j];
       }
     }
-    const row = i * C;
+    // pred = floor((2 S + n) / (2 n)) (exact: float estimate, one correction step)
     const dPar = 2 * nPar;
     const iPar = 1 / dPar;
     const dMean = 2 * nMean;
     const iMean = 1 / dMean;
-    const ab = nPar * nMean;
-    const dBlend = 4 * ab;
-    const iBlend = 1 / dBlend;
-    for (let j = 0; j < C; j++) {
-      const p = predictors[j];
-      let pred;
-      if (p === PARALLELOGRAM || (p === BLEND && nMean === 0)) {
-        pred = nPar > 0 ? fdivr(2 * sPar[j] + nPar, dPar, iPar) : 0;
-      } else if (p === MEAN || nPar === 0) {
-        pred = nMean > 0 ? fdivr(2 * sMean[j] + nMean, dMean, iMean) : 0;
-      } else {
-        pred = fdivr(2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab, dBlend, iBlend);
-      }
-      const v = rows[row + j] + pred;
-      if (!(Math.abs(v) <= MAX_Q)) throw outOfRange(chunk, offset);
-      rows[row + j] = v;
+    if (nPar > 0) addRounded(rows, row, parCols, sPar, nPar, dPar, iPar);
+    if (nMean > 0) addRounded(rows, row, meanCols, sMean, nMean, dMean, iMean);
+    if (blendCols.length) {
+      if (nPar > 0 && nMean > 0) {
+        const ab = nPar * nMean;
+        const d = 4 * ab;
+        const inv = 1 / d;
+        for (let x = 0; x < blendCols.length; x++) {
+          const j = blendCols[x];
+          const a = 2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab;
+          let q = Math.floor(a * inv);
+          const r = a - q * d;
+          if (r < 0) q--;
+          else if (r >= d) q++;
+          rows[row + j] += q;
+        }
+      } else if (nPar > 0) addRounded(rows, row, blendCols, sPar, nPar, dPar, iPar);
+      else if (nMean > 0) addRounded(rows, row, blendCols, sMean, nMean, dMean, iMean);
     }
+    for (let j = 0; j < C; j++) if (!(Math.abs(rows[row + j]) <= MAX_Q)) throw outOfRange(chunk, offset);
+  }
+}
+
+/**
+ * rows[row + j] += floor((2 s[j] + n) / d) for the columns `cols` (d = 2n, inv = 1 / d).
+ * @param {Float64Array} rows
+ * @param {number} row
+ * @param {Int32Array} cols
+ * @param {Float64Array} s
+ * @param {number} n
+ * @param {number} d
+ * @param {number} inv
+ */
+function addRounded(rows, row, cols, s, n, d, inv) {
+  for (let x = 0; x < cols.length; x++) {
+    const j = cols[x];
+    const a = 2 * s[j] + n;
+    let q = Math.floor(a * inv);
+    const r = a - q * d;
+    if (r < 0) q--;
+    else if (r >= d) q++;
+    rows[row + j] += q;
   }
 }
 

@@ -9,6 +9,7 @@ import { buildStencils, noPrediction } from './stencils.js';
 import { parentActivity } from './residuals.js';
 import { decodeBand, readBasis, readCoefs } from './band.js';
 import { subbandLengths, synthesize } from './lifting.js';
+import { projectSimd } from './simd.js';
 
 const MAGIC = [0x4d, 0x57, 0x56, 0x31];
 const VERSION_MAJOR = 1;
@@ -536,7 +537,9 @@ export class StreamDecoder {
       if (!acc) {
         // pure basis: positions straight into float32, no float64 frame buffer
         const out = new Float32Array(frames * W);
-        project(cf, frames, b.components, b.fieldsT, b.mean, V, null, out);
+        if (!projectSimd(cf, frames, b.components, b.fieldsT, b.mean, V, out)) {
+          project(cf, frames, b.components, b.fieldsT, b.mean, V, null, out);
+        }
         for (let i = 0; i < out.length; i++) {
           if (out[i] - out[i] !== 0) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
         }
