@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ from tests.service_helpers import (
     needs_codec,
     npz_upload,
     obj_frames,
+    obj_text,
     real_sequence,
     running_server,
     upload,
@@ -330,6 +332,10 @@ def _stored(srv: Server) -> dict[str, str]:
 def test_rejected_uploads(
     srv: Server, client: httpx.Client, done_grid: dict[str, Any], tmp_path: Path
 ) -> None:
+    deadline = time.monotonic() + 10  # a finished job's upload goes just after "done"
+    while list((srv.data_dir / "blobs/animations").glob("*/upload")):
+        assert time.monotonic() < deadline, "uploads of finished jobs stay"
+        time.sleep(0.05)
     before_files = _stored(srv)
     before_count = client.get("/v1/animations").json()["count"]
     frame = obj_frames(grid_animation(nx=3, ny=3, frames=1))[0][1]
@@ -495,3 +501,31 @@ def test_open_server_on_loopback(tmp_path: Path) -> None:
         assert r.status_code == 202 and r.json()["read_token"]
         assert wait_job(c, r.json()["id"])["status"] == "done"
         assert c.get("/v1/animations").json()["count"] == 1
+
+
+@needs_codec
+def test_point_cloud_decodes_to_every_format_or_a_clear_4xx(
+    client: httpx.Client, tmp_path: Path
+) -> None:
+    """An animation without faces: pc2 and obj decode; glb is a glTF of POINTS or a 422 that
+    says why, never a 500."""
+    from codec.io import read_animation
+
+    anim = grid_animation(nx=4, ny=5, frames=6, seed=11)
+    frames = [(f"p_{t + 1}.obj", obj_text(anim.positions[t], [])) for t in range(6)]
+    r = upload(client, frames, kg=1.0, levels=1)
+    assert r.status_code == 202, r.text
+    st = wait_job(client, r.json()["id"])
+    assert st["status"] == "done" and st["faces"] == 0, st
+    url = f"/v1/animations/{st['id']}/decoded"
+    pc2 = client.get(url, params={"format": "pc2"})
+    assert pc2.status_code == 200 and pc2.content.startswith(b"POINTCACHE2\0")
+    assert client.get(url, params={"format": "obj"}).status_code == 200
+    glb = client.get(url, params={"format": "glb"})
+    if glb.status_code == 200:
+        (tmp_path / "p.glb").write_bytes(glb.content)
+        back = read_animation(tmp_path / "p.glb")
+        assert back.positions.shape == (6, 20, 3) and back.faces.count == 0
+    else:
+        _problem(glb, 422, "no faces (a point cloud)")
+        assert "format=pc2" in glb.json()["detail"]

@@ -43,8 +43,8 @@ def test_settings_rejected(monkeypatch: pytest.MonkeyPatch) -> None:
         Settings(api_keys="alpha-key-1", key_limits={"0000": {"max_concurrent_jobs": 1}})  # type: ignore[arg-type,dict-item]
     with pytest.raises(ValidationError, match="admin_key_ids names unknown key ids: 0000"):
         Settings(api_keys="alpha-key-1", admin_key_ids="0000")  # type: ignore[arg-type]
-    admin = Settings(api_keys="alpha-key-1,beta-key-22",  # type: ignore[arg-type]
-                     admin_key_ids=f" {key_id('beta-key-22')} ,")  # type: ignore[arg-type]
+    ids = f" {key_id('beta-key-22')} ,"  # as the environment gives it
+    admin = Settings(api_keys="alpha-key-1,beta-key-22", admin_key_ids=ids)  # type: ignore[arg-type]
     assert admin.admin_key_ids == [key_id("beta-key-22")]
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import os
 import signal
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -88,6 +89,9 @@ def test_killed_worker_fails_job_and_service_goes_on(
     # per-key limit: one queued or running job at a time
     busy = upload(client, obj_frames(grid_animation(nx=3, ny=3, frames=2)))
     assert busy.status_code == 429 and "limit 1" in busy.json()["detail"]
+    # a malformed upload gets its own 4xx, not the 429 of a busy queue
+    bad = upload(client, obj_frames(grid_animation(nx=3, ny=3, frames=2)), scheme="3,1")
+    assert bad.status_code == 422 and "scheme" in bad.json()["detail"], bad.text
     os.kill(pid, signal.SIGKILL)
     st = wait_job(client, aid)
     assert st["status"] == "failed" and "killed by SIGKILL" in st["error"], st
@@ -124,3 +128,52 @@ def test_delete_running_job_stops_worker(
     assert wait_gone(pid)
     assert client.get(f"/v1/animations/{aid}").status_code == 404
     assert not (srv.data_dir / "blobs/animations" / aid).exists()
+
+
+def test_progress_moves_through_a_long_encode(
+    srv: Server, client: httpx.Client, slow: tuple[str, bytes]
+) -> None:
+    """The codec reports a bpvf encode's stages at 10 % and 30 % and then nothing until the
+    end of its size search (the job sat at 13 % for most of a long encode): the job's
+    progress now advances all along."""
+    aid = upload(client, [slow], **SLOW_JOB).json()["id"]
+    wait_running(srv, client, aid, min_progress=0.1)
+    seen: list[float] = []
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        st = client.get(f"/v1/animations/{aid}").json()
+        if st["status"] != "running":
+            break
+        seen.append(st["progress"])
+        time.sleep(0.25)
+    client.delete(f"/v1/animations/{aid}")
+    assert seen == sorted(seen), seen  # never backwards
+    assert len(set(seen)) >= 4 and seen[-1] - seen[0] >= 0.05, seen
+    assert seen[-1] < 0.9  # not complete before the codec says so
+
+
+def test_server_killed_stops_its_workers_at_once(tmp_path: Path, slow: tuple[str, bytes]) -> None:
+    """kill -9 of the server: the forkserver and the encoding worker die with it (the worker
+    used to encode on for its whole job). Open mode: a malformed upload gets 422 even when
+    the queue is full (429 is for valid uploads)."""
+    with running_server(tmp_path / "data", workers=1, key_max_concurrent_jobs="1") as s:
+        with s.client(key=None) as c:
+            aid = upload(c, [slow], **SLOW_JOB).json()["id"]
+            pid, _ = wait_running(s, c, aid)
+            bad = upload(c, [("a.obj", b"v 0 0 0\n")], levels=99)
+            assert bad.status_code == 422, bad.text
+            full = upload(c, obj_frames(grid_animation(nx=3, ny=3, frames=2)))
+            assert full.status_code == 429, full.text
+        assert s.proc is not None
+        forkserver = _parent(pid)
+        assert forkserver != s.proc.pid and _parent(forkserver) == s.proc.pid
+        s.proc.kill()
+        t0 = time.monotonic()
+        assert wait_gone(pid, timeout=5.0) and wait_gone(forkserver, timeout=5.0)
+        assert time.monotonic() - t0 < 2.0
+        s.proc.wait(timeout=10)
+
+
+def _parent(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as fh:
+        return int(fh.read().rsplit(")", 1)[1].split()[1])

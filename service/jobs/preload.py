@@ -1,6 +1,7 @@
 """Imported by the worker forkserver before it forks any worker: loads the codec's compiled
 kernels once (`codec.jit.warm_up`), so that every encoding worker inherits them instead of
-loading (or, right after an install, compiling) them again."""
+loading (or, right after an install, compiling) them again. In the forkserver it also asks the
+kernel to kill it when the server dies (`die_with_parent`)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,20 @@ import time
 from codec.jit import warm_up
 
 _log = logging.getLogger("meshwave.jobs")
+
+
+def _in_forkserver() -> bool:
+    try:
+        with open("/proc/self/cmdline", "rb") as fh:
+            return b"multiprocessing.forkserver" in fh.read()
+    except OSError:
+        return False
+
+
+if _in_forkserver():  # (not a process that merely imports this module): die with the server
+    from service.jobs.worker import die_with_parent
+
+    die_with_parent()
 
 _t0 = time.monotonic()
 try:

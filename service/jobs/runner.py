@@ -8,6 +8,7 @@ limit and turns a worker that died into a failed job with the reason.
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -64,6 +65,9 @@ class _Running:
     last_write: float = field(default_factory=time.monotonic)
     cancelled: bool = False
     peak_rss: int = 0
+    eta: tuple[float, float, float, float] | None = None
+    """(monotonic start, progress at start, span, expected seconds) of the encode, reported
+    by the worker: progress moves on in time between the codec's stage reports."""
 
 
 WORKER_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -201,6 +205,10 @@ class LocalProcessRunner:
                 self._wake_r.recv_bytes()
         for r in running:
             self._drain(r)
+            if r.eta is not None:  # an estimate between the codec's few stage reports
+                t0, start, span, expected = r.eta
+                timed = 0.97 * (1.0 - math.exp(-(time.monotonic() - t0) / expected))
+                self._progress(r, start + span * timed)  # 97 %: never complete before it is
         self._handle_cancel()
         now = time.monotonic()
         for r in running:
@@ -283,14 +291,19 @@ class LocalProcessRunner:
                 msg = r.conn.recv()
                 if msg[0] == "progress":
                     self._progress(r, float(msg[1]))
+                elif msg[0] == "eta":
+                    r.eta = None
+                    if msg[1] is not None:
+                        r.eta = (time.monotonic(), float(msg[1]), float(msg[2]), float(msg[3]))
                 else:
                     r.outcome = (str(msg[0]), msg[1])
         except (EOFError, OSError):
             pass
 
     def _progress(self, r: _Running, p: float) -> None:
+        """Record progress `p` (never backwards; at most every 0.02 or every second)."""
         now = time.monotonic()
-        if p - r.last_progress >= 0.02 or now - r.last_write >= 1.0:
+        if p > r.last_progress and (p - r.last_progress >= 0.02 or now - r.last_write >= 1.0):
             r.last_progress, r.last_write = p, now
             self.store.set_progress(r.rec.id, p)
 

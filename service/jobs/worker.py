@@ -20,11 +20,51 @@ from codec.errors import MeshwaveError
 
 
 def _watch_parent(initial_ppid: int) -> None:
-    """Exit when the parent goes away (an orphaned encode would only waste CPU)."""
+    """Exit when the parent goes away (an orphaned encode would only waste CPU); the portable
+    fallback of `die_with_parent` (needs the GIL, which a long C call may hold)."""
     while True:
         time.sleep(1.0)
         if os.getppid() != initial_ppid:
             os._exit(3)
+
+
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """Have the kernel SIGKILL this process the moment its parent dies (Linux prctl
+    PR_SET_PDEATHSIG; elsewhere nothing). Used by the forkserver (parent: the server) and by
+    every worker (parent: the forkserver), so killing the server -9 stops an encode at once."""
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the prctl took effect
+        os._exit(3)
+
+
+def _release_forkserver() -> None:
+    """Close this worker's copy of the forkserver's liveness pipe. multiprocessing hands it to
+    every forkserver child, and the forkserver only exits once *every* copy is closed: without
+    this, a worker kept its forkserver (and so itself) alive after the server was killed."""
+    try:
+        from multiprocessing import forkserver
+
+        fs: Any = forkserver._forkserver  # type: ignore[attr-defined]
+        fd = fs._forkserver_alive_fd
+        if fd is not None and fs._forkserver_pid is None:  # in a child, not the server
+            os.close(fd)
+            fs._forkserver_alive_fd = None
+    except (ImportError, AttributeError, OSError):
+        pass
 
 
 AS_MARGIN = 512 << 20
@@ -78,6 +118,13 @@ def _read(spec: dict[str, Any]) -> Any:
     return anim
 
 
+SECONDS_PER_VF = 1.5e-6
+"""Expected encode time per vertex-frame with a kg target (measured 0.9 us on this 2-core
+machine, unloaded), for the progress between the codec's stage reports."""
+SECONDS_PER_VF_BPVF = 5e-6
+"""The same with a bpvf target (its size search: measured 4.4 us)."""
+
+
 def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
     """Encode `spec` (frames, mesh, params, out) and return the facts of the stream."""
     from codec.coder import decode, encode
@@ -90,6 +137,11 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
     anim = _read(spec)
     send(("progress", 0.05))
     params = spec["params"]
+    vertex_frames = int(anim.frames) * int(anim.vertices)
+    seconds = vertex_frames * (SECONDS_PER_VF_BPVF if params.get("bpvf") else SECONDS_PER_VF)
+    # The codec reports a few stages only; the supervisor moves the job's progress on in time
+    # in between (in its own process: this one's GIL may be held by a long C call).
+    send(("eta", 0.05, 0.85, max(seconds, 0.5)))
     last = [0.0]
 
     def progress(p: float) -> None:
@@ -106,6 +158,7 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
         levels=int(params.get("levels", 4)),
         progress=progress,
     )
+    send(("eta", None))
     out = Path(spec["out"])
     with open(out, "wb") as fh:
         fh.write(data)
@@ -157,6 +210,8 @@ def _clean_message(exc: BaseException, upload_dir: str) -> str:
 
 def job_main(conn: Connection, spec: dict[str, Any]) -> None:
     """Process entry point: run one job and send ("done", result) or ("failed", reason)."""
+    _release_forkserver()
+    die_with_parent()
     threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
     upload_dir = str(spec.get("upload_dir", ""))
     limit = spec.get("memory_limit")

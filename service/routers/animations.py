@@ -75,7 +75,8 @@ async def create_animation(
     here; problems found while reading the animation make the job `failed` with the reason.
     """
     settings = services.settings
-    _check_capacity(services, principal.owner)
+    # The job limit (429) is checked once the upload is known to be valid: a malformed one
+    # gets its 4xx whatever the caller's queue holds.
     _, cap = settings.limits_for(principal.owner)
     try:
         up = await receive_multipart(

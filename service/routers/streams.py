@@ -280,6 +280,7 @@ def _decode_to_blob(
     services: Any, rec: AnimationRecord, k: int, full_rate: bool, fmt: DecodedFormat, key: str
 ) -> None:
     from codec.coder import decode
+    from codec.errors import MeshwaveError
     from codec.io import write_animation
 
     with _lock_for(key):
@@ -291,7 +292,16 @@ def _decode_to_blob(
         ext = _FORMATS[fmt][0]
         with tempfile.TemporaryDirectory(dir=services.blobs.scratch_dir()) as tmp:
             path = Path(tmp) / f"{rec.id}{ext}"
-            write_animation(anim, path)
+            try:
+                write_animation(anim, path)
+            except (MeshwaveError, ValueError) as exc:
+                if anim.faces.count > 0:
+                    raise  # a real bug: a 500, logged
+                raise ProblemError(  # a writer that cannot take a point cloud
+                    422,
+                    f"animation {rec.id} has no faces (a point cloud) and cannot be written as "
+                    f"{fmt.value} ({exc}); use format=pc2 or format=obj",
+                ) from None
             services.blobs.put_file(key, path)
 
 
