@@ -18,7 +18,6 @@ import struct
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.linalg
 
 from codec.entropy import coded_bits, decode_residuals, encode_residuals
 from codec.errors import FormatError
@@ -33,6 +32,8 @@ from codec.stencils import Stencils
 def symmetric_eigh(gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues (ascending) and eigenvectors of a symmetric matrix (LAPACK syevr: numpy's
     eigh is an order of magnitude slower on these sizes here)."""
+    import scipy.linalg  # the encoder's only: decoding never loads scipy
+
     evals, evecs = scipy.linalg.eigh(gram, driver="evr")
     return np.asarray(evals), np.asarray(evecs)
 
