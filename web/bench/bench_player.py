@@ -32,21 +32,25 @@ from tests.service_helpers import DATA, KEY, running_server, upload, wait_job  #
 from tests.test_web_player import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 
 FRAME_COST_JS = """async (n) => {
+  // one frame = update (synthesis, normals) + render, waited for with a 1-pixel readback
   const p = window.meshwave.player, a = p.animation, gl = p.renderer.getContext();
   p.stop();
-  const fps = a.controller.fps;
-  const t = [];
-  for (let i = 0; i < n + 5; i++) {
-    const t0 = performance.now();
-    a.update(1 / fps);
-    p.renderer.render(p.scene, p.camera);
-    gl.finish();
-    if (i >= 5) t.push(performance.now() - t0);
+  const px = new Uint8Array(4);
+  const med = (t) => { t.sort((x, y) => x - y); return t[t.length >> 1]; };
+  const res = { path: a.path };
+  for (const mode of ['update', 'render', 'frame']) {
+    const t = [];
+    for (let i = 0; i < n + 3; i++) {
+      const t0 = performance.now();
+      if (mode !== 'render') a.update(1 / a.controller.fps);
+      if (mode !== 'update') p.renderer.render(p.scene, p.camera);
+      gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
+      if (i >= 3) t.push(performance.now() - t0);
+    }
+    res[mode] = med(t);
   }
   p._start();
-  t.sort((x, y) => x - y);
-  return { median: t[t.length >> 1], mean: t.reduce((x, y) => x + y, 0) / t.length,
-           path: a.path };
+  return res;
 }"""
 
 
@@ -98,7 +102,7 @@ def main() -> None:
             link = srv.url + _upload(srv, name)
             res: dict[str, Any] = {}
             for mode in ("cold", "warm"):
-                first, full = [], []
+                first, full, marks = [], [], []
                 ctx = browser.new_context(viewport={"width": 960, "height": 640})
                 page = ctx.new_page()
                 for _ in range(args.runs):
@@ -109,8 +113,14 @@ def main() -> None:
                     s = _open(page, link)
                     first.append(s["firstDrawAt"])
                     full.append(s["completeAt"])
+                    marks.append(s["marks"])
                 ctx.close()
+                keys = sorted({k for m in marks for k in m}, key=lambda k: marks[0].get(k, 0))
+                med = {k: statistics.median(m[k] for m in marks if k in m) for k in keys}
+                print(f"  {name} {mode} milestones (median ms since navigation): "
+                      + ", ".join(f"{k} {v:.0f}" for k, v in med.items()), flush=True)  # fmt: skip
                 res[mode] = {
+                    "marks": med,
                     "first_frame_ms": statistics.median(first),
                     "full_quality_ms": statistics.median(full),
                     "first_all": first,
@@ -120,25 +130,32 @@ def main() -> None:
                       f"full quality {statistics.median(full):.0f} ms (median of {args.runs}; "
                       f"{[round(x) for x in first]} / {[round(x) for x in full]})",
                       flush=True)  # fmt: skip
-            for synthesis in ("cpu", "gpu"):
+            for synthesis in ("cpu", "gpu", "auto"):
                 ctx = browser.new_context(viewport={"width": 960, "height": 640})
                 page = ctx.new_page()
                 s = _open(page, f"{link}&synthesis={synthesis}")
+                if synthesis == "auto":  # the probe: ~2 x 33 frames after the last level
+                    probed = "Object.keys(window.meshwave.player.pathTimes).length === 2"
+                    page.wait_for_function(probed, timeout=60_000)
                 f0 = page.evaluate("window.meshwave.player.frames")
                 time.sleep(args.seconds)
                 f1 = page.evaluate("window.meshwave.player.frames")
-                cost = page.evaluate(FRAME_COST_JS, 60)
+                probe = page.evaluate("window.meshwave.player.pathTimes")
+                cost = page.evaluate(FRAME_COST_JS, 40)
                 ctx.close()
                 res[synthesis] = {
                     "raf_fps": (f1 - f0) / args.seconds,
-                    "frame_ms_median": cost["median"],
-                    "frame_ms_mean": cost["mean"],
+                    "frame_ms": cost["frame"],
+                    "update_ms": cost["update"],
+                    "render_ms": cost["render"],
                     "path": cost["path"],
+                    "probe": probe,
                     "decode_ms": s["decodeMs"],
                 }
                 print(f"{name} {synthesis} ({cost['path']} path): {res[synthesis]['raf_fps']:.1f} "
-                      f"drawn fps, one frame {cost['median']:.1f} ms median "
-                      f"(update + render + finish)", flush=True)  # fmt: skip
+                      f"drawn fps; one frame {cost['frame']:.1f} ms (update {cost['update']:.1f}, "
+                      f"render {cost['render']:.1f}; medians)"
+                      + (f"; auto probe {probe}" if probe else ""), flush=True)  # fmt: skip
             out[name] = res
         browser.close()
     if args.json:

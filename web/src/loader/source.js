@@ -9,9 +9,9 @@
 // `url` is an animation (`/v1/animations/{id}`), its manifest (`.../manifest`) or a `.mwv` file.
 // Bytes go to the worker in file order, in pushes that end on the manifest's level boundaries
 // (at most PIECE bytes each), so the coarse level is decoded and shown before the rest however
-// fast the bytes arrive. After each unit, the segment's data is asked for: a basis segment's
-// fields (once) and its per-frame coefficients at the full frame rate, else its positions at
-// the full frame rate (the missing details zero, as the Python `--full-rate`).
+// fast the bytes arrive. The worker answers each push with the data of the segments that got a
+// unit: a basis segment's fields (once) and its per-frame coefficients at the full frame rate,
+// else its positions at the full frame rate (the missing details zero, as `--full-rate`).
 
 const PIECE = 64 * 1024; // largest push to the worker, bytes
 
@@ -172,10 +172,20 @@ export class StreamSource {
   async _pump() {
     try {
       while (this.parts.length && !this.error) {
-        const bytes = this.parts.shift();
-        const r = await this.client.request({ type: 'push', bytes }, [bytes.buffer]);
+        // Until the first frame, one piece at a time (the coarse level alone); then whatever
+        // has arrived meanwhile in one push (a level already superseded is not synthesized).
+        let bytes = this.parts.shift();
+        if (this.segments.length && this.parts.length) {
+          const all = [bytes, ...this.parts.splice(0)];
+          bytes = new Uint8Array(all.reduce((n, p) => n + p.byteLength, 0));
+          let o = 0;
+          for (const p of all) { bytes.set(p, o); o += p.byteLength; }
+        }
+        const known = this.segments.filter((x) => x && x.data.kind === 'basis').map((x) => x.index);
+        const r = await this.client.request({ type: 'push', bytes, known, levels: this.opts.levels },
+          [bytes.buffer]);
         this.stats.decodeMs += r.ms;
-        await this._events(r);
+        this._events(r);
       }
     } catch (err) {
       this.error = err;
@@ -184,8 +194,7 @@ export class StreamSource {
     }
   }
 
-  async _events(r) {
-    const changed = new Set();
+  _events(r) {
     for (const ev of r.events) {
       if (ev.type === 'header') {
         this.header = ev.header;
@@ -193,49 +202,26 @@ export class StreamSource {
       } else if (ev.type === 'connectivity') {
         this.connectivity = ev;
         this._emit(ev);
-      } else if (ev.type === 'unit') {
-        changed.add(ev.segment);
-        if (!this.stats.marks.firstUnit) this.stats.marks.firstUnit = performance.now();
       }
     }
-    const infos = new Map((r.segments || []).map((s) => [s.index, s]));
-    for (const index of [...changed].sort((a, b) => a - b)) await this._refresh(index, infos.get(index));
-  }
-
-  async _refresh(index, info) {
-    const t0 = performance.now();
-    const prev = this.segments[index];
-    const prevData = prev ? prev.data : null;
-    let data = null;
-    let levels = info ? info.levelsAvailable : 0;
-    const cap = this.opts.levels;
-    const want = cap !== undefined && cap !== null && levels > cap ? { levels: cap } : {};
-    if (want.levels !== undefined && prev && prev.levels === cap) return; // capped: nothing new
-    if (!info || info.basis) {
-      // a basis segment: only its coefficients are synthesized here; the frames are summed
-      // from the fields per drawn frame (vertex shader, or the CPU)
-      const known = prevData && prevData.kind === 'basis' ? prevData : null;
-      const b = await this.client.request({ type: 'basis', segment: index, coefficientsOnly: !!known, ...want });
-      this.stats.decodeMs += b.ms;
-      if (b.basis) {
-        data = { kind: 'basis', mean: known ? known.mean : b.basis.mean,
-          fields: known ? known.fields : b.basis.fields, coefficients: b.basis.coefficients,
-          k1: b.basis.components + 1, frames: b.basis.frames };
-        if (b.levels !== undefined) levels = b.levels;
-      }
+    const infos = new Map((r.segments || []).map((x) => [x.index, x]));
+    for (const d of r.data) {
+      if (!this.stats.marks.firstUnit) this.stats.marks.firstUnit = performance.now();
+      const index = d.segment;
+      const info = infos.get(index);
+      const prev = this.segments[index];
+      if (prev && prev.levels === d.levels) continue; // (capped by opts.levels): nothing new
+      let data;
+      if (d.kind === 'basis') {
+        const known = prev && prev.data.kind === 'basis' ? prev.data : null;
+        data = { kind: 'basis', mean: d.mean || known.mean, fields: d.fields || known.fields,
+          coefficients: d.coefficients, k1: d.components + 1, frames: d.frames };
+      } else data = { kind: 'frames', positions: d.positions, frames: d.frames };
+      const seg = { index, firstFrame: info ? info.firstFrame : d.firstFrame || 0, frames: d.frames,
+        levels: d.levels, data, version: (prev ? prev.version : 0) + 1 };
+      this.segments[index] = seg;
+      this._emit({ type: 'segment', segment: seg, previous: prev || null });
     }
-    if (!data) {
-      const p = await this.client.request({ type: 'positions', segment: index, ...want });
-      this.stats.decodeMs += p.ms;
-      data = { kind: 'frames', positions: p.positions, frames: p.frames };
-      if (p.levels !== undefined) levels = p.levels;
-      info = info || { index, firstFrame: p.firstFrame, frames: p.frames };
-    }
-    const seg = { index, firstFrame: info ? info.firstFrame : 0, frames: data.frames, levels,
-      data, version: (prev ? prev.version : 0) + 1 };
-    this.segments[index] = seg;
-    this.stats.synthMs += performance.now() - t0;
-    this._emit({ type: 'segment', segment: seg, previous: prev || null });
   }
 
   terminate() { this.client.terminate(); }

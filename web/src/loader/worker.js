@@ -1,12 +1,17 @@
-// Module Web Worker used by MeshwaveLoader: wraps the decoder's StreamDecoder
-// (web/src/decoder/index.js) with the request/answer protocol the loader needs.
+// Module Web Worker used by MeshwaveLoader (web/src/loader/source.js): wraps the decoder's
+// StreamDecoder (web/src/decoder/index.js) with the request/answer protocol the loader needs.
+// (web/src/decoder/worker.js is the decoder's generic worker; this one answers each request
+// by id, times it, and synthesizes what the player shows in the same round trip as the push.)
 //
 // Requests (each with a numeric `id`; every request gets exactly one answer with the same id):
-//   {type:'push', id, bytes: Uint8Array}       -> {type:'pushed', id, events, ms}
-//   {type:'positions', id, segment, levels?}   -> {type:'positions', id, segment, frames, fps,
-//        firstFrame, positions: Float32Array (frames*V*3, transferred), ms}   (full rate)
-//   {type:'basis', id, segment, coefficientsOnly?} -> {type:'basis', id, segment, basis: null |
-//        {components, mean?, fields?, coefficients: Float32Array(frames*3*(K+1)), frames}, ms}
+//   {type:'push', id, bytes: Uint8Array, known?: number[], levels?: number}
+//     -> {type:'pushed', id, events, segments: SegmentInfo[], done, data: SegmentData[], ms}
+//     where `data` holds, for every segment that got a unit in this push, what the player
+//     shows at the full frame rate (at most `levels` detail levels):
+//       {segment, levels, kind:'basis', components, coefficients: Float32Array(frames*3*(K+1)),
+//        frames, mean?, fields?}   (mean and fields left out for the segments in `known`)
+//     | {segment, levels, kind:'frames', frames, firstFrame, positions: Float32Array(frames*V*3)}
+//   {type:'positions', id, segment, levels?} -> {type:'positions', id, ...the 'frames' data}
 // A failure answers {type:'error', id, name, message, chunk?, offset?}: a FormatError names the
 // chunk and the byte offset. After an error in 'push' the stream is unusable.
 
@@ -14,18 +19,32 @@ import { StreamDecoder } from '../decoder/index.js';
 
 const decoder = new StreamDecoder();
 
-/** Events as plain, cloneable data (typed arrays are copied by postMessage). */
-function plain(ev) {
-  if (ev.type === 'unit') {
-    const seg = typeof ev.segment === 'object' && ev.segment !== null ? ev.segment.index : ev.segment;
-    return { type: 'unit', segment: seg, level: ev.level };
-  }
-  return ev;
+function segmentInfo(index) {
+  return (decoder.segments || []).find((s) => s.index === index) || null;
 }
 
-function segmentInfo(index) {
-  const segs = decoder.segments || [];
-  return segs.find((s) => s.index === index) || null;
+/** The data of one segment, and the buffers to transfer. */
+function segmentData(index, known, cap) {
+  const info = segmentInfo(index);
+  const avail = info ? info.levelsAvailable : 0;
+  const levels = cap !== undefined && cap !== null ? Math.min(cap, avail) : avail;
+  const b = info && info.basis ? decoder.basis(index) : null;
+  if (b) {
+    const k1 = b.components + 1;
+    const coefficients = b.coefficients({ fullRate: true, levels });
+    const d = { segment: index, levels, kind: 'basis', components: b.components, coefficients,
+      frames: coefficients.length / (3 * k1) };
+    const transfer = [coefficients.buffer];
+    if (!known.has(index)) { // the fields do not change between the levels of a segment
+      d.mean = b.mean;
+      d.fields = b.fields;
+      transfer.push(b.mean.buffer, b.fields.buffer);
+    }
+    return [d, transfer];
+  }
+  const r = decoder.positions(index, { fullRate: true, levels });
+  return [{ segment: index, levels, kind: 'frames', frames: r.frames, firstFrame: r.firstFrame,
+    positions: r.positions }, [r.positions.buffer]];
 }
 
 self.onmessage = (e) => {
@@ -33,45 +52,32 @@ self.onmessage = (e) => {
   const t0 = performance.now();
   try {
     if (m.type === 'push') {
-      const events = decoder.push(m.bytes).map(plain);
-      const segments = (decoder.segments || []).map((s) => ({ ...s }));
-      self.postMessage({ type: 'pushed', id: m.id, events, segments, done: !!decoder.done,
-        ms: performance.now() - t0 });
-    } else if (m.type === 'positions') {
-      const opts = { fullRate: true };
-      if (m.levels !== undefined) opts.levels = m.levels;
-      const r = decoder.positions(m.segment, opts);
-      const info = segmentInfo(m.segment);
-      self.postMessage({ type: 'positions', id: m.id, segment: m.segment, frames: r.frames,
-        fps: r.fps, firstFrame: r.firstFrame, positions: r.positions,
-        levels: m.levels !== undefined ? m.levels : info ? info.levelsAvailable : undefined,
-        ms: performance.now() - t0 }, [r.positions.buffer]);
-    } else if (m.type === 'basis') {
-      const b = decoder.basis(m.segment);
-      let basis = null;
+      const events = decoder.push(m.bytes);
+      const changed = [...new Set(events.filter((ev) => ev.type === 'unit').map((ev) => ev.segment))];
+      const known = new Set(m.known || []);
+      const data = [];
       const transfer = [];
-      if (b) {
-        const copts = { fullRate: true };
-        if (m.levels !== undefined) copts.levels = m.levels;
-        const coefficients = b.coefficients(copts).slice(); // ours to transfer
-        const k1 = b.components + 1;
-        basis = { components: b.components, coefficients, frames: coefficients.length / (3 * k1) };
-        transfer.push(coefficients.buffer);
-        if (!m.coefficientsOnly) { // the fields do not change between levels of a segment
-          basis.mean = b.mean;
-          basis.fields = b.fields;
-          transfer.push(b.mean.buffer, b.fields.buffer);
-        }
+      for (const s of changed.sort((a, b) => a - b)) {
+        const [d, t] = segmentData(s, known, m.levels);
+        data.push(d);
+        transfer.push(...t);
       }
+      const segments = (decoder.segments || []).map((s) => ({ ...s }));
+      self.postMessage({ type: 'pushed', id: m.id, events: events.filter((ev) => ev.type !== 'unit'),
+        segments, done: !!decoder.done, data, ms: performance.now() - t0 }, transfer);
+    } else if (m.type === 'positions') {
       const info = segmentInfo(m.segment);
-      const levels = m.levels !== undefined ? m.levels : info ? info.levelsAvailable : undefined;
-      self.postMessage({ type: 'basis', id: m.id, segment: m.segment, basis, levels,
-        ms: performance.now() - t0 }, transfer);
+      const avail = info ? info.levelsAvailable : 0;
+      const levels = m.levels !== undefined ? Math.min(m.levels, avail) : avail;
+      const r = decoder.positions(m.segment, { fullRate: true, levels });
+      self.postMessage({ type: 'positions', id: m.id, segment: m.segment, levels, kind: 'frames',
+        frames: r.frames, firstFrame: r.firstFrame, positions: r.positions,
+        ms: performance.now() - t0 }, [r.positions.buffer]);
     } else {
       throw new Error(`unknown request type ${JSON.stringify(m.type)}`);
     }
   } catch (err) {
-    self.postMessage({ type: 'error', id: m.id, name: err && err.name, message: String(err && err.message || err),
-      chunk: err && err.chunk, offset: err && err.offset });
+    self.postMessage({ type: 'error', id: m.id, name: err && err.name,
+      message: String((err && err.message) || err), chunk: err && err.chunk, offset: err && err.offset });
   }
 };
