@@ -17,9 +17,10 @@ forward and back (frames 0..149, 148..1, 0.. ...), as in the issue.
   generated sequences of the given lengths, frames made on demand from the 150 real ones (the
   input is never whole in memory), encode written segment by segment to a file, decode segment
   by segment (discarding the frames). Reports wall seconds, M vertex-frames/s and peak RSS of
-  the child (plus its worker processes' with --jobs > 1: ru_maxrss of the children, the largest
-  one) and the CPU seconds of the process and its workers (this 2-core machine is shared: wall
-  time depends on the load, CPU time less). Goals: encode >= 2 M, decode >= 5 M
+  the child (VmHWM; ru_maxrss would include the parent's peak at the fork), the largest of its
+  worker processes' with --jobs > 1 (ru_maxrss of the children) and the CPU seconds of the
+  process and its workers (this 2-core machine is shared: wall time depends on the load, CPU
+  time less). Goals: encode >= 2 M, decode >= 5 M
   vertex-frames/s, time(18000)/time(1600) <= 12, peak RSS <= 4 x one float32 segment + 250 MB.
 * real: bpvf of the default (v1.1) stream against codec.coder's v1.0 stream on the six
   real sequences (all shorter than the default S: one segment each).
@@ -169,7 +170,8 @@ _CHILD_ENCODE = textwrap.dedent(
     me = resource.getrusage(resource.RUSAGE_SELF)
     ch = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = me.ru_utime + me.ru_stime + ch.ru_utime + ch.ru_stime
-    print(json.dumps({"bytes": size, "wall": wall, "cpu": cpu, "rss": me.ru_maxrss * 1024,
+    hwm = int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0]) * 1024
+    print(json.dumps({"bytes": size, "wall": wall, "cpu": cpu, "rss": hwm,
                       "rss_children": ch.ru_maxrss * 1024}))
     """
 )
@@ -187,8 +189,9 @@ _CHILD_DECODE = textwrap.dedent(
         n += len(part)
     wall = time.perf_counter() - t_start
     me = resource.getrusage(resource.RUSAGE_SELF)
+    hwm = int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0]) * 1024
     print(json.dumps({"frames": n, "wall": wall, "cpu": me.ru_utime + me.ru_stime,
-                      "rss": me.ru_maxrss * 1024}))
+                      "rss": hwm}))
     """
 )
 

@@ -417,7 +417,7 @@ def test_cli_segments_and_frames(tmp_path, capsys, long_anim):
 
 _CHILD = textwrap.dedent(
     """
-    import resource, sys
+    import sys
     import numpy as np
     from codec.sample import sample_animation
     from codec import segments
@@ -442,7 +442,9 @@ _CHILD = textwrap.dedent(
 
     with open(sys.argv[3], "wb") as f:
         size = segments.encode_to(Generated(), f, kg=0.3, segment_frames=seg)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    # VmHWM: this process's own peak (ru_maxrss would include the forking parent's peak)
+    status = open("/proc/self/status").read()
+    peak = int(status.split("VmHWM:")[1].split()[0]) * 1024
     print(size, peak)
     """
 )
@@ -450,7 +452,7 @@ _CHILD = textwrap.dedent(
 
 def test_long_generated_sequence_encodes_within_the_memory_bound(tmp_path):
     """5120 frames of a 98-vertex mesh, encoded in a fresh process segment by segment: its
-    peak RSS stays under 4x the float32 size of one segment + 250 MB (docs/format.md 10.8)."""
+    peak RSS (VmHWM) stays under 4x the float32 size of one segment + 250 MB."""
     frames, seg = 5120, 256
     out = tmp_path / "long.mwv"
     res = subprocess.run(
