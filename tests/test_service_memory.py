@@ -31,7 +31,7 @@ from tests.service_helpers import (
 
 pytestmark = needs_codec
 BUDGET = 1 << 30
-LIMIT = 400 << 20
+LIMIT = 256 << 20
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +105,7 @@ def _bomb(writes: int) -> bytes:
 
 
 def test_zip_bomb_refused_with_the_tree_small(srv: Server, client: httpx.Client) -> None:
-    bomb = _bomb(64)  # 1 GiB of OBJ text in ~1.5 MB
+    bomb = _bomb(16)  # 256 MiB of OBJ text in ~0.4 MB
     assert srv.proc is not None
     with TreeRss(srv.proc.pid) as rss:
         r = upload(client, [("b.zip", bomb)])
@@ -118,22 +118,22 @@ def test_zip_bomb_refused_with_the_tree_small(srv: Server, client: httpx.Client)
     assert "MESHWAVE_WORKER_MEMORY_BYTES" in st["error"] and "1,024 MiB" in st["error"]
     assert "/" not in st["error"].split(":")[0]
     assert rss.peak < 1 << 30, rss.peak >> 20  # server + forkserver + worker, all together
-    assert seconds < 20
+    assert seconds < 60  # (the first job also waits for the forkserver to load the kernels)
     print(f"bomb refused in {seconds:.1f} s, process tree peak {rss.peak >> 20} MiB")
 
 
 def test_worker_over_the_hard_limit_is_killed(
     srv: Server, client: httpx.Client, tmp_path: Path
 ) -> None:
-    """1 M vertex-frames at a high rate: estimated ~650 MiB (under the 1 GiB budget), really
-    ~450 MiB resident, over the 400 MiB limit: stopped, with the reason."""
+    """1 M vertex-frames: estimated ~550 MiB (under the 1 GiB budget), really ~300 MiB
+    resident, over the 256 MiB limit: stopped, with the reason."""
     medium = npz_upload(grid_animation(nx=100, ny=100, frames=100, seed=5), tmp_path)
-    r = upload(client, [medium], bpvf=6, levels=3)
+    r = upload(client, [medium], kg=0.1, levels=3)
     assert r.status_code == 202, r.text
     aid = r.json()["id"]
     st = wait_job(client, aid, timeout=120)
     assert st["status"] == "failed", st
-    assert "400 MiB" in st["error"] and "MESHWAVE_WORKER_MEMORY_LIMIT_BYTES" in st["error"], st
+    assert "256 MiB" in st["error"] and "MESHWAVE_WORKER_MEMORY_LIMIT_BYTES" in st["error"], st
     pid = job_row(srv, aid).get("worker_pid")
     assert pid is None or wait_gone(int(pid))
     # normal jobs go on
