@@ -140,14 +140,24 @@ class _Job:
     target: str = ""  # the stream's rate target, for error messages
 
 
-def _encode_segment(job: _Job) -> tuple[int, bool, bytes]:
-    """(index, basis flag, the segment's SEGMENT + LF + DETAIL chunks) of one segment."""
+def _scaled_progress(progress: Progress, index: int, count: int) -> Progress:
+    """Segment `index` of `count`'s own 0..1 progress as the stream's."""
+
+    def within(f: float) -> None:
+        progress((index + min(max(f, 0.0), 1.0)) / count)
+
+    return within
+
+
+def _encode_segment(job: _Job, progress: Progress | None = None) -> tuple[int, bool, bytes]:
+    """(index, basis flag, the segment's SEGMENT + LF + DETAIL chunks) of one segment;
+    `progress`: the coder's 0..1 progress within the segment."""
     from codec.coder import encode
 
     anim = Animation(positions=job.positions, faces=job.faces, fps=job.fps)
     stop = job.first + job.positions.shape[0]
     try:
-        data = encode(anim, **job.options)
+        data = encode(anim, **job.options, progress=progress)
     except ValueError as exc:  # e.g. an unreachable rate: say which segment
         raise ValueError(
             f"segment {job.index} (frames {job.first}:{stop}){job.target}: {exc}"
@@ -266,7 +276,8 @@ def encode_to(
 
     if jobs == 1 or len(plan) == 1:
         for s in range(len(plan)):
-            finish(_encode_segment(job(s)))
+            within = None if progress is None else _scaled_progress(progress, s, len(plan))
+            finish(_encode_segment(job(s), within))
         return written
     import multiprocessing as mp
 

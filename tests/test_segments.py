@@ -228,11 +228,15 @@ def test_parallel_encoding_gives_the_same_bytes(long_anim, stream):
 
 def test_encode_to_streams_to_a_file(tmp_path, long_anim, stream):
     path = tmp_path / "out.mwv"
+    done: list[float] = []
     with open(path, "wb") as f:
         size = segments.encode_to(
-            segments.AnimationSource(long_anim), f, kg=0.5, levels=3, segment_frames=8
+            segments.AnimationSource(long_anim), f, kg=0.5, levels=3, segment_frames=8,
+            progress=done.append,
         )
     assert size == path.stat().st_size == len(stream)
+    # in one process the coder's progress within each segment comes through, in order
+    assert len(done) > 5 and done == sorted(done) and done[-1] == 1.0
     assert path.read_bytes() == stream
 
 
