@@ -266,8 +266,7 @@ export function decodeBand(p, st, n, act, chunk, offset) {
  * @typedef {object} BasisSection
  * @property {number} components K
  * @property {Float64Array} mean `(V * 3)` decoded mean shape
- * @property {Float64Array} fields `(K * V)` decoded fields
- * @property {Float64Array} fieldsT `(V * K)` the same, transposed
+ * @property {Float64Array} fieldsT `(V * K)` decoded fields, transposed: `fieldsT[v K + k] = F[k][v]`
  * @property {Float32Array} scales `(K,)`
  * @property {number} coefStep
  * @property {number} end position after the section (LF coefficients included)
@@ -316,19 +315,16 @@ export function readBasis(p, st, n, chunk, offset) {
   unpredict(rows, st, C, predictors, chunk, offset + pos);
   pos += length;
   const mean = new Float64Array(3 * V);
-  const fields = new Float64Array(K * V);
   const fieldsT = new Float64Array(V * K);
   for (let i = 0; i < V; i++) {
     const v = st.order[i];
     for (let c = 0; c < 3; c++) mean[3 * v + c] = rows[i * C + c] * meanStep;
     for (let k = 0; k < K; k++) {
-      const f = rows[i * C + 3 + k] * fieldStep;
-      fields[k * V + v] = f;
-      fieldsT[v * K + k] = f;
+      fieldsT[v * K + k] = rows[i * C + 3 + k] * fieldStep;
     }
   }
   const sec = readCoefs(p, pos, n, K, scales, V, coefStep, chunk, offset);
-  return { components: K, mean, fields, fieldsT, scales, coefStep, end: sec.end, coefs: sec.coefs };
+  return { components: K, mean, fieldsT, scales, coefStep, end: sec.end, coefs: sec.coefs };
 }
 
 /**

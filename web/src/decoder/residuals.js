@@ -111,7 +111,8 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
     for (let m = 0; m < MODELS; m++) counts.set(PRIOR.subarray((m % CONTEXTS) * ALPHABET, (m % CONTEXTS + 1) * ALPHABET), m * ALPHABET);
     const cdf = new Int32Array(MODELS * CDF_W);
     for (let m = 0; m < MODELS; m++) fillCdf(counts, m * ALPHABET, ALPHABET, cdf, m * CDF_W);
-    const changed = new Uint8Array(MODELS);
+    const changed = new Uint8Array(MODELS); // coded in this layer
+    const stale = new Uint8Array(MODELS); // table older than the counts (refreshed when next used)
     const acc = new Float64Array(C);
     const mrow = new Int32Array(C);
     const { layerStart, termPtr, termRow } = st;
@@ -165,6 +166,11 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
         for (let j = 0; j < C; j++) {
           const m = mrow[j];
           const base = m * CDF_W;
+          if (stale[m]) {
+            // counts changed in an earlier layer: refresh this model's table before its use
+            stale[m] = 0;
+            fillCdf(counts, m * ALPHABET, ALPHABET, cdf, base);
+          }
           // one symbol of the range decoder (§7.2.3)
           const scale = rH;
           if (dH >= scale) {
@@ -245,7 +251,7 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
       for (let m = 0; m < MODELS; m++) {
         if (changed[m]) {
           changed[m] = 0;
-          fillCdf(counts, m * ALPHABET, ALPHABET, cdf, m * CDF_W);
+          stale[m] = 1;
         }
       }
     }

@@ -567,7 +567,7 @@ export class StreamDecoder {
     const V = h.vertices;
     const K = b.components;
     const fields = new Float32Array((K + 1) * V);
-    fields.set(b.fields);
+    for (let v = 0; v < V; v++) for (let k = 0; k < K; k++) fields[k * V + v] = b.fieldsT[v * K + k];
     fields.fill(1, K * V);
     return {
       components: K,
@@ -598,7 +598,7 @@ export class StreamDecoder {
  * @param {Float64Array|null} acc added into (the band part), or
  * @param {Float32Array|null} out written (no band part)
  */
-function project(cf, frames, K, ft, mean, V, acc, out) {
+export function project(cf, frames, K, ft, mean, V, acc, out) {
   const B = Math.max(8, Math.floor(8192 / Math.max(K, 1)));
   for (let v0 = 0; v0 < V; v0 += B) {
     const v1 = Math.min(V, v0 + B);
