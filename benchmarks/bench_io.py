@@ -1,6 +1,12 @@
 """Load time of each real OBJ sequence: codec.io's parser against trimesh (frames per second).
 
 Usage: python benchmarks/bench_io.py [DATA_DIR] [--trimesh-frames N] [--json OUT]
+       python benchmarks/bench_io.py --large [--vertices N]
+
+`--large` measures, each in a fresh child process (peak RSS from getrusage), a generated
+single-frame OBJ of N vertices (default 2 M) parsed whole (`parse_obj` on the file's bytes) and
+piece by piece (`parse_obj_stream`), and a 256 MiB `v 0 0 0` deflate zip bomb read with the
+default limits (refused: time and peak RSS until the refusal).
 
 DATA_DIR defaults to ../shared/data beside the repo. trimesh is timed on the first N frames of
 each sequence (default 8) with `process=False, maintain_order=True`, which keeps the file's
@@ -13,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -67,12 +74,81 @@ def bench_sequence(folder: Path, trimesh_frames: int) -> dict[str, float | int |
     return row
 
 
+_CHILD = """
+import json, resource, sys, time
+from pathlib import Path
+from codec.errors import InputError
+from codec.io.obj import parse_obj, parse_obj_stream
+from codec.io.obj_sequence import file_chunks
+from codec.io import read_animation
+mode, path = sys.argv[1], Path(sys.argv[2])
+t0 = time.process_time()
+err = None
+try:
+    if mode == "whole":
+        n = len(parse_obj(path.read_bytes(), str(path)).positions)
+    elif mode == "pieces":
+        n = len(parse_obj_stream(file_chunks(path), str(path)).positions)
+    else:
+        n = read_animation(path).vertices
+except InputError as e:
+    err, n = str(e), 0
+print(json.dumps({"mode": mode, "vertices": n, "cpu_s": round(time.process_time() - t0, 2),
+                  "peak_rss_MB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+                  "error": err}))
+"""
+
+
+def _child(mode: str, path: Path) -> dict[str, object]:
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", _CHILD, mode, str(path)], cwd=root,
+                         capture_output=True, text=True, check=True)
+    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def bench_large(vertices: int) -> list[dict[str, object]]:
+    """Peak RSS and CPU of parsing a large OBJ whole vs piece by piece, and of a zip bomb."""
+    import zipfile
+
+    import numpy as np
+
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        big = Path(d) / "big.obj"
+        rng = np.random.default_rng(0)
+        with open(big, "w") as f:
+            for k in range(0, vertices, 1 << 18):
+                pos = rng.normal(size=(min(1 << 18, vertices - k), 3))
+                f.write("".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in pos.tolist()))
+            tri = np.arange(vertices - 2)
+            for k in range(0, len(tri), 1 << 18):
+                t = tri[k : k + (1 << 18)] + 1
+                f.write("".join(f"f {a} {a + 1} {a + 2}\n" for a in t.tolist()))
+        mb = round(big.stat().st_size / 1e6, 1)
+        for mode in ("whole", "pieces"):
+            rows.append({**_child(mode, big), "file_MB": mb})
+        bomb = Path(d) / "bomb.zip"
+        block = b"v 0 0 0\n" * (1 << 17)
+        with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as zf, \
+                zf.open("f.obj", "w", force_zip64=True) as fp:
+            for _ in range(256):
+                fp.write(block)
+        rows.append({**_child("read", bomb), "file_MB": round(bomb.stat().st_size / 1e6, 2)})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", nargs="?", type=Path, default=data_dir())
     ap.add_argument("--trimesh-frames", type=int, default=8)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--large", action="store_true", help="large-file and zip-bomb memory")
+    ap.add_argument("--vertices", type=int, default=2_000_000)
     args = ap.parse_args()
+    if args.large:
+        for row in bench_large(args.vertices):
+            print(json.dumps(row))
+        return
     if not args.data.is_dir():
         sys.exit(f"{args.data}: data folder absent (see shared/data/SOURCES.md)")
     rows = [bench_sequence(d, args.trimesh_frames)
