@@ -32,7 +32,11 @@ def single_threaded_blas() -> Iterator[None]:
     with _lock:
         if _depth == 0:
             if _controller is None:
-                _controller = ThreadpoolController()  # the libraries loaded by now
+                # scipy bundles its own OpenBLAS, loaded with scipy.linalg (imported lazily
+                # by codec/basis.py): load it first, the controller sees the libraries loaded
+                import scipy.linalg  # noqa: F401
+
+                _controller = ThreadpoolController()
             _saved = _controller.limit(limits=1, user_api="blas")
         _depth += 1
     try:

@@ -536,6 +536,25 @@ def test_stream_bytes_do_not_depend_on_blas_threads():
     assert out[0] == out[1], f"1 thread: {out[0]}; 2 threads: {out[1]}"
 
 
+def test_single_threaded_blas_covers_numpy_and_scipy():
+    """Inside the encoder's limit every BLAS of the process runs one thread, scipy's own
+    OpenBLAS too (loaded lazily by the basis code), and the limits come back afterwards."""
+    from threadpoolctl import threadpool_info
+
+    from codec.blas import single_threaded_blas
+
+    before = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    with single_threaded_blas(), single_threaded_blas():  # re-entrant
+        import scipy.linalg  # noqa: F401
+
+        inside = {i["filepath"]: i["num_threads"] for i in threadpool_info()
+                  if i["user_api"] == "blas"}  # fmt: skip
+    after = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    assert len(inside) >= 2, inside  # numpy's and scipy's
+    assert set(inside.values()) == {1}, inside
+    assert {k: after[k] for k in before} == before
+
+
 @pytest.mark.parametrize("target", [{"kg": 1.0}, {"bpvf": 32.0}, {"max_error": 1e-2}])
 def test_progress_reports_climb_to_one(tube_t2, target):
     seen: list[float] = []
