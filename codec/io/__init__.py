@@ -21,13 +21,17 @@ OBJ sequences carry no frame rate: `fps` defaults to 30 unless given.
 from codec.io.frames import open_writer
 from codec.io.limits import (
     DEFAULT_LIMITS,
+    MAX_COMPRESSION_RATIO,
+    MAX_CORNERS,
     MAX_DECODED_BYTES,
+    MAX_FACES,
     MAX_FILE_BYTES,
     MAX_FRAMES,
     MAX_GLTF_ITEMS,
     MAX_JSON_BYTES,
     MAX_POSITION_BYTES,
     MAX_UNCOMPRESSED_BYTES,
+    MAX_VERTICES,
     MAX_ZIP_ENTRIES,
     Limits,
 )
@@ -44,13 +48,17 @@ from codec.io.registry import (
 
 __all__ = [
     "DEFAULT_LIMITS",
+    "MAX_COMPRESSION_RATIO",
+    "MAX_CORNERS",
     "MAX_DECODED_BYTES",
+    "MAX_FACES",
     "MAX_FILE_BYTES",
     "MAX_FRAMES",
     "MAX_GLTF_ITEMS",
     "MAX_JSON_BYTES",
     "MAX_POSITION_BYTES",
     "MAX_UNCOMPRESSED_BYTES",
+    "MAX_VERTICES",
     "MAX_ZIP_ENTRIES",
     "Limits",
     "convert",
