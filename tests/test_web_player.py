@@ -239,7 +239,9 @@ def _wait_full(page: Any, timeout_ms: int = 60_000, top: bool = True) -> dict[st
 
 
 @pytest.fixture(scope="module")
-def uploaded(server: Server, browser: Any, frames_dir: Path) -> str:
+def uploaded(
+    server: Server, browser: Any, frames_dir: Path, tmp_path_factory: pytest.TempPathFactory
+) -> str:
     """`frames_dir` uploaded through the index page (key typed in, files chosen, KG 0.1 %):
     the shareable player link the page shows once the job is done."""
     page = browser.new_context(viewport={"width": 900, "height": 640}).new_page()
@@ -260,6 +262,9 @@ def uploaded(server: Server, browser: Any, frames_dir: Path) -> str:
     assert href and "token=" in href
     anim_id = href.split("/v1/animations/")[1].split("/")[0]
     page.wait_for_selector(f"tr[data-id='{anim_id}'] a.play")  # listed, with its player link
+    shot = tmp_path_factory.mktemp("index") / "index.png"
+    page.screenshot(path=str(shot))
+    keep_screenshot(shot)
     page.context.close()
     assert not errors, errors
     return href

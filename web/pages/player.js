@@ -41,8 +41,8 @@ function hud(player) {
     : `${s.levelFps.toFixed(2)} fps${s.level < N ? ` (shown at ${s.fps} fps)` : ''}`;
   $('bytes').textContent = `${fmtBytes(s.bytesLoaded)} / ${fmtBytes(s.bytesTotal)}`;
   $('decode').textContent = `${s.decodeMs.toFixed(1)} ms`;
-  $('first').textContent = ms(s.firstDrawMs);
-  $('complete').textContent = ms(s.completeMs);
+  $('first').textContent = ms(s.firstDrawAt); // since the page was opened
+  $('complete').textContent = ms(s.completeAt);
   const c = anim.controller;
   $('frame').textContent = `${c.frame + 1} / ${c.frames}${c.available < c.frames ? ` (${c.available} here)` : ''}`;
   const iv = player.meanFrameInterval();
