@@ -1,7 +1,7 @@
 """Format v1.1: an animation as a series of independently decodable segments.
 
 A stream is one head (file header, 32-byte HEADER, CONNECTIVITY) and, per segment s (frames
-`[s*S, s*S + T_s)`, the last one taking the remainder, docs/format.md 4), a SEGMENT chunk and
+`[s*S, s*S + T_s)`, the last one taking the remainder, docs/format.md 10.3), a SEGMENT chunk and
 the segment's own LF and DETAIL 1..N chunks, exactly the v1.0 band payloads of the segment's
 frames. Built on codec.coder: each segment is encoded by `codec.coder.encode` as a v1.0 stream
 whose LF/DETAIL chunks are copied verbatim (same framing, same CRC); a segment decodes through
@@ -13,6 +13,11 @@ normalization; since `||A - E(A)||^2` (per-frame centring) is a sum over frames,
 that each meet KG <= kg make the whole stream meet it too. `max_error` is per coordinate and
 holds segment by segment. `bpvf`: every segment gets the same bpvf (its share of the head
 counted), so the whole stream lands near the target, but bits are not moved between segments.
+
+API: `encode` / `encode_to` (to a file, segment by segment), `decode` (optionally a frame range,
+decoding only the segments it needs), `iter_decode` (segment by segment), `decode_units` (one
+segment from the stream head and its units, docs/format.md 10.7), `plan_decode`,
+`segment_length`; `codec.container.read_stream_info(data).segments` lists segments and units.
 """
 
 from __future__ import annotations
@@ -34,7 +39,6 @@ from codec.container import (
     CRC,
     FILE_HEADER,
     STREAM_HEADER,
-    STREAM_HEADER_V11,
     SegmentInfo,
     StreamHeader,
     StreamInfo,
@@ -55,7 +59,7 @@ from codec.lifting import effective_levels, parse_scheme
 DEFAULT_SEGMENT_FRAMES = 256
 """Nominal segment length (frames) when none is asked for; a multiple of 2^N for N <= 8
 (rounded up to a multiple of 2^N otherwise). Measured by benchmarks/bench_segments.py: see
-docs/format.md 10."""
+docs/format.md 10.8."""
 
 SEGMENT_CHUNK_BYTES = CHUNK_HEADER.size + 16 + CRC.size
 """Framed size of a SEGMENT chunk."""
@@ -599,24 +603,27 @@ def decode(
     return Animation(positions=out, faces=faces, fps=plan.fps)
 
 
-__all__ = [
-    "DEFAULT_SEGMENT_FRAMES",
-    "STREAM_HEADER_V11",
-    "AnimationSource",
-    "FrameSource",
-    "decode",
-    "decode_segment",
-    "encode",
-    "encode_to",
-    "iter_decode",
-    "plan_decode",
-    "segment_length",
-]
-
-
 def default_jobs() -> int:
     """Worker processes for `--jobs` by default: the usable cores."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+__all__ = [
+    "DEFAULT_SEGMENT_FRAMES",
+    "AnimationSource",
+    "DecodePlan",
+    "FrameSource",
+    "decode",
+    "decode_segment",
+    "decode_units",
+    "default_jobs",
+    "encode",
+    "encode_to",
+    "is_segmented",
+    "iter_decode",
+    "plan_decode",
+    "segment_length",
+]
