@@ -356,3 +356,26 @@ def test_player_partial_levels_are_the_full_rate_decode(
     anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
     expected = _python_positions(server, anim_id, levels)
     _assert_close(_page_positions(page, *expected.shape[:2]), expected)
+
+
+def test_loader_reports_a_stream_cut_short(server: Server, browser: Any, uploaded: str) -> None:
+    """A stream that ends before its coarse level (here a 300-byte Range) rejects the
+    loader's `ready` with a message, and `onError` gets it; nothing hangs."""
+    page = browser.new_context().new_page()
+    page.goto(server.url + uploaded)
+    _wait_full(page)
+    anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
+    token = uploaded.split("token=")[1]
+    message = page.evaluate(
+        """async ([id, token]) => {
+          const { MeshwaveLoader } = await import('/web/src/loader/MeshwaveLoader.js');
+          const loader = new MeshwaveLoader().setToken(decodeURIComponent(token))
+            .setRequestHeader({ Range: 'bytes=0-299' });
+          const url = `/v1/animations/${id}/bitstream`;
+          return await new Promise((resolve) => {
+            loader.load(url, () => resolve('loaded?!'), undefined, (e) => resolve(e.message));
+          });
+        }""",
+        [anim_id, token],
+    )
+    assert "ended before" in message or "offset" in message, message
