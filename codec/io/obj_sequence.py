@@ -12,7 +12,7 @@ import numpy as np
 from codec.animation import Animation, Faces
 from codec.errors import InputError
 from codec.io.limits import DEFAULT_LIMITS, Limits
-from codec.io.obj import ObjMesh, format_faces, format_uvs, format_vertices, parse_obj_stream
+from codec.io.obj import format_faces, format_uvs, format_vertices
 from codec.io.zip_archive import Inflation, open_zip, stream_entry
 
 Chunks = Callable[[], Iterable[bytes]]
@@ -62,52 +62,18 @@ def read_obj_stream(
 
     Every frame must have the first frame's vertex count and faces (the error names the first
     frame that differs); UVs are taken from the first frame. Positions are float32 `(T, V, 3)`.
+    (The whole-sequence read of `codec.io.frames.ObjSource`.)
     """
+    from codec.io.frames import ObjSource
+
     if count < 1:
         raise InputError(f"{name or 'OBJ sequence'}: no .obj frames found")
     if count > limits.max_frames:
         raise InputError(f"{name}: {count} frames exceeds the limit of {limits.max_frames}")
-    first: ObjMesh | None = None
-    positions: np.ndarray | None = None
-    first_name = ""
-    for t, (frame_name, load) in enumerate(frames):
-        if first is None:
-            first = parse_obj_stream(
-                load, f"{frame_name} (frame 0)" if count > 1 else frame_name, limits=limits)
-            first_name = frame_name
-            nbytes = count * first.positions.shape[0] * 12
-            if nbytes > limits.max_position_bytes:
-                raise InputError(f"{name}: {count} frames x {len(first.positions)} vertices "
-                                 f"exceeds the limit of {limits.max_position_bytes} bytes")
-            positions = np.empty((count, len(first.positions), 3), dtype=np.float32)
-            positions[0] = first.positions
-            continue
-        assert positions is not None
-        mesh = parse_obj_stream(load, f"{frame_name} (frame {t})", want_uvs=False,
-                                same_faces_as=first.face_block, limits=limits)
-        if len(mesh.positions) != positions.shape[1]:
-            raise InputError(
-                f"{frame_name}: frame {t} has {len(mesh.positions)} vertices, "
-                f"{positions.shape[1]} in the first frame ({first_name})"
-            )
-        if mesh.face_block != first.face_block and mesh.faces != first.faces:
-            raise InputError(
-                f"{frame_name}: frame {t} has different faces from the first frame "
-                f"({first_name}): {_first_face_difference(first.faces, mesh.faces)}"
-            )
-        positions[t] = mesh.positions
-    if first is None or positions is None:
-        raise InputError(f"{name or 'OBJ sequence'}: no .obj frames found")
-    anim = Animation(
-        positions=positions,
-        faces=first.faces,
-        fps=float(fps) if fps is not None else DEFAULT_FPS,
-        uvs=None if first.uvs is None else first.uvs.astype(np.float32),
-        uv_indices=first.uv_indices,
-        name=name,
-    )
-    anim.validate(name or first_name)
-    return anim
+    pairs = list(frames)
+    with ObjSource([n for n, _ in pairs], [o for _, o in pairs], fps=fps, name=name,
+                   limits=limits, fmt="obj") as src:
+        return src.animation()
 
 
 def file_chunks(path: Path, limits: Limits = DEFAULT_LIMITS,
