@@ -45,6 +45,21 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
   const blendCols = Int32Array.from(blend);
   const needPar = par.length + blend.length > 0;
   const needMean = mean.length + blend.length > 0;
+  // the column ranges whose sums are needed (predictors come in runs)
+  let p0 = C;
+  let p1 = 0;
+  let q0 = C;
+  let q1 = 0;
+  for (let j = 0; j < C; j++) {
+    if (predictors[j] !== MEAN) {
+      p0 = Math.min(p0, j);
+      p1 = j + 1;
+    }
+    if (predictors[j] !== PARALLELOGRAM) {
+      q0 = Math.min(q0, j);
+      q1 = j + 1;
+    }
+  }
   for (let i = 0; i < V; i++) {
     const t0 = termPtr[i];
     const t1 = termPtr[i + 1];
@@ -58,18 +73,18 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
     const nPar = divisor[i];
     const nMean = m1 - m0;
     if (needPar) {
-      sPar.fill(0);
+      sPar.fill(0, p0, p1);
       for (let t = t0; t < t1; t++) {
         const r = termRow[t] * C;
-        if (termWeight[t] > 0) for (let j = 0; j < C; j++) sPar[j] += rows[r + j];
-        else for (let j = 0; j < C; j++) sPar[j] -= rows[r + j];
+        if (termWeight[t] > 0) for (let j = p0; j < p1; j++) sPar[j] += rows[r + j];
+        else for (let j = p0; j < p1; j++) sPar[j] -= rows[r + j];
       }
     }
     if (needMean) {
-      sMean.fill(0);
+      sMean.fill(0, q0, q1);
       for (let t = m0; t < m1; t++) {
         const r = meanRow[t] * C;
-        for (let j = 0; j < C; j++) sMean[j] += rows[r + j];
+        for (let j = q0; j < q1; j++) sMean[j] += rows[r + j];
       }
     }
     // pred = floor((2 S + n) / (2 n)) (exact: float estimate, one correction step)
