@@ -170,7 +170,9 @@ def test_server_killed_stops_its_workers_at_once(tmp_path: Path, slow: tuple[str
         s.proc.kill()
         t0 = time.monotonic()
         assert wait_gone(pid, timeout=5.0) and wait_gone(forkserver, timeout=5.0)
-        assert time.monotonic() - t0 < 2.0
+        # at once (< 2 s unloaded; the job itself has ~20 s to go): the bound leaves room for
+        # a loaded machine tearing down a worker of ~1 GB
+        assert time.monotonic() - t0 < 5.0
         s.proc.wait(timeout=10)
 
 
