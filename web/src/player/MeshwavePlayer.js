@@ -44,7 +44,8 @@ export class MeshwavePlayer {
     this.software = isSoftwareGL();
     // On a software rasterizer (headless, no GPU) every sample costs CPU time: no MSAA there.
     const antialias = opts.antialias ?? !this.software;
-    this.renderer = new WebGLRenderer({ canvas, antialias, preserveDrawingBuffer: true });
+    // (no preserveDrawingBuffer: on a software rasterizer it costs a full-frame copy per frame)
+    this.renderer = new WebGLRenderer({ canvas, antialias, preserveDrawingBuffer: !!opts.preserveDrawingBuffer });
     this.renderer.setPixelRatio(this.software ? 1 : Math.min(2, window.devicePixelRatio || 1));
     this.scene = new Scene();
     this.scene.background = new Color(0x1d2127);
