@@ -46,12 +46,29 @@ DENSE_WEIGHTS_MAX_BYTES = 16 * 1024**2
 
 
 @dataclass
+class _Targets:
+    """A primitive's morph targets: accessor per target (None: no POSITION delta), each read
+    (uncached) only when a baked frame range gives it a non-zero weight."""
+
+    doc: GltfDocument
+    refs: list[Any]
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def get(self, k: int) -> np.ndarray | None:
+        """Target `k`'s `(V, 3)` float32 position deltas, or None."""
+        ref = self.refs[k]
+        return None if ref is None else self.doc.accessor(ref, cache=False)
+
+
+@dataclass
 class _Primitive:
     node: int
     positions: np.ndarray  # (V, 3) float32
     triangles: np.ndarray  # (n, 3) int64
     uvs: np.ndarray | None  # (V, 2) float32, glTF convention
-    targets: np.ndarray | None  # (m, V, 3) float32 position deltas
+    targets: _Targets | None  # m morph targets' position deltas, read when needed
     default_weights: np.ndarray  # (m,)
     joints: np.ndarray | None  # (V, K) int64
     weights: np.ndarray | None  # (V, K) float32
@@ -199,17 +216,17 @@ def _read_primitive(doc: GltfDocument, node: int, mesh_i: int, p_i: int,
     doc.charge(nv * 12, f"{name} positions")  # each instance gets its own copy
     if targets_json:
         doc.charge(len(targets_json) * nv * 12, f"{name} morph targets")
-        targets = np.zeros((len(targets_json), nv, 3), dtype=np.float32)
+        targets = _Targets(doc, [None] * len(targets_json))
         for k, tg in enumerate(targets_json):
             if not isinstance(tg, dict):
                 raise InputError(f"{where}: targets[{k}] must be an object")
-            if "POSITION" in tg:
-                d = doc.accessor(tg["POSITION"])
+            if "POSITION" in tg:  # checked now, read again (uncached) when a frame needs it
+                d = doc.accessor(tg["POSITION"], cache=False)
                 if d.shape != (nv, 3):
                     raise InputError(f"{where}: targets[{k}].POSITION must be {nv} VEC3")
                 if not np.isfinite(d).all():
                     raise InputError(f"{where}: targets[{k}].POSITION has non-finite values")
-                targets[k] = d
+                targets.refs[k] = tg["POSITION"]
     default = doc.item("nodes", node).get("weights", mesh.get("weights"))  # node wins
     try:
         weights_default = np.asarray(
@@ -266,12 +283,14 @@ def _morph(prim: _Primitive, w: np.ndarray) -> np.ndarray:
     base = prim.positions.astype(np.float64)
     if prim.targets is None or not np.any(w):
         return np.broadcast_to(base, (nt, nv, 3))
-    flat = prim.targets.reshape(len(prim.targets), -1).astype(np.float64)
-    if np.count_nonzero(w) <= 0.25 * w.size:
-        delta = sp.csr_matrix(w) @ flat
-    else:
-        delta = w @ flat
-    return base + np.asarray(delta).reshape(nt, nv, 3)
+    out = np.repeat(base[None], nt, axis=0)
+    for k in np.flatnonzero(np.any(w != 0, axis=0)).tolist():
+        d = prim.targets.get(k)  # only the targets these frames use are read
+        if d is None:
+            continue
+        rows = np.flatnonzero(w[:, k])
+        out[rows] += w[rows, k, None, None] * d.astype(np.float64)[None]
+    return out
 
 
 def _inverse_binds(doc: GltfDocument, skin_i: int, njoints: int) -> np.ndarray:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import mmap
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -61,9 +62,13 @@ class GltfDocument:
     _accessors: dict[tuple[int, bool], np.ndarray] = field(default_factory=dict)
     decoded_bytes: int = 0
 
+    _charging = True
+
     def charge(self, nbytes: int, what: str) -> None:
         """Count `nbytes` of decoded data against `Limits.max_decoded_bytes` (before
         allocating it)."""
+        if not self._charging:
+            return
         self.decoded_bytes += int(nbytes)
         if self.decoded_bytes > self.limits.max_decoded_bytes:
             raise InputError(f"{self.source}: decoding {what} exceeds the limit of "
@@ -204,12 +209,22 @@ class GltfDocument:
             arr = arr.astype(np.uint32 if stride == 4 else np.uint16)
         return arr.tobytes()
 
-    def accessor(self, index: Any, *, normalize: bool = True) -> np.ndarray:
+    def accessor(self, index: Any, *, normalize: bool = True, cache: bool = True) -> np.ndarray:
         """Accessor `index` as `(count, components)`: float32 for float or normalized data
         (dequantized when `normalize`), else the integer type. Sparse values are applied.
-        Results are cached (read-only); their size counts against `max_decoded_bytes`."""
+        Results are cached (read-only); their size counts against `max_decoded_bytes`. With
+        `cache=False` (re-reading an accessor already checked, e.g. one morph target per baked
+        frame range) nothing is kept or charged."""
         a = self.item("accessors", index)
         key = (index, normalize)
+        if not cache:
+            if key in self._accessors:
+                return self._accessors[key]
+            charge, self._charging = self._charging, False
+            try:
+                return self._read_accessor(a, index, normalize)
+            finally:
+                self._charging = charge
         if key not in self._accessors:
             out = self._read_accessor(a, index, normalize)
             out.flags.writeable = False
@@ -323,6 +338,22 @@ def _parse_json(text: bytes, src: str) -> dict[str, Any]:
     return doc
 
 
+def _map(f: Any, offset: int, length: int) -> bytes:
+    """`length` bytes of open file `f` from `offset`: a read-only memory map (pages are read
+    when an accessor touches them), or a plain read where the file cannot be mapped."""
+    if length == 0:
+        return b""
+    try:
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError):
+        f.seek(offset)
+        data: bytes = f.read(length)
+        f.seek(offset + length)
+        return data
+    f.seek(offset + length)
+    return memoryview(mm)[offset : offset + length]  # type: ignore[return-value]
+
+
 def load_gltf(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> GltfDocument:
     """Open a `.gltf` or `.glb` (sniffed by the `glTF` magic), checking sizes before reading."""
     p = Path(path)
@@ -371,7 +402,7 @@ def _load_glb(f: Any, size: int, src: str, limits: Limits, base: Path) -> GltfDo
         elif chunk_type == CHUNK_BIN and bin_chunk is None:
             if chunk_len > limits.max_file_bytes:
                 raise InputError(f"{src}: GLB binary chunk of {chunk_len} bytes exceeds the limit")
-            bin_chunk = f.read(chunk_len)
+            bin_chunk = _map(f, body_at, chunk_len)
         else:
             f.seek(chunk_len, 1)
         pos = body_at + chunk_len
