@@ -60,6 +60,19 @@ def test_node_suite() -> None:
     _node(["test/"])
 
 
+TSC = ROOT / "web" / "node_modules" / ".bin" / "tsc"
+
+
+@needs_node
+@pytest.mark.skipif(not TSC.exists(), reason="typescript is not installed (cd web && npm ci)")
+def test_decoder_jsdoc_types_check() -> None:
+    """`tsc --noEmit` (checkJs, strict) over the decoder, its tests and the benchmark."""
+    res = subprocess.run(
+        [str(TSC), "--noEmit", "-p", "."], cwd=ROOT / "web", capture_output=True, text=True
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
 def _vector_paths() -> list[Path]:
     return sorted(VECTOR_DIR.glob("v*/*.json"))
 
