@@ -127,6 +127,18 @@ test('worker: push in pieces, events posted back, positions transferred', async 
       o += r.positions.length;
     }
     assert.equal(o, whole.positions.length);
+    // basis data of every segment: null for plain ones, arrays for a pure-basis one
+    let basis = 0;
+    for (let s = 0; s < nseg; s++) {
+      w.postMessage({ type: 'basis', segment: s, fullRate: true, id: `b${s}` });
+      const r = await until((m) => m.type === 'basis' && m.id === `b${s}`);
+      if (r.basis) {
+        basis++;
+        assert.ok(r.basis.fields instanceof Float32Array && r.basis.coefficients instanceof Float32Array);
+        assert.equal(r.basis.fields.length, (r.basis.components + 1) * whole.vertices);
+      }
+    }
+    assert.ok(basis > 0, `${name} has a pure-basis segment`);
     w.postMessage({ type: 'positions', segment: 99, id: 'bad' });
     const err = await until((m) => m.type === 'error' && m.id === 'bad');
     assert.equal(err.name, 'FormatError');
