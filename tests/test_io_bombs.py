@@ -25,7 +25,7 @@ from tests.fixtures_io import polygon_animation
 
 LINE = b"v 0 0 0\n"
 _CHILD = """
-import json, resource, sys
+import json, sys
 from codec.errors import InputError
 from codec.io import Limits, read_animation
 kw = json.loads(sys.argv[2])
@@ -34,7 +34,8 @@ try:
     err = None
 except InputError as e:
     err = str(e)
-rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+# VmHWM, this process's own peak: ru_maxrss would carry the pytest parent's peak over exec
+rss = int([l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]) / 1024
 print(json.dumps({"error": err, "rss_mb": rss}))
 """
 
