@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from codec.errors import MeshwaveError
 from service.jobs.budget import (
     BYTES_PER_VERTEX_FRAME,
     Counts,
@@ -143,15 +144,20 @@ def _lie_about_sizes(path: Path, size: int) -> None:
     path.write_bytes(bytes(data))
 
 
-def test_archive_inflating_past_the_limit_is_refused(tmp_path: Path) -> None:
-    """Declared sizes are not trusted: the real inflated bytes are counted."""
+def test_archive_lying_about_its_sizes_is_refused(tmp_path: Path) -> None:
+    """Declared sizes are not trusted: the real inflated bytes are counted, and a member that
+    inflates past what its header says is refused there (not inflated on)."""
     zeros = b"\0" * (8 << 20)
     path = _zip(tmp_path / "z.zip", [(f"{i}.obj", zeros) for i in range(8)], zipfile.ZIP_DEFLATED)
     _lie_about_sizes(path, 1000)
     assert sum(i.file_size for i in zipfile.ZipFile(path).infolist()) == 8000
-    with pytest.raises(OverBudget, match="unpacks to more than 33554432 bytes"):
-        _counts([path], max_unpacked=32 << 20)
-    assert _counts([path], max_unpacked=64 << 20).largest_text == 8 << 20
+    with pytest.raises(MeshwaveError, match="more than the 1000 bytes its header declares"):
+        _counts([path])
+    honest = _zip(tmp_path / "h.zip", [(f"{i}.obj", zeros[: 4 << 20]) for i in range(4)],
+                  zipfile.ZIP_DEFLATED)  # fmt: skip
+    with pytest.raises(MeshwaveError, match="16777216 uncompressed bytes, more than the limit"):
+        _counts([honest], max_unpacked=8 << 20)
+    assert _counts([honest]).largest_text == 4 << 20
 
 
 @pytest.fixture(scope="module")
@@ -168,23 +174,25 @@ def bzip2_bomb(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_bzip2_bomb_streams_in_bounded_memory(bzip2_bomb: Path) -> None:
     """`zipfile` inflates a bzip2 member's input in one call (the whole 128 MiB at once, and
-    gigabytes for a bigger bomb); the probe never holds more than a piece."""
-    code = (
-        "from pathlib import Path; "
-        "import codec.io.zip_archive; "  # the base: everything imported
-        "from service.jobs.budget import probe, resident_bytes; "
-        "base = resident_bytes(); "
-        f"c = probe([Path({str(bzip2_bomb)!r})], None, budget=1 << 40, base=0, "
-        "max_unpacked=1 << 40); "
-        "hwm = [x for x in open('/proc/self/status') if x.startswith('VmHWM')][0]; "
-        "peak = int(hwm.split()[1]) * 1024; "  # (ru_maxrss keeps the pytest parent's peak)
-        "print(c.largest_text, peak - base)"
-    )
+    gigabytes for a bigger bomb); the probe holds a piece at a time and stops at the
+    compression-ratio limit."""
+    code = f"""
+from pathlib import Path
+import codec.io.zip_archive  # the base: everything imported
+from service.jobs.budget import probe, resident_bytes
+base = resident_bytes()
+try:
+    probe([Path({str(bzip2_bomb)!r})], None, budget=1 << 40, base=0, max_unpacked=1 << 40)
+except Exception as exc:
+    print(type(exc).__name__, str(exc).split(": ")[-1])
+hwm = [x for x in open("/proc/self/status") if x.startswith("VmHWM")][0]
+print(int(hwm.split()[1]) * 1024 - base)  # (ru_maxrss would keep the pytest parent's peak)
+"""
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
                          text=True, timeout=120, check=True)  # fmt: skip
-    size, growth = map(int, out.stdout.split())
-    assert size == 128 << 20  # every byte really inflated and counted
-    assert growth < 48 << 20, growth
+    refusal, growth = out.stdout.strip().rsplit("\n", 1)
+    assert refusal.startswith("InputError") and "compression ratio above" in refusal, refusal
+    assert int(growth) < 48 << 20, growth
 
 
 def test_default_budget_and_resident_bytes() -> None:

@@ -12,10 +12,8 @@ worker's own base, with margin.
 
 from __future__ import annotations
 
-import bz2
 import io
 import json
-import lzma
 import os
 import struct
 import zipfile
@@ -110,7 +108,8 @@ class _Probe:
     def __init__(self, budget: int, base: int, max_unpacked: int) -> None:
         self.budget, self.base, self.max_unpacked = budget, base, max_unpacked
         self.counts = Counts()
-        self.inflated = 0
+        self.inflation: Any = None
+        """codec.io.zip_archive.Inflation of the archive being read (real bytes, capped)."""
 
     def check(self, where: str) -> None:
         est = estimate_bytes(self.counts, self.base)
@@ -124,22 +123,12 @@ class _Probe:
                 "(MESHWAVE_WORKER_MEMORY_BYTES)"
             )
 
-    def charge(self, n: int, where: str) -> None:
-        self.inflated += n
-        if self.inflated > self.max_unpacked:
-            raise OverBudget(
-                f"{where}: the upload unpacks to more than {self.max_unpacked} bytes, the "
-                "limit (MESHWAVE_MAX_UNPACKED_BYTES)"
-            )
-
     # OBJ text: count `v` and `f` lines as the bytes stream by
-    def obj(self, chunks: Iterable[bytes], where: str, archived: bool) -> None:
+    def obj(self, chunks: Iterable[bytes], where: str) -> None:
         c = self.counts
         verts = faces = size = 0
         prev = b"\n"
         for chunk in chunks:
-            if archived:
-                self.charge(len(chunk), where)
             size += len(chunk)
             text = prev + chunk
             verts += text.count(b"\nv ")
@@ -163,80 +152,16 @@ def _file_chunks(path: Path) -> Iterator[bytes]:
             yield chunk
 
 
-_LOCAL = struct.Struct("<4s5H3L2H")
-_IN = 64 << 10
+def _member_chunks(p: _Probe, path: Path, info: zipfile.ZipInfo) -> Iterator[bytes]:
+    """The inflated bytes of one member, piece by piece (codec.io's bounded zip reader: every
+    decompressor call bounded in output, bzip2 included; stops past the member's declared
+    size, the archive's real inflated-byte budget or the compression-ratio limit)."""
+    from codec.io import Limits
+    from codec.io.zip_archive import Inflation, stream_entry
 
-
-def _decompressor(info: zipfile.ZipInfo, head: bytes, where: str) -> tuple[object, int]:
-    """(decompressor with `decompress(data, max_length)`, bytes of method header in `head`)."""
-    method = info.compress_type
-    if method == zipfile.ZIP_DEFLATED:
-        return zlib.decompressobj(-15), 0
-    if method == zipfile.ZIP_BZIP2:
-        return bz2.BZ2Decompressor(), 0
-    if method == zipfile.ZIP_LZMA and len(head) >= 4:
-        psize = int.from_bytes(head[2:4], "little")
-        try:
-            filt = lzma._decode_filter_properties(  # type: ignore[attr-defined]
-                lzma.FILTER_LZMA1, head[4 : 4 + psize]
-            )
-            return lzma.LZMADecompressor(lzma.FORMAT_RAW, filters=[filt]), 4 + psize
-        except (lzma.LZMAError, ValueError) as exc:
-            raise OverBudget(f"{where}: bad LZMA header ({exc})") from None
-    raise OverBudget(f"{where}: unsupported compression method {method}")
-
-
-def _member_chunks(path: Path, info: zipfile.ZipInfo, where: str) -> Iterator[bytes]:
-    """The inflated bytes of one member, at most `CHUNK` per piece whatever the method: every
-    decompressor call is bounded in output (`zipfile` itself inflates a bzip2 member's whole
-    input in one call, gigabytes for a small bomb), and sizes in the headers are not used."""
-    try:
-        with open(path, "rb") as fh:
-            fh.seek(info.header_offset)
-            local = fh.read(_LOCAL.size)
-            if len(local) < _LOCAL.size or local[:4] != b"PK\x03\x04":
-                raise OverBudget(f"{where}: bad local header")
-            *_, name_len, extra_len = _LOCAL.unpack(local)
-            if _LOCAL.unpack(local)[2] & 1:
-                raise OverBudget(f"{where}: encrypted members are not supported")
-            fh.seek(name_len + extra_len, 1)
-            left = info.compress_size
-            if info.compress_type == zipfile.ZIP_STORED:
-                while left > 0 and (piece := fh.read(min(CHUNK, left))):
-                    left -= len(piece)
-                    yield piece
-                return
-            head = fh.read(min(_IN, left))
-            left -= len(head)
-            dec, skip = _decompressor(info, head, where)
-            data: bytes = head[skip:]
-            d: Any = dec
-            while True:
-                if isinstance(dec, _ZLIB):
-                    while data and not d.eof:
-                        piece = d.decompress(data, CHUNK)
-                        data = d.unconsumed_tail
-                        if piece:
-                            yield piece
-                else:  # bz2 / lzma keep unconsumed input inside
-                    piece = d.decompress(data, CHUNK)
-                    if piece:
-                        yield piece
-                    while not d.eof and not d.needs_input:
-                        piece = d.decompress(b"", CHUNK)
-                        if piece:
-                            yield piece
-                if d.eof or left <= 0:
-                    return
-                data = fh.read(min(_IN, left))
-                if not data:
-                    return
-                left -= len(data)
-    except (zlib.error, OSError, EOFError, ValueError, lzma.LZMAError) as exc:
-        raise OverBudget(f"{where}: unreadable archive member ({exc})") from None
-
-
-_ZLIB = type(zlib.decompressobj())
+    if p.inflation is None:
+        p.inflation = Inflation(path, Limits(max_uncompressed_bytes=p.max_unpacked))
+    return stream_entry(path, info, p.inflation, p.inflation.limits)
 
 
 def _open_zip(path: Path, name: str, max_unpacked: int) -> zipfile.ZipFile:
@@ -274,10 +199,9 @@ def _probe_npz(p: _Probe, path: Path, name: str) -> None:
         if key not in ("positions", "faces", "face_sizes"):
             continue
         where = f"{name}: {info.filename}"
-        chunks = _member_chunks(path, info, where)
+        chunks = _member_chunks(p, path, info)
         head = b""
         for chunk in chunks:
-            p.charge(len(chunk), where)
             head += chunk
             if len(head) >= 1 << 16:
                 break
@@ -287,7 +211,6 @@ def _probe_npz(p: _Probe, path: Path, name: str) -> None:
         vertices = shape[1] if key == "positions" and len(shape) == 3 else 0
         for chunk in chunks:
             real += len(chunk)
-            p.charge(len(chunk), where)
             if vertices > 0:
                 p.counts.vertices = vertices
                 p.counts.frames = max(p.counts.frames, real // (item * 3 * vertices))
@@ -407,7 +330,7 @@ def probe(
     if len(frames) > 1 or frames[0].suffix.lower() == ".obj":
         p.counts.frames = len(frames)
         for f in frames:
-            p.obj(_file_chunks(f), names(f), archived=False)
+            p.obj(_file_chunks(f), names(f))
         return p.counts
     path = frames[0]
     name = names(path)
@@ -418,7 +341,7 @@ def probe(
             p.counts.frames = len(members)
             for info in members:
                 where = f"{name}: {info.filename}"
-                p.obj(_member_chunks(path, info, where), where, archived=True)
+                p.obj(_member_chunks(p, path, info), where)
     elif ext == ".npz":
         _probe_npz(p, path, name)
     elif ext in (".pc2", ".mdd"):
