@@ -25,6 +25,7 @@ import pytest
 from tests.service_helpers import (
     DATA,
     KEY,
+    REPO,
     Server,
     grid_animation,
     needs_codec,
@@ -379,3 +380,55 @@ def test_loader_reports_a_stream_cut_short(server: Server, browser: Any, uploade
         [anim_id, token],
     )
     assert "ended before" in message or "offset" in message, message
+
+
+GOLDEN_SEGMENTS = REPO / "tests" / "golden" / "v1.1" / "tube-segments-s16-kg1.mwv"
+
+
+@pytest.mark.skipif(not GOLDEN_SEGMENTS.exists(), reason="no v1.1 segmented golden stream")
+def test_loader_plays_a_segmented_stream_and_its_prefix(
+    server: Server, browser: Any, uploaded: str
+) -> None:
+    """A v1.1 stream of three segments (and its prefix of two whole segments), fetched as a
+    plain .mwv file: the frames the loader plays are the Python decode's."""
+    from codec.container import read_stream_info
+    from codec.decoder import decode
+
+    data = GOLDEN_SEGMENTS.read_bytes()
+    info = read_stream_info(data)
+    assert len(info.segments) >= 3
+    last = info.segments[1].units[-1]
+    prefix = data[: last.offset + last.length]
+    ctx = browser.new_context()
+    served = {"/golden/full.mwv": data, "/golden/prefix.mwv": prefix}
+    ctx.route(
+        "**/golden/*.mwv",
+        lambda route: route.fulfill(
+            body=served["/golden/" + route.request.url.rsplit("/", 1)[1]],
+            content_type="application/octet-stream",
+        ),
+    )
+    page = ctx.new_page()
+    page.goto(server.url + uploaded)  # a page with the import map
+    _wait_full(page)
+    for name, stream in (("full", data), ("prefix", prefix)):
+        got = page.evaluate(
+            """async (url) => {
+              const { MeshwaveLoader } = await import('/web/src/loader/MeshwaveLoader.js');
+              const anim = new MeshwaveLoader().loadProgressive(url);
+              await anim.ready;
+              const b = new Uint8Array(anim.positions().buffer);
+              let s = '';
+              for (let i = 0; i < b.length; i += 0x8000)
+                s += String.fromCharCode.apply(null, b.subarray(i, i + 0x8000));
+              return { b64: btoa(s), available: anim.controller.available,
+                       frames: anim.controller.frames, segments: anim.segments.length };
+            }""",
+            f"/golden/{name}.mwv",
+        )
+        expected = np.asarray(decode(stream, full_rate=True).positions, dtype=np.float64)
+        assert got["frames"] == info.header.frames
+        assert got["available"] == expected.shape[0], (name, got["available"])
+        arr = np.frombuffer(base64.b64decode(got["b64"]), dtype="<f4").astype(np.float64)
+        _assert_close(arr.reshape(expected.shape), expected)
+    ctx.close()
