@@ -107,7 +107,7 @@ def test_gltf_bakes_frame_ranges_like_the_whole_scene(tmp_path: Path, kind: str)
         np.testing.assert_allclose(src.read(0, src.frames), whole.positions, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["out/", "out.zip", "out.pc2"])
+@pytest.mark.parametrize("name", ["out/", "out.zip", "out.pc2", "out.mdd", "out.npz"])
 def test_incremental_writer_equals_write_animation(tmp_path: Path, name: str) -> None:
     anim = polygon_animation(frames=11)
     with open_writer(tmp_path / name, anim.faces, anim.vertices, anim.fps, uvs=anim.uvs,
@@ -115,18 +115,30 @@ def test_incremental_writer_equals_write_animation(tmp_path: Path, name: str) ->
         for a, b in [(0, 4), (4, 5), (5, 11)]:
             w.write(anim.positions[a:b])
     write_animation(anim, tmp_path / ("ref" + name[3:]))
-    mesh = tmp_path / "m.npz" if name.endswith(".pc2") else None
+    mesh = tmp_path / "m.npz" if name.endswith((".pc2", ".mdd")) else None
     if mesh:
         write_animation(anim, mesh)
     got = read_animation(tmp_path / name, mesh=mesh, fps=anim.fps)
     ref = read_animation(tmp_path / ("ref" + name[3:]), mesh=mesh, fps=anim.fps)
     np.testing.assert_array_equal(got.positions, ref.positions)
-    assert got.faces == ref.faces
+    assert got.faces == ref.faces and got.fps == ref.fps
+    np.testing.assert_array_equal(got.uv_indices, ref.uv_indices)
     if name.endswith("/"):
         assert sorted(p.name for p in (tmp_path / name).iterdir()) == sorted(
             p.name for p in (tmp_path / "ref").iterdir())
     with pytest.raises(InputError, match="cannot be written frame range by frame range"):
         open_writer(tmp_path / "x.glb", anim.faces, anim.vertices, anim.fps)
+
+
+def test_header_first_writers_need_the_frame_count(tmp_path: Path) -> None:
+    anim = polygon_animation(frames=4)
+    for ext in ("npz", "mdd"):
+        with pytest.raises(InputError, match="only when the frame count"):
+            open_writer(tmp_path / f"o.{ext}", anim.faces, anim.vertices, 30)
+        w = open_writer(tmp_path / f"o.{ext}", anim.faces, anim.vertices, 30, total=4)
+        w.write(anim.positions[:3])
+        with pytest.raises(InputError, match="3 frames written, 4 announced"):
+            w.close()
 
 
 def test_writer_refuses_the_wrong_shape_and_too_many_frames(tmp_path: Path) -> None:

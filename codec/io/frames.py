@@ -11,7 +11,8 @@ frame, e.g. to estimate a job's memory before the heavy work. Errors are InputEr
 file, member and limit, as for `read_animation`.
 
 Writers that take frames in pieces (a decoder writing segment by segment): `open_writer(path,
-faces, vertices, fps)` -> `FrameWriter.write(positions)` for OBJ folders, OBJ zips and PC2.
+faces, vertices, fps, total=T)` -> `FrameWriter.write(positions)` for OBJ folders, OBJ zips,
+PC2, and (with `total`) npz and MDD.
 """
 
 from __future__ import annotations
@@ -689,12 +690,78 @@ class _Pc2Writer(FrameWriter):
             self._f = None
 
 
+class _MddWriter(FrameWriter):
+    def __init__(self, *args: Any) -> None:
+        from codec.io.mdd import HEADER
+
+        super().__init__(*args)
+        if self.total is None:
+            raise InputError(f"{self.path}: an MDD is written frame range by frame range only "
+                             "when the frame count (total) is known")
+        self._f: Any = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._f.write(HEADER.pack(self.total, self.vertices))
+        self._f.write((np.arange(self.total) / self.fps).astype(">f4").tobytes())
+
+    def _write(self, pos: np.ndarray) -> None:
+        self._f.write(np.ascontiguousarray(pos, dtype=">f4").tobytes())
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+            if self.written != self.total:
+                raise InputError(f"{self.path}: {self.written} frames written, "
+                                 f"{self.total} announced")
+
+
+class _NpzWriter(FrameWriter):
+    """`positions.npy` streamed into a deflated zip member, then the small arrays (the layout
+    of `write_npz`)."""
+
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        if self.total is None:
+            raise InputError(f"{self.path}: an .npz is written frame range by frame range only "
+                             "when the frame count (total) is known")
+        self._zip: zipfile.ZipFile | None = zipfile.ZipFile(
+            self.path, "w", compression=zipfile.ZIP_DEFLATED)
+        self._member: Any = self._zip.open("positions.npy", "w", force_zip64=True)
+        np.lib.format.write_array_header_1_0(self._member, {
+            "descr": "<f4", "fortran_order": False, "shape": (self.total, self.vertices, 3)})
+
+    def _write(self, pos: np.ndarray) -> None:
+        self._member.write(np.ascontiguousarray(pos, dtype="<f4").tobytes())
+
+    def close(self) -> None:
+        if self._zip is None:
+            return
+        self._member.close()
+        small: dict[str, np.ndarray] = {"fps": np.array(self.fps, dtype=np.float64)}
+        if self.faces.is_triangles:
+            small["faces"] = self.faces.indices.reshape(-1, 3).astype(np.int64)
+        else:
+            small["face_indices"] = self.faces.indices.astype(np.int64)
+            small["face_sizes"] = self.faces.sizes.astype(np.int64)
+        if self.uvs is not None and self.uv_indices is not None:
+            small["uvs"] = np.asarray(self.uvs, dtype=np.float32)
+            small["uv_indices"] = np.asarray(self.uv_indices, dtype=np.int64)
+        for key, arr in small.items():
+            with self._zip.open(f"{key}.npy", "w") as fp:
+                np.lib.format.write_array(fp, arr, allow_pickle=False)
+        self._zip.close()
+        self._zip = None
+        if self.written != self.total:
+            raise InputError(f"{self.path}: {self.written} frames written, {self.total} "
+                             "announced")
+
+
 def open_writer(path: str | Path, faces: Faces, vertices: int, fps: float, *,
                 uvs: np.ndarray | None = None, uv_indices: np.ndarray | None = None,
                 total: int | None = None) -> FrameWriter:
-    """An incremental writer by extension: OBJ folder (no extension or `/`), `.zip`, `.pc2`.
-    `total` (if known) sizes the frame-number padding of OBJ names, as `write_animation` does.
-    Other formats need every frame at once: use `write_animation`."""
+    """An incremental writer by extension: OBJ folder (no extension or `/`), `.zip`, `.pc2`,
+    and with `total` (the frame count, which their headers need first) `.npz` and `.mdd`.
+    `total` also sizes the frame-number padding of OBJ names, as `write_animation` does.
+    glTF needs every frame at once: use `write_animation`."""
     from codec.io.registry import output_format
 
     fmt = output_format(path)
@@ -705,5 +772,9 @@ def open_writer(path: str | Path, faces: Faces, vertices: int, fps: float, *,
         return _ObjWriter(*args, zipped=True)
     if fmt == "pc2":
         return _Pc2Writer(*args)
+    if fmt == "mdd":
+        return _MddWriter(*args)
+    if fmt == "npz":
+        return _NpzWriter(*args)
     raise InputError(f"{path}: {fmt} cannot be written frame range by frame range (use a "
-                     "folder, .zip or .pc2, or write_animation)")
+                     "folder, .zip, .npz, .pc2 or .mdd, or write_animation)")
