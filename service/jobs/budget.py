@@ -32,6 +32,9 @@ BYTES_PER_VERTEX_FRAME = 400
 vertex-frames; the rest is margin)."""
 BYTES_PER_ELEMENT = 1024
 """Per vertex and per face, once: connectivity, stencils, prediction layers, parsing."""
+JOB_OVERHEAD = 64 << 20
+"""Fixed part above the worker's base: measured 20-100 MiB on the six real sequences
+(0.04-0.5 M vertex-frames, where the per-element terms are small)."""
 TEXT_FACTOR = 2
 """Times the largest single text file (an OBJ frame), which a reader may hold while parsing."""
 CHUNK = 1 << 20
@@ -61,6 +64,7 @@ def estimate_bytes(c: Counts, base: int) -> int:
     """Estimated peak resident bytes of a worker encoding `c`, `base` = its size before."""
     return int(
         base
+        + JOB_OVERHEAD
         + BYTES_PER_VERTEX_FRAME * c.frames * c.vertices
         + BYTES_PER_ELEMENT * (c.vertices + c.faces)
         + TEXT_FACTOR * c.largest_text
