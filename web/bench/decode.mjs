@@ -58,12 +58,14 @@ import sys, time, resource
 t_start = time.process_time()
 from codec.coder import decode
 data = open(sys.argv[1], 'rb').read()
+t_first = time.process_time()
 a = decode(data)
-first = time.process_time() - t_start
+first = time.process_time() - t_first
+whole = time.process_time() - t_start
 best = float('inf')
 for _ in range(int(sys.argv[2])):
     t0 = time.process_time(); decode(data); best = min(best, time.process_time() - t0)
-print(a.positions.shape[0] * a.positions.shape[1], best, first)
+print(a.positions.shape[0] * a.positions.shape[1], best, first, whole)
 `;
 
 const rows = [];
@@ -72,22 +74,20 @@ for (const f of files) {
   const a = decode(data, { fullRate: true });
   const vf = a.frames * a.vertices;
   let best = Infinity;
-  let bestWall = Infinity;
   for (let i = 0; i < runs; i++) {
     const c0 = cpu();
-    const w0 = performance.now();
     decode(data, { fullRate: true });
     best = Math.min(best, cpu() - c0);
-    bestWall = Math.min(bestWall, (performance.now() - w0) / 1000);
   }
   // whole process, once: node start-up, module load, one decode
   const js = spawnSync(process.execPath, ['--input-type=module', '-e',
     `import {decode} from ${JSON.stringify(join(ROOT, 'web/src/decoder/index.js'))}; import {readFileSync} from 'node:fs';` +
-    `decode(new Uint8Array(readFileSync(${JSON.stringify(f)})), {fullRate: true}); const u = process.cpuUsage(); console.log((u.user + u.system) / 1e6);`], { encoding: 'utf8' });
-  const jsProc = Number(js.stdout.trim());
+    `const d = new Uint8Array(readFileSync(${JSON.stringify(f)})); const c0 = process.cpuUsage(); decode(d, {fullRate: true});` +
+    `const c = process.cpuUsage(c0); const u = process.cpuUsage(); console.log((u.user + u.system) / 1e6, (c.user + c.system) / 1e6);`], { encoding: 'utf8' });
+  const [jsProc, jsFirst] = js.stdout.trim().split(/\s+/).map(Number);
   const py = spawnSync(python, ['-c', PY_BENCH, f, String(runs)], { cwd: ROOT, encoding: 'utf8' });
   if (py.status !== 0) throw new Error(py.stderr);
-  const [pyVf, pyBest, pyFirst] = py.stdout.trim().split(/\s+/).map(Number);
+  const [pyVf, pyBest, pyFirst, pyWhole] = py.stdout.trim().split(/\s+/).map(Number);
   if (pyVf !== vf) throw new Error(`${f}: Python decodes ${pyVf} vertex-frames, JS ${vf}`);
   // the Python process time: its own CPU time for imports + first decode (interpreter start excluded)
   rows.push({
@@ -95,14 +95,16 @@ for (const f of files) {
     vf,
     bytes: data.length,
     js: vf / best / 1e6,
-    jsWall: vf / bestWall / 1e6,
     py: vf / pyBest / 1e6,
     jsProc,
-    pyProc: pyFirst,
+    jsFirst,
+    pyFirst,
+    pyWhole,
   });
 }
-console.log('| sequence | T x V | bytes | JS M vf/s (CPU) | JS M vf/s (wall) | Python M vf/s (CPU) | JS / Python | JS process CPU s | Python import + first decode CPU s |');
-console.log('|---|---|---|---|---|---|---|---|---|');
+console.log(`CPU time (user + system), best of ${runs} warm runs; first = the first decode in a fresh process (JIT / kernel dispatch cold); process = module load or imports + first decode`);
+console.log('| sequence | T x V | bytes | JS M vf/s | Python M vf/s | JS / Python | JS first decode s | Python first decode s | JS process s | Python imports + first decode s |');
+console.log('|---|---|---|---|---|---|---|---|---|---|');
 for (const r of rows) {
-  console.log(`| ${r.name} | ${r.vf} | ${r.bytes} | ${r.js.toFixed(2)} | ${r.jsWall.toFixed(2)} | ${r.py.toFixed(2)} | ${(r.js / r.py).toFixed(2)} | ${r.jsProc.toFixed(2)} | ${r.pyProc.toFixed(2)} |`);
+  console.log(`| ${r.name} | ${r.vf} | ${r.bytes} | ${r.js.toFixed(2)} | ${r.py.toFixed(2)} | ${(r.js / r.py).toFixed(2)} | ${r.jsFirst.toFixed(3)} | ${r.pyFirst.toFixed(3)} | ${r.jsProc.toFixed(2)} | ${r.pyWhole.toFixed(2)} |`);
 }
