@@ -10,6 +10,7 @@ Python decoder. Screenshots are kept under the test's tmp dir (and MESHWAVE_SCRE
 from __future__ import annotations
 
 import base64
+import json
 import os
 import shutil
 import struct
@@ -28,6 +29,7 @@ from tests.service_helpers import (
     REPO,
     Server,
     grid_animation,
+    job_row,
     needs_codec,
     obj_frames,
     running_server,
@@ -432,3 +434,44 @@ def test_loader_plays_a_segmented_stream_and_its_prefix(
         arr = np.frombuffer(base64.b64decode(got["b64"]), dtype="<f4").astype(np.float64)
         _assert_close(arr.reshape(expected.shape), expected)
     ctx.close()
+
+
+def test_index_drag_and_drop_public_upload(server: Server, browser: Any) -> None:
+    """Files dropped on the index page upload with the chosen options; a public animation's
+    player link has no token and plays without one."""
+    frames = obj_frames(grid_animation(frames=16, seed=3))
+    page = browser.new_context().new_page()
+    page.goto(server.url + "/")
+    page.fill("#key", KEY)
+    page.dispatch_event("#key", "change")
+    page.evaluate(
+        """(files) => {
+          const dt = new DataTransfer();
+          for (const [name, text] of files) dt.items.add(new File([text], name));
+          const drop = document.getElementById('drop');
+          for (const type of ['dragover', 'drop'])
+            drop.dispatchEvent(
+              new DragEvent(type, { dataTransfer: dt, bubbles: true, cancelable: true }));
+        }""",
+        [[name, data.decode()] for name, data in frames],
+    )
+    assert page.inner_text("#drop").startswith(f"{len(frames)} file(s)")
+    page.select_option("#target", "bpvf")
+    page.fill("#value", "8")
+    page.check("#public")
+    page.click("#upload")
+    page.wait_for_selector("#player-link", timeout=60_000)
+    href = page.get_attribute("#player-link", "href")
+    assert href and "token=" not in href
+    anim_id = href.split("/v1/animations/")[1].split("/")[0]
+    with server.client() as c:
+        st = c.get(f"/v1/animations/{anim_id}").json()
+    assert st["public"] is True, st
+    params = json.loads(job_row(server, anim_id)["params"])  # the options the form sent
+    assert params.get("bpvf") == 8 and "kg" not in params, params
+    viewer = browser.new_context().new_page()
+    viewer.goto(server.url + href)
+    stats = _wait_full(viewer)
+    assert stats["frames"] == len(frames)
+    page.context.close()
+    viewer.context.close()
