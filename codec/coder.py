@@ -155,15 +155,37 @@ class RateUnreachable(ValueError):
     the mean shape at the coarsest steps). Carries the numbers, so that a caller coding parts
     of an animation (codec/segments.py) can restate them for the whole."""
 
-    def __init__(self, bpvf: float, smallest_bytes: int, vertex_frames: int, connectivity: int):
+    def __init__(
+        self,
+        bpvf: float,
+        smallest_bytes: int,
+        vertex_frames: int,
+        connectivity: int,
+        estimated: bool = False,
+    ):
         self.bpvf = bpvf
         self.smallest_bytes = smallest_bytes
+        self.vertex_frames = vertex_frames
         self.smallest_bpvf = smallest_bytes * 8.0 / vertex_frames
         self.connectivity_bytes = connectivity
+        self.estimated = estimated
+        about = "about " if estimated else ""
         super().__init__(
             f"bpvf {bpvf:g} is below the smallest stream of this animation, "
-            f"{self.smallest_bpvf:.4g} bpvf ({smallest_bytes} bytes, of which {connectivity} "
-            f"are the connectivity)"
+            f"{about}{self.smallest_bpvf:.4g} bpvf ({about}{smallest_bytes} bytes, of which "
+            f"{connectivity} are the connectivity)"
+        )
+
+    def __reduce__(self) -> tuple[Any, ...]:  # picklable (segments encoded in worker processes)
+        return (
+            type(self),
+            (
+                self.bpvf,
+                self.smallest_bytes,
+                self.vertex_frames,
+                self.connectivity_bytes,
+                self.estimated,
+            ),
         )
 
 

@@ -153,15 +153,29 @@ def _scaled_progress(progress: Progress, index: int, count: int) -> Progress:
     return within
 
 
+class _SegmentUnreachable(ValueError):
+    """Segment `index`'s bpvf share is below its smallest v1.0 stream (`smallest_bytes`)."""
+
+    def __init__(self, index: int, smallest_bytes: int):
+        self.index = index
+        self.smallest_bytes = smallest_bytes
+        super().__init__(f"segment {index}: smallest stream {smallest_bytes} bytes")
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (type(self), (self.index, self.smallest_bytes))
+
+
 def _encode_segment(job: _Job, progress: Progress | None = None) -> tuple[int, bool, bytes]:
     """(index, basis flag, the segment's SEGMENT + LF + DETAIL chunks) of one segment;
     `progress`: the coder's 0..1 progress within the segment."""
-    from codec.coder import encode
+    from codec.coder import RateUnreachable, encode
 
     anim = Animation(positions=job.positions, faces=job.faces, fps=job.fps)
     stop = job.first + job.positions.shape[0]
     try:
         data = encode(anim, **job.options, progress=progress)
+    except RateUnreachable as exc:  # restated for the whole stream by encode_to
+        raise _SegmentUnreachable(job.index, exc.smallest_bytes) from None
     except ValueError as exc:  # e.g. an unreachable rate: say which segment
         raise ValueError(
             f"segment {job.index} (frames {job.first}:{stop}){job.target}: {exc}"
@@ -200,6 +214,8 @@ def encode_to(
     processes (1: in this process); at most jobs + 1 segments are in flight, so memory stays
     bounded by a few segments whatever the length.
     """
+    from codec.assembly import check_levels  # lazily: decoding needs none of the encoder
+    from codec.coder import RateUnreachable
     from codec.connectivity import encode_connectivity
 
     src: FrameSource = AnimationSource(source) if isinstance(source, Animation) else source
@@ -208,8 +224,7 @@ def encode_to(
         raise ValueError(f"nothing to encode: {t} frames x {v} vertices")
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    if levels < 0:
-        raise ValueError(f"levels must be >= 0, got {levels}")
+    check_levels(levels)
     n_levels = effective_levels(t, levels)
     s_len = segment_length(t, levels, segment_frames)
     plan = plan_segments(t, s_len)
@@ -278,11 +293,33 @@ def encode_to(
         )
         return _Job(index, first, pos, faces, float(src.fps), opts, target)
 
+    try:
+        _run_jobs(plan, job, finish, jobs, progress)
+    except _SegmentUnreachable as exc:
+        # restate for the whole stream what the user asked for: each segment's smallest body
+        # (SEGMENT chunk + coarsest LF/DETAILs, mostly the mean shape) taken as this one's
+        body = exc.smallest_bytes - own_fixed + SEGMENT_CHUNK_BYTES
+        smallest = whole_fixed + body * len(plan)
+        assert bpvf is not None
+        raise RateUnreachable(
+            bpvf, smallest, t * v, len(connectivity), estimated=len(plan) > 1
+        ) from None
+    return written
+
+
+def _run_jobs(
+    plan: list[tuple[int, int]],
+    job: Callable[[int], _Job],
+    finish: Callable[[tuple[int, bool, bytes]], None],
+    jobs: int,
+    progress: Progress | None,
+) -> None:
+    """Encode the segments of `plan` in order, here (jobs == 1) or in `jobs` processes."""
     if jobs == 1 or len(plan) == 1:
         for s in range(len(plan)):
             within = None if progress is None else _scaled_progress(progress, s, len(plan))
             finish(_encode_segment(job(s), within))
-        return written
+        return
     import multiprocessing as mp
 
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
@@ -294,7 +331,6 @@ def encode_to(
                 pending.append(pool.submit(_encode_segment, job(nxt)))
                 nxt += 1
             finish(pending.popleft().result())
-    return written
 
 
 def encode(

@@ -205,8 +205,34 @@ def test_max_error_and_bpvf_targets(long_anim):
     assert len(read_stream_info(data).segments) == 2
     rate = 8.0 * len(data) / (45 * 26)
     assert rate == pytest.approx(8.0, rel=0.05)
-    with pytest.raises(ValueError, match="segment 0 .frames 0:16. of the --bpvf 0.1 stream"):
-        segments.encode(long_anim, bpvf=0.1, levels=3, segment_frames=16)
+
+def test_an_unreachable_bpvf_is_stated_for_the_whole_stream(long_anim):
+    from codec.coder import RateUnreachable
+
+    # the message quotes the target asked for, not a segment's adjusted share of it, and
+    # the smallest stream of the whole animation; the same from worker processes
+    for jobs in (1, 2):
+        with pytest.raises(RateUnreachable) as info:
+            segments.encode(long_anim, bpvf=0.1, levels=3, segment_frames=16, jobs=jobs)
+        exc = info.value
+        assert str(exc).startswith("bpvf 0.1 is below the smallest stream of this animation")
+        assert exc.bpvf == 0.1 and exc.estimated
+        assert exc.smallest_bpvf > 0.1
+        # a little above the stated smallest size is reachable
+        data = segments.encode(
+            long_anim, bpvf=1.3 * exc.smallest_bpvf, levels=3, segment_frames=16
+        )
+        assert 8.0 * len(data) / (45 * 26) <= 1.3 * exc.smallest_bpvf * 1.01
+    # one segment: exact (the v1.0 encoder's own smallest stream plus the SEGMENT chunk)
+    with pytest.raises(RateUnreachable) as info:
+        segments.encode(long_anim, bpvf=0.1, levels=3)
+    assert not info.value.estimated and "about" not in str(info.value)
+
+
+@pytest.mark.parametrize("levels", [-1, 25, 99])
+def test_levels_outside_the_format_are_refused(long_anim, levels):
+    with pytest.raises(ValueError, match=f"levels must lie in 0..24 .*got {levels}"):
+        segments.encode(long_anim, kg=0.5, levels=levels)
 
 
 def test_basis_segments(long_anim):
@@ -415,6 +441,12 @@ def test_cli_segments_and_frames(tmp_path, capsys, long_anim):
     assert "A:B" in capsys.readouterr().err
     assert cli_main([*args, "--segment-frames", "12"]) == 2
     assert "multiple of 2^3" in capsys.readouterr().err
+    assert cli_main(["encode", str(src), str(out), "--levels", "99", "-q"]) == 2
+    assert "levels must lie in 0..24" in capsys.readouterr().err
+    low = ["encode", str(src), str(out), "--bpvf", "0.01", "--levels", "3", "-q"]
+    assert cli_main([*low, "--segment-frames", "8"]) == 2
+    err = capsys.readouterr().err
+    assert "error: bpvf 0.01 is below the smallest stream of this animation, about" in err
 
 
 # ------------------------------------------------------------------------------ memory
