@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.data import data_dir
 from codec.allocation import BandPlan, RateDistortionModel
 from codec.coder import (
     BAND_HEADER,
@@ -548,8 +549,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--bpvf-vs-kg", action="store_true", help="the bpvf mode against the kg mode's sizes"
     )
-    default_data = os.environ.get("MESHWAVE_DATA", here.parent.parent / "shared" / "data")
-    ap.add_argument("--data", type=Path, default=Path(default_data))
+    ap.add_argument("--data", type=Path, default=data_dir())
     ap.add_argument("--out", type=Path, default=here / "out")
     a = ap.parse_args(argv)
     if a.bpvf_vs_kg:

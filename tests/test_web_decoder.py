@@ -21,12 +21,13 @@ import pytest
 
 from codec.coder import decode
 from codec.errors import FormatError
+from tests.conftest import DATA_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "golden"))
 from make_vectors import VECTOR_DIR, golden_streams, write_vectors  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
+DATA = DATA_DIR  # the real sequences (tests.conftest.real_data_dir)
 NODE = shutil.which("node")
 needs_node = pytest.mark.skipif(NODE is None, reason="node (>= 20) is not installed")
 
