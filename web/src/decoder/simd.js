@@ -42,7 +42,8 @@ function sleb(n) {
 }
 
 // params: 0 cf, 1 tr, 2 ft, 3 mean, 4 out, 5 T, 6 Kp, 7 V, 8 B (byte pointers, counts)
-// locals: 9 v, 10 t, 11 k, 12 pf, 13 pc, 14 o, 15 rowBytes, 16 vb, 17 vend; 18-20 ax, ay, az
+// i32 locals: 9 v, 10 t, 11 k, 12 pf, 13 pc, 14 o, 15 rowBytes, 16 vb, 17 vend, 18 pf2
+// v128 locals: 19-21 ax ay az (vertex v), 22-24 bx by bz (vertex v + 1), 25-27 x y z
 const get = (/** @type {number} */ i) => [0x20, i];
 const set = (/** @type {number} */ i) => [0x21, i];
 const tee = (/** @type {number} */ i) => [0x22, i];
@@ -51,9 +52,14 @@ const ADD = 0x6a;
 const MUL = 0x6c;
 const SHL = 0x74;
 const LTU = 0x49;
+const GEU = 0x4f;
 const LOOP = [0x03, 0x40];
+const BLOCK = [0x02, 0x40];
+const IF = [0x04, 0x40];
 const END = 0x0b;
 const BRIF0 = [0x0d, 0];
+const BRIF1 = [0x0d, 1];
+const BR0 = [0x0c, 0];
 const V128LOAD = [0xfd, 0x00, 0x00, 0x00];
 const F64X2ADD = [0xfd, 0xf0, 0x01];
 const F64X2MUL = [0xfd, 0xf2, 0x01];
@@ -62,31 +68,67 @@ const f64load = (/** @type {number} */ off) => [0x2b, 0x03, off];
 const f32store = (/** @type {number} */ off) => [0x38, 0x02, off];
 const ZERO128 = [0xfd, 0x0c, ...new Array(16).fill(0)];
 
-/**
- * ax += load(pc + extra + k) * load(pf + k)
- * @param {number} acc local
- * @param {number[]} extra code pushing the row offset added to pc (or [])
- * @returns {number[]}
- */
-const fma = (acc, extra) => [
-  ...get(acc),
-  ...get(13), ...extra, ...get(11), ADD, ...V128LOAD,
-  ...get(12), ...get(11), ADD, ...V128LOAD,
-  ...F64X2MUL, ...F64X2ADD, ...set(acc),
+/** acc += a * b for v128 locals */
+const mac = (/** @type {number} */ acc, /** @type {number} */ a, /** @type {number} */ b) => [
+  ...get(acc), ...get(a), ...get(b), ...F64X2MUL, ...F64X2ADD, ...set(acc),
+];
+
+/** load the three coefficient pairs at k into x, y, z */
+const LOAD_XYZ = [
+  ...get(13), ...get(11), ADD, ...V128LOAD, ...set(25),
+  ...get(13), ...get(15), ADD, ...get(11), ADD, ...V128LOAD, ...set(26),
+  ...get(13), ...get(15), ...i32c(1), SHL, ADD, ...get(11), ADD, ...V128LOAD, ...set(27),
 ];
 
 /**
- * f32.store(o + 4c, demote((lane0 + lane1) + (mean[v][c] + tr[t][c])))
+ * f32.store(o + 12 dv + 4c, demote((lane0 + lane1) + (mean[v + dv][c] + tr[t][c])))
  * @param {number} acc
  * @param {number} c
+ * @param {number} dv 0 or 1
  * @returns {number[]}
  */
-const store = (acc, c) => [
+const store = (acc, c, dv) => [
   ...get(14),
   ...get(acc), ...lane(0), ...get(acc), ...lane(1), 0xa0,
-  ...get(3), ...get(9), ...i32c(24), MUL, ADD, ...f64load(8 * c),
+  ...get(3), ...get(9), ...i32c(24), MUL, ADD, ...f64load(8 * c + 24 * dv),
   ...get(1), ...get(10), ...i32c(24), MUL, ADD, ...f64load(8 * c),
-  0xa0, 0xa0, 0xb6, ...f32store(4 * c),
+  0xa0, 0xa0, 0xb6, ...f32store(4 * c + 12 * dv),
+];
+
+const SET_O = [...get(4), ...get(10), ...get(7), MUL, ...get(9), ADD, ...i32c(12), MUL, ADD, ...set(14)];
+const K_STEP = [...get(11), ...i32c(16), ADD, ...tee(11), ...get(15), LTU, ...BRIF0];
+
+// two vertices: f = ft row of v, g = ft row of v + 1, loaded into the v128 locals 28, 29
+const PAIR_BODY = [
+  ...get(2), ...get(9), ...get(15), MUL, ADD, ...tee(12), ...get(15), ADD, ...set(18),
+  ...ZERO128, ...set(19), ...ZERO128, ...set(20), ...ZERO128, ...set(21),
+  ...ZERO128, ...set(22), ...ZERO128, ...set(23), ...ZERO128, ...set(24),
+  ...i32c(0), ...set(11),
+  ...LOOP,
+  ...LOAD_XYZ,
+  ...get(12), ...get(11), ADD, ...V128LOAD, ...set(28),
+  ...get(18), ...get(11), ADD, ...V128LOAD, ...set(29),
+  ...mac(19, 25, 28), ...mac(20, 26, 28), ...mac(21, 27, 28),
+  ...mac(22, 25, 29), ...mac(23, 26, 29), ...mac(24, 27, 29),
+  ...K_STEP,
+  END,
+  ...SET_O,
+  ...store(19, 0, 0), ...store(20, 1, 0), ...store(21, 2, 0),
+  ...store(22, 0, 1), ...store(23, 1, 1), ...store(24, 2, 1),
+];
+
+const SINGLE_BODY = [
+  ...get(2), ...get(9), ...get(15), MUL, ADD, ...set(12),
+  ...ZERO128, ...set(19), ...ZERO128, ...set(20), ...ZERO128, ...set(21),
+  ...i32c(0), ...set(11),
+  ...LOOP,
+  ...LOAD_XYZ,
+  ...get(12), ...get(11), ADD, ...V128LOAD, ...set(28),
+  ...mac(19, 25, 28), ...mac(20, 26, 28), ...mac(21, 27, 28),
+  ...K_STEP,
+  END,
+  ...SET_O,
+  ...store(19, 0, 0), ...store(20, 1, 0), ...store(21, 2, 0),
 ];
 
 const BODY = [
@@ -98,19 +140,16 @@ const BODY = [
   ...LOOP, // frames
   ...get(0), ...get(10), ...i32c(3), MUL, ...get(15), MUL, ADD, ...set(13),
   ...get(16), ...set(9),
-  ...LOOP, // vertices of the block
-  ...get(2), ...get(9), ...get(15), MUL, ADD, ...set(12),
-  ...ZERO128, ...set(18), ...ZERO128, ...set(19), ...ZERO128, ...set(20),
-  ...i32c(0), ...set(11),
-  ...LOOP, // k, two at a time
-  ...fma(18, []),
-  ...fma(19, [...get(15), ADD]),
-  ...fma(20, [...get(15), ...i32c(1), SHL, ADD]),
-  ...get(11), ...i32c(16), ADD, ...tee(11), ...get(15), LTU, ...BRIF0,
+  ...BLOCK, // pairs of vertices while v + 1 < vend
+  ...LOOP,
+  ...get(9), ...i32c(1), ADD, ...get(17), GEU, ...BRIF1,
+  ...PAIR_BODY,
+  ...get(9), ...i32c(2), ADD, ...set(9),
+  ...BR0,
   END,
-  ...get(4), ...get(10), ...get(7), MUL, ...get(9), ADD, ...i32c(12), MUL, ADD, ...set(14),
-  ...store(18, 0), ...store(19, 1), ...store(20, 2),
-  ...get(9), ...i32c(1), ADD, ...tee(9), ...get(17), LTU, ...BRIF0,
+  END,
+  ...get(9), ...get(17), LTU, ...IF, // the last vertex of an odd block
+  ...SINGLE_BODY,
   END,
   ...get(10), ...i32c(1), ADD, ...tee(10), ...get(5), LTU, ...BRIF0,
   END,
@@ -126,7 +165,7 @@ const BODY = [
  */
 const section = (id, content) => [id, ...uleb(content.length), ...content];
 const name = (/** @type {string} */ s) => [s.length, ...Array.from(s, (ch) => ch.charCodeAt(0))];
-const locals = [2, ...uleb(9), 0x7f, ...uleb(3), 0x7b];
+const locals = [2, ...uleb(10), 0x7f, ...uleb(11), 0x7b];
 const func = [...locals, ...BODY];
 const BYTES = new Uint8Array([
   0x00, 0x61, 0x73, 0x6d, 0x01, 0x00, 0x00, 0x00,
