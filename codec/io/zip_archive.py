@@ -79,7 +79,7 @@ def open_zip(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> zipfile.ZipFi
     if entries > limits.max_zip_entries:
         raise InputError(
             f"{p}: archive lists {entries} entries, more than the limit of "
-            f"{limits.max_zip_entries}"
+            f"{limits.max_zip_entries} (limit max_zip_entries)"
         )
     if cd_size > limits.max_zip_entries * 1024 + (1 << 20):
         raise InputError(f"{p}: central directory of {cd_size} bytes is implausibly large")
@@ -101,7 +101,7 @@ def open_zip(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> zipfile.ZipFi
         if total > limits.max_uncompressed_bytes:
             raise InputError(
                 f"{p}: entries declare {total} uncompressed bytes, more than the limit of "
-                f"{limits.max_uncompressed_bytes}"
+                f"{limits.max_uncompressed_bytes} (limit max_uncompressed_bytes)"
             )
     except BaseException:
         zf.close()
