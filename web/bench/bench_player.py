@@ -86,13 +86,19 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--viewport", default="960x640", help="browser window, WxH pixels")
+    ap.add_argument("--only", choices=["load", "play"], help="run only one part")
     args = ap.parse_args()
+    vw, vh = (int(x) for x in args.viewport.split("x"))
+    viewport = {"width": vw, "height": vh}
     from playwright.sync_api import sync_playwright
 
     out: dict[str, Any] = {"loadavg": os.getloadavg()}
-    with tempfile.TemporaryDirectory() as tmp, running_server(
-        Path(tmp) / "data", workers=1, api_keys=KEY
-    ) as srv, sync_playwright() as pw:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        running_server(Path(tmp) / "data", workers=1, api_keys=KEY) as srv,
+        sync_playwright() as pw,
+    ):
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         print(f"chromium {browser.version}", flush=True)
         for name in ("horse-gallop", "samba"):
@@ -101,14 +107,14 @@ def main() -> None:
                 continue
             link = srv.url + _upload(srv, name)
             res: dict[str, Any] = {}
-            for mode in ("cold", "warm"):
+            for mode in ("cold", "warm") if args.only != "play" else ():
                 first, full, marks = [], [], []
-                ctx = browser.new_context(viewport={"width": 960, "height": 640})
+                ctx = browser.new_context(viewport=viewport)
                 page = ctx.new_page()
                 for _ in range(args.runs):
                     if mode == "cold":
                         ctx.close()
-                        ctx = browser.new_context(viewport={"width": 960, "height": 640})
+                        ctx = browser.new_context(viewport=viewport)
                         page = ctx.new_page()
                     s = _open(page, link)
                     first.append(s["firstDrawAt"])
@@ -130,8 +136,8 @@ def main() -> None:
                       f"full quality {statistics.median(full):.0f} ms (median of {args.runs}; "
                       f"{[round(x) for x in first]} / {[round(x) for x in full]})",
                       flush=True)  # fmt: skip
-            for synthesis in ("cpu", "gpu", "auto"):
-                ctx = browser.new_context(viewport={"width": 960, "height": 640})
+            for synthesis in ("cpu", "gpu", "auto") if args.only != "load" else ():
+                ctx = browser.new_context(viewport=viewport)
                 page = ctx.new_page()
                 s = _open(page, f"{link}&synthesis={synthesis}")
                 if synthesis == "auto":  # the probe: ~2 x 33 frames after the last level
