@@ -130,36 +130,31 @@ def test_delete_running_job_stops_worker(
     assert not (srv.data_dir / "blobs/animations" / aid).exists()
 
 
-def test_progress_moves_through_a_long_encode(
-    srv: Server, client: httpx.Client, slow: tuple[str, bytes]
-) -> None:
-    """The codec reports a bpvf encode's stages at 10 % and 30 % and then nothing until the
-    end of its size search (the job sat at 13 % for most of a long encode): the job's
-    progress now advances all along."""
-    aid = upload(client, [slow], **SLOW_JOB).json()["id"]
-    wait_running(srv, client, aid, min_progress=0.1)
+def _progress_moves(c: httpx.Client, aid: str, seconds: float = 3.0) -> list[float]:
     seen: list[float] = []
-    deadline = time.monotonic() + 3.0
+    deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
-        st = client.get(f"/v1/animations/{aid}").json()
-        if st["status"] != "running":
-            break
+        st = c.get(f"/v1/animations/{aid}").json()
+        assert st["status"] == "running", st
         seen.append(st["progress"])
         time.sleep(0.25)
-    client.delete(f"/v1/animations/{aid}")
-    assert seen == sorted(seen), seen  # never backwards
-    assert len(set(seen)) >= 4 and seen[-1] - seen[0] >= 0.05, seen
-    assert seen[-1] < 0.9  # not complete before the codec says so
+    return seen
 
 
-def test_server_killed_stops_its_workers_at_once(tmp_path: Path, slow: tuple[str, bytes]) -> None:
-    """kill -9 of the server: the forkserver and the encoding worker die with it (the worker
-    used to encode on for its whole job). Open mode: a malformed upload gets 422 even when
-    the queue is full (429 is for valid uploads)."""
+def test_long_job_progress_then_server_killed(tmp_path: Path, slow: tuple[str, bytes]) -> None:
+    """Open mode, one job at a time, no time limit. (1) The codec reports a bpvf encode's
+    stages at 10 % and 30 % and then nothing until the end of its size search (the job sat at
+    13 % for most of a long encode): progress now advances all along. (2) A malformed upload
+    gets 422 while the queue is full (429 is for valid ones). (3) kill -9 of the server: the
+    forkserver and the encoding worker die with it (the worker used to run its whole job)."""
     with running_server(tmp_path / "data", workers=1, key_max_concurrent_jobs="1") as s:
         with s.client(key=None) as c:
             aid = upload(c, [slow], **SLOW_JOB).json()["id"]
-            pid, _ = wait_running(s, c, aid)
+            pid, _ = wait_running(s, c, aid, min_progress=0.1, timeout=60)
+            seen = _progress_moves(c, aid)
+            assert seen == sorted(seen), seen  # never backwards
+            assert len(set(seen)) >= 4 and seen[-1] - seen[0] >= 0.05, seen
+            assert seen[-1] < 0.9  # not complete before the codec says so
             bad = upload(c, [("a.obj", b"v 0 0 0\n")], levels=99)
             assert bad.status_code == 422, bad.text
             full = upload(c, obj_frames(grid_animation(nx=3, ny=3, frames=2)))
