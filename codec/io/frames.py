@@ -714,7 +714,7 @@ class _MddWriter(FrameWriter):
                                  f"{self.total} announced")
 
 
-class _NpzWriter(FrameWriter):
+class NpzWriter(FrameWriter):
     """`positions.npy` streamed into a deflated zip member, then the small arrays (the layout
     of `write_npz`)."""
 
@@ -723,8 +723,8 @@ class _NpzWriter(FrameWriter):
         if self.total is None:
             raise InputError(f"{self.path}: an .npz is written frame range by frame range only "
                              "when the frame count (total) is known")
-        self._zip: zipfile.ZipFile | None = zipfile.ZipFile(
-            self.path, "w", compression=zipfile.ZIP_DEFLATED)
+        self._zip: zipfile.ZipFile | None = zipfile.ZipFile(  # level 1: float data deflates
+            self.path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1)  # ~1 % less at 6
         self._member: Any = self._zip.open("positions.npy", "w", force_zip64=True)
         np.lib.format.write_array_header_1_0(self._member, {
             "descr": "<f4", "fortran_order": False, "shape": (self.total, self.vertices, 3)})
@@ -775,6 +775,6 @@ def open_writer(path: str | Path, faces: Faces, vertices: int, fps: float, *,
     if fmt == "mdd":
         return _MddWriter(*args)
     if fmt == "npz":
-        return _NpzWriter(*args)
+        return NpzWriter(*args)
     raise InputError(f"{path}: {fmt} cannot be written frame range by frame range (use a "
                      "folder, .zip, .npz, .pc2 or .mdd, or write_animation)")

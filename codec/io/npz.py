@@ -75,18 +75,10 @@ def _is_int(a: np.ndarray) -> bool:
 
 def write_npz(anim: Animation, path: str | Path) -> None:
     """Write `positions` (float32), faces (`faces` (F, 3) if all triangles, else the flat
-    `face_indices` + `face_sizes`), `fps`, and `uvs` + `uv_indices` when present (compressed)."""
-    out: dict[str, np.ndarray] = {
-        "positions": np.asarray(anim.positions, dtype=np.float32),
-        "fps": np.array(anim.fps, dtype=np.float64),
-    }
-    if anim.faces.is_triangles:
-        out["faces"] = anim.faces.indices.reshape(-1, 3).astype(np.int64)
-    else:
-        out["face_indices"] = anim.faces.indices.astype(np.int64)
-        out["face_sizes"] = anim.faces.sizes.astype(np.int64)
-    if anim.uvs is not None and anim.uv_indices is not None:
-        out["uvs"] = np.asarray(anim.uvs, dtype=np.float32)
-        out["uv_indices"] = np.asarray(anim.uv_indices, dtype=np.int64)
-    with open(path, "wb") as f:
-        np.savez_compressed(f, **out)  # type: ignore[arg-type]
+    `face_indices` + `face_sizes`), `fps`, and `uvs` + `uv_indices` when present (deflated;
+    the incremental writer of `codec.io.frames.open_writer` with every frame at once)."""
+    from codec.io.frames import NpzWriter
+
+    with NpzWriter(Path(path), anim.faces, anim.vertices, float(anim.fps), anim.uvs,
+                   anim.uv_indices, anim.frames) as w:
+        w.write(np.asarray(anim.positions))
