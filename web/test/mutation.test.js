@@ -164,9 +164,10 @@ test('a tiny stream claiming 2^26 vertices x 2^24 frames is refused at once', ()
    * @param {number} V
    * @param {number} N
    * @param {number} K
+   * @param {number} [mode] 0 FRAMES, 1 BASIS
    * @returns {Uint8Array}
    */
-  const tiny = (T, V, N, K) => {
+  const tiny = (T, V, N, K, mode = 0) => {
     const h = new Uint8Array(28);
     const dv = new DataView(h.buffer);
     dv.setUint32(0, T, true);
@@ -176,6 +177,7 @@ test('a tiny stream claiming 2^26 vertices x 2^24 frames is refused at once', ()
     h[25] = N;
     const lf = new Uint8Array(40);
     const lv = new DataView(lf.buffer);
+    lf[0] = mode;
     lv.setUint32(4, K, true);
     for (let c = 0; c < 3; c++) lv.setFloat64(8 + 8 * c, 1, true);
     return assemble(Uint8Array.of(0x4d, 0x57, 0x56, 0x31, 1, 0, 0, 0), [
@@ -184,8 +186,10 @@ test('a tiny stream claiming 2^26 vertices x 2^24 frames is refused at once', ()
       { type: 3, level: 0, reserved: 0, payload: lf },
     ]);
   };
-  for (const [T, V, N, K] of [[1, 2 ** 26, 0, 1], [2 ** 24, 2 ** 26, 24, 1], [1, 2 ** 16, 0, 1], [2 ** 12, 2 ** 12, 12, 1]]) {
-    const data = tiny(T, V, N, K);
+  // (a BASIS band with K = 0 codes nothing: only the size bounds stop a huge zero subband)
+  for (const [T, V, N, K, mode] of [[1, 2 ** 26, 0, 1, 0], [2 ** 24, 2 ** 26, 24, 1, 0], [1, 2 ** 16, 0, 1, 0],
+    [2 ** 12, 2 ** 12, 12, 1, 0], [2 ** 12, 2 ** 12, 0, 0, 1], [2 ** 24, 4096, 0, 0, 1], [2 ** 16, 4096, 2, 0, 1]]) {
+    const data = tiny(T, V, N, K, mode);
     assert.ok(data.length < 200);
     assert.equal(outcome(data, `tiny ${T}x${V}`), 'FormatError', `tiny ${T} x ${V}`);
   }

@@ -417,6 +417,9 @@ export class StreamDecoder {
         this.stencils = mesh.stencils;
         events.push({ type: 'connectivity', indices: this.faces.triangles, faceSizes: this.faces.sizes, faceIndices: this.faces.indices });
       } else if (c.type === LF || c.type === DETAIL) {
+        // the §3 / §10.1 size bounds come before any allocation for the unit's frames: a
+        // prefix that does not meet them yet waits for more bytes (decode() then fails)
+        if (this._sizeError(c.segment)) return;
         this._unit(c.segment, c.level, c.payload, c.offset, c.name);
         events.push({ type: 'unit', segment: c.segment, level: c.level });
       }
@@ -473,11 +476,42 @@ export class StreamDecoder {
     if (!h) throw new FormatError('stream has no chunks', 'HEADER', 8);
     if (h.vertices > 64 * this.len + 4096) throw new FormatError(`${h.vertices} vertices cannot be coded in ${this.len} bytes`, 'HEADER', 16);
     this._checkSize();
+    for (const c of this.queue) {
+      if (c.type === LF || c.type === DETAIL) {
+        const e = this._sizeError(c.segment);
+        if (e) throw e;
+      }
+    }
     const last = this.segments.length - 1;
     if (last < 0 || this.segments[last].levelsAvailable < 0) {
       const name = h.version[1] >= 1 ? `LF of segment ${Math.max(last, 0)}` : 'LF';
       throw new FormatError(`stream prefix ends before ${name} (a prefix must end on a unit boundary)`, name, this.len);
     }
+  }
+
+  /**
+   * The size-bound error decoding the next unit of `segment` would hit now, or null: v1.0 `T V <= 2^14 size + 2^22` on the bytes received; v1.1 (§10.1) per
+   * segment on the file header, a 28-byte HEADER, CONNECTIVITY and the segment's chunks.
+   * @param {number} segment
+   * @returns {FormatError|null}
+   */
+  _sizeError(segment) {
+    const h = /** @type {StreamHeader} */ (this.header);
+    if (h.version[1] === 0) {
+      if (h.frames * h.vertices > 2 ** 14 * this.len + 2 ** 22) {
+        return new FormatError(`${h.frames} x ${h.vertices} vertex-frames cannot be coded in ${this.len} bytes`, 'HEADER', 12);
+      }
+      return null;
+    }
+    const seg = this.state[segment];
+    // the segment's chunks received so far: decoded ones and those queued (this one included)
+    let size = 48 + this.connBytes;
+    for (const b of seg.bytes) size += b;
+    for (const c of this.queue) if (c.segment === segment && (c.type === LF || c.type === DETAIL)) size += c.payload.length + 12;
+    if (h.vertices > 64 * size + 4096 || seg.info.frames * h.vertices > 2 ** 14 * size + 2 ** 22) {
+      return new FormatError(`${seg.info.frames} x ${h.vertices} vertex-frames cannot be coded in segment ${segment}'s ${size} bytes`, `LF of segment ${segment}`, 0);
+    }
+    return null;
   }
 
   /**
