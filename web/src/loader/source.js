@@ -17,9 +17,9 @@ const PIECE = 64 * 1024; // largest push to the worker, bytes
 
 /** Worker client: request/answer by id. */
 export class DecoderClient {
-  /** @param {string | URL} workerUrl */
-  constructor(workerUrl) {
-    this.worker = new Worker(workerUrl, { type: 'module' });
+  /** @param {string | URL | Worker} worker the worker script, or a worker already started */
+  constructor(worker) {
+    this.worker = worker instanceof Worker ? worker : new Worker(worker, { type: 'module' });
     this.pending = new Map();
     this.nextId = 1;
     this.failed = null;
@@ -64,6 +64,9 @@ export class DecoderClient {
  * @property {'stream'|'levels'} [fetchMode] one streamed request, or one per level
  * @property {string} [workerUrl]
  * @property {number} [levels] use at most this many detail levels (default: all that arrive)
+ * @property {{worker?: Worker, manifest?: Promise<Response>, bitstream?: Promise<Response>}} [boot]
+ *   a worker and requests a page started before this module loaded (web/pages/player.html):
+ *   the manifest of `url` and its bitstream
  */
 
 export class StreamSource {
@@ -71,7 +74,9 @@ export class StreamSource {
   constructor(url, opts = {}) {
     this.url = url;
     this.opts = opts;
-    this.client = new DecoderClient(opts.workerUrl || new URL('./worker.js', import.meta.url).href);
+    const boot = opts.boot || {};
+    this.boot = boot;
+    this.client = new DecoderClient(boot.worker || opts.workerUrl || new URL('./worker.js', import.meta.url).href);
     this.manifest = null;
     this.header = null;
     this.connectivity = null;
@@ -110,8 +115,8 @@ export class StreamSource {
     return u.href;
   }
 
-  async _fetch(url) {
-    const res = await fetch(this._withToken(url), {
+  async _fetch(url, early) {
+    const res = early ? await early : await fetch(this._withToken(url), {
       headers: this.opts.headers || {},
       credentials: this.opts.withCredentials ? 'include' : 'same-origin',
     });
@@ -128,7 +133,7 @@ export class StreamSource {
     const m = u.pathname.match(/^(.*\/v1\/animations\/[^/]+)(\/manifest)?\/?$/);
     let urls;
     if (m) {
-      this.manifest = await (await this._fetch(`${m[1]}/manifest${u.search}`)).json();
+      this.manifest = await (await this._fetch(`${m[1]}/manifest${u.search}`, this.boot.manifest)).json();
       this.stats.marks.manifest = performance.now();
       this.stats.bytesTotal = this.manifest.bytes;
       urls = this.opts.fetchMode === 'levels'
@@ -137,7 +142,8 @@ export class StreamSource {
     const cuts = this.manifest ? this.manifest.levels.map((l) => l.offset + l.length) : [];
     let received = 0;
     for (const src of urls) {
-      const res = await this._fetch(new URL(src, u).href);
+      const early = this.opts.fetchMode !== 'levels' ? this.boot.bitstream : undefined;
+      const res = await this._fetch(new URL(src, u).href, early);
       if (!this.stats.bytesTotal) this.stats.bytesTotal = Number(res.headers.get('Content-Length')) || 0;
       const reader = res.body.getReader();
       for (;;) {
