@@ -180,7 +180,7 @@ function fdiv(a, b) {
  * @typedef {object} BandData
  * @property {number} mode 0 FRAMES, 1 BASIS
  * @property {number} fields K
- * @property {Float64Array} values `(n, V * 3)` the subband, frame-major (float64)
+ * @property {Float64Array|null} values `(n, V * 3)` the subband, frame-major (float64); null when zero
  * @property {Float64Array} residuals `(V, 3K)` decoded residuals (processing order), for the next chunk's contexts
  * @property {boolean} zero every value is 0
  */
@@ -251,6 +251,7 @@ export function decodeBand(p, st, n, act, chunk, offset) {
     if (!(Math.abs(q[i]) <= MAX_Q)) throw outOfRange(chunk, offset + pos);
     if (q[i] !== 0) zero = false;
   }
+  if (zero) return { mode, fields: K, values: null, residuals: resid, zero };
   // fields -> subband frames
   const values = new Float64Array(n * W);
   if (mode === 0) {

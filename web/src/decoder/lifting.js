@@ -93,7 +93,7 @@ export function subbandLengths(T, N) {
 /**
  * Synthesis of a segment: LF and the first `k` details given, then (fullRate) the finer levels
  * with zero details. Bands are `(n_b, W)` frame-major.
- * @param {Float64Array[]} bands LF, detail 1..k
+ * @param {(Float64Array|null)[]} bands LF, detail 1..k (null: zero)
  * @param {number[]} lens subband lengths (all N + 1)
  * @param {number} k details applied
  * @param {boolean} fullRate
@@ -102,7 +102,7 @@ export function subbandLengths(T, N) {
  * @returns {{values: Float64Array, frames: number}}
  */
 export function synthesize(bands, lens, k, fullRate, W, scheme) {
-  let a = bands[0];
+  let a = bands[0] ?? new Float64Array(lens[0] * W);
   let n = lens[0];
   const N = lens.length - 1;
   const top = fullRate ? N : k;

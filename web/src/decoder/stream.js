@@ -60,7 +60,7 @@ const MAX_CORNERS = 2 ** 28;
  * @typedef {object} SegmentState
  * @property {SegmentInfo} info
  * @property {number[]} lens subband lengths, LF then details
- * @property {Float64Array[]} bands decoded subbands `(n_b, 3V)`
+ * @property {(Float64Array|null)[]} bands decoded subbands `(n_b, 3V)`, null for a zero one
  * @property {boolean} zero every residual band so far is zero
  * @property {Uint8Array|null} act parent activity for the next band
  * @property {import('./band.js').BasisSection|null} basis
