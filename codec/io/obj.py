@@ -12,8 +12,10 @@ and corner counts are checked against `Limits` before each piece is parsed.
 
 from __future__ import annotations
 
+import io
 import re
 import warnings
+from array import array
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +30,7 @@ PIECE_BYTES = 4 * 1024**2
 """Text parsed at a time by `parse_obj_stream` (pieces end on a line boundary), in bytes."""
 MAX_LINE_BYTES = 64 * 1024**2
 """Longest OBJ line accepted, in bytes (a file without newlines is refused past this)."""
-SLOW_PARSE_MAX_BYTES = 32 * 1024**2
+SLOW_PARSE_MAX_BYTES = 16 * 1024**2
 """Largest OBJ file the line-by-line parser takes (irregular files: relative indices, mixed
 corner forms), in bytes; larger regular files are parsed piece by piece."""
 
@@ -150,7 +152,7 @@ def parse_obj(
         if not want_uvs:
             uv_idx = None
     except (ValueError, IndexError):
-        return _slow_parse(data.split(b"\n"), source, want_uvs=want_uvs, face_block=face_block)
+        return _slow_parse(_Lines(data), source, want_uvs=want_uvs, face_block=face_block)
     return ObjMesh(pos, faces, uvs, uv_idx, face_block)
 
 
@@ -255,15 +257,27 @@ def _index(tok: bytes, count: int, what: str, where: str, limit: int) -> int:
     return i
 
 
-def _slow_parse(lines: list[bytes], source: str, *, want_uvs: bool, face_block: bytes) -> ObjMesh:
-    """Line-by-line reference parser; every error names the line."""
+class _Lines:
+    """The lines of `data`, re-iterable, made one at a time (no list of every line)."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def __iter__(self) -> Iterator[bytes]:
+        return (ln.rstrip(b"\n") for ln in io.BytesIO(self.data))
+
+
+def _slow_parse(lines: Iterable[bytes], source: str, *, want_uvs: bool,
+                face_block: bytes) -> ObjMesh:
+    """Line-by-line reference parser; every error names the line. `lines` is iterated twice
+    (counts, then values); values accumulate in typed arrays (memory follows the geometry)."""
     nv = sum(1 for ln in lines if _is(b"v", ln))
     nvt = sum(1 for ln in lines if _is(b"vt", ln))
-    pos: list[tuple[float, float, float]] = []
-    uvs: list[tuple[float, float]] = []
-    vidx: list[int] = []
-    tidx: list[int] = []
-    sizes: list[int] = []
+    pos = array("d")
+    uvs = array("d")
+    vidx = array("q")
+    tidx = array("q")
+    sizes = array("q")
     all_uv = True
     for lineno, line in enumerate(lines, 1):
         toks = line.split()
@@ -282,7 +296,7 @@ def _slow_parse(lines: list[bytes], source: str, *, want_uvs: bool, face_block: 
                 raise InputError(f"{where}: non-finite vertex coordinate (NaN or inf)")
             if max(abs(x), abs(y), abs(z)) > FLOAT32_MAX:
                 raise InputError(f"{where}: vertex coordinate beyond the float32 range")
-            pos.append((x, y, z))
+            pos.extend((x, y, z))
         elif key == b"vt":
             try:
                 u = float(toks[1]) if len(toks) > 1 else 0.0
@@ -291,7 +305,7 @@ def _slow_parse(lines: list[bytes], source: str, *, want_uvs: bool, face_block: 
                 raise InputError(f"{where}: bad texture coordinate in {line[:80]!r}") from None
             if not abs(u) <= FLOAT32_MAX or not abs(v) <= FLOAT32_MAX:
                 raise InputError(f"{where}: texture coordinate is not finite in float32")
-            uvs.append((u, v))
+            uvs.extend((u, v))
         elif key == b"f":
             corners = toks[1:]
             if len(corners) < 3:
@@ -300,18 +314,19 @@ def _slow_parse(lines: list[bytes], source: str, *, want_uvs: bool, face_block: 
                 parts = c.split(b"/")
                 if len(parts) > 3:
                     raise InputError(f"{where}: bad face corner {c!r}")
-                vidx.append(_index(parts[0], len(pos), "vertex", where, nv))
+                vidx.append(_index(parts[0], len(pos) // 3, "vertex", where, nv))
                 if len(parts) > 1 and parts[1]:
-                    tidx.append(_index(parts[1], len(uvs), "texture", where, nvt))
+                    tidx.append(_index(parts[1], len(uvs) // 2, "texture", where, nvt))
                 else:
                     all_uv = False
             sizes.append(len(corners))
-    positions = np.array(pos, dtype=np.float64).reshape(-1, 3)
-    faces = Faces(np.array(vidx, dtype=np.int64), np.array(sizes, dtype=np.int64))
+    positions = np.frombuffer(pos, dtype=np.float64).reshape(-1, 3).copy()
+    faces = Faces(np.frombuffer(vidx, dtype=np.int64).copy(),
+                  np.frombuffer(sizes, dtype=np.int64).copy())
     uv_arr = uv_idx = None
     if want_uvs and all_uv and tidx and len(tidx) == len(vidx):
-        uv_arr = np.array(uvs, dtype=np.float64).reshape(-1, 2)
-        uv_idx = np.array(tidx, dtype=np.int64)
+        uv_arr = np.frombuffer(uvs, dtype=np.float64).reshape(-1, 2).copy()
+        uv_idx = np.frombuffer(tidx, dtype=np.int64).copy()
     return ObjMesh(positions, faces, uv_arr, uv_idx, face_block)
 
 
