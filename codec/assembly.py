@@ -38,7 +38,6 @@ from codec.lifting import (
     synthesis_gains,
     unlift,
 )
-from codec.metrics import kg_error
 from codec.stencils import Stencils, build_stencils
 
 Progress = Callable[[float], None]
@@ -47,10 +46,13 @@ Progress = Callable[[float], None]
 
 @dataclass
 class Prepared:
+    """The encoder's input and what every stream of it shares. The lifted subbands (`dec`,
+    `bands`) are computed when first used: a stream of the trajectory basis alone needs only
+    their lengths (`band_lengths`), so the fast search on a moving mesh never lifts the
+    positions (a subband-sized float64 array saved)."""
+
     anim: Animation
     positions: np.ndarray  # (T, V, 3) float64
-    dec: Decomposition
-    bands: list[np.ndarray]
     gains: list[float]
     stencils: Stencils
     header: StreamHeader
@@ -58,6 +60,24 @@ class Prepared:
     extent: float  # ||A - E(A)||, the KG error's denominator
     basis: QuantizedBasis | None = None
     basis_bands: list[np.ndarray] | None = None  # the basis approximation of each subband
+    band_lengths: tuple[int, ...] = ()  # frames of each subband, LF first
+    _dec: Decomposition | None = None
+    _bands: list[np.ndarray] | None = None  # subbands other than dec's (with_basis' residual)
+
+    @property
+    def dec(self) -> Decomposition:
+        """The lifted positions: LF `(n_0, V, 3)` and details, coarsest first, float64."""
+        if self._dec is None:
+            h = self.header
+            self._dec = lift(self.positions, h.scheme_id, h.levels)
+        return self._dec
+
+    @property
+    def bands(self) -> list[np.ndarray]:
+        """The subbands the plain stream codes, `(n_b, V, 3)` float64, LF first."""
+        if self._bands is not None:
+            return self._bands
+        return [self.dec.lf, *self.dec.details]
 
 
 def with_basis(prep: Prepared, qb: QuantizedBasis) -> Prepared:
@@ -70,11 +90,18 @@ def with_basis(prep: Prepared, qb: QuantizedBasis) -> Prepared:
     )
     return replace(
         prep,
-        bands=[b - a for b, a in zip(plain, approx, strict=True)],
+        _bands=[b - a for b, a in zip(plain, approx, strict=True)],
         header=replace(prep.header, basis=True),
         basis=qb,
         basis_bands=approx,
     )
+
+
+def basis_only(prep: Prepared, qb: QuantizedBasis) -> Prepared:
+    """`prep` for assembling the stream of the trajectory basis `qb` alone (with
+    `empty_plans`): its bands are not the residual, which such a stream does not code (and
+    so is not computed: two subband-sized arrays saved)."""
+    return replace(prep, header=replace(prep.header, basis=True), basis=qb, basis_bands=None)
 
 
 MAX_LEVELS = 24
@@ -99,7 +126,7 @@ def prepare(anim: Animation, scheme: str, levels: int, spatial: bool) -> Prepare
     positions = np.asarray(anim.positions, dtype=np.float64)
     t, v, _ = positions.shape
     n_levels = effective_levels(t, levels)
-    dec = lift(positions, sch, n_levels)
+    like = lift(np.zeros((t, 1)), sch, n_levels)  # the subbands' lengths only
     lf_gain, detail_gains = synthesis_gains(t, sch, n_levels)
     faces = anim.faces
     st = build_stencils(faces, v, spatial=spatial)
@@ -116,31 +143,41 @@ def prepare(anim: Animation, scheme: str, levels: int, spatial: bool) -> Prepare
     return Prepared(
         anim=anim,
         positions=positions,
-        dec=dec,
-        bands=[dec.lf, *dec.details],
         gains=[lf_gain, *detail_gains],
         stencils=st,
         header=header,
         connectivity=encode_connectivity(faces, v),
         extent=float(np.linalg.norm(positions - positions.mean(axis=1, keepdims=True))),
+        band_lengths=tuple(b.shape[0] for b in [like.lf, *like.details]),
     )
 
 
 def decoded_positions(prep: Prepared, plans: list[BandPlan]) -> np.ndarray:
     """The float32 positions `(T, V, 3)` decode() returns for `plans` (no entropy coding)."""
     recon = []
-    for plan, band in zip(plans, prep.bands, strict=True):
+    for plan, n in zip(plans, prep.band_lengths, strict=True):
         q, basis = quantized_fields(plan)
-        recon.append(reconstruct(q, plan.steps, basis, band.shape[0]))
+        recon.append(reconstruct(q, plan.steps, basis, n))
     if prep.basis_bands is not None:
         recon = [r + a for r, a in zip(recon, prep.basis_bands, strict=True)]
-    dec = Decomposition(recon[0], recon[1:], prep.dec.frames, prep.dec.scheme, prep.dec.levels)
+    h = prep.header
+    dec = Decomposition(recon[0], recon[1:], h.frames, h.scheme_id, h.levels)
     return unlift(dec).astype(np.float32)
 
 
 def decoded_kg(prep: Prepared, decoded: np.ndarray) -> float:
-    """KG error (percent) of `(T, V, 3)` decoded positions against the prepared input."""
-    return kg_error(prep.positions, decoded, extent=prep.extent)
+    """KG error (percent) of `(T, V, 3)` decoded positions against the prepared input
+    (codec.metrics.kg_error's numbers, with one float64 temporary instead of two)."""
+    if decoded.shape != prep.positions.shape:
+        raise ValueError(f"decoded {decoded.shape} against input {prep.positions.shape}")
+    d = np.subtract(prep.positions, decoded, dtype=np.float64).ravel()
+    num = float(np.sqrt(d @ d))
+    del d
+    if num == 0.0:
+        return 0.0
+    if prep.extent == 0.0:
+        return float("inf")
+    return 100.0 * num / float(prep.extent)
 
 
 def plans_error(prep: Prepared, plans: list[BandPlan]) -> float:
@@ -186,7 +223,7 @@ def stream_kg(prep: Prepared, data: bytes) -> float:
 def basis_error(prep: Prepared, qb: QuantizedBasis) -> float:
     """KG error (percent) of the trajectory basis alone."""
     h = prep.header
-    return decoded_kg(prep, basis_positions(qb, h, h.levels, False).astype(np.float32))
+    return decoded_kg(prep, basis_positions(qb, h, h.levels, False, np.float32))
 
 
 def empty_plans(prep: Prepared) -> list[BandPlan]:
@@ -198,10 +235,10 @@ def empty_plans(prep: Prepared) -> list[BandPlan]:
                 BandMode.BASIS,
                 0,
                 np.zeros((0, v, 3)),
-                np.zeros((band.shape[0], 0), dtype=np.float32),
+                np.zeros((n, 0), dtype=np.float32),
                 np.zeros((0, 3)),
             ),
             np.ones(3),
         )
-        for band in prep.bands
+        for n in prep.band_lengths
     ]

@@ -53,7 +53,7 @@ class BasisFit:
     """The unquantized trajectory basis of an animation."""
 
     mean: np.ndarray  # (V, 3)
-    centred: np.ndarray  # (3T, V): positions minus the mean shape, rows (coordinate, frame)
+    positions: np.ndarray  # (T, V, 3) float64, the input (a reference, not a copy)
     fields: np.ndarray  # (K, V): singular value times right singular vector
     scales: np.ndarray  # (K,) singular values
     like: Decomposition  # scheme, levels and frame count of the stream (arrays unused)
@@ -116,11 +116,24 @@ class QuantizedBasis:
 
 
 def fit_basis(positions: np.ndarray, dec_like: Decomposition, max_components: int) -> BasisFit:
-    """SVD of the centred `(3T, V)` trajectory matrix; coefficients lifted like `dec_like`."""
+    """SVD of the centred `(3T, V)` trajectory matrix; coefficients lifted like `dec_like`.
+
+    Working memory: the `(3T, V)` float64 matrix and the `(K, V)` fields (no other full-size
+    temporaries: the centring runs frame by frame and coordinate by coordinate)."""
     t, v, _ = positions.shape
-    moved = positions - positions.mean(axis=1, keepdims=True)  # each frame's centroid removed
-    mean = moved.mean(axis=0)
-    m = (moved - mean[None]).transpose(2, 0, 1).reshape(3 * t, v)  # rows (c, t)
+    centroid = positions.mean(axis=1, keepdims=True)  # (T, 1, 3) each frame's centroid
+    # mean shape of the centred frames: the same sums, in the same order, as
+    # (positions - centroid).mean(axis=0), without that (T, V, 3) array
+    acc = positions[0] - centroid[0]
+    for i in range(1, t):
+        acc += positions[i] - centroid[i]
+    mean = acc / t
+    rows = np.empty((3, t, v))  # rows (c, t)
+    for c in range(3):
+        np.subtract(positions[:, :, c], centroid[:, :, c], out=rows[c])
+        rows[c] -= mean[None, :, c]
+    m = rows.reshape(3 * t, v)
+    del rows
     if 3 * t <= v:
         evals, evecs = symmetric_eigh(m @ m.T)
         order = np.argsort(evals)[::-1]
@@ -135,11 +148,11 @@ def fit_basis(positions: np.ndarray, dec_like: Decomposition, max_components: in
     k = int(min(max_components, np.count_nonzero(scales > scales[0] * 1e-9) if len(scales) else 0))
     u, scales = u[:, :k], scales[:k]
     fields = (u.T @ m) if k else np.zeros((0, v))  # = scales * right singular vectors
-    centred = (positions - mean[None]).transpose(2, 0, 1).reshape(3 * t, v)  # translation kept
+    del m
     shift = (positions.mean(axis=1) - mean.mean(axis=0))[:, :, None]  # (T, 3, 1) translation
     coefs = np.concatenate([u.reshape(3, t, k).transpose(1, 0, 2), shift], axis=2)
     d = lift(coefs, dec_like.scheme, dec_like.levels)
-    return BasisFit(mean, centred, fields, scales, dec_like, [d.lf, *d.details])
+    return BasisFit(mean, positions, fields, scales, dec_like, [d.lf, *d.details])
 
 
 def truncate_fit(fit: BasisFit, k: int) -> BasisFit:
@@ -199,8 +212,14 @@ def _rounding_energy(x: np.ndarray, steps: np.ndarray, weight: np.ndarray) -> fl
 def _closed_loop(fit: BasisFit, mean_hat: np.ndarray, fields_hat: np.ndarray) -> np.ndarray:
     """Coefficients `(3T, K + 1)` best fitting the positions given the decoded mean and the
     fields `(K + 1, V)` (the last one the translation field of ones)."""
-    t = fit.like.frames
-    m = fit.centred + np.repeat((fit.mean - mean_hat).T, t, axis=0)  # (3T, V)
+    t, v, _ = fit.positions.shape
+    # (3T, V), rows (c, t): positions - mean + (mean - mean_hat), built in place
+    rows = np.empty((3, t, v))
+    for c in range(3):
+        np.subtract(fit.positions[:, :, c], fit.mean[None, :, c], out=rows[c])
+        rows[c] += (fit.mean - mean_hat)[None, :, c]
+    m = rows.reshape(3 * t, v)
+    del rows
     gram = fields_hat @ fields_hat.T
     rhs = m @ fields_hat.T
     try:
@@ -222,7 +241,7 @@ def quantize_basis(
     scales = fit.scales[:k].astype(np.float32)
     mean_step = field_step / np.sqrt(t)
     mean_q = quantize(fit.mean, mean_step)
-    v = fit.centred.shape[1]
+    v = fit.positions.shape[1]
     fields_all = np.concatenate([dequantize(fields_q, field_step), np.ones((1, v))])
     coefs = _closed_loop(fit, dequantize(mean_q, mean_step), fields_all)
     lifted = lift(coefs.reshape(3, t, k + 1).transpose(1, 0, 2), fit.like.scheme, fit.like.levels)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from codec.assembly import Prepared, assemble, basis_error, empty_plans, with_basis
+from codec.assembly import Prepared, assemble, basis_error, basis_only, empty_plans
 from codec.basis import (
     MAX_COMPONENTS,
     BasisFit,
@@ -18,6 +18,7 @@ from codec.basis import (
     quantize_basis,
     truncate_fit,
 )
+from codec.lifting import Decomposition
 
 BASIS_K_FACTORS = (1.1, 1.25, 1.4)
 """Component counts tried (effort "slow"; the others try the middle one first), relative to
@@ -29,7 +30,9 @@ def fit_of(prep: Prepared) -> BasisFit | None:
     t, v = prep.header.frames, prep.header.vertices
     if t < 4 or 3 * t > 4096 and v > 4096:
         return None
-    fit = fit_basis(prep.positions, prep.dec, min(3 * t, v, MAX_COMPONENTS))
+    h = prep.header
+    like = Decomposition(np.zeros(0), [], t, h.scheme_id, h.levels)  # no arrays used
+    fit = fit_basis(prep.positions, like, min(3 * t, v, MAX_COMPONENTS))
     extent = prep.extent
     if not len(fit.scales) or float(fit.scales[0]) <= 1e-9 * max(extent, 1e-300):
         return None  # no motion worth a basis
@@ -130,9 +133,9 @@ def pure_basis(
     if len(found) > 1:
         sizes = [
             basis_bits(qb, prep.stencils)
-            + sum(coefs_bits(qb, b) for b in range(1, len(prep.bands)))
+            + sum(coefs_bits(qb, b) for b in range(1, len(prep.gains)))
             for qb in found
         ]
         best = found[int(np.argmin(sizes))]
-    pure = with_basis(prep, best)
+    pure = basis_only(prep, best)
     return assemble(pure, empty_plans(pure), None)

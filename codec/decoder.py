@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -51,8 +52,15 @@ def synthesize(
     return unlift(dec) if full_rate else unlift(dec, levels=k)
 
 
-def basis_positions(qb: QuantizedBasis, h: StreamHeader, k: int, full_rate: bool) -> np.ndarray:
-    """`(T', V, 3)` float64 positions of the trajectory basis alone with `k` detail levels.
+def basis_positions(
+    qb: QuantizedBasis,
+    h: StreamHeader,
+    k: int,
+    full_rate: bool,
+    dtype: type[np.floating[Any]] = np.float64,
+) -> np.ndarray:
+    """`(T', V, 3)` positions of the trajectory basis alone with `k` detail levels, computed
+    in float64 and stored as `dtype` (float32: the float64 sums rounded, as `astype` does).
 
     Synthesis is linear along t: the `(n, 3, K + 1)` coefficients are synthesized (tiny) and
     projected onto the fields once, instead of synthesizing every band's `(n, V, 3)` part."""
@@ -62,7 +70,7 @@ def basis_positions(qb: QuantizedBasis, h: StreamHeader, k: int, full_rate: bool
     n_out, v = part.shape[0], h.vertices
     fields = dequantize(qb.fields_q, qb.field_step)  # (K, V); the translation field is 1
     proj = (part[:, :, :-1].reshape(n_out * 3, -1) @ fields).reshape(n_out, 3, v)
-    out = np.empty((n_out, v, 3))
+    out = np.empty((n_out, v, 3), dtype=dtype)
     mean = qb.mean()
     for c in range(3):  # one pass per coordinate: mean + translation + basis
         np.add(proj[:, c, :], (mean[:, c][None, :] + part[:, c, -1:]), out=out[:, :, c])
@@ -149,11 +157,14 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
     ]
     fps = h.fps if full_rate else h.fps / (1 << (h.levels - k))
     positions = synthesize(bands, detail_lens, k, full_rate, h, skip_zero=qb is not None)
-    if qb is not None:
-        proj = basis_positions(qb, h, k, full_rate)
-        positions = proj if positions is None else positions + proj
-    assert positions is not None
-    out = positions.astype(np.float32)
+    if positions is None:  # the basis alone: its float32 positions directly
+        assert qb is not None
+        out = basis_positions(qb, h, k, full_rate, np.float32)
+    else:
+        if qb is not None:
+            positions += basis_positions(qb, h, k, full_rate)
+        out = positions.astype(np.float32)
+        del positions
     if not np.all(np.isfinite(out)):
         raise FormatError("decoded positions are not finite", chunk="LF", offset=lf_chunk.offset)
     return Animation(positions=out, faces=faces, fps=fps)
