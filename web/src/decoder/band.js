@@ -76,16 +76,13 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
       sPar.fill(0, p0, p1);
       for (let t = t0; t < t1; t++) {
         const r = termRow[t] * C;
-        if (termWeight[t] > 0) for (let j = p0; j < p1; j++) sPar[j] += rows[r + j];
-        else for (let j = p0; j < p1; j++) sPar[j] -= rows[r + j];
+        if (termWeight[t] > 0) addRow(sPar, rows, r, p0, p1);
+        else subRow(sPar, rows, r, p0, p1);
       }
     }
     if (needMean) {
       sMean.fill(0, q0, q1);
-      for (let t = m0; t < m1; t++) {
-        const r = meanRow[t] * C;
-        for (let j = q0; j < q1; j++) sMean[j] += rows[r + j];
-      }
+      for (let t = m0; t < m1; t++) addRow(sMean, rows, meanRow[t] * C, q0, q1);
     }
     // pred = floor((2 S + n) / (2 n)) (exact: float estimate, one correction step)
     const dPar = 2 * nPar;
@@ -113,6 +110,44 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
     }
     for (let j = 0; j < C; j++) if (!(Math.abs(rows[row + j]) <= MAX_Q)) throw outOfRange(chunk, offset);
   }
+}
+
+/**
+ * s[j] += rows[r + j] for j in [j0, j1) (unrolled: V8 does not vectorize).
+ * @param {Float64Array} s
+ * @param {Float64Array} rows
+ * @param {number} r
+ * @param {number} j0
+ * @param {number} j1
+ */
+function addRow(s, rows, r, j0, j1) {
+  let j = j0;
+  for (; j + 4 <= j1; j += 4) {
+    s[j] += rows[r + j];
+    s[j + 1] += rows[r + j + 1];
+    s[j + 2] += rows[r + j + 2];
+    s[j + 3] += rows[r + j + 3];
+  }
+  for (; j < j1; j++) s[j] += rows[r + j];
+}
+
+/**
+ * s[j] -= rows[r + j] for j in [j0, j1).
+ * @param {Float64Array} s
+ * @param {Float64Array} rows
+ * @param {number} r
+ * @param {number} j0
+ * @param {number} j1
+ */
+function subRow(s, rows, r, j0, j1) {
+  let j = j0;
+  for (; j + 4 <= j1; j += 4) {
+    s[j] -= rows[r + j];
+    s[j + 1] -= rows[r + j + 1];
+    s[j + 2] -= rows[r + j + 2];
+    s[j + 3] -= rows[r + j + 3];
+  }
+  for (; j < j1; j++) s[j] -= rows[r + j];
 }
 
 /**

@@ -139,7 +139,14 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
           acc.fill(0);
           for (let t = t0; t < t1; t++) {
             const r = termRow[t] * C;
-            for (let j = 0; j < C; j++) acc[j] += Math.abs(out[r + j]);
+            let j = 0;
+            for (; j + 4 <= C; j += 4) {
+              acc[j] += Math.abs(out[r + j]);
+              acc[j + 1] += Math.abs(out[r + j + 1]);
+              acc[j + 2] += Math.abs(out[r + j + 2]);
+              acc[j + 3] += Math.abs(out[r + j + 3]);
+            }
+            for (; j < C; j++) acc[j] += Math.abs(out[r + j]);
           }
           const cap = LUT_MAX * cnt;
           const inv = 1 / cnt;
