@@ -475,3 +475,25 @@ def test_index_drag_and_drop_public_upload(server: Server, browser: Any) -> None
     assert stats["frames"] == len(frames)
     page.context.close()
     viewer.context.close()
+
+
+def test_player_link_opened_while_encoding_waits(
+    server: Server, browser: Any, frames_dir: Path
+) -> None:
+    """A link opened before the job is done shows the encoding progress, then plays."""
+    slow = [(f.name, f.read_bytes()) for f in sorted(frames_dir.glob("*.obj"))]
+    with server.client() as c:
+        first = upload(c, slow, kg=0.1)  # one worker: the next job waits behind this one
+        r = upload(c, obj_frames(grid_animation(frames=16, seed=5)), kg=0.5)
+        assert first.status_code == r.status_code == 202, r.text
+        created = r.json()
+    page = browser.new_context().new_page()
+    page.goto(f"{server.url}/v1/animations/{created['id']}/player?token={created['read_token']}")
+    page.wait_for_function(
+        "document.getElementById('error').textContent.startsWith('encoding')", timeout=30_000
+    )
+    stats = _wait_full(page, timeout_ms=120_000)
+    assert stats["frames"] == 16
+    page.context.close()
+    with server.client() as c:
+        wait_job(c, first.json()["id"], timeout=120)

@@ -96,4 +96,24 @@ async function main() {
   $('speed').onchange = (e) => c.setSpeed(Number(e.target.value));
 }
 
-main().catch(fail);
+/** The animation is still encoding (409): show its progress, reload once it is done. */
+async function waitEncoding() {
+  const box = $('error');
+  box.style.display = 'flex';
+  box.style.color = 'var(--fg)';
+  const url = `/v1/animations/${encodeURIComponent(id)}${token ? `?token=${encodeURIComponent(token)}` : ''}`;
+  for (;;) {
+    const res = await fetch(url);
+    const st = await res.json();
+    if (!res.ok) throw new Error(st.detail || `${res.status}`);
+    if (st.status === 'done') { location.reload(); return; }
+    if (st.status === 'failed') throw new Error(`encoding failed: ${st.error}`);
+    box.textContent = `encoding… ${(100 * st.progress).toFixed(0)} %`;
+    await new Promise((r) => setTimeout(r, 500));
+  }
+}
+
+main().catch((err) => {
+  if (err && err.status === 409) waitEncoding().catch(fail);
+  else fail(err);
+});

@@ -123,7 +123,9 @@ export class StreamSource {
     if (!res.ok) {
       let detail = res.statusText;
       try { const j = await res.json(); detail = j.detail || j.title || detail; } catch { /* not JSON */ }
-      throw new Error(`GET ${new URL(url, location.href).pathname}: ${res.status} ${detail}`);
+      const err = new Error(`GET ${new URL(url, location.href).pathname}: ${res.status} ${detail}`);
+      err.status = res.status;
+      throw err;
     }
     return res;
   }
