@@ -476,6 +476,13 @@ export class StreamDecoder {
     if (!h) throw new FormatError('stream has no chunks', 'HEADER', 8);
     if (h.vertices > 64 * this.len + 4096) throw new FormatError(`${h.vertices} vertices cannot be coded in ${this.len} bytes`, 'HEADER', 16);
     this._checkSize();
+    if (h.version[1] >= 1) {
+      let present = 0;
+      for (const sg of this.segments) present += sg.frames;
+      if (present * h.vertices > 2 ** 14 * this.len + 2 ** 22) {
+        throw new FormatError(`${present} x ${h.vertices} vertex-frames cannot be coded in ${this.len} bytes`, 'HEADER', 12);
+      }
+    }
     for (const c of this.queue) {
       if (c.type === LF || c.type === DETAIL) {
         const e = this._sizeError(c.segment);
@@ -490,8 +497,10 @@ export class StreamDecoder {
   }
 
   /**
-   * The size-bound error decoding the next unit of `segment` would hit now, or null: v1.0 `T V <= 2^14 size + 2^22` on the bytes received; v1.1 (§10.1) per
-   * segment on the file header, a 28-byte HEADER, CONNECTIVITY and the segment's chunks.
+   * The size-bound error decoding the next unit of `segment` would hit now, or null: v1.0
+   * `T V <= 2^14 size + 2^22` on the bytes received; v1.1 (§10.1) the frames of the segments
+   * present on the bytes received, and per segment on the file header, a 28-byte HEADER,
+   * CONNECTIVITY and the segment's chunks.
    * @param {number} segment
    * @returns {FormatError|null}
    */
@@ -502,6 +511,12 @@ export class StreamDecoder {
         return new FormatError(`${h.frames} x ${h.vertices} vertex-frames cannot be coded in ${this.len} bytes`, 'HEADER', 12);
       }
       return null;
+    }
+    // the frames of all segments present, against the bytes received (§10.1)
+    let present = 0;
+    for (const sg of this.segments) present += sg.frames;
+    if (present * h.vertices > 2 ** 14 * this.len + 2 ** 22) {
+      return new FormatError(`${present} x ${h.vertices} vertex-frames cannot be coded in ${this.len} bytes`, 'HEADER', 12);
     }
     const seg = this.state[segment];
     // the segment's chunks received so far: decoded ones and those queued (this one included)
