@@ -225,3 +225,44 @@ test('StreamDecoder: bad bytes pushed in pieces throw a FormatError, and keep th
     assert.throws(() => sd.push(new Uint8Array(1)), FormatError);
   }
 });
+
+test('v1.1: many tiny zero segments, each within its own bound, are refused by the bound on the frames present', () => {
+  // T = 64 segments x 1024 frames, V = 4096, N = 0, S = 1024; every LF a BASIS band with K = 0
+  const S = 1024;
+  const n = 64;
+  const V = 4096;
+  const h = new Uint8Array(32);
+  const dv = new DataView(h.buffer);
+  dv.setUint32(0, S * n, true);
+  dv.setUint32(4, V, true);
+  dv.setFloat64(16, 30, true);
+  h[24] = 3;
+  h[25] = 0;
+  dv.setUint32(28, S, true);
+  /** @type {import('./streams.js').Chunk[]} */
+  const chunks = [
+    { type: 1, level: 0, reserved: 0, payload: h },
+    { type: 2, level: 0, reserved: 0, payload: Uint8Array.of(0, 0, 1) },
+  ];
+  for (let s = 0; s < n; s++) {
+    const seg = new Uint8Array(16);
+    const sv = new DataView(seg.buffer);
+    sv.setUint32(0, s, true);
+    sv.setUint32(4, s * S, true);
+    sv.setUint32(8, S, true);
+    const lf = new Uint8Array(40);
+    const lv = new DataView(lf.buffer);
+    lf[0] = 1; // BASIS, K = 0: a zero band
+    for (let c = 0; c < 3; c++) lv.setFloat64(8 + 8 * c, 1, true);
+    chunks.push({ type: 5, level: 0, reserved: 0, payload: seg }, { type: 3, level: 0, reserved: 0, payload: lf });
+  }
+  const data = assemble(Uint8Array.of(0x4d, 0x57, 0x56, 0x31, 1, 1, 0, 0), chunks);
+  assert.ok(data.length < 8000);
+  assert.equal(outcome(data, 'tiny segments'), 'FormatError');
+  // the first segment alone is a valid (zero) animation
+  let end = 8;
+  for (const c of chunks.slice(0, 4)) end += 12 + c.payload.length;
+  const one = decode(data.subarray(0, end));
+  assert.equal(one.frames, S);
+  assert.ok(one.positions.every((x) => x === 0));
+});
