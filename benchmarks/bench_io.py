@@ -3,7 +3,7 @@
 Usage: python benchmarks/bench_io.py [DATA_DIR] [--trimesh-frames N] [--json OUT]
        python benchmarks/bench_io.py --large [--vertices N]
 
-`--large` measures, each in a fresh child process (peak RSS from getrusage), a generated
+`--large` measures, each in a fresh child process (peak RSS: its VmHWM), a generated
 single-frame OBJ of N vertices (default 2 M) parsed whole (`parse_obj` on the file's bytes) and
 piece by piece (`parse_obj_stream`), and a 256 MiB `v 0 0 0` deflate zip bomb read with the
 default limits (refused: time and peak RSS until the refusal).
@@ -75,7 +75,7 @@ def bench_sequence(folder: Path, trimesh_frames: int) -> dict[str, float | int |
 
 
 _CHILD = """
-import json, resource, sys, time
+import json, sys, time
 from pathlib import Path
 from codec.errors import InputError
 from codec.io.obj import parse_obj, parse_obj_stream
@@ -94,7 +94,9 @@ try:
 except InputError as e:
     err, n = str(e), 0
 print(json.dumps({"mode": mode, "vertices": n, "cpu_s": round(time.process_time() - t0, 2),
-                  "peak_rss_MB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+                  # VmHWM: ru_maxrss would carry the parent's peak over exec
+                  "peak_rss_MB": round(int([ln for ln in open("/proc/self/status")
+                                            if ln.startswith("VmHWM")][0].split()[1]) / 1024),
                   "error": err}))
 """
 
