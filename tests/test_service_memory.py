@@ -30,7 +30,7 @@ from tests.service_helpers import (
 )
 
 pytestmark = needs_codec
-BUDGET = 1 << 30
+BUDGET = 3 << 29  # 1.5 GiB
 LIMIT = 256 << 20
 
 
@@ -115,9 +115,9 @@ def test_zip_bomb_refused_with_the_tree_small(srv: Server, client: httpx.Client)
         seconds = time.monotonic() - t0
     assert st["status"] == "failed", st
     assert st["error"].startswith("b.zip: f.obj: too large to encode here"), st["error"]
-    assert "MESHWAVE_WORKER_MEMORY_BYTES" in st["error"] and "1,024 MiB" in st["error"]
+    assert "MESHWAVE_WORKER_MEMORY_BYTES" in st["error"] and "1,536 MiB" in st["error"]
     assert "/" not in st["error"].split(":")[0]
-    assert rss.peak < 1 << 30, rss.peak >> 20  # server + forkserver + worker, all together
+    assert rss.peak < 1 << 30, rss.peak >> 20  # server, forkserver, worker: all (budget 1.5 G)
     assert seconds < 60  # (the first job also waits for the forkserver to load the kernels)
     print(f"bomb refused in {seconds:.1f} s, process tree peak {rss.peak >> 20} MiB")
 
@@ -125,9 +125,10 @@ def test_zip_bomb_refused_with_the_tree_small(srv: Server, client: httpx.Client)
 def test_worker_over_the_hard_limit_is_killed(
     srv: Server, client: httpx.Client, tmp_path: Path
 ) -> None:
-    """1 M vertex-frames: estimated ~550 MiB (under the 1 GiB budget), really ~300 MiB
-    resident, over the 256 MiB limit: stopped, with the reason."""
-    medium = npz_upload(grid_animation(nx=100, ny=100, frames=100, seed=5), tmp_path)
+    """1.8 M vertex-frames: estimated ~1 GiB (under the 1.5 GiB budget), really ~350 MiB
+    resident (measured 233 MiB above the worker's base), over the 256 MiB limit: stopped,
+    with the reason."""
+    medium = npz_upload(grid_animation(nx=150, ny=150, frames=80, seed=5), tmp_path)
     r = upload(client, [medium], kg=0.1, levels=3)
     assert r.status_code == 202, r.text
     aid = r.json()["id"]
