@@ -211,3 +211,26 @@ def test_vertex_and_face_limits_name_the_file(monkeypatch) -> None:
     small = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
     with pytest.raises(InputError, match="s.obj: more than 2 vertices"):
         parse_obj_stream(_chunks(small), "s.obj", limits=Limits(max_vertices=2))
+
+
+@pytest.mark.parametrize("variant", ["crlf", "mac", "continuation", "leading-blanks", "tabs"])
+def test_piecewise_parse_handles_line_ending_variants(monkeypatch, variant: str) -> None:
+    monkeypatch.setattr(obj_module, "PIECE_BYTES", 1 << 11)
+    data = _obj_with_everything(np.random.default_rng(4), nv=600)
+    if variant == "crlf":
+        data = data.replace(b"\n", b"\r\n")
+    elif variant == "mac":
+        data = data.replace(b"\n", b"\r")
+    elif variant == "continuation":  # every face split over two lines with a backslash
+        data = data.replace(b"\nf ", b"\nf \\\n")
+    elif variant == "leading-blanks":
+        data = data.replace(b"\nv ", b"\n  v ")
+    else:
+        data = data.replace(b"v ", b"v\t")
+    whole = parse_obj(data, "a.obj")
+    for size in (333, 2048, 5000):
+        part = parse_obj_stream(_chunks(data, size), "a.obj")
+        np.testing.assert_array_equal(part.positions.astype(np.float32),
+                                      whole.positions.astype(np.float32))
+        assert part.faces == whole.faces and len(part.faces.indices) > 1000
+        np.testing.assert_array_equal(part.uv_indices, whole.uv_indices)
