@@ -52,6 +52,16 @@ const CTX_LUT = (() => {
 })();
 
 /**
+ * @param {number} wp
+ * @param {string} chunk
+ * @param {number} offset
+ * @returns {FormatError}
+ */
+function invalid(wp, chunk, offset) {
+  return new FormatError(`invalid range-coded data (word byte ${4 * (wp - 2)})`, chunk, offset);
+}
+
+/**
  * Parent activity classes `(V, 3)` for the next chunk from a chunk's residuals `(V, 3K)`
  * (rows in processing order); null when K = 0 (activity 0 everywhere).
  * @param {Float64Array} resid
@@ -124,6 +134,9 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
     let dH = w0 * 256 + (w1 >>> 24);
     let dL = w1 & 0xffffff;
     let wp = 2;
+    let big = true;
+    let rng = 0;
+    let dif = 0;
     for (let L = 0; L + 1 < layerStart.length; L++) {
       const i0 = layerStart[L];
       const i1 = layerStart[L + 1];
@@ -178,30 +191,36 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
             stale[m] = 0;
             fillCdf(counts, m * ALPHABET, ALPHABET, cdf, base);
           }
-          // one symbol of the range decoder (§7.2.3)
-          const scale = rH;
-          if (dH >= scale) {
-            throw new FormatError(`invalid range-coded data (word byte ${4 * (wp - 2)})`, chunk, offset);
-          }
+          // one symbol of the range decoder (§7.2.3). Two exact representations: while
+          // range < 2^53, `rng` and `dif` are plain numbers; above, H * 2^24 + L splits.
+          let scale;
           let quantile;
           let rem;
-          if (dH < 536870912) {
-            // diff < 2^53: one exact division
-            const num = dH * ONE24 + dL;
-            quantile = Math.floor(num / scale);
-            rem = num - quantile * scale;
-            if (rem < 0) { quantile--; rem += scale; } else if (rem >= scale) { quantile++; rem -= scale; }
+          if (big) {
+            scale = rH;
+            if (dH >= scale) throw invalid(wp, chunk, offset);
+            if (dH < 536870912) {
+              const num = dH * ONE24 + dL;
+              quantile = Math.floor(num / scale);
+              rem = num - quantile * scale;
+              if (rem < 0) { quantile--; rem += scale; } else if (rem >= scale) { quantile++; rem -= scale; }
+            } else {
+              const num1 = dH * 4096 + (dL >>> 12);
+              let q1 = Math.floor(num1 / scale);
+              rem = num1 - q1 * scale;
+              if (rem < 0) { q1--; rem += scale; } else if (rem >= scale) { q1++; rem -= scale; }
+              const num2 = rem * 4096 + (dL & 4095);
+              let q2 = Math.floor(num2 / scale);
+              rem = num2 - q2 * scale;
+              if (rem < 0) { q2--; rem += scale; } else if (rem >= scale) { q2++; rem -= scale; }
+              quantile = q1 * 4096 + q2;
+            }
           } else {
-            // two 12-bit steps of long division, each below 2^53
-            const num1 = dH * 4096 + (dL >>> 12);
-            let q1 = Math.floor(num1 / scale);
-            rem = num1 - q1 * scale;
-            if (rem < 0) { q1--; rem += scale; } else if (rem >= scale) { q1++; rem -= scale; }
-            const num2 = rem * 4096 + (dL & 4095);
-            let q2 = Math.floor(num2 / scale);
-            rem = num2 - q2 * scale;
-            if (rem < 0) { q2--; rem += scale; } else if (rem >= scale) { q2++; rem -= scale; }
-            quantile = q1 * 4096 + q2;
+            scale = Math.floor(rng * INV24);
+            if (dif >= scale * ONE24) throw invalid(wp, chunk, offset);
+            quantile = Math.floor(dif / scale);
+            rem = dif - quantile * scale;
+            if (rem < 0) { quantile--; rem += scale; } else if (rem >= scale) { quantile++; rem -= scale; }
           }
           let sym = MAX_SYMBOL;
           if (quantile < cdf[base + sym]) {
@@ -213,25 +232,39 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
           const lo = cdf[base + sym];
           const q = cdf[base + sym + 1] - lo;
           const tq = quantile - lo;
-          const sh = Math.floor(scale * INV24);
-          const sl = scale - sh * ONE24;
-          const x = q * sl;
-          const xh = Math.floor(x * INV24);
-          rH = q * sh + xh;
-          rL = x - xh * ONE24;
-          const y = tq * sl + rem;
-          const yh = Math.floor(y * INV24);
-          dH = tq * sh + yh;
-          dL = y - yh * ONE24;
-          if (rH < 256) {
-            const rr = rH * ONE24 + rL;
-            const dd = dH * ONE24 + dL;
+          if (big) {
+            const sh = Math.floor(scale * INV24);
+            const sl = scale - sh * ONE24;
+            const x = q * sl;
+            const xh = Math.floor(x * INV24);
+            rH = q * sh + xh;
+            rL = x - xh * ONE24;
+            const y = tq * sl + rem;
+            const yh = Math.floor(y * INV24);
+            dH = tq * sh + yh;
+            dL = y - yh * ONE24;
+            if (rH < 536870912) {
+              big = false;
+              rng = rH * ONE24 + rL;
+              dif = dH * ONE24 + dL;
+            }
+          } else {
+            dif = tq * scale + rem;
+            rng = q * scale;
+          }
+          if (!big && rng < 4294967296) {
             const w = wp < nWords ? words[wp] : 0;
             wp++;
-            rH = rr * 256;
-            rL = 0;
-            dH = dd * 256 + (w >>> 24);
-            dL = w & 0xffffff;
+            if (rng < 2097152) {
+              rng *= 4294967296;
+              dif = dif * 4294967296 + w;
+            } else {
+              big = true;
+              rH = rng * 256;
+              rL = 0;
+              dH = dif * 256 + (w >>> 24);
+              dL = w & 0xffffff;
+            }
           }
           counts[m * ALPHABET + sym] += COUNT_STEP;
           changed[m] = 1;
