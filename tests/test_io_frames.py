@@ -155,7 +155,7 @@ def test_probe_refuses_a_bomb_without_reading_it_all(tmp_path: Path) -> None:
     p = tmp_path / "b.zip"
     with zipfile.ZipFile(p, "w", zipfile.ZIP_DEFLATED) as zf, \
             zf.open("f.obj", "w", force_zip64=True) as f:
-        for _ in range(40):
+        for _ in range(20):  # 20 MiB: the ratio is checked past 16 MiB
             f.write(b"v 0 0 0\n" * (1 << 17))
     with pytest.raises(InputError, match="'f.obj': compression ratio above 200:1"):
         probe(p)
