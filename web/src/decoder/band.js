@@ -367,15 +367,34 @@ export function readBasis(p, st, n, chunk, offset) {
   pos += length;
   const mean = new Float64Array(3 * V);
   const fieldsT = new Float64Array(V * K);
-  for (let i = 0; i < V; i++) {
-    const v = st.order[i];
-    for (let c = 0; c < 3; c++) mean[3 * v + c] = rows[i * C + c] * meanStep;
-    for (let k = 0; k < K; k++) {
-      fieldsT[v * K + k] = rows[i * C + 3 + k] * fieldStep;
-    }
-  }
+  scatterBasis(rows, st.order, V, K, meanStep, fieldStep, mean, fieldsT);
   const sec = readCoefs(p, pos, n, K, scales, V, coefStep, chunk, offset);
   return { components: K, mean, fieldsT, scales, coefStep, end: sec.end, coefs: sec.coefs };
+}
+
+/**
+ * Rows (processing order) of the basis block to the mean shape `(V, 3)` and the transposed
+ * fields `(V, K)`, dequantized.
+ * @param {Float64Array} rows `(V, 3 + K)` indices
+ * @param {Int32Array} order
+ * @param {number} V
+ * @param {number} K
+ * @param {number} meanStep
+ * @param {number} fieldStep
+ * @param {Float64Array} mean
+ * @param {Float64Array} fieldsT
+ */
+function scatterBasis(rows, order, V, K, meanStep, fieldStep, mean, fieldsT) {
+  const C = 3 + K;
+  for (let i = 0; i < V; i++) {
+    const v = order[i];
+    const r = i * C;
+    mean[3 * v] = rows[r] * meanStep;
+    mean[3 * v + 1] = rows[r + 1] * meanStep;
+    mean[3 * v + 2] = rows[r + 2] * meanStep;
+    const o = v * K;
+    for (let k = 0; k < K; k++) fieldsT[o + k] = rows[r + 3 + k] * fieldStep;
+  }
 }
 
 /**

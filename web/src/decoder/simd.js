@@ -186,6 +186,9 @@ try {
   inst = null;
 }
 
+/** @type {{ft: Float64Array|null, mean: Float64Array|null, kp: number, buffer: ArrayBuffer|null}} */
+let resident = { ft: null, mean: null, kp: 0, buffer: null };
+
 /** WebAssembly SIMD is available (the projection runs there). */
 export const SIMD = inst !== null;
 
@@ -209,29 +212,34 @@ export function projectSimd(cf, frames, K, ft, mean, V, out) {
   if (need > 2 ** 31) return false;
   if (mem.buffer.byteLength < need) mem.grow(Math.ceil((need - mem.buffer.byteLength) / 65536));
   const buf = mem.buffer;
+  // the segment's fields and mean first: kept in memory for the next call on the same ones
   let at = 0;
+  const ftP = at;
+  const ftA = new Float64Array(buf, ftP, V * Kp);
+  at += 8 * ftA.length;
+  const meanP = at;
+  at += 8 * V * 3;
   const cfP = at;
   const cfA = new Float64Array(buf, cfP, frames * 3 * Kp);
   at += 8 * cfA.length;
   const trP = at;
   const trA = new Float64Array(buf, trP, frames * 3);
   at += 8 * trA.length;
-  const ftP = at;
-  const ftA = new Float64Array(buf, ftP, V * Kp);
-  at += 8 * ftA.length;
-  const meanP = at;
-  new Float64Array(buf, meanP, V * 3).set(mean);
-  at += 8 * V * 3;
   const outP = at;
+  const fresh = resident.ft !== ft || resident.mean !== mean || resident.kp !== Kp || resident.buffer !== buf;
   for (let row = 0; row < frames * 3; row++) {
     cfA.set(cf.subarray(row * R, row * R + K), row * Kp);
     if (Kp > K) cfA[row * Kp + K] = 0;
     trA[row] = cf[row * R + K];
   }
-  if (Kp === K) ftA.set(ft);
-  else for (let v = 0; v < V; v++) {
-    ftA.set(ft.subarray(v * K, v * K + K), v * Kp);
-    ftA[v * Kp + K] = 0;
+  if (fresh) {
+    if (Kp === K) ftA.set(ft);
+    else for (let v = 0; v < V; v++) {
+      ftA.set(ft.subarray(v * K, v * K + K), v * Kp);
+      ftA[v * Kp + K] = 0;
+    }
+    new Float64Array(buf, meanP, V * 3).set(mean);
+    resident = { ft, mean, kp: Kp, buffer: buf };
   }
   const B = Math.max(4, Math.floor(4096 / Kp));
   inst.p(cfP, trP, ftP, meanP, outP, frames, Kp, V, B);

@@ -589,9 +589,7 @@ export class StreamDecoder {
         if (!projectSimd(cf, frames, b.components, b.fieldsT, b.mean, V, out)) {
           project(cf, frames, b.components, b.fieldsT, b.mean, V, null, out);
         }
-        for (let i = 0; i < out.length; i++) {
-          if (out[i] - out[i] !== 0) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
-        }
+        if (!allFinite(out)) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
         const fps = fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
         return { frames, fps, firstFrame: seg.info.firstFrame, positions: out, levels: k };
       }
@@ -798,6 +796,23 @@ function projectBlock32(cf, t, K, ft, mean, V, v0, v1, acc) {
     acc[p + 1] = sy + (mean[3 * v + 1] + ty);
     acc[p + 2] = sz + (mean[3 * v + 2] + tz);
   }
+}
+
+/**
+ * Every value finite (branch-free: x * 0 is NaN for an infinity or a NaN, else 0).
+ * @param {Float32Array} a
+ * @returns {boolean}
+ */
+function allFinite(a) {
+  let s0 = 0;
+  let s1 = 0;
+  let i = 0;
+  for (; i + 2 <= a.length; i += 2) {
+    s0 += a[i] * 0;
+    s1 += a[i + 1] * 0;
+  }
+  for (; i < a.length; i++) s0 += a[i] * 0;
+  return s0 + s1 === 0;
 }
 
 /**
