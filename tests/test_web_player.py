@@ -246,7 +246,8 @@ def uploaded(
     server: Server, browser: Any, frames_dir: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> str:
     """`frames_dir` uploaded through the index page (key typed in, files chosen, KG 0.1 %):
-    the shareable player link the page shows once the job is done."""
+    the shareable player link the page shows once the job is done. Meanwhile the same link,
+    opened while the job runs, shows the encoding progress and plays once it is done."""
     page = browser.new_context(viewport={"width": 900, "height": 640}).new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))  # (the list answers 401 before the key)
@@ -258,6 +259,14 @@ def uploaded(
     page.select_option("#target", "kg")
     page.fill("#value", "0.1")
     page.click("#upload")
+    # the player opened while the job runs shows its progress, then reloads and plays
+    page.wait_for_function("window.meshwaveCreated", timeout=60_000)
+    created = page.evaluate("window.meshwaveCreated")
+    early = browser.new_context().new_page()
+    early.goto(f"{server.url}/v1/animations/{created['id']}/player?token={created['read_token']}")
+    early.wait_for_function(
+        "document.getElementById('error').textContent.startsWith('encoding')", timeout=30_000
+    )
     page.wait_for_selector("#player-link", timeout=120_000)
     assert page.evaluate("document.getElementById('upbar').value") == 1
     assert page.evaluate("document.getElementById('jobbar').value") == 1
@@ -270,6 +279,8 @@ def uploaded(
     keep_screenshot(shot)
     page.context.close()
     assert not errors, errors
+    assert _wait_full(early)["available"] > 0  # (the early page, reloaded once done)
+    early.context.close()
     return href
 
 
@@ -475,25 +486,3 @@ def test_index_drag_and_drop_public_upload(server: Server, browser: Any) -> None
     assert stats["frames"] == len(frames)
     page.context.close()
     viewer.context.close()
-
-
-def test_player_link_opened_while_encoding_waits(
-    server: Server, browser: Any, frames_dir: Path
-) -> None:
-    """A link opened before the job is done shows the encoding progress, then plays."""
-    slow = [(f.name, f.read_bytes()) for f in sorted(frames_dir.glob("*.obj"))]
-    with server.client() as c:
-        first = upload(c, slow, kg=0.1)  # one worker: the next job waits behind this one
-        r = upload(c, obj_frames(grid_animation(frames=16, seed=5)), kg=0.5)
-        assert first.status_code == r.status_code == 202, r.text
-        created = r.json()
-    page = browser.new_context().new_page()
-    page.goto(f"{server.url}/v1/animations/{created['id']}/player?token={created['read_token']}")
-    page.wait_for_function(
-        "document.getElementById('error').textContent.startsWith('encoding')", timeout=30_000
-    )
-    stats = _wait_full(page, timeout_ms=120_000)
-    assert stats["frames"] == 16
-    page.context.close()
-    with server.client() as c:
-        wait_job(c, first.json()["id"], timeout=120)

@@ -156,6 +156,7 @@ $('upload').onclick = async () => {
   message(msg, 'uploading…');
   try {
     const created = await send(form());
+    window.meshwaveCreated = created; // (for scripts and tests: id, status_url, read_token)
     $('upbar').value = 1; $('uptext').textContent = '100 %';
     message(msg, `uploaded as ${created.id}; encoding…`);
     refresh();
