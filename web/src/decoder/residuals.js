@@ -61,6 +61,38 @@ function invalid(wp, chunk, offset) {
   return new FormatError(`invalid range-coded data (word byte ${4 * (wp - 2)})`, chunk, offset);
 }
 
+/** Scratch of readEscape: the value read. */
+const ESC = new Float64Array(1);
+
+/**
+ * One escape value at `ep`: zig-zag LEB128, at most 8 bytes, |r| <= 2^46 (§6.5); the value
+ * goes to `res[0]`, the position after it is returned.
+ * @param {Uint8Array} payload
+ * @param {number} ep
+ * @param {number} escEnd
+ * @param {number} esc0 start of the escape bytes (for messages)
+ * @param {string} chunk
+ * @param {number} offset
+ * @param {Float64Array} res
+ * @returns {number}
+ */
+function readEscape(payload, ep, escEnd, esc0, chunk, offset, res) {
+  const start = ep;
+  let z = 0;
+  let mul = 1;
+  for (let nb = 0; ; nb++) {
+    if (nb >= 8) throw new FormatError(`escape varint longer than 8 bytes at escape byte ${start - esc0}`, chunk, offset + start);
+    if (ep >= escEnd) throw new FormatError(`truncated escape varint at escape byte ${start - esc0}`, chunk, offset + start);
+    const b = payload[ep++];
+    z += (b & 0x7f) * mul;
+    mul *= 128;
+    if (!(b & 0x80)) break;
+  }
+  if (z > MAX_ESCAPE_Z) throw new FormatError(`escape value above 2^47 at escape byte ${start - esc0}`, chunk, offset + start);
+  res[0] = z % 2 === 0 ? z / 2 : -(z + 1) / 2;
+  return ep;
+}
+
 /**
  * Parent activity classes `(V, 3)` for the next chunk from a chunk's residuals `(V, 3K)`
  * (rows in processing order); null when K = 0 (activity 0 everywhere).
@@ -272,20 +304,9 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
             out[row + j] = sym - MAX_SYMBOL;
             continue;
           }
-          // escape: zig-zag LEB128, at most 8 bytes, |r| <= 2^46
-          const start = ep;
-          let z = 0;
-          let mul = 1;
-          for (let nb = 0; ; nb++) {
-            if (nb >= 8) throw new FormatError(`escape varint longer than 8 bytes at escape byte ${start - esc0}`, chunk, offset + start);
-            if (ep >= escEnd) throw new FormatError(`truncated escape varint at escape byte ${start - esc0}`, chunk, offset + start);
-            const b = payload[ep++];
-            z += (b & 0x7f) * mul;
-            mul *= 128;
-            if (!(b & 0x80)) break;
-          }
-          if (z > MAX_ESCAPE_Z) throw new FormatError(`escape value above 2^47 at escape byte ${start - esc0}`, chunk, offset + start);
-          out[row + j] = z % 2 === 0 ? z / 2 : -(z + 1) / 2;
+          // escape: zig-zag LEB128 (kept out of this loop: rare)
+          ep = readEscape(payload, ep, escEnd, esc0, chunk, offset, ESC);
+          out[row + j] = ESC[0];
         }
       }
       for (let m = 0; m < MODELS; m++) {
