@@ -311,13 +311,19 @@ def test_upload_through_the_index_and_play(
     assert not errors, errors
 
 
-def _still(browser: Any, url: str, frame: int, path: Path) -> np.ndarray:
-    """The canvas (HUD hidden) showing `frame`, paused, as an RGB array."""
+def _still(browser: Any, url: str, frame: int, path: Path, detour: bool = False) -> np.ndarray:
+    """The canvas (HUD hidden) showing `frame`, paused, as an RGB array; `detour`: draw a few
+    frames on the CPU path first, then go back to the GPU path."""
     page = browser.new_context(viewport={"width": 640, "height": 480}).new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(url)
     _wait_full(page)
+    if detour:
+        page.evaluate("window.meshwave.animation.setPath('cpu'); window.meshwave.n1 ="
+                      " window.meshwave.player.frames")  # fmt: skip
+        page.wait_for_function("window.meshwave.player.frames > window.meshwave.n1 + 3")
+        page.evaluate("window.meshwave.animation.setPath('gpu')")
     page.evaluate(
         "(f) => { const c = window.meshwave.animation.controller; c.pause(); c.seek(f);"
         " document.getElementById('hud').style.display = 'none'; }",
@@ -344,9 +350,10 @@ def test_gpu_synthesis_draws_what_the_cpu_computes(
     server: Server, browser: Any, tmp_path: Path, uploaded: str
 ) -> None:
     """The vertex-shader synthesis of a basis stream draws the frame the CPU computes (both
-    shaded flat, same camera): the two pictures differ far less than two frames apart."""
+    shaded flat, same camera; the GPU page went through the CPU path and back, as the auto
+    probe does): the two pictures differ far less than two frames apart."""
     base = server.url + uploaded
-    gpu = _still(browser, base + "&synthesis=gpu", 10, tmp_path / "frame10-gpu.png")
+    gpu = _still(browser, base + "&synthesis=gpu", 10, tmp_path / "frame10-gpu.png", detour=True)
     cpu = _still(browser, base + "&synthesis=cpu&flat=1", 10, tmp_path / "frame10-cpu.png")
     other = _still(browser, base + "&synthesis=cpu&flat=1", 20, tmp_path / "frame20-cpu.png")
     same = float(np.abs(gpu - cpu).mean())

@@ -298,11 +298,12 @@ export class MeshwaveAnimation extends EventDispatcher {
     const V = this.vertices;
     if (this.path === 'gpu' && s.data.gpu && this._uniforms) {
       const u = this._uniforms;
-      if (u.uFields.value !== s.data.texture.texture) {
-        u.uFields.value = s.data.texture.texture;
-        u.uK1.value = s.data.k1; u.uJ.value = s.data.texture.J; u.uW.value = s.data.texture.W;
+      u.uFields.value = s.data.texture.texture;
+      u.uK1.value = s.data.k1; u.uJ.value = s.data.texture.J; u.uW.value = s.data.texture.W;
+      if (this._meanShown !== s.data.mean) { // the position attribute holds the segment's mean
         this.geometry.getAttribute('position').array.set(s.data.mean);
         this.geometry.getAttribute('position').needsUpdate = true;
+        this._meanShown = s.data.mean;
       }
       u.uBasis.value = 1;
       const coef = this._coefOf(s, f, u.uCoef.value);
@@ -312,6 +313,7 @@ export class MeshwaveAnimation extends EventDispatcher {
       }
     } else {
       if (this._uniforms) this._uniforms.uBasis.value = 0;
+      this._meanShown = null;
       const pos = this.geometry.getAttribute('position');
       this.framePositions(f, pos.array);
       if (a < 1 && blend.prev) {
