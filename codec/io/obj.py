@@ -89,15 +89,22 @@ def _line_kinds(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return starts, ends, np.stack([is_v, is_vt, is_f])
 
 
-def _gather(data: bytes, starts: np.ndarray, ends: np.ndarray, mask: np.ndarray) -> bytes:
-    """The bytes of the masked lines, joined (contiguous runs are sliced, not split)."""
+def _runs(starts: np.ndarray, ends: np.ndarray, mask: np.ndarray) -> tuple[list[int], list[int]]:
+    """Byte (start, end) lists of the runs of consecutive masked lines (empty: none masked)."""
     idx = np.flatnonzero(mask)
     if len(idx) == 0:
-        return b""
+        return [], []
     brk = np.flatnonzero(np.diff(idx) != 1)
     run_first = np.concatenate(([idx[0]], idx[brk + 1]))
     run_last = np.append(idx[brk], idx[-1])
-    s, e = starts[run_first].tolist(), ends[run_last].tolist()
+    return starts[run_first].tolist(), ends[run_last].tolist()
+
+
+def _gather(data: bytes, starts: np.ndarray, ends: np.ndarray, mask: np.ndarray) -> bytes:
+    """The bytes of the masked lines, joined (contiguous runs are sliced, not split)."""
+    s, e = _runs(starts, ends, mask)
+    if not s:
+        return b""
     if len(s) == 1:
         return data[s[0] : e[0]]
     return b"\n".join(data[a:b] for a, b in zip(s, e, strict=True))
@@ -106,13 +113,9 @@ def _gather(data: bytes, starts: np.ndarray, ends: np.ndarray, mask: np.ndarray)
 def _face_text(data: bytes, starts: np.ndarray, ends: np.ndarray, mask: np.ndarray) -> bytes:
     """The masked (`f`) lines, each ending in one newline, concatenated: the same text for the
     same face lines wherever the file was cut into pieces."""
-    idx = np.flatnonzero(mask)
-    if len(idx) == 0:
+    s, e = _runs(starts, ends, mask)
+    if not s:
         return b""
-    brk = np.flatnonzero(np.diff(idx) != 1)
-    run_first = np.concatenate(([idx[0]], idx[brk + 1]))
-    run_last = np.append(idx[brk], idx[-1])
-    s, e = starts[run_first].tolist(), ends[run_last].tolist()
     out = [data[a:b] for a, b in zip(s, e, strict=True)]
     if not out[-1].endswith(b"\n"):
         out[-1] += b"\n"
