@@ -57,6 +57,14 @@ def component_counts(
 def basis_step(prep: Prepared, fit: BasisFit, goal: float) -> float | None:
     """The largest field step whose basis alone has KG <= goal: bisection in log2 on the
     error model, then the exact error, shrinking while the model was optimistic."""
+    found = basis_step_measured(prep, fit, goal)
+    return None if found is None else found[0]
+
+
+def basis_step_measured(
+    prep: Prepared, fit: BasisFit, goal: float
+) -> tuple[float, float] | None:
+    """`basis_step`'s step and the exact KG error (percent) of the basis alone at it."""
     norm = prep.extent
     target = (goal / 100.0 * norm) ** 2
     # the largest component's scale (without components: the mean shape's, ~ the extent)
@@ -89,11 +97,13 @@ def basis_step(prep: Prepared, fit: BasisFit, goal: float) -> float | None:
     # the model neglects the closed-loop gain: search on the exact error (KG ~ step)
     good: float | None = None
     bad: float | None = None
+    good_err = float("inf")
     x = lo
     for _ in range(6):
         err = exact(x)
         if err <= goal:
-            good = x if good is None else max(good, x)
+            if good is None or x > good:
+                good, good_err = x, err
             if err > 0.99 * goal:
                 break
         else:
@@ -104,7 +114,7 @@ def basis_step(prep: Prepared, fit: BasisFit, goal: float) -> float | None:
             x = x + float(np.log2(0.995 * goal / err))
         else:
             break
-    return None if good is None else float(2.0**good)
+    return None if good is None else (float(2.0**good), good_err)
 
 
 def pure_basis(
@@ -113,29 +123,40 @@ def pure_basis(
     """The trajectory basis alone, at the component count (of `factors`, else of all the
     BASIS_K_FACTORS if none of those meets `kg`) and coarsest field step meeting `kg` that
     codes smallest (None: no basis)."""
+    found = pure_basis_measured(prep, fit, kg, factors)
+    return None if found is None else found[0]
+
+
+def pure_basis_measured(
+    prep: Prepared, fit: BasisFit | None, kg: float, factors: tuple[float, ...] = BASIS_K_FACTORS
+) -> tuple[bytes, float] | None:
+    """`pure_basis`'s stream and its exact KG error (percent), measured while searching the
+    step (no decode)."""
     if fit is None:
         return None
     counts = component_counts(prep, fit, kg, factors)
     counts += [k for k in component_counts(prep, fit, kg) if k not in counts]
     found: list[QuantizedBasis] = []
+    errors: list[float] = []
     for i, k in enumerate(counts):
         if found and i >= len(factors):
             break
         part = truncate_fit(fit, k)
-        step = basis_step(prep, part, kg)
-        if step is not None:
-            found.append(quantize_basis(part, prep.gains, step))
+        measured = basis_step_measured(prep, part, kg)
+        if measured is not None:
+            found.append(quantize_basis(part, prep.gains, measured[0]))
+            errors.append(measured[1])
     if not found:
         return None
     # the candidates differ only in their basis sections: compare those sizes (ideal code
     # lengths, within a few bytes of the coder's) and entropy-code the winner alone
-    best = found[0]
+    pick = 0
     if len(found) > 1:
         sizes = [
             basis_bits(qb, prep.stencils)
             + sum(coefs_bits(qb, b) for b in range(1, len(prep.gains)))
             for qb in found
         ]
-        best = found[int(np.argmin(sizes))]
-    pure = basis_only(prep, best)
-    return assemble(pure, empty_plans(pure), None)
+        pick = int(np.argmin(sizes))
+    pure = basis_only(prep, found[pick])
+    return assemble(pure, empty_plans(pure), None), errors[pick]

@@ -82,6 +82,7 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
     from codec.segments import default_jobs, encode_to, iter_decode
 
     jobs = default_jobs() if args.jobs is None else args.jobs
+    searched: list[Any] = []
     update, close = _progress_bar("encode", args.quiet)
     t0 = time.perf_counter()
     out = Path(args.output)
@@ -101,6 +102,7 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
                 segment_frames=args.segment_frames,
                 jobs=jobs,
                 progress=update,
+                searched=searched,
             )
         tmp.replace(out)
     finally:
@@ -129,6 +131,14 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
         f"{info.header.levels} levels, {seconds:.2f} s "
         f"({t * v / max(seconds, 1e-9) / 1e6:.2f} M vertex-frames/s, {jobs} job(s))"
     )
+    short = [i for i, h in enumerate(searched) if h is not None and h.short]
+    if short:
+        which = "the stream" if len(searched) == 1 else f"{len(short)} of {len(searched)} segments"
+        print(
+            f"note: smaller than the --bpvf {args.bpvf:g} asked ({which}): no stream of this "
+            "encoder up to that size has a smaller error (the next finer ones are far bigger, "
+            "e.g. past the finest trajectory-basis stream, or float32 precision is reached)"
+        )
     return 0
 
 

@@ -21,14 +21,15 @@ import numpy as np
 
 from codec.allocation import RateDistortionModel
 from codec.animation import Animation
-from codec.assembly import Prepared, Progress, assemble, plans_error, prepare, stream_kg
+from codec.assembly import Prepared, Progress, assemble, plans_error, prepare
 from codec.band import BAND_HEADER, BAND_PREDICTOR_MASK, band_rows
 from codec.basis import BasisFit
-from codec.basis_policy import BASIS_K_FACTORS, fit_of, pure_basis
+from codec.basis_policy import BASIS_K_FACTORS, fit_of, pure_basis_measured
 from codec.blas import single_threaded_blas
+from codec.container import read_stream_info
 from codec.decoder import decode, mesh_of
 from codec.errors import InputError
-from codec.rate import encode_kg, fit_kg, loosen_to_max_error, max_error_plans
+from codec.rate import encode_kg_measured, fit_kg, loosen_to_max_error, max_error_plans
 
 __all__ = [
     "BAND_HEADER",
@@ -38,8 +39,10 @@ __all__ = [
     "EFFORTS",
     "Progress",
     "RateUnreachable",
+    "SearchHint",
     "decode",
     "encode",
+    "encode_searched",
 ]
 
 # the names earlier versions of this module defined, for the benchmarks and other callers
@@ -65,6 +68,11 @@ PLAIN_MODEL_RATIO = {"medium": 1.0, "slow": 1.25}
 stream's size."""
 
 
+PLAIN_MODEL_SLACK = 1.05
+"""A bpvf search does not code a plain stream whose model size exceeds this times the size
+asked (measured: the model is 5-45 % below the coded size, never above)."""
+
+
 FAST_SMALL_INPUT = 1 << 17
 """Effort "fast" searches like "medium" on inputs of at most this many vertex-frames (where
 the search costs little time and the plain stream wins more often: small meshes)."""
@@ -81,6 +89,7 @@ def encode(
     spatial: bool = True,
     effort: str = DEFAULT_EFFORT,
     progress: Progress | None = None,
+    search_hint: SearchHint | None = None,
 ) -> bytes:
     """Compress `anim` (positions `(T, V, 3)`) to a `.mwv` stream.
 
@@ -103,11 +112,57 @@ def encode(
     is 0-0.6 % smaller than "fast" (one sequence of six) for 1.7-2.8x the time, "slow" within
     0.1 % of "medium" for 1.4-2.3x more.
 
+    search_hint (bpvf only): where a bpvf search on similar frames ended (`encode_searched`),
+    tried first: segments of one animation (codec/segments.py) search from the first's.
+
     The bytes depend only on the input and the arguments: BLAS runs on one thread meanwhile
     (codec/blas.py), whatever the process's thread settings.
     """
+    return encode_searched(
+        anim,
+        bpvf=bpvf,
+        kg=kg,
+        max_error=max_error,
+        scheme=scheme,
+        levels=levels,
+        spatial=spatial,
+        effort=effort,
+        progress=progress,
+        search_hint=search_hint,
+    )[0]
+
+
+@dataclass(frozen=True)
+class SearchHint:
+    """Where a bpvf search ended: the KG targets (percent) of the stream it kept and of its
+    nearest finer neighbour tried (too big), if any; `short`: the stream kept is more than
+    BPVF_SHORT below the size asked (no kg-mode stream up to that size has a smaller error,
+    e.g. above the finest trajectory-basis stream the plain one is far bigger); `basis`: the
+    stream kept is a trajectory-basis stream."""
+
+    kg_targets: tuple[float, ...]
+    short: bool = False
+    basis: bool = False
+
+
+def encode_searched(
+    anim: Animation,
+    *,
+    bpvf: float | None = None,
+    kg: float | None = None,
+    max_error: float | None = None,
+    scheme: str = "4,2",
+    levels: int = 4,
+    spatial: bool = True,
+    effort: str = DEFAULT_EFFORT,
+    progress: Progress | None = None,
+    search_hint: SearchHint | None = None,
+) -> tuple[bytes, SearchHint | None]:
+    """`encode`, and with bpvf where its search ended (None for the other targets)."""
     with single_threaded_blas():
-        return _encode(anim, bpvf, kg, max_error, scheme, levels, spatial, effort, progress)
+        return _encode(
+            anim, bpvf, kg, max_error, scheme, levels, spatial, effort, progress, search_hint
+        )
 
 
 def _encode(
@@ -120,7 +175,8 @@ def _encode(
     spatial: bool,
     effort: str,
     progress: Progress | None,
-) -> bytes:
+    hint: SearchHint | None,
+) -> tuple[bytes, SearchHint | None]:
     if effort not in EFFORTS:
         raise ValueError(f"effort must be one of {', '.join(EFFORTS)}, got {effort!r}")
     given = [x is not None for x in (bpvf, kg, max_error)]
@@ -136,18 +192,19 @@ def _encode(
         progress(0.1)
     if max_error is not None:
         plans = loosen_to_max_error(prep, max_error_plans(prep, max_error), max_error)
-        return assemble(prep, plans, progress)
+        return assemble(prep, plans, progress), None
     if prep.extent <= 0:
         raise InputError("the animation has no extent (all vertices coincide)")
     search = _KgSearch(prep, spatial, effort)
+    ended: SearchHint | None = None
     if kg is not None:
         best = search.stream(kg, progress)
     else:
         assert bpvf is not None
-        best = _bpvf_stream(search, bpvf, progress)
+        best, ended = _bpvf_stream(search, bpvf, progress, hint)
     if progress is not None:
         progress(1.0)
-    return best
+    return best, ended
 
 
 class RateUnreachable(ValueError):
@@ -220,6 +277,22 @@ class _KgSearch:
 
     def stream(self, kg: float, progress: Progress | None = None) -> bytes:
         """The kg mode's stream: the smallest found whose KG error is <= kg (percent)."""
+        return self.measured(kg, progress)[0]
+
+    def measured(
+        self,
+        kg: float,
+        progress: Progress | None = None,
+        cap: float | None = None,
+        with_plain: bool = True,
+    ) -> tuple[bytes, float]:
+        """`stream`'s bytes and their exact KG error (percent), as decoding them gives it
+        (measured by the searches on the plans: no decode). cap (bytes): a plain wavelet
+        stream whose rate model alone says it exceeds PLAIN_MODEL_SLACK times this is not
+        coded (the model undercounts): then `(b"", inf)` when no basis stream meets `kg`
+        (the bpvf search's "too big", at the cost of a model solve instead of an encode).
+        with_plain=False: the same without the model, whenever a basis stream exists (no plain
+        stream is considered)."""
         prep, effort = self.prep, self.effort
         t, v = prep.header.frames, prep.header.vertices
         target_sse = (kg / 100.0 * prep.extent) ** 2
@@ -227,23 +300,27 @@ class _KgSearch:
         fit = self.fit()
         if progress is not None:
             progress(0.3)
-        pure = pure_basis(prep, fit, kg, factors) if self.spatial else None
+        pure = pure_basis_measured(prep, fit, kg, factors) if self.spatial else None
         if progress is not None:
             progress(0.5)
         if pure is not None and effort == "fast" and t * v > FAST_SMALL_INPUT:
             return pure
+        if not with_plain and self.fit() is not None:
+            return pure if pure is not None else (b"", float("inf"))
         model = self.model()
         if progress is not None:
             progress(0.7)
-        if pure is None:
-            return encode_kg(prep, model, target_sse, kg)
         # the model undercounts the plain stream's bits (by 5-45 % at KG 0.05-0.1 %, more at
-        # coarse rates): code it only when its model size is near the basis'
+        # coarse rates): code it only when its model size is near the basis' (and the cap)
         _, model_bits, _ = model.solve(model.lambda_for_distortion(target_sse))
+        if cap is not None and model_bits / 8.0 > PLAIN_MODEL_SLACK * cap:
+            return pure if pure is not None else (b"", float("inf"))
+        if pure is None:
+            return encode_kg_measured(prep, model, target_sse, kg)
         ratio = PLAIN_MODEL_RATIO["medium" if effort == "fast" else effort]
-        if model_bits / 8.0 <= ratio * len(pure):
-            plain = encode_kg(prep, model, target_sse, kg)
-            return pure if len(pure) < len(plain) else plain
+        if model_bits / 8.0 <= ratio * len(pure[0]):
+            plain = encode_kg_measured(prep, model, target_sse, kg)
+            return pure if len(pure[0]) < len(plain[0]) else plain
         return pure
 
 
@@ -262,17 +339,31 @@ FINEST_KG = 1e-7
 """KG target (percent) of the largest: below float32 precision of any real animation."""
 
 
-def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> bytes:
+BPVF_SHORT = 0.02
+"""A bpvf stream more than this fraction below the size asked is reported `short`."""
+
+
+def _bpvf_stream(
+    search: _KgSearch, bpvf: float, progress: Progress | None, hint: SearchHint | None = None
+) -> tuple[bytes, SearchHint]:
     """The kg mode's stream for the KG target whose stream has the size `bpvf` asks for:
     a search on ln(kg target) against ln(size) (secant, then regula falsi once the target is
     bracketed), keeping the least-error stream within BPVF_TOLERANCE above the size (so at
     any size the bpvf mode reaches what the kg mode reaches). Raises RateUnreachable when
-    even the coarsest stream is larger than asked."""
+    even the coarsest stream is larger than asked. `hint`: KG targets tried first (where the
+    search on similar frames ended): on the segments of one animation the search then often
+    ends after one or two encodes instead of 6-14. Returns the stream and where the search
+    ended."""
     prep = search.prep
     t, v = prep.header.frames, prep.header.vertices
     target = bpvf * t * v / 8.0
     limit = target * (1.0 + BPVF_TOLERANCE)
     tried: dict[float, tuple[bytes, float]] = {}  # ln kg target -> (stream, its KG)
+    model_big: set[float] = set()  # targets whose plain stream the model says is too big
+    # the first segment's search ended in the gap between the finest basis stream and the
+    # far bigger plain ones (short, on a basis stream): this one searches the basis streams
+    # alone (the plain ones taken as too big)
+    with_plain = not (hint is not None and hint.short and hint.basis)
 
     def at(x: float) -> float:
         """ln(size / target) of the kg-mode stream for kg target e^x."""
@@ -284,14 +375,19 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
                 progress(0.1 + 0.85 * (done_before + p) / BPVF_SEARCH_ENCODES)
 
             try:
-                data = search.stream(float(np.exp(x)), None if progress is None else inner)
+                data, kg = search.measured(
+                    float(np.exp(x)), None if progress is None else inner, limit, with_plain
+                )
+                if not data:
+                    model_big.add(x)
             except ValueError:  # finer than the index range allows
-                data = b""
-            kg = stream_kg(prep, data) if data else float("inf")
+                data, kg = b"", float("inf")
             tried[x] = (data, kg)
             if progress is not None:
                 progress(0.1 + 0.85 * len(tried) / BPVF_SEARCH_ENCODES)
         data = tried[x][0]
+        if x in model_big:  # too big by at least the model's margin
+            return float(np.log(PLAIN_MODEL_SLACK * limit / target))
         return float(np.log(len(data) / target)) if data else np.inf
 
     def fitting() -> list[tuple[bytes, float]]:
@@ -309,11 +405,18 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
         return best_size >= target * (1.0 - below)
 
     x_lo, x_hi = float(np.log(FINEST_KG)), float(np.log(COARSEST_KG))
-    # start at the KG 0.1 % stream, then secant steps (size ~ kg^-0.7 as a first guess)
-    x0 = float(np.log(DEFAULT_KG))
+    # start at the KG 0.1 % stream (or the hint's first target), then secant steps (size ~
+    # kg^-0.7 as a first guess; the hint's second target when it lies on the side to go)
+    starts = [] if hint is None else [float(np.log(k)) for k in hint.kg_targets]
+    x0 = float(np.clip(starts[0], x_lo, x_hi)) if starts else float(np.log(DEFAULT_KG))
     y0 = at(x0)
     x1 = float(np.clip(x0 + y0 / 0.7, x_lo, x_hi))
-    y1 = at(x1)
+    if len(starts) > 1 and np.isfinite(y0) and (starts[1] - x0) * y0 > 0:
+        x1 = float(np.clip(starts[1], x_lo, x_hi))
+    if starts and done():
+        x1, y1 = x0, y0
+    else:
+        y1 = at(x1)
     bracketed = 0
     while not done() and len(tried) < BPVF_SEARCH_ENCODES:
         pts = sorted((x, at(x)) for x in tried)
@@ -355,5 +458,11 @@ def _bpvf_stream(search: _KgSearch, bpvf: float, progress: Progress | None) -> b
         data = tried[x_hi][0]
         if len(data) > limit:
             raise RateUnreachable(bpvf, len(data), t * v, len(prep.connectivity))
-        return data
-    return min(fits, key=lambda dk: (dk[1], -len(dk[0])))[0]
+        return data, SearchHint((COARSEST_KG,), len(data) < target * (1.0 - BPVF_SHORT))
+    data = min(fits, key=lambda dk: (dk[1], -len(dk[0])))[0]
+    x_kept = next(x for x, (d, _) in tried.items() if d is data)
+    finer = [x for x, (d, _) in tried.items() if x < x_kept and (not d or len(d) > limit)]
+    targets = (x_kept, max(finer)) if finer else (x_kept,)
+    short = len(data) < target * (1.0 - BPVF_SHORT)
+    basis = read_stream_info(data).header.basis
+    return data, SearchHint(tuple(float(np.exp(x)) for x in targets), short, basis)

@@ -50,6 +50,14 @@ def fit_kg(prep: Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]:
     A secant search on log(error) against log(step factor) using the gain-weighted model of
     the error, then the exact error, shrinking when the model was optimistic.
     """
+    return fit_kg_measured(prep, plans, kg)[0]
+
+
+def fit_kg_measured(
+    prep: Prepared, plans: list[BandPlan], kg: float
+) -> tuple[list[BandPlan], float]:
+    """`fit_kg`'s plans and their exact KG error (percent; 0.0 when the steps are finer than
+    the index range allows, which assembling them will report)."""
     norm = prep.extent
     target = np.log((kg / 100.0 * norm) ** 2)
 
@@ -85,27 +93,40 @@ def fit_kg(prep: Prepared, plans: list[BandPlan], kg: float) -> list[BandPlan]:
     for _ in range(4):
         err = exact(factor)
         if err <= kg:
-            return scaled(plans, factor)
+            return scaled(plans, factor), err
         factor *= 0.999 * kg / err
 
     # the model was far off (e.g. subbands that barely code): bisect on the exact error
+    errors: dict[float, float] = {}
+
     def ok(x: float) -> bool:
-        return exact(2.0**x) <= kg
+        errors[x] = exact(2.0**x)
+        return errors[x] <= kg
 
     hi = float(np.log2(factor))
     if not ok(hi - 30.0):
         raise ValueError(f"KG target {kg} % is not reachable")
-    return scaled(plans, 2.0 ** largest_passing(ok, hi - 30.0, hi, 12))
+    x = largest_passing(ok, hi - 30.0, hi, 12)
+    return scaled(plans, 2.0**x), errors[x]
 
 
 def encode_kg(
     prep: Prepared, model: RateDistortionModel | None, target_sse: float, kg: float
 ) -> bytes:
     """The stream of `prep` whose KG error is just below `kg`."""
+    return encode_kg_measured(prep, model, target_sse, kg)[0]
+
+
+def encode_kg_measured(
+    prep: Prepared, model: RateDistortionModel | None, target_sse: float, kg: float
+) -> tuple[bytes, float]:
+    """`encode_kg`'s stream and its exact KG error (percent): what decoding it gives,
+    measured on the plans (no decode)."""
     if model is None:
         model = RateDistortionModel(prep.bands, prep.gains, prep.stencils)
     plans, _, _ = model.solve(model.lambda_for_distortion(target_sse))
-    return assemble(prep, fit_kg(prep, plans, kg), None)
+    fitted, err = fit_kg_measured(prep, plans, kg)
+    return assemble(prep, fitted, None), err
 
 
 def max_error_plans(prep: Prepared, bound: float) -> list[BandPlan]:

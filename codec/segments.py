@@ -28,7 +28,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, replace
-from typing import Any, BinaryIO, Protocol
+from typing import TYPE_CHECKING, Any, BinaryIO, Protocol
 from zlib import crc32 as zlib_crc
 
 import numpy as np
@@ -55,6 +55,9 @@ from codec.container import (
 from codec.errors import FormatError
 from codec.format import VERSION_MINOR, ChunkType, SpatialMode
 from codec.lifting import effective_levels, parse_scheme
+
+if TYPE_CHECKING:
+    from codec.coder import SearchHint
 
 DEFAULT_SEGMENT_FRAMES = 256
 """Nominal segment length (frames) when none is asked for; a multiple of 2^N for N <= 8
@@ -165,15 +168,19 @@ class _SegmentUnreachable(ValueError):
         return (type(self), (self.index, self.smallest_bytes))
 
 
-def _encode_segment(job: _Job, progress: Progress | None = None) -> tuple[int, bool, bytes]:
-    """(index, basis flag, the segment's SEGMENT + LF + DETAIL chunks) of one segment;
-    `progress`: the coder's 0..1 progress within the segment."""
-    from codec.coder import RateUnreachable, encode
+Encoded = tuple[int, bool, bytes, "SearchHint | None"]
+"""A segment's index, basis flag, SEGMENT + LF + DETAIL chunks and where its bpvf search
+ended (None for the other rate targets)."""
+
+
+def _encode_segment(job: _Job, progress: Progress | None = None) -> Encoded:
+    """One segment encoded (see Encoded); `progress`: the coder's 0..1 progress within it."""
+    from codec.coder import RateUnreachable, encode_searched
 
     anim = Animation(positions=job.positions, faces=job.faces, fps=job.fps)
     stop = job.first + job.positions.shape[0]
     try:
-        data = encode(anim, **job.options, progress=progress)
+        data, ended = encode_searched(anim, **job.options, progress=progress)
     except RateUnreachable as exc:  # restated for the whole stream by encode_to
         raise _SegmentUnreachable(job.index, exc.smallest_bytes) from None
     except ValueError as exc:  # e.g. an unreachable rate: say which segment
@@ -188,7 +195,7 @@ def _encode_segment(job: _Job, progress: Progress | None = None) -> tuple[int, b
     seg = write_chunk(
         ChunkType.SEGMENT, 0, write_segment(job.index, job.first, job.positions.shape[0], h.basis)
     )
-    return job.index, h.basis, seg + body
+    return job.index, h.basis, seg + body, ended
 
 
 def encode_to(
@@ -205,6 +212,7 @@ def encode_to(
     segment_frames: int | None = None,
     jobs: int = 1,
     progress: Progress | None = None,
+    searched: list[SearchHint | None] | None = None,
 ) -> int:
     """Encode `source` as a v1.1 stream written to `out` segment by segment; returns its size.
 
@@ -212,7 +220,11 @@ def encode_to(
     docstring for how they apply per segment). segment_frames: nominal segment length S (None:
     DEFAULT_SEGMENT_FRAMES; one segment when the animation is not longer). jobs: worker
     processes (1: in this process); at most jobs + 1 segments are in flight, so memory stays
-    bounded by a few segments whatever the length.
+    bounded by a few segments whatever the length. bpvf: segment 0 is searched first and
+    the others start from where its search ended (codec.coder.SearchHint; the same whatever
+    `jobs`). searched: if given, receives per segment, in order, where its bpvf search ended
+    (`.short`: the segment's stream is smaller than asked: none up to that size has a
+    smaller error).
     """
     from codec.assembly import check_levels  # lazily: decoding needs none of the encoder
     from codec.coder import RateUnreachable
@@ -258,23 +270,30 @@ def encode_to(
     own_fixed += STREAM_HEADER.size + len(connectivity)
     whole_fixed = len(head)
 
+    hint: list[SearchHint | None] = [None]  # where segment 0's bpvf search ended
+
     def seg_options(count: int) -> dict[str, Any]:
         if bpvf is None:
             return options
         target = bpvf * count * v / 8.0 - whole_fixed * count / t + own_fixed
         target -= SEGMENT_CHUNK_BYTES
         floor = own_fixed + 64.0
-        return {**options, "bpvf": max(target, floor) * 8.0 / (count * v)}
+        share = max(target, floor) * 8.0 / (count * v)
+        return {**options, "bpvf": share, "search_hint": hint[0]}
 
     out.write(head)
     written = len(head)
     done = 0
 
-    def finish(result: tuple[int, bool, bytes]) -> None:
+    def finish(result: Encoded) -> None:
         nonlocal written, done
         out.write(result[2])
         written += len(result[2])
         done += 1
+        if result[0] == 0:
+            hint[0] = result[3]
+        if searched is not None:
+            searched.append(result[3])
         if progress is not None:
             progress(done / len(plan))
 
@@ -294,7 +313,7 @@ def encode_to(
         return _Job(index, first, pos, faces, float(src.fps), opts, target)
 
     try:
-        _run_jobs(plan, job, finish, jobs, progress)
+        _run_jobs(plan, job, finish, jobs, progress, first_alone=bpvf is not None)
     except _SegmentUnreachable as exc:
         # restate for the whole stream what the user asked for: each segment's smallest body
         # (SEGMENT chunk + coarsest LF/DETAILs, mostly the mean shape) taken as this one's
@@ -310,13 +329,20 @@ def encode_to(
 def _run_jobs(
     plan: list[tuple[int, int]],
     job: Callable[[int], _Job],
-    finish: Callable[[tuple[int, bool, bytes]], None],
+    finish: Callable[[Encoded], None],
     jobs: int,
     progress: Progress | None,
+    first_alone: bool = False,
 ) -> None:
-    """Encode the segments of `plan` in order, here (jobs == 1) or in `jobs` processes."""
+    """Encode the segments of `plan` in order, here (jobs == 1) or in `jobs` processes;
+    first_alone: segment 0 here before the others (their jobs depend on its result)."""
+    start = 0
+    if first_alone or jobs == 1 or len(plan) == 1:
+        within = None if progress is None else _scaled_progress(progress, 0, len(plan))
+        finish(_encode_segment(job(0), within))
+        start = 1
     if jobs == 1 or len(plan) == 1:
-        for s in range(len(plan)):
+        for s in range(start, len(plan)):
             within = None if progress is None else _scaled_progress(progress, s, len(plan))
             finish(_encode_segment(job(s), within))
         return
@@ -324,8 +350,8 @@ def _run_jobs(
 
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context(method)) as pool:
-        pending: deque[Future[tuple[int, bool, bytes]]] = deque()
-        nxt = 0
+        pending: deque[Future[Encoded]] = deque()
+        nxt = start
         while nxt < len(plan) or pending:
             while nxt < len(plan) and len(pending) < jobs + 1:
                 pending.append(pool.submit(_encode_segment, job(nxt)))
@@ -346,6 +372,7 @@ def encode(
     segment_frames: int | None = None,
     jobs: int = 1,
     progress: Progress | None = None,
+    searched: list[SearchHint | None] | None = None,
 ) -> bytes:
     """`encode_to` into memory: the v1.1 `.mwv` stream of `anim` (positions `(T, V, 3)`)."""
     buf = io.BytesIO()
@@ -362,6 +389,7 @@ def encode(
         segment_frames=segment_frames,
         jobs=jobs,
         progress=progress,
+        searched=searched,
     )
     return buf.getvalue()
 

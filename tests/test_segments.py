@@ -229,6 +229,54 @@ def test_an_unreachable_bpvf_is_stated_for_the_whole_stream(long_anim):
     assert not info.value.estimated and "about" not in str(info.value)
 
 
+def test_bpvf_segments_search_from_the_first_segments_result(long_anim):
+    from codec import coder
+
+    # a search started where the same frames' search ended lands at once
+    anim = lowrank_animation(40, 1)
+    calls: list[float] = []
+    measured = coder._KgSearch.measured
+
+    def counting(self, kg, *args, **kwargs):  # counts the kg-mode encodes of real searches
+        calls.append(kg)
+        return measured(self, kg, *args, **kwargs)
+
+    coder._KgSearch.measured = counting
+    try:
+        data, hint = coder.encode_searched(anim, bpvf=3.0)
+        first = len(calls)
+        calls.clear()
+        again, _ = coder.encode_searched(anim, bpvf=3.0, search_hint=hint)
+    finally:
+        coder._KgSearch.measured = measured
+    assert hint is not None and not hint.short and hint.basis
+    assert first >= 3 and len(calls) == 1 and again == data
+    # the segments: the same bytes whatever the number of jobs (every segment after the
+    # first starts from segment 0's result, not from whichever finished last)
+    one = segments.encode(long_anim, bpvf=12.0, levels=3, segment_frames=8)
+    assert segments.encode(long_anim, bpvf=12.0, levels=3, segment_frames=8, jobs=2) == one
+    assert 8.0 * len(one) / (45 * 26) == pytest.approx(12.0, rel=0.05)
+
+
+def test_bpvf_above_the_finest_stream_is_reported(tmp_path, capsys, long_anim):
+    from codec.io import write_animation
+
+    ended: list = []
+    data = segments.encode(long_anim, bpvf=200.0, levels=3, segment_frames=16, searched=ended)
+    assert 8.0 * len(data) / (45 * 26) < 100.0  # float32 precision costs less than asked
+    assert len(ended) == 2 and all(h.short for h in ended)
+    fine: list = []
+    segments.encode(long_anim, bpvf=8.0, levels=3, segment_frames=16, searched=fine)
+    assert not any(h.short for h in fine)
+    src = tmp_path / "in.npz"
+    write_animation(long_anim, src)
+    args = ["encode", str(src), str(tmp_path / "o.mwv"), "--levels", "3", "-q"]
+    assert cli_main([*args, "--bpvf", "200", "--segment-frames", "16"]) == 0
+    assert "note: smaller than the --bpvf 200 asked (2 of 2 segments)" in capsys.readouterr().out
+    assert cli_main([*args, "--bpvf", "8"]) == 0
+    assert "note:" not in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("levels", [-1, 25, 99])
 def test_levels_outside_the_format_are_refused(long_anim, levels):
     with pytest.raises(ValueError, match=f"levels must lie in 0..24 .*got {levels}"):
