@@ -450,50 +450,20 @@ class CacheSource(FrameSource):
     def __init__(self, path: str | Path, mesh: str | Path, *, fmt: str, fps: float | None,
                  limits: Limits = DEFAULT_LIMITS) -> None:
         from codec.io.obj_sequence import DEFAULT_FPS
-        from codec.io.point_cache import check_counts, file_size
 
         p = self._path = Path(path)
         self.format, self.name, self.source = fmt, p.stem, str(p)
-        size = file_size(p, limits)
-        with open(p, "rb") as f:
-            head = f.read(32)
         if fmt == "pc2":
-            from codec.io.pc2 import HEADER, MAGIC
+            from codec.io.pc2 import HEADER, pc2_layout
 
-            if len(head) < HEADER.size:
-                raise InputError(f"{p}: truncated PC2 header ({len(head)} of 32 bytes)")
-            magic, version, points, _s, _r, samples = HEADER.unpack(head[: HEADER.size])
-            if magic != MAGIC:
-                raise InputError(f"{p}: not a PC2 file (bad signature at byte offset 0)")
-            if version != 1:
-                raise InputError(f"{p}: unsupported PC2 version {version} (byte offset 12)")
-            check_counts(p, samples, points, limits)
+            frames, points = pc2_layout(p, limits)
             self._data_at, self._dtype, rate = HEADER.size, np.dtype("<f4"), None
-            expected = HEADER.size + 12 * points * samples
-            if size != expected:
-                raise InputError(f"{p}: header gives {samples} samples x {points} points = "
-                                 f"{expected} bytes, but the file has {size}")
-            frames = samples
         else:
-            from codec.io.mdd import HEADER as MDD_HEADER
-            from codec.io.mdd import _fps_from_times
-            from codec.io.point_cache import read_floats
+            from codec.io.mdd import fps_from_times, mdd_layout, mdd_times
 
-            if len(head) < MDD_HEADER.size:
-                raise InputError(f"{p}: truncated MDD header ({len(head)} of 8 bytes)")
-            frames, points = MDD_HEADER.unpack(head[: MDD_HEADER.size])
-            check_counts(p, frames, points, limits)
-            data_at, block = MDD_HEADER.size + 4 * frames, 12 * points
-            if size == data_at + block * frames:
-                skip = 0
-            elif size == data_at + block * (frames + 1):
-                skip = block  # leading rest frame
-            else:
-                raise InputError(f"{p}: header gives {frames} frames x {points} points = "
-                                 f"{data_at + block * frames} bytes, but the file has {size}")
-            times = read_floats(p, MDD_HEADER.size, frames, ">f4").astype(np.float64)
-            self._data_at, self._dtype = data_at + skip, np.dtype(">f4")
-            rate = _fps_from_times(times)
+            frames, points, self._data_at = mdd_layout(p, limits)
+            self._dtype = np.dtype(">f4")
+            rate = fps_from_times(mdd_times(p, frames))
         self.frames, self.vertices = int(frames), int(points)
         self._check_size(limits)
         connectivity = probe_source(mesh, limits=limits, for_mesh=True)

@@ -21,11 +21,9 @@ from codec.io.point_cache import check_counts, check_finite, file_size, read_flo
 HEADER = struct.Struct(">ii")
 
 
-def read_mdd_positions(
-    path: str | Path, limits: Limits = DEFAULT_LIMITS
-) -> tuple[np.ndarray, np.ndarray]:
-    """(`(T, V, 3)` float32 positions, `(T,)` times in seconds) of an MDD file."""
-    p = Path(path)
+def mdd_layout(p: Path, limits: Limits) -> tuple[int, int, int]:
+    """(frames T, points V, byte offset of the first position kept) of the MDD file `p`, its
+    header and size checked; a leading rest frame is skipped by the offset."""
     size = file_size(p, limits)
     with open(p, "rb") as f:
         head = f.read(HEADER.size)
@@ -42,13 +40,28 @@ def read_mdd_positions(
     else:
         raise InputError(f"{p}: header gives {frames} frames x {points} points = "
                          f"{data_at + block * frames} bytes, but the file has {size}")
-    times = read_floats(p, HEADER.size, frames, ">f4").astype(np.float64)
-    pos = read_floats(p, data_at + skip, frames * points * 3, ">f4").reshape(frames, points, 3)
-    check_finite(p, pos, data_at + skip)
+    return frames, points, data_at + skip
+
+
+def mdd_times(p: Path, frames: int) -> np.ndarray:
+    """The `(T,)` stored frame times of the MDD file `p`, seconds, float64."""
+    return read_floats(p, HEADER.size, frames, ">f4").astype(np.float64)
+
+
+def read_mdd_positions(
+    path: str | Path, limits: Limits = DEFAULT_LIMITS
+) -> tuple[np.ndarray, np.ndarray]:
+    """(`(T, V, 3)` float32 positions, `(T,)` times in seconds) of an MDD file."""
+    p = Path(path)
+    frames, points, data_at = mdd_layout(p, limits)
+    times = mdd_times(p, frames)
+    pos = read_floats(p, data_at, frames * points * 3, ">f4").reshape(frames, points, 3)
+    check_finite(p, pos, data_at)
     return pos, times
 
 
-def _fps_from_times(times: np.ndarray) -> float:
+def fps_from_times(times: np.ndarray) -> float:
+    """The frame rate (Hz) from the median spacing of `times` (seconds); DEFAULT_FPS if unusable."""
     if len(times) < 2 or not np.isfinite(times).all():
         return DEFAULT_FPS
     dt = float(np.median(np.diff(times)))
@@ -61,7 +74,7 @@ def read_mdd(
 ) -> Animation:
     """An MDD cache with the faces (and UVs) of `mesh`; fps from the stored times by default."""
     pos, times = read_mdd_positions(path, limits)
-    rate = float(fps) if fps is not None else _fps_from_times(times)
+    rate = float(fps) if fps is not None else fps_from_times(times)
     return with_mesh(Path(path), pos, mesh, rate)
 
 

@@ -22,9 +22,9 @@ MAGIC = b"POINTCACHE2\x00"
 HEADER = struct.Struct("<12siiffi")
 
 
-def read_pc2_positions(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> np.ndarray:
-    """The `(T, V, 3)` float32 positions of a PC2 file, header and size checked first."""
-    p = Path(path)
+def pc2_layout(p: Path, limits: Limits) -> tuple[int, int]:
+    """(samples T, points V) of the PC2 file `p`, its header and size checked (the positions
+    start at byte `HEADER.size`, little-endian float32)."""
     size = file_size(p, limits)
     with open(p, "rb") as f:
         head = f.read(HEADER.size)
@@ -40,6 +40,13 @@ def read_pc2_positions(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> np.
     if size != expected:
         raise InputError(f"{p}: header gives {samples} samples x {points} points = {expected} "
                          f"bytes, but the file has {size}")
+    return samples, points
+
+
+def read_pc2_positions(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> np.ndarray:
+    """The `(T, V, 3)` float32 positions of a PC2 file, header and size checked first."""
+    p = Path(path)
+    samples, points = pc2_layout(p, limits)
     pos = read_floats(p, HEADER.size, samples * points * 3, "<f4").reshape(samples, points, 3)
     check_finite(p, pos, HEADER.size)
     return pos
