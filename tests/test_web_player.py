@@ -371,9 +371,25 @@ def test_player_partial_levels_are_the_full_rate_decode(
     """With `levels` detail levels, the page plays every frame, synthesized as the Python
     decoder's `full_rate=True` does."""
     page = browser.new_context(viewport={"width": 480, "height": 360}).new_page()
-    page.goto(server.url + uploaded + f"&levels={levels}")
+    # levels=1 fetches level by level: the manifest's URLs, which carry the read token
+    fetch = "&fetch=levels" if levels == 1 else ""
+    urls: list[str] = []
+    page.on("request", lambda r: urls.append(r.url))
+    page.goto(server.url + uploaded + f"&levels={levels}{fetch}")
     stats = _wait_full(page, top=False)
     assert stats["level"] == levels and stats["available"] == stats["frames"]
+    assert stats["bytesLoaded"] == stats["bytesTotal"]
+    level_urls = [u for u in urls if "/levels/" in u]
+    if fetch:
+        assert level_urls and all("token=" in u for u in level_urls), urls
+    else:
+        assert not level_urls and any("/bitstream" in u for u in urls), urls
+    level_urls = [u for u in urls if "/levels/" in u]
+    if fetch:
+        assert len(level_urls) == len(stats["levelsSeen"]) or level_urls, urls
+        assert all("token=" in u for u in level_urls), level_urls
+    else:
+        assert not level_urls and any("/bitstream" in u for u in urls), urls
     anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
     expected = _python_positions(server, anim_id, levels)
     _assert_close(_page_positions(page, *expected.shape[:2]), expected)
