@@ -41,8 +41,8 @@ class StreamCache:
         self.max_records = max_records
         self._lock = threading.Lock()
         self._records: OrderedDict[str, _Entry] = OrderedDict()
-        self._levels: OrderedDict[tuple[str, int], bytes] = OrderedDict()
-        self._levels_of: dict[str, set[int]] = {}
+        self._levels: OrderedDict[tuple[str, int | str], bytes] = OrderedDict()
+        self._levels_of: dict[str, set[int | str]] = {}
         self._level_bytes = 0
         self._epoch = 0
 
@@ -86,14 +86,15 @@ class StreamCache:
 
     # -- levels -------------------------------------------------------------------------------
 
-    def level(self, anim_id: str, k: int) -> bytes | None:
+    def level(self, anim_id: str, k: int | str) -> bytes | None:
+        """Cached bytes of part `k` of `anim_id` (a level index, or a name such as a unit's)."""
         with self._lock:
             data = self._levels.get((anim_id, k))
             if data is not None:
                 self._levels.move_to_end((anim_id, k))
             return data
 
-    def put_level(self, anim_id: str, k: int, data: bytes, epoch: int) -> None:
+    def put_level(self, anim_id: str, k: int | str, data: bytes, epoch: int) -> None:
         """Keep level `k` of `anim_id` (evicting the least recently used levels)."""
         if len(data) > self.max_level_bytes // 4:  # one huge level must not flush the rest
             return

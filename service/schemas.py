@@ -72,6 +72,47 @@ class ManifestLevel(BaseModel):
     """Path of `GET /v1/animations/{id}/levels/{index}`."""
 
 
+class ManifestUnit(BaseModel):
+    """A streaming unit (docs/format.md 10.7): level 0 = the segment's SEGMENT and LF chunks,
+    level k = its DETAIL k chunk. The head and units 0..k of one segment decode it with k
+    details (`codec.segments.decode_units`)."""
+
+    segment: int
+    level: int
+    offset: int
+    length: int
+    frames: int
+    """Frames segment `segment` decodes to with units 0..level."""
+    fps: float
+    """Frame rate of that decode: fps / 2^(levels - level)."""
+    url: str
+    """Path of `GET /v1/animations/{id}/segments/{segment}/units/{level}`."""
+
+
+class ManifestSegment(BaseModel):
+    index: int
+    first: int
+    """First original frame."""
+    frames: int
+    """Original frames [first, first + frames)."""
+    start_time: float
+    """first / fps, seconds."""
+    end_time: float
+    """(first + frames) / fps, seconds."""
+    basis: bool
+    """The segment is coded with a trajectory basis."""
+    units: list[ManifestUnit]
+
+
+class ManifestHead(BaseModel):
+    """Bytes [0, end of CONNECTIVITY): what every segment needs."""
+
+    offset: int
+    length: int
+    url: str
+    """Path of `GET /v1/animations/{id}/head`."""
+
+
 class Manifest(BaseModel):
     id: str
     fps: float
@@ -82,7 +123,16 @@ class Manifest(BaseModel):
     scheme: str
     bytes: int
     levels: list[ManifestLevel]
+    """The v1.0 levels; for a stream of several segments, segment 0's (level 0 = head +
+    unit (0, 0)), so a client that knows only levels shows the first segment."""
     bitstream_url: str
+    segment_frames: int | None = None
+    """Nominal segment length S (format v1.1); None for a stream encoded before segments."""
+    head: ManifestHead | None = None
+    segments: list[ManifestSegment] | None = None
+    """Every segment with its units (None for a stream encoded before segments)."""
+    units: list[ManifestUnit] | None = None
+    """All units in file order: head + these concatenated = the bitstream."""
 
 
 class Health(BaseModel):

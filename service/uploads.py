@@ -21,7 +21,7 @@ from service.problems import ProblemError
 SINGLE_TYPES = (".glb", ".gltf", ".zip", ".obj", ".npz", ".pc2", ".mdd")
 MESH_TYPES = (".obj", ".glb", ".gltf", ".npz")
 SCHEMES = ("2,0", "2,2", "4,2", "6,2")
-TEXT_FIELDS = ("bpvf", "kg", "scheme", "levels", "public", "fps")
+TEXT_FIELDS = ("bpvf", "kg", "scheme", "levels", "public", "fps", "segment_frames")
 FILE_FIELDS = ("file", "mesh")
 MAX_FIELD_BYTES = 256
 
@@ -35,6 +35,13 @@ class UploadParams(BaseModel):
     levels: int = Field(default=4, ge=0, le=10, description="Temporal decomposition levels.")
     public: bool = Field(default=False, description="Readable by anyone holding the id.")
     fps: float | None = Field(default=None, gt=0, le=1000, description="Overrides the file's.")
+    segment_frames: int | None = Field(
+        default=None,
+        ge=1,
+        le=1 << 16,
+        description="Nominal segment length in frames (format v1.1; default 256): a multiple "
+        "of 2^levels. Each segment decodes on its own; the encoder's memory follows it.",
+    )
 
     @field_validator("scheme")
     @classmethod
@@ -48,6 +55,12 @@ class UploadParams(BaseModel):
     def _one_target(self) -> UploadParams:
         if self.bpvf is not None and self.kg is not None:
             raise ValueError("give bpvf or kg, not both")
+        if self.segment_frames is not None and self.segment_frames % (1 << self.levels):
+            unit = 1 << self.levels
+            raise ValueError(
+                f"segment_frames {self.segment_frames} must be a multiple of 2^levels = {unit} "
+                f"(levels {self.levels}), e.g. {-(-self.segment_frames // unit) * unit}"
+            )
         return self
 
 
@@ -353,6 +366,10 @@ def upload_openapi() -> dict[str, Any]:
                        "description": "Readable by anyone holding the id (else key or token)."},
             "fps": {"type": "number", "exclusiveMinimum": 0, "maximum": 1000,
                     "description": "Frame rate, overriding the file's (OBJ has none)."},
+            "segment_frames": {"type": "integer", "minimum": 1, "maximum": 65536,
+                               "description": "Nominal segment length in frames (default "
+                               "256), a multiple of 2^levels: each segment decodes on its own "
+                               "(manifest `segments`)."},
         }
     )  # fmt: skip
     return {

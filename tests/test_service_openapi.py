@@ -43,6 +43,8 @@ CONTRACT = {
     ("get", "/v1/animations/{id}/manifest"): "streams-read_manifest",
     ("get", "/v1/animations/{id}/levels/{k}"): "streams-read_level",
     ("get", "/v1/animations/{id}/bitstream"): "streams-read_bitstream",
+    ("get", "/v1/animations/{id}/head"): "streams-read_head",
+    ("get", "/v1/animations/{id}/segments/{s}/units/{k}"): "streams-read_unit",
     ("get", "/v1/animations/{id}/decoded"): "streams-read_decoded",
     ("get", "/healthz"): "health-healthz",
     ("get", "/readyz"): "health-readyz",

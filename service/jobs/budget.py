@@ -30,6 +30,10 @@ from codec.errors import MeshwaveError
 BYTES_PER_VERTEX_FRAME = 400
 """Encoder peak per vertex-frame (measured 170-280 B at kg 0.1 % and bpvf 4 on 0.1-3.6 M
 vertex-frames; the rest is margin)."""
+BYTES_PER_STREAM_VERTEX_FRAME = 4
+"""Per vertex-frame of the whole animation: the stream, held about three times while it is
+verified (its bytes, the chunk table's payloads, one segment's v1.0 sub-stream), at up to
+~10 bpvf."""
 BYTES_PER_ELEMENT = 1024
 """Per vertex and per face, once: connectivity, stencils, prediction layers, parsing."""
 JOB_OVERHEAD = 64 << 20
@@ -60,12 +64,30 @@ class Counts:
     """The probe stopped early (over budget): the counts are lower bounds."""
 
 
-def estimate_bytes(c: Counts, base: int) -> int:
-    """Estimated peak resident bytes of a worker encoding `c`, `base` = its size before."""
+def segment_bound(frames: int, segment_frames: int | None = None, levels: int = 4) -> int:
+    """The most frames one segment of a `frames`-frame stream holds (docs/format.md 10.3: S,
+    the last one up to 2S - 1), S = `segment_frames` or the encoder's default for `levels`."""
+    from codec.segments import DEFAULT_SEGMENT_FRAMES
+
+    if segment_frames is None:
+        unit = 1 << max(0, min(levels, 24))
+        segment_frames = -(-DEFAULT_SEGMENT_FRAMES // unit) * unit
+    return min(frames, 2 * max(segment_frames, 1) - 1)
+
+
+def estimate_bytes(c: Counts, base: int, segment_frames: int | None = None, levels: int = 4) -> int:
+    """Estimated peak resident bytes of a worker encoding `c`, `base` = its size before.
+
+    The encoder works one segment at a time (codec.segments.encode_to over a FrameSource),
+    so the per-vertex-frame term counts the frames of the largest segment
+    (`segment_bound`), not T; the stream itself (held a few times while it is verified)
+    grows with T."""
+    seg = segment_bound(c.frames, segment_frames, levels)
     return int(
         base
         + JOB_OVERHEAD
-        + BYTES_PER_VERTEX_FRAME * c.frames * c.vertices
+        + BYTES_PER_VERTEX_FRAME * seg * c.vertices
+        + BYTES_PER_STREAM_VERTEX_FRAME * c.frames * c.vertices
         + BYTES_PER_ELEMENT * (c.vertices + c.faces)
         + TEXT_FACTOR * c.largest_text
         + c.raw_bytes
@@ -109,14 +131,22 @@ def _mib(n: int) -> str:
 
 
 class _Probe:
-    def __init__(self, budget: int, base: int, max_unpacked: int) -> None:
+    def __init__(
+        self,
+        budget: int,
+        base: int,
+        max_unpacked: int,
+        segment_frames: int | None = None,
+        levels: int = 4,
+    ) -> None:
         self.budget, self.base, self.max_unpacked = budget, base, max_unpacked
+        self.segment_frames, self.levels = segment_frames, levels
         self.counts = Counts()
         self.inflation: Any = None
         """codec.io.zip_archive.Inflation of the archive being read (real bytes, capped)."""
 
     def check(self, where: str) -> None:
-        est = estimate_bytes(self.counts, self.base)
+        est = estimate_bytes(self.counts, self.base, self.segment_frames, self.levels)
         if est > self.budget:
             self.counts.partial = True
             c = self.counts
@@ -326,11 +356,14 @@ def probe(
     max_unpacked: int,
     fps: float | None = None,
     names: Callable[[Path], str] = lambda p: p.name,
+    segment_frames: int | None = None,
+    levels: int = 4,
 ) -> Counts:
     """The real counts of an upload (the files a job reads); raises `OverBudget` as soon as
-    they need more than `budget` bytes with a worker of `base` bytes, or an archive inflates
-    past `max_unpacked`. Problems that are not about size are left to the readers."""
-    p = _Probe(budget, base, max_unpacked)
+    they need more than `budget` bytes with a worker of `base` bytes (encoding segments of
+    `segment_frames` frames, None: the default, with `levels` temporal levels), or an archive
+    inflates past `max_unpacked`. Problems that are not about size are left to the readers."""
+    p = _Probe(budget, base, max_unpacked, segment_frames, levels)
     if len(frames) > 1 or frames[0].suffix.lower() == ".obj":
         p.counts.frames = len(frames)
         for f in frames:

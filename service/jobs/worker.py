@@ -100,22 +100,34 @@ def _check_budget(spec: dict[str, Any]) -> Any:
         base=resident_bytes(),
         max_unpacked=int(spec["max_unpacked"]),
         fps=spec["params"].get("fps"),
+        segment_frames=spec["params"].get("segment_frames"),
+        levels=int(spec["params"].get("levels", 4)),
     )
 
 
-def _read(spec: dict[str, Any]) -> Any:
-    from codec.io import Limits, read_animation, read_obj_frames
+def _open_source(spec: dict[str, Any]) -> Any:
+    """The upload as a `codec.io.frames.FrameSource` (frames read a range at a time), its
+    connectivity checked on its first frame."""
+    from codec.animation import Animation
+    from codec.io import Limits, open_frames
+    from codec.io.frames import FrameSource, open_obj_files
 
     frames = [Path(p) for p in spec["frames"]]
     fps = spec["params"].get("fps")
     limits = Limits(max_uncompressed_bytes=int(spec["max_unpacked"]))
+    src: FrameSource
     if len(frames) > 1 or frames[0].suffix.lower() == ".obj":
-        anim = read_obj_frames(frames, fps=fps, limits=limits)
+        src = open_obj_files(frames, fps=fps, limits=limits)
     else:
         mesh = Path(spec["mesh"]) if spec.get("mesh") else None
-        anim = read_animation(frames[0], fps=fps, mesh=mesh, limits=limits)
-    anim.validate(frames[0].name if len(frames) == 1 else f"{len(frames)} OBJ frames")
-    return anim
+        src = open_frames(frames[0], fps=fps, mesh=mesh, limits=limits)
+    try:
+        name = frames[0].name if len(frames) == 1 else f"{len(frames)} OBJ frames"
+        Animation(src.read(0, 1), src.faces, src.fps).validate(name)
+    except BaseException:
+        src.close()
+        raise
+    return src
 
 
 SECONDS_PER_VF = 1.5e-6
@@ -125,79 +137,136 @@ SECONDS_PER_VF_BPVF = 5e-6
 """The same with a bpvf target (its size search: measured 4.4 us)."""
 
 
-def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
-    """Encode `spec` (frames, mesh, params, out) and return the facts of the stream."""
-    from codec.coder import decode, encode
+def stream_facts(data: bytes) -> dict[str, Any]:
+    """What the manifest needs from a stream: its v1.0 levels (segment 0's for a v1.1 stream,
+    docs/format.md 10.7), the head's length, and per segment its frame range, basis flag and
+    units (offset, length, frames, sha256), in file order."""
     from codec.container import read_stream_info
-    from codec.metrics import bpvf, kg_error
+
+    info = read_stream_info(data)
+
+    def sha(offset: int, length: int) -> str:
+        return hashlib.sha256(data[offset : offset + length]).hexdigest()
+
+    levels = [
+        {
+            "index": int(lev.index),
+            "offset": int(lev.offset),
+            "length": int(lev.length),
+            "frames": int(lev.frames),
+            "sha256": sha(lev.offset, lev.length),
+        }
+        for lev in info.levels
+    ]
+    segments = [
+        {
+            "index": int(seg.index),
+            "first": int(seg.first),
+            "frames": int(seg.frames),
+            "basis": bool(seg.basis),
+            "units": [
+                {
+                    "level": int(u.level),
+                    "offset": int(u.offset),
+                    "length": int(u.length),
+                    "frames": int(u.frames),
+                    "sha256": sha(u.offset, u.length),
+                }
+                for u in seg.units
+            ],
+        }
+        for seg in info.segments
+    ]
+    return {
+        "scheme": str(info.header.scheme),
+        "levels": int(info.header.levels),
+        "level_info": levels,
+        "head": {"offset": 0, "length": int(info.head), "sha256": sha(0, info.head)},
+        "segments": segments,
+        "segment_frames": info.header.segment_frames,
+    }
+
+
+def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
+    """Encode `spec` (frames, mesh, params, out) segment by segment and return the facts of
+    the stream. Memory is bounded by one segment (codec.segments.encode_to reads the upload
+    through a FrameSource a segment at a time); the verifying decode runs segment by segment
+    too, against the input re-read the same way."""
+    from codec.metrics import bpvf
+    from codec.segments import encode_to, iter_decode
 
     if spec.get("memory_budget"):
         _check_budget(spec)
     send(("progress", 0.02))
-    anim = _read(spec)
-    send(("progress", 0.05))
     params = spec["params"]
-    vertex_frames = int(anim.frames) * int(anim.vertices)
-    seconds = vertex_frames * (SECONDS_PER_VF_BPVF if params.get("bpvf") else SECONDS_PER_VF)
-    # The codec reports a few stages only; the supervisor moves the job's progress on in time
-    # in between (in its own process: this one's GIL may be held by a long C call).
-    send(("eta", 0.05, 0.85, max(seconds, 0.5)))
-    last = [0.0]
-
-    def progress(p: float) -> None:
-        q = 0.05 + 0.85 * min(max(float(p), 0.0), 1.0)
-        if q - last[0] >= 0.01:
-            last[0] = q
-            send(("progress", q))
-
-    data = encode(
-        anim,
-        bpvf=params.get("bpvf"),
-        kg=params.get("kg"),
-        scheme=params.get("scheme", "4,2"),
-        levels=int(params.get("levels", 4)),
-        progress=progress,
-    )
-    send(("eta", None))
     out = Path(spec["out"])
-    with open(out, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    send(("progress", 0.9))
+    with _open_source(spec) as src:
+        frames, vertices, faces, fps = int(src.frames), int(src.vertices), src.faces, src.fps
+        send(("progress", 0.05))
+        per_vf = SECONDS_PER_VF_BPVF if params.get("bpvf") else SECONDS_PER_VF
+        seconds = frames * vertices * per_vf
+        # The codec reports a few stages only; the supervisor moves the job's progress on in
+        # time in between (in its own process: this one's GIL may be held by a long C call).
+        send(("eta", 0.05, 0.8, max(seconds, 0.5)))
+        last = [0.0]
 
-    info = read_stream_info(data)
-    decoded = decode(data)
-    if decoded.positions.shape != anim.positions.shape:
-        raise RuntimeError(
-            f"decoder returned {decoded.positions.shape}, expected {anim.positions.shape}"
-        )
-    kg = kg_error(anim.positions, decoded.positions)
-    levels = []
-    for lev in info.levels:
-        chunk = data[lev.offset : lev.offset + lev.length]
-        levels.append(
-            {
-                "index": int(lev.index),
-                "offset": int(lev.offset),
-                "length": int(lev.length),
-                "frames": int(lev.frames),
-                "sha256": hashlib.sha256(chunk).hexdigest(),
-            }
-        )
-    header = info.header
+        def progress(p: float) -> None:
+            q = 0.05 + 0.8 * min(max(float(p), 0.0), 1.0)
+            if q - last[0] >= 0.01:
+                last[0] = q
+                send(("progress", q))
+
+        with open(out, "wb") as fh:
+            size = encode_to(
+                src,
+                fh,
+                bpvf=params.get("bpvf"),
+                kg=params.get("kg"),
+                scheme=params.get("scheme", "4,2"),
+                levels=int(params.get("levels", 4)),
+                segment_frames=params.get("segment_frames"),
+                progress=progress,
+            )
+            fh.flush()
+            os.fsync(fh.fileno())
+    send(("eta", None))
+    send(("progress", 0.85))
+    data = out.read_bytes()
+    if len(data) != size:
+        raise RuntimeError(f"the stream file holds {len(data)} bytes, the encoder wrote {size}")
+    facts = stream_facts(data)
+    # verify: decode segment by segment, the KG error summed over segments (its numerator and
+    # its per-frame-centred denominator are both sums over frames)
+    err2 = ext2 = 0.0
+    pos = 0
+    with _open_source(spec) as src:
+        for part in iter_decode(data):
+            n = len(part)
+            orig = src.read(pos, pos + n).astype(np.float64)
+            d = (orig - part).ravel()
+            c = (orig - orig.mean(axis=1, keepdims=True)).ravel()
+            err2 += float(d @ d)
+            ext2 += float(c @ c)
+            pos += n
+            send(("progress", 0.85 + 0.1 * pos / frames))
+    if pos != frames:
+        raise RuntimeError(f"decoder returned {pos} frames, expected {frames}")
+    if err2 == 0.0:
+        kg = 0.0
+    elif ext2 == 0.0:
+        kg = float("inf")
+    else:
+        kg = 100.0 * float(np.sqrt(err2 / ext2))
     return {
-        "vertices": int(anim.vertices),
-        "faces": int(anim.faces.count),
-        "frames": int(anim.frames),
-        "fps": float(anim.fps),
-        "scheme": str(header.scheme),
-        "levels": int(header.levels),
+        "vertices": vertices,
+        "faces": int(faces.count),
+        "frames": frames,
+        "fps": float(fps),
         "bytes": len(data),
-        "bpvf": float(bpvf(len(data), anim.frames, anim.vertices)),
+        "bpvf": float(bpvf(len(data), frames, vertices)),
         "kg": float(kg) if np.isfinite(kg) else None,
         "sha256": hashlib.sha256(data).hexdigest(),
-        "level_info": levels,
+        **facts,
     }
 
 

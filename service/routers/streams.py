@@ -26,7 +26,14 @@ from service import problems
 from service.deps import DoneDep, Services, ServicesDep, services_of
 from service.jobs.runner import stream_key
 from service.problems import ProblemError
-from service.schemas import Manifest, ManifestLevel, json_body
+from service.schemas import (
+    Manifest,
+    ManifestHead,
+    ManifestLevel,
+    ManifestSegment,
+    ManifestUnit,
+    json_body,
+)
 from service.storage.meta import AnimationRecord
 
 router = APIRouter(prefix="/v1/animations/{id}", tags=["streams"])
@@ -105,11 +112,56 @@ async def _blob_response(
     )
 
 
+def _segments(rec: AnimationRecord, base: str, query: str) -> list[ManifestSegment] | None:
+    """The segments and their units (None for a record encoded before format 1.1)."""
+    r = rec.result
+    assert r is not None
+    if not r.get("segments"):
+        return None
+    fps, n = float(r["fps"]), int(r["levels"])
+    out = []
+    for sg in r["segments"]:
+        s = int(sg["index"])
+        units = [
+            ManifestUnit(
+                segment=s,
+                level=int(u["level"]),
+                offset=int(u["offset"]),
+                length=int(u["length"]),
+                frames=int(u["frames"]),
+                fps=fps / (1 << (n - int(u["level"]))),
+                url=f"{base}/segments/{s}/units/{u['level']}{query}",
+            )
+            for u in sg["units"]
+        ]
+        first, frames = int(sg["first"]), int(sg["frames"])
+        out.append(
+            ManifestSegment(
+                index=s,
+                first=first,
+                frames=frames,
+                start_time=first / fps,
+                end_time=(first + frames) / fps,
+                basis=bool(sg["basis"]),
+                units=units,
+            )
+        )
+    return out
+
+
 def _manifest(rec: AnimationRecord, query: str = "") -> Manifest:
     r = rec.result
     assert r is not None
     base = f"/v1/animations/{rec.id}"
+    segments = _segments(rec, base, query)
+    head = r.get("head")
     return Manifest(
+        segment_frames=r.get("segment_frames"),
+        head=None
+        if head is None
+        else ManifestHead(offset=0, length=int(head["length"]), url=f"{base}/head{query}"),
+        segments=segments,
+        units=None if segments is None else [u for sg in segments for u in sg.units],
         id=rec.id,
         fps=r["fps"],
         frames=r["frames"],
@@ -184,6 +236,109 @@ async def read_level(
         services.cache.put_level(rec.id, k, body, epoch)
     headers["Content-Length"] = str(length)
     return Response(body, media_type=MWV_TYPE, headers=headers)
+
+
+def _unit(rec: AnimationRecord, s: int, k: int) -> dict[str, Any]:
+    r = rec.result
+    assert r is not None
+    segments = r.get("segments")
+    if not segments:
+        raise ProblemError(
+            404, f"animation {rec.id} was encoded before segments: it has levels, not units"
+        )
+    if s >= len(segments):
+        raise ProblemError(404, f"animation {rec.id} has segments 0..{len(segments) - 1}, not {s}")
+    units: list[dict[str, Any]] = segments[s]["units"]
+    if k >= len(units):
+        raise ProblemError(
+            404, f"segment {s} of animation {rec.id} has units 0..{len(units) - 1}, not {k}"
+        )
+    return units[k]
+
+
+async def _part_response(
+    request: Request,
+    rec: AnimationRecord,
+    name: str,
+    offset: int,
+    length: int,
+    sha256: str,
+    if_none_match: str | None,
+) -> Response:
+    """Bytes `[offset, offset + length)` of the stored stream, immutable: strong ETag (its
+    sha256), 304 on `If-None-Match`, kept in the stream cache under `name`."""
+    services = services_of(request)
+    etag = f'"{sha256}"'
+    headers = {"ETag": etag, "Cache-Control": _cache_control(rec)}
+    if _etag_matches(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    if length > LEVEL_INLINE_MAX:
+        return await _blob_response(
+            services, rec, stream_key(rec.id), offset, length, headers, MWV_TYPE
+        )
+    body = services.cache.level(rec.id, name)
+    if body is None:
+        epoch = services.cache.epoch()
+        body = await run_in_threadpool(
+            _read_blob, services, rec, stream_key(rec.id), offset, length
+        )
+        services.cache.put_level(rec.id, name, body, epoch)
+    headers["Content-Length"] = str(length)
+    return Response(body, media_type=MWV_TYPE, headers=headers)
+
+
+SegmentIndex = Annotated[int, PathParam(ge=0, le=1 << 24, description="Segment index.")]
+UnitLevel = Annotated[
+    int, PathParam(ge=0, le=64, description="0 = SEGMENT + LF chunks, k = DETAIL k chunk")
+]
+
+
+@router.get(
+    "/segments/{s}/units/{k}",
+    response_class=Response,
+    responses={
+        **_BINARY,
+        304: {"description": "Not Modified"},
+        **problems.responses(401, 403, 404, 409),
+    },
+)
+async def read_unit(
+    rec: DoneDep,
+    s: SegmentIndex,
+    k: UnitLevel,
+    request: Request,
+    if_none_match: IfNoneMatch = None,
+) -> Response:
+    """The bytes of unit (s, k) (docs/format.md 10.7): the head and units (s, 0..k) decode
+    segment s with k details; the head and every unit in file order are the bitstream."""
+    u = _unit(rec, s, k)
+    return await _part_response(
+        request, rec, f"u{s}.{k}", int(u["offset"]), int(u["length"]), u["sha256"], if_none_match
+    )
+
+
+@router.get(
+    "/head",
+    response_class=Response,
+    responses={
+        **_BINARY,
+        304: {"description": "Not Modified"},
+        **problems.responses(401, 403, 404, 409),
+    },
+)
+async def read_head(rec: DoneDep, request: Request, if_none_match: IfNoneMatch = None) -> Response:
+    """The stream head: file header, HEADER and CONNECTIVITY chunks (what every segment
+    needs before its units)."""
+    r = rec.result
+    assert r is not None
+    head = r.get("head")
+    if head is None:
+        raise ProblemError(
+            404, f"animation {rec.id} was encoded before segments: its level 0 holds the head"
+        )
+    return await _part_response(
+        request, rec, "head", 0, int(head["length"]), head["sha256"], if_none_match
+    )
 
 
 _RANGE = re.compile(r"^\s*bytes\s*=\s*(\d*)\s*-\s*(\d*)\s*$")
