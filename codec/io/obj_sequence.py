@@ -13,7 +13,6 @@ from codec.animation import Animation, Faces
 from codec.errors import InputError
 from codec.io.limits import DEFAULT_LIMITS, Limits
 from codec.io.obj import format_faces, format_uvs, format_vertices
-from codec.io.zip_archive import Inflation, open_zip, stream_entry
 
 Chunks = Callable[[], Iterable[bytes]]
 """Starts a stream of one OBJ file's bytes (called again to re-read it)."""
@@ -50,32 +49,6 @@ def _first_face_difference(a: Faces, b: Faces) -> str:
     return f"{b.count} faces, {a.count} in the first frame"
 
 
-def read_obj_stream(
-    frames: Iterable[tuple[str, Chunks]],
-    count: int,
-    *,
-    fps: float | None = None,
-    name: str = "",
-    limits: Limits = DEFAULT_LIMITS,
-) -> Animation:
-    """Build an animation from `count` (frame name, byte-stream opener) pairs in frame order.
-
-    Every frame must have the first frame's vertex count and faces (the error names the first
-    frame that differs); UVs are taken from the first frame. Positions are float32 `(T, V, 3)`.
-    (The whole-sequence read of `codec.io.frames.ObjSource`.)
-    """
-    from codec.io.frames import ObjSource
-
-    if count < 1:
-        raise InputError(f"{name or 'OBJ sequence'}: no .obj frames found")
-    if count > limits.max_frames:
-        raise InputError(f"{name}: {count} frames exceeds the limit of {limits.max_frames}")
-    pairs = list(frames)
-    with ObjSource([n for n, _ in pairs], [o for _, o in pairs], fps=fps, name=name,
-                   limits=limits, fmt="obj") as src:
-        return src.animation()
-
-
 def file_chunks(path: Path, limits: Limits = DEFAULT_LIMITS,
                 chunk: int = 1 << 20) -> Chunks:
     """An opener of `path`'s bytes in pieces of `chunk` (size checked against the limit)."""
@@ -98,59 +71,35 @@ def file_chunks(path: Path, limits: Limits = DEFAULT_LIMITS,
 def read_obj_frames(
     paths: Sequence[str | Path], *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS
 ) -> Animation:
-    """Several OBJ files (e.g. uploaded), one frame each, sorted naturally by file name."""
-    ps = [Path(p) for p in paths]
-    names = [p.name for p in ps]
-    if len(set(names)) != len(names):
-        dup = next(n for n in names if names.count(n) > 1)
-        raise InputError(f"{dup}: two frames have the same file name")
-    ps.sort(key=lambda p: natural_key(p.name))
-    name = ps[0].parent.name if ps else ""
-    return read_obj_stream(
-        ((str(p), file_chunks(p, limits)) for p in ps), len(ps), fps=fps, name=name, limits=limits
-    )
+    """Several OBJ files (e.g. uploaded), one frame each, sorted naturally by file name.
+
+    Every frame must have the first frame's vertex count and faces (the error names the first
+    frame that differs); UVs are taken from the first frame. Positions are float32 `(T, V, 3)`.
+    """
+    from codec.io.frames import open_obj_files
+
+    with open_obj_files(paths, fps=fps, limits=limits) as src:
+        return src.animation()
 
 
 def read_obj_folder(
     folder: str | Path, *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS
 ) -> Animation:
     """Every `*.obj` file directly inside `folder`, natural order (other files ignored)."""
-    d = Path(folder)
-    try:
-        ps = [p for p in d.iterdir() if p.suffix.lower() == ".obj" and p.is_file()]
-    except OSError as e:
-        raise InputError(f"{d}: cannot list folder ({e.strerror or e})") from None
-    if not ps:
-        raise InputError(f"{d}: no .obj files in this folder")
-    anim = read_obj_frames(ps, fps=fps, limits=limits)
-    anim.name = d.resolve().name
-    return anim
+    from codec.io.frames import open_obj_folder
+
+    with open_obj_folder(folder, fps=fps, limits=limits) as src:
+        return src.animation()
 
 
 def read_obj_zip(
     path: str | Path, *, fps: float | None = None, limits: Limits = DEFAULT_LIMITS
 ) -> Animation:
     """Every `.obj` entry of a zip archive, natural order of entry paths (see `open_zip`)."""
-    p = Path(path)
-    with open_zip(p, limits) as zf:
-        infos = [
-            i for i in zf.infolist()
-            if not i.is_dir() and i.filename.lower().endswith(".obj")
-            and not i.filename.startswith("__MACOSX/")
-        ]
-        if not infos:
-            raise InputError(f"{p}: no .obj entries in this archive")
-        infos.sort(key=lambda i: natural_key(i.filename))
+    from codec.io.frames import open_obj_zip
 
-        inflation = Inflation(p, limits)
-
-        def loader(info: zipfile.ZipInfo) -> Chunks:
-            return lambda: stream_entry(p, info, inflation, limits)
-
-        return read_obj_stream(
-            ((f"{p}:{i.filename}", loader(i)) for i in infos),
-            len(infos), fps=fps, name=p.stem, limits=limits,
-        )
+    with open_obj_zip(path, fps=fps, limits=limits) as src:
+        return src.animation()
 
 
 def frame_names(count: int, stem: str = "frame") -> list[str]:
