@@ -384,12 +384,6 @@ def test_player_partial_levels_are_the_full_rate_decode(
         assert level_urls and all("token=" in u for u in level_urls), urls
     else:
         assert not level_urls and any("/bitstream" in u for u in urls), urls
-    level_urls = [u for u in urls if "/levels/" in u]
-    if fetch:
-        assert len(level_urls) == len(stats["levelsSeen"]) or level_urls, urls
-        assert all("token=" in u for u in level_urls), level_urls
-    else:
-        assert not level_urls and any("/bitstream" in u for u in urls), urls
     anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
     expected = _python_positions(server, anim_id, levels)
     _assert_close(_page_positions(page, *expected.shape[:2]), expected)
