@@ -604,12 +604,10 @@ class FrameWriter:
 
 class _ObjWriter(FrameWriter):
     def __init__(self, *args: Any, zipped: bool) -> None:
-        from codec.io.obj import format_faces, format_uvs
+        from codec.io.obj_sequence import frame_tail
 
         super().__init__(*args)
-        has_uv = self.uvs is not None and self.uv_indices is not None
-        self._tail = (format_uvs(self.uvs) if has_uv else b"") + format_faces(  # type: ignore[arg-type]
-            self.faces, self.uv_indices if has_uv else None)
+        self._tail = frame_tail(self.faces, self.uvs, self.uv_indices)
         self._zip: zipfile.ZipFile | None = None
         width = max(4, len(str(self.total or 0)))
         self._name = lambda k: f"frame_{k + 1:0{width}d}.obj"

@@ -108,12 +108,17 @@ def frame_names(count: int, stem: str = "frame") -> list[str]:
     return [f"{stem}_{k + 1:0{width}d}.obj" for k in range(count)]
 
 
+def frame_tail(faces: Faces, uvs: np.ndarray | None, uv_indices: np.ndarray | None) -> bytes:
+    """The text every frame's OBJ file ends with: the UVs (when both arrays are given) and faces."""
+    has_uv = uvs is not None and uv_indices is not None
+    return (format_uvs(uvs) if has_uv else b"") + format_faces(  # type: ignore[arg-type]
+        faces, uv_indices if has_uv else None
+    )
+
+
 def obj_frame_bytes(anim: Animation) -> Iterable[bytes]:
     """The text of each frame's OBJ file (faces and UVs formatted once)."""
-    has_uv = anim.uvs is not None and anim.uv_indices is not None
-    tail = (format_uvs(anim.uvs) if has_uv else b"") + format_faces(  # type: ignore[arg-type]
-        anim.faces, anim.uv_indices if has_uv else None
-    )
+    tail = frame_tail(anim.faces, anim.uvs, anim.uv_indices)
     pos = np.asarray(anim.positions)
     for t in range(anim.frames):
         yield format_vertices(pos[t]) + tail
