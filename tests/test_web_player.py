@@ -23,6 +23,7 @@ import httpx
 import numpy as np
 import pytest
 
+from service.routers.pages import THREE_VERSION
 from tests.service_helpers import (
     DATA,
     KEY,
@@ -181,6 +182,8 @@ def test_player_link_and_pages(server: Server) -> None:
         three = anon.get("/web/vendor/three/three.module.js")
         assert three.status_code == 200 and "javascript" in three.headers["content-type"]
         assert anon.get("/web/vendor/three/LICENSE").status_code == 200
+        core = anon.get("/web/vendor/three/three.core.js").text  # the pinned version is served
+        assert f"const REVISION = '{THREE_VERSION.split('.')[1]}'" in core
         assert anon.get("/web/pages/../../pyproject.toml").status_code == 404
     with server.client() as c:
         link = c.get(f"/v1/animations/{anim_id}/player_link").json()
