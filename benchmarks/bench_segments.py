@@ -3,6 +3,7 @@ memory against length (issue 9).
 
     python -m benchmarks.bench_segments rate  [--frames 1192] [--kg 0.1]
     python -m benchmarks.bench_segments seams [--frames 1192] [--segment-frames 64 256]
+    python -m benchmarks.bench_segments seamfix [--carry 0 8 32] [--overlap 16]
     python -m benchmarks.bench_segments scale [--lengths 1600 18000] [--jobs 1 2] [--bpvf 4]
     python -m benchmarks.bench_segments real  [--kg 0.1 0.3]
 
@@ -13,6 +14,9 @@ forward and back (frames 0..149, 148..1, 0.. ...), as in the issue.
 * seams: per-frame KG (`100 ||A_t - D_t|| / ||A_t - E(A_t)||`), per-frame max error and the
   velocity error `||(D_t - D_{t-1}) - (A_t - A_{t-1})||` (a jump when played) on the frames
   next to a segment boundary (the last frame before and the first after) against all others.
+* seamfix: two ways to hide the seams measured like `seams` (cmd_seamfix): carrying the
+  previous segment's error into the next one's first frames (format 1.1 as is) and
+  overlapping segments cross-faded (a format change).
 * scale: whole-process encode and decode (fresh `python` child each, start-up included) of
   generated sequences of the given lengths, frames made on demand from the 150 real ones (the
   input is never whole in memory), encode written segment by segment to a file, decode segment
@@ -237,6 +241,72 @@ def cmd_scale(args: argparse.Namespace) -> list[dict[str, Any]]:
     return rows
 
 
+def _seam_stats(
+    err: dict[str, np.ndarray], firsts: np.ndarray, span: int
+) -> dict[str, list[float]]:
+    """Per error kind: [mean, max] over the frames next to a boundary (the last before and
+    the `span` first after; the velocity error of the boundary and `span - 1` next frames)
+    and [mean, max] over all others."""
+    t = len(err["kg"])
+    near = np.zeros(t, dtype=bool)
+    for f in firsts:
+        near[f - 1 : f + span] = True
+    out = {}
+    for key, v in err.items():
+        if key == "velocity":
+            at = np.concatenate([v[f : f + span] for f in firsts])
+            inner = v[~near][1:]
+        else:
+            at, inner = v[near], v[~near]
+        out[key] = [float(at.mean()), float(at.max()), float(inner.mean()), float(inner.max())]
+    return out
+
+
+def cmd_seamfix(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Two ways to hide the seams, each segment coded by codec.coder as the segment encoder
+    does (docs/format.md 10.8): `carry F` (format 1.1 as is) adds the previous segment's
+    decoded error at its last frame to this segment's first F input frames, fading out
+    linearly (segments then depend on each other: no parallel encoding); `overlap O` (a format
+    change) codes every segment but the last with the next segment's first O frames too and
+    cross-fades the two decodes over them (weights (i + 1) / (O + 1))."""
+    from codec import coder
+    from codec.animation import Animation
+    from codec.container import plan_segments
+
+    anim = long_animation(args.frames)
+    pos = np.asarray(anim.positions, dtype=np.float32)
+    t, s_len = anim.frames, args.segment_frames
+    plan = plan_segments(t, s_len)
+    firsts = np.array([first for first, _ in plan[1:]])
+    rows = []
+    for kind, n in [("carry", f) for f in args.carry] + [("overlap", o) for o in args.overlap]:
+        out = np.zeros(pos.shape, dtype=np.float64)
+        total, carry, tail = 0, None, None
+        for i, (first, count) in enumerate(plan):
+            stop = first + count
+            ext = stop + n if kind == "overlap" and i < len(plan) - 1 else stop
+            x = pos[first:ext].astype(np.float64)
+            if kind == "carry" and carry is not None and n:
+                w = np.clip(1.0 - np.arange(count) / n, 0.0, 1.0)
+                x += w[:, None, None] * carry[None]
+            data = coder.encode(Animation(x.astype(np.float32), anim.faces, fps=30.0), kg=args.kg)
+            total += len(data)
+            dec = coder.decode(data).positions.astype(np.float64)
+            out[first:stop] = dec[:count]
+            if kind == "overlap" and tail is not None:
+                w = (np.arange(n) + 1.0) / (n + 1.0)
+                out[first : first + n] = (1 - w)[:, None, None] * tail + w[:, None, None] * dec[:n]
+            tail = dec[count:] if ext > stop else None
+            carry = dec[count - 1] - pos[stop - 1]
+        err = per_frame_errors(pos, out.astype(np.float32))
+        span = n + 1 if kind == "overlap" else 1
+        row: dict[str, Any] = {"S": s_len, kind: n, "bpvf": _bpvf(total, anim)}
+        row.update(_seam_stats(err, firsts, span))
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
 def cmd_real(args: argparse.Namespace) -> list[dict[str, Any]]:
     from benchmarks.objload import load_sequence
     from codec import coder, segments
@@ -271,6 +341,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kg", type=float, default=0.1)
     p.add_argument("--segment-frames", type=int, nargs="+", default=[64, 256])
     p.add_argument("--jobs", type=int, default=1)
+    p = sub.add_parser("seamfix")
+    p.add_argument("--frames", type=int, default=1192)
+    p.add_argument("--kg", type=float, default=0.1)
+    p.add_argument("--segment-frames", type=int, default=256)
+    p.add_argument("--carry", type=int, nargs="*", default=[0, 8, 32])
+    p.add_argument("--overlap", type=int, nargs="*", default=[16])
     p = sub.add_parser("scale")
     p.add_argument("--lengths", type=int, nargs="+", default=[1600, 18000])
     p.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
@@ -280,9 +356,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kg", type=float, nargs="+", default=[0.1, 0.3])
     p.add_argument("--sequences", nargs="*")
     args = ap.parse_args(argv)
-    rows = {"rate": cmd_rate, "seams": cmd_seams, "scale": cmd_scale, "real": cmd_real}[
-        args.mode
-    ](args)
+    modes = {"rate": cmd_rate, "seams": cmd_seams, "seamfix": cmd_seamfix, "scale": cmd_scale,
+             "real": cmd_real}
+    rows = modes[args.mode](args)
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / f"segments_{args.mode}.json").write_text(json.dumps(rows, indent=2))
     return 0
