@@ -466,8 +466,9 @@ class CacheSource(FrameSource):
             rate = fps_from_times(mdd_times(p, frames))
         self.frames, self.vertices = int(frames), int(points)
         self._check_size(limits)
-        connectivity = probe_source(mesh, limits=limits, for_mesh=True)
-        with connectivity:
+        from codec.io.registry import mesh_format
+
+        with open_frames(mesh_format(mesh)[0], limits=limits) as connectivity:
             if connectivity.vertices != self.vertices:
                 raise InputError(f"{p}: cache has {self.vertices} points but the mesh "
                                  f"{connectivity.name or ''} has {connectivity.vertices} "
@@ -500,19 +501,6 @@ class CacheSource(FrameSource):
 # ------------------------------------------------------------------------------ entry points
 
 
-def probe_source(path: str | Path, *, limits: Limits, for_mesh: bool = False) -> FrameSource:
-    """The frame source of a connectivity mesh (OBJ, glTF, npz, OBJ folder/zip)."""
-    from codec.io.registry import sniff_format
-
-    mp = Path(path)
-    if not mp.exists():
-        raise InputError(f"{mp}: no such mesh file")
-    mfmt = sniff_format(mp)
-    if for_mesh and mfmt not in ("obj", "gltf", "glb", "npz", "obj-folder", "obj-zip"):
-        raise InputError(f"{mp}: the connectivity mesh must be OBJ, glTF/GLB or .npz")
-    return open_frames(mp, limits=limits)
-
-
 def open_frames(
     path: str | Path,
     *,
@@ -520,23 +508,14 @@ def open_frames(
     mesh: str | Path | None = None,
     limits: Limits | None = None,
 ) -> FrameSource:
-    """A `FrameSource` for any input `read_animation` takes (same arguments and errors)."""
-    from codec.io.registry import sniff_format
+    """A `FrameSource` over any input `read_animation` takes (same arguments and errors):
+    `.frames`, `.vertices`, `.faces`, `.fps`, `.read(start, stop)` -> `(stop - start, V, 3)`
+    float32 reading only those frames; close it (or use `with`)."""
+    from codec.io.registry import check_request
 
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such file or folder")
-    lim = limits or DEFAULT_LIMITS
-    if fps is not None and not (fps > 0 and fps < 1e6):
-        raise InputError(f"{p}: fps must be positive, got {fps}")
-    fmt = sniff_format(p)
-    if fmt in ("pc2", "mdd"):
-        if mesh is None:
-            raise InputError(f"{p}: a {fmt.upper()} point cache needs a mesh (OBJ or glTF) "
-                             "for the faces")
+    p, fmt, lim = check_request(path, fps=fps, mesh=mesh, limits=limits)
+    if mesh is not None:  # a point cache (check_request: only those take a mesh)
         return CacheSource(p, mesh, fmt=fmt, fps=fps, limits=lim)
-    if mesh is not None:
-        raise InputError(f"{p}: a separate mesh is only used with PC2/MDD point caches")
     if fmt == "obj-folder":
         return open_obj_folder(p, fps=fps, limits=lim)
     if fmt == "obj-zip":

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from codec.animation import Animation
 from codec.errors import InputError
+from codec.io.frames import open_frames, probe
 from codec.io.limits import DEFAULT_LIMITS, Limits
 
-if TYPE_CHECKING:
-    from codec.io.frames import FrameSource, Probe
+__all__ = ["READ_FORMATS", "WRITE_FORMATS", "check_request", "convert", "mesh_format",
+           "open_frames", "output_format", "probe", "read_animation", "sniff_format",
+           "write_animation"]
 
 READ_FORMATS = ("obj-folder", "obj-zip", "obj", "npz", "gltf", "glb", "pc2", "mdd")
 WRITE_FORMATS = ("obj-folder", "obj-zip", "npz", "glb", "gltf", "pc2", "mdd")
@@ -97,14 +98,39 @@ def _reader(fmt: str) -> Callable[..., Animation]:
     raise InputError(f"reading {fmt} is not supported")
 
 
-def _read_cache(fmt: str, path: Path, mesh: str | Path, *, fps: float | None,
-                limits: Limits) -> Animation:
+def mesh_format(mesh: str | Path) -> tuple[Path, str]:
+    """(path, format) of the connectivity mesh of a PC2/MDD cache: OBJ, glTF/GLB or .npz."""
     mp = Path(mesh)
     if not mp.exists():
         raise InputError(f"{mp}: no such mesh file")
     mfmt = sniff_format(mp)
     if mfmt not in ("obj", "gltf", "glb", "npz", "obj-folder", "obj-zip"):
         raise InputError(f"{mp}: the connectivity mesh must be OBJ, glTF/GLB or .npz")
+    return mp, mfmt
+
+
+def check_request(path: str | Path, *, fps: float | None, mesh: str | Path | None,
+                  limits: Limits | None) -> tuple[Path, str, Limits]:
+    """(path, format, limits) of a read request, checked: the input exists, `fps` is positive,
+    a separate `mesh` is given exactly for the PC2/MDD point caches."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or folder")
+    if fps is not None and not (fps > 0 and fps < 1e6):
+        raise InputError(f"{p}: fps must be positive, got {fps}")
+    fmt = sniff_format(p)
+    if fmt in ("pc2", "mdd"):
+        if mesh is None:
+            raise InputError(f"{p}: a {fmt.upper()} point cache needs a mesh (OBJ or glTF) for "
+                             "the faces")
+    elif mesh is not None:
+        raise InputError(f"{p}: a separate mesh is only used with PC2/MDD point caches")
+    return p, fmt, limits or DEFAULT_LIMITS
+
+
+def _read_cache(fmt: str, path: Path, mesh: str | Path, *, fps: float | None,
+                limits: Limits) -> Animation:
+    mp, mfmt = mesh_format(mesh)
     connectivity = _reader(mfmt)(mp, fps=None, limits=limits)
     if fmt == "pc2":
         from codec.io.pc2 import read_pc2
@@ -128,51 +154,11 @@ def read_animation(
     `fps` overrides (or, for glTF, sets the sampling rate); positions come back float32
     `(T, V, 3)`. Every error is an InputError naming the file and the problem.
     """
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such file or folder")
-    lim = limits or DEFAULT_LIMITS
-    fmt = sniff_format(p)
+    p, fmt, lim = check_request(path, fps=fps, mesh=mesh, limits=limits)
     kwargs: dict[str, object] = {"fps": fps, "limits": lim}
-    if fmt in ("pc2", "mdd"):
-        if mesh is None:
-            raise InputError(f"{p}: a {fmt.upper()} point cache needs a mesh (OBJ or glTF) for "
-                             "the faces")
+    if mesh is not None:
         kwargs["mesh"] = mesh
-    elif mesh is not None:
-        raise InputError(f"{p}: a separate mesh is only used with PC2/MDD point caches")
-    if fps is not None and not (fps > 0 and fps < 1e6):
-        raise InputError(f"{p}: fps must be positive, got {fps}")
     return _reader(fmt)(p, **kwargs)
-
-
-def open_frames(
-    path: str | Path,
-    *,
-    fps: float | None = None,
-    mesh: str | Path | None = None,
-    limits: Limits | None = None,
-) -> FrameSource:
-    """A `codec.io.frames.FrameSource` over any input `read_animation` takes: `.frames`,
-    `.vertices`, `.faces`, `.fps`, `.read(start, stop)` -> `(stop - start, V, 3)` float32
-    reading only those frames; close it (or use `with`)."""
-    from codec.io.frames import open_frames as _open
-
-    return _open(path, fps=fps, mesh=mesh, limits=limits)
-
-
-def probe(
-    path: str | Path,
-    *,
-    fps: float | None = None,
-    mesh: str | Path | None = None,
-    limits: Limits | None = None,
-) -> Probe:
-    """Real counts of an input (`codec.io.frames.Probe`: frames, vertices, faces, corners,
-    fps, ...), read by streaming the structure and at most the first frame."""
-    from codec.io.frames import probe as _probe
-
-    return _probe(path, fps=fps, mesh=mesh, limits=limits)
 
 
 def output_format(path: str | Path) -> str:
