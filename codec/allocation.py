@@ -196,6 +196,7 @@ class RateDistortionModel:
                 k, v, _ = vals.shape
                 rows = vals.transpose(1, 0, 2).reshape(v, 3 * k)[st.order]
                 resid = float_residuals(rows, st)  # (V, 3K)
+                del vals, rows  # (the largest subband: three such arrays at once otherwise)
                 for c in range(3):
                     e = resid[:, c::3].ravel()
                     x = rep.fields[:, :, c].ravel()
