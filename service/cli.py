@@ -131,6 +131,7 @@ def _cmd_upload(args: argparse.Namespace) -> int:
                 levels=args.levels,
                 public=args.public,
                 mesh=args.mesh,
+                segment_frames=args.segment_frames,
                 progress=lambda sent, _total: set_sent(sent),
             )
         finally:
@@ -184,6 +185,94 @@ def split_animation_url(url: str) -> tuple[str, str, str | None]:
     return base, animation_id, token
 
 
+def _frame_range(text: str) -> tuple[int, int]:
+    """An argparse type: `A:B`, original frames A..B-1."""
+    a, sep, b = text.partition(":")
+    try:
+        lo, hi = int(a), int(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected A:B (frame numbers), not {text!r}") from None
+    if not sep or not 0 <= lo < hi:
+        raise argparse.ArgumentTypeError(f"expected A:B with 0 <= A < B, not {text!r}")
+    return lo, hi
+
+
+def _fetch_segments(client: Any, animation_id: str, token: str | None, args: argparse.Namespace,
+                    manifest: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+    """Fetch segment by segment (only those `--frames` needs), writing each segment's frames
+    as it is decoded when the output format allows (else all at the end); progress per
+    segment on stderr. Returns the summary (frames, vertices, fps, bytes, segments)."""
+    import numpy as np
+
+    from codec.animation import Animation
+    from codec.io import open_writer, output_format, write_animation
+    from service.client import SegmentTiming
+
+    plan = client.plan_segments(
+        animation_id, frames=args.frames, levels=args.levels, token=token, manifest=manifest
+    )
+    total = plan.output_frames
+    if total == 0:
+        raise ValueError(
+            f"frames {plan.frames[0]}:{plan.frames[1]} hold no frame at level {plan.level} "
+            f"(one frame every {plan.step}); ask for more frames or levels"
+        )
+    incremental = output_format(args.output) not in ("glb", "gltf")
+    writer: Any = None
+    held: list[Any] = []
+    timings: list[SegmentTiming] = []
+    vertices = 0
+
+    def on_segment(s: int, anim: Any) -> None:
+        nonlocal writer, vertices
+        vertices = anim.vertices
+        if incremental:
+            if writer is None:
+                writer = open_writer(args.output, anim.faces, anim.vertices, anim.fps, total=total)
+            writer.write(anim.positions)
+        else:
+            held.append(anim)
+        t = timings[-1]
+        if not args.quiet:
+            print(
+                f"segment {s} ({len(timings)}/{len(plan.segments)}): frames {t.first}:"
+                f"{t.first + t.frames}, {t.bytes} bytes, {t.kept} frames decoded, received at "
+                f"{t.received_s * 1e3:.1f} ms, decoded at {t.decoded_s * 1e3:.1f} ms",
+                file=sys.stderr,
+            )
+
+    try:
+        data = client.fetch_segments(
+            animation_id, on_segment, token=token, timings=timings, plan=plan
+        )
+    finally:
+        if writer is not None:
+            writer.close()
+    if not incremental:
+        pos = np.concatenate([a.positions for a in held])
+        write_animation(Animation(pos, held[0].faces, fps=plan.fps), args.output)
+    return {
+        "frames": total,
+        "vertices": vertices,
+        "fps": plan.fps,
+        "bytes": len(data),
+        "frame_range": list(plan.frames),
+        "segments": [
+            {
+                "segment": t.segment,
+                "first": t.first,
+                "frames": t.frames,
+                "kept": t.kept,
+                "bytes": t.bytes,
+                "received_ms": round(t.received_s * 1e3, 2),
+                "decoded_ms": round(t.decoded_s * 1e3, 2),
+            }
+            for t in timings
+        ],
+        "time_to_first_frame_ms": round(timings[0].decoded_s * 1e3, 2),
+    }
+
+
 def _cmd_fetch(args: argparse.Namespace) -> int:
     base, animation_id, url_token = split_animation_url(args.url)
 
@@ -194,6 +283,29 @@ def _cmd_fetch(args: argparse.Namespace) -> int:
     token = args.token or url_token
     t0 = time.perf_counter()
     with Client(base, api_key=args.api_key) as client:
+        manifest = client.manifest(animation_id, token=token) if (
+            args.progressive or args.frames
+        ) else {}  # fmt: skip
+        segmented = len(manifest.get("segments") or []) > 1
+        if args.frames and not manifest.get("segments"):
+            raise ValueError(
+                f"{args.url}: --frames needs a stream in segments (format 1.1); this animation "
+                "was encoded before them"
+            )
+        if args.frames or (args.progressive and segmented):
+            seg = _fetch_segments(client, animation_id, token, args, manifest)
+            seconds = time.perf_counter() - t0
+            if args.json:
+                seg.update({"output": str(args.output), "seconds": round(seconds, 3)})
+                print(json.dumps(seg, indent=2))
+                return 0
+            print(f"time to first decoded frame: {seg['time_to_first_frame_ms']:.1f} ms")
+            print(
+                f"{args.output}: {seg['frames']} frames at {seg['fps']:g} fps, "
+                f"{seg['vertices']} vertices, {len(seg['segments'])} segment(s) "
+                f"({seg['bytes']} bytes fetched, {seconds:.2f} s)"
+            )
+            return 0
         if args.progressive:
             timings: list[LevelTiming] = []
 
@@ -286,6 +398,11 @@ def add_service_commands(sub: Any) -> None:
     p.add_argument("--scheme", help="lifting scheme: 2,0 | 2,2 | 4,2 | 6,2")
     p.add_argument("--levels", type=int, help="temporal decomposition levels")
     p.add_argument("--public", action="store_true", help="readable without a key or token")
+    p.add_argument(
+        "--segment-frames",
+        type=_int_in(1, 1 << 16),
+        help="nominal segment length in frames (default 256), a multiple of 2^levels",
+    )
     p.add_argument("--mesh", help="connectivity file for .pc2/.mdd input")
     p.add_argument("--api-key", default=key_default, help="API key (default: env MESHWAVE_API_KEY)")
     p.add_argument("--wait", action="store_true", help="wait for the encode job to finish")
@@ -300,10 +417,18 @@ def add_service_commands(sub: Any) -> None:
     p.add_argument(
         "--progressive",
         action="store_true",
-        help="fetch level by level, decoding each prefix; report frames and timings",
+        help="fetch level by level (a stream in several segments: segment by segment, "
+        "each segment's units), decoding as it arrives; report frames and timings",
     )
     p.add_argument(
-        "--levels", type=int, help="with --progressive: stop after this level (default: all)"
+        "--levels",
+        type=int,
+        help="with --progressive or --frames: stop after this level (default: all)",
+    )
+    p.add_argument(
+        "--frames",
+        type=_frame_range,
+        help="A:B: only original frames A..B-1, fetching only the segments they need",
     )
     p.add_argument("--token", help="read token of a private animation")
     p.add_argument("--api-key", default=key_default, help="API key (default: env MESHWAVE_API_KEY)")

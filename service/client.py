@@ -35,6 +35,8 @@ UploadProgress = Callable[[int, int], None]
 JobProgress = Callable[[float], None]
 #: Called with (level index, animation decoded from levels 0..k) as each level arrives.
 LevelCallback = Callable[[int, "Animation"], None]
+#: Called with (segment index, its frames in the asked range) as each segment is decoded.
+SegmentCallback = Callable[[int, "Animation"], None]
 
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
 
@@ -72,6 +74,51 @@ class LevelTiming:
     frames: int
     received_s: float
     decoded_s: float
+
+
+@dataclass(frozen=True)
+class SegmentTiming:
+    """One segment of a segment-by-segment fetch: its index, the original frames it covers,
+    the frames kept (in the asked range), bytes fetched and times since the start."""
+
+    segment: int
+    first: int
+    frames: int
+    kept: int
+    bytes: int
+    received_s: float
+    decoded_s: float
+
+
+@dataclass(frozen=True)
+class SegmentPlan:
+    """What `fetch_segments` fetches: the manifest, the segments overlapping the frame range
+    `frames` (original frames [A, B)), the detail level and the output frame step."""
+
+    manifest: dict[str, Any]
+    segments: list[dict[str, Any]]
+    level: int
+    step: int
+    frames: tuple[int, int]
+
+    @property
+    def fps(self) -> float:
+        return float(self.manifest["fps"]) / self.step
+
+    @property
+    def output_frames(self) -> int:
+        """Frames the fetch yields in total."""
+        a, b = self.frames
+        return sum(len(range(*_keep(sg, a, b, self.step).indices(1 << 62))) for sg in self.segments)
+
+
+def _keep(seg: dict[str, Any], a: int, b: int, step: int) -> slice:
+    """The slice of segment `seg`'s decoded frames (one per `step` original frames) that
+    stand at original frames in [a, b)."""
+    first = int(seg["first"])
+    lo = max(a, first) - first
+    hi = min(b, first + int(seg["frames"])) - first
+    return slice(-(-lo // step), -(-hi // step))
 
 
 class _CountingReader:
@@ -202,6 +249,7 @@ class Client:
         public: bool = False,
         mesh: str | os.PathLike[str] | None = None,
         progress: UploadProgress | None = None,
+        segment_frames: int | None = None,
     ) -> UploadResult:
         """Upload animation frames (one `file` part per path, in order), streamed from disk.
 
@@ -232,6 +280,8 @@ class Client:
             data["levels"] = str(int(levels))
         if public:
             data["public"] = "true"
+        if segment_frames is not None:
+            data["segment_frames"] = str(int(segment_frames))
 
         handles: list[IO[bytes]] = []
         try:
@@ -364,6 +414,140 @@ class Client:
                         on_level(k, anim)
             finally:
                 next_f.cancel()
+        return bytes(buf)
+
+    def fetch_head(self, animation_id: str, *, token: str | None = None) -> bytes:
+        """The stream head (file header, HEADER, CONNECTIVITY) of a segmented stream."""
+        return self._request(
+            "GET", self._path(animation_id, "head"), params=self._read_params(token)
+        ).content
+
+    def fetch_unit(
+        self, animation_id: str, segment: int, level: int, *, token: str | None = None
+    ) -> bytes:
+        """The bytes of unit (segment, level): level 0 = SEGMENT + LF, k = DETAIL k."""
+        path = self._path(animation_id, "segments", str(int(segment)), "units", str(int(level)))
+        return self._request("GET", path, params=self._read_params(token)).content
+
+    def plan_segments(
+        self,
+        animation_id: str,
+        *,
+        frames: tuple[int, int] | None = None,
+        levels: int | None = None,
+        token: str | None = None,
+        manifest: dict[str, Any] | None = None,
+    ) -> SegmentPlan:
+        """Which segments cover original frames `frames = (A, B)` (B exclusive; None: all)
+        and at which level (`levels` details, default all). ValueError for a range outside
+        the animation or a level it does not have; ClientError when the manifest has no
+        segments (an animation encoded before format 1.1)."""
+        man = self.manifest(animation_id, token=token) if manifest is None else manifest
+        segs = man.get("segments")
+        if not isinstance(segs, list) or not segs:
+            raise ClientError(
+                200, f"animation {animation_id} has no segment table (encoded before format 1.1)"
+            )
+        total = int(man["frames"])
+        a, b = (0, total) if frames is None else (int(frames[0]), int(frames[1]))
+        if not 0 <= a < b <= total:
+            raise ValueError(
+                f"frames {a}:{b} lie outside the animation's frames 0:{total} "
+                "(A:B with 0 <= A < B <= frames)"
+            )
+        n = min(len(sg["units"]) for sg in segs) - 1
+        k = n if levels is None else int(levels)
+        if not 0 <= k <= n:
+            raise ValueError(f"levels must lie in [0, {n}], got {k}")
+        needed = [
+            sg for sg in segs if int(sg["first"]) < b and int(sg["first"]) + int(sg["frames"]) > a
+        ]
+        step = 1 << (len(segs[0]["units"]) - 1 - k)
+        return SegmentPlan(man, needed, k, step, (a, b))
+
+    def fetch_segments(
+        self,
+        animation_id: str,
+        on_segment: SegmentCallback | None = None,
+        *,
+        frames: tuple[int, int] | None = None,
+        levels: int | None = None,
+        token: str | None = None,
+        timings: list[SegmentTiming] | None = None,
+        plan: SegmentPlan | None = None,
+    ) -> bytes:
+        """Fetch a segmented stream segment by segment: the head, then each needed segment's
+        units (0..levels), decoding every segment as soon as its units are in
+        (`codec.segments.decode_units`) and calling `on_segment(s, anim)` with its frames in
+        the range `frames = (A, B)` of original frames (see `plan_segments`). The next
+        segment downloads while one decodes; memory holds about two segments. Returns the
+        bytes fetched, head first: the whole bitstream when every segment and level was
+        fetched (with a frame range that starts past segment 0 they are not one stream)."""
+        from codec.segments import decode_units
+
+        t0 = time.perf_counter()
+        if plan is None:
+            plan = self.plan_segments(animation_id, frames=frames, levels=levels, token=token)
+        a, b = plan.frames
+
+        def units_of(sg: dict[str, Any]) -> list[bytes]:
+            out = []
+            for u in sg["units"][: plan.level + 1]:
+                data = self.fetch_unit(animation_id, int(sg["index"]), int(u["level"]), token=token)
+                if len(data) != int(u["length"]):
+                    raise ClientError(
+                        200,
+                        f"unit ({sg['index']}, {u['level']}): got {len(data)} bytes, the manifest "
+                        f"says {u['length']}",
+                    )
+                out.append(data)
+            return out
+
+        buf = bytearray()
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="meshwave-fetch") as pool:
+            head_f = pool.submit(self.fetch_head, animation_id, token=token)
+            pending = pool.submit(units_of, plan.segments[0]) if plan.segments else None
+            head = head_f.result()
+            head_info = plan.manifest.get("head") or {}
+            if len(head) != int(head_info.get("length", len(head))):
+                raise ClientError(
+                    200, f"head: got {len(head)} bytes, the manifest says {head_info['length']}"
+                )
+            buf += head
+            try:
+                for i, sg in enumerate(plan.segments):
+                    assert pending is not None
+                    units = pending.result()
+                    t_recv = time.perf_counter() - t0
+                    nxt = i + 1
+                    pending = (
+                        pool.submit(units_of, plan.segments[nxt])
+                        if nxt < len(plan.segments)
+                        else None
+                    )
+                    for u in units:
+                        buf += u
+                    anim = decode_units(head, units, levels=plan.level)
+                    part = anim.positions[_keep(sg, a, b, plan.step)]
+                    if timings is not None:
+                        timings.append(
+                            SegmentTiming(
+                                int(sg["index"]),
+                                int(sg["first"]),
+                                int(sg["frames"]),
+                                len(part),
+                                sum(len(u) for u in units),
+                                t_recv,
+                                time.perf_counter() - t0,
+                            )
+                        )
+                    if on_segment is not None:
+                        from codec.animation import Animation
+
+                        on_segment(int(sg["index"]), Animation(part, anim.faces, fps=plan.fps))
+            finally:
+                if pending is not None:
+                    pending.cancel()
         return bytes(buf)
 
     def iter_bitstream(

@@ -187,7 +187,7 @@ def test_public_upload_readable_anonymously_and_decoded_formats(
 
     paths, _ = frames
     with Client(server.url, api_key=API_KEY) as c:
-        up = c.upload(paths[:9], bpvf=4.0, scheme="2,2", levels=2, public=True)
+        up = c.upload(paths[:9], bpvf=6.0, scheme="2,2", levels=2, public=True)  # v1.1: +32 B
         assert up.read_token is None
         st = c.wait(up.id, timeout=60)
     assert st["frames"] == 9 and st["scheme"].replace(" ", "") in ("2,2", "[2,2]")

@@ -290,7 +290,15 @@ class LocalProcessRunner:
             while r.conn.poll():
                 msg = r.conn.recv()
                 if msg[0] == "progress":
-                    self._progress(r, float(msg[1]))
+                    p = float(msg[1])
+                    self._progress(r, p)
+                    if r.eta is not None:  # the estimate in time goes on from the codec's report
+                        t0, start, span, expected = r.eta
+                        now, end = time.monotonic(), start + span
+                        timed = start + span * 0.97 * (1.0 - math.exp(-(now - t0) / expected))
+                        if timed < p < end:
+                            left = expected * (end - p) / span
+                            r.eta = (now, p, end - p, max(left, 0.5))
                 elif msg[0] == "eta":
                     r.eta = None
                     if msg[1] is not None:

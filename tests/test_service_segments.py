@@ -1,0 +1,199 @@
+"""Segmented streams through a real server: the manifest's segments and units, the unit and
+head routes (bytes = the stream's slices, tenancy, tokens, ETags), and the client's and CLI's
+segment-by-segment fetch (only the segments a frame range needs)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.service_helpers import (
+    KEY,
+    OTHER_KEY,
+    Server,
+    grid_animation,
+    needs_codec,
+    npz_upload,
+    running_server,
+    upload,
+    wait_job,
+)
+
+pytestmark = needs_codec
+FRAMES, S, LEVELS = 100, 32, 3  # segments [0, 32), [32, 64), [64, 100)
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    with running_server(
+        tmp_path_factory.mktemp("segments") / "data", workers=1, api_keys=f"{KEY},{OTHER_KEY}"
+    ) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def client(srv: Server) -> Iterator[httpx.Client]:
+    with srv.client() as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def done(client: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    anim = grid_animation(nx=8, ny=10, frames=FRAMES, seed=3)
+    part = npz_upload(anim, tmp_path_factory.mktemp("seg-up"))
+    r = upload(client, [part], kg=1.0, levels=LEVELS, segment_frames=S)
+    assert r.status_code == 202, r.text
+    st = wait_job(client, r.json()["id"], timeout=120)
+    assert st["status"] == "done", st
+    aid = st["id"]
+    man = client.get(f"/v1/animations/{aid}/manifest").json()
+    data = client.get(f"/v1/animations/{aid}/bitstream").content
+    return {"id": aid, "token": r.json()["read_token"], "manifest": man, "data": data,
+            "anim": anim}  # fmt: skip
+
+
+def test_manifest_lists_segments_and_units_that_tile_the_stream(
+    client: httpx.Client, done: dict[str, Any]
+) -> None:
+    from codec.container import read_stream_info
+
+    man, data, aid = done["manifest"], done["data"], done["id"]
+    info = read_stream_info(data)
+    assert man["segment_frames"] == S and len(man["segments"]) == 3
+    assert [(sg["first"], sg["frames"]) for sg in man["segments"]] == [(0, 32), (32, 32), (64, 36)]
+    assert man["segments"][2]["end_time"] == pytest.approx(FRAMES / man["fps"])
+    assert [sg["basis"] for sg in man["segments"]] == [s.basis for s in info.segments]
+    # head + units in file order = the bitstream; every unit's bytes are the stream's slice
+    head = client.get(man["head"]["url"])
+    assert head.status_code == 200 and head.content == data[: man["head"]["length"]]
+    body = bytearray(head.content)
+    flat = [(u["segment"], u["level"]) for u in man["units"]]
+    assert flat == [(s, k) for s in range(3) for k in range(LEVELS + 1)]
+    for u in man["units"]:
+        assert u["offset"] == len(body)
+        assert u["url"] == f"/v1/animations/{aid}/segments/{u['segment']}/units/{u['level']}"
+        assert u["fps"] == pytest.approx(man["fps"] / 2 ** (LEVELS - u["level"]))
+        r = client.get(u["url"])
+        assert r.status_code == 200 and r.content == data[u["offset"] : u["offset"] + u["length"]]
+        assert r.headers["cache-control"] == "private, max-age=31536000, immutable"
+        body += r.content
+    assert bytes(body) == data and man["bytes"] == len(data)
+    # `levels` stay segment 0's v1.0 levels: level 0 = head + unit (0, 0)
+    u00 = man["segments"][0]["units"][0]
+    assert man["levels"][0]["offset"] == 0
+    assert man["levels"][0]["length"] == man["head"]["length"] + u00["length"]
+    assert [lv["offset"] for lv in man["levels"][1:]] == [
+        u["offset"] for u in man["segments"][0]["units"][1:]
+    ]
+    # an ETag revalidates; a unit that is not there is a 404 naming the range
+    u = man["units"][5]
+    etag = client.get(u["url"]).headers["etag"]
+    assert client.get(u["url"], headers={"If-None-Match": etag}).status_code == 304
+    r = client.get(f"/v1/animations/{aid}/segments/3/units/0")
+    assert r.status_code == 404 and "segments 0..2" in r.json()["detail"]
+    r = client.get(f"/v1/animations/{aid}/segments/1/units/{LEVELS + 1}")
+    assert r.status_code == 404 and f"units 0..{LEVELS}" in r.json()["detail"]
+
+
+def test_units_follow_tenancy_and_tokens(srv: Server, done: dict[str, Any]) -> None:
+    aid, token = done["id"], done["token"]
+    unit = f"/v1/animations/{aid}/segments/1/units/0"
+    with srv.client(key=OTHER_KEY) as other:  # another tenant: as if it did not exist
+        for path in (unit, f"/v1/animations/{aid}/head"):
+            r = other.get(path)
+            assert r.status_code == 404 and r.json()["detail"] == f"no animation {aid!r}"
+        assert other.get("/v1/animations/nope/segments/0/units/0").status_code == 404
+    with srv.client(key=None) as anon:
+        assert anon.get(unit).status_code == 401
+        assert anon.get(unit, params={"token": "x" * 40}).status_code == 403
+        # the manifest read with a token lists unit and head URLs carrying it, and they work
+        man = anon.get(f"/v1/animations/{aid}/manifest", params={"token": token}).json()
+        assert man["head"]["url"].endswith(f"/head?token={token}")
+        for u in man["units"][:3] + man["units"][-1:]:
+            assert u["url"].endswith(f"?token={token}")
+            r = anon.get(u["url"])
+            assert r.status_code == 200
+            assert r.content == done["data"][u["offset"] : u["offset"] + u["length"]]
+        assert anon.get(man["head"]["url"]).status_code == 200
+
+
+def test_segment_frames_is_validated_at_upload(client: httpx.Client) -> None:
+    anim = grid_animation(nx=3, ny=3, frames=4)
+    r = upload(client, [npz_upload(anim, Path("."))], levels=3, segment_frames=20)
+    assert r.status_code == 422 and "multiple of 2^levels = 8" in r.text, r.text
+    r = upload(client, [npz_upload(anim, Path("."))], segment_frames=0)
+    assert r.status_code == 422 and "segment_frames" in r.text, r.text
+
+
+def test_client_fetches_segment_by_segment(srv: Server, done: dict[str, Any]) -> None:
+    from codec.segments import decode
+    from service.client import Client, SegmentTiming
+
+    aid, data = done["id"], done["data"]
+    whole = decode(data).positions
+    seen: list[tuple[int, int]] = []
+    timings: list[SegmentTiming] = []
+    with Client(srv.url, api_key=KEY) as c:
+        got = c.fetch_segments(aid, lambda s, a: seen.append((s, a.frames)), timings=timings)
+        assert got == data  # head + every unit = the bitstream
+        assert seen == [(0, 32), (1, 32), (2, 36)]
+        assert [t.bytes for t in timings] == [
+            sum(u["length"] for u in sg["units"]) for sg in done["manifest"]["segments"]
+        ]
+        # a frame range: only the segments it overlaps, the frames standing in it
+        parts: list[np.ndarray] = []
+        timings.clear()
+        c.fetch_segments(aid, lambda s, a: parts.append(a.positions), frames=(40, 70),
+                         timings=timings)  # fmt: skip
+        assert [t.segment for t in timings] == [1, 2]
+        np.testing.assert_array_equal(np.concatenate(parts), whole[40:70])
+        # fewer levels: one frame in 2 at level LEVELS - 1
+        parts.clear()
+        plan = c.plan_segments(aid, frames=(40, 70), levels=LEVELS - 1)
+        c.fetch_segments(aid, lambda s, a: parts.append(a.positions), plan=plan)
+        ref = decode(data, levels=LEVELS - 1, frames=(40, 70)).positions
+        np.testing.assert_array_equal(np.concatenate(parts), ref)
+        assert plan.fps == pytest.approx(done["manifest"]["fps"] / 2)
+        with pytest.raises(ValueError, match="outside the animation's frames 0:100"):
+            c.plan_segments(aid, frames=(90, 101))
+    # a read token alone is enough
+    with Client(srv.url) as anon:
+        assert anon.fetch_segments(aid, token=done["token"], frames=(0, 10)).startswith(
+            data[: done["manifest"]["head"]["length"]]
+        )
+
+
+def test_cli_fetch_progressive_and_frames(
+    srv: Server, done: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from codec.io import read_animation
+    from codec.segments import decode
+    from service.cli import main
+
+    aid, data = done["id"], done["data"]
+    url = f"{srv.url}/v1/animations/{aid}?token={done['token']}"
+    whole = decode(data).positions
+    out = tmp_path / "all.npz"
+    capsys.readouterr()
+    assert main(["fetch", url, str(out), "--progressive"]) == 0
+    _, err = capsys.readouterr()
+    assert "segment 0 (1/3): frames 0:32" in err and "segment 2 (3/3): frames 64:100" in err
+    np.testing.assert_array_equal(read_animation(out).positions, whole)
+    # --frames: the segments it needs, written segment by segment into an OBJ folder
+    folder = tmp_path / "range"
+    assert main(["fetch", url, str(folder) + "/", "--frames", "30:40", "--json", "-q"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert [s["segment"] for s in summary["segments"]] == [0, 1] and summary["frames"] == 10
+    assert summary["bytes"] < len(data)
+    got = read_animation(folder).positions
+    np.testing.assert_allclose(got, whole[30:40], atol=1e-5)  # OBJ text: 6 decimals
+    assert main(["fetch", url, str(tmp_path / "g.glb"), "--frames", "60:70", "-q"]) == 0
+    np.testing.assert_allclose(
+        read_animation(tmp_path / "g.glb").positions, whole[60:70], atol=1e-6
+    )
