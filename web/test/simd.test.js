@@ -15,13 +15,13 @@ test('SIMD projection equals the JS projection (odd and even K, any V)', { skip:
     const a = new Float32Array(frames * V * 3);
     const b = new Float32Array(frames * V * 3);
     assert.ok(projectSimd(cf, frames, K, ft, mean, V, a));
-    project(cf, frames, K, ft, mean, V, null, b);
+    project(cf, frames, K, ft, mean, V, b);
     let worst = 0;
     for (let i = 0; i < a.length; i++) worst = Math.max(worst, Math.abs(a[i] - b[i]) / (1 + Math.abs(b[i])));
     assert.ok(worst < 1e-6, `frames ${frames} K ${K} V ${V}: ${worst}`);
     // the float64 accumulation through the JS path with a frame buffer gives the same
     const acc = new Float64Array(frames * V * 3);
-    project(cf, frames, K, ft, mean, V, acc, null);
+    project(cf, frames, K, ft, mean, V, acc);
     for (let i = 0; i < b.length; i++) assert.equal(Math.fround(acc[i]), b[i]);
   }
   assert.equal(projectSimd(new Float64Array(3), 1, 0, new Float64Array(0), new Float64Array(3), 1, new Float32Array(3)), false);

@@ -587,13 +587,13 @@ export class StreamDecoder {
         // pure basis: positions straight into float32, no float64 frame buffer
         const out = new Float32Array(frames * W);
         if (!projectSimd(cf, frames, b.components, b.fieldsT, b.mean, V, out)) {
-          project(cf, frames, b.components, b.fieldsT, b.mean, V, null, out);
+          project(cf, frames, b.components, b.fieldsT, b.mean, V, out);
         }
         if (!allFinite(out)) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
         const fps = fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
         return { frames, fps, firstFrame: seg.info.firstFrame, positions: out, levels: k };
       }
-      project(cf, frames, b.components, b.fieldsT, b.mean, V, acc, null);
+      project(cf, frames, b.components, b.fieldsT, b.mean, V, acc);
     }
     const out = toFloat32(/** @type {Float64Array} */ (acc), segment);
     const fps = fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
@@ -642,17 +642,14 @@ export class StreamDecoder {
  * @param {Float64Array} ft `(V, K)` fields, transposed
  * @param {Float64Array} mean `(V, 3)`
  * @param {number} V
- * @param {Float64Array|null} acc added into (the band part), or
- * @param {Float32Array|null} out written (no band part)
+ * @param {Float64Array|Float32Array} acc the band part (float64), or a zeroed float32 array
+ *   (a pure basis segment: 0 + x is x, so the positions come out as if written)
  */
-export function project(cf, frames, K, ft, mean, V, acc, out) {
+export function project(cf, frames, K, ft, mean, V, acc) {
   const B = Math.max(8, Math.floor(8192 / Math.max(K, 1)));
   for (let v0 = 0; v0 < V; v0 += B) {
     const v1 = Math.min(V, v0 + B);
-    for (let t = 0; t < frames; t++) {
-      if (acc) projectBlock(cf, t, K, ft, mean, V, v0, v1, acc);
-      else projectBlock32(cf, t, K, ft, mean, V, v0, v1, /** @type {Float32Array} */ (out));
-    }
+    for (let t = 0; t < frames; t++) projectBlock(cf, t, K, ft, mean, V, v0, v1, acc);
   }
 }
 
@@ -666,7 +663,7 @@ export function project(cf, frames, K, ft, mean, V, acc, out) {
  * @param {number} V
  * @param {number} v0
  * @param {number} v1
- * @param {Float64Array} acc
+ * @param {Float64Array|Float32Array} acc
  */
 function projectBlock(cf, t, K, ft, mean, V, v0, v1, acc) {
   const R = K + 1;
@@ -724,77 +721,6 @@ function projectBlock(cf, t, K, ft, mean, V, v0, v1, acc) {
     acc[p] += sx + (mean[3 * v] + tx);
     acc[p + 1] += sy + (mean[3 * v + 1] + ty);
     acc[p + 2] += sz + (mean[3 * v + 2] + tz);
-  }
-}
-
-/**
- * `projectBlock` writing float32 positions (a pure basis segment: nothing to add to).
- * @param {Float64Array} cf
- * @param {number} t
- * @param {number} K
- * @param {Float64Array} ft
- * @param {Float64Array} mean
- * @param {number} V
- * @param {number} v0
- * @param {number} v1
- * @param {Float32Array} acc
- */
-function projectBlock32(cf, t, K, ft, mean, V, v0, v1, acc) {
-  const R = K + 1;
-  const cx = t * 3 * R;
-  const cy = cx + R;
-  const cz = cy + R;
-  const tx = cf[cx + K];
-  const ty = cf[cy + K];
-  const tz = cf[cz + K];
-  const o = t * 3 * V;
-  let v = v0;
-  for (; v + 1 < v1; v += 2) {
-    // two vertices at once: 5 loads for 6 multiply-adds
-    let ax = 0;
-    let ay = 0;
-    let az = 0;
-    let bx = 0;
-    let by = 0;
-    let bz = 0;
-    const fa = v * K;
-    const fb = fa + K;
-    for (let k = 0; k < K; k++) {
-      const x = cf[cx + k];
-      const y = cf[cy + k];
-      const z = cf[cz + k];
-      const f = ft[fa + k];
-      const g = ft[fb + k];
-      ax += x * f;
-      ay += y * f;
-      az += z * f;
-      bx += x * g;
-      by += y * g;
-      bz += z * g;
-    }
-    const p = o + 3 * v;
-    acc[p] = ax + (mean[3 * v] + tx);
-    acc[p + 1] = ay + (mean[3 * v + 1] + ty);
-    acc[p + 2] = az + (mean[3 * v + 2] + tz);
-    acc[p + 3] = bx + (mean[3 * v + 3] + tx);
-    acc[p + 4] = by + (mean[3 * v + 4] + ty);
-    acc[p + 5] = bz + (mean[3 * v + 5] + tz);
-  }
-  for (; v < v1; v++) {
-    let sx = 0;
-    let sy = 0;
-    let sz = 0;
-    const fb = v * K;
-    for (let k = 0; k < K; k++) {
-      const f = ft[fb + k];
-      sx += cf[cx + k] * f;
-      sy += cf[cy + k] * f;
-      sz += cf[cz + k] * f;
-    }
-    const p = o + 3 * v;
-    acc[p] = sx + (mean[3 * v] + tx);
-    acc[p + 1] = sy + (mean[3 * v + 1] + ty);
-    acc[p + 2] = sz + (mean[3 * v + 2] + tz);
   }
 }
 
