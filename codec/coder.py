@@ -261,6 +261,7 @@ class _KgSearch:
     effort: str
     _fit: Any = _UNSET
     _model: RateDistortionModel | None = None
+    skipped_bytes: float = 0.0  # the model size of the plain stream `measured` last skipped
 
     def fit(self) -> BasisFit | None:
         if self._fit is _UNSET:
@@ -305,6 +306,7 @@ class _KgSearch:
             progress(0.5)
         if pure is not None and effort == "fast" and t * v > FAST_SMALL_INPUT:
             return pure
+        self.skipped_bytes = 0.0
         if not with_plain and self.fit() is not None:
             return pure if pure is not None else (b"", float("inf"))
         model = self.model()
@@ -314,6 +316,7 @@ class _KgSearch:
         # coarse rates): code it only when its model size is near the basis' (and the cap)
         _, model_bits, _ = model.solve(model.lambda_for_distortion(target_sse))
         if cap is not None and model_bits / 8.0 > PLAIN_MODEL_SLACK * cap:
+            self.skipped_bytes = model_bits / 8.0  # a lower bound on the plain stream's size
             return pure if pure is not None else (b"", float("inf"))
         if pure is None:
             return encode_kg_measured(prep, model, target_sse, kg)
@@ -359,7 +362,7 @@ def _bpvf_stream(
     target = bpvf * t * v / 8.0
     limit = target * (1.0 + BPVF_TOLERANCE)
     tried: dict[float, tuple[bytes, float]] = {}  # ln kg target -> (stream, its KG)
-    model_big: set[float] = set()  # targets whose plain stream the model says is too big
+    model_big: dict[float, float] = {}  # targets whose plain stream is too big: ln(size) bound
     # the first segment's search ended in the gap between the finest basis stream and the
     # far bigger plain ones (short, on a basis stream): this one searches the basis streams
     # alone (the plain ones taken as too big)
@@ -379,15 +382,16 @@ def _bpvf_stream(
                     float(np.exp(x)), None if progress is None else inner, limit, with_plain
                 )
                 if not data:
-                    model_big.add(x)
+                    bound = max(search.skipped_bytes, PLAIN_MODEL_SLACK * limit)
+                    model_big[x] = float(np.log(bound / target))
             except ValueError:  # finer than the index range allows
                 data, kg = b"", float("inf")
             tried[x] = (data, kg)
             if progress is not None:
                 progress(0.1 + 0.85 * len(tried) / BPVF_SEARCH_ENCODES)
         data = tried[x][0]
-        if x in model_big:  # too big by at least the model's margin
-            return float(np.log(PLAIN_MODEL_SLACK * limit / target))
+        if x in model_big:  # too big by at least the model's size or margin
+            return model_big[x]
         return float(np.log(len(data) / target)) if data else np.inf
 
     def fitting() -> list[tuple[bytes, float]]:
@@ -417,7 +421,7 @@ def _bpvf_stream(
         x1, y1 = x0, y0
     else:
         y1 = at(x1)
-    bracketed = 0
+    bracketed = streak = 0
     while not done() and len(tried) < BPVF_SEARCH_ENCODES:
         pts = sorted((x, at(x)) for x in tried)
         big = [(x, y) for x, y in pts if y > 0]  # x -> finer targets are bigger streams
@@ -426,7 +430,8 @@ def _bpvf_stream(
             xb, yb = max(big)  # coarsest target still too big
             xs, ys = min((p for p in small if p[0] > xb), default=min(small))
             bracketed += 1
-            if not np.isfinite(yb) or not np.isfinite(ys) or xs <= xb or bracketed % 2 == 0:
+            jump = not with_plain  # basis streams alone: "too big" has no size
+            if jump or not np.isfinite(yb) or not np.isfinite(ys) or xs <= xb or bracketed % 2 == 0:
                 # bisection every other step: regula falsi alone crawls across a jump
                 x_new = 0.5 * (xb + xs)
             else:
@@ -446,7 +451,10 @@ def _bpvf_stream(
             slope = (y1 - y0) / (x1 - x0) if x1 != x0 and np.isfinite(y1 - y0) else -0.7
             if not slope < -0.05:
                 slope = -0.7
-            move = float(np.clip(-y1 / slope, -3.0, 3.0))
+            # from a hint (similar frames' search), the target lies near: small steps first
+            reach = 0.02 * 2.0**streak if hint is not None else 3.0
+            streak += 1
+            move = float(np.clip(-y1 / slope, -reach, reach))
             x0, y0 = x1, y1
             x_new = float(np.clip(x1 + move, x_lo, x_hi))
         if x_new in tried:
