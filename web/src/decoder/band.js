@@ -12,8 +12,7 @@ const BAND_HEADER = 32;
 const MAX_Q = 2 ** 52;
 const MAX_COMPONENTS = 1024;
 const COEF_MAGNITUDE_BITS = 46;
-const PARALLELOGRAM = 0;
-const BLEND = 1;
+const PARALLELOGRAM = 0; // 1: the blend of both
 const MEAN = 2;
 
 /**
@@ -38,7 +37,7 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
   for (let j = 0; j < C; j++) {
     if (predictors[j] === PARALLELOGRAM) par.push(j);
     else if (predictors[j] === MEAN) mean.push(j);
-    else blend.push(j);
+    else blend.push(j); // 1: blend (larger values are refused with the band flags)
   }
   const parCols = Int32Array.from(par);
   const meanCols = Int32Array.from(mean);
@@ -179,36 +178,6 @@ function addRounded(rows, row, cols, s, n, d, inv) {
  */
 function outOfRange(chunk, offset) {
   return new FormatError('coefficient out of range', chunk, offset);
-}
-
-/**
- * Exact floor(a / b) for integers |a| < 2^53, 0 < b, given inv ~ 1 / b (the float estimate is
- * corrected by one step either way).
- * @param {number} a
- * @param {number} b
- * @param {number} inv
- * @returns {number}
- */
-function fdivr(a, b, inv) {
-  let q = Math.floor(a * inv);
-  const r = a - q * b;
-  if (r < 0) q -= 1;
-  else if (r >= b) q += 1;
-  return q;
-}
-
-/**
- * Exact floor(a / b), b > 0, |a| < 2^53.
- * @param {number} a
- * @param {number} b
- * @returns {number}
- */
-function fdiv(a, b) {
-  let q = Math.floor(a / b);
-  const r = a - q * b;
-  if (r < 0) q -= 1;
-  else if (r >= b) q += 1;
-  return q;
 }
 
 /**
