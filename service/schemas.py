@@ -37,6 +37,10 @@ class AnimationStatus(BaseModel):
     status: Status
     progress: float = Field(ge=0.0, le=1.0)
     error: str | None = None
+    segments_done: int | None = None
+    """Segments encoded so far (a running job, once it has read its input; when done, all)."""
+    segments_total: int | None = None
+    """Segments of the stream (format v1.1; None before the job knows them)."""
     public: bool
     created_at: float
     finished_at: float | None = None

@@ -16,6 +16,7 @@ import pytest
 
 from codec.errors import MeshwaveError
 from service.jobs.budget import (
+    BYTES_PER_STREAM_VERTEX_FRAME,
     BYTES_PER_VERTEX_FRAME,
     Counts,
     OverBudget,
@@ -23,6 +24,7 @@ from service.jobs.budget import (
     estimate_bytes,
     probe,
     resident_bytes,
+    segment_bound,
 )
 from tests.service_helpers import REPO, grid_animation, needs_codec, npz_upload, obj_frames
 
@@ -201,3 +203,18 @@ def test_default_budget_and_resident_bytes() -> None:
     assert 10 << 20 < resident_bytes() < 8 << 30
     assert resident_bytes(2**22 + 12345) == 0  # no such process
     json.dumps(Counts().__dict__)  # plain numbers
+
+
+def test_estimate_follows_the_segment_not_the_length() -> None:
+    """The encoder holds one segment (at most 2S - 1 frames, docs/format.md 10.3): past it,
+    a longer animation only adds its stream's bytes."""
+    assert segment_bound(100) == 100 and segment_bound(511) == 511 and segment_bound(4000) == 511
+    assert segment_bound(4000, 64, levels=3) == 127
+    assert segment_bound(4000, levels=9) == 1023  # the default S rounded up to 2^9
+    short, long = Counts(frames=511, vertices=3000), Counts(frames=4000, vertices=3000)
+    grown = estimate_bytes(long, 0) - estimate_bytes(short, 0)
+    assert grown == BYTES_PER_STREAM_VERTEX_FRAME * (4000 - 511) * 3000
+    assert estimate_bytes(long, 0, segment_frames=64) < estimate_bytes(long, 0)
+    # measured (benchmarks/bench_worker_memory.py, 4000 x 3000, kg 0.1): 517 MiB peak for
+    # the worker with a 34 MiB base; the estimate stays above it
+    assert estimate_bytes(Counts(frames=4000, vertices=3000, faces=5782), 34 << 20) > 517 << 20

@@ -125,10 +125,10 @@ def test_zip_bomb_refused_with_the_tree_small(srv: Server, client: httpx.Client)
 def test_worker_over_the_hard_limit_is_killed(
     srv: Server, client: httpx.Client, tmp_path: Path
 ) -> None:
-    """1.8 M vertex-frames: estimated ~1 GiB (under the 1.5 GiB budget), really ~350 MiB
-    resident (measured 233 MiB above the worker's base), over the 256 MiB limit: stopped,
-    with the reason."""
-    medium = npz_upload(grid_animation(nx=150, ny=150, frames=80, seed=5), tmp_path)
+    """2.7 M vertex-frames in one segment: estimated ~1.3 GiB (under the 1.5 GiB budget),
+    really above the 256 MiB limit (the segment encoder keeps 1.8 M under it since it reads
+    the npz by memory map and verifies segment by segment): stopped, with the reason."""
+    medium = npz_upload(grid_animation(nx=150, ny=150, frames=120, seed=5), tmp_path)
     r = upload(client, [medium], kg=0.1, levels=3)
     assert r.status_code == 202, r.text
     aid = r.json()["id"]

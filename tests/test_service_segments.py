@@ -51,6 +51,7 @@ def done(client: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict
     assert r.status_code == 202, r.text
     st = wait_job(client, r.json()["id"], timeout=120)
     assert st["status"] == "done", st
+    assert (st["segments_done"], st["segments_total"]) == (3, 3)
     aid = st["id"]
     man = client.get(f"/v1/animations/{aid}/manifest").json()
     data = client.get(f"/v1/animations/{aid}/bitstream").content

@@ -106,6 +106,38 @@ def _rec(i: int, owner: str = "k") -> AnimationRecord:
                            inputs=[], created_at=1000.0 + i)  # fmt: skip
 
 
+def test_sqlite_store_segments_and_an_older_file_gets_the_columns(tmp_path: Path) -> None:
+    import sqlite3
+
+    path = tmp_path / "old.sqlite3"
+    with sqlite3.connect(path) as conn:  # the table as the first release made it
+        conn.execute(
+            "CREATE TABLE animations (id TEXT PRIMARY KEY, owner TEXT NOT NULL, public INTEGER "
+            "NOT NULL, params TEXT NOT NULL, inputs TEXT NOT NULL, status TEXT NOT NULL, "
+            "progress REAL NOT NULL DEFAULT 0, error TEXT, attempts INTEGER NOT NULL DEFAULT 0, "
+            "worker_pid INTEGER, result TEXT, created_at REAL NOT NULL, updated_at REAL NOT "
+            "NULL, started_at REAL, finished_at REAL)"
+        )
+        conn.execute(
+            "INSERT INTO animations VALUES ('old', 'k', 0, '{}', '[]', 'queued', 0, NULL, 0, "
+            "NULL, NULL, 1.0, 1.0, NULL, NULL)"
+        )
+    store = SQLiteMetadataStore(path)
+    store.init()
+    old = store.get("old")
+    assert old is not None and old.segments_done is None and old.segments_total is None
+    rec = store.claim_next()
+    assert rec is not None and rec.id == "old"
+    store.set_segments("old", 2, 5)
+    got = store.get("old")
+    assert got is not None and (got.segments_done, got.segments_total) == (2, 5)
+    store.recover(max_attempts=3)  # re-queued: claimed again from no segments
+    again = store.claim_next()
+    assert again is not None and again.segments_done is None
+    assert store.get("old").segments_done is None  # type: ignore[union-attr]
+    store.close()
+
+
 def test_sqlite_store_job_lifecycle(tmp_path: Path) -> None:
     store = SQLiteMetadataStore(tmp_path / "m.sqlite3")
     store.init()

@@ -299,6 +299,8 @@ class LocalProcessRunner:
                         if timed < p < end:
                             left = expected * (end - p) / span
                             r.eta = (now, p, end - p, max(left, 0.5))
+                elif msg[0] == "segments":
+                    self.store.set_segments(r.rec.id, int(msg[1]), int(msg[2]))
                 elif msg[0] == "eta":
                     r.eta = None
                     if msg[1] is not None:

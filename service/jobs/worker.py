@@ -192,8 +192,9 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
     the stream. Memory is bounded by one segment (codec.segments.encode_to reads the upload
     through a FrameSource a segment at a time); the verifying decode runs segment by segment
     too, against the input re-read the same way."""
+    from codec.container import segment_count
     from codec.metrics import bpvf
-    from codec.segments import encode_to, iter_decode
+    from codec.segments import encode_to, iter_decode, segment_length
 
     if spec.get("memory_budget"):
         _check_budget(spec)
@@ -209,12 +210,21 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
         # time in between (in its own process: this one's GIL may be held by a long C call).
         send(("eta", 0.05, 0.8, max(seconds, 0.5)))
         last = [0.0]
+        levels = int(params.get("levels", 4))
+        total = segment_count(frames, segment_length(frames, levels, params.get("segment_frames")))
+        done = [0]
+        send(("segments", 0, total))
 
         def progress(p: float) -> None:
-            q = 0.05 + 0.8 * min(max(float(p), 0.0), 1.0)
+            f = min(max(float(p), 0.0), 1.0)
+            q = 0.05 + 0.8 * f
             if q - last[0] >= 0.01:
                 last[0] = q
                 send(("progress", q))
+            n = min(int(f * total + 1e-9), total)  # encode_to reports (s + within) / total
+            if n > done[0]:
+                done[0] = n
+                send(("segments", n, total))
 
         with open(out, "wb") as fh:
             size = encode_to(
@@ -223,7 +233,7 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
                 bpvf=params.get("bpvf"),
                 kg=params.get("kg"),
                 scheme=params.get("scheme", "4,2"),
-                levels=int(params.get("levels", 4)),
+                levels=levels,
                 segment_frames=params.get("segment_frames"),
                 progress=progress,
             )

@@ -34,12 +34,16 @@ def to_status(rec: AnimationRecord) -> AnimationStatus:
         public=rec.public,
         created_at=rec.created_at,
         finished_at=rec.finished_at,
+        segments_done=rec.segments_done,
+        segments_total=rec.segments_total,
     )
     r = rec.result
     if rec.status == "done" and r is not None:
         out.vertices, out.faces, out.frames = r["vertices"], r["faces"], r["frames"]
         out.fps, out.scheme, out.levels = r["fps"], r["scheme"], r["levels"]
         out.bytes, out.bpvf, out.kg = r["bytes"], r["bpvf"], r["kg"]
+        if r.get("segments"):
+            out.segments_done = out.segments_total = len(r["segments"])
         out.level_info = [
             LevelSummary(index=lv["index"], frames=lv["frames"], bytes=lv["length"])
             for lv in r["level_info"]

@@ -37,6 +37,10 @@ class AnimationRecord:
     updated_at: float = field(default_factory=time.time)
     started_at: float | None = None
     finished_at: float | None = None
+    segments_done: int | None = None
+    """Segments of the stream encoded so far (None before the job knows its segments)."""
+    segments_total: int | None = None
+    """Segments of the stream (format v1.1, docs/format.md 10.3)."""
 
 
 class MetadataStore(Protocol):
@@ -68,6 +72,10 @@ class MetadataStore(Protocol):
     def set_worker(self, anim_id: str, pid: int | None) -> None: ...
 
     def set_progress(self, anim_id: str, progress: float) -> None: ...
+
+    def set_segments(self, anim_id: str, done: int, total: int) -> None:
+        """Segments encoded so far out of `total` (a running job's)."""
+        ...
 
     def finish(self, anim_id: str, result: dict[str, Any]) -> bool:
         """Running -> done with `result`; False if the job was no longer running."""
@@ -112,8 +120,10 @@ CREATE INDEX IF NOT EXISTS animations_owner ON animations (owner, created_at);
 
 _COLUMNS = (
     "id, owner, public, params, inputs, status, progress, error, attempts, worker_pid, result, "
-    "created_at, updated_at, started_at, finished_at"
+    "created_at, updated_at, started_at, finished_at, segments_done, segments_total"
 )
+_ADDED_COLUMNS = (("segments_done", "INTEGER"), ("segments_total", "INTEGER"))
+"""Columns added after the first release: a data directory made before gets them at start."""
 
 
 def _row(row: sqlite3.Row) -> AnimationRecord:
@@ -133,6 +143,8 @@ def _row(row: sqlite3.Row) -> AnimationRecord:
         updated_at=row["updated_at"],
         started_at=row["started_at"],
         finished_at=row["finished_at"],
+        segments_done=row["segments_done"],
+        segments_total=row["segments_total"],
     )
 
 
@@ -158,6 +170,10 @@ class SQLiteMetadataStore:
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute("PRAGMA synchronous=NORMAL")
         conn.executescript(_SCHEMA)
+        have = {r["name"] for r in conn.execute("PRAGMA table_info(animations)")}
+        for name, kind in _ADDED_COLUMNS:
+            if name not in have:
+                conn.execute(f"ALTER TABLE animations ADD COLUMN {name} {kind}")
         conn.commit()
         # Autocommit (isolation_level=None): a SELECT is its own short read transaction, and
         # nothing ever opens a write transaction on this connection.
@@ -209,12 +225,13 @@ class SQLiteMetadataStore:
         with self._tx() as c:
             c.execute(
                 f"INSERT INTO animations ({_COLUMNS}) VALUES "
-                "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     rec.id, rec.owner, int(rec.public), json.dumps(rec.params),
                     json.dumps(rec.inputs), rec.status, rec.progress, rec.error, rec.attempts,
                     rec.worker_pid, json.dumps(rec.result) if rec.result is not None else None,
                     rec.created_at, rec.updated_at, rec.started_at, rec.finished_at,
+                    rec.segments_done, rec.segments_total,
                 ),
             )  # fmt: skip
 
@@ -263,10 +280,12 @@ class SQLiteMetadataStore:
                 return None
             c.execute(
                 "UPDATE animations SET status = 'running', attempts = attempts + 1, "
-                "progress = 0, started_at = ?, updated_at = ? WHERE id = ?",
+                "progress = 0, segments_done = NULL, segments_total = NULL, started_at = ?, "
+                "updated_at = ? WHERE id = ?",
                 (now, now, row["id"]),
             )
         rec = _row(row)
+        rec.segments_done = rec.segments_total = None
         rec.status, rec.attempts, rec.started_at, rec.updated_at = (
             "running",
             rec.attempts + 1,
@@ -285,6 +304,14 @@ class SQLiteMetadataStore:
                 "UPDATE animations SET progress = ?, updated_at = ? "
                 "WHERE id = ? AND status = 'running'",
                 (min(max(progress, 0.0), 1.0), time.time(), anim_id),
+            )
+
+    def set_segments(self, anim_id: str, done: int, total: int) -> None:
+        with self._tx() as c:
+            c.execute(
+                "UPDATE animations SET segments_done = ?, segments_total = ?, updated_at = ? "
+                "WHERE id = ? AND status = 'running'",
+                (int(done), int(total), time.time(), anim_id),
             )
 
     def finish(self, anim_id: str, result: dict[str, Any]) -> bool:
