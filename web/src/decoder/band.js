@@ -4,7 +4,7 @@
  * @module
  */
 import { FormatError } from './errors.js';
-import { u16, u32, f64, f32 } from './bytes.js';
+import { u16, u32, f64, f32, floorDivBy } from './bytes.js';
 import { decodeResiduals } from './residuals.js';
 import { chainStencils } from './stencils.js';
 
@@ -97,12 +97,7 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
         const inv = 1 / d;
         for (let x = 0; x < blendCols.length; x++) {
           const j = blendCols[x];
-          const a = 2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab;
-          let q = Math.floor(a * inv);
-          const r = a - q * d;
-          if (r < 0) q--;
-          else if (r >= d) q++;
-          rows[row + j] += q;
+          rows[row + j] += floorDivBy(2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab, d, inv);
         }
       } else if (nPar > 0) addRounded(rows, row, blendCols, sPar, nPar, dPar, iPar);
       else if (nMean > 0) addRounded(rows, row, blendCols, sMean, nMean, dMean, iMean);
@@ -162,12 +157,7 @@ function subRow(s, rows, r, j0, j1) {
 function addRounded(rows, row, cols, s, n, d, inv) {
   for (let x = 0; x < cols.length; x++) {
     const j = cols[x];
-    const a = 2 * s[j] + n;
-    let q = Math.floor(a * inv);
-    const r = a - q * d;
-    if (r < 0) q--;
-    else if (r >= d) q++;
-    rows[row + j] += q;
+    rows[row + j] += floorDivBy(2 * s[j] + n, d, inv);
   }
 }
 

@@ -102,3 +102,20 @@ export function floorDiv(a, b) {
   else if (r >= b) q += 1;
   return q;
 }
+
+/**
+ * Exact floor(a / b) for integers |a| < 2^52, 0 < b, |a / b| < 2^52, given inv = 1 / b (the
+ * product's estimate is corrected by one step either way; cheaper than a division in loops
+ * with one divisor).
+ * @param {number} a
+ * @param {number} b
+ * @param {number} inv
+ * @returns {number}
+ */
+export function floorDivBy(a, b, inv) {
+  let q = Math.floor(a * inv);
+  const r = a - q * b;
+  if (r < 0) q -= 1;
+  else if (r >= b) q += 1;
+  return q;
+}

@@ -9,6 +9,8 @@
  * @module
  */
 
+import { floorDivBy } from './bytes.js';
+
 export const PRECISION = 24;
 const ONE24 = 16777216; // 2^24
 const ONE12 = 4096;
@@ -58,12 +60,7 @@ export function fillCdf(c, at, n, cdf, out) {
     // every product c * free and k * total below 2^52: float estimate, exact correction
     const inv = 1 / total;
     for (let j = 0; j < n; j++) {
-      const num = c[at + j] * free;
-      let k = Math.floor(num * inv);
-      const r = num - k * total;
-      if (r < 0) k -= 1;
-      else if (r >= total) k += 1;
-      acc += 1 + k;
+      acc += 1 + floorDivBy(c[at + j] * free, total, inv);
       cdf[out + j + 1] = acc;
     }
   } else {
