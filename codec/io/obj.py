@@ -18,7 +18,6 @@ import warnings
 from array import array
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -511,16 +510,6 @@ class _Different(Exception):
     """A later frame's face text differs from the first frame's."""
 
 
-def read_obj(path: str | Path) -> ObjMesh:
-    """Read one OBJ file (see `parse_obj`)."""
-    p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise InputError(f"{p}: cannot read ({e.strerror or e})") from None
-    return parse_obj(data, str(p))
-
-
 def format_faces(faces: Faces, uv_indices: np.ndarray | None = None) -> bytes:
     """The `f` lines (1-based, `v/vt` when `uv_indices` is given), newline-terminated."""
     if faces.count == 0:
@@ -546,19 +535,3 @@ def format_uvs(uvs: np.ndarray) -> bytes:
     """`vt u v` lines for `(Vt, 2)` texture coordinates."""
     u = np.asarray(uvs, dtype=np.float64)
     return (("vt %.9g %.9g\n" * len(u)) % tuple(u.reshape(-1).tolist())).encode()
-
-
-def write_obj(
-    path: str | Path,
-    positions: np.ndarray,
-    faces: Faces,
-    uvs: np.ndarray | None = None,
-    uv_indices: np.ndarray | None = None,
-) -> None:
-    """Write one OBJ file: `v` lines in order, then `vt` (if any), then `f` lines."""
-    has_uv = uvs is not None and uv_indices is not None
-    parts = [format_vertices(positions)]
-    if has_uv:
-        parts.append(format_uvs(uvs))  # type: ignore[arg-type]
-    parts.append(format_faces(faces, uv_indices if has_uv else None))
-    Path(path).write_bytes(b"".join(parts))

@@ -109,15 +109,6 @@ def open_zip(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> zipfile.ZipFi
     return zf
 
 
-def read_entry(zf: zipfile.ZipFile, info: zipfile.ZipInfo, archive: Path) -> bytes:
-    """Decompress one entry (its size bounded by the declared size); errors name the entry."""
-    try:
-        return zf.read(info)
-    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, NotImplementedError,
-            RuntimeError, ValueError) as e:
-        raise InputError(f"{archive}: entry {info.filename!r} is unreadable ({e})") from None
-
-
 class Inflation:
     """The inflated-byte budget of one archive read (shared by all its members).
 
