@@ -139,6 +139,11 @@ def test_header_first_writers_need_the_frame_count(tmp_path: Path) -> None:
         w.write(anim.positions[:3])
         with pytest.raises(InputError, match="3 frames written, 4 announced"):
             w.close()
+        # an error inside `with` is the one raised, not the short count it leaves behind
+        with pytest.raises(ValueError, match="stopped"):
+            with open_writer(tmp_path / f"p.{ext}", anim.faces, anim.vertices, 30, total=4) as w:
+                w.write(anim.positions[:1])
+                raise ValueError("stopped")
 
 
 def test_writer_refuses_the_wrong_shape_and_too_many_frames(tmp_path: Path) -> None:

@@ -578,7 +578,13 @@ class FrameWriter:
 
     def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
                  tb: TracebackType | None) -> None:
-        self.close()
+        if et is None:
+            self.close()
+            return
+        try:  # the files are closed, but the error that stopped the writing is the one raised
+            self.close()
+        except InputError:
+            pass
 
 
 class _ObjWriter(FrameWriter):
@@ -623,8 +629,7 @@ class _Pc2Writer(FrameWriter):
 
         super().__init__(*args)
         self._f: Any = open(self.path, "wb")  # noqa: SIM115 (closed in close())
-        self._f.write(HEADER.pack(MAGIC, 1, self.vertices, 0.0, 1.0, 0))
-        self._header = HEADER
+        self._f.write(HEADER.pack(MAGIC, 1, self.vertices, 0.0, 1.0, 0))  # samples set in close
 
     def _write(self, pos: np.ndarray) -> None:
         self._f.write(np.ascontiguousarray(pos, dtype="<f4").tobytes())
