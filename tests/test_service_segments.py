@@ -31,8 +31,8 @@ FRAMES, S, LEVELS = 100, 32, 3  # segments [0, 32), [32, 64), [64, 100)
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    with running_server(
-        tmp_path_factory.mktemp("segments") / "data", workers=1, api_keys=f"{KEY},{OTHER_KEY}"
+    with running_server(  # two workers: an idle one encodes segments of the same job
+        tmp_path_factory.mktemp("segments") / "data", workers=2, api_keys=f"{KEY},{OTHER_KEY}"
     ) as s:
         yield s
 
@@ -57,6 +57,18 @@ def done(client: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict
     data = client.get(f"/v1/animations/{aid}/bitstream").content
     return {"id": aid, "token": r.json()["read_token"], "manifest": man, "data": data,
             "anim": anim}  # fmt: skip
+
+
+def test_segments_encoded_in_parallel_assemble_the_codec_stream(
+    srv: Server, done: dict[str, Any]
+) -> None:
+    """The job's segments 1.. encoded in a second process (the idle worker slot) give the
+    stream the codec gives in one process."""
+    from codec.segments import encode
+
+    assert f"job {done['id']} encodes its segments in 2 processes" in srv.log()
+    ref = encode(done["anim"], kg=1.0, levels=LEVELS, segment_frames=S)
+    assert done["data"] == ref
 
 
 def test_manifest_lists_segments_and_units_that_tile_the_stream(
@@ -198,3 +210,40 @@ def test_cli_fetch_progressive_and_frames(
     np.testing.assert_allclose(
         read_animation(tmp_path / "g.glb").positions, whole[60:70], atol=1e-6
     )
+
+
+def test_kill_9_stops_a_parallel_job_and_its_segment_processes(
+    tmp_path: Path,
+) -> None:
+    """A job encoding segments in child processes of its worker: kill -9 of the server stops
+    the worker and those children at once (they die with their parent too)."""
+    import time
+
+    from tests.service_helpers import pid_alive, wait_gone, wait_running
+
+    anim = grid_animation(nx=60, ny=60, frames=640, seed=9)
+    with running_server(tmp_path / "data", workers=2) as s, s.client(key=None) as c:
+        r = upload(c, [npz_upload(anim, tmp_path)], bpvf=12, levels=3, segment_frames=64)
+        assert r.status_code == 202, r.text
+        pid, _ = wait_running(s, c, r.json()["id"], min_progress=0.0, timeout=60)
+        deadline = time.monotonic() + 60
+        kids: list[int] = []
+        while not kids and time.monotonic() < deadline:
+            kids = [int(k) for k in _children(pid)]
+            time.sleep(0.1)
+        assert kids, "the worker forked no segment process"
+        st = c.get(f"/v1/animations/{r.json()['id']}").json()
+        assert st["status"] == "running" and st["segments_total"] == 10, st
+        assert s.proc is not None
+        s.proc.kill()
+        assert wait_gone(pid, timeout=5.0)
+        assert all(wait_gone(k, timeout=5.0) for k in kids), [k for k in kids if pid_alive(k)]
+        s.proc.wait(timeout=10)
+
+
+def _children(pid: int) -> list[str]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as fh:
+            return fh.read().split()
+    except OSError:
+        return []

@@ -65,6 +65,8 @@ class _Running:
     last_write: float = field(default_factory=time.monotonic)
     cancelled: bool = False
     peak_rss: int = 0
+    slots: int = 1
+    """Worker slots the job holds: > 1 while its segments encode in that many processes."""
     eta: tuple[float, float, float, float] | None = None
     """(monotonic start, progress at start, span, expected seconds) of the encode, reported
     by the worker: progress moves on in time between the codec's stage reports."""
@@ -90,6 +92,26 @@ def _context() -> Any:
         return ctx
     except ValueError:  # no forkserver on this platform
         return mp.get_context("spawn")
+
+
+def tree_resident(pid: int) -> int:
+    """Resident bytes of process `pid` and all its descendants (a job encoding segments in
+    child processes)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        total += resident_bytes(p)
+        todo += children.get(p, [])
+    return total
 
 
 def _signal_name(code: int) -> str:
@@ -212,17 +234,20 @@ class LocalProcessRunner:
         self._handle_cancel()
         now = time.monotonic()
         for r in running:
-            rss = resident_bytes(r.proc.pid) if r.proc.pid else 0
+            pid = r.proc.pid
+            rss = 0 if not pid else tree_resident(pid) if r.slots > 1 else resident_bytes(pid)
             r.peak_rss = max(r.peak_rss, rss)
-            if rss > self.memory_limit and r.outcome is None and r.proc.is_alive():
+            limit = self.memory_limit * r.slots
+            if rss > limit and r.outcome is None and r.proc.is_alive():
                 r.proc.kill()  # at once: it may be growing by hundreds of MB a second
                 r.proc.join(timeout=5)
                 self._drain(r)
                 r.outcome = (
                     "failed",
                     f"stopped: the worker used {rss >> 20} MiB of memory, over this server's "
-                    f"limit of {self.memory_limit >> 20} MiB per job "
-                    "(MESHWAVE_WORKER_MEMORY_LIMIT_BYTES)",
+                    f"limit of {self.memory_limit >> 20} MiB per job"
+                    + (f" and worker process ({r.slots} processes)" if r.slots > 1 else "")
+                    + " (MESHWAVE_WORKER_MEMORY_LIMIT_BYTES)",
                 )
                 self._finish(r)
             elif not r.proc.is_alive() or r.outcome is not None:
@@ -241,18 +266,20 @@ class LocalProcessRunner:
     def _fill(self) -> None:
         while not self._stop.is_set():
             with self._lock:
-                if len(self._running) >= self.workers:
-                    return
+                used = sum(r.slots for r in self._running.values())
+            if used >= self.workers:
+                return
             rec = self.store.claim_next()
             if rec is None:
                 return
-            try:
-                self._launch(rec)
+            try:  # idle workers go to this job: its segments encode in parallel; the worker
+                # gives back what it cannot use once it knows its segments ("slots")
+                self._launch(rec, self.workers - used)
             except Exception as exc:
                 log.exception("could not start a worker for %s", rec.id)
                 self.store.fail(rec.id, f"could not start a worker process: {exc}")
 
-    def _launch(self, rec: AnimationRecord) -> None:
+    def _launch(self, rec: AnimationRecord, slots: int = 1) -> None:
         from service.jobs.worker import job_main
 
         frames = [self.blobs.local_path(i["key"]) for i in rec.inputs if i["role"] == "frame"]
@@ -271,6 +298,7 @@ class LocalProcessRunner:
             "max_unpacked": self.max_unpacked,
             "memory_budget": self.memory_budget,
             "memory_limit": self.memory_limit,
+            "jobs": max(1, slots),
         }
         parent, child = self._ctx.Pipe(duplex=False)
         proc = self._ctx.Process(
@@ -282,7 +310,7 @@ class LocalProcessRunner:
         log.info("job %s started in worker pid %s (attempt %d)", rec.id, proc.pid, rec.attempts)
         with self._lock:
             self._running[rec.id] = _Running(
-                rec, proc, parent, str(out), time.monotonic() + self.timeout_s
+                rec, proc, parent, str(out), time.monotonic() + self.timeout_s, slots=max(1, slots)
             )
 
     def _drain(self, r: _Running) -> None:
@@ -299,6 +327,12 @@ class LocalProcessRunner:
                         if timed < p < end:
                             left = expected * (end - p) / span
                             r.eta = (now, p, end - p, max(left, 0.5))
+                elif msg[0] == "slots":  # what the job uses of the slots it was given
+                    if int(msg[1]) < r.slots:
+                        r.slots = max(1, int(msg[1]))
+                        self._fill_due = 0.0
+                    if r.slots > 1:
+                        log.info("job %s encodes its segments in %d processes", r.rec.id, r.slots)
                 elif msg[0] == "segments":
                     self.store.set_segments(r.rec.id, int(msg[1]), int(msg[2]))
                 elif msg[0] == "eta":

@@ -213,6 +213,17 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
         levels = int(params.get("levels", 4))
         total = segment_count(frames, segment_length(frames, levels, params.get("segment_frames")))
         done = [0]
+        # segments 1.. encode in `jobs` forked processes (codec.segments, segment 0 here
+        # first); the slots this job cannot use go back to the supervisor at once
+        jobs = max(1, min(int(spec.get("jobs", 1)), total - 1))
+        send(("slots", jobs))
+        if jobs > 1:
+            # multiprocessing refuses children to a daemonic process (the supervisor starts
+            # workers as daemons so that they never outlive it); these children die with
+            # this worker (register_at_fork in job_main), so the refusal does not apply
+            import multiprocessing as mp
+
+            mp.current_process()._config["daemon"] = False  # type: ignore[attr-defined]
         send(("segments", 0, total))
 
         def progress(p: float) -> None:
@@ -235,6 +246,7 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
                 scheme=params.get("scheme", "4,2"),
                 levels=levels,
                 segment_frames=params.get("segment_frames"),
+                jobs=jobs,
                 progress=progress,
             )
             fh.flush()
@@ -291,6 +303,9 @@ def job_main(conn: Connection, spec: dict[str, Any]) -> None:
     """Process entry point: run one job and send ("done", result) or ("failed", reason)."""
     _release_forkserver()
     die_with_parent()
+    # the processes this worker forks to encode segments die with it too (PR_SET_PDEATHSIG
+    # is not inherited across fork): a killed job leaves nothing running
+    os.register_at_fork(after_in_child=die_with_parent)
     threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
     upload_dir = str(spec.get("upload_dir", ""))
     limit = spec.get("memory_limit")
