@@ -3,8 +3,10 @@ fresh process, as the service runs it), and the budget's estimate for it.
 
     python -m benchmarks.bench_worker_memory --frames 4000 --nx 50 --ny 60 [--worker PATH]
 
-`--worker PATH` runs another version of service/jobs/worker.py (e.g. the one before segment
-encoding: `git show REV:service/jobs/worker.py > /tmp/old_worker.py`). Prints frames,
+`--jobs N` encodes segments 1.. in N forked processes (what a job given N idle worker slots
+does; the peak printed is the parent's). `--worker PATH` runs another version of
+service/jobs/worker.py (e.g. the one before segment encoding:
+`git show REV:service/jobs/worker.py > /tmp/old_worker.py`). Prints frames,
 vertices, seconds, the child's peak RSS (VmHWM) and the estimate of service.jobs.budget.
 """
 
@@ -33,13 +35,16 @@ else:
 from service.jobs.budget import resident_bytes
 base = resident_bytes()
 t0 = time.perf_counter()
+import resource
 res = mod.encode_job(spec, lambda m: None)
 dt = time.perf_counter() - t0
+ru = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+cpu = sum(r.ru_utime + r.ru_stime for r in ru)
 hwm = 0
 for line in open("/proc/self/status"):
     if line.startswith("VmHWM:"):
         hwm = int(line.split()[1]) * 1024
-print(json.dumps({"seconds": dt, "peak": hwm, "base": base, "bytes": res["bytes"],
+print(json.dumps({"seconds": dt, "cpu": cpu, "peak": hwm, "base": base, "bytes": res["bytes"],
                   "kg": res["kg"], "segments": len(res.get("segments") or [1])}))
 """
 
@@ -70,6 +75,7 @@ def main() -> None:
     ap.add_argument("--ny", type=int, default=60)
     ap.add_argument("--kg", type=float, default=0.1)
     ap.add_argument("--worker", default="", help="another worker.py to run instead")
+    ap.add_argument("--jobs", type=int, default=1, help="segment processes (the worker's jobs)")
     args = ap.parse_args()
     from service.jobs.budget import estimate_bytes, probe
 
@@ -79,7 +85,7 @@ def main() -> None:
         counts = probe([src], None, budget=1 << 50, base=0, max_unpacked=1 << 40)
         spec = {
             "frames": [str(src)], "mesh": None, "params": {"kg": args.kg, "levels": 4},
-            "out": str(Path(tmp) / "out.mwv"), "max_unpacked": 1 << 40,
+            "out": str(Path(tmp) / "out.mwv"), "max_unpacked": 1 << 40, "jobs": args.jobs,
         }  # fmt: skip
         t0 = time.perf_counter()
         out = subprocess.run(
@@ -93,7 +99,8 @@ def main() -> None:
     est = estimate_bytes(counts, res["base"])
     print(
         f"{args.frames} frames x {v} vertices ({args.frames * v / 1e6:.1f} M vertex-frames), "
-        f"{res['segments']} segment(s): encode+verify {res['seconds']:.1f} s, peak RSS "
+        f"{res['segments']} segment(s), jobs {args.jobs}: encode+verify {res['seconds']:.1f} s "
+        f"(CPU {res['cpu']:.1f} s), peak RSS "
         f"{res['peak'] >> 20} MiB (worker base {res['base'] >> 20} MiB), estimate "
         f"{est >> 20} MiB, stream {res['bytes']} bytes, KG {res['kg']:.4f} %"
     )

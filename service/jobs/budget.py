@@ -6,8 +6,8 @@ and only counted (OBJ `v`/`f` lines, `.npy` headers checked against the bytes th
 follow), never held, and declared sizes are never trusted. It stops as soon as what it has
 seen already needs more than the budget, so a 3 GiB zip bomb is refused after reading the
 first ~100 MiB. `estimate_bytes` is the model fitted on measured encoder peaks (resident
-set of a worker, encode + verifying decode): about 170-280 bytes per vertex-frame plus the
-worker's own base, with margin.
+set of a worker, encode + verifying decode): about 170-280 bytes per vertex-frame of one
+segment (the worker encodes segment by segment) plus the worker's own base, with margin.
 """
 
 from __future__ import annotations

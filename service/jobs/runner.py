@@ -94,9 +94,23 @@ def _context() -> Any:
         return mp.get_context("spawn")
 
 
+def _proportional(pid: int) -> int:
+    """Proportional set size of `pid` (its shared pages split among the processes sharing
+    them), bytes; its resident size where the kernel has no smaps_rollup."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as fh:
+            for line in fh:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return resident_bytes(pid)
+
+
 def tree_resident(pid: int) -> int:
-    """Resident bytes of process `pid` and all its descendants (a job encoding segments in
-    child processes)."""
+    """Memory of process `pid` and all its descendants (a job encoding segments in forked
+    child processes), bytes: the sum of their proportional set sizes, so the pages a fork
+    shares with its parent count once, not once per process."""
     children: dict[int, list[int]] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
@@ -109,7 +123,7 @@ def tree_resident(pid: int) -> int:
     total, todo = 0, [pid]
     while todo:
         p = todo.pop()
-        total += resident_bytes(p)
+        total += _proportional(p)
         todo += children.get(p, [])
     return total
 
