@@ -66,23 +66,13 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
     const m1 = meanPtr[i + 1];
     const row = i * C;
     if (t1 === t0 && m1 === m0) {
-      for (let j = 0; j < C; j++) if (!(Math.abs(rows[row + j]) <= MAX_Q)) throw outOfRange(chunk, offset);
+      if (!rowInRange(rows, row, C)) throw outOfRange(chunk, offset);
       continue;
     }
     const nPar = divisor[i];
     const nMean = m1 - m0;
-    if (needPar) {
-      sPar.fill(0, p0, p1);
-      for (let t = t0; t < t1; t++) {
-        const r = termRow[t] * C;
-        if (termWeight[t] > 0) addRow(sPar, rows, r, p0, p1);
-        else subRow(sPar, rows, r, p0, p1);
-      }
-    }
-    if (needMean) {
-      sMean.fill(0, q0, q1);
-      for (let t = m0; t < m1; t++) addRow(sMean, rows, meanRow[t] * C, q0, q1);
-    }
+    if (needPar) parSums(sPar, rows, termRow, termWeight, t0, t1, C, p0, p1);
+    if (needMean) meanSums(sMean, rows, meanRow, m0, m1, C, q0, q1);
     // pred = floor((2 S + n) / (2 n)) (exact: float estimate, one correction step)
     const dPar = 2 * nPar;
     const iPar = 1 / dPar;
@@ -91,19 +81,86 @@ export function unpredict(rows, st, C, predictors, chunk, offset) {
     if (nPar > 0) addRounded(rows, row, parCols, sPar, nPar, dPar, iPar);
     if (nMean > 0) addRounded(rows, row, meanCols, sMean, nMean, dMean, iMean);
     if (blendCols.length) {
-      if (nPar > 0 && nMean > 0) {
-        const ab = nPar * nMean;
-        const d = 4 * ab;
-        const inv = 1 / d;
-        for (let x = 0; x < blendCols.length; x++) {
-          const j = blendCols[x];
-          rows[row + j] += floorDivBy(2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab, d, inv);
-        }
-      } else if (nPar > 0) addRounded(rows, row, blendCols, sPar, nPar, dPar, iPar);
+      if (nPar > 0 && nMean > 0) addBlend(rows, row, blendCols, sPar, sMean, nPar, nMean);
+      else if (nPar > 0) addRounded(rows, row, blendCols, sPar, nPar, dPar, iPar);
       else if (nMean > 0) addRounded(rows, row, blendCols, sMean, nMean, dMean, iMean);
     }
-    for (let j = 0; j < C; j++) if (!(Math.abs(rows[row + j]) <= MAX_Q)) throw outOfRange(chunk, offset);
+    if (!rowInRange(rows, row, C)) throw outOfRange(chunk, offset);
   }
+}
+
+// The per-row loops of unpredict live in small functions: V8 optimizes them after a few calls,
+// where they would run interpreted inside unpredict's row loop until an OSR compile (the first
+// decode in a page, ~40% of unpredict's time there).
+
+/**
+ * Every |rows[row + j]| <= 2^52 for j < C.
+ * @param {Float64Array} rows
+ * @param {number} row
+ * @param {number} C
+ * @returns {boolean}
+ */
+function rowInRange(rows, row, C) {
+  let ok = true;
+  for (let j = 0; j < C; j++) ok = ok && Math.abs(rows[row + j]) <= MAX_Q;
+  return ok;
+}
+
+/**
+ * BLEND columns: rows[row + j] += floor((2 (sPar nMean + sMean nPar) + 2 ab) / 4 ab), ab = nPar nMean.
+ * @param {Float64Array} rows
+ * @param {number} row
+ * @param {Int32Array} cols
+ * @param {Float64Array} sPar
+ * @param {Float64Array} sMean
+ * @param {number} nPar
+ * @param {number} nMean
+ */
+function addBlend(rows, row, cols, sPar, sMean, nPar, nMean) {
+  const ab = nPar * nMean;
+  const d = 4 * ab;
+  const inv = 1 / d;
+  for (let x = 0; x < cols.length; x++) {
+    const j = cols[x];
+    rows[row + j] += floorDivBy(2 * (sPar[j] * nMean + sMean[j] * nPar) + 2 * ab, d, inv);
+  }
+}
+
+/**
+ * s[j] = sum over the terms t in [t0, t1) of termWeight[t] rows[termRow[t] C + j], j in [j0, j1).
+ * @param {Float64Array} s
+ * @param {Float64Array} rows
+ * @param {Int32Array} termRow
+ * @param {Int8Array} termWeight
+ * @param {number} t0
+ * @param {number} t1
+ * @param {number} C
+ * @param {number} j0
+ * @param {number} j1
+ */
+function parSums(s, rows, termRow, termWeight, t0, t1, C, j0, j1) {
+  s.fill(0, j0, j1);
+  for (let t = t0; t < t1; t++) {
+    const r = termRow[t] * C;
+    if (termWeight[t] > 0) addRow(s, rows, r, j0, j1);
+    else subRow(s, rows, r, j0, j1);
+  }
+}
+
+/**
+ * s[j] = sum over t in [m0, m1) of rows[meanRow[t] C + j], j in [j0, j1).
+ * @param {Float64Array} s
+ * @param {Float64Array} rows
+ * @param {Int32Array} meanRow
+ * @param {number} m0
+ * @param {number} m1
+ * @param {number} C
+ * @param {number} j0
+ * @param {number} j1
+ */
+function meanSums(s, rows, meanRow, m0, m1, C, j0, j1) {
+  s.fill(0, j0, j1);
+  for (let t = m0; t < m1; t++) addRow(s, rows, meanRow[t] * C, j0, j1);
 }
 
 /**
