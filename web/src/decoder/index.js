@@ -4,7 +4,7 @@
  * @module
  */
 import { FormatError } from './errors.js';
-import { StreamDecoder, triangulate } from './stream.js';
+import { StreamDecoder, triangulate, frameRate } from './stream.js';
 import { u32 } from './bytes.js';
 
 export { FormatError, StreamDecoder, triangulate };
@@ -78,7 +78,7 @@ export function decode(bytes, opts = {}) {
     version: h.version,
     frames,
     vertices: h.vertices,
-    fps: fullRate ? h.fps : h.fps / 2 ** (h.levels - k),
+    fps: frameRate(h, k, fullRate),
     levels: k,
     totalLevels: h.levels,
     totalFrames: h.frames,

@@ -567,10 +567,13 @@ export class StreamDecoder {
     if (k > avail) throw new FormatError(`${k} detail levels asked for, segment ${segment} holds ${avail}`, `DETAIL ${avail + 1}`, this.len);
     this._checkSize(segment, k);
     const fullRate = !!opts.fullRate;
+    const fps = frameRate(h, k, fullRate);
     const V = h.vertices;
     const W = 3 * V;
     /** @type {Float64Array|null} */
     let acc = null;
+    /** @type {Float32Array|null} */
+    let positions = null;
     let frames = 0;
     if (!(seg.info.basis && seg.zero)) {
       const r = synthesize(seg.bands, seg.lens, k, fullRate, W, h.schemeId);
@@ -583,21 +586,18 @@ export class StreamDecoder {
       const r = synthesize(seg.coefs, seg.lens, k, fullRate, 3 * R, h.schemeId);
       frames = r.frames;
       const cf = r.values;
-      if (!acc) {
+      if (acc) project(cf, frames, b.components, b.fieldsT, b.mean, V, acc);
+      else {
         // pure basis: positions straight into float32, no float64 frame buffer
-        const out = new Float32Array(frames * W);
-        if (!projectSimd(cf, frames, b.components, b.fieldsT, b.mean, V, out)) {
-          project(cf, frames, b.components, b.fieldsT, b.mean, V, out);
+        positions = new Float32Array(frames * W);
+        if (!projectSimd(cf, frames, b.components, b.fieldsT, b.mean, V, positions)) {
+          project(cf, frames, b.components, b.fieldsT, b.mean, V, positions);
         }
-        if (!allFinite(out)) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
-        const fps = fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
-        return { frames, fps, firstFrame: seg.info.firstFrame, positions: out, levels: k };
+        if (!allFinite(positions)) throw notFinite(segment);
       }
-      project(cf, frames, b.components, b.fieldsT, b.mean, V, acc);
     }
-    const out = toFloat32(/** @type {Float64Array} */ (acc), segment);
-    const fps = fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
-    return { frames, fps, firstFrame: seg.info.firstFrame, positions: out, levels: k };
+    if (!positions) positions = toFloat32(/** @type {Float64Array} */ (acc), segment);
+    return { frames, fps, firstFrame: seg.info.firstFrame, positions, levels: k };
   }
 
   /**
@@ -629,6 +629,18 @@ export class StreamDecoder {
       },
     };
   }
+}
+
+/**
+ * The frame rate of frames decoded with `k` detail levels: every frame (fullRate) or every
+ * 2^(N - k)-th.
+ * @param {StreamHeader} h
+ * @param {number} k
+ * @param {boolean} fullRate
+ * @returns {number}
+ */
+export function frameRate(h, k, fullRate) {
+  return fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
 }
 
 /**
@@ -742,6 +754,14 @@ function allFinite(a) {
 }
 
 /**
+ * @param {number} segment
+ * @returns {FormatError}
+ */
+function notFinite(segment) {
+  return new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
+}
+
+/**
  * float64 -> float32 positions; non-finite results are a FormatError.
  * @param {Float64Array} values
  * @param {number} segment
@@ -751,7 +771,7 @@ function toFloat32(values, segment) {
   const out = new Float32Array(values.length);
   for (let i = 0; i < values.length; i++) {
     const f = Math.fround(values[i]);
-    if (f - f !== 0) throw new FormatError(`decoded positions of segment ${segment} are not finite`, 'LF', 0);
+    if (f - f !== 0) throw notFinite(segment);
     out[i] = f;
   }
   return out;
