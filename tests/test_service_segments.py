@@ -136,6 +136,27 @@ def test_units_follow_tenancy_and_tokens(srv: Server, done: dict[str, Any]) -> N
         assert anon.get(man["head"]["url"]).status_code == 200
 
 
+def test_server_decode_holds_every_segment(
+    client: httpx.Client, done: dict[str, Any], tmp_path: Path
+) -> None:
+    """`/decoded` of a multi-segment stream has every segment's frames (not only segment
+    0's levels), written segment by segment for obj and pc2."""
+    from codec.io import read_animation
+    from codec.io.pc2 import read_pc2_positions
+    from codec.segments import decode
+
+    aid, data = done["id"], done["data"]
+    for fmt, ext, k in (("pc2", "pc2", LEVELS), ("obj", "zip", 1), ("glb", "glb", LEVELS)):
+        r = client.get(f"/v1/animations/{aid}/decoded", params={"format": fmt, "levels": k})
+        assert r.status_code == 200, r.text
+        out = tmp_path / f"d.{ext}"
+        out.write_bytes(r.content)
+        ref = decode(data, levels=k)
+        got = read_pc2_positions(out) if fmt == "pc2" else read_animation(out).positions
+        assert len(got) == ref.frames == -(-FRAMES // 2 ** (LEVELS - k))
+        np.testing.assert_allclose(got, ref.positions, atol=1e-5)
+
+
 def test_segment_frames_is_validated_at_upload(client: httpx.Client) -> None:
     anim = grid_animation(nx=3, ny=3, frames=4)
     r = upload(client, [npz_upload(anim, Path("."))], levels=3, segment_frames=20)

@@ -441,10 +441,18 @@ def _decode_to_blob(
     with _lock_for(key):
         if services.blobs.exists(key):
             return
+        assert rec.result is not None
+        ext = _FORMATS[fmt][0]
+        if len(rec.result.get("segments") or []) > 1:  # every segment, not segment 0's levels
+            data = b"".join(services.blobs.read(stream_key(rec.id), 0, int(rec.result["bytes"])))
+            with tempfile.TemporaryDirectory(dir=services.blobs.scratch_dir()) as tmp:
+                path = Path(tmp) / f"{rec.id}{ext}"
+                _write_segments(data, k, full_rate, fmt, path)
+                services.blobs.put_file(key, path)
+            return
         lv = _levels(rec)[k]
         data = b"".join(services.blobs.read(stream_key(rec.id), 0, lv["offset"] + lv["length"]))
         anim = decode(data, levels=k, full_rate=full_rate)
-        ext = _FORMATS[fmt][0]
         with tempfile.TemporaryDirectory(dir=services.blobs.scratch_dir()) as tmp:
             path = Path(tmp) / f"{rec.id}{ext}"
             try:
@@ -458,6 +466,28 @@ def _decode_to_blob(
                     f"{fmt.value} ({exc}); use format=pc2 or format=obj",
                 ) from None
             services.blobs.put_file(key, path)
+
+
+def _write_segments(data: bytes, k: int, full_rate: bool, fmt: DecodedFormat, path: Path) -> None:
+    """A stream of several segments decoded at level k into `path`: segment by segment
+    through an incremental writer (obj zip, pc2), all at once for glb."""
+    import numpy as np
+
+    from codec.animation import Animation
+    from codec.connectivity import decode_connectivity
+    from codec.io import open_writer, write_animation
+    from codec.segments import iter_decode, plan_decode
+
+    plan = plan_decode(data, levels=k, full_rate=full_rate)
+    h = plan.info.header
+    faces = decode_connectivity(plan.info.chunks[1].payload, h.vertices, h.faces, h.corners)
+    if fmt == DecodedFormat.glb:
+        pos = np.concatenate(list(iter_decode(data, levels=k, full_rate=full_rate)))
+        write_animation(Animation(pos, faces, fps=plan.fps), path)
+        return
+    with open_writer(path, faces, h.vertices, plan.fps, total=plan.frames) as w:
+        for part in iter_decode(data, levels=k, full_rate=full_rate):
+            w.write(part)
 
 
 @router.get(
