@@ -506,3 +506,34 @@ def test_index_drag_and_drop_public_upload(server: Server, browser: Any) -> None
     assert stats["frames"] == len(frames)
     page.context.close()
     viewer.context.close()
+
+
+def test_browser_fetch_reads_the_refusals(server: Server, browser: Any) -> None:
+    """A browser's fetch of a 2 MB upload that the server refuses reads the status and its
+    problem+json body (no connection reset): without a key 401, with a body that is not
+    multipart 415 (issue 8, readable refusals)."""
+    page = browser.new_context().new_page()
+    page.goto(server.url + "/")
+    got = page.evaluate(
+        """async (key) => {
+          const big = new Uint8Array(2 * 1024 * 1024).fill(0x20);
+          const ask = async (headers, body) => {
+            const r = await fetch('/v1/animations', { method: 'POST', headers, body });
+            return { status: r.status, type: r.headers.get('content-type'), body: await r.json() };
+          };
+          const form = new FormData();
+          form.append('file', new Blob([big]), 'big.obj');
+          return [
+            await ask({}, form),
+            await ask({ Authorization: 'Bearer ' + key,
+                        'Content-Type': 'application/octet-stream' }, big),
+          ];
+        }""",
+        KEY,
+    )
+    for (want, needle), answer in zip(
+        [(401, "API key is required"), (415, "multipart/form-data")], got, strict=True
+    ):
+        assert answer["status"] == want, answer
+        assert answer["type"].startswith("application/problem+json"), answer
+        assert answer["body"]["status"] == want and needle in answer["body"]["detail"], answer
