@@ -588,14 +588,15 @@ class Client:
         """Download the whole stream in one request, reading the body incrementally.
 
         With `on_level`, each level is decoded (prefix 0..k) as soon as its last byte has
-        arrived, while the rest is still downloading; `timings` collects LevelTiming rows.
+        arrived, while the rest is still downloading; `timings` collects LevelTiming rows
+        (for a stream of several segments the levels are segment 0's: see fetch_segments).
         """
         ends: list[int] = []
+        size = None
         if on_level is not None or timings is not None:
-            ends = [
-                lev["offset"] + lev["length"]
-                for lev in _levels(self.manifest(animation_id, token=token))
-            ]
+            man = self.manifest(animation_id, token=token)
+            ends = [lev["offset"] + lev["length"] for lev in _levels(man)]
+            size = int(man.get("bytes", ends[-1]))
         t0 = time.perf_counter()
         buf = bytearray()
         k = 0
@@ -604,8 +605,8 @@ class Client:
             while k < len(ends) and len(buf) >= ends[k]:
                 self._decoded_level(buf, ends, k, t0, on_level, timings)
                 k += 1
-        if ends and len(buf) != ends[-1]:
-            raise ClientError(200, f"bitstream is {len(buf)} bytes, manifest says {ends[-1]}")
+        if size is not None and len(buf) != size:
+            raise ClientError(200, f"bitstream is {len(buf)} bytes, manifest says {size}")
         return bytes(buf)
 
     @staticmethod

@@ -196,6 +196,11 @@ def test_client_fetches_segment_by_segment(srv: Server, done: dict[str, Any]) ->
         assert plan.fps == pytest.approx(done["manifest"]["fps"] / 2)
         with pytest.raises(ValueError, match="outside the animation's frames 0:100"):
             c.plan_segments(aid, frames=(90, 101))
+    # the whole-stream download with level callbacks: segment 0's levels, then the rest
+    with Client(srv.url, api_key=KEY) as c:
+        levels: list[int] = []
+        assert c.bitstream(aid, lambda k, a: levels.append(a.frames)) == data
+        assert levels == [-(-32 // 2 ** (LEVELS - k)) for k in range(LEVELS + 1)]
     # a read token alone is enough
     with Client(srv.url) as anon:
         assert anon.fetch_segments(aid, token=done["token"], frames=(0, 10)).startswith(
