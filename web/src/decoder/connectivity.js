@@ -5,7 +5,7 @@
  */
 import { FormatError } from './errors.js';
 import { readVarint, floorDiv } from './bytes.js';
-import { RangeDecoder } from './rangecoder.js';
+import { rangeState, rangeDecodeAll } from './rangecoder.js';
 
 const CHUNK = 'CONNECTIVITY';
 const MAX_VERTICES = 2 ** 28;
@@ -180,18 +180,29 @@ class BitReader {
   }
 
   /**
-   * @param {number} w bits (<= 40)
-   * @returns {number}
+   * Exp-Golomb values `2^b - 1 + (b raw bits)` of the bucket symbols b (each <= 40).
+   * @param {Int32Array} b
+   * @returns {Float64Array}
    */
-  read(w) {
-    if (this.used + w > 8 * this.nbytes) throw fail('raw-bit section is truncated', this.start + this.nbytes);
-    let v = 0;
-    for (let i = 0; i < w; i++) {
-      const bit = this.used + i;
-      v = v * 2 + ((this.buf[this.start + (bit >> 3)] >> (7 - (bit & 7))) & 1);
+  expGolomb(b) {
+    const out = new Float64Array(b.length);
+    const buf = this.buf;
+    const start = this.start;
+    const total = 8 * this.nbytes;
+    let used = this.used;
+    for (let i = 0; i < b.length; i++) {
+      const w = b[i];
+      if (used + w > total) throw fail('raw-bit section is truncated', start + this.nbytes);
+      let v = 0;
+      for (let k = 0; k < w; k++) {
+        const bit = used + k;
+        v = v * 2 + ((buf[start + (bit >> 3)] >> (7 - (bit & 7))) & 1);
+      }
+      used += w;
+      this.used = used;
+      out[i] = 2 ** w - 1 + v;
     }
-    this.used += w;
-    return v;
+    return out;
   }
 
   finish() {
@@ -243,7 +254,7 @@ function decodeAdjacency(p, nv, nf, nc) {
     words[i] = (p[q] | (p[q + 1] << 8) | (p[q + 2] << 16) | (p[q + 3] << 24)) >>> 0;
   }
   const rangePos = pos;
-  const dec = new RangeDecoder(words);
+  const dec = rangeState(words);
   const bits = new BitReader(p, pos + nbytes);
 
   /**
@@ -256,12 +267,7 @@ function decodeAdjacency(p, nv, nf, nc) {
     if (count === 0) return out;
     const cdf = tables[s];
     if (cdf === null) throw fail(`${count} symbols to decode but the frequency table is empty`, tablePos[s]);
-    const n = alphabet(s);
-    for (let i = 0; i < count; i++) {
-      const sym = dec.decode(cdf, 0, n);
-      if (sym < 0) throw fail('invalid range-coded data (quantile outside the model)', tablePos[s]);
-      out[i] = sym;
-    }
+    if (!rangeDecodeAll(dec, words, cdf, 0, alphabet(s), out)) throw fail('invalid range-coded data (quantile outside the model)', tablePos[s]);
     return out;
   };
   /**
@@ -269,11 +275,7 @@ function decodeAdjacency(p, nv, nf, nc) {
    * @param {Int32Array} b
    * @returns {Float64Array}
    */
-  const merge = (b) => {
-    const out = new Float64Array(b.length);
-    for (let i = 0; i < b.length; i++) out[i] = 2 ** b[i] - 1 + bits.read(b[i]);
-    return out;
-  };
+  const merge = (b) => bits.expGolomb(b);
   /**
    * @param {Float64Array} z
    * @returns {Float64Array}
@@ -306,10 +308,8 @@ function decodeAdjacency(p, nv, nf, nc) {
   for (let c = 0; c < N_KIND_CTX; c++) {
     const kd = get(S_KIND + c, kindCounts[c]);
     kinds.push(kd);
-    for (let i = 0; i < kd.length; i++) {
-      if (kd[i] === 0) nNew++;
-      else if (kd[i] === 3) nFar[c]++;
-    }
+    nNew += countKind(kd, 0);
+    nFar[c] = countKind(kd, 3);
   }
   const nFar0 = nFar[0] + nFar[5];
   let nFar1 = 0;
@@ -331,6 +331,17 @@ function decodeAdjacency(p, nv, nf, nc) {
   }
   const indices = walk(nv, sizes, rots, kinds, newLabels, far0, far1, nc, rangePos);
   return { sizes, indices };
+}
+
+/**
+ * @param {Int32Array} kd kind symbols
+ * @param {number} kind
+ * @returns {number} how many are `kind`
+ */
+function countKind(kd, kind) {
+  let n = 0;
+  for (let i = 0; i < kd.length; i++) if (kd[i] === kind) n++;
+  return n;
 }
 
 /**

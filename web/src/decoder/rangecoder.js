@@ -73,37 +73,56 @@ export function fillCdf(c, at, n, cdf, out) {
   for (let j = top + 1; j <= n; j++) cdf[out + j] += extra;
 }
 
-/** Range decoder over u32 words (words past the end read as 0). */
-export class RangeDecoder {
-  /**
-   * @param {Uint32Array} words
-   */
-  constructor(words) {
-    this.words = words;
-    const w0 = words.length > 0 ? words[0] : 0;
-    const w1 = words.length > 1 ? words[1] : 0;
-    /** next word index */
-    this.next = 2;
-    /** range = rH * 2^24 + rL, initially 2^64 - 1 */
-    this.rH = 1099511627775; // 2^40 - 1
-    this.rL = ONE24 - 1;
-    /** diff = point - lower = dH * 2^24 + dL */
-    this.dH = w0 * 256 + (w1 >>> 24);
-    this.dL = w1 & 0xffffff;
-  }
+/** Slots of a range decoder state (rangeState): range = rH 2^24 + rL, diff = dH 2^24 + dL. */
+const S_RH = 0;
+const S_RL = 1;
+const S_DH = 2;
+const S_DL = 3;
+const S_NEXT = 4; // next word index
 
-  /**
-   * Decode one symbol with the cdf at `cdf[at .. at + n]`.
-   * @param {Int32Array} cdf
-   * @param {number} at
-   * @param {number} n alphabet size
-   * @returns {number} the symbol, or -1 if the data is invalid (quantile >= 2^24)
-   */
-  decode(cdf, at, n) {
-    const scale = this.rH;
-    const dH = this.dH;
-    const dL = this.dL;
-    if (dH >= scale) return -1;
+/**
+ * A range decoder over u32 words (words past the end read as 0): its state, initially
+ * range = 2^64 - 1 and diff = the first two words. A Float64Array rather than an object's
+ * fields: V8's optimized code then keeps one shape for every call (the fields changing
+ * representation from small integers to doubles deoptimized it in a fresh JS context).
+ * @param {Uint32Array} words
+ * @returns {Float64Array}
+ */
+export function rangeState(words) {
+  const s = new Float64Array(5);
+  const w0 = words.length > 0 ? words[0] : 0;
+  const w1 = words.length > 1 ? words[1] : 0;
+  s[S_RH] = 1099511627775; // 2^40 - 1
+  s[S_RL] = ONE24 - 1;
+  s[S_DH] = w0 * 256 + (w1 >>> 24);
+  s[S_DL] = w1 & 0xffffff;
+  s[S_NEXT] = 2;
+  return s;
+}
+
+/**
+ * Decode `out.length` symbols with one cdf (`cdf[at .. at + n]`) into `out`.
+ * @param {Float64Array} st state (rangeState), updated
+ * @param {Uint32Array} words
+ * @param {Int32Array} cdf
+ * @param {number} at
+ * @param {number} n alphabet size
+ * @param {Int32Array} out
+ * @returns {boolean} false if the data is invalid (quantile >= 2^24); out is then partial
+ */
+export function rangeDecodeAll(st, words, cdf, at, n, out) {
+  let next = st[S_NEXT];
+  let rH = st[S_RH];
+  let rL = st[S_RL];
+  let dH = st[S_DH];
+  let dL = st[S_DL];
+  let ok = true;
+  for (let i = 0; i < out.length; i++) {
+    const scale = rH;
+    if (dH >= scale) {
+      ok = false;
+      break;
+    }
     const num1 = dH * ONE12 + (dL >>> 12);
     let q1 = Math.floor(num1 / scale);
     let rem = num1 - q1 * scale;
@@ -120,41 +139,35 @@ export class RangeDecoder {
       if (cdf[at + mid] <= quantile) lo = mid;
       else hi = mid;
     }
-    this.advance(scale, rem, quantile - cdf[at + lo], cdf[at + lo + 1] - cdf[at + lo]);
-    return lo;
-  }
-
-  /**
-   * State update after a symbol: diff = t * scale + rem, range = q * scale, then renormalize.
-   * @param {number} scale
-   * @param {number} rem
-   * @param {number} t quantile - cdf[s]
-   * @param {number} q probability of the symbol
-   */
-  advance(scale, rem, t, q) {
+    out[i] = lo;
+    // diff = t * scale + rem, range = q * scale, then renormalize
+    const t = quantile - cdf[at + lo];
+    const q = cdf[at + lo + 1] - cdf[at + lo];
     const sh = Math.floor(scale / ONE24);
     const sl = scale - sh * ONE24;
     const x = q * sl;
     const xh = Math.floor(x / ONE24);
-    let rH = q * sh + xh;
-    let rL = x - xh * ONE24;
+    rH = q * sh + xh;
+    rL = x - xh * ONE24;
     const y = t * sl + rem;
     const yh = Math.floor(y / ONE24);
-    let dH = t * sh + yh;
-    let dL = y - yh * ONE24;
+    dH = t * sh + yh;
+    dL = y - yh * ONE24;
     if (rH < 256) {
       const r = rH * ONE24 + rL;
       const d = dH * ONE24 + dL;
-      const w = this.next < this.words.length ? this.words[this.next] : 0;
-      this.next++;
+      const w = next < words.length ? words[next] : 0;
+      next++;
       rH = r * 256;
       rL = 0;
       dH = d * 256 + (w >>> 24);
       dL = w & 0xffffff;
     }
-    this.rH = rH;
-    this.rL = rL;
-    this.dH = dH;
-    this.dL = dL;
   }
+  st[S_NEXT] = next;
+  st[S_RH] = rH;
+  st[S_RL] = rL;
+  st[S_DH] = dH;
+  st[S_DL] = dL;
+  return ok;
 }
