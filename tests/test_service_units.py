@@ -143,8 +143,9 @@ def test_sqlite_store_job_lifecycle(tmp_path: Path) -> None:
     store.init()
     for i in range(3):
         store.create(_rec(i))
-    assert store.count_active("k") == 3
+    assert store.count_active("k") == 3 and store.count_queued() == 3
     first = store.claim_next()
+    assert store.count_queued() == 2
     assert first is not None and first.id == "a0" and first.attempts == 1
     assert store.get("a0").status == "running"  # type: ignore[union-attr]
     store.set_progress("a0", 0.5)

@@ -286,9 +286,12 @@ class LocalProcessRunner:
             rec = self.store.claim_next()
             if rec is None:
                 return
-            try:  # idle workers go to this job: its segments encode in parallel; the worker
-                # gives back what it cannot use once it knows its segments ("slots")
-                self._launch(rec, self.workers - used)
+            try:  # idle workers go to this job if no other waits for one: its segments
+                # encode in parallel; the worker gives back what it cannot use once it knows
+                # its segments ("slots")
+                idle = self.workers - used
+                slots = idle if idle > 1 and self.store.count_queued() == 0 else 1
+                self._launch(rec, slots)
             except Exception as exc:
                 log.exception("could not start a worker for %s", rec.id)
                 self.store.fail(rec.id, f"could not start a worker process: {exc}")

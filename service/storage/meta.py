@@ -65,6 +65,10 @@ class MetadataStore(Protocol):
         """Queued + running jobs of `owner`."""
         ...
 
+    def count_queued(self) -> int:
+        """Jobs waiting for a worker (every tenant's)."""
+        ...
+
     def claim_next(self) -> AnimationRecord | None:
         """Atomically move the oldest queued job to running (attempts + 1) and return it."""
         ...
@@ -268,6 +272,15 @@ class SQLiteMetadataStore:
                 (owner, *ACTIVE),
             ).fetchone()
         return int(row[0])
+
+    def count_queued(self) -> int:
+        with self._rlock:
+            if self._rconn is None:
+                raise RuntimeError("metadata store is not initialised")
+            row = self._rconn.execute(
+                "SELECT COUNT(*) FROM animations WHERE status = 'queued'"
+            ).fetchall()
+        return int(row[0][0])
 
     def claim_next(self) -> AnimationRecord | None:
         now = time.time()
