@@ -246,6 +246,7 @@ def test_kill_9_stops_a_parallel_job_and_its_segment_processes(
     import time
 
     from tests.service_helpers import pid_alive, wait_gone, wait_running
+    from tests.test_service_memory import process_tree
 
     anim = grid_animation(nx=60, ny=60, frames=640, seed=9)
     with running_server(tmp_path / "data", workers=2) as s, s.client(key=None) as c:
@@ -255,7 +256,7 @@ def test_kill_9_stops_a_parallel_job_and_its_segment_processes(
         deadline = time.monotonic() + 60
         kids: list[int] = []
         while not kids and time.monotonic() < deadline:
-            kids = [int(k) for k in _children(pid)]
+            kids = process_tree(pid)[1:]
             time.sleep(0.1)
         assert kids, "the worker forked no segment process"
         st = c.get(f"/v1/animations/{r.json()['id']}").json()
@@ -265,11 +266,3 @@ def test_kill_9_stops_a_parallel_job_and_its_segment_processes(
         assert wait_gone(pid, timeout=5.0)
         assert all(wait_gone(k, timeout=5.0) for k in kids), [k for k in kids if pid_alive(k)]
         s.proc.wait(timeout=10)
-
-
-def _children(pid: int) -> list[str]:
-    try:
-        with open(f"/proc/{pid}/task/{pid}/children") as fh:
-            return fh.read().split()
-    except OSError:
-        return []
