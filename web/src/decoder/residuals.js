@@ -118,6 +118,17 @@ export function parentActivity(resid, rows, k) {
   return out;
 }
 
+/** Range decoder state slots of decodeResiduals (one Float64Array, see rangecoder.js). */
+const R_H = 0; // range = rH 2^24 + rL while big
+const R_L = 1;
+const D_H = 2; // diff = dH 2^24 + dL while big
+const D_L = 3;
+const RNG = 4; // range, diff as plain numbers while range < 2^53
+const DIF = 5;
+const BIG = 6; // 1: the split form is current
+const WP = 7; // next word
+const EP = 8; // next escape byte
+
 /**
  * Decode one residual stream: `(V, nCols)` residuals, rows in processing order.
  * @param {Uint8Array} payload the residual stream (u32 W, words, u32 E, escapes), exactly
@@ -147,7 +158,8 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
   const V = st.vertices;
   const C = nCols;
   const out = new Float64Array(V * C);
-  let ep = esc0;
+  const s = new Float64Array(9);
+  s[EP] = esc0;
   if (C > 0 && V > 0) {
     const counts = new Float64Array(MODELS * ALPHABET);
     for (let m = 0; m < MODELS; m++) counts.set(PRIOR.subarray((m % CONTEXTS) * ALPHABET, (m % CONTEXTS + 1) * ALPHABET), m * ALPHABET);
@@ -159,164 +171,274 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
     const mrow = new Int32Array(C);
     const { layerStart, termPtr, termRow } = st;
     // range decoder state: diff = dH 2^24 + dL, range = rH 2^24 + rL (see rangecoder.js)
-    let rH = 1099511627775;
-    let rL = ONE24 - 1;
+    s[R_H] = 1099511627775;
+    s[R_L] = ONE24 - 1;
     const w0 = nWords > 0 ? words[0] : 0;
     const w1 = nWords > 1 ? words[1] : 0;
-    let dH = w0 * 256 + (w1 >>> 24);
-    let dL = w1 & 0xffffff;
-    let wp = 2;
-    let big = true;
-    let rng = 0;
-    let dif = 0;
+    s[D_H] = w0 * 256 + (w1 >>> 24);
+    s[D_L] = w1 & 0xffffff;
+    s[WP] = 2;
+    s[BIG] = 1;
+    // the loops over rows and symbols live in small functions: V8 optimizes those after a
+    // few calls, where one large function would run interpreted until an OSR compile
     for (let L = 0; L + 1 < layerStart.length; L++) {
-      const i0 = layerStart[L];
-      const i1 = layerStart[L + 1];
-      for (let i = i0; i < i1; i++) {
-        // model ids of the row
-        const t0 = termPtr[i];
-        const t1 = termPtr[i + 1];
-        const cnt = t1 - t0;
-        const a0 = act ? act[3 * i] * CONTEXTS : 0;
-        const a1 = act ? act[3 * i + 1] * CONTEXTS : 0;
-        const a2 = act ? act[3 * i + 2] * CONTEXTS : 0;
-        if (cnt > 0) {
-          acc.fill(0);
-          for (let t = t0; t < t1; t++) {
-            const r = termRow[t] * C;
-            let j = 0;
-            for (; j + 4 <= C; j += 4) {
-              acc[j] += Math.abs(out[r + j]);
-              acc[j + 1] += Math.abs(out[r + j + 1]);
-              acc[j + 2] += Math.abs(out[r + j + 2]);
-              acc[j + 3] += Math.abs(out[r + j + 3]);
-            }
-            for (; j < C; j++) acc[j] += Math.abs(out[r + j]);
-          }
-          const cap = LUT_MAX * cnt;
-          const inv = 1 / cnt;
-          for (let j = 0; j < C; j++) {
-            const lev = 16 * acc[j];
-            let ctx;
-            if (lev >= cap) ctx = CTX_LUT[LUT_MAX];
-            else {
-              let l = Math.floor(lev * inv); // exact floor(lev / cnt) after one correction
-              if (l * cnt > lev) l--;
-              else if ((l + 1) * cnt <= lev) l++;
-              ctx = CTX_LUT[l];
-            }
-            const c3 = j % 3;
-            mrow[j] = (c3 === 0 ? a0 : c3 === 1 ? a1 : a2) + ctx;
-          }
-        } else {
-          for (let j = 0; j < C; j++) {
-            const c3 = j % 3;
-            mrow[j] = c3 === 0 ? a0 : c3 === 1 ? a1 : a2;
-          }
-        }
-        const row = i * C;
-        for (let j = 0; j < C; j++) {
-          const m = mrow[j];
-          const base = m * CDF_W;
-          if (stale[m]) {
-            // counts changed in an earlier layer: refresh this model's table before its use
-            stale[m] = 0;
-            fillCdf(counts, m * ALPHABET, ALPHABET, cdf, base);
-          }
-          // one symbol of the range decoder (§7.2.3). Two exact representations: while
-          // range < 2^53, `rng` and `dif` are plain numbers; above, H * 2^24 + L splits.
-          let scale;
-          let quantile;
-          let rem;
-          if (big) {
-            scale = rH;
-            if (dH >= scale) throw invalid(wp, chunk, offset);
-            if (dH < 536870912) {
-              const num = dH * ONE24 + dL;
-              quantile = Math.floor(num / scale);
-              rem = num - quantile * scale;
-              if (rem < 0) { quantile--; rem += scale; } else if (rem >= scale) { quantile++; rem -= scale; }
-            } else {
-              const num1 = dH * 4096 + (dL >>> 12);
-              let q1 = Math.floor(num1 / scale);
-              rem = num1 - q1 * scale;
-              if (rem < 0) { q1--; rem += scale; } else if (rem >= scale) { q1++; rem -= scale; }
-              const num2 = rem * 4096 + (dL & 4095);
-              let q2 = Math.floor(num2 / scale);
-              rem = num2 - q2 * scale;
-              if (rem < 0) { q2--; rem += scale; } else if (rem >= scale) { q2++; rem -= scale; }
-              quantile = q1 * 4096 + q2;
-            }
-          } else {
-            scale = Math.floor(rng * INV24);
-            if (dif >= scale * ONE24) throw invalid(wp, chunk, offset);
-            quantile = Math.floor(dif / scale);
-            rem = dif - quantile * scale;
-            if (rem < 0) { quantile--; rem += scale; } else if (rem >= scale) { quantile++; rem -= scale; }
-          }
-          let sym = MAX_SYMBOL;
-          if (quantile < cdf[base + sym]) {
-            sym--;
-            while (quantile < cdf[base + sym]) sym--;
-          } else {
-            while (quantile >= cdf[base + sym + 1]) sym++;
-          }
-          const lo = cdf[base + sym];
-          const q = cdf[base + sym + 1] - lo;
-          const tq = quantile - lo;
-          if (big) {
-            const sh = Math.floor(scale * INV24);
-            const sl = scale - sh * ONE24;
-            const x = q * sl;
-            const xh = Math.floor(x * INV24);
-            rH = q * sh + xh;
-            rL = x - xh * ONE24;
-            const y = tq * sl + rem;
-            const yh = Math.floor(y * INV24);
-            dH = tq * sh + yh;
-            dL = y - yh * ONE24;
-            if (rH < 536870912) {
-              big = false;
-              rng = rH * ONE24 + rL;
-              dif = dH * ONE24 + dL;
-            }
-          } else {
-            dif = tq * scale + rem;
-            rng = q * scale;
-          }
-          if (!big && rng < 4294967296) {
-            const w = wp < nWords ? words[wp] : 0;
-            wp++;
-            if (rng < 2097152) {
-              rng *= 4294967296;
-              dif = dif * 4294967296 + w;
-            } else {
-              big = true;
-              rH = rng * 256;
-              rL = 0;
-              dH = dif * 256 + (w >>> 24);
-              dL = w & 0xffffff;
-            }
-          }
-          counts[m * ALPHABET + sym] += COUNT_STEP;
-          changed[m] = 1;
-          if (sym !== ESCAPE) {
-            out[row + j] = sym - MAX_SYMBOL;
-            continue;
-          }
-          // escape: zig-zag LEB128 (kept out of this loop: rare)
-          ep = readEscape(payload, ep, escEnd, esc0, chunk, offset, ESC);
-          out[row + j] = ESC[0];
-        }
-      }
-      for (let m = 0; m < MODELS; m++) {
-        if (changed[m]) {
-          changed[m] = 0;
-          stale[m] = 1;
-        }
-      }
+      decodeLayer(s, out, layerStart[L], layerStart[L + 1], C, act, termPtr, termRow, acc, mrow, counts, cdf, stale, changed, words, nWords, payload, escEnd, esc0, chunk, offset);
+      endLayer(changed, stale);
     }
   }
+  const ep = s[EP];
   if (ep !== escEnd) throw new FormatError(`${escEnd - ep} unused escape bytes`, chunk, offset + ep);
   return out;
+}
+
+/**
+ * Models of the counts changed in a layer become stale (refreshed when next used).
+ * @param {Uint8Array} changed
+ * @param {Uint8Array} stale
+ */
+function endLayer(changed, stale) {
+  for (let m = 0; m < MODELS; m++) {
+    if (changed[m]) {
+      changed[m] = 0;
+      stale[m] = 1;
+    }
+  }
+}
+
+/**
+ * Magnitude contexts of a row's columns into `mrow` (activity 0).
+ * @param {Float64Array} out residuals so far
+ * @param {number} C columns
+ * @param {Int32Array} termRow
+ * @param {number} t0 first term of the row
+ * @param {number} t1 end of its terms
+ * @param {Float64Array} acc scratch `(C,)`
+ * @param {Int32Array} mrow `(C,)` model ids
+ */
+function rowModels(out, C, termRow, t0, t1, acc, mrow) {
+  if (t1 === t0) {
+    mrow.fill(0);
+    return;
+  }
+  termSums(out, C, termRow, t0, t1, acc);
+  const cnt = t1 - t0;
+  const cap = LUT_MAX * cnt;
+  const inv = 1 / cnt;
+  for (let j = 0; j < C; j++) mrow[j] = context(16 * acc[j], cnt, cap, inv);
+}
+
+/**
+ * Models of a row's columns into `mrow` with the parent activity `act[a .. a + 3)`.
+ * @param {Float64Array} out
+ * @param {number} C
+ * @param {Int32Array} termRow
+ * @param {number} t0
+ * @param {number} t1
+ * @param {Float64Array} acc
+ * @param {Int32Array} mrow
+ * @param {Uint8Array} act
+ * @param {number} a
+ */
+function rowModelsAct(out, C, termRow, t0, t1, acc, mrow, act, a) {
+  const a0 = act[a] * CONTEXTS;
+  const a1 = act[a + 1] * CONTEXTS;
+  const a2 = act[a + 2] * CONTEXTS;
+  if (t1 === t0) {
+    for (let j = 0; j < C; j++) {
+      const c3 = j % 3;
+      mrow[j] = c3 === 0 ? a0 : c3 === 1 ? a1 : a2;
+    }
+    return;
+  }
+  termSums(out, C, termRow, t0, t1, acc);
+  const cnt = t1 - t0;
+  const cap = LUT_MAX * cnt;
+  const inv = 1 / cnt;
+  for (let j = 0; j < C; j++) {
+    const c3 = j % 3;
+    mrow[j] = (c3 === 0 ? a0 : c3 === 1 ? a1 : a2) + context(16 * acc[j], cnt, cap, inv);
+  }
+}
+
+/**
+ * acc[j] = sum over the terms t of |out[termRow[t] C + j]|.
+ * @param {Float64Array} out
+ * @param {number} C
+ * @param {Int32Array} termRow
+ * @param {number} t0
+ * @param {number} t1
+ * @param {Float64Array} acc
+ */
+function termSums(out, C, termRow, t0, t1, acc) {
+  acc.fill(0);
+  for (let t = t0; t < t1; t++) {
+    const r = termRow[t] * C;
+    let j = 0;
+    for (; j + 4 <= C; j += 4) {
+      acc[j] += Math.abs(out[r + j]);
+      acc[j + 1] += Math.abs(out[r + j + 1]);
+      acc[j + 2] += Math.abs(out[r + j + 2]);
+      acc[j + 3] += Math.abs(out[r + j + 3]);
+    }
+    for (; j < C; j++) acc[j] += Math.abs(out[r + j]);
+  }
+}
+
+/**
+ * Context of the level floor(lev / cnt) (exact: float estimate, one correction).
+ * @param {number} lev 16 A
+ * @param {number} cnt terms m
+ * @param {number} cap LUT_MAX m
+ * @param {number} inv 1 / m
+ * @returns {number}
+ */
+function context(lev, cnt, cap, inv) {
+  if (lev >= cap) return CTX_LUT[LUT_MAX];
+  let l = Math.floor(lev * inv);
+  if (l * cnt > lev) l--;
+  else if ((l + 1) * cnt <= lev) l++;
+  return CTX_LUT[l];
+}
+
+/**
+ * Range-decode the rows [i0, i1) of a layer (§7.2.3) into `out[i0 C .. i1 C)`. Two exact
+ * representations of the state: while range < 2^53, `rng` and `dif` are plain numbers;
+ * above, H * 2^24 + L splits.
+ * @param {Float64Array} s decoder state (R_H .. EP)
+ * @param {Float64Array} out
+ * @param {number} i0 first row
+ * @param {number} i1 end row
+ * @param {number} C
+ * @param {Uint8Array|null} act
+ * @param {Int32Array} termPtr
+ * @param {Int32Array} termRow
+ * @param {Float64Array} acc scratch
+ * @param {Int32Array} mrow scratch: model ids of a row
+ * @param {Float64Array} counts
+ * @param {Int32Array} cdf
+ * @param {Uint8Array} stale
+ * @param {Uint8Array} changed
+ * @param {Uint32Array} words
+ * @param {number} nWords
+ * @param {Uint8Array} payload
+ * @param {number} escEnd
+ * @param {number} esc0
+ * @param {string} chunk
+ * @param {number} offset
+ */
+function decodeLayer(s, out, i0, i1, C, act, termPtr, termRow, acc, mrow, counts, cdf, stale, changed, words, nWords, payload, escEnd, esc0, chunk, offset) {
+  let rH = s[R_H];
+  let rL = s[R_L];
+  let dH = s[D_H];
+  let dL = s[D_L];
+  let rng = s[RNG];
+  let dif = s[DIF];
+  let big = s[BIG] === 1;
+  let wp = s[WP];
+  for (let i = i0; i < i1; i++) {
+    const t0 = termPtr[i];
+    const t1 = termPtr[i + 1];
+    if (act) rowModelsAct(out, C, termRow, t0, t1, acc, mrow, act, 3 * i);
+    else rowModels(out, C, termRow, t0, t1, acc, mrow);
+    const row = i * C;
+    for (let j = 0; j < C; j++) {
+      const m = mrow[j];
+      const base = m * CDF_W;
+      if (stale[m]) {
+        // counts changed in an earlier layer: refresh this model's table before its use
+        stale[m] = 0;
+        fillCdf(counts, m * ALPHABET, ALPHABET, cdf, base);
+      }
+      let scale;
+      let quantile;
+      let rem;
+      if (big) {
+        scale = rH;
+        if (dH >= scale) throw invalid(wp, chunk, offset);
+        if (dH < 536870912) {
+          const num = dH * ONE24 + dL;
+          quantile = Math.floor(num / scale);
+          rem = num - quantile * scale;
+          if (rem < 0) { quantile--; rem += scale; } else if (rem >= scale) { quantile++; rem -= scale; }
+        } else {
+          const num1 = dH * 4096 + (dL >>> 12);
+          let q1 = Math.floor(num1 / scale);
+          rem = num1 - q1 * scale;
+          if (rem < 0) { q1--; rem += scale; } else if (rem >= scale) { q1++; rem -= scale; }
+          const num2 = rem * 4096 + (dL & 4095);
+          let q2 = Math.floor(num2 / scale);
+          rem = num2 - q2 * scale;
+          if (rem < 0) { q2--; rem += scale; } else if (rem >= scale) { q2++; rem -= scale; }
+          quantile = q1 * 4096 + q2;
+        }
+      } else {
+        scale = Math.floor(rng * INV24);
+        if (dif >= scale * ONE24) throw invalid(wp, chunk, offset);
+        quantile = Math.floor(dif / scale);
+        rem = dif - quantile * scale;
+        if (rem < 0) { quantile--; rem += scale; } else if (rem >= scale) { quantile++; rem -= scale; }
+      }
+      let sym = MAX_SYMBOL;
+      if (quantile < cdf[base + sym]) {
+        sym--;
+        while (quantile < cdf[base + sym]) sym--;
+      } else {
+        while (quantile >= cdf[base + sym + 1]) sym++;
+      }
+      const lo = cdf[base + sym];
+      const q = cdf[base + sym + 1] - lo;
+      const tq = quantile - lo;
+      if (big) {
+        const sh = Math.floor(scale * INV24);
+        const sl = scale - sh * ONE24;
+        const x = q * sl;
+        const xh = Math.floor(x * INV24);
+        rH = q * sh + xh;
+        rL = x - xh * ONE24;
+        const y = tq * sl + rem;
+        const yh = Math.floor(y * INV24);
+        dH = tq * sh + yh;
+        dL = y - yh * ONE24;
+        if (rH < 536870912) {
+          big = false;
+          rng = rH * ONE24 + rL;
+          dif = dH * ONE24 + dL;
+        }
+      } else {
+        dif = tq * scale + rem;
+        rng = q * scale;
+      }
+      if (!big && rng < 4294967296) {
+        const w = wp < nWords ? words[wp] : 0;
+        wp++;
+        if (rng < 2097152) {
+          rng *= 4294967296;
+          dif = dif * 4294967296 + w;
+        } else {
+          big = true;
+          rH = rng * 256;
+          rL = 0;
+          dH = dif * 256 + (w >>> 24);
+          dL = w & 0xffffff;
+        }
+      }
+      counts[m * ALPHABET + sym] += COUNT_STEP;
+      changed[m] = 1;
+      if (sym !== ESCAPE) {
+        out[row + j] = sym - MAX_SYMBOL;
+        continue;
+      }
+      // escape: zig-zag LEB128 (kept out of this loop: rare)
+      s[EP] = readEscape(payload, s[EP], escEnd, esc0, chunk, offset, ESC);
+      out[row + j] = ESC[0];
+    }
+  }
+  s[R_H] = rH;
+  s[R_L] = rL;
+  s[D_H] = dH;
+  s[D_L] = dL;
+  s[RNG] = rng;
+  s[DIF] = dif;
+  s[BIG] = big ? 1 : 0;
+  s[WP] = wp;
 }
