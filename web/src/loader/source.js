@@ -141,7 +141,9 @@ export class StreamSource {
       urls = this.opts.fetchMode === 'levels'
         ? this.manifest.levels.map((l) => l.url) : [this.manifest.bitstream_url];
     } else urls = [u.href];
-    const cuts = this.manifest ? this.manifest.levels.map((l) => l.offset + l.length) : [];
+    // pushes end on unit boundaries (format 1.1: every segment's units), else on levels
+    const spans = this.manifest ? (this.manifest.units || this.manifest.levels) : [];
+    const cuts = spans.map((p) => p.offset + p.length);
     let received = 0;
     for (const src of urls) {
       const early = this.opts.fetchMode !== 'levels' ? this.boot.bitstream : undefined;
