@@ -12,7 +12,7 @@ import uvicorn
 from pydantic import ValidationError
 
 from service.app import create_app
-from service.settings import Settings, is_loopback
+from service.settings import Settings, describe_errors, is_loopback
 
 log = logging.getLogger("meshwave.service")
 
@@ -40,7 +40,12 @@ def load_settings(data_dir: Path | None = None, workers: int | None = None) -> S
     try:
         return Settings(**overrides)  # type: ignore[arg-type]
     except ValidationError as exc:
-        raise SystemExit(f"meshwave: invalid settings (MESHWAVE_* environment):\n{exc}") from exc
+        lines = describe_errors(exc)
+        for field in overrides:  # an override came from the command line, not the environment
+            env = f"MESHWAVE_{field.upper()}"
+            lines = [f"--{field.replace('_', '-')}" + ln[len(env) :] if ln.startswith(env) else ln
+                     for ln in lines]  # fmt: skip
+        raise SystemExit("meshwave: invalid settings:\n  " + "\n  ".join(lines)) from None
 
 
 def check_bind(host: str, settings: Settings) -> None:

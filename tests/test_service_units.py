@@ -77,7 +77,12 @@ def test_server_process_exits_on_bad_start(tmp_path: Path) -> None:
     assert r.returncode != 0 and "refusing to listen on '0.0.0.0' without API keys" in r.stderr
     r = subprocess.run(cmd, cwd=REPO, env=server_env(job_timeout_s="-1"), capture_output=True,
                        text=True, timeout=60)  # fmt: skip
-    assert r.returncode != 0 and "invalid settings" in r.stderr and "job_timeout_s" in r.stderr
+    assert r.returncode != 0 and "invalid settings" in r.stderr
+    assert "MESHWAVE_JOB_TIMEOUT_S=-1" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([*cmd, "--workers", "0"], cwd=REPO, env=server_env(), capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    # a command-line value is named as the argument, not blamed on the environment
+    assert r.returncode != 0 and "--workers=0" in r.stderr and "MESHWAVE_" not in r.stderr
 
 
 def test_keyring() -> None:
