@@ -213,29 +213,13 @@ async def read_level(
     rec: DoneDep, k: LevelIndex, request: Request, if_none_match: IfNoneMatch = None
 ) -> Response:
     """The bytes of level k alone; levels 0..k concatenated are a valid `.mwv` prefix."""
-    services = services_of(request)
     levels = _levels(rec)
     if k >= len(levels):
         raise ProblemError(404, f"animation {rec.id} has levels 0..{len(levels) - 1}, not {k}")
     lv = levels[k]
-    etag = f'"{lv["sha256"]}"'
-    headers = {"ETag": etag, "Cache-Control": _cache_control(rec)}
-    if _etag_matches(if_none_match, etag):
-        return Response(status_code=304, headers=headers)
-    offset, length = int(lv["offset"]), int(lv["length"])
-    if length > LEVEL_INLINE_MAX:
-        return await _blob_response(
-            services, rec, stream_key(rec.id), offset, length, headers, MWV_TYPE
-        )
-    body = services.cache.level(rec.id, k)
-    if body is None:
-        epoch = services.cache.epoch()
-        body = await run_in_threadpool(
-            _read_blob, services, rec, stream_key(rec.id), offset, length
-        )
-        services.cache.put_level(rec.id, k, body, epoch)
-    headers["Content-Length"] = str(length)
-    return Response(body, media_type=MWV_TYPE, headers=headers)
+    return await _part_response(
+        request, rec, k, int(lv["offset"]), int(lv["length"]), lv["sha256"], if_none_match
+    )
 
 
 def _unit(rec: AnimationRecord, s: int, k: int) -> dict[str, Any]:
@@ -259,7 +243,7 @@ def _unit(rec: AnimationRecord, s: int, k: int) -> dict[str, Any]:
 async def _part_response(
     request: Request,
     rec: AnimationRecord,
-    name: str,
+    name: int | str,
     offset: int,
     length: int,
     sha256: str,
