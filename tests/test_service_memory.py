@@ -5,7 +5,6 @@ worker outgrows the hard limit is killed with the reason; normal jobs are unaffe
 from __future__ import annotations
 
 import io
-import os
 import threading
 import time
 import zipfile
@@ -16,6 +15,7 @@ import httpx
 import pytest
 
 from service.jobs.budget import resident_bytes
+from service.jobs.runner import process_tree
 from tests.service_helpers import (
     Server,
     grid_animation,
@@ -50,25 +50,6 @@ def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
 def client(srv: Server) -> Iterator[httpx.Client]:
     with srv.client() as c:
         yield c
-
-
-def process_tree(pid: int) -> list[int]:
-    """`pid` and all its descendants."""
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as fh:
-                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(entry))
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        out.append(p)
-        todo += children.get(p, [])
-    return out
 
 
 class TreeRss:

@@ -107,10 +107,8 @@ def _proportional(pid: int) -> int:
     return resident_bytes(pid)
 
 
-def tree_resident(pid: int) -> int:
-    """Memory of process `pid` and all its descendants (a job encoding segments in forked
-    child processes), bytes: the sum of their proportional set sizes, so the pages a fork
-    shares with its parent count once, not once per process."""
+def process_tree(pid: int) -> list[int]:
+    """`pid` and all its descendants (read from /proc; processes that end meanwhile skipped)."""
     children: dict[int, list[int]] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
@@ -120,12 +118,19 @@ def tree_resident(pid: int) -> int:
             except (OSError, IndexError, ValueError):
                 continue
             children.setdefault(ppid, []).append(int(entry))
-    total, todo = 0, [pid]
+    out, todo = [], [pid]
     while todo:
         p = todo.pop()
-        total += _proportional(p)
+        out.append(p)
         todo += children.get(p, [])
-    return total
+    return out
+
+
+def tree_resident(pid: int) -> int:
+    """Memory of process `pid` and all its descendants (a job encoding segments in forked
+    child processes), bytes: the sum of their proportional set sizes, so the pages a fork
+    shares with its parent count once, not once per process."""
+    return sum(_proportional(p) for p in process_tree(pid))
 
 
 def _signal_name(code: int) -> str:
