@@ -14,9 +14,10 @@ MAGIC = b"MWV1"
 VERSION_MAJOR = 1
 """Incompatible changes bump the major version; a decoder rejects any other major."""
 
-VERSION_MINOR = 1
+VERSION_MINOR = 2
 """Compatible additions bump the minor; a decoder rejects a minor newer than its own.
-1.1 added segments (ChunkType.SEGMENT, the 32-byte HEADER); 1.0 streams still decode."""
+1.1 added segments (ChunkType.SEGMENT, the 32-byte HEADER); 1.2 quality layers
+(ChunkType.LAYER, LayerKind, docs/format.md 11); 1.0 and 1.1 streams still decode."""
 
 
 class ChunkType(IntEnum):
@@ -27,6 +28,14 @@ class ChunkType(IntEnum):
     LF = 3
     DETAIL = 4
     SEGMENT = 5  # v1.1: starts a segment (index, first frame, frame count, flags)
+    LAYER = 6  # v1.2: one quality layer of a segment (level byte = layer index)
+
+
+class LayerKind(IntEnum):
+    """What a v1.2 LAYER chunk carries (docs/format.md 11.3)."""
+
+    BAND = 0  # one subband's band payload (docs/format.md 6, without the basis sections)
+    BASIS = 1  # trajectory-basis bit planes, new fields and their coefficients (11.5)
 
 
 class Scheme(IntEnum):
@@ -65,6 +74,7 @@ class ConnectivityMethod(IntEnum):
 
     RAW = 0  # face sizes and indices as plain little-endian integers
     ADJACENCY = 1  # adjacency-predicted, entropy-coded (codec/connectivity.py)
+    TRAVERSAL = 2  # v1.2: canonical gate traversal (codec/connectivity_traversal.py)
 
 
 HEADER_FLAG_BASIS = 0x01
