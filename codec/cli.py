@@ -82,6 +82,10 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
     from codec.segments import default_jobs, encode_to, iter_decode
 
     jobs = default_jobs() if args.jobs is None else args.jobs
+    if args.reorder:  # the source seen in the new order, so the KG below compares alike
+        from codec.reorder import reordered
+
+        src = reordered(src)
     searched: list[Any] = []
     update, close = _progress_bar("encode", args.quiet)
     t0 = time.perf_counter()
@@ -294,6 +298,12 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     )
     p.add_argument("--fps", type=float, help="frame rate (or sampling rate for glTF)")
     p.add_argument("--mesh", help="connectivity file for .pc2/.mdd input")
+    p.add_argument(
+        "--reorder",
+        action="store_true",
+        help="renumber vertices and faces for the cheapest connectivity (the decoded mesh "
+        "keeps the new order, not the input's)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_encode)
 

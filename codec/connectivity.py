@@ -26,6 +26,8 @@ from __future__ import annotations
 import numpy as np
 
 from codec.animation import Faces
+from codec.connectivity_halfedges import add_face as _add_face
+from codec.connectivity_halfedges import open_set as _open_set
 from codec.connectivity_streams import (
     EG_ALPHABET,
     BitReader,
@@ -45,6 +47,7 @@ from codec.connectivity_streams import (
     write_varint,
     zigzag,
 )
+from codec.connectivity_traversal import decode_traversal, encode_traversal
 from codec.format import ConnectivityMethod
 from codec.jit import kernel
 
@@ -90,15 +93,20 @@ def _alphabet(stream: int) -> int:
 
 
 def encode_connectivity(faces: Faces, n_vertices: int) -> bytes:
-    """Payload for `faces` over `n_vertices` vertices: the smaller of RAW and ADJACENCY."""
+    """Payload for `faces` over `n_vertices` vertices: the shortest of RAW, ADJACENCY and
+    (for faces in its canonical form, e.g. after codec/reorder.py) TRAVERSAL."""
     _check_faces(faces, n_vertices)
     raw = encode_raw(faces, n_vertices)
     if faces.count == 0:
         return raw
+    best = raw
     adj = encode_adjacency(faces, n_vertices)
-    if len(adj) < len(raw) and len(faces.indices) <= CORNERS_PER_BYTE * len(adj):
-        return adj
-    return raw
+    if len(adj) < len(best) and len(faces.indices) <= CORNERS_PER_BYTE * len(adj):
+        best = adj
+    trav = encode_traversal(faces, n_vertices)  # None unless the faces are in canonical form
+    if trav is not None and len(trav) < len(best):
+        best = trav
+    return best
 
 
 def decode_connectivity(payload: bytes, n_vertices: int, n_faces: int, n_corners: int) -> Faces:
@@ -112,6 +120,8 @@ def decode_connectivity(payload: bytes, n_vertices: int, n_faces: int, n_corners
         faces = decode_raw(payload, n_vertices, n_faces, n_corners)
     elif method == ConnectivityMethod.ADJACENCY:
         faces = decode_adjacency(payload, n_vertices, n_faces, n_corners)
+    elif method == ConnectivityMethod.TRAVERSAL:
+        faces = decode_traversal(payload, n_vertices, n_faces, n_corners)
     else:
         raise fail(f"unknown connectivity method {method}", 0)
     return faces
@@ -349,62 +359,7 @@ def decode_adjacency(payload: bytes, n_vertices: int, n_faces: int, n_corners: i
 
 # ------------------------------------------------------------------------------ corner walk
 #
-# numba kernels over plain arrays. The set of open half-edges (a, b) is an open-addressing
-# hash table of int64 keys a * V + b with linear probing (-1 = empty, -2 = removed): at most
-# one key is inserted per corner, so a table of >= 2 C slots is never more than half full
-# and every probe sequence ends.
-
-_EMPTY = -1
-_GONE = -2
-_HASH_MUL = np.uint64(0x9E3779B97F4A7C15)
-
-
-def _open_set(n_corners: int) -> np.ndarray:
-    """`(2**m,)` int64 empty hash table with 2**m >= 2 * n_corners (at least 16)."""
-    return np.full(max(16, 1 << (2 * n_corners - 1).bit_length()), _EMPTY, dtype=np.int64)
-
-
-@kernel
-def _close_or_open(table: np.ndarray, nv: int, a: int, b: int) -> bool:
-    """Half-edge (a, b) of a new face: remove the open (b, a) and return True if there is
-    one, else add (a, b) to the open set and return False. table: `_open_set`."""
-    mask = len(table) - 1
-    rev = b * nv + a
-    h = np.uint64(rev) * _HASH_MUL
-    i = np.int64(h ^ (h >> np.uint64(29))) & mask
-    while table[i] != _EMPTY:
-        if table[i] == rev:
-            table[i] = _GONE
-            return True
-        i = (i + 1) & mask
-    key = a * nv + b
-    h = np.uint64(key) * _HASH_MUL
-    i = np.int64(h ^ (h >> np.uint64(29))) & mask
-    while table[i] != _EMPTY and table[i] != key:
-        i = (i + 1) & mask
-    table[i] = key
-    return False
-
-
-@kernel
-def _add_face(
-    table: np.ndarray, oin: np.ndarray, oout: np.ndarray, nv: int, face: np.ndarray
-) -> None:
-    """Step 4 of docs §7.3.3 for the corners `face` `(k,)`: update the open set `table`
-    and the boundary maps oin, oout `(nv,)`."""
-    k = len(face)
-    for i in range(k):
-        a = face[i]
-        b = face[i + 1] if i + 1 < k else face[0]
-        if _close_or_open(table, nv, a, b):
-            if oout[b] == a:
-                oout[b] = -1
-            if oin[a] == b:
-                oin[a] = -1
-        else:
-            oout[a] = b
-            oin[b] = a
-
+# numba kernels over plain arrays; the open half-edges live in codec/connectivity_halfedges.py.
 
 _WALK_ERRORS = {
     1: "corrupt corner stream: a symbol stream ends early",

@@ -213,6 +213,7 @@ def encode_to(
     jobs: int = 1,
     progress: Progress | None = None,
     searched: list[SearchHint | None] | None = None,
+    reorder: bool = False,
 ) -> int:
     """Encode `source` as a v1.1 stream written to `out` segment by segment; returns its size.
 
@@ -224,12 +225,17 @@ def encode_to(
     the others start from where its search ended (codec.coder.SearchHint; the same whatever
     `jobs`). searched: if given, receives per segment, in order, where its bpvf search ended
     (`.short`: the segment's stream is smaller than asked: none up to that size has a
-    smaller error).
+    smaller error). reorder: renumber vertices and faces first (codec/reorder.py; the stream
+    keeps the new order, not the input's).
     """
     from codec.assembly import check_levels  # lazily: decoding needs none of the encoder
     from codec.coder import RateUnreachable
     from codec.connectivity import encode_connectivity
 
+    if reorder:
+        from codec.reorder import reordered
+
+        source = reordered(source)
     src: FrameSource = AnimationSource(source) if isinstance(source, Animation) else source
     t, v = int(src.frames), int(src.vertices)
     if t < 1 or v < 1:
@@ -373,6 +379,7 @@ def encode(
     jobs: int = 1,
     progress: Progress | None = None,
     searched: list[SearchHint | None] | None = None,
+    reorder: bool = False,
 ) -> bytes:
     """`encode_to` into memory: the v1.1 `.mwv` stream of `anim` (positions `(T, V, 3)`)."""
     buf = io.BytesIO()
@@ -390,6 +397,7 @@ def encode(
         jobs=jobs,
         progress=progress,
         searched=searched,
+        reorder=reorder,
     )
     return buf.getvalue()
 

@@ -1,0 +1,590 @@
+"""TRAVERSAL connectivity (docs/format.md §7.5): faces coded in the order of their own
+gate traversal, vertices numbered by first appearance (an Edgebreaker-class canonical coder).
+
+The traversal keeps a stack of *gates* (open half-edges of decoded faces). Popping a gate
+that is still open, the coder says whether a face lies across it (and its size); that face's
+corners after the gate's two are NEW (the next label), IN (closes the open half-edge arriving
+at the previous corner), OUT (closes the one leaving the gate's far vertex), WALK (m steps
+back along open half-edges) or ABS (a label counted back from the newest). When the stack is
+empty and faces remain, a face starts a new component. Symbols go to per-context static
+histogram streams (the range-coded section of §7.2, as ADJACENCY).
+
+Decoding gives the faces in traversal order, each starting at its gate's far vertex, and the
+vertex labels in order of first appearance: the *canonical* form of the mesh. The encoder
+uses this method only for a mesh already in canonical form (`canonical_order` gives the
+renumbering that makes one; codec/reorder.py applies it), so decoding stays lossless:
+the same indices, face order and first corners as the encoder's input.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from codec.animation import Faces
+from codec.connectivity_halfedges import close_or_open, is_open, open_set
+from codec.connectivity_streams import (
+    EG_ALPHABET,
+    BitReader,
+    eg_merge,
+    eg_split,
+    fail,
+    pack_bits,
+    quantize,
+    range_decode,
+    range_decoder,
+    range_encode,
+    read_table,
+    read_varint,
+    scale_counts,
+    write_table,
+    write_varint,
+)
+from codec.format import ConnectivityMethod
+from codec.jit import kernel
+
+CORNERS_PER_BYTE = 1024
+"""Decoder bound: n_corners <= CORNERS_PER_BYTE * len(payload) (work ~ input)."""
+
+MAX_WALK = 64
+"""Largest WALK step count m (decoder work per corner is at most this)."""
+
+# gate symbols: 0 = no face across the gate, 1..6 = a face of 3..8 corners, 7 = 9 + SIZE
+GATE_ALPHABET = 8
+GATE_ESC = 7
+N_GATE_CTX = 7  # 0: component start; 1 + t, t = state after the previous gate (§7.5.3)
+
+# corner kinds
+K_NEW, K_IN, K_OUT, K_WALK, K_ABS = 0, 1, 2, 3, 4
+KIND_ALPHABET = 5
+N_KIND_CTX = 2 + 3 * 5 * 3  # start face: 0 (first corner), 1; gate faces: 2 + (p*5 + lk)*3 + w
+
+# stream ids, in range-coder order
+S_GATE = 0
+S_KIND = S_GATE + N_GATE_CTX
+S_SIZE = S_KIND + N_KIND_CTX
+S_WALK = S_SIZE + 1
+S_ABS = S_SIZE + 2
+N_STREAMS = S_ABS + 1
+
+
+def _alphabet(stream: int) -> int:
+    if stream < S_KIND:
+        return GATE_ALPHABET
+    if stream < S_SIZE:
+        return KIND_ALPHABET
+    return EG_ALPHABET
+
+
+# ------------------------------------------------------------------------------ encoder
+
+
+@kernel
+def _traverse(
+    nv: int, sizes: np.ndarray, indices: np.ndarray, table: np.ndarray
+) -> tuple[
+    int,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+]:
+    """The encoder's traversal (docs §7.5.3 with the choices of §7.5.4).
+
+    sizes `(F,)`, indices `(C,)`: valid faces; table: empty `open_set(C)`. Returns
+    (status, gate symbols, gate contexts, kind symbols, kind contexts, SIZE values, WALK
+    values, ABS values, order `(F,)`, rot `(F,)`, label `(V,)`): face `order[i]` is the i-th
+    coded face, rotated left by `rot[i]`; `label[v]` is vertex v's canonical label (-1 when no
+    face uses it). status 1: the mesh has a face repeating a vertex or a directed half-edge
+    in two faces (this method does not apply); the arrays are then empty.
+    """
+    nf = len(sizes)
+    nc = len(indices)
+    empty = np.zeros(0, dtype=np.int64)
+    offs = np.zeros(nf + 1, dtype=np.int64)
+    for f in range(nf):
+        offs[f + 1] = offs[f] + sizes[f]
+    # outgoing half-edges of each vertex (CSR): target vertex and face
+    deg = np.zeros(nv + 1, dtype=np.int64)
+    for c in range(nc):
+        deg[indices[c] + 1] += 1
+    for a in range(nv):
+        deg[a + 1] += deg[a]
+    fill = deg[:-1].copy()
+    he_to = np.empty(nc, dtype=np.int64)
+    he_face = np.empty(nc, dtype=np.int64)
+    for f in range(nf):
+        k = sizes[f]
+        for i in range(k):
+            a = indices[offs[f] + i]
+            b = indices[offs[f] + (i + 1 if i + 1 < k else 0)]
+            for e in range(deg[a], fill[a]):
+                if he_to[e] == b:
+                    return 1, empty, empty, empty, empty, empty, empty, empty, empty, empty, empty
+            he_to[fill[a]] = b
+            he_face[fill[a]] = f
+            fill[a] += 1
+        for i in range(k):
+            for j in range(i):
+                if indices[offs[f] + i] == indices[offs[f] + j]:
+                    return 1, empty, empty, empty, empty, empty, empty, empty, empty, empty, empty
+
+    oin = np.full(nv, -1, dtype=np.int64)
+    oout = np.full(nv, -1, dtype=np.int64)
+    label = np.full(nv, -1, dtype=np.int64)
+    done = np.zeros(nf, dtype=np.bool_)
+    order = np.empty(nf, dtype=np.int64)
+    rot = np.empty(nf, dtype=np.int64)
+    gate_sym = np.empty(nc + nf, dtype=np.int64)
+    gate_ctx = np.empty(nc + nf, dtype=np.int64)
+    kind_sym = np.empty(nc, dtype=np.int64)
+    kind_ctx = np.empty(nc, dtype=np.int64)
+    size_v = np.empty(nf, dtype=np.int64)
+    walk_v = np.empty(nc, dtype=np.int64)
+    abs_v = np.empty(nc, dtype=np.int64)
+    st_u = np.empty(nc, dtype=np.int64)
+    st_v = np.empty(nc, dtype=np.int64)
+    face = np.empty(max(1, int(sizes.max()) if nf else 1), dtype=np.int64)
+    n_gate = 0
+    n_kind = 0
+    n_size = 0
+    n_walk = 0
+    n_abs = 0
+    n_new = 0
+    sp = 0
+    nd = 0
+    start = 0
+    t = 0
+    while nd < nf:
+        if sp == 0:
+            while done[start]:
+                start += 1
+            f = start
+            r = 0
+            gctx = 0
+        else:
+            sp -= 1
+            u = st_u[sp]
+            v = st_v[sp]
+            if not is_open(table, nv, u, v):
+                continue
+            f = -1
+            for e in range(deg[v], fill[v]):
+                if he_to[e] == u:
+                    f = he_face[e]
+            gctx = 1 + t
+            if f < 0:
+                gate_sym[n_gate] = 0
+                gate_ctx[n_gate] = gctx
+                n_gate += 1
+                t = 0
+                continue
+            r = 0
+            while indices[offs[f] + r] != v:
+                r += 1
+        k = sizes[f]
+        gate_sym[n_gate] = k - 2 if k < 9 else GATE_ESC
+        gate_ctx[n_gate] = gctx
+        n_gate += 1
+        if k >= 9:
+            size_v[n_size] = k - 9
+            n_size += 1
+        for j in range(k):
+            face[j] = indices[offs[f] + (j + r if j + r < k else j + r - k)]
+        first = 0 if gctx == 0 else 2
+        gv = -1 if gctx == 0 else face[0]
+        lk = 0
+        for j in range(first, k):
+            x = face[j]
+            prev = face[j - 1] if j else -1
+            if gctx == 0:
+                ctx = 0 if j == 0 else 1
+            else:
+                p = 0 if k == 3 else (1 if j < k - 1 else 2)
+                w = 0 if oin[prev] < 0 else (2 if oin[prev] == oout[gv] else 1)
+                ctx = 2 + (p * 5 + lk) * 3 + w
+            if label[x] < 0:
+                s = K_NEW
+                label[x] = n_new
+                n_new += 1
+            elif prev >= 0 and oin[prev] == x:
+                s = K_IN
+            elif gv >= 0 and oout[gv] == x:
+                s = K_OUT
+            else:
+                s = K_ABS
+                if prev >= 0:
+                    y = oin[prev]
+                    m = 1
+                    while y >= 0 and m < MAX_WALK:
+                        y = oin[y]
+                        m += 1
+                        if y == x:
+                            s = K_WALK
+                            walk_v[n_walk] = m - 2
+                            n_walk += 1
+                            break
+                if s == K_ABS:
+                    abs_v[n_abs] = n_new - 1 - label[x]
+                    n_abs += 1
+            kind_sym[n_kind] = s
+            kind_ctx[n_kind] = ctx
+            n_kind += 1
+            lk = s
+        t = 0 if gctx == 0 else 1 + lk
+        done[f] = True
+        order[nd] = f
+        rot[nd] = r
+        nd += 1
+        # step 4; the opened half-edges pushed so that the first opened is popped first
+        top = sp
+        for i in range(k):
+            a = face[i]
+            b = face[i + 1 if i + 1 < k else 0]
+            if close_or_open(table, nv, a, b):
+                if oout[b] == a:
+                    oout[b] = -1
+                if oin[a] == b:
+                    oin[a] = -1
+            else:
+                oout[a] = b
+                oin[b] = a
+                st_u[top] = a
+                st_v[top] = b
+                top += 1
+        st_u[sp:top] = st_u[sp:top][::-1].copy()
+        st_v[sp:top] = st_v[sp:top][::-1].copy()
+        sp = top
+    return (
+        0,
+        gate_sym[:n_gate],
+        gate_ctx[:n_gate],
+        kind_sym[:n_kind],
+        kind_ctx[:n_kind],
+        size_v[:n_size],
+        walk_v[:n_walk],
+        abs_v[:n_abs],
+        order,
+        rot,
+        label,
+    )
+
+
+def _run(faces: Faces, n_vertices: int) -> tuple | None:  # type: ignore[type-arg]
+    sizes = np.ascontiguousarray(faces.sizes, dtype=np.int64)
+    indices = np.ascontiguousarray(faces.indices, dtype=np.int64)
+    out = _traverse(n_vertices, sizes, indices, open_set(len(indices)))
+    return None if out[0] else out[1:]
+
+
+def canonical_order(
+    faces: Faces, n_vertices: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The renumbering that puts `faces` in TRAVERSAL's canonical form, or None when the
+    method does not apply (a face repeats a vertex, or a directed half-edge is in two faces).
+
+    Returns (order `(F,)`, rot `(F,)`, label `(V,)`): canonical face i is input face
+    `order[i]` rotated left by `rot[i]`, with vertex v renamed `label[v]` (-1: unused).
+    """
+    if faces.count == 0:
+        return None
+    out = _run(faces, n_vertices)
+    if out is None:
+        return None
+    return out[7], out[8], out[9]
+
+
+def encode_traversal(faces: Faces, n_vertices: int) -> bytes | None:
+    """TRAVERSAL payload (docs §7.5) of `faces`, or None unless they are in canonical form
+    (decoding would not give them back) or the method does not apply."""
+    if faces.count == 0:
+        return None
+    out = _run(faces, n_vertices)
+    if out is None:
+        return None
+    gsym, gctx, ksym, kctx, size_v, walk_v, abs_v, order, rot, label = out
+    used = label >= 0
+    if (
+        np.any(order != np.arange(len(order)))
+        or np.any(rot != 0)
+        or np.any(label[used] != np.flatnonzero(used))
+    ):
+        return None
+    g_counts = np.bincount(gctx, minlength=N_GATE_CTX)
+    k_counts = np.bincount(kctx, minlength=N_KIND_CTX)
+    gates = gsym[np.argsort(gctx, kind="stable")]
+    kinds = ksym[np.argsort(kctx, kind="stable")]
+    size_b, size_r, size_w = eg_split(size_v)
+    walk_b, walk_r, walk_w = eg_split(walk_v)
+    abs_b, abs_r, abs_w = eg_split(abs_v)
+    symbols: list[np.ndarray] = [
+        *np.split(gates, np.cumsum(g_counts)[:-1]),
+        *np.split(kinds, np.cumsum(k_counts)[:-1]),
+        size_b,
+        walk_b,
+        abs_b,
+    ]
+    payload = bytearray([ConnectivityMethod.TRAVERSAL, 0])
+    for n in [*g_counts.tolist(), *k_counts.tolist()]:
+        write_varint(payload, n)
+    streams: list[tuple[np.ndarray, np.ndarray | None]] = []
+    for s, sym in enumerate(symbols):
+        freqs = scale_counts(np.bincount(sym, minlength=_alphabet(s)))
+        write_table(payload, freqs)
+        streams.append((sym, quantize(freqs) if len(sym) else None))
+    ranged = range_encode(streams)
+    write_varint(payload, len(ranged))
+    payload += ranged
+    payload += pack_bits(
+        np.concatenate([size_r, walk_r, abs_r]), np.concatenate([size_w, walk_w, abs_w])
+    )
+    if len(faces.indices) > CORNERS_PER_BYTE * len(payload):
+        return None
+    return bytes(payload)
+
+
+# ------------------------------------------------------------------------------ decoder
+
+_ERRORS = {
+    1: "a symbol stream ends early",
+    2: "a component starts with 'no face'",
+    3: "more NEW vertices than the vertex count",
+    4: "IN or WALK without a previous corner, or along a missing open half-edge",
+    5: "OUT at a component's first face or without an open half-edge",
+    6: "WALK longer than 64 steps",
+    7: "ABS label before the first vertex",
+    8: "faces overrun the corner count",
+    9: "symbols left over after the last face",
+}
+
+
+@kernel
+def _decode_walk(
+    nv: int,
+    gates: np.ndarray,
+    g_end: np.ndarray,
+    kinds: np.ndarray,
+    k_end: np.ndarray,
+    size_v: np.ndarray,
+    walk_v: np.ndarray,
+    abs_v: np.ndarray,
+    table: np.ndarray,
+    sizes: np.ndarray,
+    out: np.ndarray,
+) -> tuple[int, int]:
+    """The traversal of docs §7.5.3: faces into sizes `(F,)` and out `(C,)`.
+
+    gates, kinds: the GATE_c / KIND_c streams back to back, stream c ending at g_end[c] /
+    k_end[c]; size_v, walk_v, abs_v: SIZE, WALK and ABS values; table: empty `open_set(C)`.
+    Returns (0, 0) or (error code of `_ERRORS`, face index). Every index read is checked.
+    """
+    nf = len(sizes)
+    nc = len(out)
+    oin = np.full(nv, -1, dtype=np.int64)
+    oout = np.full(nv, -1, dtype=np.int64)
+    g_pos = np.zeros(N_GATE_CTX, dtype=np.int64)
+    g_pos[1:] = g_end[:-1]
+    k_pos = np.zeros(N_KIND_CTX, dtype=np.int64)
+    k_pos[1:] = k_end[:-1]
+    st_u = np.empty(nc + 1, dtype=np.int64)
+    st_v = np.empty(nc + 1, dtype=np.int64)
+    i_size = 0
+    i_walk = 0
+    i_abs = 0
+    n_new = 0
+    sp = 0
+    nd = 0
+    base = 0
+    t = 0
+    while nd < nf:
+        if sp == 0:
+            gctx = 0
+            gv = -1
+        else:
+            sp -= 1
+            u = st_u[sp]
+            v = st_v[sp]
+            if not is_open(table, nv, u, v):
+                continue
+            gctx = 1 + t
+            gv = v
+        if g_pos[gctx] >= g_end[gctx]:
+            return 1, nd
+        g = gates[g_pos[gctx]]
+        g_pos[gctx] += 1
+        if g == 0:
+            if gctx == 0:
+                return 2, nd
+            t = 0
+            continue
+        if g == GATE_ESC:
+            if i_size >= len(size_v):
+                return 1, nd
+            k = 9 + size_v[i_size]
+            i_size += 1
+        else:
+            k = g + 2
+        if k > nc - base:
+            return 8, nd
+        first = 0
+        if gctx:
+            out[base] = v
+            out[base + 1] = u
+            first = 2
+        lk = 0
+        for j in range(first, k):
+            prev = out[base + j - 1] if j else -1
+            if gctx == 0:
+                ctx = 0 if j == 0 else 1
+            else:
+                p = 0 if k == 3 else (1 if j < k - 1 else 2)
+                w = 0 if oin[prev] < 0 else (2 if oin[prev] == oout[gv] else 1)
+                ctx = 2 + (p * 5 + lk) * 3 + w
+            if k_pos[ctx] >= k_end[ctx]:
+                return 1, nd
+            s = kinds[k_pos[ctx]]
+            k_pos[ctx] += 1
+            if s == K_NEW:
+                if n_new >= nv:
+                    return 3, nd
+                x = n_new
+                n_new += 1
+            elif s == K_IN:
+                x = oin[prev] if prev >= 0 else -1
+                if x < 0:
+                    return 4, nd
+            elif s == K_OUT:
+                x = oout[gv] if gv >= 0 else -1
+                if x < 0:
+                    return 5, nd
+            elif s == K_WALK:
+                if i_walk >= len(walk_v):
+                    return 1, nd
+                m = 2 + walk_v[i_walk]
+                i_walk += 1
+                if m > MAX_WALK:
+                    return 6, nd
+                x = prev
+                for _ in range(m):
+                    if x < 0:
+                        break
+                    x = oin[x]
+                if x < 0:
+                    return 4, nd
+            else:
+                if i_abs >= len(abs_v):
+                    return 1, nd
+                x = n_new - 1 - abs_v[i_abs]
+                i_abs += 1
+                if x < 0:
+                    return 7, nd
+            out[base + j] = x
+            lk = s
+        t = 0 if gctx == 0 else 1 + lk
+        sizes[nd] = k
+        nd += 1
+        # step 4; the opened half-edges pushed so that the first opened is popped first
+        top = sp
+        for i in range(k):
+            a = out[base + i]
+            b = out[base + (i + 1 if i + 1 < k else 0)]
+            if close_or_open(table, nv, a, b):
+                if oout[b] == a:
+                    oout[b] = -1
+                if oin[a] == b:
+                    oin[a] = -1
+            else:
+                oout[a] = b
+                oin[b] = a
+                st_u[top] = a
+                st_v[top] = b
+                top += 1
+        st_u[sp:top] = st_u[sp:top][::-1].copy()
+        st_v[sp:top] = st_v[sp:top][::-1].copy()
+        sp = top
+        base += k
+    if base != nc or i_size != len(size_v) or i_walk != len(walk_v) or i_abs != len(abs_v):
+        return 9, nf
+    for c in range(N_GATE_CTX):
+        if g_pos[c] != g_end[c]:
+            return 9, nf
+    for c in range(N_KIND_CTX):
+        if k_pos[c] != k_end[c]:
+            return 9, nf
+    return 0, 0
+
+
+def decode_traversal(payload: bytes, n_vertices: int, n_faces: int, n_corners: int) -> Faces:
+    """Faces from a TRAVERSAL payload (docs §7.5); every inconsistency raises FormatError."""
+    if n_corners > CORNERS_PER_BYTE * len(payload):
+        raise fail(
+            f"{n_corners} corners cannot come from a {len(payload)}-byte TRAVERSAL payload", 0
+        )
+    if len(payload) < 2:
+        raise fail("truncated TRAVERSAL header", len(payload))
+    if payload[1] != 0:
+        raise fail(f"unknown TRAVERSAL flags {payload[1]}", 1)
+    pos = 2
+    counts = []
+    for _ in range(N_GATE_CTX + N_KIND_CTX):
+        n, pos = read_varint(payload, pos, n_corners + n_faces)
+        counts.append(n)
+    g_counts = counts[:N_GATE_CTX]
+    k_counts = counts[N_GATE_CTX:]
+    if sum(g_counts) > n_corners + n_faces:
+        raise fail(f"gate counts add up to {sum(g_counts)}, more than C + F", 2)
+    if sum(k_counts) > n_corners:
+        raise fail(f"kind counts add up to {sum(k_counts)}, more than {n_corners} corners", 2)
+    tables: list[np.ndarray | None] = []
+    table_pos: list[int] = []
+    for s in range(N_STREAMS):
+        table_pos.append(pos)
+        t, pos = read_table(payload, pos, _alphabet(s))
+        tables.append(None if t is None else quantize(t))
+    nbytes, pos = read_varint(payload, pos, len(payload))
+    dec = range_decoder(payload, pos, nbytes)
+    range_pos = pos
+    bits = BitReader(payload, pos + nbytes)
+
+    def get(s: int, count: int) -> np.ndarray:
+        return range_decode(dec, tables[s], count, table_pos[s])
+
+    gates = np.concatenate([get(S_GATE + c, n) for c, n in enumerate(g_counts)])
+    kinds = np.concatenate([get(S_KIND + c, n) for c, n in enumerate(k_counts)])
+    if (len(gates) and int(gates.max()) >= GATE_ALPHABET) or (
+        len(kinds) and int(kinds.max()) >= KIND_ALPHABET
+    ):  # cannot happen with a valid table
+        raise fail("decoded symbol outside its alphabet", range_pos)
+    size_b = get(S_SIZE, int(np.count_nonzero(gates == GATE_ESC)))
+    walk_b = get(S_WALK, int(np.count_nonzero(kinds == K_WALK)))
+    abs_b = get(S_ABS, int(np.count_nonzero(kinds == K_ABS)))
+    size_v = eg_merge(size_b, bits.read(size_b))
+    walk_v = eg_merge(walk_b, bits.read(walk_b))
+    abs_v = eg_merge(abs_b, bits.read(abs_b))
+    bits.finish()
+    sizes = np.zeros(n_faces, dtype=np.int64)
+    out = np.zeros(n_corners, dtype=np.int64)
+    err, face = _decode_walk(
+        n_vertices,
+        gates,
+        np.cumsum(np.asarray(g_counts, dtype=np.int64)),
+        kinds,
+        np.cumsum(np.asarray(k_counts, dtype=np.int64)),
+        size_v,
+        walk_v,
+        abs_v,
+        open_set(n_corners),
+        sizes,
+        out,
+    )
+    if err:
+        raise fail(f"corrupt TRAVERSAL stream: {_ERRORS[err]} (face {face})", range_pos)
+    return Faces(out, sizes)
+
+
+__all__ = ["canonical_order", "decode_traversal", "encode_traversal"]
