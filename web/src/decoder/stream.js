@@ -116,9 +116,12 @@ const MESH_CACHE_SIZE = 4;
  * Faces and stencils of a CONNECTIVITY payload, cached by its bytes and the header's counts.
  * @param {Uint8Array} payload
  * @param {StreamHeader} h
+ * @param {Record<string, number>} timings gets `connectivity` and `stencils` ms (0: cached)
  * @returns {Mesh}
  */
-function meshOf(payload, h) {
+function meshOf(payload, h, timings) {
+  timings.connectivity = 0;
+  timings.stencils = 0;
   const key = `${h.vertices}:${h.faces}:${h.corners}:${h.spatial}:${payload.length}`;
   for (let i = 0; i < MESH_CACHE.length; i++) {
     const m = MESH_CACHE[i];
@@ -131,8 +134,12 @@ function meshOf(payload, h) {
       return m;
     }
   }
+  const t0 = performance.now();
   const f = decodeConnectivity(payload, h.vertices, h.faces, h.corners);
+  const t1 = performance.now();
   const stencils = h.spatial === 'parallelogram' ? buildStencils(f.sizes, f.indices, h.vertices) : noPrediction(h.vertices);
+  timings.connectivity = t1 - t0;
+  timings.stencils = performance.now() - t1;
   /** @type {Mesh} */
   const m = { key, payload: payload.slice(), sizes: f.sizes, indices: f.indices, triangles: triangulate(f.sizes, f.indices), stencils };
   MESH_CACHE.unshift(m);
@@ -163,6 +170,8 @@ export class StreamDecoder {
     this.queue = [];
     /** @type {FormatError|null} */
     this.failed = null;
+    /** @type {Record<string, number>} wall ms per step: `connectivity`, `stencils`, then per chunk name */
+    this.timings = {};
     // order state
     this.expect = HEADER;
     this.segment = -1;
@@ -410,7 +419,7 @@ export class StreamDecoder {
         events.push({ type: 'header', header: h });
       } else if (c.type === CONNECTIVITY) {
         if (h.vertices > 64 * this.len + 4096) return; // not decodable yet (§3 bound): wait for bytes
-        const mesh = meshOf(c.payload, h);
+        const mesh = meshOf(c.payload, h, this.timings);
         // the cache's arrays stay private: callers get their own copies
         this.faces = { sizes: mesh.sizes.slice(), indices: mesh.indices.slice(), triangles: mesh.triangles.slice() };
         this.connBytes = c.payload.length + 12;
@@ -420,7 +429,9 @@ export class StreamDecoder {
         // the §3 / §10.1 size bounds come before any allocation for the unit's frames: a
         // prefix that does not meet them yet waits for more bytes (decode() then fails)
         if (this._sizeError(c.segment)) return;
+        const t0 = performance.now();
         this._unit(c.segment, c.level, c.payload, c.offset, c.name);
+        this.timings[c.name] = performance.now() - t0;
         events.push({ type: 'unit', segment: c.segment, level: c.level });
       }
       this.queue.shift();

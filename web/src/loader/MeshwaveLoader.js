@@ -148,10 +148,13 @@ export class MeshwaveAnimation extends EventDispatcher {
     this.dispatchEvent({ type: 'level', segment: seg.index, level: seg.levels, levelShown: lv });
   }
 
-  _gpuSetup(seg, prev) {
+  _gpuSetup(seg, prev, select = true) {
     const d = seg.data;
     d.gpu = false;
     if (this.synthesis === 'cpu') return;
+    // 'auto' on a software rasterizer starts on the CPU path (faster there): the field
+    // texture and the patched shader wait for the probe (prepareGpu), off the first frame
+    if (this.synthesis === 'auto' && this.loader.startPath === 'cpu' && !this._gpuReady) return;
     const limit = this.loader.maxCoefficients;
     if (d.k1 > limit) return; // more fields than the uniform array holds: CPU
     // the fields do not change between the levels of a segment: keep the texture
@@ -159,7 +162,21 @@ export class MeshwaveAnimation extends EventDispatcher {
     d.texture = pd && pd.texture && pd.fields === d.fields ? pd.texture : fieldTexture(d.fields, d.k1, this.vertices);
     if (!this._uniforms) this._uniforms = patchMaterial(this.mesh.material, limit);
     d.gpu = true;
-    if (!prev) this.setPath('gpu');
+    if (!prev && select) this.setPath('gpu');
+  }
+
+  /** Sets up the GPU path of every basis segment at hand (deferred by startPath 'cpu');
+   * returns whether any segment can use it. */
+  prepareGpu() {
+    this._gpuReady = true;
+    let any = false;
+    for (const s of this.segments) {
+      if (!s || !s.data || s.data.kind !== 'basis') continue;
+      if (!s.data.gpu) this._gpuSetup(s, null, false);
+      any = any || s.data.gpu;
+    }
+    if (this.mesh && this.path === 'cpu') this.mesh.material.flatShading = this.loader.flatShading;
+    return any;
   }
 
   /** The segment holding frame `f`, or null. */
@@ -357,6 +374,7 @@ export class MeshwaveLoader extends Loader {
     this.material = null;
     this.flatShading = false;
     this.maxCoefficients = 200; // K+1 the vertex shader's uniform array holds (vec3 each)
+    this.startPath = 'gpu'; // 'auto' synthesis: the path of the first frames ('cpu': GPU set up on prepareGpu)
   }
 
   /** Folder holding the decoder worker (`worker.js`), like DRACOLoader.setDecoderPath. */
@@ -371,6 +389,9 @@ export class MeshwaveLoader extends Loader {
   setToken(token) { this.token = token || null; return this; }
   /** 'auto' (measure, keep the faster), 'cpu' or 'gpu' synthesis of basis segments. */
   setSynthesis(mode) { this.synthesis = mode; return this; }
+  /** 'auto' synthesis: start on 'gpu' (default) or 'cpu' (the GPU path set up only when
+   * `anim.prepareGpu()` is called, e.g. by the player's probe). */
+  setStartPath(path) { this.startPath = path === 'cpu' ? 'cpu' : 'gpu'; return this; }
   /** 'stream' (one request, parsed as bytes arrive) or 'levels' (one request per level). */
   setFetchMode(mode) { this.fetchMode = mode; return this; }
   /** Flat shading on the CPU path too (the GPU path always shades flat). */

@@ -195,6 +195,10 @@ export class StreamSource {
         const r = await this.client.request({ type: 'push', bytes, known, levels: this.opts.levels },
           [bytes.buffer]);
         this.stats.decodeMs += r.ms;
+        const marks = this.stats.marks; // (worker clock: epoch ms; here: ms since navigation)
+        if (!marks.workerLoaded) marks.workerLoaded = r.loadedAt - performance.timeOrigin;
+        if (!marks.firstPush) marks.firstPush = r.received - performance.timeOrigin;
+        this.stats.timings = r.timings;
         this._events(r);
       }
     } catch (err) {

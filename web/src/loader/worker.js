@@ -5,7 +5,8 @@
 //
 // Requests (each with a numeric `id`; every request gets exactly one answer with the same id):
 //   {type:'push', id, bytes: Uint8Array, known?: number[], levels?: number}
-//     -> {type:'pushed', id, events, segments: SegmentInfo[], done, data: SegmentData[], ms}
+//     -> {type:'pushed', id, events, segments: SegmentInfo[], done, data: SegmentData[], ms,
+//         received, loadedAt (epoch ms: the push's start, the worker's load), timings (decoder's)}
 //     where `data` holds, for every segment that got a unit in this push, what the player
 //     shows at the full frame rate (at most `levels` detail levels):
 //       {segment, levels, kind:'basis', components, coefficients: Float32Array(frames*3*(K+1)),
@@ -16,6 +17,21 @@
 // chunk and the byte offset. After an error in 'push' the stream is unusable.
 
 import { StreamDecoder } from '../decoder/index.js';
+// The decoder's modules, listed here so that the browser requests them all at once with this
+// file's imports instead of level by level down the import graph (4 round trips to 2).
+import '../decoder/stream.js';
+import '../decoder/errors.js';
+import '../decoder/bytes.js';
+import '../decoder/connectivity.js';
+import '../decoder/stencils.js';
+import '../decoder/residuals.js';
+import '../decoder/band.js';
+import '../decoder/lifting.js';
+import '../decoder/simd.js';
+import '../decoder/rangecoder.js';
+
+// when this module (and so the whole decoder) had loaded: ms since the epoch (timeOrigin based)
+const LOADED_AT = performance.timeOrigin + performance.now();
 
 const decoder = new StreamDecoder();
 
@@ -64,7 +80,8 @@ self.onmessage = (e) => {
       }
       const segments = (decoder.segments || []).map((s) => ({ ...s }));
       self.postMessage({ type: 'pushed', id: m.id, events: events.filter((ev) => ev.type !== 'unit'),
-        segments, done: !!decoder.done, data, ms: performance.now() - t0 }, transfer);
+        segments, done: !!decoder.done, data, ms: performance.now() - t0,
+        received: performance.timeOrigin + t0, loadedAt: LOADED_AT, timings: { ...decoder.timings } }, transfer);
     } else if (m.type === 'positions') {
       const info = segmentInfo(m.segment);
       const avail = info ? info.levelsAvailable : 0;

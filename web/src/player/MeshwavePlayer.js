@@ -41,7 +41,7 @@ export class MeshwavePlayer {
   constructor(canvas, opts = {}) {
     this.canvas = canvas;
     this.opts = opts;
-    this.software = isSoftwareGL();
+    this.software = opts.software ?? isSoftwareGL();
     // On a software rasterizer (headless, no GPU) every sample costs CPU time: no MSAA there.
     const antialias = opts.antialias ?? !this.software;
     // (no preserveDrawingBuffer: on a software rasterizer it costs a full-frame copy per frame)
@@ -68,9 +68,13 @@ export class MeshwavePlayer {
       : new MeshStandardMaterial({ color: 0xb8c4d6, roughness: 0.6, metalness: 0.05 });
     this.loader.setMaterial(material).setFlatShading(!!opts.flat);
     material.flatShading = !!opts.flat;
-    if (this.loader.synthesis !== 'cpu') {
-      // compile the basis shader now, while the worker decodes the first level
-      patchMaterial(material, this.loader.maxCoefficients);
+    // On a software rasterizer the CPU path is the faster one (README): 'auto' starts there
+    // (the GPU path is set up and timed once the stream is complete), and the first frame's
+    // shader is the plain material's.
+    if (this.software && this.loader.synthesis === 'auto') this.loader.setStartPath('cpu');
+    else if (this.loader.synthesis !== 'cpu') patchMaterial(material, this.loader.maxCoefficients);
+    {
+      // compile the first frame's shader now, while the worker decodes the first level
       const warm = new BufferGeometry();
       warm.setAttribute('position', new BufferAttribute(new Float32Array(9), 3));
       warm.setAttribute('normal', new BufferAttribute(new Float32Array(9), 3));
@@ -119,7 +123,10 @@ export class MeshwavePlayer {
         resolve(anim);
       });
       anim.ready.then(() => {
-        if (this.loader.synthesis === 'auto' && anim._uniforms) this._probe = { path: 'gpu', n: 0, ms: 0 };
+        if (this.loader.synthesis !== 'auto') return;
+        if (this.loader.startPath === 'cpu') {
+          if (anim.prepareGpu()) this._probe = { path: 'cpu', n: 0, ms: 0 };
+        } else if (anim._uniforms) this._probe = { path: 'gpu', n: 0, ms: 0 };
       }, () => {});
     });
   }
@@ -151,7 +158,8 @@ export class MeshwavePlayer {
       if (p.n >= 3) p.ms += this.renderMs; // skip the frames that compile the shader
       if (++p.n === PROBE_FRAMES + 3) {
         this.pathTimes[p.path] = p.ms / PROBE_FRAMES;
-        if (p.path === 'gpu') { anim.setPath('cpu'); this._probe = { path: 'cpu', n: 0, ms: 0 }; }
+        const other = p.path === 'gpu' ? 'cpu' : 'gpu';
+        if (!(other in this.pathTimes)) { anim.setPath(other); this._probe = { path: other, n: 0, ms: 0 }; }
         else {
           this._probe = null;
           anim.setPath(this.pathTimes.gpu <= this.pathTimes.cpu ? 'gpu' : 'cpu');

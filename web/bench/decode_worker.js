@@ -1,0 +1,22 @@
+// Module worker of web/bench/decode.html: decodes each stream (all levels, full rate) once
+// cold, then `runs` times, and answers the wall times (ms). Not a test.
+import { decode } from '../src/decoder/index.js';
+
+self.onmessage = async (e) => {
+  const { urls, runs } = e.data;
+  const out = [];
+  for (const url of urls) {
+    const data = new Uint8Array(await (await fetch(url)).arrayBuffer());
+    const t0 = performance.now();
+    const a = decode(data, { fullRate: true });
+    const first = performance.now() - t0;
+    const times = [];
+    for (let i = 0; i < runs; i++) {
+      const t = performance.now();
+      decode(data, { fullRate: true });
+      times.push(performance.now() - t);
+    }
+    out.push({ url, bytes: data.length, frames: a.frames, vertices: a.vertices, first, times });
+  }
+  self.postMessage(out);
+};
