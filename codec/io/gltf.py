@@ -408,6 +408,19 @@ class GltfScene:
         world = node_matrices(doc, self.channels, times, self.needed,
                               self.limits.max_position_bytes)
         out = np.empty((len(times), self.vertices, 3), dtype=np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # past float32: refused below
+            self._bake_into(out, world, times)
+        if not np.isfinite(out).all():
+            t, v, _ = np.argwhere(~np.isfinite(out))[0]
+            raise InputError(f"{src}: animation produces a non-finite position at frame "
+                             f"{start + t}, vertex {v}")
+        return out
+
+    def _bake_into(self, out: np.ndarray, world: dict[int, np.ndarray],
+                   times: np.ndarray) -> None:
+        """Fill `out` `(T, V, 3)` with the world positions of every primitive at `times`
+        (`world`: node -> `(T, 4, 4)` matrices)."""
+        doc, src = self.doc, self.source
         for p, at in zip(self.prims, self._starts(), strict=True):
             w = morph_weights(doc, self.channels, p.node, len(p.default_weights),
                               p.default_weights, times)
@@ -426,11 +439,6 @@ class GltfScene:
                 morphed = _morph(p, w)
                 out[:, at : at + nv] = np.einsum("tij,tvj->tvi", m[:, :3, :3], morphed) \
                     + m[:, None, :3, 3]
-        if not np.isfinite(out).all():
-            t, v, _ = np.argwhere(~np.isfinite(out))[0]
-            raise InputError(f"{src}: animation produces a non-finite position at frame "
-                             f"{start + t}, vertex {v}")
-        return out
 
     def animation(self, positions: np.ndarray, name: str) -> Animation:
         """The Animation of baked `positions` (faces and UVs of the scene)."""

@@ -45,7 +45,8 @@ def mdd_layout(p: Path, limits: Limits) -> tuple[int, int, int]:
 
 def mdd_times(p: Path, frames: int) -> np.ndarray:
     """The `(T,)` stored frame times of the MDD file `p`, seconds, float64."""
-    return read_floats(p, HEADER.size, frames, ">f4").astype(np.float64)
+    with np.errstate(invalid="ignore"):  # NaN times: fps_from_times falls back to the default
+        return read_floats(p, HEADER.size, frames, ">f4").astype(np.float64)
 
 
 def read_mdd_positions(

@@ -42,7 +42,8 @@ def read_floats(path: Path, offset: int, count: int, dtype: str) -> np.ndarray:
         raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
     if len(a) != count:
         raise InputError(f"{path}: truncated at byte offset {offset + 4 * len(a)}")
-    return a.astype(np.float32)
+    with np.errstate(invalid="ignore"):  # a signalling NaN: kept as NaN, checked by the caller
+        return a.astype(np.float32)
 
 
 def check_finite(path: Path, positions: np.ndarray, data_offset: int) -> None:

@@ -85,7 +85,8 @@ def open_zip(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> zipfile.ZipFi
         raise InputError(f"{p}: central directory of {cd_size} bytes is implausibly large")
     try:
         zf = zipfile.ZipFile(p)
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError) as e:
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError,
+            struct.error, NotImplementedError) as e:  # e.g. 'zip file version 25.5'
         raise InputError(f"{p}: not a readable zip archive ({e})") from None
     try:
         infos = zf.infolist()
