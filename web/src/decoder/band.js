@@ -427,6 +427,25 @@ function scatterBasis(rows, order, V, K, meanStep, fieldStep, mean, fieldsT) {
  * @returns {{coefs: Float64Array, end: number}}
  */
 export function readCoefs(p, pos, n, K, scales, V, coefStep, chunk, offset) {
+  const rowScales = new Float64Array(K + 1);
+  for (let k = 0; k < K; k++) rowScales[k] = scales[k];
+  rowScales[K] = Math.sqrt(V);
+  return readCoefRows(p, pos, n, rowScales, coefStep, chunk, offset);
+}
+
+/**
+ * A coefficient section (§6.6, and §11.5 (c) with any rows) at `pos`: the decoded
+ * `(n, 3, R)` coefficients of R rows, row r dequantized with `g * factor / rowScales[r]`.
+ * @param {Uint8Array} p payload
+ * @param {number} pos
+ * @param {number} n band length
+ * @param {Float64Array} rowScales `(R,)` the scale of each row's component (sqrt(V) for the translation)
+ * @param {number} coefStep g
+ * @param {string} chunk
+ * @param {number} offset stream offset of p[0]
+ * @returns {{coefs: Float64Array, end: number}}
+ */
+export function readCoefRows(p, pos, n, rowScales, coefStep, chunk, offset) {
   if (pos + 12 > p.length) throw new FormatError('basis coefficients truncated', chunk, offset + pos);
   const factor = f64(p, pos);
   const length = u32(p, pos + 8);
@@ -434,7 +453,7 @@ export function readCoefs(p, pos, n, K, scales, V, coefStep, chunk, offset) {
   if (!(Number.isFinite(factor) && factor > 0) || pos + length + 4 > p.length) {
     throw new FormatError('bad basis coefficient section', chunk, offset + pos);
   }
-  const R = K + 1;
+  const R = rowScales.length;
   const cols = 3 * n;
   if (cols * R > 2 ** 22 + length * 65536) throw new FormatError('coefficient block too large for its payload', chunk, offset + pos);
   const cls = decodeResiduals(p.subarray(pos, pos + length), chainStencils(R), cols, null, chunk, offset + pos);
@@ -451,8 +470,7 @@ export function readCoefs(p, pos, n, K, scales, V, coefStep, chunk, offset) {
   if (nRaw !== Math.ceil(total / 8)) throw new FormatError(`mantissa bits: ${nRaw} bytes for ${total} bits`, chunk, offset + pos);
   let bit = 0;
   const steps = new Float64Array(R);
-  for (let k = 0; k < K; k++) steps[k] = (coefStep * factor) / scales[k];
-  steps[K] = (coefStep * factor) / Math.sqrt(V);
+  for (let k = 0; k < R; k++) steps[k] = (coefStep * factor) / rowScales[k];
   const coefs = new Float64Array(n * 3 * R);
   for (let k = 0; k < R; k++) {
     for (let j = 0; j < cols; j++) {

@@ -32,17 +32,21 @@ export { FormatError, StreamDecoder, triangulate };
  */
 
 /**
- * Decode a `.mwv` stream, or a prefix ending on a chunk boundary (at or after the first LF).
+ * Decode a `.mwv` stream, or a prefix ending on a chunk boundary (at or after the first LF,
+ * v1.2: the first LAYER 0).
  * levels: detail levels to apply (default: all present; for several segments, the smallest
  * number any decoded segment holds); fullRate: all frames of every decoded segment, the
- * missing finer details taken as zero. Throws FormatError on malformed input.
+ * missing finer details taken as zero. v1.2 (quality layers, §11.6): without `levels`, every
+ * segment is decoded at full rate from all the layers it holds (`layers`: at most that many
+ * of them). Throws FormatError on malformed input.
  * @param {Uint8Array} bytes
- * @param {{levels?: number, fullRate?: boolean}} [opts]
+ * @param {{levels?: number, fullRate?: boolean, layers?: number}} [opts]
  * @returns {DecodedAnimation}
  */
 export function decode(bytes, opts = {}) {
   framing(bytes);
   const sd = new StreamDecoder();
+  if (opts.layers !== undefined) sd.setMaxLayers(opts.layers);
   sd.push(bytes);
   sd.finish();
   const h = /** @type {StreamHeader} */ (sd.header);
@@ -53,14 +57,16 @@ export function decode(bytes, opts = {}) {
   for (const s of segs) common = Math.min(common, s.levelsAvailable);
   const k = opts.levels ?? common;
   if (!(Number.isInteger(k) && k >= 0 && k <= h.levels)) throw new RangeError(`levels must lie in [0, ${h.levels}], got ${k}`);
-  const fullRate = !!opts.fullRate;
+  // v1.2 without levels: every segment at full rate with all its layers (§11.6)
+  const layered = h.version[1] >= 2 && opts.levels === undefined;
+  const fullRate = layered || !!opts.fullRate;
   /** @type {Float32Array[]} */
   const parts = [];
   let frames = 0;
   for (const s of segs) {
     // every segment at the common level k, also at full rate (as the reference decoder;
     // StreamDecoder.positions synthesizes one segment with all its details)
-    const r = sd.positions(s.index, { fullRate, levels: k });
+    const r = sd.positions(s.index, layered ? { fullRate } : { fullRate, levels: k });
     parts.push(r.positions);
     frames += r.frames;
   }
@@ -79,7 +85,7 @@ export function decode(bytes, opts = {}) {
     frames,
     vertices: h.vertices,
     fps: frameRate(h, k, fullRate),
-    levels: k,
+    levels: layered ? common : k,
     totalLevels: h.levels,
     totalFrames: h.frames,
     faceSizes: faces.sizes,

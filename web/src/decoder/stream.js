@@ -1,5 +1,6 @@
 /**
- * The `.mwv` container (docs/format.md §2, §3, v1.1 segments) and the incremental decoder.
+ * The `.mwv` container (docs/format.md §2, §3, v1.1 segments, v1.2 quality layers) and the
+ * incremental decoder.
  * @module
  */
 import { FormatError } from './errors.js';
@@ -8,18 +9,20 @@ import { decodeConnectivity } from './connectivity.js';
 import { buildStencils, noPrediction } from './stencils.js';
 import { parentActivity } from './residuals.js';
 import { decodeBand, readBasis, readCoefs } from './band.js';
+import { readLayerHeader, readBasisHeader, decodeBasisLayer, basisOfLayers, LAYER_BAND, LAYER_BASIS } from './layers.js';
 import { subbandLengths, synthesize } from './lifting.js';
 import { projectSimd } from './simd.js';
 
 const MAGIC = [0x4d, 0x57, 0x56, 0x31];
 const VERSION_MAJOR = 1;
-const VERSION_MINOR = 1;
+const VERSION_MINOR = 2;
 const HEADER = 1;
 const CONNECTIVITY = 2;
 const LF = 3;
 const DETAIL = 4;
 const SEGMENT = 5;
-const TYPE_NAMES = ['', 'HEADER', 'CONNECTIVITY', 'LF', 'DETAIL', 'SEGMENT'];
+const LAYER = 6;
+const TYPE_NAMES = ['', 'HEADER', 'CONNECTIVITY', 'LF', 'DETAIL', 'SEGMENT', 'LAYER'];
 const SCHEMES = ['', '2,0', '2,2', '4,2', '6,2'];
 const MAX_FRAMES = 2 ** 24;
 const MAX_VERTICES = 2 ** 26;
@@ -47,13 +50,22 @@ const MAX_CORNERS = 2 ** 28;
  * @property {number} firstFrame
  * @property {number} frames T_s
  * @property {boolean} basis the segment carries a trajectory basis
- * @property {number} levelsAvailable detail levels at hand (-1: not even its LF)
+ * @property {number} levelsAvailable detail levels at hand (-1: not even its LF; a v1.2 basis
+ *   segment has every level from its layer 0 on)
+ * @property {number} layers its quality layers n (v1.2; v1.0 / v1.1: N + 1, one per LF / DETAIL
+ *   chunk; 0 until the first is read)
+ * @property {number} layersAvailable layers (or LF / DETAIL chunks) decoded
+ * @property {number[]} kg v1.2: the KG error (percent) each decoded layer records, else []
  */
 
 /**
  * @typedef {{type: 'header', header: StreamHeader}
  *   | {type: 'connectivity', indices: Uint32Array, faceSizes: Uint32Array, faceIndices: Uint32Array}
- *   | {type: 'unit', segment: number, level: number}} DecoderEvent
+ *   | {type: 'unit', segment: number, level: number}
+ *   | {type: 'layer', segment: number, layer: number, layers: number, kind: 'band' | 'basis',
+ *      kg: number, bytes: number}} DecoderEvent
+ * (v1.0 / v1.1 give a `unit` event per LF / DETAIL chunk, v1.2 a `layer` event per LAYER
+ * chunk; `bytes`: the stream bytes up to the end of that chunk.)
  */
 
 /**
@@ -65,7 +77,8 @@ const MAX_CORNERS = 2 ** 28;
  * @property {Uint8Array|null} act parent activity for the next band
  * @property {import('./band.js').BasisSection|null} basis
  * @property {Float64Array[]} coefs per band `(n_b, 3, K + 1)` basis coefficients
- * @property {number[]} bytes framed size of each LF / DETAIL chunk
+ * @property {number[]} bytes framed size of each LF / DETAIL / LAYER chunk decoded
+ * @property {import('./layers.js').BasisLayers|null} layered v1.2 basis segment: its BASIS layers' state
  */
 
 /**
@@ -179,6 +192,21 @@ export class StreamDecoder {
     this.nSegments = 1;
     this.minor = 0;
     this.connBytes = 0;
+    this.layer = -1; // v1.2: the last LAYER index of the current segment
+    this.layerCount = 0; // its n
+    this.maxLayers = Infinity; // decode at most this many layers of every segment (v1.2)
+  }
+
+  /**
+   * Decode at most `k` layers of every segment of a v1.2 stream (later layers are still
+   * checked for order and CRC, not decoded). Call before pushing.
+   * @param {number} k
+   * @returns {this}
+   */
+  setMaxLayers(k) {
+    if (!(Number.isInteger(k) && k >= 1)) throw new RangeError(`layers must be an integer >= 1, got ${k}`);
+    this.maxLayers = k;
+    return this;
   }
 
   /**
@@ -221,8 +249,7 @@ export class StreamDecoder {
     while (this.len - this.pos >= 8) {
       const at = this.pos;
       const type = b[at];
-      const known = this.header && this.header.version[1] >= 1 ? SEGMENT : DETAIL;
-      if (type < 1 || type > known) throw new FormatError(`unknown chunk type ${type}`, `#${this.chunks}`, at);
+      if (type < 1 || type > LAYER) throw new FormatError(`unknown chunk type ${type}`, `#${this.chunks}`, at);
       const length = u32(b, at + 4);
       if (this.len - at < 12 + length) break;
       const name = this._name(type, b[at + 1]);
@@ -249,6 +276,7 @@ export class StreamDecoder {
     if (type === DETAIL) return multi ? `DETAIL ${level} (segment ${this.segment})` : `DETAIL ${level}`;
     if (type === LF) return multi ? `LF (segment ${this.segment})` : 'LF';
     if (type === SEGMENT) return `SEGMENT ${this.segment + 1}`;
+    if (type === LAYER) return `LAYER ${level} (segment ${this.segment})`;
     return TYPE_NAMES[type];
   }
 
@@ -285,31 +313,27 @@ export class StreamDecoder {
         this.expect = LF;
         this.segment = 0;
         const T = h.frames;
-        this._addSegment({ index: 0, firstFrame: 0, frames: T, basis: h.basis, levelsAvailable: -1 });
+        this._addSegment({ index: 0, firstFrame: 0, frames: T, basis: h.basis, levelsAvailable: -1, layers: h.levels + 1, layersAvailable: 0, kg: [] });
       } else {
         this.expect = SEGMENT;
       }
       return;
     }
     const N = h.levels;
+    const minor = h.version[1];
+    if (type === SEGMENT && minor === 0) throw new FormatError('SEGMENT chunk in a v1.0 stream', name, at);
+    if (type === LAYER && minor < 2) throw new FormatError(`LAYER chunk in a v1.${minor} stream (quality layers are v1.2's)`, name, at);
+    if ((type === LF || type === DETAIL) && minor >= 2) {
+      throw new FormatError(`${TYPE_NAMES[type]} chunk in a v1.2 stream (LAYER chunks are v1.2's, LF and DETAIL chunks v1.0's and v1.1's)`, name, at);
+    }
+    if (minor >= 2) {
+      this._order12(type, level, payload, at, name);
+      return;
+    }
     if (this.expect === SEGMENT && type === SEGMENT) {
       if (level !== 0) throw bad('SEGMENT level 0');
-      const s = this.segment + 1;
-      if (s >= this.nSegments) throw new FormatError(`segment ${s} beyond the stream's ${this.nSegments} segments`, name, at);
-      if (payload.length !== 16) throw new FormatError(`SEGMENT payload is ${payload.length} bytes, expected 16`, name, at + 8);
-      const index = u32(payload, 0);
-      const first = u32(payload, 4);
-      const count = u32(payload, 8);
-      const flags = payload[12];
-      const S = h.segmentLength;
-      const wantCount = s === this.nSegments - 1 ? h.frames - s * S : S;
-      if (index !== s) throw new FormatError(`segment index ${index}, expected ${s}`, name, at + 8);
-      if (first !== s * S) throw new FormatError(`segment first frame ${first}, expected ${s * S}`, name, at + 12);
-      if (count !== wantCount) throw new FormatError(`segment frame count ${count}, expected ${wantCount}`, name, at + 16);
-      if (flags & ~1 || payload[13] || payload[14] || payload[15]) throw new FormatError('unknown segment flags or reserved bytes set', name, at + 20);
-      this.segment = s;
+      this._segmentChunk(payload, at, name);
       this.expect = LF;
-      this._addSegment({ index: s, firstFrame: first, frames: count, basis: (flags & 1) === 1, levelsAvailable: -1 });
       return;
     }
     if (this.expect === LF) {
@@ -332,6 +356,75 @@ export class StreamDecoder {
     throw bad(`DETAIL ${this.level + 1}`);
   }
 
+  /**
+   * The order of a v1.2 stream after CONNECTIVITY (§11.2): SEGMENT s, LAYER 0 .. n-1, ...
+   * @param {number} type
+   * @param {number} level
+   * @param {Uint8Array} payload
+   * @param {number} at chunk offset
+   * @param {string} name
+   */
+  _order12(type, level, payload, at, name) {
+    if (type === HEADER || type === CONNECTIVITY) throw new FormatError(`another ${TYPE_NAMES[type]} chunk`, name, at);
+    if (type === SEGMENT) {
+      if (level !== 0) throw new FormatError(`SEGMENT chunk with level ${level} (must be 0)`, name, at + 1);
+      if (this.segment >= 0 && this.layer < 0) {
+        throw new FormatError(`SEGMENT chunk right after SEGMENT ${this.segment} (its LAYER 0 is missing)`, name, at);
+      }
+      if (this.segment >= 0 && this.layer + 1 < this.layerCount) {
+        throw new FormatError(`segment ${this.segment} has ${this.layer + 1} of its ${this.layerCount} layers: LAYER ${this.layer + 1} missing before the next SEGMENT chunk`, name, at);
+      }
+      this._segmentChunk(payload, at, name);
+      this.layer = -1;
+      this.layerCount = 0;
+      return;
+    }
+    // LAYER
+    if (this.segment < 0) throw new FormatError('LAYER chunk before the first SEGMENT chunk', name, at);
+    if (level > this.layer + 1) throw new FormatError(`LAYER ${level} out of order: expected LAYER ${this.layer + 1}`, name, at + 1);
+    if (level <= this.layer) throw new FormatError(`LAYER ${level} duplicated (LAYER ${this.layer} came before)`, name, at + 1);
+    if (payload.length < 2) throw new FormatError('LAYER payload truncated', name, at + 8);
+    const n = payload[1];
+    if (level === 0) {
+      if (n < 1) throw new FormatError('layer count 0', name, at + 9);
+      this.layerCount = n;
+    } else if (n !== this.layerCount) {
+      throw new FormatError(`layer count ${n} differs from layer 0's ${this.layerCount}`, name, at + 9);
+    }
+    if (level >= n) throw new FormatError(`LAYER ${level} beyond its segment's ${n} layers`, name, at + 1);
+    this.layer = level;
+    const info = this.segments[this.segment];
+    info.layers = n;
+    if (level === n - 1 && this.segment === this.nSegments - 1) this.done = true;
+  }
+
+  /**
+   * A SEGMENT chunk (§10.2-§10.3): checked against the segmentation, its segment added.
+   * @param {Uint8Array} payload
+   * @param {number} at chunk offset
+   * @param {string} name
+   */
+  _segmentChunk(payload, at, name) {
+    const h = /** @type {StreamHeader} */ (this.header);
+    {
+      const s = this.segment + 1;
+      if (s >= this.nSegments) throw new FormatError(`segment ${s} beyond the stream's ${this.nSegments} segments`, name, at);
+      if (payload.length !== 16) throw new FormatError(`SEGMENT payload is ${payload.length} bytes, expected 16`, name, at + 8);
+      const index = u32(payload, 0);
+      const first = u32(payload, 4);
+      const count = u32(payload, 8);
+      const flags = payload[12];
+      const S = h.segmentLength;
+      const wantCount = s === this.nSegments - 1 ? h.frames - s * S : S;
+      if (index !== s) throw new FormatError(`segment index ${index}, expected ${s}`, name, at + 8);
+      if (first !== s * S) throw new FormatError(`segment first frame ${first}, expected ${s * S}`, name, at + 12);
+      if (count !== wantCount) throw new FormatError(`segment frame count ${count}, expected ${wantCount}`, name, at + 16);
+      if (flags & ~1 || payload[13] || payload[14] || payload[15]) throw new FormatError('unknown segment flags or reserved bytes set', name, at + 20);
+      this.segment = s;
+      this._addSegment({ index: s, firstFrame: first, frames: count, basis: (flags & 1) === 1, levelsAvailable: -1, layers: 0, layersAvailable: 0, kg: [] });
+    }
+  }
+
   _afterUnit() {
     const h = /** @type {StreamHeader} */ (this.header);
     if (this.level === h.levels && this.segment === this.nSegments - 1) this.done = true;
@@ -352,7 +445,9 @@ export class StreamDecoder {
       basis: null,
       coefs: [],
       bytes: [],
+      layered: null,
     });
+    if (h.version[1] === 1) info.layers = h.levels + 1;
   }
 
   /**
@@ -433,6 +528,14 @@ export class StreamDecoder {
         this._unit(c.segment, c.level, c.payload, c.offset, c.name);
         this.timings[c.name] = performance.now() - t0;
         events.push({ type: 'unit', segment: c.segment, level: c.level });
+      } else if (c.type === LAYER) {
+        if (this._sizeError(c.segment)) return;
+        if (c.level < this.maxLayers) {
+          const t0 = performance.now();
+          const ev = this._layer(c.segment, c.level, c.payload, c.offset, c.name);
+          this.timings[c.name] = performance.now() - t0;
+          events.push(ev);
+        }
       }
       this.queue.shift();
     }
@@ -470,6 +573,81 @@ export class StreamDecoder {
     if (!band.zero) seg.zero = false;
     seg.bytes.push(payload.length + 12);
     seg.info.levelsAvailable = level;
+    seg.info.layersAvailable = level + 1;
+  }
+
+  /**
+   * Decode LAYER j of segment s (§11.3-§11.5).
+   * @param {number} s
+   * @param {number} j
+   * @param {Uint8Array} payload
+   * @param {number} at chunk offset
+   * @param {string} name
+   * @returns {DecoderEvent}
+   */
+  _layer(s, j, payload, at, name) {
+    const h = /** @type {StreamHeader} */ (this.header);
+    const seg = this.state[s];
+    const info = seg.info;
+    const st = /** @type {import('./stencils.js').Stencils} */ (this.stencils);
+    const N = h.levels;
+    const lh = readLayerHeader(payload, name, at + 8);
+    const { body, bodyOffset } = lh;
+    let L = 0; // BASIS layers of the segment
+    if (info.basis) {
+      if (j === 0) {
+        if (lh.kind !== LAYER_BASIS) throw new FormatError('layer 0 of a basis segment must be a BASIS layer', name, at + 8);
+        const r = readBasisHeader(body, st.vertices, seg.lens, name, bodyOffset);
+        if (r.state.L > lh.count) throw new FormatError(`${r.state.L} BASIS layers in a segment of ${lh.count} layers`, name, bodyOffset + 4);
+        if (lh.count !== r.state.L && lh.count !== r.state.L + N + 1) {
+          throw new FormatError(`a basis segment has L = ${r.state.L} or L + N + 1 = ${r.state.L + N + 1} layers, not ${lh.count}`, name, at + 9);
+        }
+        seg.layered = r.state;
+        decodeBasisLayer(r.state, body, r.end, 0, st, seg.lens, name, bodyOffset);
+      } else {
+        const lay = /** @type {import('./layers.js').BasisLayers} */ (seg.layered);
+        L = lay.L;
+        const want = j < L ? LAYER_BASIS : LAYER_BAND;
+        if (lh.kind !== want) throw new FormatError(`layer ${j} of a basis segment with ${L} BASIS layers must be a ${want === LAYER_BASIS ? 'BASIS' : 'BAND'} layer`, name, at + 8);
+        if (j < L) decodeBasisLayer(lay, body, 0, j, st, seg.lens, name, bodyOffset);
+      }
+      const lay = /** @type {import('./layers.js').BasisLayers} */ (seg.layered);
+      L = lay.L;
+      if (j < L) {
+        const r = basisOfLayers(lay, st);
+        seg.basis = r.basis;
+        seg.coefs = r.coefs;
+        info.levelsAvailable = N;
+      } else {
+        this._bandLayer(seg, j - L, body, bodyOffset, name);
+      }
+    } else {
+      if (lh.kind !== LAYER_BAND) throw new FormatError('a plain-wavelet segment has BAND layers only', name, at + 8);
+      if (lh.count !== N + 1) throw new FormatError(`a plain-wavelet segment has N + 1 = ${N + 1} layers, not ${lh.count}`, name, at + 9);
+      this._bandLayer(seg, j, body, bodyOffset, name);
+      info.levelsAvailable = j;
+    }
+    seg.bytes.push(payload.length + 12);
+    info.layersAvailable = j + 1;
+    info.layers = lh.count;
+    info.kg.push(lh.kg);
+    return { type: 'layer', segment: s, layer: j, layers: lh.count, kind: lh.kind === LAYER_BASIS ? 'basis' : 'band', kg: lh.kg, bytes: at + 12 + payload.length };
+  }
+
+  /**
+   * A BAND layer's body (§11.4): subband b, its parent activity from subband b - 1.
+   * @param {SegmentState} seg
+   * @param {number} b subband
+   * @param {Uint8Array} body
+   * @param {number} off stream offset of body[0]
+   * @param {string} name
+   */
+  _bandLayer(seg, b, body, off, name) {
+    const st = /** @type {import('./stencils.js').Stencils} */ (this.stencils);
+    const band = decodeBand(body, st, seg.lens[b], seg.act, name, off);
+    seg.act = parentActivity(band.residuals, st.vertices, band.fields);
+    seg.bands.push(band.values);
+    if (!band.zero) seg.zero = false;
   }
 
   /**
@@ -495,14 +673,15 @@ export class StreamDecoder {
       }
     }
     for (const c of this.queue) {
-      if (c.type === LF || c.type === DETAIL) {
+      if (c.type === LF || c.type === DETAIL || c.type === LAYER) {
         const e = this._sizeError(c.segment);
         if (e) throw e;
       }
     }
     const last = this.segments.length - 1;
     if (last < 0 || this.segments[last].levelsAvailable < 0) {
-      const name = h.version[1] >= 1 ? `LF of segment ${Math.max(last, 0)}` : 'LF';
+      const first = h.version[1] >= 2 ? 'LAYER 0' : 'LF';
+      const name = h.version[1] >= 1 ? `${first} of segment ${Math.max(last, 0)}` : 'LF';
       throw new FormatError(`stream prefix ends before ${name} (a prefix must end on a unit boundary)`, name, this.len);
     }
   }
@@ -533,7 +712,7 @@ export class StreamDecoder {
     // the segment's chunks received so far: decoded ones and those queued (this one included)
     let size = 48 + this.connBytes;
     for (const b of seg.bytes) size += b;
-    for (const c of this.queue) if (c.segment === segment && (c.type === LF || c.type === DETAIL)) size += c.payload.length + 12;
+    for (const c of this.queue) if (c.segment === segment && (c.type === LF || c.type === DETAIL || c.type === LAYER)) size += c.payload.length + 12;
     if (h.vertices > 64 * size + 4096 || seg.info.frames * h.vertices > 2 ** 14 * size + 2 ** 22) {
       return new FormatError(`${seg.info.frames} x ${h.vertices} vertex-frames cannot be coded in segment ${segment}'s ${size} bytes`, `LF of segment ${segment}`, 0);
     }
@@ -556,7 +735,8 @@ export class StreamDecoder {
     }
     const seg = this.state[segment];
     let size = 48 + this.connBytes;
-    for (let j = 0; j <= k; j++) size += seg.bytes[j];
+    const used = h.version[1] >= 2 ? seg.bytes.length - 1 : k; // v1.2: every layer decoded
+    for (let j = 0; j <= used; j++) size += seg.bytes[j];
     if (h.vertices > 64 * size + 4096 || seg.info.frames * h.vertices > 2 ** 14 * size + 2 ** 22) {
       throw new FormatError(`${seg.info.frames} x ${h.vertices} vertex-frames cannot be coded in segment ${segment}'s ${size} bytes`, `LF of segment ${segment}`, 0);
     }
