@@ -6,7 +6,7 @@
  * @module
  */
 import { FormatError } from './errors.js';
-import { u16, u32, f64, f32 } from './bytes.js';
+import { u16, u32, f64, f32, floorDivBy } from './bytes.js';
 import { decodeResiduals } from './residuals.js';
 import { unpredict, readCoefRows } from './band.js';
 
@@ -16,6 +16,8 @@ const LAYER_HEADER = 12;
 const MAX_COMPONENTS = 1024;
 const MAX_SHIFT = 30;
 const MAX_INDEX = 2 ** 52;
+const PARALLELOGRAM = 0;
+const BLEND = 1;
 const MEAN = 2; // the largest Predictor
 const ACTIVITY_THRESHOLDS = [2, 6, 16, 40, 96];
 
@@ -56,7 +58,7 @@ export function readLayerHeader(p, chunk, offset) {
  * @property {number} coefStep g
  * @property {Float32Array} scales `(K,)`
  * @property {number} layers BASIS layers decoded so far
- * @property {number} shift b of the last layer decoded
+ * @property {Int32Array} shifts `(3 + K,)` each present column's shift s[col]
  * @property {number} present K_j: components present
  * @property {Float64Array} idx `(V, 3 + K)` indices a, rows in processing order (columns 0..2
  *   the mean, 3 + k field k)
@@ -96,7 +98,7 @@ export function readBasisHeader(body, V, lens, chunk, offset) {
   /** @type {BasisLayers} */
   const state = {
     K, L, meanStep: steps[0], fieldStep: steps[1], coefStep: steps[2], scales,
-    layers: 0, shift: 0, present: 0,
+    layers: 0, shifts: new Int32Array(3 + K), present: 0,
     idx: new Float64Array(V * (3 + K)),
     coefs: lens.map((n) => new Float64Array(n * W)),
   };
@@ -117,34 +119,36 @@ export function readBasisHeader(body, V, lens, chunk, offset) {
 export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
   const { K } = state;
   const V = st.vertices;
-  if (pos + 8 > body.length) throw new FormatError('BASIS layer header truncated', chunk, offset + pos);
+  if (pos + 16 > body.length) throw new FormatError('BASIS layer header truncated', chunk, offset + pos);
   const b = body[pos];
   const Kj = u32(body, pos + 4);
+  const R0 = u32(body, pos + 8);
+  const R1 = u32(body, pos + 12);
   if (body[pos + 1] || body[pos + 2] || body[pos + 3]) throw new FormatError('BASIS layer reserved bytes set', chunk, offset + pos + 1);
-  const prevShift = state.shift;
   const prevK = state.present;
-  if (j === 0 && b > MAX_SHIFT) throw new FormatError(`BASIS layer shift ${b} above ${MAX_SHIFT}`, chunk, offset + pos);
-  if (j > 0 && b > prevShift) throw new FormatError(`BASIS layer shift ${b} above the previous layer's ${prevShift}`, chunk, offset + pos);
+  if (b > MAX_SHIFT) throw new FormatError(`BASIS layer shift ${b} above ${MAX_SHIFT}`, chunk, offset + pos);
   if (Kj > K || (j > 0 && Kj < prevK)) throw new FormatError(`${Kj} components present after layer ${j} (previous ${j > 0 ? prevK : 0}, segment ${K})`, chunk, offset + pos + 4);
-  if (j === state.L - 1 && (b !== 0 || Kj !== K)) {
-    throw new FormatError(`the last BASIS layer must have shift 0 and all ${K} components (has ${b}, ${Kj})`, chunk, offset + pos);
-  }
-  pos += 8;
+  const P = j > 0 ? 3 + prevK : 0;
+  if (!(R0 <= R1 && R1 <= P)) throw new FormatError(`refined columns [${R0}, ${R1}) outside the ${P} present`, chunk, offset + pos + 8);
+  pos += 16;
   const C = 3 + K;
   const idx = state.idx;
-  const order = st.order;
-  // (a) refinement of the columns present from shift prevShift to b
-  const d = j > 0 ? prevShift - b : 0;
-  if (d > 0) {
-    const P = 3 + prevK;
-    const top = 2 ** d;
+  const shifts = state.shifts;
+  // (a) refinement of the columns [R0, R1) from their shifts to b
+  if (R1 > R0) {
     const act = new Uint8Array(3 * V);
-    for (let g = 0; 3 * g < P; g++) {
-      const c0 = 3 * g;
-      const w = Math.min(3, P - c0);
+    for (let g = 0; R0 + 3 * g < R1; g++) {
+      const c0 = R0 + 3 * g;
+      const w = Math.min(3, R1 - c0);
       const at = offset + pos;
       const where = `${chunk} refinement group ${g}`;
-      if (pos + 4 > body.length) throw new FormatError('refinement section truncated', where, at);
+      for (let c = 0; c < w; c++) {
+        if (shifts[c0 + c] <= b) throw new FormatError(`column ${c0 + c} at shift ${shifts[c0 + c]} cannot be refined to shift ${b}`, where, at);
+      }
+      if (pos + w + 4 > body.length) throw new FormatError('refinement section truncated', where, at);
+      const predictors = body.slice(pos, pos + w);
+      for (let c = 0; c < w; c++) if (predictors[c] > MEAN) throw new FormatError(`unknown predictor ${predictors[c]}`, where, at + c);
+      pos += w;
       const len = u32(body, pos);
       pos += 4;
       if (pos + len > body.length) throw new FormatError(`refinement stream of ${len} bytes runs past the layer`, where, at);
@@ -156,27 +160,9 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
           act[3 * i + c] = a;
         }
       }
-      const r = decodeResiduals(body.subarray(pos, pos + len), st, w, act, where, offset + pos);
-      for (let i = 0; i < V; i++) {
-        for (let c = 0; c < w; c++) {
-          const x = r[i * w + c];
-          const q = i * C + c0 + c;
-          const a = idx[q];
-          let next;
-          if (a > 0) {
-            if (!(x >= 0 && x < top)) throw refineError(x, a, d, where, offset + pos);
-            next = a * top + x;
-          } else if (a < 0) {
-            if (!(x >= 0 && x < top)) throw refineError(x, a, d, where, offset + pos);
-            next = a * top - x;
-          } else {
-            if (!(Math.abs(x) < top)) throw refineError(x, a, d, where, offset + pos);
-            next = x;
-          }
-          if (Math.abs(next) > MAX_INDEX) throw new FormatError('refined index out of range', where, offset + pos);
-          idx[q] = next;
-        }
-      }
+      const ranks = decodeResiduals(body.subarray(pos, pos + len), st, w, act, where, offset + pos);
+      refine(idx, C, c0, w, ranks, predictors, shifts, b, st, where, offset + pos);
+      for (let c = 0; c < w; c++) shifts[c0 + c] = b;
       pos += len;
     }
   }
@@ -196,6 +182,7 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
     const rows = decodeResiduals(body.subarray(pos, pos + len), st, nc, null, chunk, offset + pos);
     unpredict(rows, st, nc, predictors, chunk, offset + pos);
     for (let i = 0; i < V; i++) for (let c = 0; c < nc; c++) idx[i * C + first + c] = rows[i * nc + c];
+    for (let c = 0; c < nc; c++) shifts[first + c] = b;
     pos += len;
   }
   // (c) coefficient sections of the new components, every subband
@@ -222,8 +209,104 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
   }
   if (pos !== body.length) throw new FormatError(`${body.length - pos} bytes left at the end of BASIS layer ${j}`, chunk, offset + pos);
   state.layers = j + 1;
-  state.shift = b;
   state.present = Kj;
+  if (j === state.L - 1) {
+    let top = 0;
+    for (let c = 0; c < C; c++) top = Math.max(top, shifts[c]);
+    if (Kj !== K || top !== 0) {
+      throw new FormatError(`after the last BASIS layer every column must be at shift 0 with all ${K} components (${Kj} present, a shift ${top} left)`, chunk, offset);
+    }
+  }
+}
+
+/**
+ * Refinement of one group (§11.5 (a)): columns [c0, c0 + w) of `idx` from their shifts to
+ * `b`, rebuilt row by row in processing order from the decoded ranks and the clamped §6.4
+ * prediction over the term rows' refined indices.
+ * @param {Float64Array} idx `(V, C)` indices, rows in processing order, updated
+ * @param {number} C
+ * @param {number} c0
+ * @param {number} w
+ * @param {Float64Array} ranks `(V, w)` decoded symbols
+ * @param {Uint8Array} predictors `(w,)`
+ * @param {Int32Array} shifts
+ * @param {number} b
+ * @param {import('./stencils.js').Stencils} st
+ * @param {string} where
+ * @param {number} offset
+ */
+function refine(idx, C, c0, w, ranks, predictors, shifts, b, st, where, offset) {
+  const V = st.vertices;
+  for (let c = 0; c < w; c++) {
+    const col = c0 + c;
+    const top = 2 ** (shifts[col] - b);
+    const pred = predictors[c];
+    const limit = MAX_INDEX / top;
+    for (let i = 0; i < V; i++) {
+      const q = i * C + col;
+      const a = idx[q];
+      if (Math.abs(a) > limit) throw new FormatError('refined index out of range', where, offset);
+      let lo;
+      let hi;
+      if (a > 0) {
+        lo = a * top;
+        hi = lo + top - 1;
+      } else if (a < 0) {
+        hi = a * top;
+        lo = hi - top + 1;
+      } else {
+        lo = 1 - top;
+        hi = top - 1;
+      }
+      let p = predict(idx, C, col, i, pred, st);
+      if (p < lo) p = lo;
+      else if (p > hi) p = hi;
+      const up = hi - p;
+      const down = p - lo;
+      const m = Math.min(up, down);
+      const r = ranks[i * w + c];
+      if (r < 0) throw new FormatError(`negative refinement rank ${r}`, where, offset);
+      if (r > up + down) throw new FormatError(`refinement rank ${r} beyond the ${up + down + 1} values of the interval`, where, offset);
+      let delta;
+      if (r <= 2 * m) delta = r % 2 === 1 ? (r + 1) / 2 : -r / 2;
+      else if (up > down) delta = r - down;
+      else delta = up - r;
+      idx[q] = p + delta;
+    }
+  }
+}
+
+/**
+ * The §6.4 prediction of row i, column `col` of `idx` with `predictor`, from the term rows
+ * (earlier rows, already rebuilt): PARALLELOGRAM floor((2 S + n) / 2n), MEAN the same over
+ * the mean terms, BLEND their blend; 0 without terms.
+ * @param {Float64Array} idx
+ * @param {number} C
+ * @param {number} col
+ * @param {number} i
+ * @param {number} predictor
+ * @param {import('./stencils.js').Stencils} st
+ * @returns {number}
+ */
+function predict(idx, C, col, i, predictor, st) {
+  const nPar = st.divisor[i];
+  const m0 = st.meanPtr[i];
+  const nMean = st.meanPtr[i + 1] - m0;
+  let sPar = 0;
+  let sMean = 0;
+  if (predictor !== MEAN && nPar > 0) {
+    for (let t = st.termPtr[i]; t < st.termPtr[i + 1]; t++) sPar += st.termWeight[t] * idx[st.termRow[t] * C + col];
+  }
+  if (predictor !== PARALLELOGRAM && nMean > 0) {
+    for (let t = m0; t < m0 + nMean; t++) sMean += idx[st.meanRow[t] * C + col];
+  }
+  if (predictor === BLEND && nPar > 0 && nMean > 0) {
+    const ab = nPar * nMean;
+    return floorDivBy(2 * (sPar * nMean + sMean * nPar) + 2 * ab, 4 * ab, 1 / (4 * ab));
+  }
+  if (predictor !== MEAN && nPar > 0) return floorDivBy(2 * sPar + nPar, 2 * nPar, 1 / (2 * nPar));
+  if (predictor !== PARALLELOGRAM && nMean > 0) return floorDivBy(2 * sMean + nMean, 2 * nMean, 1 / (2 * nMean));
+  return 0;
 }
 
 /**
@@ -262,7 +345,7 @@ export function basisOfLayers(state, st) {
   const { K } = state;
   const Kp = state.present;
   const C = 3 + K;
-  const scale = 2 ** state.shift;
+  const sh = state.shifts;
   const mean = new Float64Array(3 * V);
   const fieldsT = new Float64Array(V * Kp);
   const order = st.order;
@@ -271,10 +354,10 @@ export function basisOfLayers(state, st) {
   for (let i = 0; i < V; i++) {
     const v = order[i];
     const r = i * C;
-    mean[3 * v] = value(state.idx[r], scale) * m;
-    mean[3 * v + 1] = value(state.idx[r + 1], scale) * m;
-    mean[3 * v + 2] = value(state.idx[r + 2], scale) * m;
-    for (let k = 0; k < Kp; k++) fieldsT[v * Kp + k] = value(state.idx[r + 3 + k], scale) * f;
+    mean[3 * v] = value(state.idx[r], 2 ** sh[0]) * m;
+    mean[3 * v + 1] = value(state.idx[r + 1], 2 ** sh[1]) * m;
+    mean[3 * v + 2] = value(state.idx[r + 2], 2 ** sh[2]) * m;
+    for (let k = 0; k < Kp; k++) fieldsT[v * Kp + k] = value(state.idx[r + 3 + k], 2 ** sh[3 + k]) * f;
   }
   // coefficients of the present components and the translation: (n_b, 3, Kp + 1)
   const R = K + 1;
