@@ -258,13 +258,21 @@ class BitReader:
 # ---------------------------------------------------------------- range-coded section
 
 
-def range_encode(streams: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> bytes:
-    """Encode each (symbols, integer probabilities q) in order into one range-coded section."""
+def range_encode(
+    streams: Sequence[tuple[np.ndarray, np.ndarray | None]],
+    adaptive: tuple[np.ndarray, np.ndarray] | None = None,
+) -> bytes:
+    """Encode each (symbols, integer probabilities q) in order into one range-coded section,
+    then, if given, `adaptive` = (symbols `(n,)`, q - 1 of each symbol's own model `(n, m)`
+    float64, exact integers as in `model_of`)."""
     enc = constriction.stream.queue.RangeEncoder()
     for symbols, q in streams:
         if len(symbols):
             assert q is not None
             enc.encode(np.asarray(symbols, dtype=np.int32), model_of(q))
+    if adaptive is not None and len(adaptive[0]):
+        family = constriction.stream.model.Categorical(perfect=False)
+        enc.encode(np.asarray(adaptive[0], dtype=np.int32), family, adaptive[1])
     words = enc.get_compressed()
     return np.asarray(words, dtype="<u4").tobytes()
 
@@ -316,6 +324,10 @@ def _range_decode(
                 nxt += np.uint64(1)
     state[0], state[1], state[2], state[3] = point, lower, rng, nxt
     return done
+
+
+decode_symbols = _range_decode
+"""The decoding kernel, for kernels that decode symbol by symbol with changing models."""
 
 
 class RangeDecoder:

@@ -1,4 +1,4 @@
-"""TRAVERSAL connectivity (docs/format.md §7.5): faces coded in the order of their own
+"""TRAVERSAL connectivity (docs/format.md §7.6): faces coded in the order of their own
 gate traversal, vertices numbered by first appearance (an Edgebreaker-class canonical coder).
 
 The traversal keeps a stack of *gates* (open half-edges of decoded faces). Popping a gate
@@ -24,7 +24,9 @@ from codec.animation import Faces
 from codec.connectivity_halfedges import close_or_open, is_open, open_set
 from codec.connectivity_streams import (
     EG_ALPHABET,
+    PRECISION,
     BitReader,
+    decode_symbols,
     eg_merge,
     eg_split,
     fail,
@@ -51,28 +53,83 @@ MAX_WALK = 64
 # gate symbols: 0 = no face across the gate, 1..6 = a face of 3..8 corners, 7 = 9 + SIZE
 GATE_ALPHABET = 8
 GATE_ESC = 7
-N_GATE_CTX = 7  # 0: component start; 1 + t, t = state after the previous gate (§7.5.3)
+N_GATE_CTX = 7  # 0: component start; 1 + t, t = state after the previous gate (§7.6.3)
 
 # corner kinds
 K_NEW, K_IN, K_OUT, K_WALK, K_ABS = 0, 1, 2, 3, 4
 KIND_ALPHABET = 5
 N_KIND_CTX = 2 + 3 * 5 * 3  # start face: 0 (first corner), 1; gate faces: 2 + (p*5 + lk)*3 + w
 
-# stream ids, in range-coder order
-S_GATE = 0
-S_KIND = S_GATE + N_GATE_CTX
-S_SIZE = S_KIND + N_KIND_CTX
-S_WALK = S_SIZE + 1
-S_ABS = S_SIZE + 2
-N_STREAMS = S_ABS + 1
+# adaptive models (§7.6.2): counts over 8 symbols, +ADAPT_STEP per symbol, halved above
+# ADAPT_LIMIT; a gate model starts with all 8 counts 1, a kind model with 5 (3 stay 0)
+N_MODELS = N_GATE_CTX + N_KIND_CTX
+MODEL_SYMBOLS = 8
+ADAPT_STEP = 32
+ADAPT_LIMIT = 1 << 13
+
+# static exp-Golomb streams, in range-coder order before the adaptive symbols
+S_SIZE, S_WALK, S_ABS = 0, 1, 2
+N_STATIC = 3
 
 
-def _alphabet(stream: int) -> int:
-    if stream < S_KIND:
-        return GATE_ALPHABET
-    if stream < S_SIZE:
-        return KIND_ALPHABET
-    return EG_ALPHABET
+@kernel
+def _initial_counts() -> np.ndarray:
+    """`(N_MODELS, 8)` int64: every model's counts before its first symbol."""
+    c = np.ones((N_MODELS, MODEL_SYMBOLS), dtype=np.int64)
+    for m in range(N_GATE_CTX, N_MODELS):
+        for s in range(KIND_ALPHABET, MODEL_SYMBOLS):
+            c[m, s] = 0
+    return c
+
+
+@kernel
+def _model_cdf(c: np.ndarray, cdf: np.ndarray) -> None:
+    """cdf `(9,)` uint64 of the integer probabilities of counts c `(8,)` (§7.2.2 formula)."""
+    n = len(c)
+    total = 0
+    top = 0
+    for i in range(n):
+        total += c[i]
+        if c[i] > c[top]:
+            top = i
+    free = (1 << PRECISION) - n
+    acc = 0
+    cdf[0] = 0
+    for i in range(n):
+        acc += 1 + (c[i] * free) // total
+        cdf[i + 1] = acc
+    extra = (1 << PRECISION) - acc
+    for i in range(top + 1, n + 1):
+        cdf[i] += extra
+
+
+@kernel
+def _model_update(c: np.ndarray, s: int) -> None:
+    """Count symbol s in model counts c `(8,)`; halve all when the total exceeds the limit."""
+    c[s] += ADAPT_STEP
+    total = 0
+    for i in range(len(c)):
+        total += c[i]
+    if total > ADAPT_LIMIT:
+        for i in range(len(c)):
+            c[i] = (c[i] + 1) >> 1
+
+
+@kernel
+def _adaptive_probabilities(
+    symbols: np.ndarray, models: np.ndarray, counts: np.ndarray
+) -> np.ndarray:
+    """`(n, 8)` float64: q - 1 of each symbol's adaptive model just before it (for
+    constriction's model family; see connectivity_streams.model_of)."""
+    out = np.empty((len(symbols), MODEL_SYMBOLS), dtype=np.float64)
+    cdf = np.empty(MODEL_SYMBOLS + 1, dtype=np.uint64)
+    for i in range(len(symbols)):
+        c = counts[models[i]]
+        _model_cdf(c, cdf)
+        for j in range(MODEL_SYMBOLS):
+            out[i, j] = np.float64(cdf[j + 1] - cdf[j] - np.uint64(1))
+        _model_update(c, symbols[i])
+    return out
 
 
 # ------------------------------------------------------------------------------ encoder
@@ -91,14 +148,13 @@ def _traverse(
     np.ndarray,
     np.ndarray,
     np.ndarray,
-    np.ndarray,
-    np.ndarray,
 ]:
-    """The encoder's traversal (docs §7.5.3 with the choices of §7.5.4).
+    """The encoder's traversal (docs §7.6.3 with the choices of §7.6.4).
 
     sizes `(F,)`, indices `(C,)`: valid faces; table: empty `open_set(C)`. Returns
-    (status, gate symbols, gate contexts, kind symbols, kind contexts, SIZE values, WALK
-    values, ABS values, order `(F,)`, rot `(F,)`, label `(V,)`): face `order[i]` is the i-th
+    (status, symbols, their models (in coding order: gate model c = GATE_c, kind model
+    N_GATE_CTX + c = KIND_c), SIZE values, WALK values, ABS values, order `(F,)`, rot `(F,)`,
+    label `(V,)`): face `order[i]` is the i-th
     coded face, rotated left by `rot[i]`; `label[v]` is vertex v's canonical label (-1 when no
     face uses it). status 1: the mesh has a face repeating a vertex or a directed half-edge
     in two faces (this method does not apply); the arrays are then empty.
@@ -125,14 +181,14 @@ def _traverse(
             b = indices[offs[f] + (i + 1 if i + 1 < k else 0)]
             for e in range(deg[a], fill[a]):
                 if he_to[e] == b:
-                    return 1, empty, empty, empty, empty, empty, empty, empty, empty, empty, empty
+                    return 1, empty, empty, empty, empty, empty, empty, empty, empty
             he_to[fill[a]] = b
             he_face[fill[a]] = f
             fill[a] += 1
         for i in range(k):
             for j in range(i):
                 if indices[offs[f] + i] == indices[offs[f] + j]:
-                    return 1, empty, empty, empty, empty, empty, empty, empty, empty, empty, empty
+                    return 1, empty, empty, empty, empty, empty, empty, empty, empty
 
     oin = np.full(nv, -1, dtype=np.int64)
     oout = np.full(nv, -1, dtype=np.int64)
@@ -140,18 +196,15 @@ def _traverse(
     done = np.zeros(nf, dtype=np.bool_)
     order = np.empty(nf, dtype=np.int64)
     rot = np.empty(nf, dtype=np.int64)
-    gate_sym = np.empty(nc + nf, dtype=np.int64)
-    gate_ctx = np.empty(nc + nf, dtype=np.int64)
-    kind_sym = np.empty(nc, dtype=np.int64)
-    kind_ctx = np.empty(nc, dtype=np.int64)
+    seq_sym = np.empty(2 * nc + nf, dtype=np.int64)
+    seq_model = np.empty(2 * nc + nf, dtype=np.int64)
     size_v = np.empty(nf, dtype=np.int64)
     walk_v = np.empty(nc, dtype=np.int64)
     abs_v = np.empty(nc, dtype=np.int64)
     st_u = np.empty(nc, dtype=np.int64)
     st_v = np.empty(nc, dtype=np.int64)
     face = np.empty(max(1, int(sizes.max()) if nf else 1), dtype=np.int64)
-    n_gate = 0
-    n_kind = 0
+    n_seq = 0
     n_size = 0
     n_walk = 0
     n_abs = 0
@@ -179,18 +232,18 @@ def _traverse(
                     f = he_face[e]
             gctx = 1 + t
             if f < 0:
-                gate_sym[n_gate] = 0
-                gate_ctx[n_gate] = gctx
-                n_gate += 1
+                seq_sym[n_seq] = 0
+                seq_model[n_seq] = gctx
+                n_seq += 1
                 t = 0
                 continue
             r = 0
             while indices[offs[f] + r] != v:
                 r += 1
         k = sizes[f]
-        gate_sym[n_gate] = k - 2 if k < 9 else GATE_ESC
-        gate_ctx[n_gate] = gctx
-        n_gate += 1
+        seq_sym[n_seq] = k - 2 if k < 9 else GATE_ESC
+        seq_model[n_seq] = gctx
+        n_seq += 1
         if k >= 9:
             size_v[n_size] = k - 9
             n_size += 1
@@ -232,9 +285,9 @@ def _traverse(
                 if s == K_ABS:
                     abs_v[n_abs] = n_new - 1 - label[x]
                     n_abs += 1
-            kind_sym[n_kind] = s
-            kind_ctx[n_kind] = ctx
-            n_kind += 1
+            seq_sym[n_seq] = s
+            seq_model[n_seq] = N_GATE_CTX + ctx
+            n_seq += 1
             lk = s
         t = 0 if gctx == 0 else 1 + lk
         done[f] = True
@@ -262,10 +315,8 @@ def _traverse(
         sp = top
     return (
         0,
-        gate_sym[:n_gate],
-        gate_ctx[:n_gate],
-        kind_sym[:n_kind],
-        kind_ctx[:n_kind],
+        seq_sym[:n_seq],
+        seq_model[:n_seq],
         size_v[:n_size],
         walk_v[:n_walk],
         abs_v[:n_abs],
@@ -296,18 +347,18 @@ def canonical_order(
     out = _run(faces, n_vertices)
     if out is None:
         return None
-    return out[7], out[8], out[9]
+    return out[5], out[6], out[7]
 
 
 def encode_traversal(faces: Faces, n_vertices: int) -> bytes | None:
-    """TRAVERSAL payload (docs §7.5) of `faces`, or None unless they are in canonical form
+    """TRAVERSAL payload (docs §7.6) of `faces`, or None unless they are in canonical form
     (decoding would not give them back) or the method does not apply."""
     if faces.count == 0:
         return None
     out = _run(faces, n_vertices)
     if out is None:
         return None
-    gsym, gctx, ksym, kctx, size_v, walk_v, abs_v, order, rot, label = out
+    seq_sym, seq_model, size_v, walk_v, abs_v, order, rot, label = out
     used = label >= 0
     if (
         np.any(order != np.arange(len(order)))
@@ -315,33 +366,21 @@ def encode_traversal(faces: Faces, n_vertices: int) -> bytes | None:
         or np.any(label[used] != np.flatnonzero(used))
     ):
         return None
-    g_counts = np.bincount(gctx, minlength=N_GATE_CTX)
-    k_counts = np.bincount(kctx, minlength=N_KIND_CTX)
-    gates = gsym[np.argsort(gctx, kind="stable")]
-    kinds = ksym[np.argsort(kctx, kind="stable")]
-    size_b, size_r, size_w = eg_split(size_v)
-    walk_b, walk_r, walk_w = eg_split(walk_v)
-    abs_b, abs_r, abs_w = eg_split(abs_v)
-    symbols: list[np.ndarray] = [
-        *np.split(gates, np.cumsum(g_counts)[:-1]),
-        *np.split(kinds, np.cumsum(k_counts)[:-1]),
-        size_b,
-        walk_b,
-        abs_b,
-    ]
+    split = [eg_split(size_v), eg_split(walk_v), eg_split(abs_v)]
     payload = bytearray([ConnectivityMethod.TRAVERSAL, 0])
-    for n in [*g_counts.tolist(), *k_counts.tolist()]:
-        write_varint(payload, n)
+    for b, _, _ in split:
+        write_varint(payload, len(b))
     streams: list[tuple[np.ndarray, np.ndarray | None]] = []
-    for s, sym in enumerate(symbols):
-        freqs = scale_counts(np.bincount(sym, minlength=_alphabet(s)))
+    for b, _, _ in split:
+        freqs = scale_counts(np.bincount(b, minlength=EG_ALPHABET))
         write_table(payload, freqs)
-        streams.append((sym, quantize(freqs) if len(sym) else None))
-    ranged = range_encode(streams)
+        streams.append((b, quantize(freqs) if len(b) else None))
+    probs = _adaptive_probabilities(seq_sym, seq_model, _initial_counts())
+    ranged = range_encode(streams, (seq_sym, probs))
     write_varint(payload, len(ranged))
     payload += ranged
     payload += pack_bits(
-        np.concatenate([size_r, walk_r, abs_r]), np.concatenate([size_w, walk_w, abs_w])
+        np.concatenate([r for _, r, _ in split]), np.concatenate([w for _, _, w in split])
     )
     if len(faces.indices) > CORNERS_PER_BYTE * len(payload):
         return None
@@ -360,16 +399,16 @@ _ERRORS = {
     7: "ABS label before the first vertex",
     8: "faces overrun the corner count",
     9: "symbols left over after the last face",
+    10: "invalid range-coded data (quantile outside the model)",
+    11: "kind symbol outside its alphabet",
 }
 
 
 @kernel
 def _decode_walk(
     nv: int,
-    gates: np.ndarray,
-    g_end: np.ndarray,
-    kinds: np.ndarray,
-    k_end: np.ndarray,
+    words: np.ndarray,
+    state: np.ndarray,
     size_v: np.ndarray,
     walk_v: np.ndarray,
     abs_v: np.ndarray,
@@ -377,20 +416,19 @@ def _decode_walk(
     sizes: np.ndarray,
     out: np.ndarray,
 ) -> tuple[int, int]:
-    """The traversal of docs §7.5.3: faces into sizes `(F,)` and out `(C,)`.
+    """The traversal of docs §7.6.3: faces into sizes `(F,)` and out `(C,)`.
 
-    gates, kinds: the GATE_c / KIND_c streams back to back, stream c ending at g_end[c] /
-    k_end[c]; size_v, walk_v, abs_v: SIZE, WALK and ABS values; table: empty `open_set(C)`.
+    words, state: the range decoder (connectivity_streams.RangeDecoder) after the static
+    streams; size_v, walk_v, abs_v: SIZE, WALK and ABS values; table: empty `open_set(C)`.
     Returns (0, 0) or (error code of `_ERRORS`, face index). Every index read is checked.
     """
     nf = len(sizes)
     nc = len(out)
     oin = np.full(nv, -1, dtype=np.int64)
     oout = np.full(nv, -1, dtype=np.int64)
-    g_pos = np.zeros(N_GATE_CTX, dtype=np.int64)
-    g_pos[1:] = g_end[:-1]
-    k_pos = np.zeros(N_KIND_CTX, dtype=np.int64)
-    k_pos[1:] = k_end[:-1]
+    counts = _initial_counts()
+    cdf = np.empty(MODEL_SYMBOLS + 1, dtype=np.uint64)
+    sym = np.empty(1, dtype=np.int64)
     st_u = np.empty(nc + 1, dtype=np.int64)
     st_v = np.empty(nc + 1, dtype=np.int64)
     i_size = 0
@@ -413,10 +451,11 @@ def _decode_walk(
                 continue
             gctx = 1 + t
             gv = v
-        if g_pos[gctx] >= g_end[gctx]:
-            return 1, nd
-        g = gates[g_pos[gctx]]
-        g_pos[gctx] += 1
+        _model_cdf(counts[gctx], cdf)
+        if decode_symbols(words, state, cdf, 1, sym) < 1:
+            return 10, nd
+        g = sym[0]
+        _model_update(counts[gctx], g)
         if g == 0:
             if gctx == 0:
                 return 2, nd
@@ -445,10 +484,13 @@ def _decode_walk(
                 p = 0 if k == 3 else (1 if j < k - 1 else 2)
                 w = 0 if oin[prev] < 0 else (2 if oin[prev] == oout[gv] else 1)
                 ctx = 2 + (p * 5 + lk) * 3 + w
-            if k_pos[ctx] >= k_end[ctx]:
-                return 1, nd
-            s = kinds[k_pos[ctx]]
-            k_pos[ctx] += 1
+            _model_cdf(counts[N_GATE_CTX + ctx], cdf)
+            if decode_symbols(words, state, cdf, 1, sym) < 1:
+                return 10, nd
+            s = sym[0]
+            if s >= KIND_ALPHABET:
+                return 11, nd
+            _model_update(counts[N_GATE_CTX + ctx], s)
             if s == K_NEW:
                 if n_new >= nv:
                     return 3, nd
@@ -510,17 +552,11 @@ def _decode_walk(
         base += k
     if base != nc or i_size != len(size_v) or i_walk != len(walk_v) or i_abs != len(abs_v):
         return 9, nf
-    for c in range(N_GATE_CTX):
-        if g_pos[c] != g_end[c]:
-            return 9, nf
-    for c in range(N_KIND_CTX):
-        if k_pos[c] != k_end[c]:
-            return 9, nf
     return 0, 0
 
 
 def decode_traversal(payload: bytes, n_vertices: int, n_faces: int, n_corners: int) -> Faces:
-    """Faces from a TRAVERSAL payload (docs §7.5); every inconsistency raises FormatError."""
+    """Faces from a TRAVERSAL payload (docs §7.6); every inconsistency raises FormatError."""
     if n_corners > CORNERS_PER_BYTE * len(payload):
         raise fail(
             f"{n_corners} corners cannot come from a {len(payload)}-byte TRAVERSAL payload", 0
@@ -531,59 +567,33 @@ def decode_traversal(payload: bytes, n_vertices: int, n_faces: int, n_corners: i
         raise fail(f"unknown TRAVERSAL flags {payload[1]}", 1)
     pos = 2
     counts = []
-    for _ in range(N_GATE_CTX + N_KIND_CTX):
-        n, pos = read_varint(payload, pos, n_corners + n_faces)
+    for _ in range(N_STATIC):
+        n, pos = read_varint(payload, pos, n_corners)
         counts.append(n)
-    g_counts = counts[:N_GATE_CTX]
-    k_counts = counts[N_GATE_CTX:]
-    if sum(g_counts) > n_corners + n_faces:
-        raise fail(f"gate counts add up to {sum(g_counts)}, more than C + F", 2)
-    if sum(k_counts) > n_corners:
-        raise fail(f"kind counts add up to {sum(k_counts)}, more than {n_corners} corners", 2)
     tables: list[np.ndarray | None] = []
     table_pos: list[int] = []
-    for s in range(N_STREAMS):
+    for _ in range(N_STATIC):
         table_pos.append(pos)
-        t, pos = read_table(payload, pos, _alphabet(s))
+        t, pos = read_table(payload, pos, EG_ALPHABET)
         tables.append(None if t is None else quantize(t))
     nbytes, pos = read_varint(payload, pos, len(payload))
     dec = range_decoder(payload, pos, nbytes)
     range_pos = pos
     bits = BitReader(payload, pos + nbytes)
-
-    def get(s: int, count: int) -> np.ndarray:
-        return range_decode(dec, tables[s], count, table_pos[s])
-
-    gates = np.concatenate([get(S_GATE + c, n) for c, n in enumerate(g_counts)])
-    kinds = np.concatenate([get(S_KIND + c, n) for c, n in enumerate(k_counts)])
-    if (len(gates) and int(gates.max()) >= GATE_ALPHABET) or (
-        len(kinds) and int(kinds.max()) >= KIND_ALPHABET
-    ):  # cannot happen with a valid table
-        raise fail("decoded symbol outside its alphabet", range_pos)
-    size_b = get(S_SIZE, int(np.count_nonzero(gates == GATE_ESC)))
-    walk_b = get(S_WALK, int(np.count_nonzero(kinds == K_WALK)))
-    abs_b = get(S_ABS, int(np.count_nonzero(kinds == K_ABS)))
-    size_v = eg_merge(size_b, bits.read(size_b))
-    walk_v = eg_merge(walk_b, bits.read(walk_b))
-    abs_v = eg_merge(abs_b, bits.read(abs_b))
+    buckets = [range_decode(dec, tables[s], counts[s], table_pos[s]) for s in range(N_STATIC)]
+    size_v, walk_v, abs_v = (eg_merge(b, bits.read(b)) for b in buckets)
     bits.finish()
     sizes = np.zeros(n_faces, dtype=np.int64)
     out = np.zeros(n_corners, dtype=np.int64)
     err, face = _decode_walk(
-        n_vertices,
-        gates,
-        np.cumsum(np.asarray(g_counts, dtype=np.int64)),
-        kinds,
-        np.cumsum(np.asarray(k_counts, dtype=np.int64)),
-        size_v,
-        walk_v,
-        abs_v,
-        open_set(n_corners),
-        sizes,
-        out,
+        n_vertices, dec.words, dec.state, size_v, walk_v, abs_v, open_set(n_corners), sizes, out
     )
     if err:
         raise fail(f"corrupt TRAVERSAL stream: {_ERRORS[err]} (face {face})", range_pos)
+    if int(dec.state[3]) != max(nbytes // 4, 2):  # every word read by the last symbol
+        raise fail(
+            "corrupt TRAVERSAL stream: range-coded words left after the last face", range_pos
+        )
     return Faces(out, sizes)
 
 

@@ -354,12 +354,12 @@ def test_crafted_corner_streams_raise_format_errors() -> None:
     ok = craft([3, 3], [0, 0], {0: [0], 1: [0], 3: [0], 5: [1], 7: [7], 9: [0]}, [0, 1, 2, 3])
     assert decode_connectivity(ok, 4, 2, 6).as_lists() == [[0, 1, 2], [1, 0, 3]]
     cases = [
-        ({0: [1], 1: [0], 3: [0]}, [0, 1], (), "IN before any corner"),
-        ({0: [2], 1: [0], 3: [0]}, [0, 1], (), "OUT at the first corner"),
-        ({0: [5], 1: [0], 3: [0]}, [0, 1], (), "NEAR reaches before the first corner"),
+        ({0: [1], 1: [0], 3: [0]}, [0, 1], [], "IN before any corner"),
+        ({0: [2], 1: [0], 3: [0]}, [0, 1], [], "OUT at the first corner"),
+        ({0: [5], 1: [0], 3: [0]}, [0, 1], [], "NEAR reaches before the first corner"),
         ({0: [3], 1: [0], 3: [0]}, [0, 1], [9], "outside the vertex range"),
-        ({0: [0], 2: [0], 3: [0]}, [0, 1, 2], (), "ends early"),
-        ({0: [0], 1: [0], 3: [0]}, [0, 1, 7], (), "new-vertex label"),
+        ({0: [0], 2: [0], 3: [0]}, [0, 1, 2], [], "ends early"),
+        ({0: [0], 1: [0], 3: [0]}, [0, 1, 7], [], "new-vertex label"),
     ]
     for kinds, labels, far0, message in cases:
         payload = craft([3], [0], kinds, labels, far0)

@@ -1,0 +1,213 @@
+"""TRAVERSAL connectivity (docs/format.md §7.6) and `--reorder` (codec/reorder.py): round
+trips, canonical form, rates on the real meshes, hostile payloads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from codec import connectivity_traversal as ct
+from codec.animation import Animation, Faces
+from codec.connectivity import decode_connectivity, encode_adjacency, encode_connectivity
+from codec.errors import FormatError
+from codec.format import ConnectivityMethod
+from codec.reorder import reorder_animation, reorder_faces
+from codec.sample import sample_animation
+from tests.conftest import DATA_DIR as DATA
+from tests.test_connectivity import SEQUENCES, grid, load_obj_faces, quad_grid
+
+
+def mixed_polygons() -> tuple[Faces, int]:
+    """Quads, triangles, a pentagon, a 10-gon (SIZE escape), two components sharing no
+    vertex, a boundary, and an unused vertex (label 30)."""
+    faces = [
+        [0, 1, 4, 3],
+        [1, 2, 5, 4],
+        [3, 4, 7, 6],
+        [4, 5, 8],
+        [4, 8, 7],
+        [2, 9, 10, 11, 5],
+        [5, 11, 12, 13, 14, 15, 16, 17, 18, 8],
+        [20, 21, 22],
+        [22, 21, 23],
+        [23, 21, 24, 25],
+    ]
+    return Faces.from_lists(faces), 31
+
+
+def meshes() -> list[tuple[str, Faces, int]]:
+    tube = sample_animation(frames=2, rings=7, segments=9)
+    return [
+        ("tube", tube.faces, tube.vertices),
+        ("grid", *grid(6, 5)),
+        ("quads", *quad_grid(4, 7)),
+        ("mixed", *mixed_polygons()),
+    ]
+
+
+def same_mesh(a: Faces, a_nv: int, b: Faces, order: np.ndarray) -> bool:
+    """Whether b (vertices renumbered: new i = old order[i]) has a's faces, as sets of
+    cyclic corner sequences (winding kept, any first corner)."""
+
+    def canon(f: Faces, rename: np.ndarray | None) -> set[tuple[int, ...]]:
+        idx = f.indices if rename is None else rename[f.indices]
+        out = set()
+        for i in range(f.count):
+            c = idx[f.offsets[i] : f.offsets[i + 1]].tolist()
+            r = c.index(min(c))
+            out.add(tuple(c[r:] + c[:r]))
+        return out
+
+    return canon(a, None) == canon(b, order) and len(order) == a_nv
+
+
+@pytest.mark.parametrize("case", range(4))
+def test_reordered_meshes_roundtrip_with_traversal(case: int) -> None:
+    name, faces, nv = meshes()[case]
+    got = reorder_faces(faces, nv)
+    assert got is not None
+    assert same_mesh(faces, nv, got.faces, got.vertex_order), name
+    assert np.array_equal(np.sort(got.vertex_order), np.arange(nv))
+    assert np.array_equal(got.vertex_order[got.faces.indices], faces.indices[got.corner_source])
+    payload = ct.encode_traversal(got.faces, nv)
+    assert payload is not None and payload[0] == ConnectivityMethod.TRAVERSAL
+    back = decode_connectivity(payload, nv, faces.count, len(faces.indices))
+    assert back == got.faces
+    # the canonical form is a fixed point: reordering it again changes nothing
+    again = reorder_faces(got.faces, nv)
+    assert again is not None and again.faces == got.faces
+    assert np.array_equal(again.vertex_order, np.arange(nv))
+    # and the encoder picks the shortest method, which must decode back
+    best = encode_connectivity(got.faces, nv)
+    assert len(best) <= len(payload)
+    assert decode_connectivity(best, nv, faces.count, len(faces.indices)) == got.faces
+
+
+def test_input_order_never_coded_with_traversal() -> None:
+    faces, nv = mixed_polygons()
+    perm = np.random.default_rng(3).permutation(nv)
+    shuffled = Faces(perm[faces.indices], faces.sizes.copy())
+    assert ct.encode_traversal(shuffled, nv) is None  # not canonical: decoding would differ
+    assert encode_connectivity(shuffled, nv)[0] != ConnectivityMethod.TRAVERSAL
+
+
+def test_traversal_does_not_apply_to_duplicate_half_edges() -> None:
+    twice = Faces.from_lists([[0, 1, 2], [0, 1, 3]])  # (0, 1) in two faces
+    repeat = Faces.from_lists([[0, 1, 2], [2, 1, 3, 1]])  # a face repeating vertex 1
+    for faces in (twice, repeat):
+        assert reorder_faces(faces, 4) is None
+        assert ct.encode_traversal(faces, 4) is None
+        back = decode_connectivity(
+            encode_connectivity(faces, 4), 4, faces.count, len(faces.indices)
+        )
+        assert back == faces
+
+
+def test_reorder_animation_permutes_positions_and_uvs() -> None:
+    anim = sample_animation(frames=3, rings=5, segments=6)
+    uv_idx = np.arange(len(anim.faces.indices)) % 7
+    anim = Animation(anim.positions, anim.faces, anim.fps, np.zeros((7, 2)), uv_idx)
+    out = reorder_animation(anim)
+    got = reorder_faces(anim.faces, anim.vertices)
+    assert got is not None
+    assert np.array_equal(out.positions, anim.positions[:, got.vertex_order])
+    assert out.uv_indices is not None
+    assert np.array_equal(out.uv_indices, uv_idx[got.corner_source])
+    assert out.faces == got.faces
+
+
+def test_encode_with_reorder_decodes_to_the_reordered_animation() -> None:
+    from codec.decoder import decode
+    from codec.segments import encode
+
+    anim = sample_animation(frames=12, rings=8, segments=10)
+    plain = encode(anim, kg=1.0)
+    data = encode(anim, kg=1.0, reorder=True)
+    ref = reorder_animation(anim)
+    dec = decode(data)
+    assert dec.faces == ref.faces
+    err = np.abs(dec.positions - ref.positions).max()
+    assert err < 0.05 * np.abs(ref.positions).max()
+    assert len(data) < len(plain)  # connectivity is cheaper in canonical order
+
+
+@pytest.mark.parametrize("seq", SEQUENCES)
+def test_real_meshes_reordered(seq: str) -> None:
+    if not (DATA / seq).is_dir():
+        pytest.skip(f"real data folder {DATA / seq} is absent")
+    faces, nv = load_obj_faces(seq)
+    got = reorder_faces(faces, nv)
+    assert got is not None
+    payload = encode_connectivity(got.faces, nv)
+    assert payload[0] == ConnectivityMethod.TRAVERSAL
+    assert decode_connectivity(payload, nv, faces.count, len(faces.indices)) == got.faces
+    # measured 2.96-4.21 bits/vertex; ADJACENCY in input order 21.6-32.6
+    assert 8 * len(payload) / nv < 5
+    assert len(payload) < len(encode_adjacency(got.faces, nv))
+    assert len(payload) < len(encode_adjacency(faces, nv)) / 4  # ADJACENCY, input order
+
+
+# ------------------------------------------------------------------------ hostile payloads
+
+
+def check(payload: bytes, nv: int, nf: int, nc: int) -> str:
+    """'ok' (valid faces of the declared shape) or 'error' (a FormatError naming the offset)."""
+    try:
+        out = decode_connectivity(payload, nv, nf, nc)
+    except FormatError as exc:
+        assert "byte offset" in str(exc)
+        return "error"
+    assert out.count == nf and len(out.indices) == nc and int(out.sizes.sum()) == nc
+    assert out.indices.min() >= 0 and out.indices.max() < nv and out.sizes.min() >= 3
+    return "ok"
+
+
+def traversal_payloads() -> list[tuple[bytes, Faces, int]]:
+    out = []
+    for _, faces, nv in meshes()[:2] + meshes()[3:]:
+        got = reorder_faces(faces, nv)
+        assert got is not None
+        payload = ct.encode_traversal(got.faces, nv)
+        assert payload is not None
+        out.append((payload, got.faces, nv))
+    return out
+
+
+def test_truncated_traversal_payloads() -> None:
+    for payload, faces, nv in traversal_payloads():
+        for n in range(len(payload)):
+            assert check(payload[:n], nv, faces.count, len(faces.indices)) == "error", n
+
+
+def test_every_bit_flip_of_a_traversal_payload() -> None:
+    for payload, faces, nv in traversal_payloads():
+        bad = bytearray(payload)
+        for i in range(len(bad)):
+            for bit in range(8):
+                bad[i] ^= 1 << bit
+                check(bytes(bad), nv, faces.count, len(faces.indices))
+                bad[i] ^= 1 << bit
+
+
+def test_garbage_and_absurd_counts() -> None:
+    rng = np.random.default_rng(17)
+    for _ in range(300):
+        n = int(rng.integers(1, 120))
+        blob = bytes([2]) + rng.integers(0, 256, n).astype(np.uint8).tobytes()
+        check(blob, 20, 6, 18)
+    payload, faces, nv = traversal_payloads()[0]
+    # corner counts beyond the density bound are refused before any allocation
+    with pytest.raises(FormatError, match="cannot come from"):
+        decode_connectivity(payload, nv, 1 << 28, 1 << 30)
+    # a SIZE count far beyond C is refused at its varint
+    bad = bytes([2, 0]) + bytes([0xFF, 0xFF, 0xFF, 0x7F]) + payload[3:]
+    with pytest.raises(FormatError, match="byte offset 2"):
+        decode_connectivity(bad, nv, faces.count, len(faces.indices))
+    # wrong face count: the traversal ends early or leaves symbols
+    assert check(payload, nv, faces.count + 1, len(faces.indices) + 3) == "error"
+    half = faces.count // 2  # a prefix of the faces: its symbols leave range-coded words
+    assert check(payload, nv, half, int(faces.sizes[:half].sum())) == "error"
+    with pytest.raises(FormatError, match="flags"):
+        decode_connectivity(
+            payload[:1] + b"\x01" + payload[2:], nv, faces.count, len(faces.indices)
+        )
