@@ -65,7 +65,9 @@ def _directory_size(path: Path) -> tuple[int, int]:
 
 
 def check_entry_name(name: str, archive: Path) -> None:
-    """Reject absolute entry paths, drive letters and `..` components."""
+    """Reject empty and absolute entry paths, drive letters and `..` components."""
+    if not name:
+        raise InputError(f"{archive}: an entry has an empty name")
     norm = name.replace("\\", "/")
     parts = PurePosixPath(norm).parts
     if norm.startswith("/") or (len(norm) > 1 and norm[1] == ":") or ".." in parts:
