@@ -58,7 +58,7 @@ N_GATE_CTX = 7  # 0: component start; 1 + t, t = state after the previous gate (
 # corner kinds
 K_NEW, K_IN, K_OUT, K_WALK, K_ABS = 0, 1, 2, 3, 4
 KIND_ALPHABET = 5
-N_KIND_CTX = 2 + 3 * 5 * 3  # start face: 0 (first corner), 1; gate faces: 2 + (p*5 + lk)*3 + w
+N_KIND_CTX = 2 + 3 * 6 * 3  # start face: 0 (first corner), 1; gate faces: 2 + (p*6 + lk)*3 + w
 
 # adaptive models (§7.6.2): counts over 8 symbols, +ADAPT_STEP per symbol, halved above
 # ADAPT_LIMIT; a gate model starts with all 8 counts 1, a kind model with 5 (3 stay 0)
@@ -251,7 +251,7 @@ def _traverse(
             face[j] = indices[offs[f] + (j + r if j + r < k else j + r - k)]
         first = 0 if gctx == 0 else 2
         gv = -1 if gctx == 0 else face[0]
-        lk = 0
+        lk = t
         for j in range(first, k):
             x = face[j]
             prev = face[j - 1] if j else -1
@@ -260,7 +260,7 @@ def _traverse(
             else:
                 p = 0 if k == 3 else (1 if j < k - 1 else 2)
                 w = 0 if oin[prev] < 0 else (2 if oin[prev] == oout[gv] else 1)
-                ctx = 2 + (p * 5 + lk) * 3 + w
+                ctx = 2 + (p * 6 + lk) * 3 + w
             if label[x] < 0:
                 s = K_NEW
                 label[x] = n_new
@@ -288,8 +288,8 @@ def _traverse(
             seq_sym[n_seq] = s
             seq_model[n_seq] = N_GATE_CTX + ctx
             n_seq += 1
-            lk = s
-        t = 0 if gctx == 0 else 1 + lk
+            lk = 1 + s
+        t = 0 if gctx == 0 else lk
         done[f] = True
         order[nd] = f
         rot[nd] = r
@@ -475,7 +475,7 @@ def _decode_walk(
             out[base] = v
             out[base + 1] = u
             first = 2
-        lk = 0
+        lk = t
         for j in range(first, k):
             prev = out[base + j - 1] if j else -1
             if gctx == 0:
@@ -483,7 +483,7 @@ def _decode_walk(
             else:
                 p = 0 if k == 3 else (1 if j < k - 1 else 2)
                 w = 0 if oin[prev] < 0 else (2 if oin[prev] == oout[gv] else 1)
-                ctx = 2 + (p * 5 + lk) * 3 + w
+                ctx = 2 + (p * 6 + lk) * 3 + w
             _model_cdf(counts[N_GATE_CTX + ctx], cdf)
             if decode_symbols(words, state, cdf, 1, sym) < 1:
                 return 10, nd
@@ -526,8 +526,8 @@ def _decode_walk(
                 if x < 0:
                     return 7, nd
             out[base + j] = x
-            lk = s
-        t = 0 if gctx == 0 else 1 + lk
+            lk = 1 + s
+        t = 0 if gctx == 0 else lk
         sizes[nd] = k
         nd += 1
         # step 4; the opened half-edges pushed so that the first opened is popped first
