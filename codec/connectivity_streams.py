@@ -290,9 +290,9 @@ def _range_decode(
     """Decode `count` symbols into `out` (docs §7.2.3), updating `state` in place.
 
     words: `(W,)` uint32, the section; state: `(4,)` uint64 = point, lower, range, index of
-    the next word (words past the end read as 0); cdf: `(n + 1,)` uint64, increasing,
-    cdf[0] = 0, cdf[n] = 2**24; out: `(>= count,)` int64. Returns the number of symbols
-    decoded: less than `count` only when the data is invalid (quantile >= 2**24).
+    the next word (words past the end read as 0; the index still counts them); cdf:
+    `(n + 1,)` uint64, increasing, cdf[0] = 0, cdf[n] = 2**24; out: `(>= count,)` int64.
+    Returns the number of symbols decoded: less than `count` only when the data is invalid (quantile >= 2**24).
     """
     point, lower, rng, nxt = state[0], state[1], state[2], state[3]
     nwords = np.uint64(len(words))
@@ -321,7 +321,7 @@ def _range_decode(
             point = point << _U32
             if nxt < nwords:
                 point = point | np.uint64(words[nxt])
-                nxt += np.uint64(1)
+            nxt += np.uint64(1)  # counts renormalizations past the end too (§7.6.3 checks it)
     state[0], state[1], state[2], state[3] = point, lower, rng, nxt
     return done
 

@@ -590,9 +590,11 @@ def decode_traversal(payload: bytes, n_vertices: int, n_faces: int, n_corners: i
     )
     if err:
         raise fail(f"corrupt TRAVERSAL stream: {_ERRORS[err]} (face {face})", range_pos)
-    if int(dec.state[3]) != max(nbytes // 4, 2):  # every word read by the last symbol
+    words_read = int(dec.state[3]) - max(nbytes // 4, 2)  # the section read to its end
+    if not 0 <= words_read <= 1:
         raise fail(
-            "corrupt TRAVERSAL stream: range-coded words left after the last face", range_pos
+            "corrupt TRAVERSAL stream: the range-coded section does not end with the last face",
+            range_pos,
         )
     return Faces(out, sizes)
 
