@@ -292,7 +292,8 @@ def _range_decode(
     words: `(W,)` uint32, the section; state: `(4,)` uint64 = point, lower, range, index of
     the next word (words past the end read as 0; the index still counts them); cdf:
     `(n + 1,)` uint64, increasing, cdf[0] = 0, cdf[n] = 2**24; out: `(>= count,)` int64.
-    Returns the number of symbols decoded: less than `count` only when the data is invalid (quantile >= 2**24).
+    Returns the number of symbols decoded: less than `count` only when the data is invalid
+    (quantile >= 2**24).
     """
     point, lower, rng, nxt = state[0], state[1], state[2], state[3]
     nwords = np.uint64(len(words))
