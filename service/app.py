@@ -18,6 +18,7 @@ from service.cache import StreamCache
 from service.deps import Services
 from service.docs import mount_docs
 from service.jobs.runner import LocalProcessRunner, upload_prefix
+from service.ratelimit import RateLimit
 from service.refusals import DrainRefusedBodies
 from service.routers import animations, health, pages, streams
 from service.settings import Settings
@@ -123,6 +124,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.services = None
     problems.install(app)
+    app.add_middleware(RateLimit, settings=settings)  # 429 + Retry-After per key (inside drain)
     app.add_middleware(DrainRefusedBodies)  # refusals readable before the body is read
     if settings.cors_origins:
         app.add_middleware(

@@ -38,6 +38,8 @@ class KeyLimits(BaseModel):
 
     max_concurrent_jobs: int | None = Field(default=None, ge=1)
     max_upload_bytes: int | None = Field(default=None, ge=1)
+    rate_limit_per_s: float | None = Field(default=None, ge=0)
+    """Requests per second (average) for this key; 0 = unlimited (service/ratelimit.py)."""
 
 
 _SECRET_FIELDS = frozenset({"api_keys", "token_secret"})
@@ -129,6 +131,24 @@ class Settings(BaseSettings):
 
     cors_origins: Annotated[list[str], NoDecode] = []
     """Comma-separated origins allowed to read from browsers (`*` for any)."""
+
+    # hostile clients: request rate (service/ratelimit.py), connection limits (service/server.py)
+    rate_limit_per_s: float = Field(default=100.0, ge=0)
+    """Requests per second one API key (without a key: one client address) may make on
+    average; beyond it 429 with Retry-After; 0 = unlimited. /healthz and /readyz are exempt."""
+    rate_limit_burst: int = Field(default=1000, ge=1)
+    """Requests a caller may make at once before `rate_limit_per_s` applies."""
+    header_timeout_s: float = Field(default=10.0, gt=0)
+    """A request line and its headers must arrive within this, else 408 and the connection
+    closed (also the longest a new connection may stay silent)."""
+    body_timeout_s: float = Field(default=30.0, gt=0)
+    """Longest silence while a request body is received, else 408 and the connection closed."""
+    keep_alive_s: float = Field(default=5.0, gt=0)
+    """An idle keep-alive connection is closed after this."""
+    max_header_bytes: int = Field(default=32 << 10, ge=1024)
+    """Largest request line plus headers, else 431 and the connection closed."""
+    max_connections: int = Field(default=1000, ge=8)
+    """Open connections beyond this close the longest-idle ones (no request in progress)."""
 
     log_level: str = "info"
 
