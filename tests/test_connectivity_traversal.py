@@ -3,6 +3,12 @@ trips, canonical form, rates on the real meshes, hostile payloads."""
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -211,3 +217,60 @@ def test_garbage_and_absurd_counts() -> None:
         decode_connectivity(
             payload[:1] + b"\x01" + payload[2:], nv, faces.count, len(faces.indices)
         )
+
+
+# ------------------------------------------------------------------------ JS decoder
+
+
+def connectivity_vectors(extra: bool = False) -> dict[str, tuple[bytes, dict[str, object]]]:
+    """TRAVERSAL payloads of the generated meshes (and, with `extra`, the real ones present)
+    with the Python decoder's faces: tests/golden/make_vectors.py writes them for the JS
+    decoder's tests (web/test/connectivity-traversal.test.js)."""
+    cases = [(name, faces, nv) for name, faces, nv in meshes()]
+    cases.append(("grid-40x30", *grid(40, 30)))
+    if extra:
+        for seq in SEQUENCES:
+            if (DATA / seq).is_dir():
+                cases.append((seq, *load_obj_faces(seq)))
+    out: dict[str, tuple[bytes, dict[str, object]]] = {}
+    for name, faces, nv in cases:
+        got = reorder_faces(faces, nv)
+        assert got is not None
+        payload = ct.encode_traversal(got.faces, nv)
+        assert payload is not None
+        back = decode_connectivity(payload, nv, faces.count, len(faces.indices))
+        record = {
+            "vertices": nv,
+            "faces": faces.count,
+            "corners": len(faces.indices),
+            "sizes": back.sizes.tolist(),
+            "indices": back.indices.tolist(),
+        }
+        out[f"traversal-{name}"] = (payload, record)
+    return out
+
+
+def test_committed_connectivity_vectors_match_the_encoder() -> None:
+    """tests/golden/vectors/connectivity holds exactly what the encoder writes today."""
+    folder = Path(__file__).parent / "golden" / "vectors" / "connectivity"
+    for name, (payload, record) in connectivity_vectors().items():
+        assert (folder / f"{name}.bin").read_bytes() == payload, name
+        assert json.loads((folder / f"{name}.json").read_text()) == record, name
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="node (>= 20) is not installed")
+def test_js_decoder_gives_the_same_faces(tmp_path: Path) -> None:
+    """The JS decoder on the committed vectors plus the real meshes present (the node test
+    also flips every bit and truncates every payload of the committed ones)."""
+    for name, (payload, record) in connectivity_vectors(extra=True).items():
+        (tmp_path / f"{name}.bin").write_bytes(payload)
+        (tmp_path / f"{name}.json").write_text(json.dumps(record))
+    res = subprocess.run(
+        ["node", "--test", "test/connectivity-traversal.test.js"],
+        cwd=Path(__file__).parents[1] / "web",
+        env={**os.environ, "MESHWAVE_CONN_VECTORS": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]

@@ -145,10 +145,28 @@ def golden_streams() -> list[Path]:
     return sorted(GOLDEN_DIR.glob("v*/*.mwv"))
 
 
+def write_connectivity_vectors(out_dir: Path) -> list[Path]:
+    """CONNECTIVITY payloads alone (TRAVERSAL, docs/format.md 7.6; tests/test_connectivity_
+    traversal.py makes the meshes) as NAME.bin, with V, F, C and the Python decoder's faces in
+    NAME.json (web/test/connectivity-traversal.test.js decodes them with the JS decoder)."""
+    from tests.test_connectivity_traversal import connectivity_vectors
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, (payload, record) in connectivity_vectors().items():
+        (out_dir / f"{name}.bin").write_bytes(payload)
+        path = out_dir / f"{name}.json"
+        path.write_text(json.dumps(record) + "\n")
+        paths.append(path)
+    return paths
+
+
 def main() -> None:
     for stream in golden_streams():
         version = stream.parent.name
         path = write_vectors(stream, VECTOR_DIR / version, f"{version}/{stream.name}")
+        print(path.relative_to(ROOT))
+    for path in write_connectivity_vectors(VECTOR_DIR / "connectivity"):
         print(path.relative_to(ROOT))
 
 

@@ -1,11 +1,11 @@
 /**
- * CONNECTIVITY payload (docs/format.md §7): RAW and ADJACENCY methods. Errors name the byte
- * offset inside the payload.
+ * CONNECTIVITY payload (docs/format.md §7): RAW, ADJACENCY and TRAVERSAL (format 1.2) methods.
+ * Errors name the byte offset inside the payload.
  * @module
  */
 import { FormatError } from './errors.js';
 import { readVarint, floorDiv } from './bytes.js';
-import { rangeState, rangeDecodeAll } from './rangecoder.js';
+import { rangeState, rangeDecodeAll, fillCdf } from './rangecoder.js';
 
 const CHUNK = 'CONNECTIVITY';
 const MAX_VERTICES = 2 ** 28;
@@ -57,6 +57,7 @@ export function decodeConnectivity(payload, nv, nf, nc) {
   const method = payload[0];
   if (method === 0) return decodeRaw(payload, nv, nf, nc);
   if (method === 1) return decodeAdjacency(payload, nv, nf, nc);
+  if (method === 2) return decodeTraversal(payload, nv, nf, nc);
   throw fail(`unknown connectivity method ${method}`, 0);
 }
 
@@ -451,6 +452,248 @@ function walk(nv, sizes, rots, kinds, newLabels, far0, far1, nc, errPos) {
   return out;
 }
 
+// ------------------------------------------------------------------ §7.6 TRAVERSAL
+
+const T_GATE_MODELS = 7;
+const T_KIND_MODELS = 56;
+const T_SYMBOLS = 8;
+const T_KIND_ALPHABET = 5;
+const T_GATE_ESC = 7;
+const T_MAX_WALK = 64;
+const T_STEP = 32;
+const T_LIMIT = 8192;
+
+const T_ERRORS = [
+  '',
+  'a symbol stream ends early',
+  "a component starts with 'no face'",
+  'more NEW vertices than the vertex count',
+  'IN or WALK without a previous corner, or along a missing open half-edge',
+  "OUT at a component's first face or without an open half-edge",
+  'WALK longer than 64 steps',
+  'ABS label before the first vertex',
+  'faces overrun the corner count',
+  'symbols left over after the last face',
+  'invalid range-coded data (quantile outside the model)',
+  'kind symbol outside its alphabet',
+];
+
+/**
+ * §7.6 TRAVERSAL: faces in canonical (traversal) order.
+ * @param {Uint8Array} p
+ * @param {number} nv
+ * @param {number} nf
+ * @param {number} nc
+ * @returns {Faces}
+ */
+function decodeTraversal(p, nv, nf, nc) {
+  if (nc > CORNERS_PER_BYTE * p.length) throw fail(`${nc} corners cannot come from a ${p.length}-byte TRAVERSAL payload`, 0);
+  if (p.length < 2) throw fail('truncated TRAVERSAL header', p.length);
+  if (p[1] !== 0) throw fail(`unknown TRAVERSAL flags ${p[1]}`, 1);
+  let pos = 2;
+  const counts = [0, 0, 0];
+  for (let s = 0; s < 3; s++) [counts[s], pos] = readVarint(p, pos, nc, 9, CHUNK);
+  /** @type {(Int32Array|null)[]} */
+  const tables = [];
+  /** @type {number[]} */
+  const tablePos = [];
+  for (let s = 0; s < 3; s++) {
+    tablePos.push(pos);
+    let t;
+    [t, pos] = readTable(p, pos, EG_ALPHABET);
+    tables.push(t);
+  }
+  let nbytes;
+  [nbytes, pos] = readVarint(p, pos, p.length, 9, CHUNK);
+  if (nbytes % 4) throw fail(`range-coded section length ${nbytes} is not a multiple of 4`, pos);
+  if (pos + nbytes > p.length) throw fail('range-coded section runs past the end of the payload', pos);
+  const words = new Uint32Array(nbytes / 4);
+  for (let i = 0; i < words.length; i++) {
+    const q = pos + 4 * i;
+    words[i] = (p[q] | (p[q + 1] << 8) | (p[q + 2] << 16) | (p[q + 3] << 24)) >>> 0;
+  }
+  const rangePos = pos;
+  const dec = rangeState(words);
+  const bits = new BitReader(p, pos + nbytes);
+  /** @type {Int32Array[]} */
+  const buckets = [];
+  for (let s = 0; s < 3; s++) {
+    const b = new Int32Array(counts[s]);
+    if (counts[s]) {
+      const cdf = tables[s];
+      if (cdf === null) throw fail(`${counts[s]} symbols to decode but the frequency table is empty`, tablePos[s]);
+      if (!rangeDecodeAll(dec, words, cdf, 0, EG_ALPHABET, b)) throw fail('invalid range-coded data (quantile outside the model)', tablePos[s]);
+    }
+    buckets.push(b);
+  }
+  const values = buckets.map((b) => bits.expGolomb(b));
+  bits.finish();
+  const faces = traverse(nv, nf, nc, dec, words, values[0], values[1], values[2], rangePos);
+  const extra = dec[4] - Math.max(words.length, 2); // the next-word index (rangeState slot 4)
+  if (extra < 0 || extra > 1) throw fail('corrupt TRAVERSAL stream: the range-coded section does not end with the last face', rangePos);
+  return faces;
+}
+
+/**
+ * One symbol with adaptive model `m` (§7.6.2): its cdf from the counts, decode, update.
+ * @param {Float64Array} dec range decoder state
+ * @param {Uint32Array} words
+ * @param {Float64Array} counts all models' counts, 8 per model
+ * @param {number} m model
+ * @param {Int32Array} cdf scratch (9 entries)
+ * @param {Int32Array} sym scratch (1 entry)
+ * @returns {number} the symbol, or -1 for invalid data
+ */
+function adaptiveSymbol(dec, words, counts, m, cdf, sym) {
+  const at = m * T_SYMBOLS;
+  fillCdf(counts, at, T_SYMBOLS, cdf, 0);
+  if (!rangeDecodeAll(dec, words, cdf, 0, T_SYMBOLS, sym)) return -1;
+  const s = sym[0];
+  counts[at + s] += T_STEP;
+  let total = 0;
+  for (let i = 0; i < T_SYMBOLS; i++) total += counts[at + i];
+  if (total > T_LIMIT) for (let i = 0; i < T_SYMBOLS; i++) counts[at + i] = Math.floor((counts[at + i] + 1) / 2);
+  return s;
+}
+
+/**
+ * The traversal of §7.6.3.
+ * @param {number} nv
+ * @param {number} nf
+ * @param {number} nc
+ * @param {Float64Array} dec range decoder state after the SIZE, WALK and ABS buckets
+ * @param {Uint32Array} words
+ * @param {Float64Array} sizeV SIZE values
+ * @param {Float64Array} walkV WALK values
+ * @param {Float64Array} absV ABS values
+ * @param {number} errPos offset for errors
+ * @returns {Faces}
+ */
+function traverse(nv, nf, nc, dec, words, sizeV, walkV, absV, errPos) {
+  const oin = new Int32Array(nv).fill(-1);
+  const oout = new Int32Array(nv).fill(-1);
+  const open = new OpenSet(nc);
+  const sizes = new Uint32Array(nf);
+  const out = new Uint32Array(nc);
+  const counts = new Float64Array((T_GATE_MODELS + T_KIND_MODELS) * T_SYMBOLS).fill(1);
+  for (let m = T_GATE_MODELS; m < T_GATE_MODELS + T_KIND_MODELS; m++) {
+    for (let s = T_KIND_ALPHABET; s < T_SYMBOLS; s++) counts[m * T_SYMBOLS + s] = 0;
+  }
+  const cdf = new Int32Array(T_SYMBOLS + 1);
+  const sym = new Int32Array(1);
+  const stU = new Int32Array(nc + 1);
+  const stV = new Int32Array(nc + 1);
+  let iSize = 0;
+  let iWalk = 0;
+  let iAbs = 0;
+  let nNew = 0;
+  let sp = 0;
+  let nd = 0;
+  let base = 0;
+  let t = 0;
+  /**
+   * @param {number} code
+   * @param {number} f
+   * @returns {FormatError}
+   */
+  const err = (code, f) => fail(`corrupt TRAVERSAL stream: ${T_ERRORS[code]} (face ${f})`, errPos);
+  while (nd < nf) {
+    let gctx = 0;
+    let u = -1;
+    let v = -1;
+    if (sp > 0) {
+      sp--;
+      u = stU[sp];
+      v = stV[sp];
+      if (!open.has(u, v)) continue;
+      gctx = 1 + t;
+    }
+    const g = adaptiveSymbol(dec, words, counts, gctx, cdf, sym);
+    if (g < 0) throw err(10, nd);
+    if (g === 0) {
+      if (gctx === 0) throw err(2, nd);
+      t = 0;
+      continue;
+    }
+    let k;
+    if (g === T_GATE_ESC) {
+      if (iSize >= sizeV.length) throw err(1, nd);
+      k = 9 + sizeV[iSize++];
+    } else {
+      k = g + 2;
+    }
+    if (k > nc - base) throw err(8, nd);
+    let first = 0;
+    if (gctx) {
+      out[base] = v;
+      out[base + 1] = u;
+      first = 2;
+    }
+    let lk = t;
+    for (let j = first; j < k; j++) {
+      const prev = j ? out[base + j - 1] : -1;
+      let ctx;
+      if (gctx === 0) {
+        ctx = j === 0 ? 0 : 1;
+      } else {
+        const pp = k === 3 ? 0 : j < k - 1 ? 1 : 2;
+        const w = oin[prev] < 0 ? 0 : oin[prev] === oout[v] ? 2 : 1;
+        ctx = 2 + (pp * 6 + lk) * 3 + w;
+      }
+      const s = adaptiveSymbol(dec, words, counts, T_GATE_MODELS + ctx, cdf, sym);
+      if (s < 0) throw err(10, nd);
+      if (s >= T_KIND_ALPHABET) throw err(11, nd);
+      let x;
+      if (s === 0) {
+        if (nNew >= nv) throw err(3, nd);
+        x = nNew++;
+      } else if (s === 1) {
+        x = prev >= 0 ? oin[prev] : -1;
+        if (x < 0) throw err(4, nd);
+      } else if (s === 2) {
+        x = gctx ? oout[v] : -1;
+        if (x < 0) throw err(5, nd);
+      } else if (s === 3) {
+        if (iWalk >= walkV.length) throw err(1, nd);
+        const m = 2 + walkV[iWalk++];
+        if (m > T_MAX_WALK) throw err(6, nd);
+        x = prev;
+        for (let i = 0; i < m && x >= 0; i++) x = oin[x];
+        if (x < 0) throw err(4, nd);
+      } else {
+        if (iAbs >= absV.length) throw err(1, nd);
+        x = nNew - 1 - absV[iAbs++];
+        if (x < 0) throw err(7, nd);
+      }
+      out[base + j] = x;
+      lk = 1 + s;
+    }
+    t = gctx === 0 ? 0 : lk;
+    sizes[nd++] = k;
+    let top = sp;
+    for (let i = 0; i < k; i++) {
+      const a = out[base + i];
+      const b = out[base + (i + 1 < k ? i + 1 : 0)];
+      if (open.closeOrOpen(a, b, nv)) {
+        if (oout[b] === a) oout[b] = -1;
+        if (oin[a] === b) oin[a] = -1;
+      } else {
+        oout[a] = b;
+        oin[b] = a;
+        stU[top] = a;
+        stV[top] = b;
+        top++;
+      }
+    }
+    stU.subarray(sp, top).reverse();
+    stV.subarray(sp, top).reverse();
+    sp = top;
+    base += k;
+  }
+  if (base !== nc || iSize !== sizeV.length || iWalk !== walkV.length || iAbs !== absV.length) throw err(9, nf);
+  return { sizes, indices: out };
+}
+
 /** Set of open directed half-edges (a, b): open addressing on two u32 keys. */
 class OpenSet {
   /**
@@ -471,6 +714,22 @@ class OpenSet {
    */
   slot(a, b) {
     return (Math.imul(a, 0x9e3779b1) ^ Math.imul(b + 0x7f4a7c15, 0x85ebca6b)) >>> 0 & this.mask;
+  }
+
+  /**
+   * Whether (a, b) is in the set.
+   * @param {number} a
+   * @param {number} b
+   * @returns {boolean}
+   */
+  has(a, b) {
+    const { ka, kb, mask } = this;
+    let i = this.slot(a, b);
+    while (ka[i] !== -1) {
+      if (ka[i] === a && kb[i] === b) return true;
+      i = (i + 1) & mask;
+    }
+    return false;
   }
 
   /**
