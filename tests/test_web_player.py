@@ -301,13 +301,24 @@ def test_upload_through_the_index_and_play(
     assert stats["level"] == stats["totalLevels"] and stats["totalLevels"] >= 1
     assert stats["bytesLoaded"] == stats["bytesTotal"] > 0
     assert stats["decodeMs"] > 0
-    seen = stats["levelsSeen"]  # progressive: coarse first, each finer level swapped in
-    assert seen == sorted(seen) and seen[0] < seen[-1] == stats["totalLevels"], seen
+    # progressive: coarse first, each finer quality layer (format 1.2; levels before) swapped in
+    seen = stats["stepsSeen"]
+    assert seen == sorted(seen) and seen[0] < seen[-1] == stats["steps"], seen
+    anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
+    with server.client() as c:
+        data = c.get(f"/v1/animations/{anim_id}/bitstream").content
+    if data[5] >= 2:  # the last layer is reached, with the KG its LAYER chunk records
+        from codec.container import read_stream_info
+
+        units = read_stream_info(data).segments[0].units
+        assert stats["layer"] == stats["layers"] - 1 == len(units) - 1, stats
+        assert abs(stats["kg"] - units[-1].kg) <= 1e-9 * max(units[-1].kg, 1.0), (stats, units[-1])
+        shown = viewer.inner_text("#layer")
+        assert shown.startswith(f"{len(units)} of {len(units)}") and "KG" in shown, shown
     viewer.wait_for_function("window.meshwave.player.frames > 10")
     var = _canvas_variance(viewer, tmp_path / f"player-{SEQUENCE}.png")
     assert var > 50.0, f"canvas looks blank (pixel variance {var:.1f})"
 
-    anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
     expected = _python_positions(server, anim_id, None)
     _assert_close(_page_positions(viewer, *expected.shape[:2]), expected)
     viewer.context.close()
@@ -390,6 +401,27 @@ def test_player_partial_levels_are_the_full_rate_decode(
     anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
     expected = _python_positions(server, anim_id, levels)
     _assert_close(_page_positions(page, *expected.shape[:2]), expected)
+
+
+def test_player_layers_cap_is_the_python_decode(
+    server: Server, browser: Any, uploaded: str
+) -> None:
+    """`?layers=2` (a format 1.2 stream): the page shows its second quality layer, every frame,
+    and its positions are the Python decoder's `layers=2`."""
+    from codec.segments import decode
+
+    anim_id = uploaded.split("/v1/animations/")[1].split("/")[0]
+    with server.client() as c:
+        data = c.get(f"/v1/animations/{anim_id}/bitstream").content
+    if data[5] < 2:
+        pytest.skip("the service wrote a stream older than format 1.2 (no quality layers)")
+    page = browser.new_context(viewport={"width": 480, "height": 360}).new_page()
+    page.goto(server.url + uploaded + "&layers=2")
+    stats = _wait_full(page, top=False)
+    assert stats["layer"] == 1 and stats["available"] == stats["frames"], stats
+    expected = np.asarray(decode(data, layers=2).positions, dtype=np.float64)
+    _assert_close(_page_positions(page, *expected.shape[:2]), expected)
+    page.context.close()
 
 
 def test_loader_reports_a_stream_cut_short(server: Server, browser: Any, uploaded: str) -> None:

@@ -1,5 +1,6 @@
 // The player page: /v1/animations/{id}/player[?token=...&synthesis=auto|cpu|gpu&fetch=stream|levels
-// &levels=k (use at most k detail levels)&material=lambert&aa=0|1&flat=1]
+// &levels=k (use at most k detail levels)&layers=k (a v1.2 stream: at most k quality layers per
+// segment)&material=lambert&aa=0|1&flat=1]
 // Exposes `window.meshwave` for scripts and tests: {player, animation, stats(), positions(),
 // positionsBase64(), ready}.
 
@@ -35,8 +36,12 @@ function hud(player) {
   const s = anim.stats;
   const N = s.totalLevels;
   $('level').textContent = s.level < 0 ? '–' : `${s.level} / ${N}${s.level === N ? ' (full)' : ''}`;
-  $('level').dataset.level = String(s.level);
-  $('level').dataset.total = String(N);
+  // the indicator the page's users (and tests) read: v1.2 layers, else levels
+  $('level').dataset.level = String(s.step);
+  $('level').dataset.total = String(s.steps);
+  $('layer').textContent = s.layer < 0 || s.kg === null ? '–' // (v1.0 / v1.1: levels only)
+    : `${s.layer + 1} of ${s.layers}${s.layer === s.layers - 1 ? ' (all)' : ''}, KG ${s.kg.toFixed(3)} %`;
+  $('layer').dataset.layer = String(s.layer);
   $('fps').textContent = s.level < 0 ? '–'
     : `${s.levelFps.toFixed(2)} fps${s.level < N ? ` (shown at ${s.fps} fps)` : ''}`;
   $('bytes').textContent = `${fmtBytes(s.bytesLoaded)} / ${fmtBytes(s.bytesTotal)}`;

@@ -79,6 +79,7 @@ const MAX_CORNERS = 2 ** 28;
  * @property {Float64Array[]} coefs per band `(n_b, 3, K + 1)` basis coefficients
  * @property {number[]} bytes framed size of each LF / DETAIL / LAYER chunk decoded
  * @property {import('./layers.js').BasisLayers|null} layered v1.2 basis segment: its BASIS layers' state
+ * @property {number} basisVersion how many times `basis` changed (once per BASIS layer in v1.2)
  */
 
 /**
@@ -446,6 +447,7 @@ export class StreamDecoder {
       coefs: [],
       bytes: [],
       layered: null,
+      basisVersion: 0,
     });
     if (h.version[1] === 1) info.layers = h.levels + 1;
   }
@@ -558,6 +560,7 @@ export class StreamDecoder {
     if (seg.info.basis) {
       if (level === 0) {
         seg.basis = readBasis(payload, st, n, name, off);
+        seg.basisVersion++;
         seg.coefs.push(seg.basis.coefs);
         pos = seg.basis.end;
       } else {
@@ -617,6 +620,7 @@ export class StreamDecoder {
         const r = basisOfLayers(lay, st);
         seg.basis = r.basis;
         seg.coefs = r.coefs;
+        seg.basisVersion++;
         info.levelsAvailable = N;
       } else {
         this._bandLayer(seg, j - L, body, bodyOffset, name);
@@ -794,7 +798,7 @@ export class StreamDecoder {
   /**
    * The GPU path's data of a basis-coded segment whose residual bands are all zero, else null.
    * @param {number} segment
-   * @returns {null | {components: number, mean: Float32Array, fields: Float32Array,
+   * @returns {null | {components: number, mean: Float32Array, fields: Float32Array, version: number,
    *   coefficients: (opts?: {fullRate?: boolean, levels?: number}) => Float32Array}}
    */
   basis(segment) {
@@ -809,6 +813,7 @@ export class StreamDecoder {
     fields.fill(1, K * V);
     return {
       components: K,
+      version: seg.basisVersion, // mean and fields change with it (v1.2: every BASIS layer)
       mean: Float32Array.from(b.mean),
       fields,
       coefficients: (opts = {}) => {

@@ -83,9 +83,13 @@ export class MeshwaveAnimation extends EventDispatcher {
     this.path = 'cpu'; // the one in use
     this.error = null;
     // the source's counters (bytes, decode time, marks) plus what is shown
+    // level: detail levels shown; layer / layers / kg: a v1.2 stream's quality layer shown
+    // (the least over the segments at hand), its segment's layer count and the KG (percent,
+    // the largest over the segments shown) the encoder recorded for it; step / steps: what
+    // the indicator counts (v1.2 layers 0..n-1, else levels 0..N), stepsSeen: in order
     this.stats = Object.assign(source.stats, {
       level: -1, totalLevels: 0, fps: 0, levelFps: 0, firstFrameMs: null, completeMs: null,
-      frameMs: 0, path: 'cpu',
+      frameMs: 0, path: 'cpu', layer: -1, layers: 0, kg: null, step: -1, steps: 0,
     });
     this._shownFrame = -1;
     this._shownKey = '';
@@ -139,6 +143,13 @@ export class MeshwaveAnimation extends EventDispatcher {
     const seen = this.stats.levelsSeen || (this.stats.levelsSeen = []);
     if (seen[seen.length - 1] !== lv) seen.push(lv); // the levels shown, in order
     this.stats.levelFps = this.stats.fps / 2 ** Math.max(0, N - lv);
+    const q = this.layerShown();
+    Object.assign(this.stats, q);
+    const layered = this.header.version[1] >= 2;
+    this.stats.step = layered ? q.layer : lv;
+    this.stats.steps = layered ? q.layers - 1 : N;
+    const steps = this.stats.stepsSeen || (this.stats.stepsSeen = []);
+    if (steps[steps.length - 1] !== this.stats.step) steps.push(this.stats.step);
     this.stats.path = this.path;
     if (firstTime) {
       this._setBounds();
@@ -159,7 +170,9 @@ export class MeshwaveAnimation extends EventDispatcher {
     if (d.k1 > limit) return; // more fields than the uniform array holds: CPU
     // the fields do not change between the levels of a segment: keep the texture
     const pd = prev && prev.data;
-    d.texture = pd && pd.texture && pd.fields === d.fields ? pd.texture : fieldTexture(d.fields, d.k1, this.vertices);
+    const same = pd && pd.texture && pd.fields === d.fields;
+    d.texture = same ? pd.texture : fieldTexture(d.fields, d.k1, this.vertices);
+    if (pd && pd.texture && !same) pd.texture.texture.dispose(); // (a v1.2 BASIS layer: new fields)
     if (!this._uniforms) this._uniforms = patchMaterial(this.mesh.material, limit);
     d.gpu = true;
     if (!prev && select) this.setPath('gpu');
@@ -183,6 +196,21 @@ export class MeshwaveAnimation extends EventDispatcher {
   segmentOf(f) {
     for (const s of this.segments) if (s && f >= s.firstFrame && f < s.firstFrame + s.frames) return s;
     return null;
+  }
+
+  /** The quality layer shown everywhere (v1.2): the least layer index over the segments
+   * received so far, the layer count of that segment, and the largest KG (percent) of the
+   * layers shown (null before v1.2). */
+  layerShown() {
+    let layer = Infinity;
+    let layers = 0;
+    let kg = null;
+    for (const s of this.segments) {
+      if (!s || !s.data) continue;
+      if (s.layer < layer) { layer = s.layer; layers = s.layers; }
+      if (s.kg !== null && s.kg !== undefined) kg = Math.max(kg ?? 0, s.kg);
+    }
+    return layer === Infinity ? { layer: -1, layers: 0, kg: null } : { layer, layers, kg };
   }
 
   /** The detail level shown everywhere: the least over the segments received so far. */
@@ -313,7 +341,9 @@ export class MeshwaveAnimation extends EventDispatcher {
     if (key === this._shownKey) return;
     this._shownKey = key;
     const V = this.vertices;
-    if (this.path === 'gpu' && s.data.gpu && this._uniforms) {
+    // (a cross-fade between different fields, a v1.2 BASIS layer, is done on the CPU path)
+    const crossFields = a < 1 && blend.prev && blend.prev.kind === 'basis' && blend.prev.fields !== s.data.fields;
+    if (this.path === 'gpu' && s.data.gpu && this._uniforms && !crossFields) {
       const u = this._uniforms;
       u.uFields.value = s.data.texture.texture;
       u.uK1.value = s.data.k1; u.uJ.value = s.data.texture.J; u.uW.value = s.data.texture.W;
@@ -324,7 +354,7 @@ export class MeshwaveAnimation extends EventDispatcher {
       }
       u.uBasis.value = 1;
       const coef = this._coefOf(s, f, u.uCoef.value);
-      if (a < 1 && blend.prev && blend.prev.kind === 'basis' && blend.prev.k1 === s.data.k1) { // linear in the coefficients
+      if (a < 1 && blend.prev && blend.prev.kind === 'basis' && blend.prev.fields === s.data.fields) { // linear in the coefficients
         const old = this._coefOf({ data: blend.prev, firstFrame: s.firstFrame }, f, new Float32Array(coef.length));
         for (let i = 0; i < 3 * s.data.k1; i++) coef[i] = old[i] + (coef[i] - old[i]) * a;
       }

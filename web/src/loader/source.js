@@ -9,11 +9,50 @@
 // `url` is an animation (`/v1/animations/{id}`), its manifest (`.../manifest`) or a `.mwv` file.
 // Bytes go to the worker in file order, in pushes that end on the manifest's level boundaries
 // (at most PIECE bytes each), so the coarse level is decoded and shown before the rest however
-// fast the bytes arrive. The worker answers each push with the data of the segments that got a
-// unit: a basis segment's fields (once) and its per-frame coefficients at the full frame rate,
-// else its positions at the full frame rate (the missing details zero, as `--full-rate`).
+// fast the bytes arrive (format 1.2: on every quality layer's boundary, so each layer is shown
+// as it lands). The worker answers each push with the data of the segments that got a unit or
+// a layer: a basis segment's fields (when they change: once, or in v1.2 after each BASIS layer)
+// and its per-frame coefficients at the full frame rate, else its positions at the full frame
+// rate (the missing details zero, as `--full-rate`).
 
 const PIECE = 64 * 1024; // largest push to the worker, bytes
+
+const UNIT_ENDS = new Set([2, 3, 4, 6]); // CONNECTIVITY, LF, DETAIL, LAYER (docs/format.md §2)
+
+/** The chunk framing of a `.mwv` byte stream fed piece by piece: the stream offsets where the
+ * chunks that end a streaming unit end (`cuts`, increasing; the decoder checks everything). */
+export class ChunkScanner {
+  constructor() {
+    this.cuts = [];
+    this.offset = 0; // bytes fed
+    this.head = new Uint8Array(8); // the chunk header being read
+    this.fill = 0;
+    this.skip = 8; // bytes to pass over: the file header first
+    this.type = 0;
+  }
+
+  /** @param {Uint8Array} bytes the next bytes of the stream */
+  feed(bytes) {
+    let i = 0;
+    while (i < bytes.length) {
+      if (this.skip > 0) {
+        const n = Math.min(this.skip, bytes.length - i);
+        this.skip -= n;
+        i += n;
+        if (this.skip === 0 && UNIT_ENDS.has(this.type)) this.cuts.push(this.offset + i);
+        continue;
+      }
+      this.head[this.fill++] = bytes[i++];
+      if (this.fill === 8) {
+        const h = this.head;
+        this.type = h[0];
+        this.skip = (h[4] | (h[5] << 8) | (h[6] << 16)) + h[7] * 16777216 + 4; // payload + CRC
+        this.fill = 0;
+      }
+    }
+    this.offset += bytes.length;
+  }
+}
 
 /** Worker client: request/answer by id. */
 export class DecoderClient {
@@ -64,6 +103,7 @@ export class DecoderClient {
  * @property {'stream'|'levels'} [fetchMode] one streamed request, or one per level
  * @property {string} [workerUrl]
  * @property {number} [levels] use at most this many detail levels (default: all that arrive)
+ * @property {number} [layers] a v1.2 stream: use at most this many quality layers per segment
  * @property {{worker?: Worker, manifest?: Promise<Response>, bitstream?: Promise<Response>}} [boot]
  *   a worker and requests a page started before this module loaded (web/pages/player.html):
  *   the manifest of `url` and its bitstream
@@ -80,7 +120,7 @@ export class StreamSource {
     this.manifest = null;
     this.header = null;
     this.connectivity = null;
-    /** per segment index: {index, firstFrame, frames, levels, basis, data, version} */
+    /** per segment index: {index, firstFrame, frames, levels, layer, layers, kg, data, version} */
     this.segments = [];
     this.stats = {
       bytesLoaded: 0, bytesTotal: 0, decodeMs: 0, synthMs: 0, startedAt: performance.now(),
@@ -141,9 +181,9 @@ export class StreamSource {
       urls = this.opts.fetchMode === 'levels'
         ? this.manifest.levels.map((l) => l.url) : [this.manifest.bitstream_url];
     } else urls = [u.href];
-    // pushes end on unit boundaries (format 1.1: every segment's units), else on levels
-    const spans = this.manifest ? (this.manifest.units || this.manifest.levels) : [];
-    const cuts = spans.map((p) => p.offset + p.length);
+    // pushes end on unit boundaries: the ends of the CONNECTIVITY, LF, DETAIL and LAYER chunks,
+    // found in the bytes themselves (the manifest's units, and a plain .mwv file's too)
+    const scan = new ChunkScanner();
     let received = 0;
     for (const src of urls) {
       const early = this.opts.fetchMode !== 'levels' ? this.boot.bitstream : undefined;
@@ -155,13 +195,14 @@ export class StreamSource {
         if (done) break;
         if (this.error) throw this.error;
         if (!this.stats.bytesLoaded) this.stats.marks.firstBytes = performance.now();
+        scan.feed(value);
         this.stats.bytesLoaded += value.byteLength;
         this._emit({ type: 'progress', loaded: this.stats.bytesLoaded, total: this.stats.bytesTotal });
         let start = 0;
         while (start < value.byteLength) {
           const at = received + start;
           let end = Math.min(value.byteLength, start + PIECE);
-          const cut = cuts.find((c) => c > at && c < received + end);
+          const cut = scan.cuts.find((c) => c > at && c < received + end);
           if (cut !== undefined) end = cut - received;
           this._push(value.slice(start, end));
           start = end;
@@ -191,8 +232,7 @@ export class StreamSource {
           let o = 0;
           for (const p of all) { bytes.set(p, o); o += p.byteLength; }
         }
-        const known = this.segments.filter((x) => x && x.data.kind === 'basis').map((x) => x.index);
-        const r = await this.client.request({ type: 'push', bytes, known, levels: this.opts.levels },
+        const r = await this.client.request({ type: 'push', bytes, levels: this.opts.levels, layers: this.opts.layers },
           [bytes.buffer]);
         this.stats.decodeMs += r.ms;
         const marks = this.stats.marks; // (worker clock: epoch ms; here: ms since navigation)
@@ -224,7 +264,7 @@ export class StreamSource {
       const index = d.segment;
       const info = infos.get(index);
       const prev = this.segments[index];
-      if (prev && prev.levels === d.levels) continue; // (capped by opts.levels): nothing new
+      if (prev && prev.levels === d.levels && prev.layer === d.layer) continue; // (capped): nothing new
       let data;
       if (d.kind === 'basis') {
         const known = prev && prev.data.kind === 'basis' ? prev.data : null;
@@ -232,7 +272,8 @@ export class StreamSource {
           coefficients: d.coefficients, k1: d.components + 1, frames: d.frames };
       } else data = { kind: 'frames', positions: d.positions, frames: d.frames };
       const seg = { index, firstFrame: info ? info.firstFrame : d.firstFrame || 0, frames: d.frames,
-        levels: d.levels, data, version: (prev ? prev.version : 0) + 1 };
+        levels: d.levels, layer: d.layer, layers: d.layers, kg: d.kg, data,
+        version: (prev ? prev.version : 0) + 1 };
       this.segments[index] = seg;
       this._emit({ type: 'segment', segment: seg, previous: prev || null });
     }

@@ -4,14 +4,21 @@
 // by id, times it, and synthesizes what the player shows in the same round trip as the push.)
 //
 // Requests (each with a numeric `id`; every request gets exactly one answer with the same id):
-//   {type:'push', id, bytes: Uint8Array, known?: number[], levels?: number}
+//   {type:'push', id, bytes: Uint8Array, levels?: number, layers?: number}
 //     -> {type:'pushed', id, events, segments: SegmentInfo[], done, data: SegmentData[], ms,
 //         received, loadedAt (epoch ms: the push's start, the worker's load), timings (decoder's)}
-//     where `data` holds, for every segment that got a unit in this push, what the player
-//     shows at the full frame rate (at most `levels` detail levels):
-//       {segment, levels, kind:'basis', components, coefficients: Float32Array(frames*3*(K+1)),
-//        frames, mean?, fields?}   (mean and fields left out for the segments in `known`)
-//     | {segment, levels, kind:'frames', frames, firstFrame, positions: Float32Array(frames*V*3)}
+//     where `events` are the decoder's (the per-layer 'layer' events of a v1.2 stream included;
+//     not the v1.0 / v1.1 'unit' ones) and `data` holds, for every segment that got a unit or
+//     a layer in this push, what the player shows at the full frame rate (at most `levels`
+//     detail levels; a v1.2 stream: at most `layers` layers per segment, given with the first push):
+//       {segment, levels, layer, layers, kg, kind:'basis', components,
+//        coefficients: Float32Array(frames*3*(K+1)), frames, mean?, fields?}
+//        (mean and fields only when they changed since this worker last sent them: the first
+//        time, and in v1.2 after every BASIS layer)
+//     | {segment, levels, layer, layers, kg, kind:'frames', frames, firstFrame,
+//        positions: Float32Array(frames*V*3)}
+//     (`layer`: the index of the last layer decoded, v1.0 / v1.1: the detail level; `layers`:
+//      the segment's layer count; `kg`: its KG in percent, v1.2 only, else null)
 //   {type:'positions', id, segment, levels?} -> {type:'positions', id, ...the 'frames' data}
 // A failure answers {type:'error', id, name, message, chunk?, offset?}: a FormatError names the
 // chunk and the byte offset. After an error in 'push' the stream is unusable.
@@ -29,6 +36,7 @@ import '../decoder/band.js';
 import '../decoder/lifting.js';
 import '../decoder/simd.js';
 import '../decoder/rangecoder.js';
+import '../decoder/layers.js';
 
 // when this module (and so the whole decoder) had loaded: ms since the epoch (timeOrigin based)
 const LOADED_AT = performance.timeOrigin + performance.now();
@@ -39,42 +47,55 @@ function segmentInfo(index) {
   return (decoder.segments || []).find((s) => s.index === index) || null;
 }
 
+/** per segment: the basis version whose mean and fields the page has */
+const sentBasis = new Map();
+
 /** The data of one segment, and the buffers to transfer. */
-function segmentData(index, known, cap) {
+function segmentData(index, cap) {
   const info = segmentInfo(index);
   const avail = info ? info.levelsAvailable : 0;
   const levels = cap !== undefined && cap !== null ? Math.min(cap, avail) : avail;
+  const quality = {
+    layer: info ? info.layersAvailable - 1 : -1,
+    layers: info ? info.layers : 0,
+    kg: info && info.kg.length ? info.kg[info.kg.length - 1] : null,
+  };
   const b = info && info.basis ? decoder.basis(index) : null;
   if (b) {
     const k1 = b.components + 1;
     const coefficients = b.coefficients({ fullRate: true, levels });
-    const d = { segment: index, levels, kind: 'basis', components: b.components, coefficients,
-      frames: coefficients.length / (3 * k1) };
+    const d = { segment: index, levels, ...quality, kind: 'basis', components: b.components,
+      coefficients, frames: coefficients.length / (3 * k1) };
     const transfer = [coefficients.buffer];
-    if (!known.has(index)) { // the fields do not change between the levels of a segment
+    if (sentBasis.get(index) !== b.version) {
+      sentBasis.set(index, b.version);
       d.mean = b.mean;
       d.fields = b.fields;
       transfer.push(b.mean.buffer, b.fields.buffer);
     }
     return [d, transfer];
   }
+  sentBasis.delete(index); // (a v1.2 basis segment whose residual bands arrived: positions now)
   const r = decoder.positions(index, { fullRate: true, levels });
-  return [{ segment: index, levels, kind: 'frames', frames: r.frames, firstFrame: r.firstFrame,
-    positions: r.positions }, [r.positions.buffer]];
+  return [{ segment: index, levels, ...quality, kind: 'frames', frames: r.frames,
+    firstFrame: r.firstFrame, positions: r.positions }, [r.positions.buffer]];
 }
+
+let pushes = 0;
 
 self.onmessage = (e) => {
   const m = e.data;
   const t0 = performance.now();
   try {
     if (m.type === 'push') {
+      if (pushes++ === 0 && m.layers !== undefined && m.layers !== null) decoder.setMaxLayers(m.layers);
       const events = decoder.push(m.bytes);
-      const changed = [...new Set(events.filter((ev) => ev.type === 'unit').map((ev) => ev.segment))];
-      const known = new Set(m.known || []);
+      const grew = events.filter((ev) => ev.type === 'unit' || ev.type === 'layer');
+      const changed = [...new Set(grew.map((ev) => ev.segment))];
       const data = [];
       const transfer = [];
       for (const s of changed.sort((a, b) => a - b)) {
-        const [d, t] = segmentData(s, known, m.levels);
+        const [d, t] = segmentData(s, m.levels);
         data.push(d);
         transfer.push(...t);
       }
