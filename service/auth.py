@@ -38,7 +38,9 @@ class KeyRing:
 
     def __init__(self, settings: Settings) -> None:
         self._keys = [k.get_secret_value().encode() for k in settings.api_keys]
-        self._ids = {key: key_id(key.decode()) for key in self._keys}
+        owners = settings.key_owners  # key rotation: a new key acting as an older key's tenant
+        self._ids = {key: owners.get(key_id(key.decode()), key_id(key.decode()))
+                     for key in self._keys}  # fmt: skip
         self.admin_ids = frozenset(settings.admin_key_ids)
 
     @property
@@ -46,7 +48,8 @@ class KeyRing:
         return not self._keys
 
     def match(self, presented: str | None) -> str | None:
-        """The key id of `presented` if it is a configured key, else None (constant time)."""
+        """The tenant (key id, or the one `key_owners` maps it to) of `presented` if it is a
+        configured key, else None (constant time)."""
         if not presented:
             return None
         value = presented.encode()

@@ -98,6 +98,9 @@ class Settings(BaseSettings):
     """JSON object: key id (see `key_id`, first 16 hex of sha256 of the key) -> limits."""
     key_max_concurrent_jobs: int = Field(default=4, ge=1)
     """Default number of queued + running jobs one key (or the open server) may have."""
+    key_owners: dict[str, str] = {}
+    """JSON object: key id -> the tenant (an older key id) it acts as. Key rotation: the new
+    key owns, reads and deletes the old key's animations, under its limits (see SECURITY.md)."""
     admin_key_ids: Annotated[list[str], NoDecode] = []
     """Comma-separated key ids (as in `key_limits`) that list, read and delete every tenant's
     animations; every other key sees only its own (and public ones, and read tokens)."""
@@ -168,6 +171,10 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _limits_name_known_keys(self) -> Settings:
         known = set(self.key_ids)
+        unknown = sorted(set(self.key_owners) - known)
+        if unknown:
+            raise ValueError(f"key_owners names unknown key ids: {', '.join(unknown)}")
+        known |= set(self.key_owners.values())  # a rotated key's tenant keeps its limits
         unknown = sorted(set(self.key_limits) - known)
         if unknown:
             raise ValueError(f"key_limits names unknown key ids: {', '.join(unknown)}")
