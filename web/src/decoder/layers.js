@@ -334,6 +334,30 @@ function value(a, scale) {
 }
 
 /**
+ * Mean `(V, 3)` and transposed fields `(V, Kp)` from the indices (rows in processing order) at
+ * their columns' shifts: value(a, s) * step.
+ * @param {Float64Array} idx `(V, C)`
+ * @param {Int32Array} order
+ * @param {number} V
+ * @param {number} C
+ * @param {number} Kp fields present
+ * @param {Float64Array} scale `(C,)` 2^s[col]
+ * @param {number} m mean step
+ * @param {number} f field step
+ * @param {Float64Array} mean
+ * @param {Float64Array} fieldsT
+ */
+function scatterValues(idx, order, V, C, Kp, scale, m, f, mean, fieldsT) {
+  for (let i = 0; i < V; i++) {
+    const v = order[i];
+    const r = i * C;
+    for (let c = 0; c < 3; c++) mean[3 * v + c] = value(idx[r + c], scale[c]) * m;
+    const o = v * Kp;
+    for (let k = 0; k < Kp; k++) fieldsT[o + k] = value(idx[r + 3 + k], scale[3 + k]) * f;
+  }
+}
+
+/**
  * The basis the layers decoded so far reconstruct (§11.5 "Reconstruction of a prefix"), in
  * the form of band.js's BasisSection: the `K_j` components present.
  * @param {BasisLayers} state
@@ -345,20 +369,11 @@ export function basisOfLayers(state, st) {
   const { K } = state;
   const Kp = state.present;
   const C = 3 + K;
-  const sh = state.shifts;
+  const scale = new Float64Array(C);
+  for (let c = 0; c < C; c++) scale[c] = 2 ** state.shifts[c];
   const mean = new Float64Array(3 * V);
   const fieldsT = new Float64Array(V * Kp);
-  const order = st.order;
-  const m = state.meanStep;
-  const f = state.fieldStep;
-  for (let i = 0; i < V; i++) {
-    const v = order[i];
-    const r = i * C;
-    mean[3 * v] = value(state.idx[r], 2 ** sh[0]) * m;
-    mean[3 * v + 1] = value(state.idx[r + 1], 2 ** sh[1]) * m;
-    mean[3 * v + 2] = value(state.idx[r + 2], 2 ** sh[2]) * m;
-    for (let k = 0; k < Kp; k++) fieldsT[v * Kp + k] = value(state.idx[r + 3 + k], 2 ** sh[3 + k]) * f;
-  }
+  scatterValues(state.idx, st.order, V, C, Kp, scale, state.meanStep, state.fieldStep, mean, fieldsT);
   // coefficients of the present components and the translation: (n_b, 3, Kp + 1)
   const R = K + 1;
   const Rp = Kp + 1;

@@ -118,6 +118,23 @@ export function parentActivity(resid, rows, k) {
   return out;
 }
 
+/** @type {{counts: Float64Array, cdf: Int32Array} | null} */
+let INITIAL = null;
+
+/**
+ * The prior counts of the 84 models and their tables (§6.5), computed once.
+ * @returns {{counts: Float64Array, cdf: Int32Array}}
+ */
+function initialModels() {
+  if (INITIAL) return INITIAL;
+  const counts = new Float64Array(MODELS * ALPHABET);
+  for (let m = 0; m < MODELS; m++) counts.set(PRIOR.subarray((m % CONTEXTS) * ALPHABET, (m % CONTEXTS + 1) * ALPHABET), m * ALPHABET);
+  const cdf = new Int32Array(MODELS * CDF_W);
+  for (let m = 0; m < MODELS; m++) fillCdf(counts, m * ALPHABET, ALPHABET, cdf, m * CDF_W);
+  INITIAL = { counts, cdf };
+  return INITIAL;
+}
+
 /** Range decoder state slots of decodeResiduals (one Float64Array, see rangecoder.js). */
 const R_H = 0; // range = rH 2^24 + rL while big
 const R_L = 1;
@@ -161,10 +178,9 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
   const s = new Float64Array(9);
   s[EP] = esc0;
   if (C > 0 && V > 0) {
-    const counts = new Float64Array(MODELS * ALPHABET);
-    for (let m = 0; m < MODELS; m++) counts.set(PRIOR.subarray((m % CONTEXTS) * ALPHABET, (m % CONTEXTS + 1) * ALPHABET), m * ALPHABET);
-    const cdf = new Int32Array(MODELS * CDF_W);
-    for (let m = 0; m < MODELS; m++) fillCdf(counts, m * ALPHABET, ALPHABET, cdf, m * CDF_W);
+    // every residual stream starts from the same counts and tables: copies of one
+    const counts = initialModels().counts.slice();
+    const cdf = initialModels().cdf.slice();
     const changed = new Uint8Array(MODELS); // coded in this layer
     const stale = new Uint8Array(MODELS); // table older than the counts (refreshed when next used)
     const acc = new Float64Array(C);

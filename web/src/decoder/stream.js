@@ -80,6 +80,7 @@ const MAX_CORNERS = 2 ** 28;
  * @property {number[]} bytes framed size of each LF / DETAIL / LAYER chunk decoded
  * @property {import('./layers.js').BasisLayers|null} layered v1.2 basis segment: its BASIS layers' state
  * @property {number} basisVersion how many times `basis` changed (once per BASIS layer in v1.2)
+ * @property {boolean} stale v1.2: `basis` and `coefs` lag behind the BASIS layers decoded
  */
 
 /**
@@ -448,6 +449,7 @@ export class StreamDecoder {
       bytes: [],
       layered: null,
       basisVersion: 0,
+      stale: false,
     });
     if (h.version[1] === 1) info.layers = h.levels + 1;
   }
@@ -617,9 +619,7 @@ export class StreamDecoder {
       const lay = /** @type {import('./layers.js').BasisLayers} */ (seg.layered);
       L = lay.L;
       if (j < L) {
-        const r = basisOfLayers(lay, st);
-        seg.basis = r.basis;
-        seg.coefs = r.coefs;
+        seg.stale = true; // seg.basis / seg.coefs rebuilt from the layers when next needed (_basisOf)
         seg.basisVersion++;
         info.levelsAvailable = N;
       } else {
@@ -636,6 +636,19 @@ export class StreamDecoder {
     info.layers = lh.count;
     info.kg.push(lh.kg);
     return { type: 'layer', segment: s, layer: j, layers: lh.count, kind: lh.kind === LAYER_BASIS ? 'basis' : 'band', kg: lh.kg, bytes: at + 12 + payload.length };
+  }
+
+  /**
+   * Brings a v1.2 basis segment's `basis` and `coefs` up to its BASIS layers (once per change,
+   * not per layer: a whole stream's decode rebuilds them once).
+   * @param {SegmentState} seg
+   */
+  _basisOf(seg) {
+    if (!seg.stale || !seg.layered) return;
+    const r = basisOfLayers(seg.layered, /** @type {import('./stencils.js').Stencils} */ (this.stencils));
+    seg.basis = r.basis;
+    seg.coefs = r.coefs;
+    seg.stale = false;
   }
 
   /**
@@ -761,6 +774,7 @@ export class StreamDecoder {
     if (!(k >= 0 && k <= h.levels)) throw new RangeError(`levels must lie in [0, ${h.levels}], got ${k}`);
     if (k > avail) throw new FormatError(`${k} detail levels asked for, segment ${segment} holds ${avail}`, `DETAIL ${avail + 1}`, this.len);
     this._checkSize(segment, k);
+    this._basisOf(seg);
     const fullRate = !!opts.fullRate;
     const fps = frameRate(h, k, fullRate);
     const V = h.vertices;
@@ -804,6 +818,7 @@ export class StreamDecoder {
   basis(segment) {
     const h = this.header;
     const seg = this.state[segment];
+    if (seg) this._basisOf(seg);
     if (!h || !seg || !seg.info.basis || !seg.zero || !seg.basis) return null;
     const b = seg.basis;
     const V = h.vertices;
