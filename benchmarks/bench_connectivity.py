@@ -1,15 +1,19 @@
 """Connectivity coding benchmark: bits per vertex and encode/decode time on the real meshes.
 
-Usage: python -m benchmarks.bench_connectivity [DATA_DIR] [--repeat N]
+Usage: python -m benchmarks.bench_connectivity [DATA_DIR] [--repeat N] [--streams]
 
 For each sequence folder present it reads the first frame (`v` and `f` lines, `v/vt` faces
-taken by their vertex index), and reports for the chosen payload and for RAW: bytes, bits per
-vertex, encode and decode CPU time (time.process_time, best of N after one untimed call, so
-the numba kernels' compilation or cache load is excluded). For comparison (triangle meshes, DracoPy
-installed): Draco's edgebreaker at compression level 10 with 1-bit positions (so the bytes are
-almost all connectivity; Draco reorders vertices and faces), Draco with preserve_order=True,
-and log2(V!) + log2(F!) + F*log2(3): what restoring input order after a canonical coder costs
-when the permutations and rotations are coded without any locality.
+taken by their vertex index), and reports for the chosen payload (input order kept) and for
+RAW: bytes, bits per vertex, encode and decode CPU time (time.process_time, best of N after one
+untimed call, so the numba kernels' compilation or cache load is excluded); then the same after
+`--reorder` (codec/reorder.py: canonical order, TRAVERSAL, docs/format.md 7.6; the encode time
+includes the reordering). `--streams` also encodes every whole sequence at the default
+settings (KG 0.1 %) with and without --reorder and prints the stream sizes. For comparison
+(triangle meshes, DracoPy installed): Draco's edgebreaker at compression level 10 with 1-bit
+positions (so the bytes are almost all connectivity; Draco reorders vertices and faces), Draco
+with preserve_order=True, and log2(V!) + log2(F!) + F*log2(3): what restoring input order
+after a canonical coder costs when the permutations and rotations are coded without any
+locality.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ import numpy as np
 from benchmarks.data import data_dir
 from codec.animation import Faces
 from codec.connectivity import decode_connectivity, encode_connectivity, encode_raw
+from codec.format import ConnectivityMethod
+from codec.reorder import reorder_faces
 
 SEQUENCES = [
     "horse-gallop",
@@ -108,12 +114,30 @@ def row(name: str, pts: np.ndarray, faces: Faces, repeat: int) -> str:
         name,
         str(nv),
         str(faces.count),
-        "RAW" if payload[0] == 0 else "ADJ",
+        ConnectivityMethod(payload[0]).name,
         str(len(payload)),
         f"{8 * len(payload) / nv:.2f}",
         f"{8 * len(raw) / nv:.1f}",
         f"{t_enc:.1f}",
         f"{t_dec:.1f}",
+    ]
+
+    def reordered() -> bytes:
+        got = reorder_faces(faces, nv)
+        return encode_connectivity(faces if got is None else got.faces, nv)
+
+    canon, t_renc = timed(reordered, repeat)
+    assert isinstance(canon, bytes)
+    got = reorder_faces(faces, nv)
+    back2, t_rdec = timed(
+        lambda: decode_connectivity(canon, nv, faces.count, len(faces.indices)), repeat
+    )
+    assert got is None or back2 == got.faces, name
+    cells += [
+        ConnectivityMethod(canon[0]).name,
+        f"{8 * len(canon) / nv:.2f}",
+        f"{t_renc:.1f}",
+        f"{t_rdec:.1f}",
     ]
     if faces.is_triangles:
         d_canon = draco_bytes(pts, faces, False)
@@ -132,13 +156,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", nargs="?", default=str(data_dir()))
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--streams", action="store_true", help="whole streams at KG 0.1 %% too")
     args = ap.parse_args(argv)
     print(
         "| mesh | V | F | method | bytes | bits/vertex | RAW bits/vertex | encode CPU ms "
-        "| decode CPU ms "
+        "| decode CPU ms | --reorder method | --reorder bits/vertex | --reorder encode CPU ms "
+        "| --reorder decode CPU ms "
         "| Draco canonical bpv | Draco preserve_order bpv | uncoded-permutation bpv |"
     )
-    print("|" + "---|" * 12)
+    print("|" + "---|" * 16)
     pts, faces = grid(100)
     print(row("grid 100x100 (generated)", pts, faces, args.repeat))
     data = Path(args.data)
@@ -148,7 +174,36 @@ def main(argv: list[str] | None = None) -> int:
             continue
         pts, faces = first_frame(data / seq)
         print(row(seq, pts, faces, args.repeat), flush=True)
+    if args.streams:
+        print()
+        print(
+            "| sequence | frames x V | stream bytes | --reorder stream bytes | saved "
+            "| bpvf | --reorder bpvf | encode CPU s | --reorder encode CPU s |"
+        )
+        print("|" + "---|" * 9)
+        for seq in SEQUENCES:
+            if (data / seq).is_dir():
+                print(stream_row(data / seq), flush=True)
     return 0
+
+
+def stream_row(folder: Path) -> str:
+    """Whole-stream sizes at the default settings, input order and --reorder."""
+    from codec.io import read_animation
+    from codec.segments import encode
+
+    anim = read_animation(folder)
+    sizes, cpu = [], []
+    for reorder in (False, True):
+        t = time.process_time()
+        sizes.append(len(encode(anim, reorder=reorder, jobs=1)))
+        cpu.append(time.process_time() - t)
+    tv = anim.frames * anim.vertices
+    return (
+        f"| {folder.name} | {anim.frames} x {anim.vertices} | {sizes[0]} | {sizes[1]} "
+        f"| {100 * (1 - sizes[1] / sizes[0]):.1f} % | {8 * sizes[0] / tv:.3f} "
+        f"| {8 * sizes[1] / tv:.3f} | {cpu[0]:.1f} | {cpu[1]:.1f} |"
+    )
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """The set of open (boundary) half-edges both connectivity walks keep (docs/format.md §7.3.3
-step 4, §7.5.3): numba kernels over an open-addressing hash table.
+step 4, §7.6.3): numba kernels over an open-addressing hash table.
 
 The set of open half-edges (a, b) is a hash table of int64 keys a * V + b with linear probing
 (-1 = empty, -2 = removed): at most one key is inserted per corner, so a table of >= 2 C

@@ -1,5 +1,5 @@
 """`--reorder`: renumber vertices and reorder faces into TRAVERSAL's canonical form, so that
-connectivity costs what a canonical-order coder reaches (docs/format.md §7.5); the input
+connectivity costs what a canonical-order coder reaches (docs/format.md §7.6); the input
 order is not kept (no permutation is stored).
 
 Canonical face i is input face `order[i]` rotated left by `rot[i]` (winding kept); vertices
