@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 
 from codec.animation import Animation, Faces  # noqa: E402
 from codec.format import VERSION_MAJOR, VERSION_MINOR  # noqa: E402
+from codec.reorder import reorder_animation  # noqa: E402
 from codec.sample import sample_animation  # noqa: E402
 
 GOLDEN_DIR = Path(__file__).resolve().parent
@@ -84,6 +85,12 @@ CASES: dict[str, Case] = {
     "tube-segments-s16-kg1": Case(
         lambda: sample_animation(frames=60, rings=6, segments=8, fps=24.0),
         {"kg": 1.0, "segment_frames": 16},
+    ),
+    # v1.2: the tube in canonical order (what --reorder gives), so CONNECTIVITY is TRAVERSAL
+    # (docs/format.md 7.6); the input is already reordered, so decoding gives it back
+    "conn-traversal-tube-kg1": Case(
+        lambda: reorder_animation(sample_animation(frames=12, rings=6, segments=8, fps=24.0)),
+        {"kg": 1.0},
     ),
 }
 
