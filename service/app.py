@@ -17,13 +17,15 @@ from service.auth import KeyRing, TokenSigner, load_secret
 from service.cache import StreamCache
 from service.deps import Services
 from service.docs import mount_docs
-from service.jobs.runner import LocalProcessRunner, upload_prefix
+from service.jobs.runner import LocalProcessRunner
 from service.ratelimit import RateLimit
 from service.refusals import DrainRefusedBodies
 from service.routers import animations, health, pages, streams
 from service.settings import Settings
+from service.storage import keys, open_blob_store
 from service.storage.blobs import LocalBlobStore
 from service.storage.meta import SQLiteMetadataStore
+from service.storage.scratch import close_scratch, open_scratch
 
 log = logging.getLogger("meshwave.service")
 
@@ -35,30 +37,19 @@ def operation_id(route: APIRoute) -> str:
     return f"{route.tags[0]}-{route.name}" if route.tags else route.name
 
 
-def start_services(settings: Settings) -> Services:
-    """Open storage, recover interrupted jobs and start the job runner."""
+def build_services(settings: Settings) -> Services:
+    """The services `settings` name, opened but not started: the metadata store, the blob
+    store (local files, or S3 for `MESHWAVE_BLOB_URL=s3://...`), this process's scratch
+    directory and the job runner."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    blobs = LocalBlobStore(settings.data_dir / "blobs")
-    blobs.init()
+    scratch = open_scratch(settings.scratch_path)
+    blobs = open_blob_store(settings.blob_url, settings.data_dir / "blobs", scratch)
     store = SQLiteMetadataStore(settings.database_path)
     store.init()
-    requeued, failed = store.recover(settings.max_attempts)
-    for anim_id in failed:
-        blobs.delete_prefix(upload_prefix(anim_id))
-    for anim_id in blobs.children("animations"):
-        if store.get(anim_id) is None:  # a crash between storing an upload and its record
-            log.warning("removing blobs of unknown animation %s", anim_id)
-            blobs.delete_prefix(f"animations/{anim_id}")
-    if requeued or failed:
-        log.warning(
-            "recovered after a restart: %d job(s) re-queued, %d marked failed",
-            len(requeued), len(failed),
-        )  # fmt: skip
     runner = LocalProcessRunner(
         store, blobs, settings.workers, settings.job_timeout_s, settings.max_unpacked_bytes,
         settings.worker_memory_bytes, settings.worker_memory_limit_bytes,
     )  # fmt: skip
-    runner.start()
     return Services(
         settings=settings,
         store=store,
@@ -67,7 +58,40 @@ def start_services(settings: Settings) -> Services:
         keys=KeyRing(settings),
         tokens=TokenSigner(load_secret(settings), settings.token_ttl_s),
         cache=StreamCache(settings.stream_cache_bytes),
+        scratch=scratch,
     )
+
+
+def _recover(services: Services) -> None:
+    """After a restart of the embedded server: re-queue interrupted jobs (or fail them) and
+    remove the blobs of uploads whose record was never written (a crash between the two)."""
+    store, blobs, settings = services.store, services.blobs, services.settings
+    requeued, failed = store.recover(settings.max_attempts)
+    for anim_id in failed:
+        blobs.delete_prefix(keys.upload_prefix(anim_id))
+    if isinstance(blobs, LocalBlobStore):  # one process owns the directory: no upload of
+        # another API process can be in flight between its blobs and its record
+        for anim_id in blobs.children(keys.ROOT):
+            if store.get(anim_id) is None:
+                log.warning("removing blobs of unknown animation %s", anim_id)
+                blobs.delete_prefix(keys.animation_prefix(anim_id))
+    if requeued or failed:
+        log.warning(
+            "recovered after a restart: %d job(s) re-queued, %d marked failed",
+            len(requeued), len(failed),
+        )  # fmt: skip
+
+
+def start_services(settings: Settings) -> Services:
+    """Build the services, recover interrupted jobs and start the job runner."""
+    services = build_services(settings)
+    try:
+        _recover(services)
+        services.runner.start()
+    except BaseException:
+        stop_services(services)
+        raise
+    return services
 
 
 def stop_services(services: Services) -> None:
@@ -75,6 +99,7 @@ def stop_services(services: Services) -> None:
     close = getattr(services.store, "close", None)
     if close is not None:
         close()
+    close_scratch(services.scratch)
 
 
 def _problem_openapi(schema: dict[str, Any]) -> dict[str, Any]:

@@ -8,7 +8,9 @@ job still running) reads the metadata store, in the thread pool.
 
 from __future__ import annotations
 
+import tempfile
 from dataclasses import dataclass, field
+from pathlib import Path as FilePath
 from typing import Annotated
 
 from fastapi import Depends, Path, Query, Request
@@ -35,6 +37,8 @@ class Services:
     keys: KeyRing
     tokens: TokenSigner
     cache: StreamCache = field(default_factory=StreamCache)
+    scratch: FilePath = field(default_factory=lambda: FilePath(tempfile.gettempdir()))
+    """This process's scratch directory (`service.storage.scratch`): local temp files."""
 
 
 def services_of(request: Request) -> Services:

@@ -91,6 +91,19 @@ class Settings(BaseSettings):
     """Root of all state: the SQLite file, blobs and temporary files."""
     database: Path | None = None
     """SQLite file; default `<data_dir>/meshwave.sqlite3`."""
+    scratch_dir: Path | None = None
+    """Local temporary files of this machine's processes (uploads being received, a job's
+    input and output, decodes being written); default `<data_dir>/tmp`. See `scratch_path`."""
+    blob_url: str | None = None
+    """Where blobs live: unset = files under `<data_dir>/blobs`; `s3://bucket[/prefix]` = S3
+    or an S3-compatible store (endpoint from `AWS_ENDPOINT_URL`, credentials and region from
+    the standard AWS variables and files, as boto3 reads them)."""
+    blob_redirect: bool = False
+    """Answer bitstream and decoded-file reads with a 307 to a presigned URL of the object
+    store (the bytes do not pass through the API; a client's Range goes with the redirect)
+    instead of serving them; ignored for local files."""
+    blob_presign_s: int = Field(default=300, ge=10, le=7 * 24 * 3600)
+    """Lifetime of a presigned URL, seconds."""
 
     api_keys: Annotated[list[SecretStr], NoDecode] = []
     """Comma-separated keys. Empty: the server runs open and only binds to loopback."""
@@ -160,6 +173,22 @@ class Settings(BaseSettings):
     def _csv(cls, value: Any) -> Any:
         return _split_csv(value)
 
+    @field_validator("blob_url")
+    @classmethod
+    def _blob_url(cls, value: str | None) -> str | None:
+        if value is None or value.strip() == "":
+            return None
+        from urllib.parse import urlsplit
+
+        url = urlsplit(value.strip())
+        if url.scheme == "s3":
+            if not url.netloc:
+                raise ValueError("an s3:// blob URL needs a bucket: s3://bucket[/prefix]")
+            return value.strip()
+        if url.scheme == "file":
+            return value.strip()
+        raise ValueError("blob_url must be s3://bucket[/prefix] or file:///path")
+
     @field_validator("api_keys")
     @classmethod
     def _keys_long_enough(cls, value: list[SecretStr]) -> list[SecretStr]:
@@ -195,6 +224,11 @@ class Settings(BaseSettings):
     @property
     def database_path(self) -> Path:
         return self.database if self.database is not None else self.data_dir / "meshwave.sqlite3"
+
+    @property
+    def scratch_path(self) -> Path:
+        """The root of scratch space (`scratch_dir`, default `<data_dir>/tmp`)."""
+        return self.scratch_dir if self.scratch_dir is not None else self.data_dir / "tmp"
 
     def limits_for(self, owner: str) -> tuple[int, int]:
         """(max concurrent jobs, max upload bytes) for a key id (or "anonymous")."""

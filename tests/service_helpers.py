@@ -256,6 +256,13 @@ def wait_running(
     raise TimeoutError(f"job {anim_id} not running after {timeout} s")
 
 
+def temp_files(srv: Server) -> list[str]:
+    """Temporary files the server left: in its scratch space (`<data_dir>/tmp`, one directory
+    per process) and in the blob store's own temp directory."""
+    roots = [srv.data_dir / "tmp", srv.data_dir / "blobs" / ".tmp"]
+    return sorted(str(p) for root in roots if root.is_dir() for p in root.rglob("*") if p.is_file())
+
+
 def pid_alive(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/stat") as fh:

@@ -26,6 +26,7 @@ from tests.service_helpers import (
     obj_text,
     real_sequence,
     running_server,
+    temp_files,
     upload,
     wait_job,
     zip_bytes,
@@ -371,7 +372,7 @@ def test_rejected_uploads(
         _problem(r, status, needle)
     assert client.get("/v1/animations").json()["count"] == before_count
     assert _stored(srv) == before_files  # no partial upload left, nothing overwritten
-    assert list((srv.data_dir / "blobs" / ".tmp").iterdir()) == []
+    assert temp_files(srv) == []
 
 
 @needs_codec
@@ -438,7 +439,7 @@ def test_oversize_body_413(srv: Server) -> None:
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     with srv.client() as c:
         assert c.get("/v1/animations").json()["count"] == before
-    assert list((srv.data_dir / "blobs" / ".tmp").iterdir()) == []
+    assert temp_files(srv) == []
 
 
 # -- a real sequence ------------------------------------------------------------------------

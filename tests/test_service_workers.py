@@ -23,6 +23,7 @@ from tests.service_helpers import (
     obj_frames,
     pid_alive,
     running_server,
+    temp_files,
     upload,
     wait_gone,
     wait_job,
@@ -113,8 +114,7 @@ def test_time_limit_stops_the_job(
     row = job_row(srv, aid)
     assert LIMIT_S <= row["finished_at"] - row["started_at"] < LIMIT_S + 3
     assert wait_gone(pid) and not pid_alive(pid)
-    leftovers = [p.name for p in (srv.data_dir / "blobs" / ".tmp").iterdir()]
-    assert leftovers == []
+    assert temp_files(srv) == []
     assert not (srv.data_dir / "blobs/animations" / aid / "upload").exists()
     _unharmed(client, baseline)
 

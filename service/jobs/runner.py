@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from service.jobs.budget import resident_bytes
-from service.storage.blobs import BlobStore
+from service.storage.blobs import BlobStore, LocalBlobStore
+from service.storage.keys import animation_prefix, stream_key, upload_prefix
 from service.storage.meta import AnimationRecord, MetadataStore
 
 log = logging.getLogger("meshwave.jobs")
@@ -43,14 +44,6 @@ class JobRunner(Protocol):
         ...
 
     def usable(self) -> bool: ...
-
-
-def stream_key(anim_id: str) -> str:
-    return f"animations/{anim_id}/stream.mwv"
-
-
-def upload_prefix(anim_id: str) -> str:
-    return f"animations/{anim_id}/upload"
 
 
 @dataclass
@@ -304,19 +297,23 @@ class LocalProcessRunner:
     def _launch(self, rec: AnimationRecord, slots: int = 1) -> None:
         from service.jobs.worker import job_main
 
-        frames = [self.blobs.local_path(i["key"]) for i in rec.inputs if i["role"] == "frame"]
-        mesh = [self.blobs.local_path(i["key"]) for i in rec.inputs if i["role"] == "mesh"]
+        # local files only, until the worker fetches its inputs with `blobs.get_file`
+        local = self.blobs
+        if not isinstance(local, LocalBlobStore):
+            raise RuntimeError("the local job runner needs local blob storage")
+        frames = [local.local_path(i["key"]) for i in rec.inputs if i["role"] == "frame"]
+        mesh = [local.local_path(i["key"]) for i in rec.inputs if i["role"] == "mesh"]
         missing = [p.name for p in frames + mesh if not p.exists()]
         if missing:
             self.store.fail(rec.id, f"the uploaded file {missing[0]} is missing from storage")
             return
-        out = self.blobs.scratch_dir() / f"{rec.id}-{rec.attempts}.mwv"
+        out = local.scratch_dir() / f"{rec.id}-{rec.attempts}.mwv"
         spec = {
             "frames": [str(p) for p in frames],
             "mesh": str(mesh[0]) if mesh else None,
             "params": rec.params,
             "out": str(out),
-            "upload_dir": str(self.blobs.local_path(upload_prefix(rec.id))),
+            "upload_dir": str(local.local_path(upload_prefix(rec.id))),
             "max_unpacked": self.max_unpacked,
             "memory_budget": self.memory_budget,
             "memory_limit": self.memory_limit,
@@ -399,7 +396,7 @@ class LocalProcessRunner:
                     self.blobs.delete_prefix(upload_prefix(anim_id))
                     log.info("job %s done (worker peak ~%d MiB)", anim_id, r.peak_rss >> 20)
                 else:  # deleted while running
-                    self.blobs.delete_prefix(f"animations/{anim_id}")
+                    self.blobs.delete_prefix(animation_prefix(anim_id))
                 return
             if r.outcome is not None:
                 reason = str(r.outcome[1])

@@ -11,9 +11,9 @@ from starlette.requests import ClientDisconnect
 from service import problems
 from service.cache import TERMINAL
 from service.deps import AnimationId, KeyDep, ReadableDep, Services, ServicesDep, services_of
-from service.jobs.runner import upload_prefix
 from service.problems import ProblemError
 from service.schemas import AnimationList, AnimationStatus, Created, LevelSummary, json_body
+from service.storage import keys
 from service.storage.meta import AnimationRecord
 from service.uploads import receive_multipart, upload_openapi
 
@@ -85,7 +85,7 @@ async def create_animation(
     try:
         up = await receive_multipart(
             request,
-            services.blobs.scratch_dir(),
+            services.scratch,
             cap,
             settings.max_upload_files,
             settings.max_unpacked_bytes,
@@ -97,12 +97,9 @@ async def create_animation(
         _check_capacity(services, principal.owner)
         inputs: list[dict[str, str]] = []
         for f in up.files:
-            # Frames keep their names (the OBJ reader orders them naturally by name); the
-            # mesh of a point cache goes to its own folder so names cannot collide.
-            sub = "" if f.field == "file" else "mesh/"
-            key = f"{upload_prefix(anim_id)}/{sub}{f.filename}"
-            services.blobs.put_file(key, f.path)
             role = "frame" if f.field == "file" else "mesh"
+            key = keys.input_key(anim_id, role, f.filename)
+            services.blobs.put_file(key, f.path)
             inputs.append({"role": role, "key": key, "filename": f.filename})
         params = up.params.model_dump(exclude={"public"}, exclude_none=True)
         rec = AnimationRecord(
@@ -114,7 +111,7 @@ async def create_animation(
         )
         services.store.create(rec)
     except BaseException:
-        services.blobs.delete_prefix(f"animations/{anim_id}")
+        services.blobs.delete_prefix(keys.animation_prefix(anim_id))
         raise
     finally:
         up.cleanup()
@@ -167,6 +164,6 @@ def delete_animation(id: AnimationId, services: ServicesDep, principal: KeyDep) 
     services.runner.cancel(id)
     services.store.delete(id)
     services.cache.invalidate(id)  # no request finds the record any more ...
-    services.blobs.delete_prefix(f"animations/{id}")
+    services.blobs.delete_prefix(keys.animation_prefix(id))
     services.cache.invalidate(id)  # ... nor level bytes read while the blobs were going
     return Response(status_code=204)

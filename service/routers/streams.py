@@ -24,7 +24,6 @@ from fastapi.responses import Response, StreamingResponse
 
 from service import problems
 from service.deps import DoneDep, Services, ServicesDep, services_of
-from service.jobs.runner import stream_key
 from service.problems import ProblemError
 from service.schemas import (
     Manifest,
@@ -34,6 +33,7 @@ from service.schemas import (
     ManifestUnit,
     json_body,
 )
+from service.storage.keys import decoded_key, stream_key
 from service.storage.meta import AnimationRecord
 
 router = APIRouter(prefix="/v1/animations/{id}", tags=["streams"])
@@ -429,7 +429,7 @@ def _decode_to_blob(
         ext = _FORMATS[fmt][0]
         if len(rec.result.get("segments") or []) > 1:  # every segment, not segment 0's levels
             data = b"".join(services.blobs.read(stream_key(rec.id), 0, int(rec.result["bytes"])))
-            with tempfile.TemporaryDirectory(dir=services.blobs.scratch_dir()) as tmp:
+            with tempfile.TemporaryDirectory(dir=services.scratch) as tmp:
                 path = Path(tmp) / f"{rec.id}{ext}"
                 _write_segments(data, k, full_rate, fmt, path)
                 services.blobs.put_file(key, path)
@@ -437,7 +437,7 @@ def _decode_to_blob(
         lv = _levels(rec)[k]
         data = b"".join(services.blobs.read(stream_key(rec.id), 0, lv["offset"] + lv["length"]))
         anim = decode(data, levels=k, full_rate=full_rate)
-        with tempfile.TemporaryDirectory(dir=services.blobs.scratch_dir()) as tmp:
+        with tempfile.TemporaryDirectory(dir=services.scratch) as tmp:
             path = Path(tmp) / f"{rec.id}{ext}"
             try:
                 write_animation(anim, path)
@@ -506,7 +506,7 @@ async def read_decoded(
     if k > n:
         raise ProblemError(404, f"animation {rec.id} has detail levels 0..{n}, not {k}")
     ext, media = _FORMATS[format]
-    key = f"animations/{rec.id}/decoded/L{k}{'-full' if full_rate else ''}{ext}"
+    key = decoded_key(rec.id, k, full_rate, ext)
     if not services.blobs.exists(key):
         await run_in_threadpool(_decode_to_blob, services, rec, k, full_rate, format, key)
     name = f"{rec.id}-L{k}{ext}"

@@ -1,8 +1,15 @@
-"""Blob storage: uploads, bitstreams and decode caches, keyed by '/'-separated names."""
+"""Blob storage: uploads, bitstreams and decode caches, keyed by '/'-separated names
+(`service.storage.keys` owns the layout).
+
+The interface streams bytes and never hands out a path into the store, so that the same
+callers work on local files (`LocalBlobStore`, the embedded default) and on object storage
+(`service.storage.s3.S3BlobStore`). Every write is atomic: a blob is either absent or whole.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
@@ -14,34 +21,36 @@ CHUNK = 64 * 1024
 
 
 class BlobStore(Protocol):
-    """What the service needs from a blob store. Blobs are immutable once written."""
+    """What the service needs from a blob store. Blobs are immutable once written; a missing
+    key raises `FileNotFoundError` from `size`, `read`, `read_bytes` and `get_file`."""
 
     def writer(self, key: str) -> contextlib.AbstractContextManager[BinaryIO]:
-        """A file to write `key` into; it appears atomically when the block exits cleanly."""
+        """A file to write `key` into; the blob appears, whole, only when the block exits
+        cleanly (nothing is visible on an exception or a crash)."""
         ...
 
     def put_file(self, key: str, src: Path) -> None:
-        """Move the local file `src` in as `key` (atomically)."""
+        """Store the complete local file `src` as `key` (atomically) and consume `src` (it is
+        moved or removed: the caller must not use it afterwards)."""
+        ...
+
+    def get_file(self, key: str, dest: Path) -> None:
+        """Copy blob `key` to the local file `dest` (written whole or not at all)."""
         ...
 
     def exists(self, key: str) -> bool: ...
 
-    def size(self, key: str) -> int: ...
+    def size(self, key: str) -> int:
+        """Length of blob `key`, bytes."""
+        ...
 
     def read(self, key: str, start: int = 0, length: int | None = None) -> Iterator[bytes]:
-        """The bytes `[start, start + length)` of `key`, in chunks."""
+        """The bytes `[start, start + length)` of `key` (to its end when `length` is None),
+        in chunks."""
         ...
 
     def read_bytes(self, key: str, start: int = 0, length: int | None = None) -> bytes:
         """The bytes `[start, start + length)` of `key` at once (for small ranges)."""
-        ...
-
-    def local_path(self, key: str) -> Path:
-        """A local filesystem path of `key` (the local job runner hands these to workers)."""
-        ...
-
-    def scratch_dir(self) -> Path:
-        """A directory for temporary files on the same filesystem as the blobs."""
         ...
 
     def delete_prefix(self, prefix: str) -> None:
@@ -49,15 +58,23 @@ class BlobStore(Protocol):
         ...
 
     def children(self, prefix: str) -> list[str]:
-        """Names of the entries directly under `prefix/` (blobs or sub-prefixes)."""
+        """Names of the entries directly under `prefix/` (blobs or sub-prefixes), sorted."""
         ...
 
     def usable(self) -> bool:
         """True when blobs can be written right now."""
         ...
 
+    def presigned_url(self, key: str, expires_s: int) -> str | None:
+        """A URL from which anyone holding it may GET `key` (Range honoured) for `expires_s`
+        seconds, without passing through this service; None when the store has none (local
+        files)."""
+        ...
 
-def _safe_key(key: str) -> str:
+
+def safe_key(key: str) -> str:
+    """`key` when it is a valid blob key (no empty, `.` or `..` part, no backslash or NUL);
+    ValueError otherwise."""
     parts = key.split("/")
     if not key or any(p in ("", ".", "..") or "\\" in p or "\x00" in p for p in parts):
         raise ValueError(f"invalid blob key {key!r}")
@@ -79,7 +96,7 @@ class LocalBlobStore:
         self._tmp.mkdir(parents=True, exist_ok=True)
 
     def _path(self, key: str) -> Path:
-        return self.root / _safe_key(key)
+        return self.root / safe_key(key)
 
     @contextlib.contextmanager
     def writer(self, key: str) -> Iterator[BinaryIO]:
@@ -100,7 +117,31 @@ class LocalBlobStore:
     def put_file(self, key: str, src: Path) -> None:
         dest = self._path(key)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(src, dest)
+        try:
+            os.replace(src, dest)  # same filesystem: a rename
+        except OSError as exc:
+            if exc.errno != errno.EXDEV:
+                raise
+            with open(src, "rb") as fh, self.writer(key) as out:  # another filesystem
+                shutil.copyfileobj(fh, out, 1 << 20)
+            os.unlink(src)
+
+    def get_file(self, key: str, dest: Path) -> None:
+        src = self._path(key)
+        dest = Path(dest)
+        part = dest.with_name(dest.name + ".part")
+        part.unlink(missing_ok=True)
+        try:
+            try:
+                os.link(src, part)  # blobs are immutable: a hard link is a copy
+            except FileNotFoundError:
+                raise
+            except OSError:
+                shutil.copyfile(src, part)
+            os.replace(part, dest)
+        except BaseException:
+            part.unlink(missing_ok=True)
+            raise
 
     def exists(self, key: str) -> bool:
         return self._path(key).is_file()
@@ -137,9 +178,12 @@ class LocalBlobStore:
             return parts[0] if len(parts) == 1 else b"".join(parts)
 
     def local_path(self, key: str) -> Path:
+        """The file of `key` (not part of `BlobStore`: only the local job runner uses it, until
+        it fetches its inputs with `get_file`)."""
         return self._path(key)
 
     def scratch_dir(self) -> Path:
+        """The store's own temp directory (not part of `BlobStore`; see `local_path`)."""
         return self._tmp
 
     def delete_prefix(self, prefix: str) -> None:
@@ -162,3 +206,6 @@ class LocalBlobStore:
             return True
         except OSError:
             return False
+
+    def presigned_url(self, key: str, expires_s: int) -> str | None:
+        return None
