@@ -7,9 +7,10 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 
 from service import problems
@@ -24,8 +25,8 @@ from service.routers import animations, health, pages, streams
 from service.settings import Settings
 from service.storage import keys, open_blob_store
 from service.storage.blobs import LocalBlobStore
-from service.storage.meta import SQLiteMetadataStore
 from service.storage.scratch import close_scratch, open_scratch
+from service.storage.sql import MetadataUnavailable, open_metadata_store
 
 log = logging.getLogger("meshwave.service")
 
@@ -44,8 +45,7 @@ def build_services(settings: Settings) -> Services:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     scratch = open_scratch(settings.scratch_path)
     blobs = open_blob_store(settings.blob_url, settings.data_dir / "blobs", scratch)
-    store = SQLiteMetadataStore(settings.database_path)
-    store.init()
+    store = open_metadata_store(settings.database_url, settings.database_path)
     runner = LocalProcessRunner(
         store, blobs, settings.workers, settings.job_timeout_s, settings.max_unpacked_bytes,
         settings.worker_memory_bytes, settings.worker_memory_limit_bytes,
@@ -149,6 +149,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.services = None
     problems.install(app)
+
+    @app.exception_handler(MetadataUnavailable)
+    async def _metadata_down(request: Request, exc: MetadataUnavailable) -> JSONResponse:
+        log.warning("metadata database unavailable: %s", exc)
+        return problems.problem_response(
+            request,
+            503,
+            "the metadata database is unavailable right now; retry shortly",
+            headers={"Retry-After": "2"},
+        )
+
     app.add_middleware(RateLimit, settings=settings)  # 429 + Retry-After per key (inside drain)
     app.add_middleware(DrainRefusedBodies)  # refusals readable before the body is read
     if settings.cors_origins:

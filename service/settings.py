@@ -91,6 +91,9 @@ class Settings(BaseSettings):
     """Root of all state: the SQLite file, blobs and temporary files."""
     database: Path | None = None
     """SQLite file; default `<data_dir>/meshwave.sqlite3`."""
+    database_url: str | None = None
+    """Metadata database: unset = the SQLite file `database`; `postgresql://user@host/db`
+    (a libpq URL) = PostgreSQL, shared by every API replica and worker; `sqlite:///path`."""
     scratch_dir: Path | None = None
     """Local temporary files of this machine's processes (uploads being received, a job's
     input and output, decodes being written); default `<data_dir>/tmp`. See `scratch_path`."""
@@ -188,6 +191,16 @@ class Settings(BaseSettings):
         if url.scheme == "file":
             return value.strip()
         raise ValueError("blob_url must be s3://bucket[/prefix] or file:///path")
+
+    @field_validator("database_url")
+    @classmethod
+    def _database_url(cls, value: str | None) -> str | None:
+        if value is None or value.strip() == "":
+            return None
+        value = value.strip()
+        if not value.startswith(("postgresql://", "postgres://", "sqlite:///")):
+            raise ValueError("database_url must be postgresql://... or sqlite:///path")
+        return value
 
     @field_validator("api_keys")
     @classmethod

@@ -382,10 +382,13 @@ async def read_bitstream(
     headers = {"ETag": etag, "Cache-Control": _cache_control(rec), "Accept-Ranges": "bytes"}
     if _etag_matches(if_none_match, etag):
         return Response(status_code=304, headers=headers)
+    key = stream_key(rec.id)
+    redirect = _redirect(services, key, headers)
+    if redirect is not None:  # the client's Range goes with it to the object store
+        return redirect
     span = None
     if range_ is not None and (if_range is None or if_range.strip() == etag):
         span = _parse_range(range_, size)
-    key = stream_key(rec.id)
     if span is None:
         return await _blob_response(services, rec, key, 0, size, headers, MWV_TYPE)
     start, end = span
@@ -393,6 +396,22 @@ async def read_bitstream(
     return await _blob_response(
         services, rec, key, start, end - start, headers, MWV_TYPE, status_code=206
     )
+
+
+def _redirect(services: Services, key: str, headers: dict[str, str]) -> Response | None:
+    """A 307 to a presigned URL of `key` when `MESHWAVE_BLOB_REDIRECT` is on and the blob
+    store has such URLs (object storage), so that the bytes do not pass through the API; the
+    redirect itself is not cached past the URL's lifetime."""
+    settings = services.settings
+    if not settings.blob_redirect:
+        return None
+    url = services.blobs.presigned_url(key, settings.blob_presign_s)
+    if url is None:
+        return None
+    out = {k: v for k, v in headers.items() if k == "ETag"}
+    out["Location"] = url
+    out["Cache-Control"] = f"private, max-age={max(settings.blob_presign_s // 2, 1)}"
+    return Response(status_code=307, headers=out)
 
 
 class DecodedFormat(StrEnum):
@@ -520,4 +539,7 @@ async def read_decoded(
         "ETag": f'"{rec.result["sha256"][:40] if rec.result else ""}-{k}-{format.value}'
         f'-{int(full_rate)}"',
     }
+    redirect = _redirect(services, key, headers)
+    if redirect is not None:
+        return redirect
     return await _blob_response(services, rec, key, 0, size, headers, media)

@@ -3,7 +3,8 @@
 from pathlib import Path
 
 from service.storage.blobs import BlobStore, LocalBlobStore
-from service.storage.meta import AnimationRecord, MetadataStore, SQLiteMetadataStore
+from service.storage.meta import AnimationRecord, MetadataStore
+from service.storage.sql import SQLiteMetadataStore
 
 
 def open_blob_store(url: str | None, default_root: Path, scratch: Path | None = None) -> BlobStore:
