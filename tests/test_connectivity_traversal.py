@@ -260,11 +260,29 @@ def test_committed_connectivity_vectors_match_the_encoder() -> None:
 
 @pytest.mark.skipif(shutil.which("node") is None, reason="node (>= 20) is not installed")
 def test_js_decoder_gives_the_same_faces(tmp_path: Path) -> None:
-    """The JS decoder on the committed vectors plus the real meshes present (the node test
-    also flips every bit and truncates every payload of the committed ones)."""
+    """The JS decoder on the committed vectors, the real meshes present and random mutations
+    of the committed payloads (same faces or both an error; the node test also flips every
+    bit and truncates every payload of the committed ones)."""
     for name, (payload, record) in connectivity_vectors(extra=True).items():
         (tmp_path / f"{name}.bin").write_bytes(payload)
         (tmp_path / f"{name}.json").write_text(json.dumps(record))
+    # mutated payloads with the Python decoder's outcome: the JS decoder must agree on each
+    # (the same faces, or an error)
+    rng = np.random.default_rng(23)
+    for name, (payload, record) in connectivity_vectors().items():
+        for i in range(150):
+            bad = bytearray(payload)
+            for j in rng.integers(2, len(bad), int(rng.integers(1, 4))):
+                bad[j] ^= 1 << int(rng.integers(0, 8))
+            try:
+                got = decode_connectivity(
+                    bytes(bad), record["vertices"], record["faces"], record["corners"]
+                )
+                rec = {**record, "sizes": got.sizes.tolist(), "indices": got.indices.tolist()}
+            except FormatError:
+                rec = {**record, "sizes": None, "indices": None}
+            (tmp_path / f"{name}-mut{i}.bin").write_bytes(bytes(bad))
+            (tmp_path / f"{name}-mut{i}.json").write_text(json.dumps(rec))
     res = subprocess.run(
         ["node", "--test", "test/connectivity-traversal.test.js"],
         cwd=Path(__file__).parents[1] / "web",

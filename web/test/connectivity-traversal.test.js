@@ -16,7 +16,7 @@ const COMMITTED = join(HERE, '..', '..', 'tests', 'golden', 'vectors', 'connecti
 
 /**
  * @param {string} dir
- * @returns {{name: string, payload: Uint8Array, rec: {vertices: number, faces: number, corners: number, sizes: number[], indices: number[]}}[]}
+ * @returns {{name: string, payload: Uint8Array, rec: {vertices: number, faces: number, corners: number, sizes: number[] | null, indices: number[] | null}}[]}
  */
 function load(dir) {
   if (!existsSync(dir)) return [];
@@ -75,6 +75,11 @@ test('committed TRAVERSAL vectors exist', () => {
 test('the JS decoder gives the Python decoder\'s faces', () => {
   const extra = process.env.MESHWAVE_CONN_VECTORS ? load(process.env.MESHWAVE_CONN_VECTORS) : [];
   for (const { name, payload, rec } of [...VECTORS, ...extra]) {
+    if (rec.sizes === null) {
+      // the Python decoder rejected this (mutated) payload: so must this one
+      assert.equal(outcome(payload, rec, name), 'error', `${name}: the Python decoder rejects it`);
+      continue;
+    }
     const f = decodeConnectivity(payload, rec.vertices, rec.faces, rec.corners);
     assert.deepEqual(Array.from(f.sizes), rec.sizes, `${name}: sizes`);
     assert.deepEqual(Array.from(f.indices), rec.indices, `${name}: indices`);
