@@ -36,9 +36,12 @@ def fuzz_atheris(target: str, seconds: int, work: Path) -> tuple[bool, str]:
            "--work", str(work)]  # fmt: skip
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=seconds + 300)
     log = p.stderr
-    cov = re.findall(r"cov: (\d+) ft: (\d+)", log)
+    cov = re.findall(r"cov: (\d+) ft: (\d+) corp: (\d+)", log)
     execs = _stat(log, "number_of_executed_units")
-    line = f"{target}: {execs} executions, coverage {cov[-1][0] if cov else '?'} edges"
+    rss = _stat(log, "peak_rss_mb")
+    c, f, n = cov[-1] if cov else ("?", "?", "?")
+    line = (f"{target}: {execs} executions in {seconds} s, coverage {c} edges / {f} features, "
+            f"corpus {n} inputs, peak RSS {rss} MB")
     if p.returncode != 0:
         art = re.findall(r"Test unit written to (\S+)", log)
         tail = "\n".join(log.splitlines()[-40:])
@@ -92,11 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("targets", nargs="*", default=list(TARGETS))
     ap.add_argument("--seconds", type=int, default=8, help="per target")
+    ap.add_argument("--work", type=Path, help="keep the corpora here (WORK/TARGET)")
     args = ap.parse_args(argv)
     guided = importlib.util.find_spec("atheris") is not None
     if not guided:
         print("atheris is not installed: random mutation instead of coverage-guided fuzzing")
-    work = Path(tempfile.mkdtemp(prefix="meshwave-fuzz-ci-"))
+    work = args.work or Path(tempfile.mkdtemp(prefix="meshwave-fuzz-ci-"))
     failed = 0
     for target in args.targets:
         if guided:

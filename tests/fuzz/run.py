@@ -5,43 +5,43 @@
 
 The codec's Python functions (every module under codec/) are instrumented for coverage; its
 numba kernels run compiled and uninstrumented (atheris cannot see inside machine code, and an
-instrumented function no longer compiles), i.e. they are exercised, not guided. With
-NUMBA_DISABLE_JIT=1 the kernels run as Python, instrumented too, with Python's bounds checks:
-slower, but an out-of-bounds index in a kernel then raises IndexError instead of reading memory.
+instrumented function no longer compiles), i.e. they are exercised, not guided.
 
 The corpus: DIR (default: a temporary folder; new inputs are written there) plus the seeds
 (tests/fuzz/targets.py) and tests/fuzz/corpus/TARGET/. A crash writes DIR/crash-<sha1>; copy it
 into tests/fuzz/corpus/TARGET/ once fixed, where tests/test_fuzz_corpus.py replays it.
-Per input: 10 s timeout, 2 GB RSS limit (a hang and a huge allocation are crashes too).
+Per input: 10 s of CPU time (a TimeoutError, written as a crash input like any other; CPU
+time, not wall time, so that a loaded machine does not make slow inputs out of fast ones),
+120 s of wall time (libFuzzer's own timeout, for a hang inside a compiled kernel), 2 GB RSS
+(a hang and a huge allocation are crashes too).
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import signal
 import sys
 import tempfile
 import types
 from pathlib import Path
 
+CPU_TIMEOUT_S = 10
+WALL_TIMEOUT_S = 120
+
 
 def instrument_codec() -> int:
     """Add atheris coverage instrumentation to every plain Python function and method of the
-    loaded codec modules (numba kernels too when NUMBA_DISABLE_JIT=1); returns how many."""
-    import os
-
+    loaded codec modules (not the numba kernels); returns how many."""
     import atheris
 
     from codec.jit import LazyKernel
 
-    python_kernels = os.environ.get("NUMBA_DISABLE_JIT") == "1"
     done: set[int] = set()
 
     def visit(fn: object, module: str) -> None:
         if isinstance(fn, LazyKernel):
-            if not python_kernels:
-                return
-            fn = fn.py_func
+            return
         if isinstance(fn, (staticmethod, classmethod)):
             fn = fn.__func__
         if isinstance(fn, property):
@@ -108,10 +108,19 @@ def main(argv: list[str] | None = None) -> None:
     print(f"fuzzing {target.name}: {count} codec functions instrumented, corpus {dirs}",
           file=sys.stderr, flush=True)
 
-    def one_input(data: bytes) -> None:
-        t.run(target, data)
+    def on_timeout(signum: int, frame: object) -> None:
+        raise TimeoutError(f"one input took more than {CPU_TIMEOUT_S} s of CPU time")
 
-    flags = [sys.argv[0], f"-max_total_time={args.seconds}", "-timeout=10",
+    signal.signal(signal.SIGPROF, on_timeout)
+
+    def one_input(data: bytes) -> None:
+        signal.setitimer(signal.ITIMER_PROF, CPU_TIMEOUT_S)
+        try:
+            t.run(target, data)
+        finally:
+            signal.setitimer(signal.ITIMER_PROF, 0)
+
+    flags = [sys.argv[0], f"-max_total_time={args.seconds}", f"-timeout={WALL_TIMEOUT_S}",
              "-rss_limit_mb=2048", f"-max_len={t.MAX_LEN}", f"-artifact_prefix={work}/",
              "-print_final_stats=1", *args.libfuzzer, *dirs]
     atheris.Setup(flags, one_input)
