@@ -275,9 +275,8 @@ def test_js_decoder_gives_the_same_faces(tmp_path: Path) -> None:
             for j in rng.integers(2, len(bad), int(rng.integers(1, 4))):
                 bad[j] ^= 1 << int(rng.integers(0, 8))
             try:
-                got = decode_connectivity(
-                    bytes(bad), record["vertices"], record["faces"], record["corners"]
-                )
+                counts = [int(str(record[k])) for k in ("vertices", "faces", "corners")]
+                got = decode_connectivity(bytes(bad), *counts)
                 rec = {**record, "sizes": got.sizes.tolist(), "indices": got.indices.tolist()}
             except FormatError:
                 rec = {**record, "sizes": None, "indices": None}
