@@ -291,3 +291,25 @@ def test_js_decoder_gives_the_same_faces(tmp_path: Path) -> None:
         timeout=600,
     )
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
+
+
+def test_cli_encode_reorder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`meshwave encode --reorder`: the stream decodes to the reordered mesh, smaller than
+    without the flag; the KG it reports is against the reordered input."""
+    from codec.cli import main
+    from codec.decoder import decode
+    from codec.io import read_animation, write_animation
+
+    anim = sample_animation(frames=10, rings=9, segments=12)
+    write_animation(anim, str(tmp_path / "in"))
+    src = read_animation(tmp_path / "in")
+    assert main(["encode", str(tmp_path / "in"), str(tmp_path / "a.mwv"), "-q"]) == 0
+    assert main(["encode", str(tmp_path / "in"), str(tmp_path / "b.mwv"), "--reorder", "-q"]) == 0
+    out = capsys.readouterr().out
+    kg = float(out.strip().splitlines()[-1].split("KG ")[1].split(" %")[0])
+    assert 0 < kg <= 0.1
+    plain = (tmp_path / "a.mwv").read_bytes()
+    data = (tmp_path / "b.mwv").read_bytes()
+    assert len(data) < len(plain)
+    assert decode(data).faces == reorder_animation(src).faces
+    assert decode(plain).faces == src.faces
