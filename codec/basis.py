@@ -346,16 +346,17 @@ def coefs_bits(qb: QuantizedBasis, band: int) -> float:
 
 def write_coefs(qb: QuantizedBasis, band: int) -> bytes:
     """A chunk's coefficient section: magnitude classes range-coded, mantissas as raw bits."""
-    rows = _coef_rows(qb.coefs_q[band])
+    return write_coef_section(qb.coefs_q[band], qb.band_factors[band])
+
+
+def write_coef_section(q: np.ndarray, factor: float) -> bytes:
+    """The coefficient section (docs/format.md 6.6) of `(n, 3, rows)` indices: one row per
+    component (chain stencils), band factor `factor`."""
+    rows = _coef_rows(q)
     cls, mant, width = split_magnitudes(rows)
     payload = encode_residuals(cls, chain_stencils(len(rows)))
     raw = pack_bits(mant.ravel(), width.ravel())
-    return (
-        COEF_HEADER.pack(qb.band_factors[band], len(payload))
-        + payload
-        + struct.pack("<I", len(raw))
-        + raw
-    )
+    return COEF_HEADER.pack(factor, len(payload)) + payload + struct.pack("<I", len(raw)) + raw
 
 
 def read_coefs(

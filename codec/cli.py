@@ -107,6 +107,7 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
                 jobs=jobs,
                 progress=update,
                 searched=searched,
+                layers=not getattr(args, "no_layers", False),
             )
         tmp.replace(out)
     finally:
@@ -147,7 +148,12 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
 
 
 def _write_streamed(
-    data: bytes, output: str, levels: int | None, full_rate: bool, frames: tuple[int, int] | None
+    data: bytes,
+    output: str,
+    levels: int | None,
+    full_rate: bool,
+    frames: tuple[int, int] | None,
+    layers: int | None = None,
 ) -> tuple[int, float, int] | None:
     """Decode segment by segment straight into an OBJ folder, .zip or .pc2 file (memory
     bounded by one segment); None for the other formats (they are written whole)."""
@@ -157,16 +163,17 @@ def _write_streamed(
 
     if output_format(output) not in ("obj-folder", "obj-zip", "pc2"):
         return None
-    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames)
+    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames, layers=layers)
+    full_rate = plan.full_rate
     seg0 = decode_segment(data, plan.info, plan.segments[0], levels=plan.seg_levels[0],
-                          full_rate=full_rate)
+                          full_rate=full_rate, layers=layers)
     v = plan.info.header.vertices
     with open_writer(output, seg0.faces, v, plan.fps, total=plan.frames) as out:
         for i, (seg, keep, k) in enumerate(
             zip(plan.segments, plan.keep, plan.seg_levels, strict=True)
         ):
             anim = seg0 if i == 0 else decode_segment(
-                data, plan.info, seg, levels=k, full_rate=full_rate
+                data, plan.info, seg, levels=k, full_rate=full_rate, layers=layers
             )
             out.write(anim.positions[keep])
     return plan.frames, plan.fps, v
@@ -175,15 +182,19 @@ def _write_streamed(
 def _cmd_decode(args: argparse.Namespace) -> int:
     from codec.container import read_stream_info
     from codec.io import write_animation
-    from codec.segments import decode
+    from codec.segments import decode, usable_prefix
 
     data = Path(args.input).read_bytes()
+    if args.bytes is not None:  # the first N bytes, decoded up to the last complete layer
+        data = data[: usable_prefix(data[: max(args.bytes, 0)])]
     frames = _parse_frames(args.frames)
     if frames is not None and frames[1] < 0:
         frames = (frames[0], read_stream_info(data).header.frames)
-    done = _write_streamed(data, args.output, args.levels, args.full_rate, frames)
+    done = _write_streamed(data, args.output, args.levels, args.full_rate, frames, args.layers)
     if done is None:
-        anim = decode(data, levels=args.levels, full_rate=args.full_rate, frames=frames)
+        anim = decode(
+            data, levels=args.levels, full_rate=args.full_rate, frames=frames, layers=args.layers
+        )
         write_animation(anim, args.output)
         done = (anim.frames, anim.fps, anim.vertices)
     n, fps, v = done
@@ -216,6 +227,11 @@ def _cmd_info(args: argparse.Namespace) -> int:
                 f"{sg['end_time']:.3f} s), {sg['details']} details"
                 + (", trajectory basis" if sg["basis"] else "")
             )
+            if "layers" in sg:  # v1.2: quality layers (docs/format.md 11)
+                print(f"    {sg['layers']} layers: " + ", ".join(
+                    f"{u['level']} {u['kind']} {u['length']} B -> {u['bytes']} B KG "
+                    f"{u['kg']:.3g} %" for u in sg["units"]
+                ))
     print(f"{'chunk':<14}{'level':>6}{'offset':>10}{'length':>10}{'frames':>8}")
     for c in h["chunks"]:
         print(f"{c['type']:<14}{c['level']:>6}{c['offset']:>10}{c['length']:>10}{c['frames']:>8}")
@@ -304,6 +320,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
         help="renumber vertices and faces for the cheapest connectivity (the decoded mesh "
         "keeps the new order, not the input's)",
     )
+    p.add_argument(
+        "--no-layers",
+        action="store_true",
+        help="write format 1.1 (LF and DETAIL chunks) instead of 1.2's quality layers",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_encode)
 
@@ -316,6 +337,19 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
         "--frames",
         metavar="A:B",
         help="only original frames A..B-1 (decodes only the segments they need)",
+    )
+    p.add_argument(
+        "--layers",
+        type=int,
+        metavar="K",
+        help="format 1.2: decode every segment from at most its first K quality layers",
+    )
+    p.add_argument(
+        "--bytes",
+        type=int,
+        metavar="N",
+        help="decode only the first N bytes of the stream, up to their last complete layer "
+        "(as a viewer that has received N bytes)",
     )
     p.set_defaults(func=_cmd_decode)
 

@@ -27,6 +27,7 @@ from codec.format import (
     VERSION_MAJOR,
     VERSION_MINOR,
     ChunkType,
+    LayerKind,
     Scheme,
     SpatialMode,
 )
@@ -43,6 +44,12 @@ STREAM_HEADER_V11 = struct.Struct("<IIIIdBBBBI")
 
 SEGMENT_PAYLOAD = struct.Struct("<IIIB3s")
 """v1.1 SEGMENT chunk: index, first frame, frame count, flags, 3 reserved bytes (16 bytes)."""
+
+LAYER_HEAD = struct.Struct("<BBHd")
+"""v1.2 LAYER payload head: kind, layer count n, flags (0), KG percent (docs/format.md 11.3)."""
+
+MAX_LAYERS = 255
+"""Most layers a v1.2 segment may have (the level byte holds the index)."""
 
 MAX_FRAMES = 1 << 24
 MAX_VERTICES = 1 << 26
@@ -109,15 +116,21 @@ class LevelInfo:
 
 @dataclass(frozen=True)
 class UnitInfo:
-    """A streaming unit (docs/format.md 8): level 0 = the segment's SEGMENT and LF chunks
-    (v1.0: the LF chunk alone), level k = its DETAIL k chunk; `frames`: what the segment
-    decodes to with the LF and details 1..level, at fps / 2^(N - level)."""
+    """A streaming unit (docs/format.md 10.7, 11.6): level 0 = the segment's SEGMENT and LF
+    chunks (v1.0: the LF chunk alone; v1.2: SEGMENT and LAYER 0), level k = its DETAIL k chunk
+    (v1.2: LAYER k); `frames`: what the segment decodes to with the LF and details 1..level,
+    at fps / 2^(N - level) (v1.2: every frame, at fps). v1.2 only: `kind` (LayerKind name),
+    `kg` (the KG percent of the segment decoded from layers 0..level, as the encoder measured
+    it) and `bytes` (head + units 0..level: what decoding the segment at this layer needs)."""
 
     segment: int
     level: int
     offset: int
     length: int
     frames: int
+    kind: str = ""
+    kg: float | None = None
+    bytes: int = 0
 
 
 @dataclass(frozen=True)
@@ -131,6 +144,13 @@ class SegmentInfo:
     basis: bool
     chunks: list[Chunk]
     units: list[UnitInfo]
+    layers: int = 0
+    """v1.2: the segment's layer count n (all of them, present or not); 0 before v1.2."""
+
+    @property
+    def layered(self) -> bool:
+        """True for a v1.2 segment (quality layers, docs/format.md 11)."""
+        return self.layers > 0
 
     @property
     def details(self) -> int:
@@ -209,20 +229,25 @@ class StreamInfo:
                     "end_time": sg.stop / h.fps,
                     "basis": sg.basis,
                     "details": sg.details,
-                    "units": [
-                        {
-                            "level": u.level,
-                            "offset": u.offset,
-                            "length": u.length,
-                            "frames": u.frames,
-                            "fps": h.fps * (1 << u.level) / fine,
-                        }
-                        for u in sg.units
-                    ],
+                    "units": [_unit_dict(u, h.fps, fine, sg.layered) for u in sg.units],
+                    **({"layers": sg.layers} if sg.layered else {}),
                 }
                 for sg in self.segments
             ],
         }
+
+
+def _unit_dict(u: UnitInfo, fps: float, fine: int, layered: bool) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "level": u.level,
+        "offset": u.offset,
+        "length": u.length,
+        "frames": u.frames,
+        "fps": fps if layered else fps * (1 << u.level) / fine,
+    }
+    if layered:
+        doc.update(kind=u.kind, kg=u.kg, bytes=u.bytes)
+    return doc
 
 
 def write_file_header(minor: int = 0) -> bytes:
@@ -395,7 +420,9 @@ def read_chunks(data: bytes) -> list[Chunk]:
         name = f"#{len(chunks)}"
         try:
             ctype = ChunkType(kind)
-            name = f"{ctype.name}" + (f" {level}" if ctype == ChunkType.DETAIL else "")
+            name = f"{ctype.name}" + (
+                f" {level}" if ctype in (ChunkType.DETAIL, ChunkType.LAYER) else ""
+            )
         except ValueError:
             raise FormatError(f"unknown chunk type {kind}", chunk=name, offset=pos) from None
         end = pos + CHUNK_HEADER.size + length
@@ -417,6 +444,31 @@ def read_chunks(data: bytes) -> list[Chunk]:
         )
         pos = end + CRC.size
     return chunks
+
+
+def usable_prefix(data: bytes) -> int:
+    """The length of the longest prefix of `data` that ends on a complete chunk and not right
+    after a SEGMENT chunk (docs/format.md 11.6: a download cut inside a chunk decodes up to
+    its last complete layer or chunk). Only the framing is looked at here: the chunks' CRCs
+    and order are checked when the prefix is read."""
+    if len(data) < FILE_HEADER.size:
+        return len(data)
+    pos = FILE_HEADER.size
+    end = pos
+    last_type = -1
+    before_segment = pos
+    while pos + CHUNK_HEADER.size <= len(data):
+        kind, _, _, length = CHUNK_HEADER.unpack_from(data, pos)
+        nxt = pos + CHUNK_HEADER.size + length + CRC.size
+        if nxt > len(data):
+            break
+        if kind == ChunkType.SEGMENT:
+            before_segment = pos
+        last_type = kind
+        pos = end = nxt
+    if last_type == ChunkType.SEGMENT:
+        return before_segment
+    return end
 
 
 def _expect_order(chunks: list[Chunk], header: StreamHeader | None) -> None:
@@ -474,7 +526,7 @@ def read_stream_info(data: bytes) -> StreamInfo:
     header = read_header(chunks[0].payload, payload_at, minor)
     _check_size_bounds(header, len(data), payload_at)
     if minor >= 1:
-        return _read_segmented(data, chunks, header)
+        return _read_segmented(data, chunks, header, minor)
     _expect_order(chunks, header)
     _check_vertex_frames(header.frames, header.vertices, len(data), "HEADER", payload_at)
     levels: list[LevelInfo] = []
@@ -495,9 +547,13 @@ def read_stream_info(data: bytes) -> StreamInfo:
     )
 
 
-def _read_segmented(data: bytes, chunks: list[Chunk], header: StreamHeader) -> StreamInfo:
-    """The v1.1 chunk order (docs/format.md 5-7): HEADER, CONNECTIVITY, then per segment
-    SEGMENT s, LF, DETAIL 1..N; a stream may end early but not skip or repeat."""
+def _read_segmented(
+    data: bytes, chunks: list[Chunk], header: StreamHeader, minor: int = 1
+) -> StreamInfo:
+    """The v1.1 chunk order (docs/format.md 10.5): HEADER, CONNECTIVITY, then per segment
+    SEGMENT s, LF, DETAIL 1..N; v1.2 (11.2): SEGMENT s, LAYER 0..n-1. A stream may end early
+    but not skip or repeat."""
+    layered = minor >= 2
     if len(chunks) >= 2 and chunks[1].type != ChunkType.CONNECTIVITY:
         c = chunks[1]
         raise FormatError(
@@ -514,6 +570,7 @@ def _read_segmented(data: bytes, chunks: list[Chunk], header: StreamHeader) -> S
     seg_chunks: list[Chunk] = []
     units: list[UnitInfo] = []
     cur: tuple[int, int, int, bool] | None = None  # index, first, frames, basis
+    layer_shape: list[int] = [0, 0]  # v1.2: the segment's layer count n and BASIS layers L
 
     def close() -> None:
         if cur is None:
@@ -521,10 +578,14 @@ def _read_segmented(data: bytes, chunks: list[Chunk], header: StreamHeader) -> S
         s, first, count, basis = cur
         nbytes = head + sum(c.length for c in seg_chunks)
         _check_vertex_frames(count, header.vertices, nbytes, f"SEGMENT {s}", seg_chunks[0].offset)
-        segments.append(SegmentInfo(s, first, count, basis, list(seg_chunks), list(units)))
+        segments.append(
+            SegmentInfo(s, first, count, basis, list(seg_chunks), list(units), layer_shape[0])
+        )
 
     for i, c in enumerate(chunks[2:], start=2):
-        name = f"{c.type.name}" + (f" {c.level}" if c.type == ChunkType.DETAIL else "")
+        name = f"{c.type.name}" + (
+            f" {c.level}" if c.type in (ChunkType.DETAIL, ChunkType.LAYER) else ""
+        )
         if cur is not None:
             name += f" of segment {cur[0]}"
         if c.type == ChunkType.SEGMENT:
@@ -540,8 +601,12 @@ def _read_segmented(data: bytes, chunks: list[Chunk], header: StreamHeader) -> S
                 )
             index, first, count, flags, reserved = SEGMENT_PAYLOAD.unpack(c.payload)
             want = 0 if cur is None else cur[0] + 1
-            if cur is not None and len(units) < n_levels + 1:
-                missing = "its LF chunk" if not units else f"DETAIL {len(units)}"
+            complete = layer_shape[0] if layered else n_levels + 1
+            if cur is not None and (len(units) < complete or not units):
+                if layered:
+                    missing = f"LAYER {len(units)}"
+                else:
+                    missing = "its LF chunk" if not units else f"DETAIL {len(units)}"
                 raise FormatError(
                     f"SEGMENT {index} before segment {cur[0]}'s {missing} (a stream may only "
                     "end early, not skip chunks)",
@@ -581,14 +646,26 @@ def _read_segmented(data: bytes, chunks: list[Chunk], header: StreamHeader) -> S
             close()
             cur = (index, first, count, bool(flags & SEGMENT_FLAG_BASIS))
             seg_chunks, units = [c], []
+            layer_shape[:] = [0, 0]
             continue
+        if layered != (c.type == ChunkType.LAYER) and c.type in (
+            ChunkType.LF, ChunkType.DETAIL, ChunkType.LAYER
+        ):
+            raise FormatError(
+                f"{c.type.name} chunk in a v1.{minor} stream (LAYER chunks are v1.2's, LF and "
+                "DETAIL chunks v1.0's and v1.1's)",
+                chunk=f"#{i} ({name})",
+                offset=c.offset,
+            )
         if cur is None:
             raise FormatError(
                 f"{c.type.name} chunk before the first SEGMENT chunk",
                 chunk=f"#{i}",
                 offset=c.offset,
             )
-        if c.type == ChunkType.LF and not units and c.level == 0:
+        if c.type == ChunkType.LAYER:
+            units.append(_layer_unit(c, cur, units, layer_shape, header, head, seg_chunks))
+        elif c.type == ChunkType.LF and not units and c.level == 0:
             start = seg_chunks[0].offset
             units.append(
                 UnitInfo(
@@ -625,6 +702,84 @@ def _read_segmented(data: bytes, chunks: list[Chunk], header: StreamHeader) -> S
     return StreamInfo(
         header=header, chunks=chunks, levels=levels, size=len(data), segments=segments, head=head
     )
+
+
+def _layer_unit(
+    c: Chunk,
+    cur: tuple[int, int, int, bool],
+    units: list[UnitInfo],
+    shape: list[int],
+    header: StreamHeader,
+    head: int,
+    seg_chunks: list[Chunk],
+) -> UnitInfo:
+    """Check a v1.2 LAYER chunk against its segment's layers so far (docs/format.md 11.2,
+    11.3; `shape` = [n, L], set by layer 0) and return its unit."""
+    s, _, count, basis = cur
+    j = len(units)
+    name = f"LAYER {c.level} of segment {s}"
+    if c.level != j:
+        what = "duplicated" if c.level < j else "out of order"
+        raise FormatError(
+            f"LAYER {c.level} {what}: expected LAYER {j} of segment {s}", chunk=name,
+            offset=c.offset + 1,
+        )
+    if len(c.payload) < LAYER_HEAD.size:
+        raise FormatError("LAYER payload shorter than its head", chunk=name, offset=c.offset)
+    kind, n, flags, kg = LAYER_HEAD.unpack_from(c.payload, 0)
+    at = c.offset + CHUNK_HEADER.size
+    if flags:
+        raise FormatError(f"unknown LAYER flags {flags:#x}", chunk=name, offset=at + 2)
+    if not (kg >= 0.0 and kg < float("inf")):
+        raise FormatError(f"LAYER KG {kg} is not a finite number >= 0", chunk=name, offset=at + 4)
+    try:
+        layer_kind = LayerKind(kind)
+    except ValueError:
+        raise FormatError(f"unknown layer kind {kind}", chunk=name, offset=at) from None
+    n_levels = header.levels
+    if j == 0:
+        if basis:
+            if layer_kind != LayerKind.BASIS or len(c.payload) < LAYER_HEAD.size + 5:
+                raise FormatError(
+                    "layer 0 of a basis segment must be a BASIS layer with the basis header",
+                    chunk=name,
+                    offset=at,
+                )
+            n_basis = c.payload[LAYER_HEAD.size + 4]
+            if not (1 <= n_basis <= n and n in (n_basis, n_basis + n_levels + 1)):
+                raise FormatError(
+                    f"{n} layers with {n_basis} BASIS layers (expected L >= 1 of them, then "
+                    f"none or {n_levels + 1} BAND layers)",
+                    chunk=name,
+                    offset=at + 1,
+                )
+        else:
+            n_basis = 0
+            if n != n_levels + 1:
+                raise FormatError(
+                    f"a plain segment has {n_levels + 1} layers (LF and {n_levels} details), "
+                    f"this one says {n}",
+                    chunk=name,
+                    offset=at + 1,
+                )
+        shape[:] = [n, n_basis]
+    elif n != shape[0]:
+        raise FormatError(
+            f"layer count {n} differs from layer 0's {shape[0]}", chunk=name, offset=at + 1
+        )
+    if j >= shape[0]:
+        raise FormatError(
+            f"LAYER {j} beyond the segment's {shape[0]} layers", chunk=name, offset=c.offset + 1
+        )
+    want = LayerKind.BASIS if j < shape[1] else LayerKind.BAND
+    if layer_kind != want:
+        raise FormatError(
+            f"layer {j} is a {layer_kind.name} layer, expected {want.name}", chunk=name, offset=at
+        )
+    start = seg_chunks[0].offset if j == 0 else c.offset
+    size = c.offset + c.length - start
+    before = head + sum(u.length for u in units)
+    return UnitInfo(s, j, start, size, count, layer_kind.name, float(kg), before + size)
 
 
 def subband_frame_counts(header: StreamHeader) -> tuple[int, list[int]]:

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from codec.animation import Animation, Faces
-from codec.band import finish_band, parse_band
+from codec.band import BandHead, finish_band, parse_band
 from codec.basis import (
     QuantizedBasis,
     read_basis,
@@ -64,14 +64,27 @@ def basis_positions(
 
     Synthesis is linear along t: the `(n, 3, K + 1)` coefficients are synthesized (tiny) and
     projected onto the fields once, instead of synthesizing every band's `(n, V, 3)` part."""
+    fields = dequantize(qb.fields_q, qb.field_step)  # (K, V); the translation field is 1
+    return basis_part(qb.mean(), fields, qb.coefficient_bands(), h, k, full_rate, dtype)
+
+
+def basis_part(
+    mean: np.ndarray,
+    fields: np.ndarray,
+    coef_bands: list[np.ndarray],
+    h: StreamHeader,
+    k: int,
+    full_rate: bool,
+    dtype: type[np.floating[Any]] = np.float64,
+) -> np.ndarray:
+    """`(T', V, 3)` positions of a decoded basis: mean `(V, 3)`, fields `(K, V)` float64 and
+    per subband `(n_b, 3, K + 1)` coefficients (the translation last), `k` detail levels."""
     _, detail_lens = subband_frame_counts(h)
-    part = synthesize(qb.coefficient_bands(), detail_lens, k, full_rate, h)
+    part = synthesize(coef_bands, detail_lens, k, full_rate, h)
     assert part is not None  # (T', 3, K + 1)
     n_out, v = part.shape[0], h.vertices
-    fields = dequantize(qb.fields_q, qb.field_step)  # (K, V); the translation field is 1
     proj = (part[:, :, :-1].reshape(n_out * 3, -1) @ fields).reshape(n_out, 3, v)
     out = np.empty((n_out, v, 3), dtype=dtype)
-    mean = qb.mean()
     for c in range(3):  # one pass per coordinate: mean + translation + basis
         np.add(proj[:, c, :], (mean[:, c][None, :] + part[:, c, -1:]), out=out[:, :, c])
     return out
@@ -88,6 +101,32 @@ def mesh_of(
     for arr in (decoded.indices, decoded.sizes):
         arr.flags.writeable = False  # shared between callers through the cache
     return decoded, st
+
+
+def decode_bands(
+    heads: list[BandHead], st: Stencils, lens: list[int], names: list[str]
+) -> list[np.ndarray]:
+    """The `(n_b, V, 3)` float64 subbands of consecutive band payloads (parsed by
+    `parse_band`; each band's parent activity from the previous one's residuals)."""
+    residuals = decode_chunks(
+        [hd.residual_payload for hd in heads],
+        st,
+        [3 * hd.fields for hd in heads],
+        where=[f"{name} (offset {hd.offset})" for name, hd in zip(names, heads, strict=True)],
+    )
+    if not residuals:
+        return []
+    # the spatial inverse runs once over the columns of all chunks, each with its predictor
+    stacked = np.concatenate(residuals, axis=1)
+    predictors = np.concatenate(
+        [np.full(r.shape[1], hd.predictor) for r, hd in zip(residuals, heads, strict=True)]
+    )
+    rows_all = from_residuals(stacked, st, predictors.astype(np.int64))
+    parts = np.split(rows_all, np.cumsum([r.shape[1] for r in residuals])[:-1], axis=1)
+    return [
+        finish_band(hd, r, st, n, name)
+        for hd, r, n, name in zip(heads, parts, lens, names, strict=True)
+    ]
 
 
 def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -> Animation:
@@ -138,33 +177,19 @@ def decode(data: bytes, *, levels: int | None = None, full_rate: bool = False) -
                 )
                 qb = with_band(qb, coefs, factor)
         heads.append(parse_band(c.payload[pos:], st, n, name, c.offset + 8 + pos))
-    residuals = decode_chunks(
-        [hd.residual_payload for hd in heads],
-        st,
-        [3 * hd.fields for hd in heads],
-        where=[f"{name} (offset {hd.offset})" for name, hd in zip(names, heads, strict=True)],
-    )
-    # the spatial inverse runs once over the columns of all chunks, each with its predictor
-    stacked = np.concatenate(residuals, axis=1)
-    predictors = np.concatenate(
-        [np.full(r.shape[1], hd.predictor) for r, hd in zip(residuals, heads, strict=True)]
-    )
-    rows_all = from_residuals(stacked, st, predictors.astype(np.int64))
-    parts = np.split(rows_all, np.cumsum([r.shape[1] for r in residuals])[:-1], axis=1)
-    bands = [
-        finish_band(hd, r, st, n, name)
-        for hd, r, n, name in zip(heads, parts, lens, names, strict=True)
-    ]
+    bands = decode_bands(heads, st, lens, names)
     fps = h.fps if full_rate else h.fps / (1 << (h.levels - k))
-    positions = synthesize(bands, detail_lens, k, full_rate, h, skip_zero=qb is not None)
-    if positions is None:  # the basis alone: its float32 positions directly
-        assert qb is not None
-        out = basis_positions(qb, h, k, full_rate, np.float32)
-    else:
-        if qb is not None:
-            positions += basis_positions(qb, h, k, full_rate)
-        out = positions.astype(np.float32)
-        del positions
+    # a corrupt stream may overflow float32 (or float64): no warning, the check below refuses it
+    with np.errstate(over="ignore", invalid="ignore"):
+        positions = synthesize(bands, detail_lens, k, full_rate, h, skip_zero=qb is not None)
+        if positions is None:  # the basis alone: its float32 positions directly
+            assert qb is not None
+            out = basis_positions(qb, h, k, full_rate, np.float32)
+        else:
+            if qb is not None:
+                positions += basis_positions(qb, h, k, full_rate)
+            out = positions.astype(np.float32)
+            del positions
     if not np.all(np.isfinite(out)):
         raise FormatError("decoded positions are not finite", chunk="LF", offset=lf_chunk.offset)
     return Animation(positions=out, faces=faces, fps=fps)

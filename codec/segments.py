@@ -47,6 +47,7 @@ from codec.container import (
     read_stream_info,
     segment_count,
     segment_range,
+    usable_prefix,
     write_chunk,
     write_file_header,
     write_header,
@@ -145,6 +146,7 @@ class _Job:
     fps: float
     options: dict[str, Any]
     target: str = ""  # the stream's rate target, for error messages
+    layered: bool = True  # v1.2: the segment as quality layers (codec/layers.py)
 
 
 def _scaled_progress(progress: Progress, index: int, count: int) -> Progress:
@@ -178,7 +180,8 @@ def _encode_segment(job: _Job, progress: Progress | None = None) -> Encoded:
     from codec.coder import RateUnreachable, encode_searched
 
     anim = Animation(positions=job.positions, faces=job.faces, fps=job.fps)
-    stop = job.first + job.positions.shape[0]
+    count = job.positions.shape[0]
+    stop = job.first + count
     try:
         data, ended = encode_searched(anim, **job.options, progress=progress)
     except RateUnreachable as exc:  # restated for the whole stream by encode_to
@@ -191,11 +194,89 @@ def _encode_segment(job: _Job, progress: Progress | None = None) -> Encoded:
     h = info.header
     if h.levels != job.options["levels"]:
         raise AssertionError(f"segment {job.index}: coded {h.levels} levels")
-    body = data[info.chunks[2].offset :]
     seg = write_chunk(
         ChunkType.SEGMENT, 0, write_segment(job.index, job.first, job.positions.shape[0], h.basis)
     )
+    if job.layered:
+        body = _layered_body(data, info, job)
+        bpvf = job.options.get("bpvf")
+        if bpvf is not None:
+            data, info, body, ended = _layered_bpvf(anim, job, bpvf, data, info, body, ended)
+            seg = write_chunk(
+                ChunkType.SEGMENT,
+                0,
+                write_segment(job.index, job.first, count, info.header.basis),
+            )
+            h = info.header
+    else:
+        body = data[info.chunks[2].offset :]
     return job.index, h.basis, seg + body, ended
+
+
+LAYERED_BPVF_ROUNDS = 3
+"""A layered segment's bpvf search is redone at most this many times, the layers' extra bytes
+taken off the v1.0 stream's share each time."""
+
+
+def _layered_bpvf(
+    anim: Animation,
+    job: _Job,
+    bpvf: float,
+    data: bytes,
+    info: StreamInfo,
+    body: bytes,
+    ended: SearchHint | None,
+) -> tuple[bytes, StreamInfo, bytes, SearchHint | None]:
+    """The layered segment within its bpvf share: the bpvf search is for the v1.0 stream,
+    so the layers' extra bytes (docs/format.md 11.8) come off the share and the search runs
+    again from where it ended (usually one encode), until the layered size fits."""
+    from codec.coder import BPVF_TOLERANCE, encode_searched
+
+    vf = job.positions.shape[0] * job.positions.shape[1]
+    limit = bpvf * vf / 8.0 * (1.0 + BPVF_TOLERANCE)
+
+    def layered_size(d: bytes, i: StreamInfo, b: bytes) -> int:
+        return len(d) - (len(d) - i.chunks[2].offset) + len(b)  # own head + layers
+
+    tried = [(data, info, body, ended)]
+    share = bpvf
+    target = bpvf * vf / 8.0
+    for _ in range(LAYERED_BPVF_ROUNDS):
+        size = layered_size(data, info, body)
+        if target * (1.0 - 0.01) <= size <= limit:
+            break
+        share += 8.0 * (target - size) / vf  # aim at the share itself
+        if share <= 0:
+            break
+        try:
+            data, ended = encode_searched(
+                anim, **{**job.options, "bpvf": share, "search_hint": ended}
+            )
+        except ValueError:  # below the smallest stream: keep what fits best
+            break
+        info = read_stream_info(data)
+        body = _layered_body(data, info, job)
+        tried.append((data, info, body, ended))
+    fits = [t for t in tried if layered_size(*t[:3]) <= limit]
+    if fits:
+        best = max(fits, key=lambda t: layered_size(*t[:3]))
+    else:
+        best = min(tried, key=lambda t: layered_size(*t[:3]))
+    hint = best[3]
+    if hint is not None:  # short: against the share asked, not the reduced one searched
+        from codec.coder import BPVF_SHORT
+
+        short = layered_size(*best[:3]) < bpvf * vf / 8.0 * (1.0 - BPVF_SHORT)
+        hint = replace(hint, short=short and (hint.short or share == bpvf))
+    return best[0], best[1], best[2], hint
+
+
+def _layered_body(data: bytes, info: StreamInfo, job: _Job) -> bytes:
+    """The LAYER chunks of a segment's v1.0 stream `data` (codec/layers.py)."""
+    from codec.layers import layer_segment
+
+    layered = layer_segment(data, job.positions)
+    return b"".join(write_chunk(ChunkType.LAYER, j, p) for j, p in enumerate(layered.payloads))
 
 
 def encode_to(
@@ -214,8 +295,10 @@ def encode_to(
     progress: Progress | None = None,
     searched: list[SearchHint | None] | None = None,
     reorder: bool = False,
+    layers: bool = True,
 ) -> int:
-    """Encode `source` as a v1.1 stream written to `out` segment by segment; returns its size.
+    """Encode `source` as a v1.2 stream (quality layers, docs/format.md 11; layers=False:
+    v1.1, LF and DETAIL chunks) written to `out` segment by segment; returns its size.
 
     Rate options as codec.coder.encode (at most one of bpvf, kg, max_error; see the module
     docstring for how they apply per segment). segment_frames: nominal segment length S (None:
@@ -243,6 +326,7 @@ def encode_to(
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     check_levels(levels)
+    minor = VERSION_MINOR if layers else 1
     n_levels = effective_levels(t, levels)
     s_len = segment_length(t, levels, segment_frames)
     plan = plan_segments(t, s_len)
@@ -256,11 +340,11 @@ def encode_to(
         scheme_id=parse_scheme(scheme),
         levels=n_levels,
         spatial=SpatialMode.PARALLELOGRAM if spatial else SpatialMode.NONE,
-        version=f"1.{VERSION_MINOR}",
+        version=f"1.{minor}",
         segment_frames=s_len,
     )
     connectivity = encode_connectivity(faces, v)
-    head = _head_bytes(header, connectivity)
+    head = _head_bytes(header, connectivity, minor)
     options: dict[str, Any] = {
         "kg": kg,
         "max_error": max_error,
@@ -316,7 +400,7 @@ def encode_to(
             f" of the --bpvf {bpvf:g} stream (its share, head counted, is "
             f"{opts['bpvf']:.4g} bpvf of the segment's own v1.0 stream)"
         )
-        return _Job(index, first, pos, faces, float(src.fps), opts, target)
+        return _Job(index, first, pos, faces, float(src.fps), opts, target, layers)
 
     try:
         _run_jobs(plan, job, finish, jobs, progress, first_alone=bpvf is not None)
@@ -380,8 +464,10 @@ def encode(
     progress: Progress | None = None,
     searched: list[SearchHint | None] | None = None,
     reorder: bool = False,
+    layers: bool = True,
 ) -> bytes:
-    """`encode_to` into memory: the v1.1 `.mwv` stream of `anim` (positions `(T, V, 3)`)."""
+    """`encode_to` into memory: the v1.2 `.mwv` stream of `anim` (positions `(T, V, 3)`;
+    layers=False: v1.1)."""
     buf = io.BytesIO()
     encode_to(
         anim,
@@ -398,6 +484,7 @@ def encode(
         progress=progress,
         searched=searched,
         reorder=reorder,
+        layers=layers,
     )
     return buf.getvalue()
 
@@ -454,13 +541,22 @@ def _relocated(exc: FormatError, info: StreamInfo, seg: SegmentInfo, lf_at: int)
 
 
 def decode_segment(
-    data: bytes, info: StreamInfo, seg: SegmentInfo, *, levels: int, full_rate: bool
+    data: bytes,
+    info: StreamInfo,
+    seg: SegmentInfo,
+    *,
+    levels: int,
+    full_rate: bool,
+    layers: int | None = None,
 ) -> Animation:
     """Segment `seg` of the stream `data` (read by read_stream_info into `info`) with
     `levels` detail levels: `(T_s, V, 3)` with full_rate, else ceil(T_s / 2^(N - levels))
-    frames at fps / 2^(N - levels)."""
+    frames at fps / 2^(N - levels). v1.2: from its first `layers` layers (None: all present,
+    docs/format.md 11.6)."""
     from codec.coder import decode
 
+    if seg.layered:
+        return _decode_layered(info, seg, levels=levels, full_rate=full_rate, layers=layers)
     if seg.details < levels:
         raise FormatError(
             f"segment {seg.index} holds {max(seg.details, 0)} detail levels, {levels} asked for",
@@ -475,6 +571,28 @@ def decode_segment(
         return decode(sub, levels=levels, full_rate=full_rate)
     except FormatError as exc:
         raise _relocated(exc, info, seg, lf_at) from None
+
+
+def _decode_layered(
+    info: StreamInfo, seg: SegmentInfo, *, levels: int, full_rate: bool, layers: int | None
+) -> Animation:
+    """A v1.2 segment from its layers (codec/layers.py)."""
+    from codec.decoder import mesh_of
+    from codec.layers import SegmentDecoder
+
+    h = info.header
+    conn = info.chunks[1]
+    faces, st = mesh_of(
+        conn.payload, h.vertices, h.faces, h.corners, h.spatial == SpatialMode.PARALLELOGRAM
+    )
+    sub = replace(h, frames=seg.frames, basis=seg.basis, segment_frames=None, version="1.0")
+    dec = SegmentDecoder(st, sub, f"segment {seg.index}")
+    use = len(seg.units) if layers is None else min(layers, len(seg.units))
+    for j, c in enumerate(seg.chunks[1 : 1 + use]):
+        dec.add(c.payload, c.offset + CHUNK_HEADER.size, j)
+    positions = dec.positions(levels, full_rate)
+    fps = h.fps if full_rate else h.fps / (1 << (h.levels - levels))
+    return Animation(positions=positions, faces=faces, fps=fps)
 
 
 def decode_units(
@@ -494,7 +612,8 @@ def decode_units(
     if not units:
         raise FormatError("no units given: unit (s, 0) is needed", chunk="SEGMENT", offset=0)
     body = b"".join(units)
-    first = read_chunks(write_file_header(VERSION_MINOR) + body[:SEGMENT_CHUNK_BYTES])[0]
+    minor = head[5]
+    first = read_chunks(write_file_header(minor) + body[:SEGMENT_CHUNK_BYTES])[0]
     if first.type != ChunkType.SEGMENT or len(first.payload) != 16:
         raise FormatError(
             "unit (s, 0) must start with a SEGMENT chunk", chunk="SEGMENT", offset=len(head)
@@ -513,7 +632,7 @@ def decode_units(
         )
     want_first, want_count = rng
     solo = replace(h, frames=want_count, segment_frames=want_count)
-    fake_head = _head_bytes(solo, info.chunks[1].payload)
+    fake_head = _head_bytes(solo, info.chunks[1].payload, minor)
     rebased = bytearray(body)
     rebased[8:20] = (0).to_bytes(4, "little") + (0).to_bytes(4, "little") + body[16:20]
     rebased[24:28] = zlib_crc(bytes(rebased[:24])).to_bytes(4, "little")
@@ -530,6 +649,8 @@ def decode_units(
                 chunk=f"SEGMENT {index}",
                 offset=len(fake_head) + 12,
             )
+        if seg0.layered and levels is None:
+            return decode_segment(sub, sub_info, seg0, levels=h.levels, full_rate=True)
         k = seg0.details if levels is None else levels
         return decode_segment(sub, sub_info, seg0, levels=k, full_rate=full_rate)
     except FormatError as exc:
@@ -538,10 +659,10 @@ def decode_units(
         raise FormatError(f"{msg} (in segment {index})", chunk=exc.chunk, offset=off) from None
 
 
-def _head_bytes(header: StreamHeader, connectivity: bytes) -> bytes:
+def _head_bytes(header: StreamHeader, connectivity: bytes, minor: int = VERSION_MINOR) -> bytes:
     return b"".join(
         [
-            write_file_header(VERSION_MINOR),
+            write_file_header(minor),
             write_chunk(ChunkType.HEADER, 0, write_header(header)),
             write_chunk(ChunkType.CONNECTIVITY, 0, connectivity),
         ]
@@ -564,6 +685,7 @@ class DecodePlan:
     segments: list[SegmentInfo]
     keep: list[slice]
     seg_levels: list[int]
+    layers: int | None = None  # v1.2: at most this many layers of every segment
 
     @property
     def frames(self) -> int:
@@ -581,6 +703,7 @@ def plan_decode(
     full_rate: bool = False,
     frames: tuple[int, int] | None = None,
     info: StreamInfo | None = None,
+    layers: int | None = None,
 ) -> DecodePlan:
     """Choose the segments and level for decoding original frames `frames = (A, B)` (B
     exclusive; None: every frame the stream holds). Without full_rate the output holds the
@@ -592,8 +715,9 @@ def plan_decode(
     if not info.segments or info.segments[-1].details < 0:
         last = max(len(info.segments) - 1, 0)
         raise FormatError(
-            f"stream prefix ends before segment {last}'s LF chunk (a prefix must end on a "
-            "unit boundary)",
+            f"stream prefix ends before segment {last}'s "
+            + ("LAYER 0" if h.version == "1.2" else "LF chunk")
+            + " (a prefix must end on a unit boundary)",
             chunk=f"LF of segment {last}",
             offset=len(data),
         )
@@ -614,12 +738,17 @@ def plan_decode(
             chunk=f"SEGMENT {len(present)}",
             offset=len(data),
         )
-    available = min(s.details for s in needed)
+    if layers is not None and layers < 1:
+        raise ValueError(f"layers must be >= 1, got {layers}")
+    layered = any(s.layered for s in needed)
+    available = min(available_levels(s, layers, h.levels) for s in needed)
     k = available if levels is None else levels
+    if layered and levels is None:  # v1.2: every prefix decodes to every frame (11.6)
+        full_rate, k = True, h.levels
     if not 0 <= k <= h.levels:
         raise ValueError(f"levels must lie in [0, {h.levels}], got {k}")
-    if k > available:
-        worst = min(needed, key=lambda s: s.details)
+    if k > available and not (layered and levels is None):
+        worst = min(needed, key=lambda s: available_levels(s, layers, h.levels))
         raise FormatError(
             f"{k} detail levels asked for, segment {worst.index} holds {available}",
             chunk=f"DETAIL {available + 1} of segment {worst.index}",
@@ -632,7 +761,18 @@ def plan_decode(
         b = min(hi, s.stop) - s.first
         keep.append(slice(-(-a // step), -(-b // step)))
     seg_levels = [k] * len(needed)  # docs/format.md 10.6: the common level, also at full rate
-    return DecodePlan(info, k, step, full_rate, needed, keep, seg_levels)
+    return DecodePlan(info, k, step, full_rate, needed, keep, seg_levels, layers)
+
+
+def available_levels(seg: SegmentInfo, layers: int | None, levels: int) -> int:
+    """Detail levels segment `seg` can be decoded at: v1.0/v1.1 its details present; v1.2
+    all of them for a basis segment (every layer carries every subband), else its BAND layers
+    used (at most `layers`) minus the LF's."""
+    if not seg.layered:
+        return seg.details
+    if seg.basis:
+        return levels if seg.units else -1
+    return (len(seg.units) if layers is None else min(layers, len(seg.units))) - 1
 
 
 def iter_decode(
@@ -641,12 +781,18 @@ def iter_decode(
     levels: int | None = None,
     full_rate: bool = False,
     frames: tuple[int, int] | None = None,
+    layers: int | None = None,
+    partial: bool = False,
 ) -> Iterator[np.ndarray]:
     """Decode segment by segment (see plan_decode): yields float32 `(n_s, V, 3)` positions,
     in order; memory holds one segment at a time."""
-    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames)
+    if partial:
+        data = data[: usable_prefix(data)]
+    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames, layers=layers)
     for seg, keep, k in zip(plan.segments, plan.keep, plan.seg_levels, strict=True):
-        anim = decode_segment(data, plan.info, seg, levels=k, full_rate=full_rate)
+        anim = decode_segment(
+            data, plan.info, seg, levels=k, full_rate=plan.full_rate, layers=layers
+        )
         yield anim.positions[keep]
 
 
@@ -656,17 +802,25 @@ def decode(
     levels: int | None = None,
     full_rate: bool = False,
     frames: tuple[int, int] | None = None,
+    layers: int | None = None,
+    partial: bool = False,
 ) -> Animation:
-    """Decode a v1.0 or v1.1 stream or a chunk-aligned prefix of one (codec.coder.decode's
-    contract), optionally only original frames `frames = (A, B)` (only the segments they
-    need are decoded)."""
-    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames)
+    """Decode a v1.0, v1.1 or v1.2 stream or a chunk-aligned prefix of one
+    (codec.coder.decode's contract), optionally only original frames `frames = (A, B)` (only
+    the segments they need are decoded). v1.2 (docs/format.md 11.6): every frame at full rate
+    unless `levels` asks for a lower rate; `layers`: at most this many layers of every
+    segment. partial=True: `data` may end anywhere (a download in progress): it is decoded
+    up to its last complete layer (or chunk, before v1.2)."""
+    if partial:
+        data = data[: usable_prefix(data)]
+    plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames, layers=layers)
+    full_rate = plan.full_rate
     h = plan.info.header
     out = np.empty((plan.frames, h.vertices, 3), dtype=np.float32)
     pos = 0
     faces = None
     for seg, keep, k in zip(plan.segments, plan.keep, plan.seg_levels, strict=True):
-        anim = decode_segment(data, plan.info, seg, levels=k, full_rate=full_rate)
+        anim = decode_segment(data, plan.info, seg, levels=k, full_rate=full_rate, layers=layers)
         part = anim.positions[keep]
         out[pos : pos + len(part)] = part
         pos += len(part)
@@ -698,4 +852,5 @@ __all__ = [
     "iter_decode",
     "plan_decode",
     "segment_length",
+    "usable_prefix",
 ]

@@ -117,8 +117,9 @@ def test_info_json(capsys, encoded):
     assert (doc["frames"], doc["vertices"], doc["faces"]) == (16, 98, info.header.faces)
     assert doc["scheme"] == "4,2" and doc["levels"] == 3
     assert doc["fps"] == info.header.fps
+    layers = doc["segments"][0]["layers"]  # format 1.2: quality layers (docs/format.md 11)
     assert [c["type"] for c in doc["chunks"]] == [
-        "HEADER", "CONNECTIVITY", "SEGMENT", "LF", *["DETAIL"] * 3
+        "HEADER", "CONNECTIVITY", "SEGMENT", *["LAYER"] * layers
     ]
     assert [c["offset"] for c in doc["chunks"]] == [c.offset for c in info.chunks]
 
@@ -126,7 +127,7 @@ def test_info_json(capsys, encoded):
 def test_info_text(capsys, encoded):
     code, stdout, _ = run_cli(capsys, "info", encoded)
     assert code == 0
-    assert "16 frames" in stdout and "98 vertices" in stdout and "DETAIL" in stdout
+    assert "16 frames" in stdout and "98 vertices" in stdout and "LAYER" in stdout
 
 
 # ------------------------------------------------------------------------------ decode / eval
@@ -332,4 +333,4 @@ def test_real_sequence_end_to_end(capsys, work):
     assert json.loads(stdout)["max_error"] <= 1e-3
     coarse = work / "cat_L1.npz"
     assert run_cli(capsys, "decode", out, coarse, "--levels", "1")[0] == 0
-    assert read_animation(coarse).frames == doc["segments"][0]["units"][1]["frames"]
+    assert read_animation(coarse).frames == -(-35 // (1 << (doc["levels"] - 1)))

@@ -60,9 +60,14 @@ def small_streams(small_anim, small_stream) -> list[bytes]:
         encode(small_anim, kg=1.0, levels=2, spatial=False, scheme="2,2"),
         encode(small_anim, max_error=1e-2, levels=3, scheme="2,0"),
         basis,
-        # v1.1: three segments (4, 4, 6 frames at 2 levels), and one segment
+        # v1.1 and v1.2: three segments (4, 4, 6 frames at 2 levels), and one segment
+        segments.encode(
+            tube(14, rings=3, segments=5), kg=1.0, levels=2, segment_frames=4, layers=False
+        ),
+        segments.encode(small_anim, kg=1.0, levels=3, layers=False),
         segments.encode(tube(14, rings=3, segments=5), kg=1.0, levels=2, segment_frames=4),
         segments.encode(small_anim, kg=1.0, levels=3),
+        segments.encode(lowrank_animation(9, 1), kg=0.5, levels=3),
     ]
 
 
@@ -211,10 +216,10 @@ def test_empty_and_tiny_inputs_rejected(small_stream):
 def test_truncation_at_every_byte(small_streams):
     for data in small_streams:
         info = read_stream_info(data)
-        # valid prefixes end after an LF or DETAIL chunk (v1.1: not between SEGMENT and LF)
-        boundaries = {
-            c.offset + c.length for c in info.chunks if c.type in (ChunkType.LF, ChunkType.DETAIL)
-        }
+        # valid prefixes end after an LF, DETAIL or (v1.2) LAYER chunk (v1.1, v1.2: not
+        # between SEGMENT and its LF / LAYER 0)
+        bands = (ChunkType.LF, ChunkType.DETAIL, ChunkType.LAYER)
+        boundaries = {c.offset + c.length for c in info.chunks if c.type in bands}
         decoded = set()
         for n in range(len(data)):
             kind, msg = _decode_outcome(data[:n])

@@ -39,7 +39,8 @@ def long_anim() -> Animation:
 
 @pytest.fixture(scope="module")
 def stream(long_anim) -> bytes:
-    return segments.encode(long_anim, kg=0.5, levels=3, segment_frames=8)
+    # the v1.1 layout (LF and DETAIL chunks); format 1.2's layers: tests/test_layers.py
+    return segments.encode(long_anim, kg=0.5, levels=3, segment_frames=8, layers=False)
 
 
 def _chunks(data: bytes) -> list[tuple[int, int, bytes]]:
@@ -96,7 +97,7 @@ def test_stream_lists_segments_and_units(long_anim, stream):
 
 
 def test_one_segment_keeps_v10_levels(long_anim):
-    data = segments.encode(long_anim, kg=0.5, levels=3)  # T = 45 <= 256
+    data = segments.encode(long_anim, kg=0.5, levels=3, layers=False)  # T = 45 <= 256
     info = read_stream_info(data)
     assert len(info.segments) == 1
     lf = next(c for c in info.chunks if c.type == ChunkType.LF)
@@ -253,8 +254,11 @@ def test_bpvf_segments_search_from_the_first_segments_result(long_anim):
     assert first >= 3 and len(calls) == 1 and again == data
     # the segments: the same bytes whatever the number of jobs (every segment after the
     # first starts from segment 0's result, not from whichever finished last)
-    one = segments.encode(long_anim, bpvf=12.0, levels=3, segment_frames=8)
-    assert segments.encode(long_anim, bpvf=12.0, levels=3, segment_frames=8, jobs=2) == one
+    # (v1.1: these 26-vertex segments are near their smallest stream, where 1.2's layer
+    # heads, 12 bytes a layer, are 10 % of the size; 1.2's bpvf: tests/test_layers.py)
+    opts = {"levels": 3, "segment_frames": 8, "layers": False}
+    one = segments.encode(long_anim, bpvf=12.0, **opts)
+    assert segments.encode(long_anim, bpvf=12.0, jobs=2, **opts) == one
     assert 8.0 * len(one) / (45 * 26) == pytest.approx(12.0, rel=0.05)
 
 
@@ -294,7 +298,8 @@ def test_basis_segments(long_anim):
 def test_parallel_encoding_gives_the_same_bytes(long_anim, stream):
     done: list[float] = []
     data = segments.encode(
-        long_anim, kg=0.5, levels=3, segment_frames=8, jobs=2, progress=done.append
+        long_anim, kg=0.5, levels=3, segment_frames=8, jobs=2, progress=done.append,
+        layers=False,
     )
     assert data == stream
     assert done[-1] == 1.0 and len(done) == 5
@@ -306,7 +311,7 @@ def test_encode_to_streams_to_a_file(tmp_path, long_anim, stream):
     with open(path, "wb") as f:
         size = segments.encode_to(
             segments.AnimationSource(long_anim), f, kg=0.5, levels=3, segment_frames=8,
-            progress=done.append,
+            progress=done.append, layers=False,
         )
     assert size == path.stat().st_size == len(stream)
     # in one process the coder's progress within each segment comes through, in order

@@ -124,8 +124,15 @@ def vectors_of(data: bytes, name: str) -> tuple[dict[str, Any], bytes]:
 
 
 def _levels_of(anim: Any, prefix: bytes) -> int:
-    """Detail levels a default decode applied: N - log2(header fps / decoded fps)."""
-    h = read_stream_info(prefix).header
+    """Detail levels a default decode applied: N - log2(header fps / decoded fps); v1.2
+    (whose default decode is at full rate, docs/format.md 11.6): the lowest any segment of
+    the prefix can be decoded at (all N for a basis segment, its BAND layers' otherwise)."""
+    info = read_stream_info(prefix)
+    h = info.header
+    if h.version == "1.2":
+        from codec.segments import available_levels
+
+        return min(available_levels(s, None, h.levels) for s in info.segments if s.units)
     return h.levels - round(float(np.log2(h.fps / anim.fps)))
 
 
