@@ -183,8 +183,13 @@ class Client:
         headers = {"User-Agent": "meshwave-client/0.1"}
         if api_key:
             headers["Authorization"] = f"Bearer {api_key}"
-        self._http = httpx.Client(
-            base_url=self.base_url, headers=headers, timeout=timeout, transport=transport
+        self._http = httpx.Client(  # redirects: presigned object-store URLs (BLOB_REDIRECT);
+            # httpx drops the Authorization header when a redirect leaves the server's origin
+            base_url=self.base_url,
+            headers=headers,
+            timeout=timeout,
+            transport=transport,
+            follow_redirects=True,
         )
 
     # -- plumbing -------------------------------------------------------------------------

@@ -43,6 +43,13 @@ IMMUTABLE = "max-age=31536000, immutable"
 _BINARY: dict[int | str, dict[str, Any]] = {
     200: {"content": {MWV_TYPE: {"schema": {"type": "string", "format": "binary"}}}}
 }
+_REDIRECT: dict[str, Any] = {
+    "description": "Temporary Redirect to a presigned URL of the object store "
+    "(MESHWAVE_BLOB_REDIRECT with S3 blobs): GET it, with the same Range if any",
+    "headers": {"Location": {"schema": {"type": "string", "format": "uri"}}},
+}
+
+
 CHUNK = 1 << 20
 """Bodies up to this size are read at once and sent as one `Response`; larger ones stream."""
 LEVEL_INLINE_MAX = 8 << 20
@@ -364,6 +371,7 @@ def _parse_range(value: str, size: int) -> tuple[int, int] | None:
             "content": {MWV_TYPE: {"schema": {"type": "string", "format": "binary"}}},
         },
         304: {"description": "Not Modified"},
+        307: _REDIRECT,
         **problems.responses(401, 403, 404, 409, 416),
     },
 )
@@ -502,6 +510,7 @@ def _write_segments(data: bytes, k: int, full_rate: bool, fmt: DecodedFormat, pa
                 t: {"schema": {"type": "string", "format": "binary"}} for _, t in _FORMATS.values()
             }
         },
+        307: _REDIRECT,
         **problems.responses(401, 403, 404, 409, 422),
     },
 )
