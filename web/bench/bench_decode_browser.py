@@ -3,7 +3,7 @@
     python web/bench/bench_decode_browser.py [--runs 7] [--contexts 3] [--json OUT] [FILE ...]
 
 Without files: the six real sequences (../shared/data), encoded once at KG 0.1 % into
-/tmp/meshwave-bench (as `node web/bench/decode.mjs`, which gives Node's and the Python
+/tmp/meshwave-bench/v12 (as `node web/bench/decode.mjs`, which gives Node's and the Python
 decoder's figures on the same files). A static server on loopback serves web/ and the
 streams; web/bench/decode.html decodes each stream in a module Web Worker (all levels, full
 rate): the first decode in a fresh browser context (JIT cold) and the best of `--runs` warm
@@ -44,8 +44,8 @@ def streams(files: list[str]) -> list[Path]:
     """The given files, or the six real sequences encoded at KG 0.1 % (cached)."""
     if files:
         return [Path(f) for f in files]
-    out = Path("/tmp/meshwave-bench")
-    out.mkdir(exist_ok=True)
+    out = Path(os.environ.get("MESHWAVE_BENCH_DIR", "/tmp/meshwave-bench/v12"))
+    out.mkdir(parents=True, exist_ok=True)
     data = REPO.parent / "shared" / "data"
     found = []
     for name in NAMES:

@@ -3,10 +3,11 @@
 //   node web/bench/decode.mjs [--python PY] [--runs N] [--data DIR] [FILE.mwv ...]
 //
 // Without files: the six real sequences of ../shared/data, encoded once with the Python CLI
-// (`PY -m codec.cli encode DATA/NAME /tmp/meshwave-bench/NAME.mwv --kg 0.1`). Measures, per
+// (`PY -m codec.cli encode DATA/NAME /tmp/meshwave-bench/v12/NAME.mwv --kg 0.1`). Measures, per
 // stream, CPU time (user + system, best of N warm runs) of decode() in this process and of
-// codec.coder.decode in one Python process (kernels loaded), in M vertex-frames/s, and the
-// whole-process time of decoding the file once (start-up, imports, numba cache included).
+// codec.segments.decode (every format version) in one Python process (kernels loaded), in M
+// vertex-frames/s, and the whole-process time of decoding the file once (start-up, imports,
+// numba cache included). The streams are whatever version the CLI writes (1.2 since issue 10).
 import { readFileSync, existsSync, mkdirSync } from 'node:fs';
 import { spawnSync } from 'node:child_process';
 import { fileURLToPath } from 'node:url';
@@ -33,7 +34,7 @@ const runs = Number(opt('--runs', '5'));
 const dataDir = opt('--data', join(ROOT, '..', 'shared', 'data'));
 let files = args;
 if (!files.length) {
-  const out = '/tmp/meshwave-bench';
+  const out = process.env.MESHWAVE_BENCH_DIR || '/tmp/meshwave-bench/v12';
   mkdirSync(out, { recursive: true });
   files = [];
   for (const n of NAMES) {
@@ -56,7 +57,7 @@ const cpu = () => {
 const PY_BENCH = `
 import sys, time, resource
 t_start = time.process_time()
-from codec.coder import decode
+from codec.segments import decode
 data = open(sys.argv[1], 'rb').read()
 t_first = time.process_time()
 a = decode(data)

@@ -19,7 +19,6 @@ const MAX_INDEX = 2 ** 52;
 const PARALLELOGRAM = 0;
 const BLEND = 1;
 const MEAN = 2; // the largest Predictor
-const ACTIVITY_THRESHOLDS = [2, 6, 16, 40, 96];
 
 /**
  * @typedef {object} LayerHeader
@@ -152,14 +151,7 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
       const len = u32(body, pos);
       pos += 4;
       if (pos + len > body.length) throw new FormatError(`refinement stream of ${len} bytes runs past the layer`, where, at);
-      for (let i = 0; i < V; i++) {
-        for (let c = 0; c < w; c++) {
-          const level = 16 * Math.abs(idx[i * C + c0 + c]);
-          let a = 0;
-          while (a < ACTIVITY_THRESHOLDS.length && ACTIVITY_THRESHOLDS[a] <= level) a++;
-          act[3 * i + c] = a;
-        }
-      }
+      groupActivity(idx, C, c0, w, V, act);
       const ranks = decodeResiduals(body.subarray(pos, pos + len), st, w, act, where, offset + pos);
       refine(idx, C, c0, w, ranks, predictors, shifts, b, st, where, offset + pos);
       for (let c = 0; c < w; c++) shifts[c0 + c] = b;
@@ -236,37 +228,87 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
  * @param {number} offset
  */
 function refine(idx, C, c0, w, ranks, predictors, shifts, b, st, where, offset) {
-  const V = st.vertices;
+  const { termPtr, termRow, termWeight, divisor, meanPtr, meanRow } = st;
+  const top = new Float64Array(3);
+  const pred = new Int32Array(3);
   for (let c = 0; c < w; c++) {
-    const col = c0 + c;
-    const top = 2 ** (shifts[col] - b);
-    const pred = predictors[c];
-    const limit = MAX_INDEX / top;
-    for (let i = 0; i < V; i++) {
+    top[c] = 2 ** (shifts[c0 + c] - b);
+    pred[c] = predictors[c];
+  }
+  const bad = refineGroup(idx, C, c0, w, st.vertices, top, pred, ranks, termPtr, termRow, termWeight, divisor, meanPtr, meanRow);
+  if (bad === 1) throw new FormatError('refined index out of range', where, offset);
+  if (bad === 2) throw new FormatError('negative refinement rank', where, offset);
+  if (bad === 3) throw new FormatError('refinement rank beyond the values of its interval', where, offset);
+}
+
+/**
+ * The rows of `refine`, in processing order, the group's w columns in each: returns 0, or 1
+ * (index out of range), 2 (negative rank), 3 (rank beyond the interval). The §6.4 prediction
+ * reads the term rows: earlier rows, which hold refined indices already.
+ * @param {Float64Array} idx
+ * @param {number} C
+ * @param {number} c0
+ * @param {number} w
+ * @param {number} V
+ * @param {Float64Array} top `(3,)` 2^d per column
+ * @param {Int32Array} pred `(3,)` predictor per column
+ * @param {Float64Array} ranks `(V, w)`
+ * @param {Int32Array} termPtr
+ * @param {Int32Array} termRow
+ * @param {Int8Array} termWeight
+ * @param {Int32Array} divisor
+ * @param {Int32Array} meanPtr
+ * @param {Int32Array} meanRow
+ * @returns {number}
+ */
+function refineGroup(idx, C, c0, w, V, top, pred, ranks, termPtr, termRow, termWeight, divisor, meanPtr, meanRow) {
+  for (let i = 0; i < V; i++) {
+    const nPar = divisor[i];
+    const t0 = termPtr[i];
+    const t1 = termPtr[i + 1];
+    const m0 = meanPtr[i];
+    const nMean = meanPtr[i + 1] - m0;
+    for (let c = 0; c < w; c++) {
+      const col = c0 + c;
       const q = i * C + col;
       const a = idx[q];
-      if (Math.abs(a) > limit) throw new FormatError('refined index out of range', where, offset);
+      const tp = top[c];
+      if (Math.abs(a) * tp > MAX_INDEX) return 1;
       let lo;
       let hi;
       if (a > 0) {
-        lo = a * top;
-        hi = lo + top - 1;
+        lo = a * tp;
+        hi = lo + tp - 1;
       } else if (a < 0) {
-        hi = a * top;
-        lo = hi - top + 1;
+        hi = a * tp;
+        lo = hi - tp + 1;
       } else {
-        lo = 1 - top;
-        hi = top - 1;
+        lo = 1 - tp;
+        hi = tp - 1;
       }
-      let p = predict(idx, C, col, i, pred, st);
+      const pc = pred[c];
+      const np = pc !== MEAN ? nPar : 0;
+      const nm = pc !== PARALLELOGRAM ? nMean : 0;
+      let p = 0;
+      if (np > 0 || nm > 0) {
+        let sPar = 0;
+        let sMean = 0;
+        if (np > 0) for (let t = t0; t < t1; t++) sPar += termWeight[t] * idx[termRow[t] * C + col];
+        if (nm > 0) for (let t = m0; t < m0 + nm; t++) sMean += idx[meanRow[t] * C + col];
+        if (np > 0 && nm > 0) {
+          const ab = np * nm;
+          p = floorDivBy(2 * (sPar * nm + sMean * np) + 2 * ab, 4 * ab, 1 / (4 * ab));
+        } else if (np > 0) p = floorDivBy(2 * sPar + np, 2 * np, 1 / (2 * np));
+        else p = floorDivBy(2 * sMean + nm, 2 * nm, 1 / (2 * nm));
+      }
       if (p < lo) p = lo;
       else if (p > hi) p = hi;
       const up = hi - p;
       const down = p - lo;
-      const m = Math.min(up, down);
+      const m = up < down ? up : down;
       const r = ranks[i * w + c];
-      if (r < 0) throw new FormatError(`negative refinement rank ${r}`, where, offset);
-      if (r > up + down) throw new FormatError(`refinement rank ${r} beyond the ${up + down + 1} values of the interval`, where, offset);
+      if (r < 0) return 2;
+      if (r > up + down) return 3;
       let delta;
       if (r <= 2 * m) delta = r % 2 === 1 ? (r + 1) / 2 : -r / 2;
       else if (up > down) delta = r - down;
@@ -274,51 +316,27 @@ function refine(idx, C, c0, w, ranks, predictors, shifts, b, st, where, offset) 
       idx[q] = p + delta;
     }
   }
-}
-
-/**
- * The §6.4 prediction of row i, column `col` of `idx` with `predictor`, from the term rows
- * (earlier rows, already rebuilt): PARALLELOGRAM floor((2 S + n) / 2n), MEAN the same over
- * the mean terms, BLEND their blend; 0 without terms.
- * @param {Float64Array} idx
- * @param {number} C
- * @param {number} col
- * @param {number} i
- * @param {number} predictor
- * @param {import('./stencils.js').Stencils} st
- * @returns {number}
- */
-function predict(idx, C, col, i, predictor, st) {
-  const nPar = st.divisor[i];
-  const m0 = st.meanPtr[i];
-  const nMean = st.meanPtr[i + 1] - m0;
-  let sPar = 0;
-  let sMean = 0;
-  if (predictor !== MEAN && nPar > 0) {
-    for (let t = st.termPtr[i]; t < st.termPtr[i + 1]; t++) sPar += st.termWeight[t] * idx[st.termRow[t] * C + col];
-  }
-  if (predictor !== PARALLELOGRAM && nMean > 0) {
-    for (let t = m0; t < m0 + nMean; t++) sMean += idx[st.meanRow[t] * C + col];
-  }
-  if (predictor === BLEND && nPar > 0 && nMean > 0) {
-    const ab = nPar * nMean;
-    return floorDivBy(2 * (sPar * nMean + sMean * nPar) + 2 * ab, 4 * ab, 1 / (4 * ab));
-  }
-  if (predictor !== MEAN && nPar > 0) return floorDivBy(2 * sPar + nPar, 2 * nPar, 1 / (2 * nPar));
-  if (predictor !== PARALLELOGRAM && nMean > 0) return floorDivBy(2 * sMean + nMean, 2 * nMean, 1 / (2 * nMean));
   return 0;
 }
 
 /**
- * @param {number} r
- * @param {number} a
- * @param {number} d
- * @param {string} where
- * @param {number} offset
- * @returns {FormatError}
+ * Parent activity of a refinement group from its columns' indices before the refinement:
+ * `act[3 i + c] = #{t in (2, 6, 16, 40, 96) : t <= 16 |a|}`, i.e. 0 for a = 0, 3 for |a| < 3,
+ * 4 for |a| < 6, else 5.
+ * @param {Float64Array} idx
+ * @param {number} C
+ * @param {number} c0
+ * @param {number} w
+ * @param {number} V
+ * @param {Uint8Array} act
  */
-function refineError(r, a, d, where, offset) {
-  return new FormatError(`refinement ${r} of index ${a} outside the ${d} bit(s) it may add`, where, offset);
+function groupActivity(idx, C, c0, w, V, act) {
+  for (let i = 0; i < V; i++) {
+    for (let c = 0; c < w; c++) {
+      const a = Math.abs(idx[i * C + c0 + c]);
+      act[3 * i + c] = a === 0 ? 0 : a < 3 ? 3 : a < 6 ? 4 : 5;
+    }
+  }
 }
 
 /**
