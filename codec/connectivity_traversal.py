@@ -5,7 +5,7 @@ The traversal keeps a stack of *gates* (open half-edges of decoded faces). Poppi
 that is still open, the coder says whether a face lies across it (and its size); that face's
 corners after the gate's two are NEW (the next label), IN (closes the open half-edge arriving
 at the previous corner), OUT (closes the one leaving the gate's far vertex), WALK (m steps
-back along open half-edges) or ABS (a label counted back from the newest). When the stack is
+back along open half-edges) or ABS (a label delta to the previous corner). When the stack is
 empty and faces remain, a face starts a new component. Symbols go to per-context static
 histogram streams (the range-coded section of §7.2, as ADJACENCY).
 
@@ -283,7 +283,8 @@ def _traverse(
                             n_walk += 1
                             break
                 if s == K_ABS:
-                    abs_v[n_abs] = n_new - 1 - label[x]
+                    d = label[x] - (label[prev] if prev >= 0 else n_new - 1)
+                    abs_v[n_abs] = 2 * d if d >= 0 else -2 * d - 1  # zigzag
                     n_abs += 1
             seq_sym[n_seq] = s
             seq_model[n_seq] = N_GATE_CTX + ctx
@@ -396,7 +397,7 @@ _ERRORS = {
     4: "IN or WALK without a previous corner, or along a missing open half-edge",
     5: "OUT at a component's first face or without an open half-edge",
     6: "WALK longer than 64 steps",
-    7: "ABS label before the first vertex",
+    7: "ABS label outside the vertices decoded so far",
     8: "faces overrun the corner count",
     9: "symbols left over after the last face",
     10: "invalid range-coded data (quantile outside the model)",
@@ -521,9 +522,10 @@ def _decode_walk(
             else:
                 if i_abs >= len(abs_v):
                     return 1, nd
-                x = n_new - 1 - abs_v[i_abs]
+                z = abs_v[i_abs]
                 i_abs += 1
-                if x < 0:
+                x = (prev if prev >= 0 else n_new - 1) + ((z >> 1) if z % 2 == 0 else -(z >> 1) - 1)
+                if x < 0 or x >= n_new:
                     return 7, nd
             out[base + j] = x
             lk = 1 + s

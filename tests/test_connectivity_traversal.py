@@ -147,7 +147,7 @@ def test_real_meshes_reordered(seq: str) -> None:
     payload = encode_connectivity(got.faces, nv)
     assert payload[0] == ConnectivityMethod.TRAVERSAL
     assert decode_connectivity(payload, nv, faces.count, len(faces.indices)) == got.faces
-    # measured 2.71-4.00 bits/vertex; ADJACENCY in input order 21.6-32.6
+    # measured 2.38-3.68 bits/vertex; ADJACENCY in input order 21.6-32.6
     assert 8 * len(payload) / nv < 5
     assert len(payload) < len(encode_adjacency(got.faces, nv))
     assert len(payload) < len(encode_adjacency(faces, nv)) / 4  # ADJACENCY, input order

@@ -471,7 +471,7 @@ const T_ERRORS = [
   'IN or WALK without a previous corner, or along a missing open half-edge',
   "OUT at a component's first face or without an open half-edge",
   'WALK longer than 64 steps',
-  'ABS label before the first vertex',
+  'ABS label outside the vertices decoded so far',
   'faces overrun the corner count',
   'symbols left over after the last face',
   'invalid range-coded data (quantile outside the model)',
@@ -662,8 +662,9 @@ function traverse(nv, nf, nc, dec, words, sizeV, walkV, absV, errPos) {
         if (x < 0) throw err(4, nd);
       } else {
         if (iAbs >= absV.length) throw err(1, nd);
-        x = nNew - 1 - absV[iAbs++];
-        if (x < 0) throw err(7, nd);
+        const z = absV[iAbs++];
+        x = (prev >= 0 ? prev : nNew - 1) + (z % 2 === 0 ? z / 2 : -(z + 1) / 2);
+        if (x < 0 || x >= nNew) throw err(7, nd);
       }
       out[base + j] = x;
       lk = 1 + s;
