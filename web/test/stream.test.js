@@ -18,7 +18,7 @@ test('StreamDecoder: byte by byte and in random pieces, events in order, same po
       for (let i = 0; i < data.length;) {
         const n = piece || 1 + rnd(64);
         for (const e of sd.push(data.subarray(i, i + n))) {
-          seen.push(e.type === 'unit' ? `unit ${e.segment}.${e.level}` : e.type);
+          seen.push(e.type === 'unit' ? `unit ${e.segment}.${e.level}` : e.type === 'layer' ? `layer ${e.segment}.${e.layer}` : e.type);
           if (e.type === 'connectivity') assert.deepEqual(e.indices, whole.indices, name);
         }
         i += n;
@@ -26,7 +26,11 @@ test('StreamDecoder: byte by byte and in random pieces, events in order, same po
       assert.equal(seen[0], 'header');
       assert.equal(seen[1], 'connectivity');
       const N = /** @type {import('../src/decoder/stream.js').StreamHeader} */ (sd.header).levels;
-      const units = sd.segments.flatMap((s) => Array.from({ length: N + 1 }, (_, k) => `unit ${s.index}.${k}`));
+      // v1.0 / v1.1: a unit event per LF / DETAIL chunk; v1.2: a layer event per LAYER chunk
+      const layered = (sd.header?.version[1] ?? 0) >= 2;
+      const units = sd.segments.flatMap((s) => (layered
+        ? Array.from({ length: s.layers }, (_, j) => `layer ${s.index}.${j}`)
+        : Array.from({ length: N + 1 }, (_, k) => `unit ${s.index}.${k}`)));
       assert.deepEqual(seen.slice(2), units, name);
       assert.ok(sd.done, name);
       let o = 0;
@@ -50,11 +54,12 @@ test('StreamDecoder: a unit is usable as soon as it arrives; asking for more lev
     let units = 0;
     for (let i = 0; i < data.length; i += 16) {
       for (const e of sd.push(data.subarray(i, i + 16))) {
-        if (e.type !== 'unit') continue;
+        if (e.type !== 'unit' && e.type !== 'layer') continue;
         units++;
         const p = sd.positions(e.segment, { fullRate: true });
         assert.equal(p.frames, sd.segments[e.segment].frames, name);
-        assert.throws(() => sd.positions(e.segment, { levels: e.level + 1 }), e.level + 1 <= (sd.header?.levels ?? 0) ? FormatError : RangeError);
+        const more = sd.segments[e.segment].levelsAvailable + 1; // (a v1.2 basis segment has all N)
+        assert.throws(() => sd.positions(e.segment, { levels: more }), more <= (sd.header?.levels ?? 0) ? FormatError : RangeError);
       }
     }
     assert.ok(units > 0);
@@ -117,7 +122,7 @@ test('worker: push in pieces, events posted back, positions transferred', async 
     await until((m) => m.type === 'pushed' && m.bytes === data.length);
     assert.ok(got.find((m) => m.type === 'header'));
     assert.ok(got.find((m) => m.type === 'connectivity').indices instanceof Uint32Array);
-    const nseg = got.filter((m) => m.type === 'unit' && m.level === 0).length;
+    const nseg = got.filter((m) => (m.type === 'unit' && m.level === 0) || (m.type === 'layer' && m.layer === 0)).length;
     let o = 0;
     for (let s = 0; s < nseg; s++) {
       w.postMessage({ type: 'positions', segment: s, fullRate: true, id: s });
