@@ -313,3 +313,30 @@ def test_cli_encode_reorder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert len(data) < len(plain)
     assert decode(data).faces == reorder_animation(src).faces
     assert decode(plain).faces == src.faces
+
+
+def test_random_submeshes_shuffled_roundtrip() -> None:
+    """Random parts of generated meshes (holes, islands, bow-tie vertices), vertices and faces
+    shuffled and faces rotated: --reorder then TRAVERSAL gives the same mesh back."""
+    rng = np.random.default_rng(29)
+    bases = [(faces, nv) for _, faces, nv in meshes()]
+    bowtie = Faces.from_lists([[0, 1, 2], [0, 3, 4], [0, 2, 5], [0, 4, 6], [7, 8, 9, 10]])
+    bases.append((bowtie, 12))
+    for trial in range(40):
+        faces, nv = bases[trial % len(bases)]
+        keep = np.flatnonzero(rng.random(faces.count) < 0.8)
+        if len(keep) == 0:
+            continue
+        lists = [faces.indices[faces.offsets[f] : faces.offsets[f + 1]].tolist() for f in keep]
+        rng.shuffle(lists)
+        lists = [c[r:] + c[:r] for c in lists for r in [int(rng.integers(0, len(c)))]]
+        perm = rng.permutation(nv)
+        sub = Faces.from_lists([[int(perm[x]) for x in c] for c in lists])
+        got = reorder_faces(sub, nv)
+        assert got is not None
+        assert same_mesh(sub, nv, got.faces, got.vertex_order)
+        payload = encode_connectivity(got.faces, nv)
+        assert decode_connectivity(payload, nv, sub.count, len(sub.indices)) == got.faces
+        trav = ct.encode_traversal(got.faces, nv)
+        assert trav is not None
+        assert decode_connectivity(trav, nv, sub.count, len(sub.indices)) == got.faces
