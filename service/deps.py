@@ -9,6 +9,7 @@ job still running) reads the metadata store, in the thread pool.
 from __future__ import annotations
 
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 from typing import Annotated
@@ -18,12 +19,17 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.auth import ANONYMOUS, KeyRing, Principal, TokenSigner
-from service.cache import StreamCache
+from service.cache import MAX_RECORDS, StreamCache
 from service.jobs.runner import JobRunner
 from service.problems import ProblemError
 from service.settings import Settings
 from service.storage.blobs import BlobStore
 from service.storage.meta import AnimationRecord, MetadataStore
+from service.storage.sql import MetadataUnavailable
+
+RECORD_REVALIDATE_S = 5.0
+"""How old a cached record may get before it is checked against a shared metadata database
+(another API process may have deleted the animation), seconds."""
 
 
 @dataclass
@@ -39,6 +45,19 @@ class Services:
     cache: StreamCache = field(default_factory=StreamCache)
     scratch: FilePath = field(default_factory=lambda: FilePath(tempfile.gettempdir()))
     """This process's scratch directory (`service.storage.scratch`): local temp files."""
+    _checked: dict[str, float] = field(default_factory=dict)
+
+    def checked(self, anim_id: str) -> None:
+        """The record of `anim_id` was just read from the metadata store."""
+        if self.settings.database_url is not None:
+            if len(self._checked) > 4 * MAX_RECORDS:  # forget ids the cache let go
+                self._checked.clear()
+            self._checked[anim_id] = time.monotonic()
+
+    def due(self, anim_id: str) -> bool:
+        """True when the cached record of `anim_id` should be checked against the store."""
+        last = self._checked.get(anim_id)
+        return last is None or time.monotonic() - last >= RECORD_REVALIDATE_S
 
 
 def services_of(request: Request) -> Services:
@@ -101,14 +120,30 @@ AnimationId = Annotated[
 
 
 async def lookup_animation(services: Services, anim_id: str) -> AnimationRecord | None:
-    """The record of `anim_id`: from the cache when finished, else from the metadata store."""
+    """The record of `anim_id`: from the cache when finished, else from the metadata store.
+
+    With a shared metadata database (`DATABASE_URL`), another API process may delete a
+    finished animation: a cached record is checked against the store again once it is
+    `RECORD_REVALIDATE_S` old (while the database is unreachable, the cached one is served).
+    """
     rec = services.cache.record(anim_id)
     if rec is not None:
+        if services.settings.database_url is None or not services.due(anim_id):
+            return rec
+        try:
+            fresh = await run_in_threadpool(services.store.get, anim_id)
+        except MetadataUnavailable:
+            return rec
+        if fresh is None:  # deleted through another process
+            services.cache.invalidate(anim_id)
+            return None
+        services.checked(anim_id)
         return rec
     epoch = services.cache.epoch()
     rec = await run_in_threadpool(services.store.get, anim_id)
     if rec is not None:
         services.cache.put_record(rec, epoch)
+        services.checked(anim_id)
     return rec
 
 

@@ -85,3 +85,30 @@ def test_postgres_outage_and_recovery(tmp_path: Path, proxy: TcpProxy) -> None:
         assert wait_job(c, again.json()["id"])["status"] == "done"
         assert c.get("/v1/animations").json()["count"] == 2  # the refused upload left nothing
         assert "Exception in ASGI application" not in srv.log()  # every answer was handled
+
+
+def test_replicas_see_a_delete_through_another(tmp_path: Path) -> None:
+    """Two API processes on one database: a finished record cached by one is checked again
+    (after RECORD_REVALIDATE_S), so a delete through the other is seen within seconds."""
+    from service.deps import RECORD_REVALIDATE_S
+
+    with fresh_database() as url:
+        blobs = f"file://{tmp_path / 'blobs'}"  # one blob directory: either may encode
+        settings = {"api_keys": KEY, "database_url": url, "blob_url": blobs}
+        with (
+            running_server(tmp_path / "a", **settings) as a,
+            running_server(tmp_path / "b", **settings) as b,
+            a.client(key=KEY) as ca,
+            b.client(key=KEY) as cb,
+        ):
+            frames = obj_frames(grid_animation(nx=4, ny=5, frames=8))
+            aid = upload(ca, frames, kg=0.5, levels=1).json()["id"]
+            st = wait_job(cb, aid)  # B reads the shared record (either process may encode)
+            assert st["status"] == "done", st
+            assert cb.get(f"/v1/animations/{aid}").status_code == 200  # cached by B now
+            assert [x["id"] for x in cb.get("/v1/animations").json()["data"]] == [aid]
+            assert ca.delete(f"/v1/animations/{aid}").status_code == 204
+            t0 = time.monotonic()
+            while cb.get(f"/v1/animations/{aid}").status_code != 404:
+                assert time.monotonic() - t0 < RECORD_REVALIDATE_S + 5, "deleted, still served"
+                time.sleep(0.2)
