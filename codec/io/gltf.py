@@ -461,6 +461,16 @@ def _read_gltf(path: str | Path, fps: float | None, limits: Limits,
     return anim
 
 
+def _whole(values: np.ndarray) -> np.ndarray:
+    """`values` flattened to int64; ValueError unless they are all whole numbers (a float
+    accessor may hold NaN or 1e30, which a cast would turn into garbage, with a warning)."""
+    a = values.reshape(-1)
+    if a.dtype.kind == "f" and not (np.isfinite(a).all() and (np.abs(a) < 2**53).all()
+                                    and (a == np.round(a)).all()):
+        raise ValueError("not whole numbers")
+    return a.astype(np.int64)
+
+
 def restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
                      fps: float | None) -> tuple[Animation, np.ndarray | None]:
     """Undo the writer's seam splitting and triangulation when `extras.meshwave` is present:
@@ -469,8 +479,8 @@ def restore_meshwave(doc: GltfDocument, prim: _Primitive, anim: Animation,
     if not isinstance(info, dict):
         return anim, None
     try:
-        vmap = doc.accessor(info["vertexMap"], normalize=False).reshape(-1).astype(np.int64)
-        sizes = (doc.accessor(info["faceSizes"], normalize=False).reshape(-1).astype(np.int64)
+        vmap = _whole(doc.accessor(info["vertexMap"], normalize=False))
+        sizes = (_whole(doc.accessor(info["faceSizes"], normalize=False))
                  if "faceSizes" in info or not prim.points else np.zeros(0, np.int64))
         nverts = int(info["vertices"])
     except (KeyError, TypeError, ValueError, InputError):

@@ -14,6 +14,7 @@ import argparse
 import importlib.util
 import random
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -34,13 +35,17 @@ def fuzz_atheris(target: str, seconds: int, work: Path) -> tuple[bool, str]:
     """(ok, one-line figures) of `seconds` of tests/fuzz/run.py on `target`."""
     cmd = [sys.executable, "-m", "tests.fuzz.run", target, "--seconds", str(seconds),
            "--work", str(work)]  # fmt: skip
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=seconds + 300)
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime
     log = p.stderr
     cov = re.findall(r"cov: (\d+) ft: (\d+) corp: (\d+)", log)
     execs = _stat(log, "number_of_executed_units")
     rss = _stat(log, "peak_rss_mb")
     c, f, n = cov[-1] if cov else ("?", "?", "?")
-    line = (f"{target}: {execs} executions in {seconds} s, coverage {c} edges / {f} features, "
+    line = (f"{target}: {execs} executions in {seconds} s ({cpu:.0f} s CPU incl. start-up), "
+            f"coverage {c} edges / {f} features, "
             f"corpus {n} inputs, peak RSS {rss} MB")
     if p.returncode != 0:
         art = re.findall(r"Test unit written to (\S+)", log)

@@ -1,6 +1,7 @@
 """Coverage-guided fuzzing of one harness with atheris (libFuzzer for Python).
 
     python -m tests.fuzz.run TARGET [--seconds 60] [--work DIR] [-- LIBFUZZER_ARGS...]
+    python -m tests.fuzz.run TARGET --work DIR --merge tests/fuzz/corpus/TARGET
     python -m tests.fuzz.run --list
 
 The codec's Python functions (every module under codec/) are instrumented for coverage; its
@@ -82,6 +83,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--list", action="store_true", help="list the targets")
     ap.add_argument("--seconds", type=int, default=60, help="total fuzzing time")
     ap.add_argument("--work", type=Path, help="corpus folder new inputs go to")
+    ap.add_argument("--merge", type=Path, help="instead of fuzzing, add to this folder the inputs "
+                    "of the corpus that reach new coverage (libFuzzer -merge=1)")
     ap.add_argument("libfuzzer", nargs="*", help="more libFuzzer flags (after --)")
     args = ap.parse_args(argv)
 
@@ -105,6 +108,10 @@ def main(argv: list[str] | None = None) -> None:
     work.mkdir(parents=True, exist_ok=True)
     committed = t.CORPUS / target.name
     dirs = [str(work), str(seeds)] + ([str(committed)] if committed.is_dir() else [])
+    merge = []
+    if args.merge is not None:
+        args.merge.mkdir(parents=True, exist_ok=True)
+        dirs, merge = [str(args.merge), *dirs], ["-merge=1"]
     print(f"fuzzing {target.name}: {count} codec functions instrumented, corpus {dirs}",
           file=sys.stderr, flush=True)
 
@@ -122,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
 
     flags = [sys.argv[0], f"-max_total_time={args.seconds}", f"-timeout={WALL_TIMEOUT_S}",
              "-rss_limit_mb=2048", f"-max_len={t.MAX_LEN}", f"-artifact_prefix={work}/",
-             "-print_final_stats=1", *args.libfuzzer, *dirs]
+             "-print_final_stats=1", *merge, *args.libfuzzer, *dirs]
     atheris.Setup(flags, one_input)
     atheris.Fuzz()
 
