@@ -36,7 +36,9 @@ for (const f of names) {
       for (const e of sd.push(data.subarray(i, i + n))) kinds.add(e.type);
       i += n;
     }
-    assert.deepEqual([...kinds].sort(), ['connectivity', 'header', 'unit']);
+    // a unit event per LF / DETAIL chunk (v1.0 / v1.1), a layer event per LAYER chunk (v1.2)
+    const units = (sd.header?.version[1] ?? 0) >= 2 ? 'layer' : 'unit';
+    assert.deepEqual([...kinds].sort(), ['connectivity', 'header', units]);
     assert.ok(sd.done);
     let o = 0;
     for (const s of sd.segments) {

@@ -128,6 +128,47 @@ const MESH_CACHE = [];
 const MESH_CACHE_SIZE = 4;
 
 /**
+ * The cache key of a CONNECTIVITY payload's mesh (the payload bytes themselves are compared too).
+ * @param {{vertices: number, faces: number, corners: number, spatial: string}} h
+ * @param {number} length payload bytes
+ * @returns {string}
+ */
+export function meshKey(h, length) {
+  return `${h.vertices}:${h.faces}:${h.corners}:${h.spatial}:${length}`;
+}
+
+/**
+ * Adds a mesh decoded elsewhere (e.g. a page's persistent cache of `StreamDecoder.mesh`) to
+ * this JS context's cache, so that a stream with the same CONNECTIVITY payload skips decoding
+ * it and building its stencils. Refused (false) unless every array has its type and length.
+ * @param {Mesh} m
+ * @returns {boolean}
+ */
+export function addMesh(m) {
+  try {
+    const [V, F, C] = m.key.split(':').map(Number);
+    const st = m.stencils;
+    const ok = m.payload instanceof Uint8Array && m.sizes instanceof Uint32Array && m.sizes.length === F
+      && m.indices instanceof Uint32Array && m.indices.length === C && m.triangles instanceof Uint32Array
+      && st.vertices === V && st.order instanceof Int32Array && st.order.length === V
+      && st.layerStart instanceof Int32Array && st.layerStart[st.layerStart.length - 1] === V
+      && st.termPtr instanceof Int32Array && st.termPtr.length === V + 1
+      && st.termRow instanceof Int32Array && st.termRow.length === st.termPtr[V]
+      && st.termWeight instanceof Int8Array && st.termWeight.length === st.termPtr[V]
+      && st.divisor instanceof Int32Array && st.divisor.length === V
+      && st.meanPtr instanceof Int32Array && st.meanPtr.length === V + 1
+      && st.meanRow instanceof Int32Array && st.meanRow.length === st.meanPtr[V];
+    if (!ok) return false;
+    for (const r of [st.termRow, st.meanRow, st.order]) for (let i = 0; i < r.length; i++) if (!(r[i] >= 0 && r[i] < V)) return false;
+  } catch {
+    return false;
+  }
+  MESH_CACHE.unshift(m);
+  if (MESH_CACHE.length > MESH_CACHE_SIZE) MESH_CACHE.pop();
+  return true;
+}
+
+/**
  * Faces and stencils of a CONNECTIVITY payload, cached by its bytes and the header's counts.
  * @param {Uint8Array} payload
  * @param {StreamHeader} h
@@ -137,7 +178,7 @@ const MESH_CACHE_SIZE = 4;
 function meshOf(payload, h, timings) {
   timings.connectivity = 0;
   timings.stencils = 0;
-  const key = `${h.vertices}:${h.faces}:${h.corners}:${h.spatial}:${payload.length}`;
+  const key = meshKey(h, payload.length);
   for (let i = 0; i < MESH_CACHE.length; i++) {
     const m = MESH_CACHE[i];
     if (m.key !== key) continue;
@@ -187,6 +228,8 @@ export class StreamDecoder {
     this.failed = null;
     /** @type {Record<string, number>} wall ms per step: `connectivity`, `stencils`, then per chunk name */
     this.timings = {};
+    /** @type {Mesh|null} the decoded CONNECTIVITY chunk's mesh (shared with the cache: read only) */
+    this.mesh = null;
     // order state
     this.expect = HEADER;
     this.segment = -1;
@@ -519,6 +562,7 @@ export class StreamDecoder {
       } else if (c.type === CONNECTIVITY) {
         if (h.vertices > 64 * this.len + 4096) return; // not decodable yet (§3 bound): wait for bytes
         const mesh = meshOf(c.payload, h, this.timings);
+        this.mesh = mesh;
         // the cache's arrays stay private: callers get their own copies
         this.faces = { sizes: mesh.sizes.slice(), indices: mesh.indices.slice(), triangles: mesh.triangles.slice() };
         this.connBytes = c.payload.length + 12;

@@ -239,6 +239,7 @@ export class StreamSource {
         if (!marks.workerLoaded) marks.workerLoaded = r.loadedAt - performance.timeOrigin;
         if (!marks.firstPush) marks.firstPush = r.received - performance.timeOrigin;
         this.stats.timings = r.timings;
+        if (r.meshCached) this.stats.meshCached = true; // faces and stencils from the page's cache
         this._events(r);
       }
     } catch (err) {

@@ -6,7 +6,8 @@
 // Requests (each with a numeric `id`; every request gets exactly one answer with the same id):
 //   {type:'push', id, bytes: Uint8Array, levels?: number, layers?: number}
 //     -> {type:'pushed', id, events, segments: SegmentInfo[], done, data: SegmentData[], ms,
-//         received, loadedAt (epoch ms: the push's start, the worker's load), timings (decoder's)}
+//         received, loadedAt (epoch ms: the push's start, the worker's load), timings (decoder's),
+//         meshCached (the mesh came from the page's IndexedDB cache, meshStore.js)}
 //     where `events` are the decoder's (the per-layer 'layer' events of a v1.2 stream included;
 //     not the v1.0 / v1.1 'unit' ones) and `data` holds, for every segment that got a unit or
 //     a layer in this push, what the player shows at the full frame rate (at most `levels`
@@ -24,6 +25,8 @@
 // chunk and the byte offset. After an error in 'push' the stream is unusable.
 
 import { StreamDecoder } from '../decoder/index.js';
+import { addMesh } from '../decoder/stream.js';
+import * as meshStore from './meshStore.js';
 // The decoder's modules, listed here so that the browser requests them all at once with this
 // file's imports instead of level by level down the import graph (4 round trips to 2).
 import '../decoder/stream.js';
@@ -42,6 +45,7 @@ import '../decoder/layers.js';
 const LOADED_AT = performance.timeOrigin + performance.now();
 
 const decoder = new StreamDecoder();
+meshStore.warmUp();
 
 function segmentInfo(index) {
   return (decoder.segments || []).find((s) => s.index === index) || null;
@@ -82,14 +86,43 @@ function segmentData(index, cap) {
 }
 
 let pushes = 0;
+/** the stream's first bytes, until its CONNECTIVITY chunk is complete (then null) */
+let head = new Uint8Array(0);
+/** the CONNECTIVITY chunk's cache entry, once known */
+let conn = null;
 
-self.onmessage = (e) => {
-  const m = e.data;
+/** Before the push that completes the CONNECTIVITY chunk: its mesh from the page's cache. */
+async function primeMesh(bytes) {
+  if (!head) return;
+  const all = new Uint8Array(head.length + bytes.length);
+  all.set(head);
+  all.set(bytes, head.length);
+  head = all;
+  conn = meshStore.connectivityOf(head);
+  if (!conn && head.length < (1 << 22)) return; // (not complete yet; a head that big: give up)
+  head = null;
+  if (!conn) return;
+  conn = { ...conn, payload: conn.payload.slice() };
+  const cached = await meshStore.lookup(conn);
+  if (cached) addMesh(cached);
+}
+
+// Requests are handled one after the other (a push may wait for the mesh cache).
+let chain = Promise.resolve();
+self.onmessage = (e) => { chain = chain.then(() => handle(e.data)); };
+
+async function handle(m) {
   const t0 = performance.now();
   try {
     if (m.type === 'push') {
       if (pushes++ === 0 && m.layers !== undefined && m.layers !== null) decoder.setMaxLayers(m.layers);
+      if (head) await primeMesh(m.bytes);
+      const computed = !decoder.mesh;
       const events = decoder.push(m.bytes);
+      if (computed && decoder.mesh && conn && decoder.timings.connectivity > 0) {
+        const mesh = decoder.mesh; // decoded here: kept for the next visit, after this answer
+        setTimeout(() => meshStore.store(conn, mesh).catch(() => {}), 0);
+      }
       const grew = events.filter((ev) => ev.type === 'unit' || ev.type === 'layer');
       const changed = [...new Set(grew.map((ev) => ev.segment))];
       const data = [];
@@ -102,7 +135,8 @@ self.onmessage = (e) => {
       const segments = (decoder.segments || []).map((s) => ({ ...s }));
       self.postMessage({ type: 'pushed', id: m.id, events: events.filter((ev) => ev.type !== 'unit'),
         segments, done: !!decoder.done, data, ms: performance.now() - t0,
-        received: performance.timeOrigin + t0, loadedAt: LOADED_AT, timings: { ...decoder.timings } }, transfer);
+        received: performance.timeOrigin + t0, loadedAt: LOADED_AT, timings: { ...decoder.timings },
+        meshCached: !!(decoder.mesh && decoder.timings.connectivity === 0) }, transfer);
     } else if (m.type === 'positions') {
       const info = segmentInfo(m.segment);
       const avail = info ? info.levelsAvailable : 0;
@@ -118,4 +152,4 @@ self.onmessage = (e) => {
     self.postMessage({ type: 'error', id: m.id, name: err && err.name,
       message: String((err && err.message) || err), chunk: err && err.chunk, offset: err && err.offset });
   }
-};
+}
