@@ -76,3 +76,34 @@ def add_face(
         else:
             oout[a] = b
             oin[b] = a
+
+
+@kernel
+def map_insert(keys: np.ndarray, values: np.ndarray, nv: int, a: int, b: int, value: int) -> bool:
+    """Map half-edge (a, b) to `value` in the table keys, values (`open_set`-sized, keys
+    -1 = empty); False (and nothing stored) if (a, b) is already there."""
+    mask = len(keys) - 1
+    key = a * nv + b
+    h = np.uint64(key) * _HASH_MUL
+    i = np.int64(h ^ (h >> np.uint64(29))) & mask
+    while keys[i] != _EMPTY:
+        if keys[i] == key:
+            return False
+        i = (i + 1) & mask
+    keys[i] = key
+    values[i] = value
+    return True
+
+
+@kernel
+def map_get(keys: np.ndarray, values: np.ndarray, nv: int, a: int, b: int) -> int:
+    """The value of half-edge (a, b) in the table of `map_insert`, or -1."""
+    mask = len(keys) - 1
+    key = a * nv + b
+    h = np.uint64(key) * _HASH_MUL
+    i = np.int64(h ^ (h >> np.uint64(29))) & mask
+    while keys[i] != _EMPTY:
+        if keys[i] == key:
+            return values[i]
+        i = (i + 1) & mask
+    return -1

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from codec.animation import Faces
-from codec.connectivity_halfedges import close_or_open, is_open, open_set
+from codec.connectivity_halfedges import close_or_open, is_open, map_get, map_insert, open_set
 from codec.connectivity_streams import (
     EG_ALPHABET,
     PRECISION,
@@ -137,7 +137,7 @@ def _adaptive_probabilities(
 
 @kernel
 def _traverse(
-    nv: int, sizes: np.ndarray, indices: np.ndarray, table: np.ndarray
+    nv: int, sizes: np.ndarray, indices: np.ndarray, table: np.ndarray, he_keys: np.ndarray
 ) -> tuple[
     int,
     np.ndarray,
@@ -151,7 +151,8 @@ def _traverse(
 ]:
     """The encoder's traversal (docs §7.6.3 with the choices of §7.6.4).
 
-    sizes `(F,)`, indices `(C,)`: valid faces; table: empty `open_set(C)`. Returns
+    sizes `(F,)`, indices `(C,)`: valid faces; table, he_keys: empty `open_set(C)`s (the
+    open half-edges; the keys of the half-edge -> face map). Returns
     (status, symbols, their models (in coding order: gate model c = GATE_c, kind model
     N_GATE_CTX + c = KIND_c), SIZE values, WALK values, ABS values, order `(F,)`, rot `(F,)`,
     label `(V,)`): face `order[i]` is the i-th
@@ -165,30 +166,18 @@ def _traverse(
     offs = np.zeros(nf + 1, dtype=np.int64)
     for f in range(nf):
         offs[f + 1] = offs[f] + sizes[f]
-    # outgoing half-edges of each vertex (CSR): target vertex and face
-    deg = np.zeros(nv + 1, dtype=np.int64)
-    for c in range(nc):
-        deg[indices[c] + 1] += 1
-    for a in range(nv):
-        deg[a + 1] += deg[a]
-    fill = deg[:-1].copy()
-    he_to = np.empty(nc, dtype=np.int64)
-    he_face = np.empty(nc, dtype=np.int64)
+    # the face of every directed half-edge (each in at most one face, no face repeating a
+    # vertex: O(C) checks, whatever the vertex degrees and face sizes)
+    he_face = np.empty(len(he_keys), dtype=np.int64)
+    mark = np.full(nv, -1, dtype=np.int64)
     for f in range(nf):
         k = sizes[f]
         for i in range(k):
             a = indices[offs[f] + i]
             b = indices[offs[f] + (i + 1 if i + 1 < k else 0)]
-            for e in range(deg[a], fill[a]):
-                if he_to[e] == b:
-                    return 1, empty, empty, empty, empty, empty, empty, empty, empty
-            he_to[fill[a]] = b
-            he_face[fill[a]] = f
-            fill[a] += 1
-        for i in range(k):
-            for j in range(i):
-                if indices[offs[f] + i] == indices[offs[f] + j]:
-                    return 1, empty, empty, empty, empty, empty, empty, empty, empty
+            if mark[a] == f or not map_insert(he_keys, he_face, nv, a, b, f):
+                return 1, empty, empty, empty, empty, empty, empty, empty, empty
+            mark[a] = f
 
     oin = np.full(nv, -1, dtype=np.int64)
     oout = np.full(nv, -1, dtype=np.int64)
@@ -226,10 +215,7 @@ def _traverse(
             v = st_v[sp]
             if not is_open(table, nv, u, v):
                 continue
-            f = -1
-            for e in range(deg[v], fill[v]):
-                if he_to[e] == u:
-                    f = he_face[e]
+            f = map_get(he_keys, he_face, nv, v, u)
             gctx = 1 + t
             if f < 0:
                 seq_sym[n_seq] = 0
@@ -330,7 +316,8 @@ def _traverse(
 def _run(faces: Faces, n_vertices: int) -> tuple | None:  # type: ignore[type-arg]
     sizes = np.ascontiguousarray(faces.sizes, dtype=np.int64)
     indices = np.ascontiguousarray(faces.indices, dtype=np.int64)
-    out = _traverse(n_vertices, sizes, indices, open_set(len(indices)))
+    n = len(indices)
+    out = _traverse(n_vertices, sizes, indices, open_set(n), open_set(n))
     return None if out[0] else out[1:]
 
 

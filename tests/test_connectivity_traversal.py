@@ -340,3 +340,20 @@ def test_random_submeshes_shuffled_roundtrip() -> None:
         trav = ct.encode_traversal(got.faces, nv)
         assert trav is not None
         assert decode_connectivity(trav, nv, sub.count, len(sub.indices)) == got.faces
+
+
+def test_high_degree_vertex_and_huge_face_stay_linear() -> None:
+    """A fan of 100 000 triangles around one vertex, closed by one 100 000-gon: the encoder's
+    checks and lookups are O(C) (quadratic ones would take hours here)."""
+    n = 100_000
+    ring = np.arange(1, n + 1)
+    fan = np.stack([np.zeros(n, dtype=np.int64), ring, np.roll(ring, -1)], 1).reshape(-1)
+    cap = ring[::-1]  # the other side of the ring, opposite winding
+    faces = Faces(np.concatenate([fan, cap]), np.concatenate([np.full(n, 3), [n]]))
+    got = reorder_faces(faces, n + 1)
+    assert got is not None
+    assert got.faces.sizes[0] == n or got.faces.count == n + 1
+    # so regular that TRAVERSAL's payload breaks the density bound (C <= 1024 bytes): RAW
+    assert ct.encode_traversal(got.faces, n + 1) is None
+    payload = encode_connectivity(got.faces, n + 1)
+    assert decode_connectivity(payload, n + 1, faces.count, len(faces.indices)) == got.faces
