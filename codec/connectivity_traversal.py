@@ -6,8 +6,9 @@ that is still open, the coder says whether a face lies across it (and its size);
 corners after the gate's two are NEW (the next label), IN (closes the open half-edge arriving
 at the previous corner), OUT (closes the one leaving the gate's far vertex), WALK (m steps
 back along open half-edges) or ABS (a label delta to the previous corner). When the stack is
-empty and faces remain, a face starts a new component. Symbols go to per-context static
-histogram streams (the range-coded section of §7.2, as ADJACENCY).
+empty and faces remain, a face starts a new component. Gate and kind symbols are range-coded
+(§7.2.3) with adaptive per-context models; face sizes above 8, walk lengths and ABS deltas are
+exp-Golomb values with static tables, ahead of them in the same section.
 
 Decoding gives the faces in traversal order, each starting at its gate's far vertex, and the
 vertex labels in order of first appearance: the *canonical* form of the mesh. The encoder
