@@ -67,7 +67,7 @@ hold the mean shape alone)."""
 MAX_AUTO_SHIFT = 12
 """Largest first shift the encoder's choice considers."""
 
-PASS_BITS = 4
+PASS_BITS = 5
 """Bit planes per refinement pass, at most (fewer passes cost fewer bytes in all)."""
 
 LAYER_SHARE = 0.10

@@ -102,6 +102,8 @@ def test_golden_stream_decodes_within_its_target(name):
             prefix = data[: u.offset + u.length]
             step = 1 << (n - u.level)  # the common level is that of the last segment
             want = sum(-(-s.frames // step) for s in info.segments[: seg.index + 1])
+            if seg.layered:  # v1.2: every layer prefix decodes to every frame (11.6)
+                want = seg.stop
             assert decode(prefix).frames == want
             assert decode(prefix, full_rate=True).frames == seg.stop
 
