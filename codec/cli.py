@@ -85,7 +85,10 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
     if args.reorder:  # the source seen in the new order, so the KG below compares alike
         from codec.reorder import reordered
 
-        src = reordered(src)
+        same, src = src, reordered(src)
+        if src is same:
+            why = "no faces, a face repeating a vertex, or a directed edge in two faces"
+            print(f"--reorder does not apply ({why}): input order kept", file=sys.stderr)
     searched: list[Any] = []
     update, close = _progress_bar("encode", args.quiet)
     t0 = time.perf_counter()

@@ -357,3 +357,19 @@ def test_high_degree_vertex_and_huge_face_stay_linear() -> None:
     assert ct.encode_traversal(got.faces, n + 1) is None
     payload = encode_connectivity(got.faces, n + 1)
     assert decode_connectivity(payload, n + 1, faces.count, len(faces.indices)) == got.faces
+
+
+def test_cli_reorder_on_a_mesh_it_does_not_apply_to(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from codec.cli import main
+    from codec.decoder import decode
+    from codec.io import write_animation
+
+    faces = Faces.from_lists([[0, 1, 2], [0, 1, 3], [2, 1, 4]])  # (0, 1) twice
+    t = np.arange(6, dtype=np.float32)[:, None, None]
+    pos = np.random.default_rng(2).random((1, 5, 3)).astype(np.float32) + 0.01 * t
+    write_animation(Animation(pos, faces, 30.0), str(tmp_path / "in"))
+    assert main(["encode", str(tmp_path / "in"), str(tmp_path / "o.mwv"), "--reorder", "-q"]) == 0
+    assert "does not apply" in capsys.readouterr().err
+    assert decode((tmp_path / "o.mwv").read_bytes()).faces == faces
