@@ -706,23 +706,29 @@ class SegmentDecoder:
         have = bands[: k + 1]
         while len(have) < k + 1:
             have.append(np.zeros((self.lens[len(have)], v, 3)))
-        positions = synthesize(have, detail_lens, k, full_rate, h, skip_zero=self.basis is not None)
-        if self.basis is not None:
-            bs = self.basis
-            kc = bs.present
-            assert bs.shifts is not None
-            mean = index_values(bs.index[:, :3], bs.shifts[:3]) * bs.steps[0]
-            fields = index_values(bs.index[:, 3 : 3 + kc], bs.shifts[3 : 3 + kc]).T * bs.steps[1]
-            sel = [*range(kc), bs.components]
-            coefs = [c[:, :, sel] for c in bs.coefs[: k + 1]]  # the details applied
-            if positions is None:
-                out = basis_part(mean, fields, coefs, h, k, full_rate, np.float32)
+        # a corrupt stream may overflow float32: no warning, the check below refuses it
+        with np.errstate(over="ignore", invalid="ignore"):
+            positions = synthesize(
+                have, detail_lens, k, full_rate, h, skip_zero=self.basis is not None
+            )
+            if self.basis is not None:
+                bs = self.basis
+                kc = bs.present
+                assert bs.shifts is not None
+                mean = index_values(bs.index[:, :3], bs.shifts[:3]) * bs.steps[0]
+                fields = (
+                    index_values(bs.index[:, 3 : 3 + kc], bs.shifts[3 : 3 + kc]).T * bs.steps[1]
+                )
+                sel = [*range(kc), bs.components]
+                coefs = [c[:, :, sel] for c in bs.coefs[: k + 1]]  # the details applied
+                if positions is None:
+                    out = basis_part(mean, fields, coefs, h, k, full_rate, np.float32)
+                else:
+                    positions += basis_part(mean, fields, coefs, h, k, full_rate)
+                    out = positions.astype(np.float32)
             else:
-                positions += basis_part(mean, fields, coefs, h, k, full_rate)
+                assert positions is not None
                 out = positions.astype(np.float32)
-        else:
-            assert positions is not None
-            out = positions.astype(np.float32)
         if not np.all(np.isfinite(out)):
             raise FormatError(
                 "decoded positions are not finite", chunk=self._where(self.count - 1), offset=0

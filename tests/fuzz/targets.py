@@ -119,6 +119,8 @@ def _generated_streams() -> list[bytes]:
         lambda: encode(anim, kg=1.0, spatial=False),
         lambda: encode(lowrank_animation(), kg=1.0),  # a trajectory-basis stream
         lambda: encode_segments(long, kg=1.0, levels=2, segment_frames=8),
+        lambda: encode_segments(anim, kg=1.0),  # the segment encoder's format (1.2: layers)
+        lambda: encode_segments(lowrank_animation(), kg=1.0, levels=2, segment_frames=12),
     ]
     out = []
     for make in makers:  # extras: an encoder that does not work (yet) just gives fewer seeds
