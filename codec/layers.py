@@ -300,8 +300,8 @@ def plan_layers(
         if fresh.shape[1]:
             resid, _ = column_residuals(fresh, st)
             costs += [order0_bits(resid[:, c : c + 1]) / 8.0 + 8.0 for c in range(resid.shape[1])]
-        # the new components first (they buy the most per byte), then the refinements of
-        # the present columns (mean, then components by energy); cut by size
+        # the new components first, then the refinements of the present columns (mean, then
+        # components by energy; the reverse order measured no better); cut by size
         n_ref = 3 + present
         n_new = new_k - present
         order_items = [*range(n_ref, n_ref + n_new), *range(n_ref)]
