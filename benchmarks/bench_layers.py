@@ -76,13 +76,13 @@ def measure(name: str, kg: float) -> dict[str, Any]:
     cpu_plain = time.process_time() - t0
     info = read_stream_info(layered)
     seg = info.segments[0]
-    prefixes = []
+    prefixes: list[dict[str, Any]] = []
     for j, u in enumerate(seg.units):
         out = segments.decode(layered, layers=j + 1).positions
         measured = kg_error(anim.positions, out)
         assert u.kg is not None and abs(measured - u.kg) <= 1e-6 * max(u.kg, 1e-9), (j, u.kg)
         prefixes.append({"layer": j, "kind": u.kind, "bytes": u.bytes, "kg": u.kg})
-    separate = []
+    separate: list[dict[str, Any]] = []
     for target in SEPARATE_KG:
         data = segments.encode(anim, kg=target, layers=False)
         got = kg_error(anim.positions, segments.decode(data, full_rate=True).positions)

@@ -272,7 +272,8 @@ def test_write_chunk_layer_level_is_the_index(basis_stream):
     layers = [c for c in info.chunks if c.type == ChunkType.LAYER]
     assert [c.level for c in layers] == list(range(len(layers)))
     c = layers[0]
-    assert write_chunk(ChunkType.LAYER, 0, c.payload) == basis_stream[c.offset : c.offset + c.length]
+    framed = basis_stream[c.offset : c.offset + c.length]
+    assert write_chunk(ChunkType.LAYER, 0, c.payload) == framed
 
 
 def test_bpvf_holds_for_the_layered_stream(basis_anim):
