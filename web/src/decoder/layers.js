@@ -59,8 +59,9 @@ export function readLayerHeader(p, chunk, offset) {
  * @property {number} layers BASIS layers decoded so far
  * @property {Int32Array} shifts `(3 + K,)` each present column's shift s[col]
  * @property {number} present K_j: components present
- * @property {Float64Array} idx `(V, 3 + K)` indices a, rows in processing order (columns 0..2
- *   the mean, 3 + k field k)
+ * @property {Float64Array} idx `(3 + K, V)` indices a, column-major (columns 0..2 the mean,
+ *   3 + k field k; a column's rows in processing order: a refinement pass over one group's
+ *   columns stays in cache)
  * @property {Float64Array[]} coefs per subband b = 0..N, `(n_b, 3, K + 1)` coefficients at
  *   their final precision (translation at K; components not present yet 0)
  */
@@ -173,7 +174,10 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
     if (nc * V > 2 ** 22 + len * 65536) throw new FormatError('field section too large for its payload', chunk, offset + pos);
     const rows = decodeResiduals(body.subarray(pos, pos + len), st, nc, null, chunk, offset + pos);
     unpredict(rows, st, nc, predictors, chunk, offset + pos);
-    for (let i = 0; i < V; i++) for (let c = 0; c < nc; c++) idx[i * C + first + c] = rows[i * nc + c];
+    for (let c = 0; c < nc; c++) {
+      const o = (first + c) * V;
+      for (let i = 0; i < V; i++) idx[o + i] = rows[i * nc + c];
+    }
     for (let c = 0; c < nc; c++) shifts[first + c] = b;
     pos += len;
   }
@@ -215,7 +219,7 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
  * Refinement of one group (§11.5 (a)): columns [c0, c0 + w) of `idx` from their shifts to
  * `b`, rebuilt row by row in processing order from the decoded ranks and the clamped §6.4
  * prediction over the term rows' refined indices.
- * @param {Float64Array} idx `(V, C)` indices, rows in processing order, updated
+ * @param {Float64Array} idx `(C, V)` indices, column-major, rows in processing order, updated
  * @param {number} C
  * @param {number} c0
  * @param {number} w
@@ -262,15 +266,48 @@ function refine(idx, C, c0, w, ranks, predictors, shifts, b, st, where, offset) 
  * @returns {number}
  */
 function refineGroup(idx, C, c0, w, V, top, pred, ranks, termPtr, termRow, termWeight, divisor, meanPtr, meanRow) {
+  const sPar = new Float64Array(3);
+  const sMean = new Float64Array(3);
+  const o0 = c0 * V;
+  const o1 = o0 + V;
+  const o2 = o1 + V;
   for (let i = 0; i < V; i++) {
     const nPar = divisor[i];
     const t0 = termPtr[i];
     const t1 = termPtr[i + 1];
     const m0 = meanPtr[i];
-    const nMean = meanPtr[i + 1] - m0;
+    const m1 = meanPtr[i + 1];
+    // the sums of the group's columns over the term rows, in one pass (adjacent columns)
+    let p0 = 0;
+    let p1 = 0;
+    let p2 = 0;
+    if (nPar > 0) {
+      for (let t = t0; t < t1; t++) {
+        const r = termRow[t];
+        const wt = termWeight[t];
+        p0 += wt * idx[o0 + r];
+        if (w > 1) p1 += wt * idx[o1 + r];
+        if (w > 2) p2 += wt * idx[o2 + r];
+      }
+    }
+    let q0 = 0;
+    let q1 = 0;
+    let q2 = 0;
+    for (let t = m0; t < m1; t++) {
+      const r = meanRow[t];
+      q0 += idx[o0 + r];
+      if (w > 1) q1 += idx[o1 + r];
+      if (w > 2) q2 += idx[o2 + r];
+    }
+    sPar[0] = p0;
+    sPar[1] = p1;
+    sPar[2] = p2;
+    sMean[0] = q0;
+    sMean[1] = q1;
+    sMean[2] = q2;
+    const nMeanAll = m1 - m0;
     for (let c = 0; c < w; c++) {
-      const col = c0 + c;
-      const q = i * C + col;
+      const q = (c0 + c) * V + i;
       const a = idx[q];
       const tp = top[c];
       if (Math.abs(a) * tp > MAX_INDEX) return 1;
@@ -288,19 +325,13 @@ function refineGroup(idx, C, c0, w, V, top, pred, ranks, termPtr, termRow, termW
       }
       const pc = pred[c];
       const np = pc !== MEAN ? nPar : 0;
-      const nm = pc !== PARALLELOGRAM ? nMean : 0;
+      const nm = pc !== PARALLELOGRAM ? nMeanAll : 0;
       let p = 0;
-      if (np > 0 || nm > 0) {
-        let sPar = 0;
-        let sMean = 0;
-        if (np > 0) for (let t = t0; t < t1; t++) sPar += termWeight[t] * idx[termRow[t] * C + col];
-        if (nm > 0) for (let t = m0; t < m0 + nm; t++) sMean += idx[meanRow[t] * C + col];
-        if (np > 0 && nm > 0) {
-          const ab = np * nm;
-          p = floorDivBy(2 * (sPar * nm + sMean * np) + 2 * ab, 4 * ab, 1 / (4 * ab));
-        } else if (np > 0) p = floorDivBy(2 * sPar + np, 2 * np, 1 / (2 * np));
-        else p = floorDivBy(2 * sMean + nm, 2 * nm, 1 / (2 * nm));
-      }
+      if (np > 0 && nm > 0) {
+        const ab = np * nm;
+        p = floorDivBy(2 * (sPar[c] * nm + sMean[c] * np) + 2 * ab, 4 * ab, 1 / (4 * ab));
+      } else if (np > 0) p = floorDivBy(2 * sPar[c] + np, 2 * np, 1 / (2 * np));
+      else if (nm > 0) p = floorDivBy(2 * sMean[c] + nm, 2 * nm, 1 / (2 * nm));
       if (p < lo) p = lo;
       else if (p > hi) p = hi;
       const up = hi - p;
@@ -333,7 +364,7 @@ function refineGroup(idx, C, c0, w, V, top, pred, ranks, termPtr, termRow, termW
 function groupActivity(idx, C, c0, w, V, act) {
   for (let i = 0; i < V; i++) {
     for (let c = 0; c < w; c++) {
-      const a = Math.abs(idx[i * C + c0 + c]);
+      const a = Math.abs(idx[(c0 + c) * V + i]);
       act[3 * i + c] = a === 0 ? 0 : a < 3 ? 3 : a < 6 ? 4 : 5;
     }
   }
@@ -352,9 +383,9 @@ function value(a, scale) {
 }
 
 /**
- * Mean `(V, 3)` and transposed fields `(V, Kp)` from the indices (rows in processing order) at
- * their columns' shifts: value(a, s) * step.
- * @param {Float64Array} idx `(V, C)`
+ * Mean `(V, 3)` and transposed fields `(V, Kp)` from the indices (column-major, rows in
+ * processing order) at their columns' shifts: value(a, s) * step.
+ * @param {Float64Array} idx `(C, V)`
  * @param {Int32Array} order
  * @param {number} V
  * @param {number} C
@@ -368,10 +399,9 @@ function value(a, scale) {
 function scatterValues(idx, order, V, C, Kp, scale, m, f, mean, fieldsT) {
   for (let i = 0; i < V; i++) {
     const v = order[i];
-    const r = i * C;
-    for (let c = 0; c < 3; c++) mean[3 * v + c] = value(idx[r + c], scale[c]) * m;
+    for (let c = 0; c < 3; c++) mean[3 * v + c] = value(idx[c * V + i], scale[c]) * m;
     const o = v * Kp;
-    for (let k = 0; k < Kp; k++) fieldsT[o + k] = value(idx[r + 3 + k], scale[3 + k]) * f;
+    for (let k = 0; k < Kp; k++) fieldsT[o + k] = value(idx[(3 + k) * V + i], scale[3 + k]) * f;
   }
 }
 

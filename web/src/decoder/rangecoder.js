@@ -47,13 +47,28 @@ export function scaledCount(c, free, total) {
  * @param {number} out first cdf entry
  */
 export function fillCdf(c, at, n, cdf, out) {
-  const free = ONE24 - n;
   let total = 0;
   let top = 0;
   for (let j = 0; j < n; j++) {
     total += c[at + j];
     if (c[at + j] > c[at + top]) top = j;
   }
+  fillCdfFrom(c, at, n, total, top, cdf, out);
+}
+
+/**
+ * fillCdf given the counts' sum `total` and `top`, the first index of the largest count
+ * (a caller that updates counts one symbol at a time keeps both as it goes).
+ * @param {Float64Array|Int32Array|number[]} c
+ * @param {number} at
+ * @param {number} n
+ * @param {number} total
+ * @param {number} top
+ * @param {Int32Array} cdf
+ * @param {number} out
+ */
+export function fillCdfFrom(c, at, n, total, top, cdf, out) {
+  const free = ONE24 - n;
   let acc = 0;
   cdf[out] = 0;
   if (total * free < 4503599627370496) {

@@ -5,7 +5,7 @@
  */
 import { FormatError } from './errors.js';
 import { u32 } from './bytes.js';
-import { fillCdf } from './rangecoder.js';
+import { fillCdf, fillCdfFrom } from './rangecoder.js';
 
 const MAX_SYMBOL = 20;
 const ALPHABET = 2 * MAX_SYMBOL + 2; // 42
@@ -118,12 +118,12 @@ export function parentActivity(resid, rows, k) {
   return out;
 }
 
-/** @type {{counts: Float64Array, cdf: Int32Array} | null} */
+/** @type {{counts: Float64Array, cdf: Int32Array, totals: Float64Array, tops: Int32Array} | null} */
 let INITIAL = null;
 
 /**
  * The prior counts of the 84 models and their tables (§6.5), computed once.
- * @returns {{counts: Float64Array, cdf: Int32Array}}
+ * @returns {{counts: Float64Array, cdf: Int32Array, totals: Float64Array, tops: Int32Array}}
  */
 function initialModels() {
   if (INITIAL) return INITIAL;
@@ -131,7 +131,16 @@ function initialModels() {
   for (let m = 0; m < MODELS; m++) counts.set(PRIOR.subarray((m % CONTEXTS) * ALPHABET, (m % CONTEXTS + 1) * ALPHABET), m * ALPHABET);
   const cdf = new Int32Array(MODELS * CDF_W);
   for (let m = 0; m < MODELS; m++) fillCdf(counts, m * ALPHABET, ALPHABET, cdf, m * CDF_W);
-  INITIAL = { counts, cdf };
+  const totals = new Float64Array(MODELS);
+  const tops = new Int32Array(MODELS);
+  for (let m = 0; m < MODELS; m++) {
+    for (let j = 0; j < ALPHABET; j++) {
+      const x = counts[m * ALPHABET + j];
+      totals[m] += x;
+      if (x > counts[m * ALPHABET + tops[m]]) tops[m] = j;
+    }
+  }
+  INITIAL = { counts, cdf, totals, tops };
   return INITIAL;
 }
 
@@ -179,8 +188,11 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
   s[EP] = esc0;
   if (C > 0 && V > 0) {
     // every residual stream starts from the same counts and tables: copies of one
-    const counts = initialModels().counts.slice();
-    const cdf = initialModels().cdf.slice();
+    const init = initialModels();
+    const counts = init.counts.slice();
+    const cdf = init.cdf.slice();
+    const totals = init.totals.slice(); // each model's count sum and first largest count, kept
+    const tops = init.tops.slice(); // as symbols are coded (the table refresh needs them)
     const changed = new Uint8Array(MODELS); // coded in this layer
     const stale = new Uint8Array(MODELS); // table older than the counts (refreshed when next used)
     const acc = new Float64Array(C);
@@ -198,7 +210,7 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
     // the loops over rows and symbols live in small functions: V8 optimizes those after a
     // few calls, where one large function would run interpreted until an OSR compile
     for (let L = 0; L + 1 < layerStart.length; L++) {
-      decodeLayer(s, out, layerStart[L], layerStart[L + 1], C, act, termPtr, termRow, acc, mrow, counts, cdf, stale, changed, words, nWords, payload, escEnd, esc0, chunk, offset);
+      decodeLayer(s, out, layerStart[L], layerStart[L + 1], C, act, termPtr, termRow, acc, mrow, counts, totals, tops, cdf, stale, changed, words, nWords, payload, escEnd, esc0, chunk, offset);
       endLayer(changed, stale);
     }
   }
@@ -331,6 +343,8 @@ function context(lev, cnt, cap, inv) {
  * @param {Float64Array} acc scratch
  * @param {Int32Array} mrow scratch: model ids of a row
  * @param {Float64Array} counts
+ * @param {Float64Array} totals per model: sum of its counts
+ * @param {Int32Array} tops per model: first index of its largest count
  * @param {Int32Array} cdf
  * @param {Uint8Array} stale
  * @param {Uint8Array} changed
@@ -342,7 +356,7 @@ function context(lev, cnt, cap, inv) {
  * @param {string} chunk
  * @param {number} offset
  */
-function decodeLayer(s, out, i0, i1, C, act, termPtr, termRow, acc, mrow, counts, cdf, stale, changed, words, nWords, payload, escEnd, esc0, chunk, offset) {
+function decodeLayer(s, out, i0, i1, C, act, termPtr, termRow, acc, mrow, counts, totals, tops, cdf, stale, changed, words, nWords, payload, escEnd, esc0, chunk, offset) {
   let rH = s[R_H];
   let rL = s[R_L];
   let dH = s[D_H];
@@ -363,7 +377,7 @@ function decodeLayer(s, out, i0, i1, C, act, termPtr, termRow, acc, mrow, counts
       if (stale[m]) {
         // counts changed in an earlier layer: refresh this model's table before its use
         stale[m] = 0;
-        fillCdf(counts, m * ALPHABET, ALPHABET, cdf, base);
+        fillCdfFrom(counts, m * ALPHABET, ALPHABET, totals[m], tops[m], cdf, base);
       }
       let scale;
       let quantile;
@@ -438,7 +452,12 @@ function decodeLayer(s, out, i0, i1, C, act, termPtr, termRow, acc, mrow, counts
           dL = w & 0xffffff;
         }
       }
-      counts[m * ALPHABET + sym] += COUNT_STEP;
+      const ci = m * ALPHABET + sym;
+      const grown = counts[ci] + COUNT_STEP;
+      counts[ci] = grown;
+      totals[m] += COUNT_STEP;
+      const tp = tops[m];
+      if (grown > counts[m * ALPHABET + tp] || (grown === counts[m * ALPHABET + tp] && sym < tp)) tops[m] = sym;
       changed[m] = 1;
       if (sym !== ESCAPE) {
         out[row + j] = sym - MAX_SYMBOL;
