@@ -67,7 +67,8 @@ def test_segments_encoded_in_parallel_assemble_the_codec_stream(
     from codec.segments import encode
 
     assert f"job {done['id']} encodes its segments in 2 processes" in srv.log()
-    ref = encode(done["anim"], kg=1.0, levels=LEVELS, segment_frames=S)
+    # the service writes format 1.1 (service/jobs/worker.py) until its manifest describes 1.2
+    ref = encode(done["anim"], kg=1.0, levels=LEVELS, segment_frames=S, layers=False)
     assert done["data"] == ref
 
 

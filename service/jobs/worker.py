@@ -248,6 +248,9 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
                 segment_frames=params.get("segment_frames"),
                 jobs=jobs,
                 progress=progress,
+                # format 1.1 until the manifest describes 1.2's layer units (their fps, frames
+                # and KG: service/routers/streams.py builds the units; docs/format.md 11.6)
+                layers=False,
             )
             fh.flush()
             os.fsync(fh.fileno())
