@@ -23,5 +23,8 @@ def quantize(x: np.ndarray, step: float | np.ndarray, deadzone: float = 0.0) -> 
 
 
 def dequantize(q: np.ndarray, step: float | np.ndarray) -> np.ndarray:
-    """float64 reconstruction `q * step` (mid-point of the bin for deadzone 0)."""
-    return q.astype(np.float64) * step
+    """float64 reconstruction `q * step` (mid-point of the bin for deadzone 0). A corrupt
+    stream's indices and steps may overflow float64: inf, without a warning (the decoders
+    refuse non-finite positions with a FormatError)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return q.astype(np.float64) * step
