@@ -203,6 +203,8 @@ def test_blob_store_atomic(tmp_path: Path) -> None:
         fh.write(b"partial")
         raise RuntimeError("crash mid-write")
     assert not blobs.exists("animations/y/stream.mwv")
+    assert [p for p in (tmp_path / "b" / ".tmp").rglob("*") if p.is_file()] == []
+    blobs.close()
     assert list((tmp_path / "b" / ".tmp").iterdir()) == []
     for bad in ("../x", "a//b", "/abs", "a/./b", ""):
         with pytest.raises(ValueError):

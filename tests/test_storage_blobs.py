@@ -148,3 +148,33 @@ def test_key_layout() -> None:
     assert keys.upload_prefix("x").startswith(keys.animation_prefix("x") + "/")
     with pytest.raises(ValueError):
         keys.input_key("x", "texture", "t.png")
+
+
+def test_local_store_shared_by_processes(tmp_path: Path) -> None:
+    """A second process opening the same directory keeps the first one's temp files; a dead
+    process's temp directory is removed by the next one."""
+    import subprocess
+    import sys
+
+    first = LocalBlobStore(tmp_path / "b")
+    first.init()
+    ctx = first.writer(keys.stream_key("a"))
+    fh = ctx.__enter__()
+    fh.write(b"in flight")
+    code = (
+        "from pathlib import Path; from service.storage.blobs import LocalBlobStore; "
+        f"s = LocalBlobStore(Path({str(tmp_path / 'b')!r})); s.init(); "
+        "c = s.writer('animations/b/stream.mwv'); w = c.__enter__(); w.write(b'x'); w.flush(); "
+        "import os; os._exit(0)"  # dies with its temp file in place
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[1])
+    second = LocalBlobStore(tmp_path / "b")
+    second.init()  # removes the dead process's directory, not the live one's
+    ctx.__exit__(None, None, None)
+    assert first.read_bytes(keys.stream_key("a")) == b"in flight"
+    assert not second.exists(keys.stream_key("b"))
+    live = sorted(p.name for p in (tmp_path / "b" / ".tmp").iterdir())
+    assert len(live) == 2 and all(n.startswith(f"p{os.getpid()}-") for n in live)
+    first.close()
+    second.close()
+    assert list((tmp_path / "b" / ".tmp").iterdir()) == []

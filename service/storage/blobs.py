@@ -82,18 +82,32 @@ def safe_key(key: str) -> str:
 
 
 class LocalBlobStore:
-    """Blobs as files under `root`; writes go to `root/.tmp` and are renamed into place."""
+    """Blobs as files under `root`; writes go to a temp directory of this process under
+    `root/.tmp` (the same filesystem) and are renamed into place. Several processes may share
+    `root` (an API server and `meshwave worker`s on one machine): each has its own temp
+    directory, and removes only its own and those of processes that died."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self._tmp = self.root / ".tmp"
 
     def init(self) -> None:
-        """Create the directories and remove temp files left by a crash."""
+        """Create the directories and this process's temp directory (removing those of dead
+        processes, and loose temp files of an older layout)."""
+        from service.storage.scratch import open_scratch
+
         self.root.mkdir(parents=True, exist_ok=True)
-        if self._tmp.exists():
+        shared = self.root / ".tmp"
+        if shared.is_dir():
+            for entry in shared.iterdir():
+                if entry.is_file() and entry.name.startswith(("w-", "probe-")):
+                    entry.unlink(missing_ok=True)
+        self._tmp = open_scratch(shared)
+
+    def close(self) -> None:
+        """Remove this process's temp directory (not part of `BlobStore`)."""
+        if self._tmp != self.root / ".tmp":
             shutil.rmtree(self._tmp, ignore_errors=True)
-        self._tmp.mkdir(parents=True, exist_ok=True)
 
     def _path(self, key: str) -> Path:
         return self.root / safe_key(key)
