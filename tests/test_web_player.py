@@ -312,7 +312,8 @@ def test_upload_through_the_index_and_play(
 
         units = read_stream_info(data).segments[0].units
         assert stats["layer"] == stats["layers"] - 1 == len(units) - 1, stats
-        assert abs(stats["kg"] - units[-1].kg) <= 1e-9 * max(units[-1].kg, 1.0), (stats, units[-1])
+        kg = units[-1].kg
+        assert kg is not None and abs(stats["kg"] - kg) <= 1e-9 * max(kg, 1.0), (stats, kg)
         shown = viewer.inner_text("#layer")
         assert shown.startswith(f"{len(units)} of {len(units)}") and "KG" in shown, shown
     viewer.wait_for_function("window.meshwave.player.frames > 10")

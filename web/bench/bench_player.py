@@ -90,7 +90,7 @@ def main() -> None:
     ap.add_argument("--only", choices=["load", "play"], help="run only one part")
     args = ap.parse_args()
     vw, vh = (int(x) for x in args.viewport.split("x"))
-    viewport = {"width": vw, "height": vh}
+    viewport: Any = {"width": vw, "height": vh}  # (playwright's ViewportSize)
     from playwright.sync_api import sync_playwright
 
     out: dict[str, Any] = {"loadavg": os.getloadavg()}
