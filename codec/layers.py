@@ -504,9 +504,9 @@ class _BasisState:
     basis_layers: int
     steps: tuple[float, float, float]  # mean, field, coefficient
     scales: np.ndarray  # (K + 1,) float64, the translation's sqrt(V) last
-    index: np.ndarray  # (V, 3 + K) int64, vertex order
-    coefs: list[np.ndarray]  # per subband (n_b, 3, K + 1) float64 coefficient values
-    factors: list[float | None]
+    index: np.ndarray  # (V, 3 + K_j) int64 of the present columns, vertex order (grows)
+    coefs: list[np.ndarray]  # per subband (n_b, 3, K_j) float64 coefficients (grows)
+    translation: list[np.ndarray]  # per subband (n_b, 3, 1), from layer 0
     shifts: np.ndarray | None = None  # (3 + K,) each column's shift
     present: int = 0  # K_j
     layers: int = 0  # BASIS layers added
@@ -581,9 +581,11 @@ class SegmentDecoder:
                 basis_layers=n_basis,
                 steps=(float(m), float(f), float(g)),
                 scales=np.append(scales.astype(np.float64), np.sqrt(v)),
-                index=np.zeros((v, 3 + k), dtype=np.int64),
-                coefs=[np.zeros((n, 3, k + 1)) for n in self.lens],
-                factors=[None] * len(self.lens),
+                # what is allocated grows with the columns and components sent (each bounded
+                # by its payload's size), not with the K claimed here
+                index=np.zeros((v, 0), dtype=np.int64),
+                coefs=[np.zeros((n, 3, 0)) for n in self.lens],
+                translation=[np.zeros((n, 3, 1)) for n in self.lens],
             )
         bs = self.basis
         assert bs is not None
@@ -661,13 +663,20 @@ class SegmentDecoder:
             rows = from_column_residuals(resid, self.st, predictors)
             if rows.size and int(np.abs(rows).max()) > INDEX_LIMIT:
                 raise FormatError("field index out of range", chunk=where, offset=at + pos)
-            bs.index[order, c0:c1] = rows
+            block = np.empty_like(rows)
+            block[order] = rows
+            assert c0 == bs.index.shape[1]
+            bs.index = np.concatenate([bs.index, block], axis=1)
             bs.shifts[c0:c1] = b
             comp_rows = [*range(k_prev, kj)] + ([bs.components] if j == 0 else [])
             for band, n in enumerate(self.lens):
                 q, factor, pos = read_coefs(body, pos, n, len(comp_rows), where, at)
                 step = (bs.steps[2] * factor) / bs.scales[comp_rows]
-                bs.coefs[band][:, :, comp_rows] = q.astype(np.float64) * step[None, None, :]
+                vals = q.astype(np.float64) * step[None, None, :]
+                if j == 0:
+                    bs.translation[band] = vals[:, :, -1:]
+                    vals = vals[:, :, :-1]
+                bs.coefs[band] = np.concatenate([bs.coefs[band], vals], axis=2)
         if pos != len(body):
             raise FormatError(
                 f"{len(body) - pos} bytes left over in the BASIS layer",
@@ -719,8 +728,10 @@ class SegmentDecoder:
                 fields = (
                     index_values(bs.index[:, 3 : 3 + kc], bs.shifts[3 : 3 + kc]).T * bs.steps[1]
                 )
-                sel = [*range(kc), bs.components]
-                coefs = [c[:, :, sel] for c in bs.coefs[: k + 1]]  # the details applied
+                coefs = [  # the details applied, the translation last
+                    np.concatenate([c, t], axis=2)
+                    for c, t in zip(bs.coefs[: k + 1], bs.translation, strict=False)
+                ]
                 if positions is None:
                     out = basis_part(mean, fields, coefs, h, k, full_rate, np.float32)
                 else:

@@ -313,3 +313,38 @@ def test_cli_layers_bytes_and_info(tmp_path, capsys, basis_stream):
     assert cli_main(["decode", str(src), str(tmp_path / "x.npz"), "--bytes", str(cut)]) != 0
     err = capsys.readouterr().err
     assert "segment 0" in err and "LAYER 0" in err and "Traceback" not in err
+
+
+def test_claimed_components_allocate_nothing_until_sent(basis_stream):
+    """A layer 0 claiming 1024 components on a mesh the header says is huge: the decoder
+    allocates by the columns and coefficients actually sent (FormatError or a decode, never
+    a (V, 1027) index array)."""
+    import tracemalloc
+
+    from codec.layers import BASIS_LAYER_HEADER
+
+    head, chunks = _layer_chunks(basis_stream)
+    header = bytearray(chunks[0][2])
+    big_v = 64 * len(basis_stream) + 8192  # above the stream's own V but within 64 / byte
+    layer0 = chunks[3][2]
+    body = layer0[LAYER_HEAD.size :]
+    k = struct.unpack_from("<I", body, 0)[0]
+    scales_end = BASIS_LAYER_HEADER.size + 4 * k
+    extra = np.ones(1024 - k, dtype="<f4").tobytes()
+    body = struct.pack("<I", 1024) + body[4:scales_end] + extra + body[scales_end:]
+    chunks2 = list(chunks)
+    chunks2[3] = (ChunkType.LAYER, 0, layer0[: LAYER_HEAD.size] + body)
+    data = _reframe(chunks2, head)
+    big_v = min(big_v, 64 * len(data) + 4096)
+    struct.pack_into("<I", header, 4, big_v)
+    chunks2[0] = (ChunkType.HEADER, 0, bytes(header))
+    data = _reframe(chunks2, head)
+    tracemalloc.start()
+    try:
+        segments.decode(data)
+    except FormatError:
+        pass
+    finally:
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+    assert peak < 8 * big_v * 1027 / 4, peak  # far below the claimed (V, 1027) int64 array
