@@ -228,7 +228,13 @@ class StreamInfo:
                     "start_time": sg.first / h.fps,
                     "end_time": sg.stop / h.fps,
                     "basis": sg.basis,
-                    "details": sg.details,
+                    # v1.2: the temporal details a decode applies (all N in a basis segment,
+                    # whose every layer carries every subband; else its BAND layers - 1)
+                    "details": (
+                        (h.levels if sg.basis and sg.units else sg.details)
+                        if sg.layered
+                        else sg.details
+                    ),
                     "units": [_unit_dict(u, h.fps, fine, sg.layered) for u in sg.units],
                     **({"layers": sg.layers} if sg.layered else {}),
                 }
