@@ -86,6 +86,7 @@ function segmentData(index, cap) {
 }
 
 let pushes = 0;
+const LOOKUP_MS = 60;
 /** the stream's first bytes, until its CONNECTIVITY chunk is complete (then null) */
 let head = new Uint8Array(0);
 /** the CONNECTIVITY chunk's cache entry, once known */
@@ -103,7 +104,9 @@ async function primeMesh(bytes) {
   head = null;
   if (!conn) return;
   conn = { ...conn, payload: conn.payload.slice() };
-  const cached = await meshStore.lookup(conn);
+  // (a cache slower than LOOKUP_MS is not waited for: decoding is then as fast as a hit)
+  const late = new Promise((resolve) => setTimeout(() => resolve(null), LOOKUP_MS));
+  const cached = await Promise.race([meshStore.lookup(conn).catch(() => null), late]);
   if (cached) addMesh(cached);
 }
 
