@@ -36,7 +36,16 @@ from service.jobs.budget import resident_bytes
 base = resident_bytes()
 t0 = time.perf_counter()
 import resource
-res = mod.encode_job(spec, lambda m: None)
+if path:  # an older worker.py: the spec as a dict
+    res = mod.encode_job(spec, lambda m: None)
+else:  # the typed spec (service.jobs.spec.WorkerSpec)
+    from pathlib import Path
+    from service.jobs.spec import EncodeParams, WorkerSpec
+    ws = WorkerSpec(frames=[Path(f) for f in spec["frames"]], mesh=None,
+                    params=EncodeParams.from_dict(spec["params"]), out=Path(spec["out"]),
+                    input_dir=Path(spec["out"]).parent, max_unpacked=spec["max_unpacked"],
+                    memory_budget=None, memory_limit=None, jobs=spec["jobs"])
+    res = mod.encode_job(ws, lambda m: None).to_dict()
 dt = time.perf_counter() - t0
 ru = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
 cpu = sum(r.ru_utime + r.ru_stime for r in ru)

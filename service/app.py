@@ -18,7 +18,7 @@ from service.auth import KeyRing, TokenSigner, load_secret
 from service.cache import StreamCache
 from service.deps import Services
 from service.docs import mount_docs
-from service.jobs.runner import LocalProcessRunner
+from service.jobs.runner import build_runner
 from service.ratelimit import RateLimit
 from service.refusals import DrainRefusedBodies
 from service.routers import animations, health, pages, streams
@@ -46,10 +46,7 @@ def build_services(settings: Settings) -> Services:
     scratch = open_scratch(settings.scratch_path)
     blobs = open_blob_store(settings.blob_url, settings.data_dir / "blobs", scratch)
     store = open_metadata_store(settings.database_url, settings.database_path)
-    runner = LocalProcessRunner(
-        store, blobs, settings.workers, settings.job_timeout_s, settings.max_unpacked_bytes,
-        settings.worker_memory_bytes, settings.worker_memory_limit_bytes,
-    )  # fmt: skip
+    runner = build_runner(settings, store, blobs, scratch)
     return Services(
         settings=settings,
         store=store,
@@ -63,27 +60,21 @@ def build_services(settings: Settings) -> Services:
 
 
 def _recover(services: Services) -> None:
-    """After a restart of the embedded server: re-queue interrupted jobs (or fail them) and
-    remove the blobs of uploads whose record was never written (a crash between the two)."""
-    store, blobs, settings = services.store, services.blobs, services.settings
-    requeued, failed = store.recover(settings.max_attempts)
-    for anim_id in failed:
-        blobs.delete_prefix(keys.upload_prefix(anim_id))
+    """After a restart of the embedded server: remove the blobs of uploads whose record was
+    never written (a crash between the two). Jobs interrupted by a crash are not recovered
+    here: their queue leases lapse and the queue delivers them again (service/jobs/queue.py;
+    a job started `MAX_ATTEMPTS` times is then failed with the reason)."""
+    store, blobs = services.store, services.blobs
     if isinstance(blobs, LocalBlobStore):  # one process owns the directory: no upload of
         # another API process can be in flight between its blobs and its record
         for anim_id in blobs.children(keys.ROOT):
             if store.get(anim_id) is None:
                 log.warning("removing blobs of unknown animation %s", anim_id)
                 blobs.delete_prefix(keys.animation_prefix(anim_id))
-    if requeued or failed:
-        log.warning(
-            "recovered after a restart: %d job(s) re-queued, %d marked failed",
-            len(requeued), len(failed),
-        )  # fmt: skip
 
 
 def start_services(settings: Settings) -> Services:
-    """Build the services, recover interrupted jobs and start the job runner."""
+    """Build the services, remove orphaned uploads and start the job runner."""
     services = build_services(settings)
     try:
         _recover(services)

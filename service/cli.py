@@ -1,4 +1,5 @@
-"""The `meshwave` console script: the codec commands plus `serve`, `upload` and `fetch`."""
+"""The `meshwave` console script: the codec commands plus `serve`, `worker`, `upload` and
+`fetch`."""
 
 from __future__ import annotations
 
@@ -109,6 +110,77 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             raise ValueError(f"MESHWAVE_PORT={env_port}: {exc}") from None
     _check_listen(args.host, port)
     run(args.host, port, settings.data_dir, settings.workers)
+    return 0
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    """Run encoder workers until SIGTERM/SIGINT: jobs from MESHWAVE_QUEUE_URL's queue (or,
+    unset, the data directory's SQLite queue), with the same MESHWAVE_* settings as serve."""
+    import logging
+    import signal
+    import threading
+
+    from pydantic import ValidationError
+
+    from service.jobs.runner import LocalProcessRunner, build_runner
+    from service.settings import Settings, check_data_dir, describe_errors
+    from service.storage import open_blob_store
+    from service.storage.scratch import close_scratch, open_scratch
+    from service.storage.sql import open_metadata_store
+
+    overrides: dict[str, Any] = {}
+    if args.data_dir:
+        overrides["data_dir"] = Path(args.data_dir)
+    if args.workers is not None:
+        overrides["workers"] = args.workers
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        raise ValueError("invalid settings: " + "; ".join(describe_errors(exc))) from None
+    try:
+        check_data_dir(settings.data_dir)
+    except ValueError as exc:
+        where = "--data-dir" if args.data_dir else "MESHWAVE_DATA_DIR"
+        raise ValueError(f"{where}: {exc}") from None
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s"
+    )
+    log = logging.getLogger("meshwave.worker")
+    # the same stores as `meshwave serve` (service.app.build_services), and no HTTP
+    scratch = open_scratch(settings.scratch_path)
+    blobs = open_blob_store(settings.blob_url, settings.data_dir / "blobs", scratch)
+    store = open_metadata_store(settings.database_url, settings.database_path)
+    try:
+        runner = build_runner(settings, store, blobs, scratch, role="worker")
+    except Exception as exc:
+        close_scratch(scratch)
+        raise ValueError(f"cannot open the job queue: {type(exc).__name__}: {exc}") from None
+    assert isinstance(runner, LocalProcessRunner)
+    done = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        done.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    queue = urlsplit(settings.queue_url).scheme if settings.queue_url else "sqlite"
+    log.info(
+        "meshwave worker: %d encoder process(es), %s queue %r, data directory %s",
+        settings.workers, queue, settings.queue_name, settings.data_dir.resolve(),
+    )  # fmt: skip
+    runner.start()
+    try:
+        while not done.wait(0.5):
+            if not runner.alive():
+                log.error("the job supervisor stopped; exiting")
+                return 1
+    finally:
+        runner.stop()
+        close = getattr(store, "close", None)
+        if close is not None:
+            close()
+        close_scratch(scratch)
+    log.info("meshwave worker stopped")
     return 0
 
 
@@ -383,6 +455,15 @@ def add_service_commands(sub: Any) -> None:
     p.add_argument("--data-dir", help="where animations are stored (default: MESHWAVE_DATA_DIR)")
     p.add_argument("--workers", type=_int_in(1, 256), help="encode worker processes (1-256)")
     p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser(
+        "worker",
+        help="run encoder workers for the jobs of MESHWAVE_QUEUE_URL (any machine, same "
+        "MESHWAVE_* settings as serve)",
+    )
+    p.add_argument("--data-dir", help="the service's data directory (default: MESHWAVE_DATA_DIR)")
+    p.add_argument("--workers", type=_int_in(1, 256), help="encoder processes (1-256)")
+    p.set_defaults(func=_cmd_worker)
 
     server_default = os.environ.get("MESHWAVE_SERVER", DEFAULT_SERVER)
     key_default = os.environ.get("MESHWAVE_API_KEY")

@@ -42,7 +42,7 @@ class KeyLimits(BaseModel):
     """Requests per second (average) for this key; 0 = unlimited (service/ratelimit.py)."""
 
 
-_SECRET_FIELDS = frozenset({"api_keys", "token_secret"})
+_SECRET_FIELDS = frozenset({"api_keys", "token_secret", "queue_url"})  # URLs may hold passwords
 
 
 def describe_errors(exc: ValidationError) -> list[str]:
@@ -127,6 +127,28 @@ class Settings(BaseSettings):
     """A job running longer than this is stopped and marked failed."""
     max_attempts: int = Field(default=2, ge=1)
     """A job interrupted by a restart is re-queued until it has been started this many times."""
+
+    queue_url: str | None = None
+    """`redis://...` or `amqp://...`: jobs go through this task queue (Dramatiq) to
+    `meshwave worker` processes, and API processes do not encode. Unset: the SQLite file's
+    job queue, encoded by the server's own worker processes."""
+    queue_name: str = Field(default="meshwave", min_length=1, max_length=100,
+                            pattern=r"^[A-Za-z0-9_.:-]+$")  # fmt: skip
+    """The queue's name on RabbitMQ, its key prefix on Redis (deployments sharing a broker
+    use different names)."""
+    queue_lease_s: float = Field(default=30.0, ge=1.0, le=3600.0)
+    """A worker silent for this long is taken for dead (stopped, or stalled) and its jobs are
+    delivered again; workers renew their leases every quarter of it (at most every 5 s)."""
+
+    @field_validator("queue_url")
+    @classmethod
+    def _queue_scheme(cls, value: str | None) -> str | None:
+        if value is None or not value.strip():
+            return None
+        scheme = value.split("://", 1)[0].lower() if "://" in value else ""
+        if scheme not in ("redis", "rediss", "unix", "amqp", "amqps"):
+            raise ValueError("expected a redis://, rediss://, unix://, amqp:// or amqps:// URL")
+        return value
 
     max_upload_bytes: int = Field(default=1 << 30, ge=1024)
     """Cap on one upload request body; passing it answers 413 at once."""

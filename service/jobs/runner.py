@@ -1,8 +1,16 @@
 """The job runner: one supervised worker process per job, at most `workers` at a time.
 
-The metadata store is the queue (so queued jobs survive restarts); a supervisor thread claims
-queued jobs, starts a process for each, relays its progress to the store, enforces the time
-limit and turns a worker that died into a failed job with the reason.
+A supervisor thread claims job messages from the job queue (service/jobs/queue.py) and
+starts the job in the metadata store under a lease (`store.start`), fetches its inputs from
+the blob store into scratch space, runs it in a worker process, relays its progress to the
+store, renews both leases, enforces the time limit and the memory limit, stores the stream
+and only then completes the message. A worker process that dies makes the job `failed` with
+the reason; a supervisor that dies (server or `meshwave worker` killed, or stalled) leaves
+its claims to lapse, and the queue delivers them again (`MAX_ATTEMPTS` starts at most).
+
+`LocalProcessRunner` is that supervisor (in `meshwave serve` by default, in `meshwave
+worker`); `QueueClient` is what an API process uses when a queue URL is set: it only
+enqueues.
 """
 
 from __future__ import annotations
@@ -11,6 +19,7 @@ import logging
 import math
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import threading
 import time
@@ -21,9 +30,13 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from service.jobs.budget import resident_bytes
-from service.storage.blobs import BlobStore, LocalBlobStore
+from service.jobs.queue import Claim, JobQueue, worker_identity
+from service.jobs.spec import EncodeParams, JobInput, JobResult, WorkerSpec
+from service.settings import Settings
+from service.storage.blobs import BlobStore
 from service.storage.keys import animation_prefix, stream_key, upload_prefix
 from service.storage.meta import AnimationRecord, MetadataStore
+from service.storage.sql import MetadataUnavailable
 
 log = logging.getLogger("meshwave.jobs")
 
@@ -35,23 +48,52 @@ class JobRunner(Protocol):
 
     def stop(self) -> None: ...
 
-    def wake(self) -> None:
-        """A job was queued: look for work now."""
+    def submit(self, anim_id: str) -> None:
+        """Queue the job of the (just created, `queued`) record `anim_id`."""
         ...
 
     def cancel(self, anim_id: str) -> None:
-        """Stop the job of `anim_id` if it is running (its record is being deleted)."""
+        """Stop the job of `anim_id` if it is running here (its record is being deleted;
+        a worker elsewhere sees it at its next lease renewal)."""
         ...
 
     def usable(self) -> bool: ...
 
 
+class QueueClient:
+    """The job engine of an API process when jobs go through a task queue: it enqueues;
+    `meshwave worker` processes encode."""
+
+    def __init__(self, queue: JobQueue) -> None:
+        self.queue = queue
+        self._lock = threading.Lock()
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        self.queue.close()
+
+    def submit(self, anim_id: str) -> None:
+        with self._lock:  # one broker connection, shared by the request threads
+            self.queue.enqueue(anim_id)
+
+    def cancel(self, anim_id: str) -> None:
+        pass  # the worker's next `store.renew` fails: it stops the job
+
+    def usable(self) -> bool:
+        with self._lock:
+            return self.queue.usable()
+
+
 @dataclass
 class _Running:
     rec: AnimationRecord
+    claim: Claim
     proc: BaseProcess
     conn: Connection
     out: str
+    scratch: Path
     deadline: float
     outcome: tuple[str, Any] | None = None
     last_progress: float = 0.0
@@ -134,7 +176,7 @@ def _signal_name(code: int) -> str:
 
 
 class LocalProcessRunner:
-    """Runs jobs in local worker processes (forkserver, else spawn)."""
+    """Runs jobs from `queue` in local worker processes (forkserver, else spawn)."""
 
     def __init__(
         self,
@@ -145,6 +187,13 @@ class LocalProcessRunner:
         max_unpacked: int = 4 << 30,
         memory_budget: int | None = None,
         memory_limit: int | None = None,
+        *,
+        queue: JobQueue,
+        scratch: Path,
+        lease_s: float = 30.0,
+        max_attempts: int = 2,
+        share_idle: bool = True,
+        role: str = "server",
     ) -> None:
         from service.jobs.budget import default_worker_budget
 
@@ -156,8 +205,20 @@ class LocalProcessRunner:
         near it): a misestimate fails the job, it never takes the host's memory."""
         self.store = store
         self.blobs = blobs
+        self.queue = queue
+        self.scratch = Path(scratch)
+        """Local directory for a job's inputs and stream while it runs."""
         self.workers = workers
         self.timeout_s = timeout_s
+        self.lease_s = lease_s
+        """Leases (queue message and job record) last this long unless renewed, seconds."""
+        self.renew_s = min(lease_s / 4, 5.0)
+        self.max_attempts = max_attempts
+        self.share_idle = share_idle
+        """Give a job the idle worker slots for its segments when no other job waits."""
+        self.role = role
+        """What this supervisor runs in ("server" or "worker"), for messages."""
+        self.holder = worker_identity()
         self._ctx = _context()
         self._running: dict[str, _Running] = {}
         self._lock = threading.Lock()
@@ -166,6 +227,9 @@ class LocalProcessRunner:
         self._thread: threading.Thread | None = None
         self._cancel: set[str] = set()
         self._fill_due = 0.0
+        self._renew_due = 0.0
+        self._ready = threading.Event()
+        """Set once the supervisor can start jobs and has looked at the queue once."""
 
     # -- public interface -------------------------------------------------------------------
 
@@ -176,11 +240,13 @@ class LocalProcessRunner:
             self.memory_budget >> 20,
             self.memory_limit >> 20,
         )
+        self.scratch.mkdir(parents=True, exist_ok=True)
         self._thread = threading.Thread(target=self._loop, name="meshwave-jobs", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop the supervisor and its workers; their jobs stay `running` for `recover`."""
+        """Stop the supervisor and its workers; their jobs go back to the queue (started
+        again by the next supervisor, within `MAX_ATTEMPTS`)."""
         self._stop.set()
         self.wake()
         if self._thread is not None:
@@ -190,6 +256,16 @@ class LocalProcessRunner:
             self._running.clear()
         for r in running:
             self._kill(r.proc)
+            self._cleanup(r)
+            try:
+                self.queue.release(r.claim)
+            except Exception:  # the lease lapses instead
+                log.exception("could not give job %s back to the queue", r.rec.id)
+        self.queue.close()
+
+    def submit(self, anim_id: str) -> None:
+        self.queue.enqueue(anim_id)
+        self.wake()
 
     def wake(self) -> None:
         try:
@@ -203,7 +279,23 @@ class LocalProcessRunner:
         self.wake()
 
     def usable(self) -> bool:
+        """The supervisor runs, its worker processes can start, and it has claimed what the
+        queue held at start (jobs interrupted too often are already failed)."""
+        return self._thread is not None and self._thread.is_alive() and self._ready.is_set()
+
+    def alive(self) -> bool:
+        """The supervisor thread runs (ready or still starting)."""
         return self._thread is not None and self._thread.is_alive()
+
+    def running(self) -> int:
+        """Jobs running now."""
+        with self._lock:
+            return len(self._running)
+
+    def wait_stopped(self) -> None:
+        """Block until the supervisor thread ends (`stop` from another thread or a signal)."""
+        while self._thread is not None and self._thread.is_alive():
+            self._thread.join(timeout=0.5)
 
     # -- supervisor -------------------------------------------------------------------------
 
@@ -213,19 +305,32 @@ class LocalProcessRunner:
                 from multiprocessing import forkserver
 
                 forkserver.ensure_running()
+                # and wait until it can fork (its preload done) before claiming any job: a
+                # claim's lease must not lapse while the first worker waits for it
+                probe = self._ctx.Process(target=time.sleep, args=(0,), daemon=True)
+                probe.start()
+                probe.join()
             except Exception:
                 log.exception("could not start the worker forkserver early")
         while not self._stop.is_set():
             try:
                 self._step()
+            except MetadataUnavailable as exc:  # an outage: one line, then retry
+                log.warning("job supervisor: the metadata store is unavailable (%s)", exc)
+                time.sleep(1.0)
             except Exception:  # keep supervising whatever happens
                 log.exception("job supervisor step failed")
                 time.sleep(0.5)
 
     def _step(self) -> None:
+        self.queue.pump()
         if time.monotonic() >= self._fill_due:  # claim work when woken, done, or twice a second
             self._fill_due = time.monotonic() + 0.5
             self._fill()
+            self._ready.set()
+        if time.monotonic() >= self._renew_due:
+            self._renew_due = time.monotonic() + self.renew_s
+            self._renew()
         with self._lock:
             running = list(self._running.values())
         objs: list[Any] = [self._wake_r]
@@ -281,56 +386,102 @@ class LocalProcessRunner:
                 used = sum(r.slots for r in self._running.values())
             if used >= self.workers:
                 return
-            rec = self.store.claim_next()
-            if rec is None:
+            claim = self.queue.claim(self.holder, self.lease_s)
+            if claim is None:
                 return
+            rec = self.store.start(claim.job_id, self.holder, claim.token, self.lease_s)
+            if rec is None:  # deleted, finished, or a duplicate of a message running elsewhere
+                log.info("job %s: nothing to do for message %s", claim.job_id, claim.token)
+                self.queue.complete(claim)
+                continue
+            if rec.attempts > self.max_attempts:
+                reason = (
+                    f"the {self.role} stopped while this job was running, "
+                    f"{rec.attempts - 1} time(s); not retried again"
+                )
+                log.warning("job %s failed: %s", rec.id, reason)
+                if self.store.fail(rec.id, reason):
+                    self.blobs.delete_prefix(upload_prefix(rec.id))
+                self.queue.complete(claim)
+                continue
+            if rec.attempts > 1:
+                log.warning("job %s re-queued after its %s stopped: attempt %d", rec.id,
+                            self.role, rec.attempts)  # fmt: skip
             try:  # idle workers go to this job if no other waits for one: its segments
                 # encode in parallel; the worker gives back what it cannot use once it knows
                 # its segments ("slots")
                 idle = self.workers - used
-                slots = idle if idle > 1 and self.store.count_queued() == 0 else 1
-                self._launch(rec, slots)
+                share = self.share_idle and idle > 1 and self.store.count_queued() == 0
+                self._launch(rec, claim, idle if share else 1)
             except Exception as exc:
                 log.exception("could not start a worker for %s", rec.id)
                 self.store.fail(rec.id, f"could not start a worker process: {exc}")
+                self.queue.complete(claim)
 
-    def _launch(self, rec: AnimationRecord, slots: int = 1) -> None:
+    def _fetch_inputs(self, rec: AnimationRecord, where: Path) -> tuple[list[Path], Path | None]:
+        """The job's uploaded files, copied from the blob store into `where` under the names
+        they were uploaded with (frames, and a point cache's mesh in `mesh/`, as uploaded)."""
+        frames: list[Path] = []
+        mesh: list[Path] = []
+        for item in (JobInput.from_dict(i) for i in rec.inputs):
+            dest = (where / "mesh" if item.role == "mesh" else where) / item.filename
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            self.blobs.get_file(item.key, dest)
+            (mesh if item.role == "mesh" else frames).append(dest)
+        return frames, mesh[0] if mesh else None
+
+    def _launch(self, rec: AnimationRecord, claim: Claim, slots: int = 1) -> None:
         from service.jobs.worker import job_main
 
-        # local files only, until the worker fetches its inputs with `blobs.get_file`
-        local = self.blobs
-        if not isinstance(local, LocalBlobStore):
-            raise RuntimeError("the local job runner needs local blob storage")
-        frames = [local.local_path(i["key"]) for i in rec.inputs if i["role"] == "frame"]
-        mesh = [local.local_path(i["key"]) for i in rec.inputs if i["role"] == "mesh"]
-        missing = [p.name for p in frames + mesh if not p.exists()]
+        missing = [i["filename"] for i in rec.inputs if not self.blobs.exists(i["key"])]
         if missing:
-            self.store.fail(rec.id, f"the uploaded file {missing[0]} is missing from storage")
+            if self.store.fail(rec.id, f"the uploaded file {missing[0]} is missing from storage"):
+                self.blobs.delete_prefix(upload_prefix(rec.id))
+            self.queue.complete(claim)
             return
-        out = local.scratch_dir() / f"{rec.id}-{rec.attempts}.mwv"
-        spec = {
-            "frames": [str(p) for p in frames],
-            "mesh": str(mesh[0]) if mesh else None,
-            "params": rec.params,
-            "out": str(out),
-            "upload_dir": str(local.local_path(upload_prefix(rec.id))),
-            "max_unpacked": self.max_unpacked,
-            "memory_budget": self.memory_budget,
-            "memory_limit": self.memory_limit,
-            "jobs": max(1, slots),
-        }
-        parent, child = self._ctx.Pipe(duplex=False)
-        proc = self._ctx.Process(
-            target=job_main, args=(child, spec), name=f"meshwave-job-{rec.id}", daemon=True
-        )
-        proc.start()
+        where = self.scratch / f"{rec.id}-{rec.attempts}"
+        shutil.rmtree(where, ignore_errors=True)
+        try:
+            frames, mesh = self._fetch_inputs(rec, where / "in")
+            spec = WorkerSpec(
+                frames=frames,
+                mesh=mesh,
+                params=EncodeParams.from_dict(rec.params),
+                out=where / "stream.mwv",
+                input_dir=where / "in",
+                max_unpacked=self.max_unpacked,
+                memory_budget=self.memory_budget,
+                memory_limit=self.memory_limit,
+                jobs=max(1, slots),
+            )
+            parent, child = self._ctx.Pipe(duplex=False)
+            proc = self._ctx.Process(
+                target=job_main, args=(child, spec), name=f"meshwave-job-{rec.id}", daemon=True
+            )
+            proc.start()
+        except BaseException:
+            shutil.rmtree(where, ignore_errors=True)
+            raise
         child.close()
         self.store.set_worker(rec.id, proc.pid)
         log.info("job %s started in worker pid %s (attempt %d)", rec.id, proc.pid, rec.attempts)
         with self._lock:
             self._running[rec.id] = _Running(
-                rec, proc, parent, str(out), time.monotonic() + self.timeout_s, slots=max(1, slots)
-            )
+                rec, claim, proc, parent, str(spec.out), where,
+                time.monotonic() + self.timeout_s, slots=max(1, slots),
+            )  # fmt: skip
+
+    def _renew(self) -> None:
+        """Renew the leases of the running jobs; a job whose record is gone or was taken
+        over (this supervisor stalled past its lease) is stopped, nothing stored."""
+        with self._lock:
+            running = list(self._running.values())
+        for r in running:
+            self.queue.heartbeat(r.claim, self.lease_s)
+            if not self.store.renew(r.rec.id, self.holder, r.claim.token, self.lease_s):
+                log.warning("job %s: deleted or taken over by another worker; stopped", r.rec.id)
+                with self._lock:
+                    self._cancel.add(r.rec.id)
 
     def _drain(self, r: _Running) -> None:
         try:
@@ -386,13 +537,18 @@ class LocalProcessRunner:
         self._fill_due = 0.0  # a worker is free
         r.conn.close()
         anim_id = r.rec.id
-        out = Path(r.out)
         try:
             if r.cancelled:
                 return
+            # still this job's holder? (a supervisor that stalled past its lease has lost
+            # the job to another worker: it stores nothing)
+            if not self.store.renew(anim_id, self.holder, r.claim.token, self.lease_s):
+                log.warning("job %s: deleted or taken over meanwhile; nothing stored", anim_id)
+                return
             if r.outcome is not None and r.outcome[0] == "done":
-                self.blobs.put_file(stream_key(anim_id), out)
-                if self.store.finish(anim_id, r.outcome[1]):
+                result: JobResult = r.outcome[1]
+                self.blobs.put_file(stream_key(anim_id), Path(r.out))
+                if self.store.finish(anim_id, result.to_dict()):
                     self.blobs.delete_prefix(upload_prefix(anim_id))
                     log.info("job %s done (worker peak ~%d MiB)", anim_id, r.peak_rss >> 20)
                 else:  # deleted while running
@@ -410,7 +566,14 @@ class LocalProcessRunner:
             if self.store.fail(anim_id, reason):
                 self.blobs.delete_prefix(upload_prefix(anim_id))
         finally:
-            out.unlink(missing_ok=True)
+            self._cleanup(r)
+            try:  # the outcome is stored: the message is done (a redelivery finds it so)
+                self.queue.complete(r.claim)
+            except Exception:
+                log.exception("could not acknowledge the message of job %s", anim_id)
+
+    def _cleanup(self, r: _Running) -> None:
+        shutil.rmtree(r.scratch, ignore_errors=True)
 
     @staticmethod
     def _kill(proc: BaseProcess) -> None:
@@ -420,3 +583,36 @@ class LocalProcessRunner:
         if proc.is_alive():
             proc.kill()
             proc.join(timeout=2)
+
+
+def build_runner(
+    settings: Settings,
+    store: MetadataStore,
+    blobs: BlobStore,
+    scratch: Path,
+    *,
+    role: str = "server",
+) -> JobRunner:
+    """The job engine `settings` name. API server (`role="server"`): with a queue URL, a
+    `QueueClient` (jobs are encoded by `meshwave worker` processes); without one, a local
+    supervisor over the SQLite file's queue. `role="worker"` (`meshwave worker`): always a
+    supervisor, over the queue URL's broker if set. `scratch`: this process's scratch
+    directory (`service.storage.scratch.open_scratch`); jobs work in `scratch/jobs`."""
+    from service.jobs.queue import open_queue
+
+    if settings.queue_url and role == "server":
+        return QueueClient(open_queue(settings.queue_url, settings.database_path,
+                                      settings.queue_name, settings.queue_lease_s))  # fmt: skip
+    queue = open_queue(
+        settings.queue_url,
+        settings.database_path,
+        settings.queue_name,
+        settings.queue_lease_s,
+        prefetch=settings.workers,
+    )
+    return LocalProcessRunner(
+        store, blobs, settings.workers, settings.job_timeout_s, settings.max_unpacked_bytes,
+        settings.worker_memory_bytes, settings.worker_memory_limit_bytes,
+        queue=queue, scratch=Path(scratch) / "jobs", lease_s=settings.queue_lease_s,
+        max_attempts=settings.max_attempts, share_idle=not settings.queue_url, role=role,
+    )  # fmt: skip

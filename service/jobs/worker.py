@@ -1,7 +1,8 @@
 """What runs inside an encoder worker process: read the upload, encode, verify, report.
 
-The worker only sees local paths and talks to its parent over a pipe; it never touches the
-metadata store, so a killed worker cannot leave it half-written.
+The worker only sees local paths (its inputs fetched into scratch space by its supervisor,
+`service.jobs.spec.WorkerSpec`) and talks to its parent over a pipe; it never touches the
+metadata store or the blob store, so a killed worker cannot leave them half-written.
 """
 
 from __future__ import annotations
@@ -11,12 +12,12 @@ import os
 import threading
 import time
 from multiprocessing.connection import Connection
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from codec.errors import MeshwaveError
+from service.jobs.spec import JobResult, WorkerSpec
 
 
 def _watch_parent(initial_ppid: int) -> None:
@@ -88,39 +89,37 @@ def _limit_address_space(limit: int) -> None:
     resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 
 
-def _check_budget(spec: dict[str, Any]) -> Any:
+def _check_budget(spec: WorkerSpec, budget: int) -> Any:
     """Count the input for real and refuse what the worker's budget cannot encode."""
     from service.jobs.budget import probe, resident_bytes
 
-    mesh = Path(spec["mesh"]) if spec.get("mesh") else None
     return probe(
-        [Path(p) for p in spec["frames"]],
-        mesh,
-        budget=int(spec["memory_budget"]),
+        list(spec.frames),
+        spec.mesh,
+        budget=budget,
         base=resident_bytes(),
-        max_unpacked=int(spec["max_unpacked"]),
-        fps=spec["params"].get("fps"),
-        segment_frames=spec["params"].get("segment_frames"),
-        levels=int(spec["params"].get("levels", 4)),
+        max_unpacked=spec.max_unpacked,
+        fps=spec.params.fps,
+        segment_frames=spec.params.segment_frames,
+        levels=spec.params.levels,
     )
 
 
-def _open_source(spec: dict[str, Any]) -> Any:
+def _open_source(spec: WorkerSpec) -> Any:
     """The upload as a `codec.io.frames.FrameSource` (frames read a range at a time), its
     connectivity checked on its first frame."""
     from codec.animation import Animation
     from codec.io import Limits, open_frames
     from codec.io.frames import FrameSource, open_obj_files
 
-    frames = [Path(p) for p in spec["frames"]]
-    fps = spec["params"].get("fps")
-    limits = Limits(max_uncompressed_bytes=int(spec["max_unpacked"]))
+    frames = list(spec.frames)
+    fps = spec.params.fps
+    limits = Limits(max_uncompressed_bytes=spec.max_unpacked)
     src: FrameSource
     if len(frames) > 1 or frames[0].suffix.lower() == ".obj":
         src = open_obj_files(frames, fps=fps, limits=limits)
     else:
-        mesh = Path(spec["mesh"]) if spec.get("mesh") else None
-        src = open_frames(frames[0], fps=fps, mesh=mesh, limits=limits)
+        src = open_frames(frames[0], fps=fps, mesh=spec.mesh, limits=limits)
     try:
         name = frames[0].name if len(frames) == 1 else f"{len(frames)} OBJ frames"
         Animation(src.read(0, 1), src.faces, src.fps).validate(name)
@@ -187,35 +186,36 @@ def stream_facts(data: bytes) -> dict[str, Any]:
     }
 
 
-def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
+def encode_job(spec: WorkerSpec, send: Any) -> JobResult:
     """Encode `spec` (frames, mesh, params, out) segment by segment and return the facts of
-    the stream. Memory is bounded by one segment (codec.segments.encode_to reads the upload
-    through a FrameSource a segment at a time); the verifying decode runs segment by segment
-    too, against the input re-read the same way."""
+    the stream (`send`: the pipe's send, for progress messages). Memory is bounded by one
+    segment (codec.segments.encode_to reads the upload through a FrameSource a segment at a
+    time); the verifying decode runs segment by segment too, against the input re-read the
+    same way."""
     from codec.container import segment_count
     from codec.metrics import bpvf
     from codec.segments import encode_to, iter_decode, segment_length
 
-    if spec.get("memory_budget"):
-        _check_budget(spec)
+    if spec.memory_budget:
+        _check_budget(spec, spec.memory_budget)
     send(("progress", 0.02))
-    params = spec["params"]
-    out = Path(spec["out"])
+    params = spec.params
+    out = spec.out
     with _open_source(spec) as src:
         frames, vertices, faces, fps = int(src.frames), int(src.vertices), src.faces, src.fps
         send(("progress", 0.05))
-        per_vf = SECONDS_PER_VF_BPVF if params.get("bpvf") else SECONDS_PER_VF
+        per_vf = SECONDS_PER_VF_BPVF if params.bpvf else SECONDS_PER_VF
         seconds = frames * vertices * per_vf
         # The codec reports a few stages only; the supervisor moves the job's progress on in
         # time in between (in its own process: this one's GIL may be held by a long C call).
         send(("eta", 0.05, 0.8, max(seconds, 0.5)))
         last = [0.0]
-        levels = int(params.get("levels", 4))
-        total = segment_count(frames, segment_length(frames, levels, params.get("segment_frames")))
+        levels = params.levels
+        total = segment_count(frames, segment_length(frames, levels, params.segment_frames))
         done = [0]
         # segments 1.. encode in `jobs` forked processes (codec.segments, segment 0 here
         # first); the slots this job cannot use go back to the supervisor at once
-        jobs = max(1, min(int(spec.get("jobs", 1)), total - 1))
+        jobs = max(1, min(spec.jobs, total - 1))
         send(("slots", jobs))
         if jobs > 1:
             # multiprocessing refuses children to a daemonic process (the supervisor starts
@@ -241,11 +241,11 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
             size = encode_to(
                 src,
                 fh,
-                bpvf=params.get("bpvf"),
-                kg=params.get("kg"),
-                scheme=params.get("scheme", "4,2"),
+                bpvf=params.bpvf,
+                kg=params.kg,
+                scheme=params.scheme,
                 levels=levels,
-                segment_frames=params.get("segment_frames"),
+                segment_frames=params.segment_frames,
                 jobs=jobs,
                 progress=progress,
                 # format 1.1 until the manifest describes 1.2's layer units (their fps, frames
@@ -282,17 +282,19 @@ def encode_job(spec: dict[str, Any], send: Any) -> dict[str, Any]:
         kg = float("inf")
     else:
         kg = 100.0 * float(np.sqrt(err2 / ext2))
-    return {
-        "vertices": vertices,
-        "faces": int(faces.count),
-        "frames": frames,
-        "fps": float(fps),
-        "bytes": len(data),
-        "bpvf": float(bpvf(len(data), frames, vertices)),
-        "kg": float(kg) if np.isfinite(kg) else None,
-        "sha256": hashlib.sha256(data).hexdigest(),
-        **facts,
-    }
+    return JobResult.from_dict(
+        {
+            "vertices": vertices,
+            "faces": int(faces.count),
+            "frames": frames,
+            "fps": float(fps),
+            "bytes": len(data),
+            "bpvf": float(bpvf(len(data), frames, vertices)),
+            "kg": float(kg) if np.isfinite(kg) else None,
+            "sha256": hashlib.sha256(data).hexdigest(),
+            **facts,
+        }
+    )
 
 
 def _clean_message(exc: BaseException, upload_dir: str) -> str:
@@ -302,16 +304,16 @@ def _clean_message(exc: BaseException, upload_dir: str) -> str:
     return msg
 
 
-def job_main(conn: Connection, spec: dict[str, Any]) -> None:
-    """Process entry point: run one job and send ("done", result) or ("failed", reason)."""
+def job_main(conn: Connection, spec: WorkerSpec) -> None:
+    """Process entry point: run one job and send ("done", JobResult) or ("failed", reason)."""
     _release_forkserver()
     die_with_parent()
     # the processes this worker forks to encode segments die with it too (PR_SET_PDEATHSIG
     # is not inherited across fork): a killed job leaves nothing running
     os.register_at_fork(after_in_child=die_with_parent)
     threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
-    upload_dir = str(spec.get("upload_dir", ""))
-    limit = spec.get("memory_limit")
+    upload_dir = str(spec.input_dir)
+    limit = spec.memory_limit
     try:
         if limit:
             _limit_address_space(int(limit))

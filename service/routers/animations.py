@@ -115,7 +115,12 @@ async def create_animation(
         raise
     finally:
         up.cleanup()
-    services.runner.wake()
+    try:
+        services.runner.submit(anim_id)
+    except Exception as exc:  # the queue is unreachable: nothing is kept
+        services.store.delete(anim_id)
+        services.blobs.delete_prefix(f"animations/{anim_id}")
+        raise ProblemError(503, f"the job queue is unavailable: {type(exc).__name__}") from None
     url = status_url(anim_id)
     response.headers["Location"] = url
     out = Created(id=anim_id, status_url=url, public=rec.public)
