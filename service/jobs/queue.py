@@ -298,6 +298,8 @@ class DramatiqQueue:
         self.broker.declare_queue(queue_name)
         self._consumer: Any = None
         self._beat_due = 0.0
+        self._down = False
+        """The broker connection failed and has not worked since."""
 
     def _consume(self) -> Any:
         if self._consumer is None:
@@ -318,7 +320,11 @@ class DramatiqQueue:
     def _lost(self, what: str, exc: BaseException) -> None:
         """The broker connection failed: drop the consumer (a new one connects at the next
         claim). The messages it held are the broker's again: it delivers them anew."""
-        log.warning("job queue: %s failed (%s: %s); reconnecting", what, type(exc).__name__, exc)
+        if not self._down:  # once per outage
+            log.warning(
+                "job queue: %s failed (%s: %s); reconnecting", what, type(exc).__name__, exc
+            )
+        self._down = True
         consumer, self._consumer = self._consumer, None
         if consumer is not None:
             try:
@@ -333,6 +339,9 @@ class DramatiqQueue:
             self._lost("receiving", exc)
             time.sleep(POLL_MS / 1000)
             return None
+        if self._down:
+            log.warning("job queue: connected again")
+            self._down = False
         if msg is None:
             return None
         args = list(msg.args)
