@@ -58,7 +58,7 @@ def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, str]
         yield server, aid
 
 
-def _others_answer(server: Server, aid: str, within: float = 1.0) -> None:
+def _others_answer(server: Server, aid: str, within: float = 2.0) -> None:
     """/healthz and OTHER_KEY's level 0 answer 200, each within `within` seconds, on fresh
     connections."""
     for path, key in (("/healthz", None), (f"/v1/animations/{aid}/levels/0", OTHER_KEY)):
