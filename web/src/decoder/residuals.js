@@ -268,6 +268,10 @@ function rowModels(out, C, termRow, t0, t1, acc, mrow) {
  * @param {number} a
  */
 function rowModelsAct(out, C, termRow, t0, t1, acc, mrow, act, a) {
+  if (C <= 3 && t1 > t0) {
+    rowModelsActNarrow(out, C, termRow, t0, t1, mrow, act, a);
+    return;
+  }
   const a0 = act[a] * CONTEXTS;
   const a1 = act[a + 1] * CONTEXTS;
   const a2 = act[a + 2] * CONTEXTS;
@@ -286,6 +290,36 @@ function rowModelsAct(out, C, termRow, t0, t1, acc, mrow, act, a) {
     const c3 = j % 3;
     mrow[j] = (c3 === 0 ? a0 : c3 === 1 ? a1 : a2) + context(16 * acc[j], cnt, cap, inv);
   }
+}
+
+/**
+ * rowModelsAct for at most 3 columns (a v1.2 refinement group: one stream per group, so
+ * most rows of such a stream have 1-3 symbols): the sums in locals, no scratch array.
+ * @param {Float64Array} out
+ * @param {number} C 1..3
+ * @param {Int32Array} termRow
+ * @param {number} t0
+ * @param {number} t1 > t0
+ * @param {Int32Array} mrow
+ * @param {Uint8Array} act
+ * @param {number} a
+ */
+function rowModelsActNarrow(out, C, termRow, t0, t1, mrow, act, a) {
+  let s0 = 0;
+  let s1 = 0;
+  let s2 = 0;
+  for (let t = t0; t < t1; t++) {
+    const r = termRow[t] * C;
+    s0 += Math.abs(out[r]);
+    if (C > 1) s1 += Math.abs(out[r + 1]);
+    if (C > 2) s2 += Math.abs(out[r + 2]);
+  }
+  const cnt = t1 - t0;
+  const cap = LUT_MAX * cnt;
+  const inv = 1 / cnt;
+  mrow[0] = act[a] * CONTEXTS + context(16 * s0, cnt, cap, inv);
+  if (C > 1) mrow[1] = act[a + 1] * CONTEXTS + context(16 * s1, cnt, cap, inv);
+  if (C > 2) mrow[2] = act[a + 2] * CONTEXTS + context(16 * s2, cnt, cap, inv);
 }
 
 /**
