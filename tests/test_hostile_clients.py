@@ -33,11 +33,22 @@ MAX_CONNECTIONS = 48
 RATE, BURST = 5, 20
 
 
-@pytest.fixture(scope="module")
-def srv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Server, str]]:
+@pytest.fixture(scope="module", params=["embedded", "postgres"])
+def srv(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[tuple[Server, str]]:
+    """A server with small limits: the embedded default, and with its metadata in PostgreSQL
+    (the scale-out configuration's database; skipped when no server answers)."""
     data = tmp_path_factory.mktemp("hostile") / "data"
-    with running_server(
+    stack = contextlib.ExitStack()
+    extra: dict[str, str] = {}
+    if request.param == "postgres":
+        from tests.pg_helpers import fresh_database
+
+        extra["database_url"] = stack.enter_context(fresh_database())
+    with stack, running_server(
         data,
+        **extra,
         api_keys=f"{KEY},{OTHER_KEY}",
         rate_limit_per_s=str(RATE),
         rate_limit_burst=str(BURST),
