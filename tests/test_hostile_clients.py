@@ -5,6 +5,7 @@ and another key's stream keep answering (`_others_answer`)."""
 from __future__ import annotations
 
 import contextlib
+import json
 import socket
 import threading
 import time
@@ -13,6 +14,7 @@ from collections.abc import Iterator
 import pytest
 
 from service.ratelimit import RateLimiter
+from service.settings import key_id
 from tests.service_helpers import (
     KEY,
     OTHER_KEY,
@@ -57,6 +59,7 @@ def srv(
         keep_alive_s="1",
         max_header_bytes=str(MAX_HEADER),
         max_connections=str(MAX_CONNECTIONS),
+        key_limits=json.dumps({key_id(OTHER_KEY): {"rate_limit_per_s": 0}}),  # unlimited
     ) as server:
         with server.client(OTHER_KEY) as c:
             frames = obj_frames(grid_animation(6, 8, frames=8))
@@ -262,6 +265,14 @@ def test_a_flood_from_one_key_gets_429_and_the_others_keep_answering(
     time.sleep(1.1)  # Retry-After later the key is served again
     with server.client(KEY) as c:
         assert c.get("/v1/animations").status_code == 200
+
+
+def test_a_key_with_its_own_rate_limit(srv: tuple[Server, str]) -> None:
+    """OTHER_KEY's `rate_limit_per_s` of 0 in MESHWAVE_KEY_LIMITS: never limited."""
+    server, aid = srv
+    with server.client(OTHER_KEY) as c:
+        codes = {c.get(f"/v1/animations/{aid}").status_code for _ in range(3 * BURST)}
+    assert codes == {200}
 
 
 def test_rate_limiter_buckets() -> None:
