@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -37,6 +37,9 @@ JobProgress = Callable[[float], None]
 LevelCallback = Callable[[int, "Animation"], None]
 #: Called with (segment index, its frames in the asked range) as each segment is decoded.
 SegmentCallback = Callable[[int, "Animation"], None]
+#: Called with (segment index, layer j, its frames in the asked range decoded from layers
+#: 0..j) as each quality layer (format 1.2) of a segment lands.
+LayerCallback = Callable[[int, int, "Animation"], None]
 
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
 
@@ -67,10 +70,30 @@ class UploadResult:
 
 @dataclass(frozen=True)
 class LevelTiming:
-    """One level of a progressive fetch: sizes, decoded frames and times since the start."""
+    """One level of a progressive fetch: sizes, decoded frames and times since the start;
+    for a format 1.2 stream (its levels are segment 0's quality layers) also the KG percent
+    the encoder recorded for the prefix 0..level."""
 
     level: int
     bytes: int
+    frames: int
+    received_s: float
+    decoded_s: float
+    kg: float | None = None
+
+
+@dataclass(frozen=True)
+class LayerTiming:
+    """One quality layer (format 1.2) of a layer-by-layer fetch: which, its kind, the KG
+    percent recorded for the segment's layers 0..layer, its bytes and the cumulative bytes
+    (head + the segment's units 0..layer), frames decoded, times since the start (s)."""
+
+    segment: int
+    layer: int
+    kind: str
+    kg: float | None
+    bytes: int
+    prefix_bytes: int
     frames: int
     received_s: float
     decoded_s: float
@@ -93,13 +116,24 @@ class SegmentTiming:
 @dataclass(frozen=True)
 class SegmentPlan:
     """What `fetch_segments` fetches: the manifest, the segments overlapping the frame range
-    `frames` (original frames [A, B)), the detail level and the output frame step."""
+    `frames` (original frames [A, B)), the detail level (units 0..level of every segment)
+    and the output frame step. `layered` (format 1.2): the units are quality layers, every
+    prefix decodes every frame (step 1); `layers`: at most this many of every segment."""
 
     manifest: dict[str, Any]
     segments: list[dict[str, Any]]
     level: int
     step: int
     frames: tuple[int, int]
+    layered: bool = False
+    layers: int | None = None
+
+    def units(self, seg: dict[str, Any]) -> list[dict[str, Any]]:
+        """The units of `seg` this plan fetches, in order."""
+        units: list[dict[str, Any]] = seg["units"]
+        if self.layered:
+            return units if self.layers is None else units[: self.layers]
+        return units[: self.level + 1]
 
     @property
     def fps(self) -> float:
@@ -383,7 +417,9 @@ class Client:
         Level 0 is requested at once, alongside the manifest (its URL needs no manifest), and
         level k + 1 downloads while level k decodes. `levels` stops after that level (default:
         all). Returns the bytes fetched (a valid stream prefix). If `timings` is a list, one
-        LevelTiming per level is appended (times from the first request).
+        LevelTiming per level is appended (times from the first request). A format 1.2
+        stream's levels are segment 0's quality layers: each prefix decodes to every frame
+        and the timings carry the KG recorded for it (see also `fetch_segments(on_layer=)`).
         """
         from codec.coder import decode
 
@@ -393,7 +429,9 @@ class Client:
             man_f = pool.submit(self.manifest, animation_id, token=token)
             next_f = pool.submit(self.fetch_level, animation_id, 0, token=token)
             try:
-                table = _levels(man_f.result())
+                man = man_f.result()
+                table = _levels(man)
+                kgs = _layer_kgs(man)
                 last = len(table) - 1 if levels is None else min(int(levels), len(table) - 1)
                 for k in range(last + 1):
                     chunk = next_f.result()
@@ -408,11 +446,17 @@ class Client:
                     buf += chunk
                     if k < last:  # download the next level while this one decodes
                         next_f = pool.submit(self.fetch_level, animation_id, k + 1, token=token)
-                    anim = decode(bytes(buf), levels=k)
+                    # 1.2: the levels are layers, every prefix decodes every frame
+                    anim = decode(bytes(buf)) if kgs else decode(bytes(buf), levels=k)
                     if timings is not None:
                         timings.append(
                             LevelTiming(
-                                k, len(chunk), anim.frames, t_recv, time.perf_counter() - t0
+                                k,
+                                len(chunk),
+                                anim.frames,
+                                t_recv,
+                                time.perf_counter() - t0,
+                                kgs[k] if kgs else None,
                             )
                         )
                     if on_level is not None:
@@ -442,10 +486,13 @@ class Client:
         levels: int | None = None,
         token: str | None = None,
         manifest: dict[str, Any] | None = None,
+        layers: int | None = None,
     ) -> SegmentPlan:
         """Which segments cover original frames `frames = (A, B)` (B exclusive; None: all)
-        and at which level (`levels` details, default all). ValueError for a range outside
-        the animation or a level it does not have; ClientError when the manifest has no
+        and at which level (`levels` details, default all). A format 1.2 stream: `layers`
+        (at most this many quality layers of every segment, default all; every prefix
+        decodes every frame), `levels` is refused. ValueError for a range outside the
+        animation or a level it does not have; ClientError when the manifest has no
         segments (an animation encoded before format 1.1)."""
         man = self.manifest(animation_id, token=token) if manifest is None else manifest
         segs = man.get("segments")
@@ -460,13 +507,29 @@ class Client:
                 f"frames {a}:{b} lie outside the animation's frames 0:{total} "
                 "(A:B with 0 <= A < B <= frames)"
             )
+        needed = [
+            sg for sg in segs if int(sg["first"]) < b and int(sg["first"]) + int(sg["frames"]) > a
+        ]
+        if _layer_kgs(man):
+            if levels is not None:
+                raise ValueError(
+                    "this animation is format 1.2 (quality layers): every layer prefix decodes "
+                    "every frame; choose layers, not levels"
+                )
+            if layers is not None and layers < 1:
+                raise ValueError(f"layers must be >= 1, got {layers}")
+            most = max(len(sg["units"]) for sg in needed)
+            last = most if layers is None else min(int(layers), most)
+            return SegmentPlan(man, needed, last - 1, 1, (a, b), True, layers)
+        if layers is not None:
+            raise ValueError(
+                f"animation {animation_id} has no quality layers (encoded before format 1.2): "
+                "choose levels"
+            )
         n = min(len(sg["units"]) for sg in segs) - 1
         k = n if levels is None else int(levels)
         if not 0 <= k <= n:
             raise ValueError(f"levels must lie in [0, {n}], got {k}")
-        needed = [
-            sg for sg in segs if int(sg["first"]) < b and int(sg["first"]) + int(sg["frames"]) > a
-        ]
         step = 1 << (len(segs[0]["units"]) - 1 - k)
         return SegmentPlan(man, needed, k, step, (a, b))
 
@@ -480,6 +543,9 @@ class Client:
         token: str | None = None,
         timings: list[SegmentTiming] | None = None,
         plan: SegmentPlan | None = None,
+        layers: int | None = None,
+        on_layer: LayerCallback | None = None,
+        layer_timings: list[LayerTiming] | None = None,
     ) -> bytes:
         """Fetch a segmented stream segment by segment: the head, then each needed segment's
         units (0..levels), decoding every segment as soon as its units are in
@@ -487,73 +553,191 @@ class Client:
         the range `frames = (A, B)` of original frames (see `plan_segments`). The next
         segment downloads while one decodes; memory holds about two segments. Returns the
         bytes fetched, head first: the whole bitstream when every segment and level was
-        fetched (with a frame range that starts past segment 0 they are not one stream)."""
-        from codec.segments import decode_units
+        fetched (with a frame range that starts past segment 0 they are not one stream).
 
+        Format 1.2 (quality layers; `layers`: at most this many per segment): the units are
+        fetched layer by layer, the next one downloading while one decodes; with `on_layer`
+        or `layer_timings`, the segment's prefix is decoded as each layer lands
+        (`decode_units` over units 0..j) and `on_layer(s, j, anim)` called, `layer_timings`
+        getting its recorded KG and bytes. `on_segment` gets each segment's last decode."""
         t0 = time.perf_counter()
         if plan is None:
-            plan = self.plan_segments(animation_id, frames=frames, levels=levels, token=token)
-        a, b = plan.frames
-
-        def units_of(sg: dict[str, Any]) -> list[bytes]:
-            out = []
-            for u in sg["units"][: plan.level + 1]:
-                data = self.fetch_unit(animation_id, int(sg["index"]), int(u["level"]), token=token)
-                if len(data) != int(u["length"]):
-                    raise ClientError(
-                        200,
-                        f"unit ({sg['index']}, {u['level']}): got {len(data)} bytes, the manifest "
-                        f"says {u['length']}",
-                    )
-                out.append(data)
-            return out
-
+            plan = self.plan_segments(
+                animation_id, frames=frames, levels=levels, token=token, layers=layers
+            )
         buf = bytearray()
         with ThreadPoolExecutor(max_workers=2, thread_name_prefix="meshwave-fetch") as pool:
             head_f = pool.submit(self.fetch_head, animation_id, token=token)
-            pending = pool.submit(units_of, plan.segments[0]) if plan.segments else None
-            head = head_f.result()
-            head_info = plan.manifest.get("head") or {}
-            if len(head) != int(head_info.get("length", len(head))):
-                raise ClientError(
-                    200, f"head: got {len(head)} bytes, the manifest says {head_info['length']}"
+            if plan.layered:
+                self._fetch_layers(
+                    animation_id, plan, pool, head_f, buf, t0, token,
+                    on_segment, timings, on_layer, layer_timings,
+                )  # fmt: skip
+            else:
+                self._fetch_levels(animation_id, plan, pool, head_f, buf, t0, token,
+                                   on_segment, timings)  # fmt: skip
+        return bytes(buf)
+
+    def _fetch_unit_checked(
+        self, animation_id: str, sg: dict[str, Any], u: dict[str, Any], token: str | None
+    ) -> bytes:
+        data = self.fetch_unit(animation_id, int(sg["index"]), int(u["level"]), token=token)
+        if len(data) != int(u["length"]):
+            raise ClientError(
+                200,
+                f"unit ({sg['index']}, {u['level']}): got {len(data)} bytes, the manifest "
+                f"says {u['length']}",
+            )
+        return data
+
+    @staticmethod
+    def _head_checked(plan: SegmentPlan, head: bytes) -> bytes:
+        head_info = plan.manifest.get("head") or {}
+        if len(head) != int(head_info.get("length", len(head))):
+            raise ClientError(
+                200, f"head: got {len(head)} bytes, the manifest says {head_info['length']}"
+            )
+        return head
+
+    def _fetch_levels(
+        self,
+        animation_id: str,
+        plan: SegmentPlan,
+        pool: ThreadPoolExecutor,
+        head_f: Future[bytes],
+        buf: bytearray,
+        t0: float,
+        token: str | None,
+        on_segment: SegmentCallback | None,
+        timings: list[SegmentTiming] | None,
+    ) -> None:
+        """fetch_segments of a 1.1 stream: a segment's units 0..level at a time."""
+        from codec.segments import decode_units
+
+        a, b = plan.frames
+
+        def units_of(sg: dict[str, Any]) -> list[bytes]:
+            return [self._fetch_unit_checked(animation_id, sg, u, token) for u in plan.units(sg)]
+
+        pending = pool.submit(units_of, plan.segments[0]) if plan.segments else None
+        head = self._head_checked(plan, head_f.result())
+        buf += head
+        try:
+            for i, sg in enumerate(plan.segments):
+                assert pending is not None
+                units = pending.result()
+                t_recv = time.perf_counter() - t0
+                nxt = i + 1
+                pending = (
+                    pool.submit(units_of, plan.segments[nxt]) if nxt < len(plan.segments) else None
                 )
-            buf += head
-            try:
-                for i, sg in enumerate(plan.segments):
-                    assert pending is not None
-                    units = pending.result()
-                    t_recv = time.perf_counter() - t0
-                    nxt = i + 1
-                    pending = (
-                        pool.submit(units_of, plan.segments[nxt])
-                        if nxt < len(plan.segments)
-                        else None
+                for u in units:
+                    buf += u
+                anim = decode_units(head, units, levels=plan.level)
+                part = anim.positions[_keep(sg, a, b, plan.step)]
+                if timings is not None:
+                    timings.append(
+                        SegmentTiming(
+                            int(sg["index"]),
+                            int(sg["first"]),
+                            int(sg["frames"]),
+                            len(part),
+                            sum(len(u) for u in units),
+                            t_recv,
+                            time.perf_counter() - t0,
+                        )
                     )
-                    for u in units:
-                        buf += u
-                    anim = decode_units(head, units, levels=plan.level)
-                    part = anim.positions[_keep(sg, a, b, plan.step)]
+                if on_segment is not None:
+                    from codec.animation import Animation
+
+                    on_segment(int(sg["index"]), Animation(part, anim.faces, fps=plan.fps))
+        finally:
+            if pending is not None:
+                pending.cancel()
+
+    def _fetch_layers(
+        self,
+        animation_id: str,
+        plan: SegmentPlan,
+        pool: ThreadPoolExecutor,
+        head_f: Future[bytes],
+        buf: bytearray,
+        t0: float,
+        token: str | None,
+        on_segment: SegmentCallback | None,
+        timings: list[SegmentTiming] | None,
+        on_layer: LayerCallback | None,
+        layer_timings: list[LayerTiming] | None,
+    ) -> None:
+        """fetch_segments of a 1.2 stream: unit by unit (layer by layer), one ahead."""
+        from codec.animation import Animation
+        from codec.segments import decode_units
+
+        a, b = plan.frames
+        every = on_layer is not None or layer_timings is not None
+        todo = [(sg, u) for sg in plan.segments for u in plan.units(sg)]
+        pending = (
+            pool.submit(self._fetch_unit_checked, animation_id, *todo[0], token) if todo else None
+        )
+        head = self._head_checked(plan, head_f.result())
+        buf += head
+        units: list[bytes] = []
+        try:
+            for i, (sg, u) in enumerate(todo):
+                assert pending is not None
+                data = pending.result()
+                t_recv = time.perf_counter() - t0
+                if not units:
+                    t_first = t_recv
+                pending = (
+                    pool.submit(self._fetch_unit_checked, animation_id, *todo[i + 1], token)
+                    if i + 1 < len(todo)
+                    else None
+                )
+                buf += data
+                units.append(data)
+                last = i + 1 == len(todo) or todo[i + 1][0] is not sg
+                if not (every or last):
+                    continue
+                anim = decode_units(head, units)
+                part = Animation(anim.positions[_keep(sg, a, b, 1)], anim.faces, fps=plan.fps)
+                s, j = int(sg["index"]), int(u["level"])
+                if layer_timings is not None:
+                    kg = u.get("kg")
+                    layer_timings.append(
+                        LayerTiming(
+                            s,
+                            j,
+                            str(u.get("kind")),
+                            None if kg is None else float(kg),
+                            len(data),
+                            int(u.get("bytes") or len(head) + sum(len(x) for x in units)),
+                            part.frames,
+                            t_recv,
+                            time.perf_counter() - t0,
+                        )
+                    )
+                if on_layer is not None:
+                    on_layer(s, j, part)
+                if last:
                     if timings is not None:
                         timings.append(
                             SegmentTiming(
-                                int(sg["index"]),
+                                s,
                                 int(sg["first"]),
                                 int(sg["frames"]),
-                                len(part),
-                                sum(len(u) for u in units),
-                                t_recv,
+                                part.frames,
+                                sum(len(x) for x in units),
+                                t_first,
                                 time.perf_counter() - t0,
                             )
                         )
                     if on_segment is not None:
-                        from codec.animation import Animation
-
-                        on_segment(int(sg["index"]), Animation(part, anim.faces, fps=plan.fps))
-            finally:
-                if pending is not None:
-                    pending.cancel()
-        return bytes(buf)
+                        on_segment(s, part)
+                    units = []
+        finally:
+            if pending is not None:
+                pending.cancel()
 
     def iter_bitstream(
         self,
@@ -597,10 +781,12 @@ class Client:
         (for a stream of several segments the levels are segment 0's: see fetch_segments).
         """
         ends: list[int] = []
+        kgs: list[float | None] = []
         size = None
         if on_level is not None or timings is not None:
             man = self.manifest(animation_id, token=token)
             ends = [lev["offset"] + lev["length"] for lev in _levels(man)]
+            kgs = _layer_kgs(man)
             size = int(man.get("bytes", ends[-1]))
         t0 = time.perf_counter()
         buf = bytearray()
@@ -608,7 +794,7 @@ class Client:
         for chunk in self.iter_bitstream(animation_id, token=token):
             buf += chunk
             while k < len(ends) and len(buf) >= ends[k]:
-                self._decoded_level(buf, ends, k, t0, on_level, timings)
+                self._decoded_level(buf, ends, k, t0, on_level, timings, kgs)
                 k += 1
         if size is not None and len(buf) != size:
             raise ClientError(200, f"bitstream is {len(buf)} bytes, manifest says {size}")
@@ -622,14 +808,18 @@ class Client:
         t0: float,
         on_level: LevelCallback | None,
         timings: list[LevelTiming] | None,
+        kgs: list[float | None],
     ) -> None:
+        """Decode levels 0..k (`kgs`: 1.2 layers' recorded KG: every frame; [] before)."""
         from codec.coder import decode
 
         t_recv = time.perf_counter() - t0
-        anim = decode(bytes(buf[: ends[k]]), levels=k)
+        prefix = bytes(buf[: ends[k]])
+        anim = decode(prefix) if kgs else decode(prefix, levels=k)
         if timings is not None:
             size = ends[k] - (ends[k - 1] if k else 0)
-            timings.append(LevelTiming(k, size, anim.frames, t_recv, time.perf_counter() - t0))
+            kg = kgs[k] if kgs else None
+            timings.append(LevelTiming(k, size, anim.frames, t_recv, time.perf_counter() - t0, kg))
         if on_level is not None:
             on_level(k, anim)
 
@@ -667,6 +857,16 @@ class Client:
         if isinstance(body, list):
             return body
         raise ClientError(200, f"unexpected list answer: {body!r}", body=body)
+
+
+def _layer_kgs(manifest: dict[str, Any]) -> list[float | None]:
+    """Format 1.2: the recorded KG of segment 0's layers (= the manifest's levels), percent;
+    [] for a stream without quality layers."""
+    segs = manifest.get("segments") or []
+    units = segs[0].get("units") or [] if segs else []
+    if not units or units[0].get("kind") is None:
+        return []
+    return [None if u.get("kg") is None else float(u["kg"]) for u in units]
 
 
 def _levels(manifest: dict[str, Any]) -> list[dict[str, int]]:

@@ -77,20 +77,33 @@ class ManifestLevel(BaseModel):
 
 
 class ManifestUnit(BaseModel):
-    """A streaming unit (docs/format.md 10.7): level 0 = the segment's SEGMENT and LF chunks,
-    level k = its DETAIL k chunk. The head and units 0..k of one segment decode it with k
-    details (`codec.segments.decode_units`)."""
+    """A streaming unit (docs/format.md 10.7, 11.6). Format 1.2: unit j is quality layer j
+    (level 0 = the segment's SEGMENT and LAYER 0 chunks, level j = LAYER j); the head and
+    units 0..j decode every frame of the segment at the stream's fps, each layer adding
+    quality. Format 1.1: level 0 = SEGMENT and LF chunks, level k = DETAIL k; units 0..k
+    decode the segment with k details at a lower rate. Either way the head and units
+    0..level are what `codec.segments.decode_units` takes."""
 
     segment: int
     level: int
     offset: int
     length: int
     frames: int
-    """Frames segment `segment` decodes to with units 0..level."""
+    """Frames segment `segment` decodes to with units 0..level (1.2: all of its frames)."""
     fps: float
-    """Frame rate of that decode: fps / 2^(levels - level)."""
+    """Frame rate of that decode: 1.2 the stream's fps; 1.1 fps / 2^(levels - level)."""
     url: str
     """Path of `GET /v1/animations/{id}/segments/{segment}/units/{level}`."""
+    layer: int | None = None
+    """Format 1.2: the layer index j (= level); None for a 1.0/1.1 unit."""
+    kind: str | None = None
+    """Format 1.2: the layer's kind, `BAND` or `BASIS` (docs/format.md 11.3)."""
+    kg: float | None = None
+    """Format 1.2: KG error in percent of the segment decoded from its layers 0..level, as
+    the encoder recorded it (the segment's own normalization)."""
+    bytes: int | None = None
+    """Format 1.2: head + units 0..level of this segment, bytes: what showing the segment at
+    this layer costs (for segment 0, the stream prefix's length)."""
 
 
 class ManifestSegment(BaseModel):

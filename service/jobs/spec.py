@@ -101,13 +101,18 @@ class Part:
 
 @dataclass(frozen=True)
 class UnitInfo:
-    """Unit (segment, level) of a v1.1 stream: offset and length in bytes."""
+    """Unit (segment, level) of a v1.1 or v1.2 stream: offset and length in bytes. v1.2
+    (a layer, docs/format.md 11.6) only: its kind (`LayerKind` name), the KG percent recorded
+    for the prefix ending with it, and `bytes`: head + units 0..level (cumulative)."""
 
     level: int
     offset: int
     length: int
     frames: int
     sha256: str
+    kind: str | None = None
+    kg: float | None = None
+    bytes: int | None = None
 
 
 @dataclass(frozen=True)

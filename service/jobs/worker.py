@@ -137,9 +137,11 @@ SECONDS_PER_VF_BPVF = 5e-6
 
 
 def stream_facts(data: bytes) -> dict[str, Any]:
-    """What the manifest needs from a stream: its v1.0 levels (segment 0's for a v1.1 stream,
-    docs/format.md 10.7), the head's length, and per segment its frame range, basis flag and
-    units (offset, length, frames, sha256), in file order."""
+    """What the manifest needs from a stream: its v1.0 levels (segment 0's for a v1.1 or v1.2
+    stream, docs/format.md 10.7, 11.6), the head's length, and per segment its frame range,
+    basis flag and units (offset, length, frames, sha256; v1.2 layers also their kind, the
+    KG percent the encoder recorded for the prefix ending with them and `bytes`, the
+    cumulative head + units 0..j), in file order."""
     from codec.container import read_stream_info
 
     info = read_stream_info(data)
@@ -170,6 +172,15 @@ def stream_facts(data: bytes) -> dict[str, Any]:
                     "length": int(u.length),
                     "frames": int(u.frames),
                     "sha256": sha(u.offset, u.length),
+                    **(
+                        {
+                            "kind": str(u.kind),
+                            "kg": None if u.kg is None else float(u.kg),
+                            "bytes": int(u.bytes),
+                        }
+                        if seg.layered
+                        else {}
+                    ),
                 }
                 for u in seg.units
             ],
@@ -186,9 +197,10 @@ def stream_facts(data: bytes) -> dict[str, Any]:
     }
 
 
-def encode_job(spec: WorkerSpec, send: Any) -> JobResult:
+def encode_job(spec: WorkerSpec, send: Any, *, layers: bool = True) -> JobResult:
     """Encode `spec` (frames, mesh, params, out) segment by segment and return the facts of
-    the stream (`send`: the pipe's send, for progress messages). Memory is bounded by one
+    the stream (`send`: the pipe's send, for progress messages; `layers`: format 1.2 quality
+    layers, False: format 1.1 temporal levels). Memory is bounded by one
     segment (codec.segments.encode_to reads the upload through a FrameSource a segment at a
     time); the verifying decode runs segment by segment too, against the input re-read the
     same way."""
@@ -248,9 +260,7 @@ def encode_job(spec: WorkerSpec, send: Any) -> JobResult:
                 segment_frames=params.segment_frames,
                 jobs=jobs,
                 progress=progress,
-                # format 1.1 until the manifest describes 1.2's layer units (their fps, frames
-                # and KG: service/routers/streams.py builds the units; docs/format.md 11.6)
-                layers=False,
+                layers=layers,  # format 1.2 (quality layers) unless asked for 1.1
             )
             fh.flush()
             os.fsync(fh.fileno())

@@ -119,6 +119,17 @@ async def _blob_response(
     )
 
 
+def _layered(unit: dict[str, Any]) -> bool:
+    """A unit of a format 1.2 stream (a quality layer: the worker records its kind)."""
+    return unit.get("kind") is not None
+
+
+def _layered_record(rec: AnimationRecord) -> bool:
+    """The record's stream is format 1.2 (its units are quality layers)."""
+    assert rec.result is not None
+    return any(_layered(u) for sg in rec.result.get("segments") or [] for u in sg["units"])
+
+
 def _segments(rec: AnimationRecord, base: str, query: str) -> list[ManifestSegment] | None:
     """The segments and their units (None for a record encoded before format 1.1)."""
     r = rec.result
@@ -136,8 +147,19 @@ def _segments(rec: AnimationRecord, base: str, query: str) -> list[ManifestSegme
                 offset=int(u["offset"]),
                 length=int(u["length"]),
                 frames=int(u["frames"]),
-                fps=fps / (1 << (n - int(u["level"]))),
+                # a 1.2 layer prefix decodes every frame (11.6); a 1.1 level, one in 2^(N-k)
+                fps=fps if _layered(u) else fps / (1 << (n - int(u["level"]))),
                 url=f"{base}/segments/{s}/units/{u['level']}{query}",
+                **(
+                    {
+                        "layer": int(u["level"]),
+                        "kind": str(u["kind"]),
+                        "kg": u.get("kg"),
+                        "bytes": int(u["bytes"]),
+                    }
+                    if _layered(u)
+                    else {}
+                ),
             )
             for u in sg["units"]
         ]
@@ -454,11 +476,18 @@ def _decode_to_blob(
             return
         assert rec.result is not None
         ext = _FORMATS[fmt][0]
-        if len(rec.result.get("segments") or []) > 1:  # every segment, not segment 0's levels
+        # every segment, not segment 0's levels; a 1.2 stream's levels are layers, decoded
+        # from the whole stream at temporal level k (docs/format.md 11.6)
+        if len(rec.result.get("segments") or []) > 1 or _layered_record(rec):
             data = b"".join(services.blobs.read(stream_key(rec.id), 0, int(rec.result["bytes"])))
             with tempfile.TemporaryDirectory(dir=services.scratch) as tmp:
                 path = Path(tmp) / f"{rec.id}{ext}"
-                _write_segments(data, k, full_rate, fmt, path)
+                try:
+                    _write_segments(data, k, full_rate, fmt, path)
+                except (MeshwaveError, ValueError) as exc:
+                    if int(rec.result["faces"]) > 0:
+                        raise
+                    raise _no_faces(rec, fmt, exc) from None
                 services.blobs.put_file(key, path)
             return
         lv = _levels(rec)[k]
@@ -471,12 +500,17 @@ def _decode_to_blob(
             except (MeshwaveError, ValueError) as exc:
                 if anim.faces.count > 0:
                     raise  # a real bug: a 500, logged
-                raise ProblemError(  # a writer that cannot take a point cloud
-                    422,
-                    f"animation {rec.id} has no faces (a point cloud) and cannot be written as "
-                    f"{fmt.value} ({exc}); use format=pc2 or format=obj",
-                ) from None
+                raise _no_faces(rec, fmt, exc) from None
             services.blobs.put_file(key, path)
+
+
+def _no_faces(rec: AnimationRecord, fmt: DecodedFormat, exc: Exception) -> ProblemError:
+    """The 422 of a writer that cannot take a point cloud."""
+    return ProblemError(
+        422,
+        f"animation {rec.id} has no faces (a point cloud) and cannot be written as "
+        f"{fmt.value} ({exc}); use format=pc2 or format=obj",
+    )
 
 
 def _write_segments(data: bytes, k: int, full_rate: bool, fmt: DecodedFormat, path: Path) -> None:
@@ -529,7 +563,9 @@ async def read_decoded(
     ] = False,
 ) -> Response:
     """Decode on the server (cached) for clients without a decoder."""
-    n = len(_levels(rec)) - 1
+    assert rec.result is not None
+    # temporal detail levels: a 1.2 stream's are its header's (every layer is applied)
+    n = int(rec.result["levels"]) if _layered_record(rec) else len(_levels(rec)) - 1
     k = n if levels is None else levels
     if k > n:
         raise ProblemError(404, f"animation {rec.id} has detail levels 0..{n}, not {k}")
