@@ -44,9 +44,13 @@ def build_services(settings: Settings) -> Services:
     directory and the job runner."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     scratch = open_scratch(settings.scratch_path)
-    blobs = open_blob_store(settings.blob_url, settings.data_dir / "blobs", scratch)
-    store = open_metadata_store(settings.database_url, settings.database_path)
-    runner = build_runner(settings, store, blobs, scratch)
+    try:
+        blobs = open_blob_store(settings.blob_url, settings.data_dir / "blobs", scratch)
+        store = open_metadata_store(settings.database_url, settings.database_path)
+        runner = build_runner(settings, store, blobs, scratch)
+    except BaseException:
+        close_scratch(scratch)
+        raise
     return Services(
         settings=settings,
         store=store,
@@ -65,8 +69,9 @@ def _recover(services: Services) -> None:
     here: their queue leases lapse and the queue delivers them again (service/jobs/queue.py;
     a job started `MAX_ATTEMPTS` times is then failed with the reason)."""
     store, blobs = services.store, services.blobs
-    if isinstance(blobs, LocalBlobStore):  # one process owns the directory: no upload of
-        # another API process can be in flight between its blobs and its record
+    embedded = services.settings.database_url is None and isinstance(blobs, LocalBlobStore)
+    if embedded:  # one API process owns the directory: no upload of another API process
+        # can be in flight between its blobs and its record
         for anim_id in blobs.children(keys.ROOT):
             if store.get(anim_id) is None:
                 log.warning("removing blobs of unknown animation %s", anim_id)
@@ -87,9 +92,10 @@ def start_services(settings: Settings) -> Services:
 
 def stop_services(services: Services) -> None:
     services.runner.stop()
-    close = getattr(services.store, "close", None)
-    if close is not None:
-        close()
+    for part in (services.store, services.blobs):
+        close = getattr(part, "close", None)
+        if close is not None:
+            close()
     close_scratch(services.scratch)
 
 

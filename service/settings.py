@@ -42,7 +42,8 @@ class KeyLimits(BaseModel):
     """Requests per second (average) for this key; 0 = unlimited (service/ratelimit.py)."""
 
 
-_SECRET_FIELDS = frozenset({"api_keys", "token_secret", "queue_url"})  # URLs may hold passwords
+# URLs may hold passwords
+_SECRET_FIELDS = frozenset({"api_keys", "token_secret", "queue_url", "database_url"})
 
 
 def describe_errors(exc: ValidationError) -> list[str]:

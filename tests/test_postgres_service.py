@@ -5,6 +5,7 @@ process takes uploads again (no restart)."""
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -48,7 +49,7 @@ def test_postgres_outage_and_recovery(tmp_path: Path, proxy: TcpProxy) -> None:
         running_server(tmp_path / "data", api_keys=KEY, database_url=via_proxy(url, proxy)) as srv,
         srv.client(key=KEY) as c,
     ):
-        assert not (tmp_path / "data" / "meshwave.sqlite3").exists()  # not the SQLite file
+        sqlite_file = tmp_path / "data" / "meshwave.sqlite3"  # (the local job queue's, if any)
         frames = obj_frames(grid_animation(nx=5, ny=6, frames=16))
         aid = upload(c, frames, kg=0.5, levels=2).json()["id"]
         st = wait_job(c, aid)
@@ -58,6 +59,12 @@ def test_postgres_outage_and_recovery(tmp_path: Path, proxy: TcpProxy) -> None:
         whole = c.get(f"/v1/animations/{aid}/bitstream").content
         listed = c.get("/v1/animations").json()
         assert [a["id"] for a in listed["data"]] == [aid]
+        if sqlite_file.exists():  # the records are in PostgreSQL, not in the SQLite file
+            import sqlite3
+
+            with contextlib.closing(sqlite3.connect(sqlite_file)) as conn:
+                tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master")}
+            assert "animations" not in tables
 
         proxy.cut()
         t0 = time.monotonic()

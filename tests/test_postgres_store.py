@@ -54,7 +54,7 @@ def test_job_lifecycle(store: SQLMetadataStore) -> None:
     for i in range(3):
         store.create(_rec(i))
     assert store.count_active("k") == 3 and store.count_queued() == 3
-    first = store.claim_next()
+    first = store.start("a0", "w1", "m0", 30.0)
     assert first is not None and first.id == "a0" and first.attempts == 1
     assert store.count_queued() == 2
     got = store.get("a0")
@@ -91,16 +91,6 @@ def test_job_lifecycle(store: SQLMetadataStore) -> None:
     assert store.usable()
 
 
-def test_recover(store: SQLMetadataStore) -> None:
-    store.create(_rec(0))
-    store.claim_next()
-    assert store.recover(max_attempts=2) == (["a0"], [])
-    assert store.claim_next().id == "a0"  # type: ignore[union-attr]
-    assert store.recover(max_attempts=2) == ([], ["a0"])
-    rec = store.get("a0")
-    assert rec is not None and rec.status == "failed" and "server stopped" in (rec.error or "")
-
-
 def test_migrations_run_once_and_are_recorded(pg_url: str, tmp_path: Path) -> None:
     a = PostgresMetadataStore(pg_url)
     a.init()
@@ -116,28 +106,34 @@ def test_migrations_run_once_and_are_recorded(pg_url: str, tmp_path: Path) -> No
     sq.close()
 
 
-def test_concurrent_claims_take_each_job_once(pg_url: str) -> None:
+def test_concurrent_starts_take_each_job_once(pg_url: str) -> None:
+    """Four processes' stores (their own pools) each try to start every job, with their own
+    message tokens under live leases: each job is started exactly once (row locks)."""
     setup = PostgresMetadataStore(pg_url)
     setup.init()
-    for i in range(40):
+    for i in range(30):
         setup.create(_rec(i))
-    claimed: list[str] = []
+    started: list[tuple[str, str]] = []
     lock = threading.Lock()
 
-    def claimer() -> None:
-        s = PostgresMetadataStore(pg_url, max_size=2)  # its own pool: another process
+    def starter(name: str) -> None:
+        s = PostgresMetadataStore(pg_url, max_size=2)
         s.init()
-        while (rec := s.claim_next()) is not None:
-            with lock:
-                claimed.append(rec.id)
+        for i in range(30):
+            if s.start(f"a{i}", name, f"{name}-m{i}", 60.0) is not None:
+                with lock:
+                    started.append((f"a{i}", name))
         s.close()
 
-    threads = [threading.Thread(target=claimer) for _ in range(4)]
+    threads = [threading.Thread(target=starter, args=(f"w{k}",)) for k in range(4)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(timeout=60)
-    assert sorted(claimed) == sorted(f"a{i}" for i in range(40))  # each once, none lost
+    assert sorted(a for a, _ in started) == sorted(f"a{i}" for i in range(30))  # each once
+    for aid, holder in started:
+        rec = setup.get(aid)
+        assert rec is not None and rec.attempts == 1 and rec.lease_holder == holder
     assert setup.count_queued() == 0
     setup.close()
 

@@ -96,7 +96,7 @@ def test_store_read_does_not_wait_for_a_writer(tmp_path: Path) -> None:
     finally:
         other.execute("ROLLBACK")
         other.close()
-    store.claim_next()  # writes are seen by the next read at once
+    store.start("a0", "w", "m0", 30.0)  # writes are seen by the next read at once
     assert store.get("a0").status == "running"  # type: ignore[union-attr]
     store.close()
 

@@ -131,14 +131,13 @@ def test_sqlite_store_segments_and_an_older_file_gets_the_columns(tmp_path: Path
     store.init()
     old = store.get("old")
     assert old is not None and old.segments_done is None and old.segments_total is None
-    rec = store.claim_next()
-    assert rec is not None and rec.id == "old"
+    rec = store.start("old", "w1", "m1", 30.0)
+    assert rec is not None and rec.id == "old" and rec.lease_holder == "w1"
     store.set_segments("old", 2, 5)
     got = store.get("old")
     assert got is not None and (got.segments_done, got.segments_total) == (2, 5)
-    store.recover(max_attempts=3)  # re-queued: claimed again from no segments
-    again = store.claim_next()
-    assert again is not None and again.segments_done is None
+    again = store.start("old", "w2", "m1", 30.0)  # redelivered: started again, no segments
+    assert again is not None and again.segments_done is None and again.attempts == 2
     assert store.get("old").segments_done is None  # type: ignore[union-attr]
     store.close()
 
@@ -149,7 +148,7 @@ def test_sqlite_store_job_lifecycle(tmp_path: Path) -> None:
     for i in range(3):
         store.create(_rec(i))
     assert store.count_active("k") == 3 and store.count_queued() == 3
-    first = store.claim_next()
+    first = store.start("a0", "w", "m0", 30.0)
     assert store.count_queued() == 2
     assert first is not None and first.id == "a0" and first.attempts == 1
     assert store.get("a0").status == "running"  # type: ignore[union-attr]
@@ -168,27 +167,6 @@ def test_sqlite_store_job_lifecycle(tmp_path: Path) -> None:
     assert store.page(0, 10)[1] == 4
     assert store.delete("a2") and not store.delete("a2")
     store.close()
-
-
-def test_sqlite_store_recovery(tmp_path: Path) -> None:
-    path = tmp_path / "m.sqlite3"
-    store = SQLiteMetadataStore(path)
-    store.init()
-    store.create(_rec(0))
-    store.create(_rec(1))
-    store.claim_next()  # a0 running, attempt 1
-    store.close()
-    # "restart": a0 was running -> re-queued; a1 still queued
-    store = SQLiteMetadataStore(path)
-    store.init()
-    assert store.recover(max_attempts=2) == (["a0"], [])
-    assert store.get("a0").status == "queued"  # type: ignore[union-attr]
-    assert store.claim_next().id == "a0"  # type: ignore[union-attr]
-    # interrupted a second time: attempts exhausted -> failed with a reason
-    assert store.recover(max_attempts=2) == ([], ["a0"])
-    rec = store.get("a0")
-    assert rec is not None and rec.status == "failed" and "server stopped" in (rec.error or "")
-    assert store.get("a1").status == "queued"  # type: ignore[union-attr]
 
 
 def test_blob_store_atomic(tmp_path: Path) -> None:
@@ -242,7 +220,7 @@ def test_store_timestamps_monotone(tmp_path: Path) -> None:
     rec = _rec(0)
     rec.created_at = time.time()
     store.create(rec)
-    store.claim_next()
+    store.start("a0", "w", "m0", 30.0)
     store.fail("a0", "boom")
     got = store.get("a0")
     assert got is not None and got.finished_at is not None and got.finished_at >= rec.created_at
@@ -258,7 +236,7 @@ def test_start_recovers_jobs_and_removes_orphan_blobs(tmp_path: Path) -> None:
     rec = _rec(0)
     rec.inputs = [{"role": "frame", "key": "animations/a0/upload/f.obj", "filename": "f.obj"}]
     store.create(rec)
-    store.claim_next()  # was running when the server died
+    store.start("a0", "dead-server", "m0", 0.0)  # was running when the server died
     store.close()
     blobs = LocalBlobStore(tmp_path / "blobs")
     blobs.init()

@@ -191,15 +191,6 @@ class LocalBlobStore:
                 got += len(data)
             return parts[0] if len(parts) == 1 else b"".join(parts)
 
-    def local_path(self, key: str) -> Path:
-        """The file of `key` (not part of `BlobStore`: only the local job runner uses it, until
-        it fetches its inputs with `get_file`)."""
-        return self._path(key)
-
-    def scratch_dir(self) -> Path:
-        """The store's own temp directory (not part of `BlobStore`; see `local_path`)."""
-        return self._tmp
-
     def delete_prefix(self, prefix: str) -> None:
         path = self._path(prefix)
         if path.is_dir():

@@ -71,10 +71,6 @@ class MetadataStore(Protocol):
         """Jobs waiting for a worker (every tenant's)."""
         ...
 
-    def claim_next(self) -> AnimationRecord | None:
-        """Atomically move the oldest queued job to running (attempts + 1) and return it."""
-        ...
-
     def start(
         self, anim_id: str, holder: str, token: str, lease_s: float
     ) -> AnimationRecord | None:
@@ -105,13 +101,6 @@ class MetadataStore(Protocol):
 
     def fail(self, anim_id: str, error: str) -> bool:
         """Queued/running -> failed with `error`; False if it was not active."""
-        ...
-
-    def recover(self, max_attempts: int) -> tuple[list[str], list[str]]:
-        """After a restart: re-queue running jobs with attempts left, fail the rest.
-
-        Returns (re-queued ids, failed ids).
-        """
         ...
 
     def usable(self) -> bool: ...

@@ -3,7 +3,7 @@
 
 The statements are written once (`?` placeholders, rewritten to `%s` for psycopg); what
 differs is a `_Backend`: how connections are held and transactions begun, the row lock of a
-claim (PostgreSQL `FOR UPDATE SKIP LOCKED`; SQLite's write lock is the whole file), the
+job start (PostgreSQL `SELECT ... FOR UPDATE`; SQLite's write lock is the whole file), the
 column types of the schema and how a migration finds existing columns. The schema is
 versioned (`meshwave_schema`): `_MIGRATIONS` run in order, once, under a lock (PostgreSQL
 advisory lock, SQLite's write lock), so that replicas starting together migrate once.
@@ -128,9 +128,6 @@ class _Backend:
 
     name = ""
     real = "REAL"
-    lock_rows = ""
-    """Suffix of a SELECT whose rows the transaction will update, skipping rows another
-    transaction holds (claim)."""
     lock_row = ""
     """Suffix of a SELECT of the one row the transaction will update (waits for it)."""
 
@@ -237,7 +234,6 @@ class _Postgres(_Backend):
 
     name = "postgresql"
     real = "DOUBLE PRECISION"
-    lock_rows = " FOR UPDATE SKIP LOCKED"
     lock_row = " FOR UPDATE"
 
     def __init__(self, url: str, max_size: int = 16, timeout_s: float = 3.0) -> None:
@@ -399,31 +395,6 @@ class SQLMetadataStore:
             ).fetchall()
         return int(row[0]["n"])
 
-    def claim_next(self) -> AnimationRecord | None:
-        now = time.time()
-        with self._b.write() as c:
-            row = c.execute(
-                f"SELECT {_COLUMNS} FROM animations WHERE status = 'queued' "
-                f"ORDER BY created_at, id LIMIT 1{self._b.lock_rows}"
-            ).fetchone()
-            if row is None:
-                return None
-            c.execute(
-                "UPDATE animations SET status = 'running', attempts = attempts + 1, "
-                "progress = 0, segments_done = NULL, segments_total = NULL, started_at = ?, "
-                "updated_at = ? WHERE id = ?",
-                (now, now, row["id"]),
-            )
-        rec = _row(row)
-        rec.segments_done = rec.segments_total = None
-        rec.status, rec.attempts, rec.started_at, rec.updated_at = (
-            "running",
-            rec.attempts + 1,
-            now,
-            now,
-        )
-        return rec
-
     def start(
         self, anim_id: str, holder: str, token: str, lease_s: float
     ) -> AnimationRecord | None:
@@ -501,32 +472,6 @@ class SQLMetadataStore:
                 (error, now, now, anim_id, *ACTIVE),
             )
             return int(cur.rowcount) > 0
-
-    def recover(self, max_attempts: int) -> tuple[list[str], list[str]]:
-        now = time.time()
-        with self._b.write() as c:
-            rows = c.execute(
-                "SELECT id, attempts FROM animations WHERE status = 'running'"
-            ).fetchall()
-            requeued = [r["id"] for r in rows if r["attempts"] < max_attempts]
-            failed = [r["id"] for r in rows if r["attempts"] >= max_attempts]
-            for anim_id in requeued:
-                c.execute(
-                    "UPDATE animations SET status = 'queued', progress = 0, worker_pid = NULL, "
-                    "updated_at = ? WHERE id = ?",
-                    (now, anim_id),
-                )
-            for anim_id in failed:
-                c.execute(
-                    "UPDATE animations SET status = 'failed', worker_pid = NULL, error = ?, "
-                    "finished_at = ?, updated_at = ? WHERE id = ?",
-                    (
-                        f"the server stopped while this job was running, {max_attempts} "
-                        "time(s); not retried again",
-                        now, now, anim_id,
-                    ),
-                )  # fmt: skip
-        return requeued, failed
 
     def usable(self) -> bool:
         try:
