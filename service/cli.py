@@ -273,12 +273,14 @@ def _fetch_segments(client: Any, animation_id: str, token: str | None, args: arg
                     manifest: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
     """Fetch segment by segment (only those `--frames` needs), writing each segment's frames
     as it is decoded when the output format allows (else all at the end); progress per
-    segment on stderr. Returns the summary (frames, vertices, fps, bytes, segments)."""
+    segment on stderr. A format 1.2 stream with `--progressive`: layer by layer, each layer's
+    recorded KG and bytes reported as it lands. Returns the summary (frames, vertices, fps,
+    bytes, segments; 1.2 progressive: layers)."""
     import numpy as np
 
     from codec.animation import Animation
     from codec.io import open_writer, output_format, write_animation
-    from service.client import SegmentTiming
+    from service.client import LayerTiming, SegmentTiming
 
     plan = client.plan_segments(
         animation_id, frames=args.frames, levels=args.levels, token=token, manifest=manifest
@@ -293,7 +295,19 @@ def _fetch_segments(client: Any, animation_id: str, token: str | None, args: arg
     writer: Any = None
     held: list[Any] = []
     timings: list[SegmentTiming] = []
+    layer_timings: list[LayerTiming] = []
     vertices = 0
+
+    def on_layer(s: int, j: int, anim: Any) -> None:
+        t = layer_timings[-1]
+        if not args.quiet:
+            kg = "?" if t.kg is None else f"{t.kg:.3f} %"
+            print(
+                f"segment {s} layer {j} ({t.kind}): {t.bytes} bytes ({t.prefix_bytes} with the "
+                f"head and layers 0..{j}), KG {kg}, {t.frames} frames decoded, received at "
+                f"{t.received_s * 1e3:.1f} ms, decoded at {t.decoded_s * 1e3:.1f} ms",
+                file=sys.stderr,
+            )
 
     def on_segment(s: int, anim: Any) -> None:
         nonlocal writer, vertices
@@ -314,8 +328,15 @@ def _fetch_segments(client: Any, animation_id: str, token: str | None, args: arg
             )
 
     try:
+        by_layer = plan.layered and args.progressive
         data = client.fetch_segments(
-            animation_id, on_segment, token=token, timings=timings, plan=plan
+            animation_id,
+            on_segment,
+            token=token,
+            timings=timings,
+            plan=plan,
+            on_layer=on_layer if by_layer else None,
+            layer_timings=layer_timings if by_layer else None,
         )
     finally:
         if writer is not None:
@@ -341,7 +362,29 @@ def _fetch_segments(client: Any, animation_id: str, token: str | None, args: arg
             }
             for t in timings
         ],
-        "time_to_first_frame_ms": round(timings[0].decoded_s * 1e3, 2),
+        **(
+            {
+                "layers": [
+                    {
+                        "segment": t.segment,
+                        "layer": t.layer,
+                        "kind": t.kind,
+                        "kg": t.kg,
+                        "bytes": t.bytes,
+                        "prefix_bytes": t.prefix_bytes,
+                        "frames": t.frames,
+                        "received_ms": round(t.received_s * 1e3, 2),
+                        "decoded_ms": round(t.decoded_s * 1e3, 2),
+                    }
+                    for t in layer_timings
+                ]
+            }
+            if layer_timings
+            else {}
+        ),
+        "time_to_first_frame_ms": round(
+            (layer_timings[0] if layer_timings else timings[0]).decoded_s * 1e3, 2
+        ),
     }
 
 
@@ -358,7 +401,9 @@ def _cmd_fetch(args: argparse.Namespace) -> int:
         manifest = client.manifest(animation_id, token=token) if (
             args.progressive or args.frames
         ) else {}  # fmt: skip
-        segmented = len(manifest.get("segments") or []) > 1
+        segs = manifest.get("segments") or []
+        # several segments, or quality layers (format 1.2): unit by unit
+        segmented = len(segs) > 1 or any(u.get("kind") for sg in segs for u in sg["units"])
         if args.frames and not manifest.get("segments"):
             raise ValueError(
                 f"{args.url}: --frames needs a stream in segments (format 1.1); this animation "
@@ -499,7 +544,8 @@ def add_service_commands(sub: Any) -> None:
         "--progressive",
         action="store_true",
         help="fetch level by level (a stream in several segments: segment by segment, "
-        "each segment's units), decoding as it arrives; report frames and timings",
+        "each segment's units; format 1.2: layer by layer, reporting each layer's KG and "
+        "bytes), decoding as it arrives; report frames and timings",
     )
     p.add_argument(
         "--levels",
