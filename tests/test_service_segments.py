@@ -67,8 +67,7 @@ def test_segments_encoded_in_parallel_assemble_the_codec_stream(
     from codec.segments import encode
 
     assert f"job {done['id']} encodes its segments in 2 processes" in srv.log()
-    # the service writes format 1.1 (service/jobs/worker.py) until its manifest describes 1.2
-    ref = encode(done["anim"], kg=1.0, levels=LEVELS, segment_frames=S, layers=False)
+    ref = encode(done["anim"], kg=1.0, levels=LEVELS, segment_frames=S)  # format 1.2
     assert done["data"] == ref
 
 
@@ -88,11 +87,13 @@ def test_manifest_lists_segments_and_units_that_tile_the_stream(
     assert head.status_code == 200 and head.content == data[: man["head"]["length"]]
     body = bytearray(head.content)
     flat = [(u["segment"], u["level"]) for u in man["units"]]
-    assert flat == [(s, k) for s in range(3) for k in range(LEVELS + 1)]
+    assert flat == [(sg.index, k) for sg in info.segments for k in range(len(sg.units))]
     for u in man["units"]:
         assert u["offset"] == len(body)
         assert u["url"] == f"/v1/animations/{aid}/segments/{u['segment']}/units/{u['level']}"
-        assert u["fps"] == pytest.approx(man["fps"] / 2 ** (LEVELS - u["level"]))
+        # a 1.2 layer prefix decodes every frame of its segment (docs/format.md 11.6)
+        assert u["fps"] == man["fps"] and u["layer"] == u["level"]
+        assert u["frames"] == man["segments"][u["segment"]]["frames"]
         r = client.get(u["url"])
         assert r.status_code == 200 and r.content == data[u["offset"] : u["offset"] + u["length"]]
         assert r.headers["cache-control"] == "private, max-age=31536000, immutable"
@@ -111,8 +112,9 @@ def test_manifest_lists_segments_and_units_that_tile_the_stream(
     assert client.get(u["url"], headers={"If-None-Match": etag}).status_code == 304
     r = client.get(f"/v1/animations/{aid}/segments/3/units/0")
     assert r.status_code == 404 and "segments 0..2" in r.json()["detail"]
-    r = client.get(f"/v1/animations/{aid}/segments/1/units/{LEVELS + 1}")
-    assert r.status_code == 404 and f"units 0..{LEVELS}" in r.json()["detail"]
+    n1 = len(man["segments"][1]["units"])
+    r = client.get(f"/v1/animations/{aid}/segments/1/units/{n1}")
+    assert r.status_code == 404 and f"units 0..{n1 - 1}" in r.json()["detail"]
 
 
 def test_units_follow_tenancy_and_tokens(srv: Server, done: dict[str, Any]) -> None:
@@ -188,20 +190,21 @@ def test_client_fetches_segment_by_segment(srv: Server, done: dict[str, Any]) ->
                          timings=timings)  # fmt: skip
         assert [t.segment for t in timings] == [1, 2]
         np.testing.assert_array_equal(np.concatenate(parts), whole[40:70])
-        # fewer levels: one frame in 2 at level LEVELS - 1
+        # fewer layers (format 1.2): one layer of every segment, still every frame
         parts.clear()
-        plan = c.plan_segments(aid, frames=(40, 70), levels=LEVELS - 1)
+        plan = c.plan_segments(aid, frames=(40, 70), layers=1)
         c.fetch_segments(aid, lambda s, a: parts.append(a.positions), plan=plan)
-        ref = decode(data, levels=LEVELS - 1, frames=(40, 70)).positions
+        ref = decode(data, layers=1, frames=(40, 70)).positions
         np.testing.assert_array_equal(np.concatenate(parts), ref)
-        assert plan.fps == pytest.approx(done["manifest"]["fps"] / 2)
+        assert plan.fps == done["manifest"]["fps"] and len(ref) == 30
+        assert [len(u) for u in map(plan.units, plan.segments)] == [1, 1]
         with pytest.raises(ValueError, match="outside the animation's frames 0:100"):
             c.plan_segments(aid, frames=(90, 101))
     # the whole-stream download with level callbacks: segment 0's levels, then the rest
     with Client(srv.url, api_key=KEY) as c:
         levels: list[int] = []
         assert c.bitstream(aid, lambda k, a: levels.append(a.frames)) == data
-        assert levels == [-(-32 // 2 ** (LEVELS - k)) for k in range(LEVELS + 1)]
+        assert levels == [32] * len(done["manifest"]["segments"][0]["units"])
     # a read token alone is enough
     with Client(srv.url) as anon:
         assert anon.fetch_segments(aid, token=done["token"], frames=(0, 10)).startswith(
@@ -224,6 +227,7 @@ def test_cli_fetch_progressive_and_frames(
     assert main(["fetch", url, str(out), "--progressive"]) == 0
     _, err = capsys.readouterr()
     assert "segment 0 (1/3): frames 0:32" in err and "segment 2 (3/3): frames 64:100" in err
+    assert "segment 0 layer 0 (" in err  # format 1.2: each layer reported as it lands
     np.testing.assert_array_equal(read_animation(out).positions, whole)
     # --frames: the segments it needs, written segment by segment into an OBJ folder
     folder = tmp_path / "range"
