@@ -6,7 +6,8 @@ Each DIR is `<somewhere>/<target>/` (a target's corpus, e.g. tests/fuzz/corpus/m
 campaign's work folder); its inputs go through the harness with a line tracer on. Printed per
 module: the lines run within the functions the inputs entered at least once (how deep into
 their checks and branches the corpus gets; functions never entered, e.g. the encoder's, are not
-counted) and how many functions were entered. The numba kernels run compiled: not traced.
+counted) and how many functions were entered, in codec/ and service/. The numba kernels run
+compiled: not traced.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ CODEC = ROOT / "codec"
 def main(argv: list[str]) -> None:
     hit: dict[str, set[int]] = defaultdict(set)
     entered: dict[str, set[types.CodeType]] = defaultdict(set)
-    prefix = str(CODEC)
+    prefix = (str(CODEC), str(ROOT / "service"))
 
     def tracer(frame: types.FrameType, event: str, arg: object) -> object:
         code = frame.f_code
@@ -77,7 +78,7 @@ def main(argv: list[str]) -> None:
 
 def _transitions(target: str, data: bytes) -> set[tuple[str, int, int]]:
     out: set[tuple[str, int, int]] = set()
-    prefix = str(CODEC)
+    prefix = (str(CODEC), str(ROOT / "service"))
 
     def tracer(frame: types.FrameType, event: str, arg: object) -> object:
         f = frame.f_code.co_filename

@@ -33,7 +33,7 @@ WALL_TIMEOUT_S = 120
 
 def instrument_codec() -> int:
     """Add atheris coverage instrumentation to every plain Python function and method of the
-    loaded codec modules (not the numba kernels); returns how many."""
+    loaded codec and service modules (not the numba kernels); returns how many."""
     import atheris
 
     from codec.jit import LazyKernel
@@ -55,7 +55,7 @@ def instrument_codec() -> int:
             atheris.instrument_func(fn)
 
     for name, mod in list(sys.modules.items()):
-        if not (name == "codec" or name.startswith("codec.")) or mod is None:
+        if not (name == "codec" or name.startswith(("codec.", "service."))) or mod is None:
             continue
         for value in list(vars(mod).values()):
             if isinstance(value, type) and value.__module__ == name:
@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> None:
     import codec.coder  # noqa: F401  (every decoder module loaded before instrumenting)
     import codec.io.registry  # noqa: F401
     import codec.segments  # noqa: F401
+    import service.jobs.budget  # noqa: F401  (the upload_probe target's)
 
     count = instrument_codec()
     work = args.work or Path(tempfile.mkdtemp(prefix=f"meshwave-fuzz-{target.name}-"))

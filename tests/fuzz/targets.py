@@ -15,6 +15,8 @@ Targets:
                kernels) after the HEADER and CONNECTIVITY of a golden stream (byte 0 picks it)
     connectivity  a CONNECTIVITY payload after 6 bytes of counts (codec.connectivity)
     obj zip npz gltf glb pc2 mdd   the readers of codec.io (read_animation, then probe)
+    upload_probe  the service's size probe of an upload (service/jobs/budget.py; MeshwaveError:
+               InputError or OverBudget), the file type from byte 0
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from codec.errors import FormatError, InputError
+from codec.errors import FormatError, InputError, MeshwaveError
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "tests" / "golden"
@@ -300,6 +302,30 @@ def real_seeds(ext: str) -> list[bytes]:
     return out
 
 
+_PROBE_EXTS = ("obj", "zip", "npz", "gltf", "glb", "pc2", "mdd")
+
+
+def fuzz_upload_probe(data: bytes) -> None:
+    """The service's pre-encode size probe of an upload (service/jobs/budget.py), which reads
+    the same untrusted files before the readers do: byte 0 picks the file type."""
+    from service.jobs.budget import probe
+
+    if not data:
+        return
+    ext = _PROBE_EXTS[data[0] % len(_PROBE_EXTS)]
+    p = scratch() / f"probe.{ext}"
+    p.write_bytes(data[1:])
+    mesh = _mesh() if ext in ("pc2", "mdd") else None
+    probe([p], mesh, budget=1 << 30, base=64 << 20, max_unpacked=1 << 26)
+
+
+def upload_probe_seeds() -> list[bytes]:
+    out = []
+    for i, ext in enumerate(_PROBE_EXTS):
+        out += [bytes([i]) + s for s in _reader_seeds(ext)() if len(s) < MAX_LEN]
+    return out
+
+
 # ----------------------------------------------------------------------------- registry
 
 TARGETS: dict[str, Target] = {
@@ -311,6 +337,7 @@ TARGETS: dict[str, Target] = {
         Target("connectivity", fuzz_connectivity, FormatError, connectivity_seeds),
         *(Target(ext, _reader(ext), InputError, _reader_seeds(ext))
           for ext in ("obj", "zip", "npz", "gltf", "glb", "pc2", "mdd")),
+        Target("upload_probe", fuzz_upload_probe, MeshwaveError, upload_probe_seeds),
     ]
 }
 
