@@ -15,7 +15,10 @@ RUN python -m venv /opt/meshwave
 WORKDIR /src
 # the dependencies first: this layer is reused until pyproject.toml or constraints.txt change
 COPY pyproject.toml constraints.txt ./
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > requirements.txt \
+# MESHWAVE_EXTRAS: optional extras to install too, e.g. "s3,postgres,queue" (compose's scale-out
+# profile); their dependencies are pinned in constraints.txt like the others
+ARG MESHWAVE_EXTRAS=""
+RUN MESHWAVE_EXTRAS="$MESHWAVE_EXTRAS" python -c "import os, tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; extras = [e for e in os.environ['MESHWAVE_EXTRAS'].split(',') if e]; print('\n'.join(p['dependencies'] + [d for e in extras for d in p['optional-dependencies'][e]]))" > requirements.txt \
  && /opt/meshwave/bin/pip install -c constraints.txt -r requirements.txt
 COPY README.md ./
 COPY codec ./codec
