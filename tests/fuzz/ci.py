@@ -15,6 +15,7 @@ import importlib.util
 import random
 import re
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -33,10 +34,14 @@ def _stat(log: str, name: str) -> int | None:
 
 def fuzz_atheris(target: str, seconds: int, work: Path) -> tuple[bool, str]:
     """(ok, one-line figures) of `seconds` of tests/fuzz/run.py on `target`."""
+    scratch = Path(tempfile.mkdtemp(prefix=f"meshwave-fuzz-{target}-"))
     cmd = [sys.executable, "-m", "tests.fuzz.run", target, "--seconds", str(seconds),
-           "--work", str(work)]  # fmt: skip
+           "--work", str(work), "--scratch", str(scratch)]  # fmt: skip
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=seconds + 300)
+    try:
+        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=seconds + 300)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime
     log = p.stderr
@@ -114,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
             ok, line = fuzz_random(target, args.seconds)
         print(line, flush=True)
         failed += not ok
+    if not failed and args.work is None:
+        shutil.rmtree(work, ignore_errors=True)  # kept when a crash input is in it
     return 1 if failed else 0
 
 

@@ -66,11 +66,11 @@ def instrument_codec() -> int:
     return len(done)
 
 
-def seed_dir(target: str) -> Path:
-    """The target's seeds written to a fresh temporary folder (one file each)."""
+def seed_dir(target: str, d: Path) -> Path:
+    """The target's seeds written to folder `d` (one file each)."""
     from tests.fuzz.targets import MAX_LEN, TARGETS
 
-    d = Path(tempfile.mkdtemp(prefix=f"meshwave-fuzz-seeds-{target}-"))
+    d.mkdir(parents=True, exist_ok=True)
     for data in TARGETS[target].seeds():
         if len(data) <= MAX_LEN:
             (d / hashlib.sha1(data).hexdigest()).write_bytes(data)
@@ -83,6 +83,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--list", action="store_true", help="list the targets")
     ap.add_argument("--seconds", type=int, default=60, help="total fuzzing time")
     ap.add_argument("--work", type=Path, help="corpus folder new inputs go to")
+    ap.add_argument("--scratch", type=Path, help="folder for the seeds and the reader inputs "
+                    "(default: a new temporary one, left behind: libFuzzer exits the process)")
     ap.add_argument("--merge", type=Path, help="instead of fuzzing, add to this folder the inputs "
                     "of the corpus that reach new coverage (libFuzzer -merge=1)")
     ap.add_argument("libfuzzer", nargs="*", help="more libFuzzer flags (after --)")
@@ -98,14 +100,16 @@ def main(argv: list[str] | None = None) -> None:
         return
     target = t.TARGETS[args.target]
     warm_up()  # the kernels compiled (or loaded from the cache) before instrumenting
-    seeds = seed_dir(target.name)
+    tmp = args.scratch or Path(tempfile.mkdtemp(prefix=f"meshwave-fuzz-{target.name}-"))
+    t.use_scratch(tmp / "files")
+    seeds = seed_dir(target.name, tmp / "seeds")
     import codec.coder  # noqa: F401  (every decoder module loaded before instrumenting)
     import codec.io.registry  # noqa: F401
     import codec.segments  # noqa: F401
     import service.jobs.budget  # noqa: F401  (the upload_probe target's)
 
     count = instrument_codec()
-    work = args.work or Path(tempfile.mkdtemp(prefix=f"meshwave-fuzz-{target.name}-"))
+    work = args.work or tmp / "corpus"
     work.mkdir(parents=True, exist_ok=True)
     committed = t.CORPUS / target.name
     dirs = [str(work), str(seeds)] + ([str(committed)] if committed.is_dir() else [])

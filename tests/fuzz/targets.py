@@ -21,8 +21,10 @@ Targets:
 
 from __future__ import annotations
 
+import atexit
 import functools
 import os
+import shutil
 import struct
 import tempfile
 import warnings
@@ -224,11 +226,20 @@ _DIR: list[Path] = []
 
 
 def scratch() -> Path:
-    """A per-process scratch folder (in /dev/shm when there is one) for the reader inputs."""
+    """A per-process scratch folder for the reader inputs: `use_scratch`'s, else a new one in
+    /dev/shm when there is one (removed at exit)."""
     if not _DIR:
         base = "/dev/shm" if os.path.isdir("/dev/shm") else None
-        _DIR.append(Path(tempfile.mkdtemp(prefix="meshwave-fuzz-", dir=base)))
+        d = Path(tempfile.mkdtemp(prefix="meshwave-fuzz-", dir=base))
+        atexit.register(shutil.rmtree, d, True)
+        _DIR.append(d)
     return _DIR[0]
+
+
+def use_scratch(folder: Path) -> None:
+    """Put the reader inputs in `folder` (the fuzz driver's, removed by whoever made it)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    _DIR[:] = [folder]
 
 
 def _mesh() -> Path:
@@ -279,6 +290,7 @@ def _reader_seeds(ext: str) -> Callable[[], list[bytes]]:
         if ext == "glb":
             out.append(morph_gltf(d, "CUBICSPLINE").read_bytes())
             out.append(skinned_gltf(d)[0].read_bytes())
+        shutil.rmtree(d, ignore_errors=True)
         out += real_seeds(ext)
         return [s for s in out if len(s) <= MAX_LEN]
 
