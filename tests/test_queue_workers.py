@@ -211,11 +211,13 @@ def stored_once(c: Cluster, client: httpx.Client, anim_id: str) -> dict[str, Any
     assert hashlib.sha256(data).hexdigest() == result["sha256"]
     assert client.get(f"/v1/animations/{anim_id}/bitstream").content == data
     deadline = time.monotonic() + 10
-    while left := [  # the job's scratch files, in live processes' scratch directories
-        p
-        for p in (c.api.data_dir / "tmp").glob(f"p*/jobs/{anim_id}-*")
-        if Path(f"/proc/{p.parent.parent.name[1:].split('-')[0]}").exists()
-    ]:
+    while (
+        left := [  # the job's scratch files, in live processes' scratch directories
+            p
+            for p in (c.api.data_dir / "tmp").glob(f"p*/jobs/{anim_id}-*")
+            if Path(f"/proc/{p.parent.parent.name[1:].split('-')[0]}").exists()
+        ]
+    ):
         assert time.monotonic() < deadline, left
         time.sleep(0.1)
     return st
@@ -344,3 +346,99 @@ def test_attempts_bounded_and_time_limit(tmp_path: Path, slow: tuple[str, bytes]
             assert st["status"] == "failed", st
             assert "worker stopped while this job was running, 1 time(s)" in st["error"], st
             assert not (c.api.data_dir / "blobs/animations" / aid / "upload").exists()
+
+
+@contextlib.contextmanager
+def private_redis(tmp: Path) -> Iterator[tuple[str, Any]]:
+    """A Redis server of this test (AOF on, fsync always) on a free loopback port, that the
+    test may stop and start again (the machine's shared Redis must not be restarted):
+    yields (url, restart function)."""
+    import shutil
+
+    from tests.service_helpers import free_port
+
+    exe = shutil.which("redis-server")
+    if exe is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("redis-server is not installed; CI must have it")
+        pytest.skip("redis-server is not installed")
+    port = free_port()
+    data = tmp / "redis"
+    data.mkdir()
+    cmd = [exe, "--port", str(port), "--bind", "127.0.0.1", "--dir", str(data), "--save", "",
+           "--appendonly", "yes", "--appendfsync", "always"]  # fmt: skip
+    log = open(tmp / "redis.log", "ab")  # noqa: SIM115 - closed below
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start() -> None:
+        procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                return
+            except OSError:
+                assert time.monotonic() < deadline, (tmp / "redis.log").read_text()
+                time.sleep(0.05)
+
+    def stop() -> None:
+        procs[-1].terminate()  # Redis flushes its append-only file on SIGTERM
+        procs[-1].wait(timeout=10)
+
+    start()
+    try:
+        yield f"redis://127.0.0.1:{port}/0", (start, stop)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=5)
+        log.close()
+
+
+def test_redis_restarted_while_jobs_wait(tmp_path: Path, slow: tuple[str, bytes]) -> None:
+    """Redis stopped and started again while one job runs and two wait in its queue: the
+    waiting ones still run, the running one is acknowledged after the restart, an upload
+    during the outage is refused with 503 and leaves nothing, one after it is encoded."""
+    with private_redis(tmp_path) as (url, (start, stop)):
+        name = f"mw-test-{uuid.uuid4().hex[:10]}"
+        env = server_env(api_keys="service-test-key-0001", queue_url=url, queue_name=name,
+                         queue_lease_s=str(LEASE_S))  # fmt: skip
+        api = Server(data_dir=tmp_path / "data", env=env, workers=1)
+        worker = Worker(tmp_path / "data", env, "worker0")
+        try:
+            api.start()
+            worker.start()
+            c = Cluster(url, name, api, [worker])
+            with api.client() as client:
+                running = upload(client, [slow], **SLOW_JOB).json()["id"]
+                wait_holder(c, client, running)
+                waiting = [
+                    upload(
+                        client, obj_frames(grid_animation(nx=8, ny=9, frames=12, seed=s)), levels=2
+                    ).json()["id"]  # fmt: skip
+                    for s in (1, 2)
+                ]
+                assert ready_messages(url, name) == 2
+                stop()
+                refused = upload(client, obj_frames(grid_animation(nx=3, ny=3, frames=2)))
+                assert refused.status_code == 503, refused.text
+                assert refused.headers["content-type"].startswith("application/problem+json")
+                assert client.get("/readyz").status_code == 503
+                time.sleep(LEASE_S)  # longer than the lease: the worker's heartbeat lapses too
+                start()
+                after = upload(client, obj_frames(grid_animation(nx=7, ny=7, frames=10)),
+                               levels=2).json()["id"]  # fmt: skip
+                for aid in (running, *waiting, after):
+                    stored_once(c, client, aid)
+                    assert job_row(api, aid)["attempts"] == 1, c.logs()
+                listed = client.get("/v1/animations", params={"limit": 10}).json()
+                assert listed["count"] == 4  # the refused upload left no record
+                deadline = time.monotonic() + 10
+                while ready_messages(url, name):
+                    assert time.monotonic() < deadline
+                    time.sleep(0.1)
+                assert "connected again" in worker.log()
+        finally:
+            api.stop()
+            worker.stop()
