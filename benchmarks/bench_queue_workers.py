@@ -7,15 +7,14 @@ Redis or RabbitMQ), the same generated uploads each time.
 
 Prints per configuration: wall seconds from the first upload to the last job done, jobs per
 minute, the 1-minute load average before and after (the machine may be shared), and the CPU
-seconds of the API and worker processes and their encoders (RUSAGE_CHILDREN of this
-process: every process it started, and theirs, once they have exited)."""
+seconds used meanwhile by the API and worker processes and everything under them (encoders
+included: user + system time of each live process plus what it reaped, from /proc)."""
 
 from __future__ import annotations
 
 import argparse
 import io
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -56,6 +55,24 @@ def _npz(seed: int, nx: int, ny: int, frames: int) -> bytes:
     np.savez(buf, positions=pos.astype(np.float32), faces=np.array(tris, np.int64),
              fps=np.array(30.0))  # fmt: skip
     return buf.getvalue()
+
+
+def _tree_cpu(pids: list[int]) -> float:
+    """CPU seconds of the processes `pids` and all their descendants (live ones' own time
+    plus their reaped children's)."""
+    from service.jobs.runner import process_tree
+
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for root in pids:
+        for pid in process_tree(root):
+            try:
+                with open(f"/proc/{pid}/stat") as fh:
+                    f = fh.read().rsplit(")", 1)[1].split()
+                total += sum(int(x) for x in f[11:15])  # utime stime cutime cstime
+            except (OSError, ValueError, IndexError):
+                pass
+    return total / tick
 
 
 def _env(data: Path, **settings: str) -> dict[str, str]:
@@ -104,6 +121,7 @@ def run(queue: str | None, workers: int, uploads: list[bytes], tmp: Path) -> dic
             time.sleep(0.1)
         time.sleep(3.0)  # the workers' forkservers warm up (not part of the throughput)
         load0 = os.getloadavg()[0]
+        cpu0 = _tree_cpu([p.pid for p in procs])
         with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {KEY}"},
                           timeout=60) as c:  # fmt: skip
             t0 = time.monotonic()
@@ -123,8 +141,9 @@ def run(queue: str | None, workers: int, uploads: list[bytes], tmp: Path) -> dic
                         pending.discard(aid)
                 time.sleep(0.05)
             wall = time.monotonic() - t0
+        cpu = _tree_cpu([p.pid for p in procs]) - cpu0
         return {"wall": wall, "per_min": 60 * len(uploads) / wall, "load0": load0,
-                "load1": os.getloadavg()[0]}  # fmt: skip
+                "load1": os.getloadavg()[0], "cpu": cpu}  # fmt: skip
     finally:
         for p in procs:
             p.terminate()
@@ -160,10 +179,8 @@ def main() -> None:
             (args.queue, n) for n in args.workers
         ]
         for queue, n in configs:
-            cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             res = run(queue, n, uploads, Path(tmp))
-            cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
+            cpu = res["cpu"]
             what = "embedded serve --workers 1" if queue is None else f"queue, {n} worker(s)"
             print(
                 f"{what:28s} {res['wall']:6.1f} s  {res['per_min']:6.1f} jobs/min  "
