@@ -139,7 +139,9 @@ def test_status_when_done(done_grid: dict[str, Any], grid: Any) -> None:
     assert st["fps"] == pytest.approx(25.0) and st["scheme"] == "4,2" and st["levels"] == 3
     assert st["progress"] == 1.0 and st["error"] is None and st["public"] is False
     lv = st["level_info"]
-    assert [x["index"] for x in lv] == [0, 1, 2, 3]
+    # format 1.2: the levels are segment 0's quality layers (docs/format.md 11.6)
+    assert [x["index"] for x in lv] == list(range(len(lv))) and len(lv) >= 2
+    assert {x["frames"] for x in lv} == {20}  # each layer prefix decodes every frame
     assert sum(x["bytes"] for x in lv) == st["bytes"]
     assert [x["frames"] for x in lv][-1] == 20
     assert st["bpvf"] == pytest.approx(bpvf(st["bytes"], 20, 200))
@@ -170,8 +172,8 @@ def test_levels_one_by_one_decode_progressively(
         assert r.headers["cache-control"] == "private, max-age=31536000, immutable"
         assert r.headers["etag"] == f'"{_sha(r.content)}"'
         prefix += r.content
-        anim = decode(prefix, levels=k)
-        assert anim.frames == lev["frames"], (k, anim.frames, lev)
+        anim = decode(prefix)  # format 1.2: a layer prefix decodes every frame
+        assert anim.frames == lev["frames"] == 20, (k, anim.frames, lev)
         assert anim.vertices == 200
         assert [x.frames for x in read_stream_info(prefix).levels] == [
             x["frames"] for x in levels[: k + 1]
@@ -182,7 +184,9 @@ def test_levels_one_by_one_decode_progressively(
     parsed = np.vectorize(lambda x: float(f"{x:.6f}"))(grid.positions).astype(np.float32)
     kg = kg_error(parsed, full.positions)
     assert kg == pytest.approx(done_grid["status"]["kg"], rel=1e-6, abs=1e-9)
-    assert levels[0]["frames"] < 20  # the first chunk alone is a low-frame-rate sequence
+    # the first layer alone is every frame at a coarser quality
+    first = decode(prefix[: levels[0]["length"]]).positions
+    assert kg_error(parsed, first) > kg
 
 
 @needs_codec
@@ -194,7 +198,10 @@ def test_level_etag_304(client: httpx.Client, done_grid: dict[str, Any]) -> None
     again = client.get(url, headers={"If-None-Match": etag})
     assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == etag
     assert client.get(url, headers={"If-None-Match": '"other"'}).status_code == 200
-    _problem(client.get(f"/v1/animations/{done_grid['created']['id']}/levels/4"), 404, "0..3")
+    n = len(done_grid["status"]["level_info"])
+    _problem(
+        client.get(f"/v1/animations/{done_grid['created']['id']}/levels/{n}"), 404, f"0..{n - 1}"
+    )
 
 
 @needs_codec
@@ -225,7 +232,7 @@ def test_bitstream_range_and_level_order(client: httpx.Client, done_grid: dict[s
         for chunk in resp.iter_bytes(97):
             buf += chunk
             while k < len(ends) and len(buf) >= ends[k]:
-                seen.append(decode(buf[: ends[k]], levels=k).frames)
+                seen.append(decode(buf[: ends[k]]).frames)  # 1.2: every frame
                 k += 1
     assert seen == [lv["frames"] for lv in levels]
 
@@ -246,8 +253,8 @@ def test_server_side_decode_formats_cached(
     coarse = client.get(url, params={"format": "obj", "levels": 0})
     assert coarse.status_code == 200 and coarse.content[:2] == b"PK"
     (tmp_path / "c.zip").write_bytes(coarse.content)
-    frames0 = done_grid["status"]["level_info"][0]["frames"]
-    assert read_animation(tmp_path / "c.zip").frames == frames0
+    # temporal level 0 of 3 (all layers applied): one frame in 8
+    assert read_animation(tmp_path / "c.zip").frames == -(-20 // 8)
     pc2 = client.get(url, params={"format": "pc2", "levels": 1})
     assert pc2.content.startswith(b"POINTCACHE2\0")
     cached = sorted(p.name for p in (srv.data_dir / "blobs/animations" / aid / "decoded").iterdir())
@@ -459,9 +466,9 @@ def test_real_walking_cat(client: httpx.Client) -> None:
     assert (st["vertices"], st["faces"], st["frames"]) == (1297, 1285, 35)
     man = client.get(f"/v1/animations/{st['id']}/manifest").json()
     prefix = b""
-    for k, lev in enumerate(man["levels"]):
+    for lev in man["levels"]:
         prefix += client.get(lev["url"]).content
-        assert decode(prefix, levels=k).frames == lev["frames"]
+        assert decode(prefix).frames == lev["frames"] == 35  # 1.2: each layer, every frame
     original = read_obj_frames(paths)
     kg = kg_error(original.positions, decode(prefix).positions)
     assert kg == pytest.approx(st["kg"], rel=1e-6)
