@@ -13,7 +13,7 @@ import pytest
 from tests.fuzz.targets import CORPUS, MAX_LEN, TARGETS, golden_streams, run
 
 MAX_SECONDS = 10.0
-"""Per input (the fuzzer's own timeout; the inputs take milliseconds)."""
+"""CPU seconds per input (the fuzzer's own timeout; the inputs take milliseconds)."""
 MAX_TRACED_BYTES = 512 << 20
 """Peak traced allocation per input (numpy arrays included) for inputs of <= MAX_LEN bytes."""
 
@@ -34,17 +34,18 @@ def test_the_corpus_names_known_targets() -> None:
 @pytest.mark.parametrize("target", sorted({t for t, _ in _cases()}))
 def test_corpus_replays_cleanly(target: str) -> None:
     files = [f for t, f in _cases() if t == target]
+    run(TARGETS[target], b"")  # the harness's one-time set-up (band: encoding its heads), untimed
     tracemalloc.start()
     try:
         for f in files:
             data = f.read_bytes()
             assert len(data) <= MAX_LEN, f
             tracemalloc.reset_peak()
-            t0 = time.monotonic()
+            t0 = time.process_time()  # CPU time: the machine's load does not count
             run(TARGETS[target], data)
-            elapsed = time.monotonic() - t0
+            elapsed = time.process_time() - t0
             peak = tracemalloc.get_traced_memory()[1]
-            assert elapsed < MAX_SECONDS, f"{f}: {elapsed:.1f} s"
+            assert elapsed < MAX_SECONDS, f"{f}: {elapsed:.1f} s of CPU"
             assert peak < MAX_TRACED_BYTES, f"{f}: {peak >> 20} MiB allocated"
     finally:
         tracemalloc.stop()
