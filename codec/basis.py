@@ -14,8 +14,11 @@ error of component k reaches the output with weight scale_k^2 and the lifting ga
 
 from __future__ import annotations
 
+import hashlib
 import struct
+import weakref
 from dataclasses import dataclass, replace
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -36,6 +39,45 @@ def symmetric_eigh(gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     evals, evecs = scipy.linalg.eigh(gram, driver="evr")
     return np.asarray(evals), np.asarray(evecs)
+
+
+_V = TypeVar("_V")
+
+
+class ArrayMemo(Generic[_V]):
+    """The last value computed from one input array (and a key), kept while that array lives:
+    the bpvf searches of a layered segment (codec/segments.py) encode the same frames several
+    times. A hit needs the same array object, the same key and the same contents (a digest,
+    so that an array changed in place is not mistaken for the one remembered)."""
+
+    def __init__(self) -> None:
+        self._ref: weakref.ref[np.ndarray] | None = None
+        self._digest = b""
+        self._key: Any = None
+        self._value: _V | None = None
+
+    @staticmethod
+    def _digest_of(arr: np.ndarray) -> bytes:
+        h = hashlib.blake2b(digest_size=16)
+        h.update(repr((arr.shape, arr.dtype.str)).encode())
+        h.update(np.ascontiguousarray(arr).reshape(-1).view(np.uint8).data)
+        return h.digest()
+
+    def _drop(self, _ref: object = None) -> None:
+        self._ref, self._digest, self._key, self._value = None, b"", None, None
+
+    def get(self, arr: np.ndarray, key: Any) -> _V | None:
+        if self._ref is None or self._ref() is not arr or self._key != key:
+            return None
+        return self._value if self._digest_of(arr) == self._digest else None
+
+    def put(self, arr: np.ndarray, key: Any, value: _V) -> None:
+        try:
+            ref = weakref.ref(arr, self._drop)
+        except TypeError:  # not weakly referenceable: nothing kept
+            self._drop()
+            return
+        self._ref, self._digest, self._key, self._value = ref, self._digest_of(arr), key, value
 
 
 MAX_COMPONENTS = 1024

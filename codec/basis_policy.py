@@ -4,11 +4,14 @@ the field step that meets a KG target (the basis alone, docs/format.md 6.6).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from codec.assembly import Prepared, assemble, basis_error, basis_only, empty_plans
 from codec.basis import (
     MAX_COMPONENTS,
+    ArrayMemo,
     BasisFit,
     QuantizedBasis,
     basis_bits,
@@ -26,7 +29,27 @@ the fewest whose truncation alone stays within 90 % of the error target (more co
 needed cost field and coefficient bits)."""
 
 
+_FITS: ArrayMemo[BasisFit | None] = ArrayMemo()
+"""fit_of's last fit (its `positions` left out: the float64 copy of the input is the caller's)."""
+
+
 def fit_of(prep: Prepared) -> BasisFit | None:
+    """The trajectory basis fit of `prep` (None: no basis); the same input array fitted again
+    (the searches of one segment) reuses the last fit."""
+    source = prep.anim.positions
+    h = prep.header
+    key = (h.frames, h.vertices, h.scheme_id, h.levels)
+    if isinstance(source, np.ndarray):
+        found = _FITS.get(source, key)
+        if found is not None:
+            return replace(found, positions=prep.positions)
+    fit = _fit_of(prep)
+    if isinstance(source, np.ndarray) and fit is not None:
+        _FITS.put(source, key, replace(fit, positions=np.zeros((0, 0, 3))))
+    return fit
+
+
+def _fit_of(prep: Prepared) -> BasisFit | None:
     t, v = prep.header.frames, prep.header.vertices
     if t < 4 or 3 * t > 4096 and v > 4096:
         return None

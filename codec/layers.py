@@ -23,6 +23,7 @@ import numpy as np
 from codec.band import BAND_HEADER, BandHead, parse_band
 from codec.basis import (
     MAX_COMPONENTS,
+    ArrayMemo,
     QuantizedBasis,
     read_basis,
     read_coefs,
@@ -417,6 +418,11 @@ def _kg(positions: np.ndarray, decoded: np.ndarray, extent: float) -> float:
     return 100.0 * num / extent if extent > 0 else float("inf")
 
 
+_LAST: ArrayMemo[LayeredSegment] = ArrayMemo()
+"""layer_segment's last result: a layered segment's bpvf rounds (codec/segments.py) often
+search their way back to the same v1.0 stream."""
+
+
 def layer_segment(
     v10: bytes,
     positions: np.ndarray,
@@ -426,7 +432,23 @@ def layer_segment(
     """Re-layer a segment's complete v1.0 stream (`codec.coder.encode` of its frames
     `positions` `(T_s, V, 3)`, for the KG of every prefix) as v1.2 layers (docs/format.md
     11.7). shifts: the BASIS passes' shifts (None: `choose_shifts`); layer_share: the layers'
-    target size as a share of the stream (None: LAYER_SHARE)."""
+    target size as a share of the stream (None: LAYER_SHARE). The same stream and frames
+    layered again (the same array object, unchanged) give the last result without work."""
+    key = (v10, None if shifts is None else tuple(shifts), layer_share)
+    found = _LAST.get(positions, key)
+    if found is not None:
+        return found
+    out = _layer_segment(v10, positions, shifts, layer_share)
+    _LAST.put(positions, key, out)
+    return out
+
+
+def _layer_segment(
+    v10: bytes,
+    positions: np.ndarray,
+    shifts: list[int] | None,
+    layer_share: float | None,
+) -> LayeredSegment:
     h, st, qb, band_bodies = _split_v10(v10)
     ref = np.asarray(positions, dtype=np.float64)
     extent = float(np.linalg.norm(ref - ref.mean(axis=1, keepdims=True)))
