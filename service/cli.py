@@ -283,7 +283,12 @@ def _fetch_segments(client: Any, animation_id: str, token: str | None, args: arg
     from service.client import LayerTiming, SegmentTiming
 
     plan = client.plan_segments(
-        animation_id, frames=args.frames, levels=args.levels, token=token, manifest=manifest
+        animation_id,
+        frames=args.frames,
+        levels=args.levels,
+        token=token,
+        manifest=manifest,
+        layers=args.layers,
     )
     total = plan.output_frames
     if total == 0:
@@ -399,7 +404,7 @@ def _cmd_fetch(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with Client(base, api_key=args.api_key) as client:
         manifest = client.manifest(animation_id, token=token) if (
-            args.progressive or args.frames
+            args.progressive or args.frames or args.layers
         ) else {}  # fmt: skip
         segs = manifest.get("segments") or []
         # several segments, or quality layers (format 1.2): unit by unit
@@ -409,7 +414,7 @@ def _cmd_fetch(args: argparse.Namespace) -> int:
                 f"{args.url}: --frames needs a stream in segments (format 1.1); this animation "
                 "was encoded before them"
             )
-        if args.frames or (args.progressive and segmented):
+        if args.frames or args.layers or (args.progressive and segmented):
             seg = _fetch_segments(client, animation_id, token, args, manifest)
             seconds = time.perf_counter() - t0
             if args.json:
@@ -551,6 +556,12 @@ def add_service_commands(sub: Any) -> None:
         "--levels",
         type=int,
         help="with --progressive or --frames: stop after this level (default: all)",
+    )
+    p.add_argument(
+        "--layers",
+        type=_int_in(1, 255),
+        help="a format 1.2 stream: at most this many quality layers of every segment "
+        "(default: all; every layer prefix decodes every frame)",
     )
     p.add_argument(
         "--frames",

@@ -102,7 +102,8 @@ def test_levels_concatenate_to_bitstream_and_decode(server: Server, done: dict[s
         man = c.manifest(aid)
         parts = [c.fetch_level(aid, k) for k in range(len(man["levels"]))]
         whole = c.bitstream(aid)
-    assert len(man["levels"]) == done["status"]["levels"] + 1
+    # format 1.2: the levels are the (one) segment's quality layers
+    assert len(man["levels"]) == len(man["segments"][0]["units"]) >= 2
     assert b"".join(parts) == whole
     assert len(whole) == done["status"]["bytes"]
     info = read_stream_info(whole)
@@ -128,8 +129,12 @@ def test_fetch_progressive_decodes_every_prefix(
         data = c.fetch_progressive(aid, lambda k, a: seen.append((k, a.frames)), timings=timings)
     assert [k for k, _ in seen] == list(range(len(man["levels"])))
     assert [f for _, f in seen] == [lv["frames"] for lv in man["levels"]]
-    assert seen[-1][1] == FRAMES and seen[0][1] < FRAMES
+    # format 1.2: the levels are quality layers, each prefix decodes every frame
+    assert {f for _, f in seen} == {FRAMES}
     assert [t.bytes for t in timings] == [lv["length"] for lv in man["levels"]]
+    kgs = [t.kg for t in timings]
+    assert kgs == [u["kg"] for u in man["segments"][0]["units"]] and None not in kgs
+    assert kgs == sorted(kgs, reverse=True)  # each layer adds quality (measured)
     assert all(t.decoded_s >= t.received_s > 0 for t in timings)
     anim = decode(data)
     assert anim.frames == FRAMES and anim.vertices == 81
@@ -211,7 +216,8 @@ def test_errors_carry_problem_detail(
         assert err.value.status == 404 and err.value.detail and "HTTP 404" in str(err.value)
         with pytest.raises(ClientError) as err:
             c.fetch_level(done["up"].id, 9)
-        assert err.value.status == 404 and "levels 0..3" in err.value.detail
+        n = len(c.manifest(done["up"].id)["levels"])  # format 1.2: segment 0's layers
+        assert err.value.status == 404 and f"levels 0..{n - 1}, not 9" in err.value.detail
     with Client(server.url) as anon, pytest.raises(ClientError) as err:
         anon.upload(paths[:3])
     assert err.value.status == 401 and err.value.detail

@@ -122,9 +122,13 @@ def test_fetch_progressive_with_token(
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
     rep = json.loads(res.stdout)
-    assert [lv["level"] for lv in rep["levels"]] == [0, 1, 2]
-    frames = [lv["frames"] for lv in rep["levels"]]
-    assert frames == sorted(frames) and frames[-1] == 13
+    # format 1.2: layer by layer, each with its recorded KG, every layer every frame
+    layers = rep["layers"]
+    assert [x["layer"] for x in layers] == list(range(len(layers))) and len(layers) >= 2
+    assert {x["frames"] for x in layers} == {13}
+    kgs = [x["kg"] for x in layers]
+    assert kgs == sorted(kgs, reverse=True) and kgs[-1] <= 0.5 + 1e-6  # uploaded with --kg 0.5
+    assert [x["prefix_bytes"] for x in layers] == sorted(x["prefix_bytes"] for x in layers)
     assert 0 < rep["time_to_first_frame_ms"] < 10_000
     assert read_animation(out).frames == 13
 
@@ -146,10 +150,12 @@ def test_fetch_whole_stream_token_in_url_and_text_report(
                    env={"MESHWAVE_API_KEY": API_KEY})  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert "time to first decoded frame" in res.stdout
-    assert "level 0:" in res.stderr
-    res = cli("fetch", url, str(tmp_path / "lf.npz"), "--progressive", "--levels", "0", "-q")
+    assert "segment 0 layer 0 (" in res.stderr and ", KG " in res.stderr
+    res = cli("fetch", url, str(tmp_path / "lf.npz"), "--progressive", "--layers", "1", "-q")
     assert res.returncode == 0, res.stderr
-    assert read_animation(tmp_path / "lf.npz").frames < 13
+    assert read_animation(tmp_path / "lf.npz").frames == 13  # one layer: every frame
+    res = cli("fetch", url, str(tmp_path / "lf.npz"), "--progressive", "--levels", "0", "-q")
+    assert res.returncode == 2 and "choose layers, not levels" in res.stderr
 
 
 def test_fetch_bad_url_is_a_clean_error(tmp_path: Path, cli: Cli) -> None:

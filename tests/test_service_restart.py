@@ -57,7 +57,7 @@ def test_crash_restart_serves_old_and_requeues_interrupted(tmp_path: Path) -> No
                 r = c.get(lv["url"])
                 assert r.content == levels[k] and r.headers["etag"] == etags[k]
                 prefix += r.content
-                assert decode(prefix, levels=k).frames == lv["frames"]
+                assert decode(prefix).frames == lv["frames"]  # 1.2: every frame
             # the interrupted job was re-queued and runs again; the queued one runs too
             finished = []
             for aid in (slow, queued_id):
