@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import random
 import re
 import resource
@@ -32,14 +33,26 @@ def _stat(log: str, name: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def fuzz_atheris(target: str, seconds: int, work: Path) -> tuple[bool, str]:
-    """(ok, one-line figures) of `seconds` of tests/fuzz/run.py on `target`."""
+def fuzz_atheris(
+    target: str, seconds: int, work: Path, runs: int | None = None
+) -> tuple[bool, str]:
+    """(ok, one-line figures) of `seconds` of tests/fuzz/run.py on `target`.
+
+    With `runs`, libFuzzer stops after that many inputs, with a fixed seed and hash seed: the
+    same inputs are tried on every machine (a CI gate that passes or fails the same way every
+    time), `seconds` being only a cap."""
     scratch = Path(tempfile.mkdtemp(prefix=f"meshwave-fuzz-{target}-"))
-    cmd = [sys.executable, "-m", "tests.fuzz.run", target, "--seconds", str(seconds),
-           "--work", str(work), "--scratch", str(scratch)]  # fmt: skip
+    cmd = [sys.executable, "-m", "tests.fuzz.run", "--seconds", str(seconds),
+           "--work", str(work), "--scratch", str(scratch), "--", target]  # fmt: skip
+    env = dict(os.environ)
+    if runs is not None:
+        cmd += [f"-runs={runs}", "-seed=1"]
+        env["PYTHONHASHSEED"] = "0"
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
-        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=seconds + 300)
+        p = subprocess.run(
+            cmd, cwd=ROOT, capture_output=True, text=True, timeout=seconds + 300, env=env
+        )
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -49,7 +62,8 @@ def fuzz_atheris(target: str, seconds: int, work: Path) -> tuple[bool, str]:
     execs = _stat(log, "number_of_executed_units")
     rss = _stat(log, "peak_rss_mb")
     c, f, n = cov[-1] if cov else ("?", "?", "?")
-    line = (f"{target}: {execs} executions in {seconds} s ({cpu:.0f} s CPU incl. start-up), "
+    budget = f"{seconds} s" if runs is None else f"{runs} runs, seed 1 (cap {seconds} s)"
+    line = (f"{target}: {execs} executions, {budget} ({cpu:.0f} s CPU incl. start-up), "
             f"coverage {c} edges / {f} features, "
             f"corpus {n} inputs, peak RSS {rss} MB")
     if p.returncode != 0:
@@ -80,7 +94,7 @@ def _mutate(data: bytes, rng: random.Random) -> bytes:
     return bytes(b[:MAX_LEN])
 
 
-def fuzz_random(target: str, seconds: int) -> tuple[bool, str]:
+def fuzz_random(target: str, seconds: int, runs: int | None = None) -> tuple[bool, str]:
     """The fallback without atheris: random mutations of the seeds and corpus, in process."""
     t = TARGETS[target]
     pool = [s for s in t.seeds() if len(s) <= MAX_LEN]
@@ -89,7 +103,7 @@ def fuzz_random(target: str, seconds: int) -> tuple[bool, str]:
         pool += [f.read_bytes() for f in sorted(d.iterdir())]
     rng = random.Random(target)
     n, t0 = 0, time.monotonic()
-    while time.monotonic() - t0 < seconds:
+    while time.monotonic() - t0 < seconds and (runs is None or n < runs):
         data = _mutate(rng.choice(pool), rng)
         n += 1
         try:
@@ -105,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("targets", nargs="*", default=list(TARGETS))
     ap.add_argument("--seconds", type=int, default=8, help="per target")
+    ap.add_argument("--runs", type=int, help="per target: stop after this many inputs, with "
+                    "fixed seeds (the same inputs on every machine); --seconds is then a cap")
     ap.add_argument("--work", type=Path, help="keep the corpora here (WORK/TARGET)")
     args = ap.parse_args(argv)
     guided = importlib.util.find_spec("atheris") is not None
@@ -114,9 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     failed = 0
     for target in args.targets:
         if guided:
-            ok, line = fuzz_atheris(target, args.seconds, work / target)
+            ok, line = fuzz_atheris(target, args.seconds, work / target, args.runs)
         else:
-            ok, line = fuzz_random(target, args.seconds)
+            ok, line = fuzz_random(target, args.seconds, args.runs)
         print(line, flush=True)
         failed += not ok
     if not failed and args.work is None:
