@@ -600,12 +600,20 @@ def build_runner(
     directory (`service.storage.scratch.open_scratch`); jobs work in `scratch/jobs`."""
     from service.jobs.queue import open_queue
 
+    # the embedded queue's table: in the metadata's SQLite file (a data directory from before
+    # the queue gets its jobs queued), or its own file when the metadata is elsewhere
+    url = settings.database_url
+    local = settings.database_path
+    if url and url.startswith("sqlite:///"):
+        local = Path(url.removeprefix("sqlite://"))
+    elif url:
+        local = settings.data_dir / "queue.sqlite3"
     if settings.queue_url and role == "server":
-        return QueueClient(open_queue(settings.queue_url, settings.database_path,
-                                      settings.queue_name, settings.queue_lease_s))  # fmt: skip
+        return QueueClient(open_queue(settings.queue_url, local, settings.queue_name,
+                                      settings.queue_lease_s))  # fmt: skip
     queue = open_queue(
         settings.queue_url,
-        settings.database_path,
+        local,
         settings.queue_name,
         settings.queue_lease_s,
         prefetch=settings.workers,
