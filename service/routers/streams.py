@@ -302,7 +302,13 @@ async def _part_response(
 
 SegmentIndex = Annotated[int, PathParam(ge=0, le=1 << 24, description="Segment index.")]
 UnitLevel = Annotated[
-    int, PathParam(ge=0, le=64, description="0 = SEGMENT + LF chunks, k = DETAIL k chunk")
+    int,
+    PathParam(
+        ge=0,
+        le=64,
+        description="0 = SEGMENT + LF chunks, k = DETAIL k chunk (format 1.2: SEGMENT + LAYER "
+        "0, k = LAYER k)",
+    ),
 ]
 
 
@@ -322,8 +328,9 @@ async def read_unit(
     request: Request,
     if_none_match: IfNoneMatch = None,
 ) -> Response:
-    """The bytes of unit (s, k) (docs/format.md 10.7): the head and units (s, 0..k) decode
-    segment s with k details; the head and every unit in file order are the bitstream."""
+    """The bytes of unit (s, k) (docs/format.md 10.7, 11.6): the head and units (s, 0..k)
+    decode segment s with k details (format 1.2: with quality layers 0..k, every frame); the
+    head and every unit in file order are the bitstream."""
     u = _unit(rec, s, k)
     return await _part_response(
         request, rec, f"u{s}.{k}", int(u["offset"]), int(u["length"]), u["sha256"], if_none_match
