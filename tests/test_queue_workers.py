@@ -442,3 +442,21 @@ def test_redis_restarted_while_jobs_wait(tmp_path: Path, slow: tuple[str, bytes]
         finally:
             api.stop()
             worker.stop()
+
+
+def test_delete_stops_the_job_on_its_worker(tmp_path: Path, slow: tuple[str, bytes]) -> None:
+    """DELETE on the API while a worker process elsewhere runs the job: the worker finds its
+    lease gone at its next renewal, stops the encoder and stores nothing."""
+    with cluster(tmp_path, "redis", workers=1) as c:
+        with c.api.client() as client:
+            aid = upload(client, [slow], **SLOW_JOB).json()["id"]
+            w = wait_holder(c, client, aid)
+            encoder = int(job_row(c.api, aid)["worker_pid"])
+            assert client.delete(f"/v1/animations/{aid}").status_code == 204
+            assert wait_gone(encoder, timeout=15), w.log()
+            assert "deleted or taken over" in w.log()
+            time.sleep(1.0)
+            assert not (c.api.data_dir / "blobs" / "animations" / aid).exists()
+            assert client.get(f"/v1/animations/{aid}").status_code == 404
+            after = upload(client, obj_frames(grid_animation(nx=6, ny=6, frames=8)), levels=2)
+            stored_once(c, client, after.json()["id"])
