@@ -3,6 +3,7 @@ memory against length (issue 9).
 
     python -m benchmarks.bench_segments rate  [--frames 1192] [--kg 0.1]
     python -m benchmarks.bench_segments seams [--frames 1192] [--segment-frames 64 256]
+                                              [--overlap 0 4 8 16] [--sequence elastic-cow]
     python -m benchmarks.bench_segments seamfix [--carry 0 8 32] [--overlap 16]
     python -m benchmarks.bench_segments scale [--lengths 1600 18000] [--jobs 1 2] [--bpvf 4]
     python -m benchmarks.bench_segments real  [--kg 0.1 0.3]
@@ -13,7 +14,8 @@ forward and back (frames 0..149, 148..1, 0.. ...), as in the issue.
 * rate: bpvf (everything counted) at a KG target for S = 64 ... 1024 and one segment.
 * seams: per-frame KG (`100 ||A_t - D_t|| / ||A_t - E(A_t)||`), per-frame max error and the
   velocity error `||(D_t - D_{t-1}) - (A_t - A_{t-1})||` (a jump when played) on the frames
-  next to a segment boundary (the last frame before and the first after) against all others.
+  next to a segment boundary (the last frame before, the first after and the cross-faded
+  ones) against all others, for each S and overlap O (format 1.2's streams).
 * seamfix: two ways to hide the seams measured like `seams` (cmd_seamfix): carrying the
   previous segment's error into the next one's first frames (format 1.1 as is) and
   overlapping segments cross-faded (a format change).
@@ -57,10 +59,10 @@ OUT = ROOT / "benchmarks" / "out"
 SEQ = "chicken-crossing"
 
 
-def _base() -> Any:
+def _base(seq: str = SEQ) -> Any:
     from benchmarks.objload import load_sequence
 
-    folder = DATA / SEQ
+    folder = DATA / seq
     if not folder.is_dir():
         raise SystemExit(f"{folder}: data absent (see shared/data/SOURCES.md)")
     return load_sequence(folder)
@@ -72,12 +74,13 @@ def ping_pong(t: np.ndarray, period: int) -> np.ndarray:
     return np.where(k < period, k, 2 * period - 2 - k)
 
 
-def long_animation(frames: int) -> Any:
+def long_animation(frames: int, seq: str = SEQ) -> Any:
+    """`seq` (a folder of ../shared/data) played forward and back to `frames` frames."""
     from codec.animation import Animation
 
-    base = _base()
+    base = _base(seq)
     idx = ping_pong(np.arange(frames), base.frames)
-    return Animation(base.positions[idx], base.faces, fps=30.0, name=f"{SEQ}-x{frames}")
+    return Animation(base.positions[idx], base.faces, fps=30.0, name=f"{seq}-x{frames}")
 
 
 def _bpvf(n: int, anim: Any) -> float:
@@ -87,13 +90,13 @@ def _bpvf(n: int, anim: Any) -> float:
 def cmd_rate(args: argparse.Namespace) -> list[dict[str, Any]]:
     from codec import segments
 
-    anim = long_animation(args.frames)
-    rows = []
+    anim = long_animation(args.frames, args.sequence)
+    rows: list[dict[str, Any]] = []
     for s in [*args.segment_frames, anim.frames]:
         t0 = time.perf_counter()
         data = segments.encode(anim, kg=args.kg, segment_frames=s, jobs=args.jobs)
         sec = time.perf_counter() - t0
-        row = {"S": s if s < anim.frames else "one", "bytes": len(data),
+        row: dict[str, Any] = {"S": s if s < anim.frames else "one", "bytes": len(data),
                "bpvf": _bpvf(len(data), anim), "seconds": sec}
         rows.append(row)
         print(f"S={row['S']!s:>5}  {row['bpvf']:.4f} bpvf  {len(data)} bytes  {sec:.1f} s",
@@ -120,31 +123,28 @@ def per_frame_errors(ref: np.ndarray, dec: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def cmd_seams(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The segment encoder's own streams (codec.segments, format 1.2) at each S and overlap O:
+    per error kind [mean, max] near the boundaries (the last frame before and, velocity: the
+    boundary frame and the O cross-faded ones after it; KG and max error: the O + 1 first
+    frames after it) and [mean, max] and p95 over all other frames (_seam_stats)."""
     from codec import segments
 
-    anim = long_animation(args.frames)
+    anim = long_animation(args.frames, args.sequence)
     rows = []
     for s in args.segment_frames:
-        data = segments.encode(anim, kg=args.kg, segment_frames=s, jobs=args.jobs)
-        dec = segments.decode(data, full_rate=True).positions
-        err = per_frame_errors(anim.positions, dec)
-        firsts = np.arange(s, anim.frames - s + 1, s)  # first frame of every later segment
-        near = np.zeros(anim.frames, dtype=bool)
-        near[firsts] = near[firsts - 1] = True
-        row: dict[str, Any] = {"S": s, "boundaries": int(len(firsts)),
-                               "bpvf": _bpvf(len(data), anim)}
-        for key, v in err.items():
-            inner = v[~near][1:] if key == "velocity" else v[~near]
-            vel_near = v[firsts] if key == "velocity" else v[near]  # jump across the boundary
-            row[key] = {
-                "boundary_mean": float(vel_near.mean()),
-                "boundary_max": float(vel_near.max()),
-                "other_mean": float(inner.mean()),
-                "other_p95": float(np.percentile(inner, 95)),
-                "other_max": float(inner.max()),
-            }
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        for o in args.overlap:
+            t0 = time.perf_counter()
+            data = segments.encode(anim, kg=args.kg, segment_frames=s, overlap=o, jobs=args.jobs)
+            sec = time.perf_counter() - t0
+            dec = segments.decode(data, full_rate=True).positions
+            err = per_frame_errors(anim.positions, dec)
+            firsts = np.arange(s, anim.frames - s + 1, s)  # first frame of every later segment
+            row: dict[str, Any] = {"sequence": args.sequence, "S": s, "overlap": o,
+                                   "boundaries": int(len(firsts)), "bytes": len(data),
+                                   "bpvf": _bpvf(len(data), anim), "encode_s": sec}
+            row.update(_seam_stats(err, firsts, o + 1))
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     return rows
 
 
@@ -246,7 +246,7 @@ def _seam_stats(
 ) -> dict[str, list[float]]:
     """Per error kind: [mean, max] over the frames next to a boundary (the last before and
     the `span` first after; the velocity error of the boundary and `span - 1` next frames)
-    and [mean, max] over all others."""
+    and [mean, max, p95] over all others."""
     t = len(err["kg"])
     near = np.zeros(t, dtype=bool)
     for f in firsts:
@@ -258,7 +258,8 @@ def _seam_stats(
             inner = v[~near][1:]
         else:
             at, inner = v[near], v[~near]
-        out[key] = [float(at.mean()), float(at.max()), float(inner.mean()), float(inner.max())]
+        out[key] = [float(at.mean()), float(at.max()), float(inner.mean()), float(inner.max()),
+                    float(np.percentile(inner, 95))]
     return out
 
 
@@ -273,7 +274,7 @@ def cmd_seamfix(args: argparse.Namespace) -> list[dict[str, Any]]:
     from codec.animation import Animation
     from codec.container import plan_segments
 
-    anim = long_animation(args.frames)
+    anim = long_animation(args.frames, args.sequence)
     pos = np.asarray(anim.positions, dtype=np.float32)
     t, s_len = anim.frames, args.segment_frames
     plan = plan_segments(t, s_len)
@@ -332,16 +333,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="mode", required=True)
     p = sub.add_parser("rate")
+    p.add_argument("--sequence", default=SEQ, help="a ../shared/data sequence, played to and fro")
     p.add_argument("--frames", type=int, default=1192)
     p.add_argument("--kg", type=float, default=0.1)
     p.add_argument("--segment-frames", type=int, nargs="+", default=[64, 128, 256, 512, 1024])
     p.add_argument("--jobs", type=int, default=1)
     p = sub.add_parser("seams")
+    p.add_argument("--sequence", default=SEQ, help="a ../shared/data sequence, played to and fro")
     p.add_argument("--frames", type=int, default=1192)
     p.add_argument("--kg", type=float, default=0.1)
     p.add_argument("--segment-frames", type=int, nargs="+", default=[64, 256])
+    p.add_argument("--overlap", type=int, nargs="+", default=[0, 4, 8, 16])
     p.add_argument("--jobs", type=int, default=1)
     p = sub.add_parser("seamfix")
+    p.add_argument("--sequence", default=SEQ, help="a ../shared/data sequence, played to and fro")
     p.add_argument("--frames", type=int, default=1192)
     p.add_argument("--kg", type=float, default=0.1)
     p.add_argument("--segment-frames", type=int, default=256)

@@ -7,6 +7,7 @@ service commands (serve, upload, fetch) without codec/ importing service/.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -107,6 +108,7 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
                 spatial=not args.iid,
                 effort=args.effort,
                 segment_frames=args.segment_frames,
+                overlap=args.overlap,
                 jobs=jobs,
                 progress=update,
                 searched=searched,
@@ -162,23 +164,18 @@ def _write_streamed(
     bounded by one segment); None for the other formats (they are written whole)."""
     from codec.io.frames import open_writer
     from codec.io.registry import output_format
-    from codec.segments import decode_segment, plan_decode
+    from codec.segments import iter_plan, plan_decode
 
     if output_format(output) not in ("obj-folder", "obj-zip", "pc2"):
         return None
     plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames, layers=layers)
-    full_rate = plan.full_rate
-    seg0 = decode_segment(data, plan.info, plan.segments[0], levels=plan.seg_levels[0],
-                          full_rate=full_rate, layers=layers)
+    parts = iter_plan(data, plan)  # segment by segment, cross-faded at the boundaries
+    seg0 = next(parts)
     v = plan.info.header.vertices
     with open_writer(output, seg0.faces, v, plan.fps, total=plan.frames) as out:
-        for i, (seg, keep, k) in enumerate(
-            zip(plan.segments, plan.keep, plan.seg_levels, strict=True)
-        ):
-            anim = seg0 if i == 0 else decode_segment(
-                data, plan.info, seg, levels=k, full_rate=full_rate, layers=layers
-            )
-            out.write(anim.positions[keep])
+        for anim in itertools.chain([seg0], parts):
+            if len(anim.positions):  # none from a segment decoded for its overlap alone
+                out.write(anim.positions)
     return plan.frames, plan.fps, v
 
 
@@ -311,6 +308,13 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
         metavar="S",
         help="frames per segment (a multiple of 2^levels; default 256: one segment up to 256 "
         "frames)",
+    )
+    p.add_argument(
+        "--overlap",
+        type=int,
+        metavar="O",
+        help="frames of the next segment each segment also codes, cross-faded when decoded "
+        "(no seam; below S; default 4, at most S/16; 0: none)",
     )
     p.add_argument(
         "--jobs", type=int, metavar="N", help="encode segments in N processes (default: cores)"

@@ -42,8 +42,12 @@ STREAM_HEADER = struct.Struct("<IIIIdBBBB")
 STREAM_HEADER_V11 = struct.Struct("<IIIIdBBBBI")
 """v1.1 (32 bytes): the v1.0 fields, then u32 S, the nominal segment length in frames."""
 
-SEGMENT_PAYLOAD = struct.Struct("<IIIB3s")
-"""v1.1 SEGMENT chunk: index, first frame, frame count, flags, 3 reserved bytes (16 bytes)."""
+SEGMENT_PAYLOAD = struct.Struct("<IIIBBH")
+"""SEGMENT chunk: index, first frame, frame count, flags, reserved u8, overlap u16 (16 bytes;
+the overlap is format 1.2's, docs/format.md 10.9: reserved, 0, in 1.1)."""
+
+SEGMENT_OVERLAP_AT = 14
+"""Byte offset of the overlap field in the SEGMENT payload."""
 
 LAYER_HEAD = struct.Struct("<BBHd")
 """v1.2 LAYER payload head: kind, layer count n, flags (0), KG percent (docs/format.md 11.3)."""
@@ -146,11 +150,18 @@ class SegmentInfo:
     units: list[UnitInfo]
     layers: int = 0
     """v1.2: the segment's layer count n (all of them, present or not); 0 before v1.2."""
+    overlap: int = 0
+    """Frames of the next segment this one also codes (docs/format.md 10.9; 0 for the last)."""
 
     @property
     def layered(self) -> bool:
         """True for a v1.2 segment (quality layers, docs/format.md 11)."""
         return self.layers > 0
+
+    @property
+    def coded(self) -> int:
+        """Frames the segment's bands code: its own `frames` and the `overlap` after them."""
+        return self.frames + self.overlap
 
     @property
     def details(self) -> int:
@@ -228,6 +239,7 @@ class StreamInfo:
                     "start_time": sg.first / h.fps,
                     "end_time": sg.stop / h.fps,
                     "basis": sg.basis,
+                    "overlap": sg.overlap,
                     # v1.2: the temporal details a decode applies (all N in a basis segment,
                     # whose every layer carries every subband; else its BAND layers - 1)
                     "details": (
@@ -409,9 +421,43 @@ def segment_count(frames: int, segment_frames: int) -> int:
     return 1 if frames <= segment_frames else frames // segment_frames
 
 
-def write_segment(index: int, first: int, frames: int, basis: bool) -> bytes:
-    """A SEGMENT chunk payload (16 bytes)."""
-    return SEGMENT_PAYLOAD.pack(index, first, frames, SEGMENT_FLAG_BASIS if basis else 0, bytes(3))
+def write_segment(index: int, first: int, frames: int, basis: bool, overlap: int = 0) -> bytes:
+    """A SEGMENT chunk payload (16 bytes); `overlap`: frames of the next segment it also codes
+    (format 1.2, docs/format.md 10.9)."""
+    flags = SEGMENT_FLAG_BASIS if basis else 0
+    return SEGMENT_PAYLOAD.pack(index, first, frames, flags, 0, overlap)
+
+
+def check_overlap(
+    overlap: int, index: int, n_segments: int, header: StreamHeader, minor: int, offset: int
+) -> None:
+    """The rules of docs/format.md 10.9 for segment `index`'s overlap field (read from a
+    version 1.`minor` stream; `offset`: the field's byte offset, named by the FormatError):
+    0 before 1.2 (reserved), below the segment length S, 0 on the last segment."""
+    if not overlap:
+        return
+    where = f"SEGMENT {index}"
+    if minor < 2:
+        raise FormatError(
+            f"SEGMENT reserved bytes set (overlap {overlap} needs format 1.2, stream is "
+            f"1.{minor})",
+            chunk=where,
+            offset=offset,
+        )
+    s_len = header.segment_frames
+    assert s_len is not None
+    if index >= n_segments - 1:
+        raise FormatError(
+            f"overlap {overlap} on the last segment ({index}): there is no next segment",
+            chunk=where,
+            offset=offset,
+        )
+    if overlap >= s_len:
+        raise FormatError(
+            f"overlap {overlap} is not below the segment length {s_len}",
+            chunk=where,
+            offset=offset,
+        )
 
 
 def read_chunks(data: bytes) -> list[Chunk]:
@@ -575,17 +621,21 @@ def _read_segmented(
     segments: list[SegmentInfo] = []
     seg_chunks: list[Chunk] = []
     units: list[UnitInfo] = []
-    cur: tuple[int, int, int, bool] | None = None  # index, first, frames, basis
+    cur: tuple[int, int, int, bool, int] | None = None  # index, first, frames, basis, overlap
     layer_shape: list[int] = [0, 0]  # v1.2: the segment's layer count n and BASIS layers L
 
     def close() -> None:
         if cur is None:
             return
-        s, first, count, basis = cur
+        s, first, count, basis, overlap = cur
         nbytes = head + sum(c.length for c in seg_chunks)
-        _check_vertex_frames(count, header.vertices, nbytes, f"SEGMENT {s}", seg_chunks[0].offset)
+        _check_vertex_frames(
+            count + overlap, header.vertices, nbytes, f"SEGMENT {s}", seg_chunks[0].offset
+        )
         segments.append(
-            SegmentInfo(s, first, count, basis, list(seg_chunks), list(units), layer_shape[0])
+            SegmentInfo(
+                s, first, count, basis, list(seg_chunks), list(units), layer_shape[0], overlap
+            )
         )
 
     for i, c in enumerate(chunks[2:], start=2):
@@ -605,7 +655,7 @@ def _read_segmented(
                     chunk=name,
                     offset=c.offset,
                 )
-            index, first, count, flags, reserved = SEGMENT_PAYLOAD.unpack(c.payload)
+            index, first, count, flags, reserved, overlap = SEGMENT_PAYLOAD.unpack(c.payload)
             want = 0 if cur is None else cur[0] + 1
             complete = layer_shape[0] if layered else n_levels + 1
             if cur is not None and (len(units) < complete or not units):
@@ -643,14 +693,16 @@ def _read_segmented(
                     chunk=f"SEGMENT {index}",
                     offset=c.offset + CHUNK_HEADER.size + 4,
                 )
-            if flags & ~SEGMENT_FLAG_BASIS or reserved != bytes(3):
+            if flags & ~SEGMENT_FLAG_BASIS or reserved:
                 raise FormatError(
                     f"unknown SEGMENT flags {flags:#x} or reserved bytes set",
                     chunk=f"SEGMENT {index}",
                     offset=c.offset + CHUNK_HEADER.size + 12,
                 )
+            at = c.offset + CHUNK_HEADER.size + SEGMENT_OVERLAP_AT
+            check_overlap(overlap, index, n_segments, header, minor, at)
             close()
-            cur = (index, first, count, bool(flags & SEGMENT_FLAG_BASIS))
+            cur = (index, first, count, bool(flags & SEGMENT_FLAG_BASIS), overlap)
             seg_chunks, units = [c], []
             layer_shape[:] = [0, 0]
             continue
@@ -670,7 +722,7 @@ def _read_segmented(
                 offset=c.offset,
             )
         if c.type == ChunkType.LAYER:
-            units.append(_layer_unit(c, cur, units, layer_shape, header, head, seg_chunks))
+            units.append(_layer_unit(c, cur[:4], units, layer_shape, header, head, seg_chunks))
         elif c.type == ChunkType.LF and not units and c.level == 0:
             start = seg_chunks[0].offset
             units.append(

@@ -17,7 +17,8 @@ VERSION_MAJOR = 1
 VERSION_MINOR = 2
 """Compatible additions bump the minor; a decoder rejects a minor newer than its own.
 1.1 added segments (ChunkType.SEGMENT, the 32-byte HEADER); 1.2 quality layers
-(ChunkType.LAYER, LayerKind, docs/format.md 11); 1.0 and 1.1 streams still decode."""
+(ChunkType.LAYER, LayerKind, docs/format.md 11) and overlapping segments (the SEGMENT overlap
+field, docs/format.md 10.9); 1.0 and 1.1 streams still decode."""
 
 
 class ChunkType(IntEnum):

@@ -1,9 +1,11 @@
-"""Format v1.1: an animation as a series of independently decodable segments.
+"""Formats 1.1 / 1.2: an animation as a series of independently decodable segments.
 
 A stream is one head (file header, 32-byte HEADER, CONNECTIVITY) and, per segment s (frames
 `[s*S, s*S + T_s)`, the last one taking the remainder, docs/format.md 10.3), a SEGMENT chunk and
 the segment's own LF and DETAIL 1..N chunks, exactly the v1.0 band payloads of the segment's
-frames. Built on codec.coder: each segment is encoded by `codec.coder.encode` as a v1.0 stream
+coded frames: its own T_s and (format 1.2, docs/format.md 10.9) the next segment's first O_s,
+which the decoder cross-fades with the next segment's decode of them (no seam at the boundary;
+`crossfade`). Built on codec.coder: each segment is encoded by `codec.coder.encode` as a v1.0 stream
 whose LF/DETAIL chunks are copied verbatim (same framing, same CRC); a segment decodes through
 `codec.coder.decode` of the v1.0 stream head + its chunks. Encoding and decoding run segment by
 segment (memory bounded by one segment; `jobs` > 1 encodes segments in worker processes).
@@ -16,8 +18,9 @@ counted), so the whole stream lands near the target, but bits are not moved betw
 
 API: `encode` / `encode_to` (to a file, segment by segment), `decode` (optionally a frame range,
 decoding only the segments it needs), `iter_decode` (segment by segment), `decode_units` (one
-segment from the stream head and its units, docs/format.md 10.7), `plan_decode`,
-`segment_length`; `codec.container.read_stream_info(data).segments` lists segments and units.
+segment from the stream head and its units, docs/format.md 10.7), `crossfade` (joining two
+segments' decodes), `plan_decode`, `iter_plan`, `segment_length`, `overlap_length`;
+`codec.container.read_stream_info(data).segments` lists segments and units.
 """
 
 from __future__ import annotations
@@ -38,10 +41,12 @@ from codec.container import (
     CHUNK_HEADER,
     CRC,
     FILE_HEADER,
+    SEGMENT_OVERLAP_AT,
     STREAM_HEADER,
     SegmentInfo,
     StreamHeader,
     StreamInfo,
+    check_overlap,
     plan_segments,
     read_chunks,
     read_stream_info,
@@ -63,6 +68,12 @@ if TYPE_CHECKING:
 DEFAULT_SEGMENT_FRAMES = 256
 """Nominal segment length (frames) when none is asked for; a multiple of 2^N for N <= 8
 (rounded up to a multiple of 2^N otherwise). Measured by benchmarks/bench_segments.py: see
+docs/format.md 10.8."""
+
+DEFAULT_OVERLAP_FRAMES = 4
+"""Overlap O (frames each segment but the last also codes of the next one, cross-faded by the
+decoder, docs/format.md 10.9) when none is asked for, at most S // 16 (0 below S = 16), so that
+it costs at most 1/16 of the rate. Measured by benchmarks/bench_segments.py seams: see
 docs/format.md 10.8."""
 
 SEGMENT_CHUNK_BYTES = CHUNK_HEADER.size + 16 + CRC.size
@@ -135,18 +146,39 @@ def segment_length(frames: int, levels: int, requested: int | None = None) -> in
     return requested
 
 
+def overlap_length(frames: int, segment_frames: int, requested: int | None = None) -> int:
+    """The overlap O for `frames` frames in segments of `segment_frames` (S): 0 for one
+    segment; requested=None: min(DEFAULT_OVERLAP_FRAMES, S // 16). A requested O must lie in
+    [0, S) for several segments (ValueError otherwise; any O >= 0 gives 0 for one segment).
+    O needs no multiple of 2^N: every segment starts on one, which keeps every level's frames
+    on one grid."""
+    if requested is not None and requested < 0:
+        raise ValueError(f"overlap must be >= 0 frames, got {requested}")
+    if frames <= segment_frames:
+        return 0
+    if requested is None:
+        return min(DEFAULT_OVERLAP_FRAMES, segment_frames // 16)
+    if requested >= segment_frames or requested > 0xFFFF:
+        raise ValueError(
+            f"overlap {requested} must be below the segment length {segment_frames} "
+            "(and at most 65535)"
+        )
+    return requested
+
+
 @dataclass(frozen=True)
 class _Job:
     """What a worker needs to encode one segment (picklable)."""
 
     index: int
     first: int
-    positions: np.ndarray  # (T_s, V, 3)
+    positions: np.ndarray  # (T_s + O_s, V, 3): own frames, then the next segment's first O_s
     faces: Faces
     fps: float
     options: dict[str, Any]
     target: str = ""  # the stream's rate target, for error messages
     layered: bool = True  # v1.2: the segment as quality layers (codec/layers.py)
+    overlap: int = 0  # O_s
 
 
 def _scaled_progress(progress: Progress, index: int, count: int) -> Progress:
@@ -180,8 +212,8 @@ def _encode_segment(job: _Job, progress: Progress | None = None) -> Encoded:
     from codec.coder import RateUnreachable, encode_searched
 
     anim = Animation(positions=job.positions, faces=job.faces, fps=job.fps)
-    count = job.positions.shape[0]
-    stop = job.first + count
+    own = job.positions.shape[0] - job.overlap
+    stop = job.first + own
     try:
         data, ended = encode_searched(anim, **job.options, progress=progress)
     except RateUnreachable as exc:  # restated for the whole stream by encode_to
@@ -195,7 +227,7 @@ def _encode_segment(job: _Job, progress: Progress | None = None) -> Encoded:
     if h.levels != job.options["levels"]:
         raise AssertionError(f"segment {job.index}: coded {h.levels} levels")
     seg = write_chunk(
-        ChunkType.SEGMENT, 0, write_segment(job.index, job.first, job.positions.shape[0], h.basis)
+        ChunkType.SEGMENT, 0, write_segment(job.index, job.first, own, h.basis, job.overlap)
     )
     if job.layered:
         body = _layered_body(data, info, job)
@@ -205,7 +237,7 @@ def _encode_segment(job: _Job, progress: Progress | None = None) -> Encoded:
             seg = write_chunk(
                 ChunkType.SEGMENT,
                 0,
-                write_segment(job.index, job.first, count, info.header.basis),
+                write_segment(job.index, job.first, own, info.header.basis, job.overlap),
             )
             h = info.header
     else:
@@ -291,18 +323,22 @@ def encode_to(
     spatial: bool = True,
     effort: str | None = None,
     segment_frames: int | None = None,
+    overlap: int | None = None,
     jobs: int = 1,
     progress: Progress | None = None,
     searched: list[SearchHint | None] | None = None,
     reorder: bool = False,
     layers: bool = True,
 ) -> int:
-    """Encode `source` as a v1.2 stream (quality layers, docs/format.md 11; layers=False:
-    v1.1, LF and DETAIL chunks) written to `out` segment by segment; returns its size.
+    """Encode `source` as a v1.2 stream (quality layers, docs/format.md 11, and overlapping
+    segments, 10.9; layers=False: v1.1, LF and DETAIL chunks, no overlap) written to `out`
+    segment by segment; returns its size.
 
     Rate options as codec.coder.encode (at most one of bpvf, kg, max_error; see the module
     docstring for how they apply per segment). segment_frames: nominal segment length S (None:
-    DEFAULT_SEGMENT_FRAMES; one segment when the animation is not longer). jobs: worker
+    DEFAULT_SEGMENT_FRAMES; one segment when the animation is not longer). overlap: frames O
+    of the next segment each segment but the last also codes (None: overlap_length's default;
+    0: none, the segments meet edge to edge). jobs: worker
     processes (1: in this process); at most jobs + 1 segments are in flight, so memory stays
     bounded by a few segments whatever the length. bpvf: segment 0 is searched first and
     the others start from where its search ended (codec.coder.SearchHint; the same whatever
@@ -330,6 +366,11 @@ def encode_to(
     n_levels = effective_levels(t, levels)
     s_len = segment_length(t, levels, segment_frames)
     plan = plan_segments(t, s_len)
+    o_len = overlap_length(t, s_len, overlap)
+    if o_len and not layers:
+        if overlap:
+            raise ValueError(f"overlap {overlap} needs format 1.2 (layers=True): 1.1 has none")
+        o_len = 0
     faces = src.faces
     header = StreamHeader(
         frames=t,
@@ -362,13 +403,14 @@ def encode_to(
 
     hint: list[SearchHint | None] = [None]  # where segment 0's bpvf search ended
 
-    def seg_options(count: int) -> dict[str, Any]:
+    def seg_options(count: int, coded: int) -> dict[str, Any]:
         if bpvf is None:
             return options
+        # the segment's share is by its own frames; its v1.0 stream codes `coded` frames
         target = bpvf * count * v / 8.0 - whole_fixed * count / t + own_fixed
         target -= SEGMENT_CHUNK_BYTES
         floor = own_fixed + 64.0
-        share = max(target, floor) * 8.0 / (count * v)
+        share = max(target, floor) * 8.0 / (coded * v)
         return {**options, "bpvf": share, "search_hint": hint[0]}
 
     out.write(head)
@@ -389,18 +431,20 @@ def encode_to(
 
     def job(index: int) -> _Job:
         first, count = plan[index]
-        pos = np.asarray(src.read(first, first + count))
-        if pos.shape != (count, v, 3):
+        extra = o_len if index < len(plan) - 1 else 0
+        coded = count + extra
+        pos = np.asarray(src.read(first, first + coded))
+        if pos.shape != (coded, v, 3):
             raise ValueError(
-                f"frame source gave {pos.shape} for frames [{first}, {first + count}), "
-                f"expected {(count, v, 3)}"
+                f"frame source gave {pos.shape} for frames [{first}, {first + coded}), "
+                f"expected {(coded, v, 3)}"
             )
-        opts = seg_options(count)
+        opts = seg_options(count, coded)
         target = "" if bpvf is None else (
             f" of the --bpvf {bpvf:g} stream (its share, head counted, is "
             f"{opts['bpvf']:.4g} bpvf of the segment's own v1.0 stream)"
         )
-        return _Job(index, first, pos, faces, float(src.fps), opts, target, layers)
+        return _Job(index, first, pos, faces, float(src.fps), opts, target, layers, extra)
 
     try:
         _run_jobs(plan, job, finish, jobs, progress, first_alone=bpvf is not None)
@@ -460,6 +504,7 @@ def encode(
     spatial: bool = True,
     effort: str | None = None,
     segment_frames: int | None = None,
+    overlap: int | None = None,
     jobs: int = 1,
     progress: Progress | None = None,
     searched: list[SearchHint | None] | None = None,
@@ -480,6 +525,7 @@ def encode(
         spatial=spatial,
         effort=effort,
         segment_frames=segment_frames,
+        overlap=overlap,
         jobs=jobs,
         progress=progress,
         searched=searched,
@@ -494,15 +540,15 @@ def encode(
 
 
 def is_segmented(data: bytes) -> bool:
-    """True when `data` starts with a v1.1 (segmented) file header."""
+    """True when `data` starts with a segmented (v1.1 or later) file header."""
     return len(data) >= FILE_HEADER.size and data[5] >= 1 and data[:4] == b"MWV1"
 
 
 def _substream(data: bytes, info: StreamInfo, seg: SegmentInfo, k: int) -> tuple[bytes, int]:
-    """The v1.0 stream holding segment `seg` with `k` detail levels, and where its first
-    band chunk (the LF) sits in it."""
+    """The v1.0 stream holding segment `seg` (its coded frames, own and overlap) with `k`
+    detail levels, and where its first band chunk (the LF) sits in it."""
     h = info.header
-    sub = replace(h, frames=seg.frames, basis=seg.basis, segment_frames=None, version="1.0")
+    sub = replace(h, frames=seg.coded, basis=seg.basis, segment_frames=None, version="1.0")
     conn = info.chunks[1]
     parts = [
         write_file_header(0),
@@ -540,6 +586,13 @@ def _relocated(exc: FormatError, info: StreamInfo, seg: SegmentInfo, lf_at: int)
     return FormatError(msg, chunk=chunk, offset=offset)
 
 
+def own_frames(seg: SegmentInfo, step: int) -> int:
+    """Output frames of segment `seg`'s own frames at `step` original frames per output frame
+    (1: full rate): ceil(T_s / step); its overlap adds ceil(O_s / step) more decoded frames
+    (T_s is a multiple of step for every segment but the last, which has no overlap)."""
+    return -(-seg.frames // step)
+
+
 def decode_segment(
     data: bytes,
     info: StreamInfo,
@@ -548,15 +601,31 @@ def decode_segment(
     levels: int,
     full_rate: bool,
     layers: int | None = None,
+    overlap: bool = False,
 ) -> Animation:
     """Segment `seg` of the stream `data` (read by read_stream_info into `info`) with
-    `levels` detail levels: `(T_s, V, 3)` with full_rate, else ceil(T_s / 2^(N - levels))
-    frames at fps / 2^(N - levels). v1.2: from its first `layers` layers (None: all present,
-    docs/format.md 11.6)."""
+    `levels` detail levels, as the segment alone decodes it (not cross-faded with the previous
+    segment): its own frames, `(T_s, V, 3)` with full_rate, else ceil(T_s / 2^(N - levels))
+    frames at fps / 2^(N - levels); overlap=True: followed by its decode of the next segment's
+    first O_s frames (ceil(O_s / 2^(N - levels)) without full_rate; docs/format.md 10.9).
+    v1.2: from its first `layers` layers (None: all present, docs/format.md 11.6)."""
+    if seg.layered:
+        anim = _decode_layered(info, seg, levels=levels, full_rate=full_rate, layers=layers)
+    else:
+        anim = _decode_bands(data, info, seg, levels=levels, full_rate=full_rate)
+    if overlap or not seg.overlap:
+        return anim
+    step = 1 if full_rate else 1 << (info.header.levels - levels)
+    return replace(anim, positions=anim.positions[: own_frames(seg, step)])
+
+
+def _decode_bands(
+    data: bytes, info: StreamInfo, seg: SegmentInfo, *, levels: int, full_rate: bool
+) -> Animation:
+    """A v1.0 / v1.1 segment (LF and DETAIL chunks) with `levels` details: all its coded
+    frames."""
     from codec.coder import decode
 
-    if seg.layered:
-        return _decode_layered(info, seg, levels=levels, full_rate=full_rate, layers=layers)
     if seg.details < levels:
         raise FormatError(
             f"segment {seg.index} holds {max(seg.details, 0)} detail levels, {levels} asked for",
@@ -573,10 +642,27 @@ def decode_segment(
         raise _relocated(exc, info, seg, lf_at) from None
 
 
+def crossfade(tail: np.ndarray, head: np.ndarray, overlap: int, step: int) -> np.ndarray:
+    """The cross-faded frames of a boundary (docs/format.md 10.9): `tail` is segment s's decode
+    of the next segment's first `overlap` (O_s) frames, `head` segment s+1's decode of the same
+    frames (float32 `(n, V, 3)`, n = ceil(O_s / step), frame j standing at original frame
+    first_{s+1} + j * step). Frame j is `(1 - w) * tail + w * head` with
+    `w = (j * step + 1) / (O_s + 1)`, in float64, rounded to float32."""
+    n = len(tail)
+    if head.shape != tail.shape or n != -(-overlap // step):
+        raise ValueError(
+            f"crossfade of {tail.shape} and {head.shape} frames, overlap {overlap} at step {step}"
+        )
+    w = ((np.arange(n) * step + 1) / (overlap + 1))[:, None, None]
+    out = (1.0 - w) * tail.astype(np.float64) + w * head.astype(np.float64)
+    return out.astype(np.float32)
+
+
 def _decode_layered(
     info: StreamInfo, seg: SegmentInfo, *, levels: int, full_rate: bool, layers: int | None
 ) -> Animation:
-    """A v1.2 segment from its layers (codec/layers.py)."""
+    """A v1.2 segment from its layers (codec/layers.py): all its coded frames (own and
+    overlap, docs/format.md 10.9)."""
     from codec.decoder import mesh_of
     from codec.layers import SegmentDecoder
 
@@ -585,7 +671,7 @@ def _decode_layered(
     faces, st = mesh_of(
         conn.payload, h.vertices, h.faces, h.corners, h.spatial == SpatialMode.PARALLELOGRAM
     )
-    sub = replace(h, frames=seg.frames, basis=seg.basis, segment_frames=None, version="1.0")
+    sub = replace(h, frames=seg.coded, basis=seg.basis, segment_frames=None, version="1.0")
     dec = SegmentDecoder(st, sub, f"segment {seg.index}")
     use = len(seg.units) if layers is None else min(layers, len(seg.units))
     for j, c in enumerate(seg.chunks[1 : 1 + use]):
@@ -596,16 +682,24 @@ def _decode_layered(
 
 
 def decode_units(
-    head: bytes, units: list[bytes], *, levels: int | None = None, full_rate: bool = False
+    head: bytes,
+    units: list[bytes],
+    *,
+    levels: int | None = None,
+    full_rate: bool = False,
+    overlap: bool = False,
 ) -> Animation:
     """Decode one segment from the stream head (bytes [0, end of CONNECTIVITY)) and its units
     `(s, 0), (s, 1), ...` (docs/format.md 10.7), e.g. as fetched one by one by a client.
-    The SEGMENT chunk is checked against the segmentation for its own index."""
+    The SEGMENT chunk is checked against the segmentation for its own index. The result is
+    the segment alone (its own frames, the first O_{s-1} not cross-faded with the previous
+    segment); overlap=True: followed by its decode of the next segment's first O_s frames,
+    for `crossfade` with the next segment (docs/format.md 10.9)."""
     info = read_stream_info(head)
     if len(info.chunks) != 2 or not info.header.segmented:
         raise FormatError(
-            "the head must be a v1.1 file header, HEADER and CONNECTIVITY chunk and nothing "
-            "else",
+            "the head must be a segmented file header, HEADER and CONNECTIVITY chunk and "
+            "nothing else",
             chunk="head",
             offset=len(head),
         )
@@ -619,9 +713,9 @@ def decode_units(
             "unit (s, 0) must start with a SEGMENT chunk", chunk="SEGMENT", offset=len(head)
         )
     index = int.from_bytes(first.payload[:4], "little")
-    # checked as the only segment of a stream of its own frames (index and first frame 0,
-    # CRC redone after the CRC of the real chunk was checked above); its real index, first
-    # frame and count are checked against the header's segmentation below
+    # checked as the only segment of a stream of its coded frames (index and first frame 0,
+    # overlap 0, CRC redone after the CRC of the real chunk was checked above); its real index,
+    # first frame, count and overlap are checked against the header's segmentation below
     h = info.header
     assert h.segment_frames is not None
     rng = segment_range(h.frames, h.segment_frames, index)
@@ -631,17 +725,29 @@ def decode_units(
             f"segment {index} beyond the {n} segments", chunk="SEGMENT", offset=len(head)
         )
     want_first, want_count = rng
-    solo = replace(h, frames=want_count, segment_frames=want_count)
+    at = 8 + SEGMENT_OVERLAP_AT  # the overlap field in `body`
+    extra = int.from_bytes(body[at : at + 2], "little")
+    try:
+        check_overlap(
+            extra, index, segment_count(h.frames, h.segment_frames), h, minor, len(head) + at
+        )
+    except FormatError as exc:
+        msg = str(exc).rsplit(" (chunk", 1)[0]
+        raise FormatError(msg, chunk=exc.chunk, offset=exc.offset) from None
+    coded = want_count + extra
+    solo = replace(h, frames=coded, segment_frames=coded)
     fake_head = _head_bytes(solo, info.chunks[1].payload, minor)
     rebased = bytearray(body)
-    rebased[8:20] = (0).to_bytes(4, "little") + (0).to_bytes(4, "little") + body[16:20]
+    got_count = int.from_bytes(body[16:20], "little")
+    rebased[8:20] = b"".join(x.to_bytes(4, "little") for x in (0, 0, got_count + extra))
+    rebased[at : at + 2] = bytes(2)
     rebased[24:28] = zlib_crc(bytes(rebased[:24])).to_bytes(4, "little")
     sub = fake_head + bytes(rebased)
     shift = len(head) - len(fake_head)
     try:
         sub_info = read_stream_info(sub)
         seg0 = sub_info.segments[0]
-        got = (int.from_bytes(body[12:16], "little"), int.from_bytes(body[16:20], "little"))
+        got = (int.from_bytes(body[12:16], "little"), got_count)
         if got != rng:
             raise FormatError(
                 f"segment {index} covers frames [{got[0]}, {got[0] + got[1]}), the header's "
@@ -649,14 +755,19 @@ def decode_units(
                 chunk=f"SEGMENT {index}",
                 offset=len(fake_head) + 12,
             )
-        if seg0.layered and levels is None:
-            return decode_segment(sub, sub_info, seg0, levels=h.levels, full_rate=True)
-        k = seg0.details if levels is None else levels
-        return decode_segment(sub, sub_info, seg0, levels=k, full_rate=full_rate)
+        if seg0.layered and levels is None:  # v1.2: every frame (docs/format.md 11.6)
+            k, full_rate = h.levels, True
+        else:
+            k = seg0.details if levels is None else levels
+        anim = decode_segment(sub, sub_info, seg0, levels=k, full_rate=full_rate)
     except FormatError as exc:
         off = None if exc.offset is None else exc.offset + shift
         msg = str(exc).rsplit(" (chunk", 1)[0]
         raise FormatError(f"{msg} (in segment {index})", chunk=exc.chunk, offset=off) from None
+    if overlap or not extra:
+        return anim
+    step = 1 if full_rate else 1 << (h.levels - k)
+    return replace(anim, positions=anim.positions[: -(-want_count // step)])
 
 
 def _head_bytes(header: StreamHeader, connectivity: bytes, minor: int = VERSION_MINOR) -> bytes:
@@ -674,9 +785,11 @@ class DecodePlan:
     """Which segments a decode needs and what it yields.
 
     level: detail levels applied (the common level, also at full rate; `seg_levels` per
-    segment, today all equal to it); step: original
-    frames per output frame (1 at full rate); segments: the segments to decode; keep: per
-    segment, the slice of its output frames that falls in the asked frame range."""
+    segment, today all equal to it); step: original frames per output frame (1 at full rate);
+    segments: the segments to decode, in order (with overlap, docs/format.md 10.9, the one
+    before the first asked-for frame's segment too when that frame is cross-faded: its keep
+    slice is empty); keep: per segment, the slice of its own output frames that falls in the
+    asked frame range."""
 
     info: StreamInfo
     level: int
@@ -740,6 +853,12 @@ def plan_decode(
         )
     if layers is not None and layers < 1:
         raise ValueError(f"layers must be >= 1, got {layers}")
+    # a first frame among the cross-faded ones needs the previous segment's decode of them
+    before = info.segments[needed[0].index - 1] if needed[0].index > 0 else None
+    if before is not None and lo < needed[0].first + before.overlap:
+        needed.insert(0, before)
+    else:
+        before = None
     layered = any(s.layered for s in needed)
     available = min(available_levels(s, layers, h.levels) for s in needed)
     k = available if levels is None else levels
@@ -757,6 +876,9 @@ def plan_decode(
     step = 1 if full_rate else 1 << (h.levels - k)
     keep = []
     for s in needed:
+        if s is before:
+            keep.append(slice(0, 0))
+            continue
         a = max(lo, s.first) - s.first
         b = min(hi, s.stop) - s.first
         keep.append(slice(-(-a // step), -(-b // step)))
@@ -775,6 +897,60 @@ def available_levels(seg: SegmentInfo, layers: int | None, levels: int) -> int:
     return (len(seg.units) if layers is None else min(layers, len(seg.units))) - 1
 
 
+class Joiner:
+    """Joins segments decoded one at a time, in order, each followed by its decode of the next
+    segment's first O_s frames (`decode_segment` / `decode_units` with overlap=True), into the
+    stream's frames (docs/format.md 10.9): a segment's first frames are cross-faded with the
+    previous segment's decode of them when that segment was joined just before; between calls
+    it holds that segment's overlap frames. `step`: original frames per decoded frame (1 at
+    full rate, 2^(N - k) at k details)."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+        self._tail: np.ndarray | None = None
+        self._tail_of = -1
+        self._overlap = 0
+
+    def join(
+        self, index: int, coded: np.ndarray, frames: int, overlap: int, hold: bool = True
+    ) -> np.ndarray:
+        """Segment `index`'s own output frames, float32 `(ceil(frames / step), V, 3)`, from its
+        decode `coded` (own frames, then ceil(overlap / step) more; its first frames are
+        cross-faded in place when it is writable); frames: T_s; overlap: O_s (its SEGMENT
+        chunk's field). hold=False: a preview (e.g. a segment's first layers): the overlap
+        frames held stay the previous segment's."""
+        own = -(-frames // self.step)
+        if len(coded) != own + -(-overlap // self.step):
+            raise ValueError(
+                f"segment {index}: {len(coded)} decoded frames, expected {own} own and "
+                f"{overlap} overlap frames at step {self.step}"
+            )
+        out = coded[:own]
+        if self._tail is not None and self._tail_of == index - 1:
+            n = len(self._tail)
+            if not out.flags.writeable:  # a decode's own array is written in place
+                out = np.array(out, copy=True)
+            out[:n] = crossfade(self._tail, out[:n], self._overlap, self.step)
+        if hold:
+            self._tail = np.array(coded[own:], copy=True) if overlap else None
+            self._tail_of, self._overlap = index, overlap
+        return out
+
+
+def iter_plan(data: bytes, plan: DecodePlan) -> Iterator[Animation]:
+    """Decode `plan`'s segments in order, each as it yields to the output: its kept own frames
+    (plan.keep), those after a boundary cross-faded with the previous segment's decode of them
+    (Joiner; memory holds one segment and the previous one's overlap frames)."""
+    joiner = Joiner(plan.step)
+    for seg, keep, k in zip(plan.segments, plan.keep, plan.seg_levels, strict=True):
+        anim = decode_segment(
+            data, plan.info, seg, levels=k, full_rate=plan.full_rate, layers=plan.layers,
+            overlap=True,
+        )
+        own = joiner.join(seg.index, anim.positions, seg.frames, seg.overlap)
+        yield replace(anim, positions=own[keep], fps=plan.fps)
+
+
 def iter_decode(
     data: bytes,
     *,
@@ -784,16 +960,15 @@ def iter_decode(
     layers: int | None = None,
     partial: bool = False,
 ) -> Iterator[np.ndarray]:
-    """Decode segment by segment (see plan_decode): yields float32 `(n_s, V, 3)` positions,
-    in order; memory holds one segment at a time."""
+    """Decode segment by segment (see plan_decode, iter_plan): yields float32 `(n_s, V, 3)`
+    positions, in order (none for a segment decoded only for its overlap); memory holds one
+    segment at a time."""
     if partial:
         data = data[: usable_prefix(data)]
     plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames, layers=layers)
-    for seg, keep, k in zip(plan.segments, plan.keep, plan.seg_levels, strict=True):
-        anim = decode_segment(
-            data, plan.info, seg, levels=k, full_rate=plan.full_rate, layers=layers
-        )
-        yield anim.positions[keep]
+    for anim in iter_plan(data, plan):
+        if len(anim.positions):
+            yield anim.positions
 
 
 def decode(
@@ -807,21 +982,20 @@ def decode(
 ) -> Animation:
     """Decode a v1.0, v1.1 or v1.2 stream or a chunk-aligned prefix of one
     (codec.coder.decode's contract), optionally only original frames `frames = (A, B)` (only
-    the segments they need are decoded). v1.2 (docs/format.md 11.6): every frame at full rate
-    unless `levels` asks for a lower rate; `layers`: at most this many layers of every
-    segment. partial=True: `data` may end anywhere (a download in progress): it is decoded
-    up to its last complete layer (or chunk, before v1.2)."""
+    the segments they need are decoded; cross-faded at the boundaries, docs/format.md 10.9).
+    v1.2 (docs/format.md 11.6): every frame at full rate unless `levels` asks for a lower rate;
+    `layers`: at most this many layers of every segment. partial=True: `data` may end
+    anywhere (a download in progress): it is decoded up to its last complete layer (or chunk,
+    before v1.2)."""
     if partial:
         data = data[: usable_prefix(data)]
     plan = plan_decode(data, levels=levels, full_rate=full_rate, frames=frames, layers=layers)
-    full_rate = plan.full_rate
     h = plan.info.header
     out = np.empty((plan.frames, h.vertices, 3), dtype=np.float32)
     pos = 0
     faces = None
-    for seg, keep, k in zip(plan.segments, plan.keep, plan.seg_levels, strict=True):
-        anim = decode_segment(data, plan.info, seg, levels=k, full_rate=full_rate, layers=layers)
-        part = anim.positions[keep]
+    for anim in iter_plan(data, plan):
+        part = anim.positions
         out[pos : pos + len(part)] = part
         pos += len(part)
         faces = anim.faces
@@ -842,6 +1016,9 @@ __all__ = [
     "AnimationSource",
     "DecodePlan",
     "FrameSource",
+    "Joiner",
+    "DEFAULT_OVERLAP_FRAMES",
+    "crossfade",
     "decode",
     "decode_segment",
     "decode_units",
@@ -850,6 +1027,9 @@ __all__ = [
     "encode_to",
     "is_segmented",
     "iter_decode",
+    "iter_plan",
+    "overlap_length",
+    "own_frames",
     "plan_decode",
     "segment_length",
     "usable_prefix",

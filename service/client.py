@@ -669,9 +669,14 @@ class Client:
         on_layer: LayerCallback | None,
         layer_timings: list[LayerTiming] | None,
     ) -> None:
-        """fetch_segments of a 1.2 stream: unit by unit (layer by layer), one ahead."""
+        """fetch_segments of a 1.2 stream: unit by unit (layer by layer), one ahead; each
+        segment's first frames cross-faded with the previous segment's decode of them
+        (docs/format.md 10.9)."""
         from codec.animation import Animation
-        from codec.segments import decode_units
+        from codec.container import CHUNK_HEADER, SEGMENT_PAYLOAD
+        from codec.segments import Joiner, decode_units
+
+        joiner = Joiner(1)
 
         a, b = plan.frames
         every = on_layer is not None or layer_timings is not None
@@ -699,8 +704,11 @@ class Client:
                 last = i + 1 == len(todo) or todo[i + 1][0] is not sg
                 if not (every or last):
                     continue
-                anim = decode_units(head, units)
-                part = Animation(anim.positions[_keep(sg, a, b, 1)], anim.faces, fps=plan.fps)
+                anim = decode_units(head, units, overlap=True)
+                overlap = SEGMENT_PAYLOAD.unpack_from(units[0], CHUNK_HEADER.size)[5]
+                own = joiner.join(int(sg["index"]), anim.positions, int(sg["frames"]), overlap,
+                                  hold=last)
+                part = Animation(own[_keep(sg, a, b, 1)], anim.faces, fps=plan.fps)
                 s, j = int(sg["index"]), int(u["level"])
                 if layer_timings is not None:
                     kg = u.get("kg")

@@ -81,10 +81,17 @@ CASES: dict[str, Case] = {
         {"kg": 1.0, "scheme": "2,2", "levels": 2, "spatial": False},
     ),
     # v1.1: three segments of 16, 16 and 28 frames (the last takes the remainder); the first
-    # two plain wavelet, the third with a trajectory basis
+    # two plain wavelet, the third with a trajectory basis (v1.2: without overlap)
     "tube-segments-s16-kg1": Case(
         lambda: sample_animation(frames=60, rings=6, segments=8, fps=24.0),
-        {"kg": 1.0, "segment_frames": 16},
+        {"kg": 1.0, "segment_frames": 16, "overlap": 0},
+    ),
+    # v1.2: the same segments overlapping (docs/format.md 10.9): segments 0 and 1 also code
+    # the next one's first 4 frames (not a multiple of 2^N = 16: one frame per boundary is
+    # cross-faded with 0..2 details, two with 3, four with 4 or at full rate)
+    "overlap-tube-s16-o4-kg1": Case(
+        lambda: sample_animation(frames=60, rings=6, segments=8, fps=24.0),
+        {"kg": 1.0, "segment_frames": 16, "overlap": 4},
     ),
     # v1.2: the tube in canonical order (what --reorder gives), so CONNECTIVITY is TRAVERSAL
     # (docs/format.md 7.6); the input is already reordered, so decoding gives it back

@@ -1,5 +1,5 @@
 /**
- * The `.mwv` container (docs/format.md §2, §3, v1.1 segments, v1.2 quality layers) and the
+ * The `.mwv` container (docs/format.md §2, §3, v1.1 segments, v1.2 quality layers and overlap) and the
  * incremental decoder.
  * @module
  */
@@ -55,6 +55,7 @@ const MAX_CORNERS = 2 ** 28;
  * @property {number} layers its quality layers n (v1.2; v1.0 / v1.1: N + 1, one per LF / DETAIL
  *   chunk; 0 until the first is read)
  * @property {number} layersAvailable layers (or LF / DETAIL chunks) decoded
+ * @property {number} overlap O_s: frames of the next segment it also codes (§10.9)
  * @property {number[]} kg v1.2: the KG error (percent) each decoded layer records, else []
  */
 
@@ -81,6 +82,8 @@ const MAX_CORNERS = 2 ** 28;
  * @property {import('./layers.js').BasisLayers|null} layered v1.2 basis segment: its BASIS layers' state
  * @property {number} basisVersion how many times `basis` changed (once per BASIS layer in v1.2)
  * @property {boolean} stale v1.2: `basis` and `coefs` lag behind the BASIS layers decoded
+ * @property {Map<string, Float32Array>} tails its decodes of the next segment's first O_s
+ *   frames, by `${levels}:${fullRate}` (held for the next segment's cross-fade, §10.9)
  */
 
 /**
@@ -358,7 +361,7 @@ export class StreamDecoder {
         this.expect = LF;
         this.segment = 0;
         const T = h.frames;
-        this._addSegment({ index: 0, firstFrame: 0, frames: T, basis: h.basis, levelsAvailable: -1, layers: h.levels + 1, layersAvailable: 0, kg: [] });
+        this._addSegment({ index: 0, firstFrame: 0, frames: T, basis: h.basis, levelsAvailable: -1, layers: h.levels + 1, layersAvailable: 0, kg: [], overlap: 0 });
       } else {
         this.expect = SEGMENT;
       }
@@ -459,14 +462,22 @@ export class StreamDecoder {
       const first = u32(payload, 4);
       const count = u32(payload, 8);
       const flags = payload[12];
+      const overlap = u16(payload, 14);
       const S = h.segmentLength;
       const wantCount = s === this.nSegments - 1 ? h.frames - s * S : S;
       if (index !== s) throw new FormatError(`segment index ${index}, expected ${s}`, name, at + 8);
       if (first !== s * S) throw new FormatError(`segment first frame ${first}, expected ${s * S}`, name, at + 12);
       if (count !== wantCount) throw new FormatError(`segment frame count ${count}, expected ${wantCount}`, name, at + 16);
-      if (flags & ~1 || payload[13] || payload[14] || payload[15]) throw new FormatError('unknown segment flags or reserved bytes set', name, at + 20);
+      if (flags & ~1 || payload[13]) throw new FormatError('unknown segment flags or reserved bytes set', name, at + 20);
+      if (overlap) {
+        // §10.9: format 1.2, not on the last segment, below S
+        const where = `SEGMENT ${s}`;
+        if (h.version[1] < 2) throw new FormatError(`SEGMENT reserved bytes set (overlap ${overlap} needs format 1.2, stream is 1.${h.version[1]})`, where, at + 22);
+        if (s === this.nSegments - 1) throw new FormatError(`overlap ${overlap} on the last segment (${s}): there is no next segment`, where, at + 22);
+        if (overlap >= S) throw new FormatError(`overlap ${overlap} is not below the segment length ${S}`, where, at + 22);
+      }
       this.segment = s;
-      this._addSegment({ index: s, firstFrame: first, frames: count, basis: (flags & 1) === 1, levelsAvailable: -1, layers: 0, layersAvailable: 0, kg: [] });
+      this._addSegment({ index: s, firstFrame: first, frames: count, basis: (flags & 1) === 1, levelsAvailable: -1, layers: 0, layersAvailable: 0, kg: [], overlap });
     }
   }
 
@@ -483,7 +494,7 @@ export class StreamDecoder {
     this.segments.push(info);
     this.state.push({
       info,
-      lens: subbandLengths(info.frames, h.levels),
+      lens: subbandLengths(info.frames + info.overlap, h.levels),
       bands: [],
       zero: true,
       act: null,
@@ -493,6 +504,7 @@ export class StreamDecoder {
       layered: null,
       basisVersion: 0,
       stale: false,
+      tails: new Map(),
     });
     if (h.version[1] === 1) info.layers = h.levels + 1;
   }
@@ -774,8 +786,9 @@ export class StreamDecoder {
     let size = 48 + this.connBytes;
     for (const b of seg.bytes) size += b;
     for (const c of this.queue) if (c.segment === segment && (c.type === LF || c.type === DETAIL || c.type === LAYER)) size += c.payload.length + 12;
-    if (h.vertices > 64 * size + 4096 || seg.info.frames * h.vertices > 2 ** 14 * size + 2 ** 22) {
-      return new FormatError(`${seg.info.frames} x ${h.vertices} vertex-frames cannot be coded in segment ${segment}'s ${size} bytes`, `LF of segment ${segment}`, 0);
+    const coded = seg.info.frames + seg.info.overlap;
+    if (h.vertices > 64 * size + 4096 || coded * h.vertices > 2 ** 14 * size + 2 ** 22) {
+      return new FormatError(`${coded} x ${h.vertices} vertex-frames cannot be coded in segment ${segment}'s ${size} bytes`, `LF of segment ${segment}`, 0);
     }
     return null;
   }
@@ -798,18 +811,60 @@ export class StreamDecoder {
     let size = 48 + this.connBytes;
     const used = h.version[1] >= 2 ? seg.bytes.length - 1 : k; // v1.2: every layer decoded
     for (let j = 0; j <= used; j++) size += seg.bytes[j];
-    if (h.vertices > 64 * size + 4096 || seg.info.frames * h.vertices > 2 ** 14 * size + 2 ** 22) {
-      throw new FormatError(`${seg.info.frames} x ${h.vertices} vertex-frames cannot be coded in segment ${segment}'s ${size} bytes`, `LF of segment ${segment}`, 0);
+    const coded = seg.info.frames + seg.info.overlap;
+    if (h.vertices > 64 * size + 4096 || coded * h.vertices > 2 ** 14 * size + 2 ** 22) {
+      throw new FormatError(`${coded} x ${h.vertices} vertex-frames cannot be coded in segment ${segment}'s ${size} bytes`, `LF of segment ${segment}`, 0);
     }
   }
 
   /**
-   * Synthesize one segment from the units at hand (missing details zero with fullRate).
+   * One segment's frames from the units at hand (missing details zero with fullRate): its own
+   * frames, those after the boundary with the previous segment cross-faded with the previous
+   * segment's decode of them (§10.9; held from the previous call for that segment at the same
+   * options, else synthesized again). Its decode of the next segment's first O_s frames is
+   * held for the next segment's call.
    * @param {number} segment
    * @param {{fullRate?: boolean, levels?: number}} [opts]
    * @returns {{frames: number, fps: number, firstFrame: number, positions: Float32Array, levels: number}}
    */
   positions(segment, opts = {}) {
+    const r = this._synthesize(segment, opts);
+    const h = /** @type {StreamHeader} */ (this.header);
+    const seg = this.state[segment];
+    const W = 3 * h.vertices;
+    const step = r.fullRate ? 1 : 2 ** (h.levels - r.levels);
+    const own = Math.ceil(seg.info.frames / step);
+    let positions = r.positions;
+    if (seg.info.overlap) {
+      seg.tails.clear(); // the latest options only: a player asks one level after another
+      seg.tails.set(tailKey(seg, r.levels, r.fullRate), positions.slice(own * W));
+      positions = positions.slice(0, own * W);
+    }
+    const prev = segment > 0 ? this.state[segment - 1] : null;
+    if (prev && prev.info.overlap) {
+      // the previous segment as this output decodes it: at full rate from what it holds (or
+      // the levels asked for), else on the same grid (the same levels)
+      const pk = r.fullRate ? Math.min(opts.levels ?? prev.info.levelsAvailable, prev.info.levelsAvailable) : r.levels;
+      const key = tailKey(prev, pk, r.fullRate);
+      let tail = prev.tails.get(key);
+      if (!tail) {
+        const p = this._synthesize(segment - 1, { fullRate: r.fullRate, levels: pk });
+        tail = p.positions.slice(Math.ceil(prev.info.frames / step) * W);
+        prev.tails.clear();
+        prev.tails.set(key, tail);
+      }
+      crossfade(tail, positions, prev.info.overlap, step);
+    }
+    return { frames: own, fps: r.fps, firstFrame: seg.info.firstFrame, positions, levels: r.levels };
+  }
+
+  /**
+   * Synthesize all of one segment's coded frames (its own and the overlap), not cross-faded.
+   * @param {number} segment
+   * @param {{fullRate?: boolean, levels?: number}} opts
+   * @returns {{frames: number, fps: number, positions: Float32Array, levels: number, fullRate: boolean}}
+   */
+  _synthesize(segment, opts) {
     const h = this.header;
     const seg = this.state[segment];
     if (!h || !seg || seg.info.levelsAvailable < 0) throw new FormatError(`segment ${segment} has no LF yet`, 'LF', this.len);
@@ -850,11 +905,13 @@ export class StreamDecoder {
       }
     }
     if (!positions) positions = toFloat32(/** @type {Float64Array} */ (acc), segment);
-    return { frames, fps, firstFrame: seg.info.firstFrame, positions, levels: k };
+    return { frames, fps, positions, levels: k, fullRate };
   }
 
   /**
-   * The GPU path's data of a basis-coded segment whose residual bands are all zero, else null.
+   * The GPU path's data of a basis-coded segment whose residual bands are all zero and whose
+   * frames are not cross-faded with the previous segment's (§10.9), else null; the
+   * coefficients are those of its own frames.
    * @param {number} segment
    * @returns {null | {components: number, mean: Float32Array, fields: Float32Array, version: number,
    *   coefficients: (opts?: {fullRate?: boolean, levels?: number}) => Float32Array}}
@@ -864,6 +921,7 @@ export class StreamDecoder {
     const seg = this.state[segment];
     if (seg) this._basisOf(seg);
     if (!h || !seg || !seg.info.basis || !seg.zero || !seg.basis) return null;
+    if (segment > 0 && this.state[segment - 1].info.overlap) return null;
     const b = seg.basis;
     const V = h.vertices;
     const K = b.components;
@@ -880,7 +938,8 @@ export class StreamDecoder {
         const k = opts.levels ?? avail;
         if (!(k >= 0 && k <= avail)) throw new RangeError(`levels must lie in [0, ${avail}], got ${k}`);
         const r = synthesize(seg.coefs, seg.lens, k, !!opts.fullRate, 3 * (K + 1), h.schemeId);
-        return Float32Array.from(r.values);
+        const own = Math.ceil(seg.info.frames / (opts.fullRate ? 1 : 2 ** (h.levels - k)));
+        return Float32Array.from(r.values.subarray(0, own * 3 * (K + 1)));
       },
     };
   }
@@ -896,6 +955,38 @@ export class StreamDecoder {
  */
 export function frameRate(h, k, fullRate) {
   return fullRate ? h.fps : h.fps / 2 ** (h.levels - k);
+}
+
+/**
+ * The key of a segment's held overlap frames: its levels, rate and the units it had.
+ * @param {SegmentState} seg
+ * @param {number} levels
+ * @param {boolean} fullRate
+ * @returns {string}
+ */
+function tailKey(seg, levels, fullRate) {
+  return `${levels}:${fullRate}:${seg.info.layersAvailable}`;
+}
+
+/**
+ * Cross-fade a boundary's frames in place (§10.9): `head` starts with segment s+1's decode of
+ * its first frames, `tail` is segment s's decode of the same ceil(O / step) frames; frame j
+ * (at original offset j * step after the boundary) becomes `(1 - w) * tail + w * head`,
+ * `w = (j * step + 1) / (O + 1)`, in float64, rounded to float32.
+ * @param {Float32Array} tail `(ceil(O / step), V, 3)`
+ * @param {Float32Array} head `(frames, V, 3)`, frames >= ceil(O / step)
+ * @param {number} overlap O
+ * @param {number} step original frames per decoded frame
+ */
+export function crossfade(tail, head, overlap, step) {
+  const n = Math.ceil(overlap / step);
+  const W = tail.length / n;
+  for (let j = 0; j < n; j++) {
+    const w = (j * step + 1) / (overlap + 1);
+    const u = 1 - w;
+    const o = j * W;
+    for (let i = o; i < o + W; i++) head[i] = u * tail[i] + w * head[i];
+  }
 }
 
 /**
