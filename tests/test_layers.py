@@ -42,7 +42,9 @@ def multi_anim() -> Animation:
 
 @pytest.fixture(scope="module")
 def multi_stream(multi_anim) -> bytes:
-    return segments.encode(multi_anim, kg=0.5, levels=3, segment_frames=16)
+    # no overlap (docs/format.md 10.9): each segment's layers decode to its own frames alone
+    # (tests/test_segments_overlap.py covers overlapping layered segments)
+    return segments.encode(multi_anim, kg=0.5, levels=3, segment_frames=16, overlap=0)
 
 
 def _reframe(chunks: list[tuple[int, int, bytes]], head: bytes) -> bytes:
@@ -94,7 +96,7 @@ def test_every_basis_layer_prefix_decodes_with_its_kg(basis_anim, basis_stream):
 def test_last_layer_is_the_v11_stream(basis_anim, basis_stream, multi_anim, multi_stream):
     for anim, data, opts in (
         (basis_anim, basis_stream, {"kg": 0.2, "levels": 3}),
-        (multi_anim, multi_stream, {"kg": 0.5, "levels": 3, "segment_frames": 16}),
+        (multi_anim, multi_stream, {"kg": 0.5, "levels": 3, "segment_frames": 16, "overlap": 0}),
     ):
         old = segments.encode(anim, layers=False, **opts)
         assert read_stream_info(old).header.version == "1.1"

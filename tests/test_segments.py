@@ -270,7 +270,9 @@ def test_bpvf_above_the_finest_stream_is_reported(tmp_path, capsys, long_anim):
     assert 8.0 * len(data) / (45 * 26) < 100.0  # float32 precision costs less than asked
     assert len(ended) == 2 and all(h.short for h in ended)
     fine: list = []
-    segments.encode(long_anim, bpvf=8.0, levels=3, segment_frames=16, searched=fine)
+    # overlap 0: with the default (1 frame at S = 16) segment 0's 17 frames of 26 vertices
+    # have no stream within 2 % under their share (332 bytes; 344 without overlap)
+    segments.encode(long_anim, bpvf=8.0, levels=3, segment_frames=16, searched=fine, overlap=0)
     assert not any(h.short for h in fine)
     src = tmp_path / "in.npz"
     write_animation(long_anim, src)

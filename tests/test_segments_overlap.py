@@ -79,7 +79,7 @@ def test_no_seam_at_the_boundaries(anim, stream):
     inside = v[~near][1:]
     assert v[near].max() <= inside.max()
     assert v[near].mean() <= 1.1 * inside.mean()
-    assert len(plain) < len(stream) < 1.05 * len(plain)  # O / S = 12.5 % more frames coded
+    assert len(plain) < len(stream) < (1 + O / S) * len(plain)  # at most O / S more frames coded
 
 
 def test_stream_lists_the_overlap(stream):
@@ -88,8 +88,8 @@ def test_stream_lists_the_overlap(stream):
     assert [(s.first, s.frames, s.overlap, s.coded) for s in info.segments] == [
         (0, 32, O, 32 + O), (32, 32, O, 32 + O), (64, 32, 0, 32)
     ]
-    for seg in info.segments:  # units count the segment's own output frames
-        assert [u.frames for u in seg.units] == [-(-32 // (1 << (LEVELS - k))) for k in range(4)]
+    for seg in info.segments:  # 1.2 units: the segment's own frames, every one of them
+        assert seg.layered and [u.frames for u in seg.units] == [32] * len(seg.units)
     doc = info.to_dict()
     assert [s["overlap"] for s in doc["segments"]] == [O, O, 0]
     assert json.loads(json.dumps(doc)) == doc
@@ -151,21 +151,45 @@ def test_segments_alone_and_the_concatenation_rule(stream, full_rate, levels):
     assert np.array_equal(streamed, whole)
 
 
-def test_prefixes_cross_fade_at_the_common_level(stream):
-    """A prefix ending inside segment s+1's units: the cross-faded frames mix both segments'
-    decodes at the common level (the smallest any included segment holds)."""
+def test_prefixes_cross_fade_what_each_segment_holds(stream):
+    """A prefix ending inside segment s+1's layers: every frame at full rate, each segment from
+    the layers it holds (docs/format.md 11.6), the cross-faded frames blending segment s (all
+    its layers) with segment s+1 (the layers present)."""
     info = read_stream_info(stream)
-    seg1 = info.segments[1]
-    for u in seg1.units:
+    head = stream[: info.head]
+    seg0, seg1 = info.segments[:2]
+    whole0 = segments.decode_units(head, _units(stream, seg0), overlap=True).positions
+    alone0 = whole0[: seg0.frames]
+    tail0 = whole0[seg0.frames :]
+    assert len(tail0) == O
+    for j, u in enumerate(seg1.units):
         prefix = stream[: u.offset + u.length]
-        for full_rate in (False, True):
-            out = segments.decode(prefix, full_rate=full_rate)
-            ref = segments.decode(stream, levels=u.level, full_rate=full_rate, frames=(0, 64))
-            assert np.array_equal(out.positions, ref.positions)
+        out = segments.decode(prefix)
+        assert out.frames == 64 and out.fps == 24.0
+        head1 = segments.decode_units(head, _units(stream, seg1)[: j + 1]).positions
+        assert np.array_equal(out.positions[:32], alone0)
+        assert np.array_equal(out.positions[32 + O :], head1[O:])
+        assert np.array_equal(out.positions[32 : 32 + O],
+                              segments.crossfade(tail0, head1[:O], O, 1))
     # a prefix ending with segment 0 complete: its own frames, no overlap frames
-    end0 = info.segments[0].units[-1]
-    out = segments.decode(stream[: end0.offset + end0.length], full_rate=True)
-    assert out.frames == 32
+    end0 = seg0.units[-1]
+    out = segments.decode(stream[: end0.offset + end0.length])
+    assert out.frames == 32 and np.array_equal(out.positions, alone0)
+
+
+def test_layer_kg_covers_the_coded_frames(anim, stream):
+    """Each LAYER records the KG of its segment's coded frames (own and overlap) decoded from
+    layers 0..j: what decode_units(..., overlap=True) gives."""
+    from codec.metrics import kg_error
+
+    info = read_stream_info(stream)
+    head = stream[: info.head]
+    for seg in info.segments:
+        ref = anim.positions[seg.first : seg.first + seg.coded]
+        for j, u in enumerate(seg.units):
+            out = segments.decode_units(head, _units(stream, seg)[: j + 1], overlap=True)
+            assert out.positions.shape == ref.shape
+            assert kg_error(ref, out.positions) == pytest.approx(u.kg, rel=1e-6, abs=1e-9)
 
 
 @pytest.mark.parametrize("lo, hi", [(32, 34), (33, 40), (35, 36), (36, 50), (30, 70),
