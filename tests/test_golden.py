@@ -52,7 +52,7 @@ def _stored(name: str) -> bytes:
 
 
 def test_there_are_golden_cases():
-    assert 2 <= len(CASES) <= 5
+    assert 2 <= len(CASES) <= 8
     assert any("segment_frames" in c.options for c in CASES.values()), "no multi-segment case"
     assert CURRENT.is_dir(), f"no golden folder {CURRENT.name}: run `{REGENERATE}`"
     assert sorted(p.stem for p in CURRENT.glob("*.mwv")) == sorted(CASES)
