@@ -19,7 +19,7 @@ from codec.errors import FormatError
 from codec.format import ChunkType
 from tests.conftest import tube
 
-S, O, LEVELS = 32, 4, 3  # O is not a multiple of 2^N = 8: ceil(O / step) frames per level
+S, O, LEVELS = 32, 4, 3  # noqa: E741  (O is no multiple of 2^N = 8: ceil(O / step) per level)
 
 
 @pytest.fixture(scope="module")
