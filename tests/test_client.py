@@ -133,8 +133,9 @@ def test_fetch_progressive_decodes_every_prefix(
     assert {f for _, f in seen} == {FRAMES}
     assert [t.bytes for t in timings] == [lv["length"] for lv in man["levels"]]
     kgs = [t.kg for t in timings]
-    assert kgs == [u["kg"] for u in man["segments"][0]["units"]] and None not in kgs
-    assert kgs == sorted(kgs, reverse=True)  # each layer adds quality (measured)
+    assert kgs == [u["kg"] for u in man["segments"][0]["units"]]
+    known = [k for k in kgs if k is not None]
+    assert len(known) == len(kgs) and known == sorted(known, reverse=True)  # (measured)
     assert all(t.decoded_s >= t.received_s > 0 for t in timings)
     anim = decode(data)
     assert anim.frames == FRAMES and anim.vertices == 81
