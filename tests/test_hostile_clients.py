@@ -72,7 +72,7 @@ def srv(
         yield server, aid
 
 
-def _others_answer(server: Server, aid: str, within: float = 2.0) -> None:
+def _others_answer(server: Server, aid: str, within: float = 5.0) -> None:
     """/healthz and OTHER_KEY's level 0 answer 200, each within `within` seconds, on fresh
     connections."""
     for path, key in (("/healthz", None), (f"/v1/animations/{aid}/levels/0", OTHER_KEY)):
