@@ -58,7 +58,7 @@ class ArrayMemo(Generic[_V]):
 
     @staticmethod
     def _digest_of(arr: np.ndarray) -> bytes:
-        h = hashlib.blake2b(digest_size=16)
+        h = hashlib.sha256()  # SHA-NI: ~1.5 GB/s here
         h.update(repr((arr.shape, arr.dtype.str)).encode())
         h.update(np.ascontiguousarray(arr).reshape(-1).view(np.uint8).data)
         return h.digest()

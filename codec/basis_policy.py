@@ -33,9 +33,12 @@ _FITS: ArrayMemo[BasisFit | None] = ArrayMemo()
 """fit_of's last fit (its `positions` left out: the float64 copy of the input is the caller's)."""
 
 
-def fit_of(prep: Prepared) -> BasisFit | None:
-    """The trajectory basis fit of `prep` (None: no basis); the same input array fitted again
-    (the searches of one segment) reuses the last fit."""
+def fit_of(prep: Prepared, keep: bool = False) -> BasisFit | None:
+    """The trajectory basis fit of `prep` (None: no basis). keep: remember it for the same
+    input array fitted again (a bpvf search, whose segment may be searched again: the fit's
+    fields stay in memory while the array lives), and reuse the one remembered."""
+    if not keep:
+        return _fit_of(prep)
     source = prep.anim.positions
     h = prep.header
     key = (h.frames, h.vertices, h.scheme_id, h.levels)
@@ -150,13 +153,43 @@ def pure_basis(
     return None if found is None else found[0]
 
 
+_Found = dict[tuple[float, tuple[float, ...]], tuple[bytes, float] | None]
+_PURE: ArrayMemo[tuple[np.ndarray, _Found]] = ArrayMemo()
+"""pure_basis_measured's results on the last input array and fit, per (kg, factors): the bpvf
+searches of a layered segment (codec/segments.py) try the same KG targets again. (The fit's
+fields are kept with them, so that the id in the key names them.)"""
+
+
 def pure_basis_measured(
-    prep: Prepared, fit: BasisFit | None, kg: float, factors: tuple[float, ...] = BASIS_K_FACTORS
+    prep: Prepared,
+    fit: BasisFit | None,
+    kg: float,
+    factors: tuple[float, ...] = BASIS_K_FACTORS,
+    keep: bool = False,
 ) -> tuple[bytes, float] | None:
     """`pure_basis`'s stream and its exact KG error (percent), measured while searching the
-    step (no decode)."""
+    step (no decode). keep: remember the results for the same input array (unchanged, the
+    same faces and settings) searched again with the same fit (fit_of's, kept, reuses its
+    fields), and reuse those remembered."""
     if fit is None:
         return None
+    source = prep.anim.positions
+    if not keep or not isinstance(source, np.ndarray):
+        return _pure_basis_measured(prep, fit, kg, factors)
+    key = (prep.header, prep.connectivity, prep.extent, id(fit.fields))
+    kept = _PURE.get(source, key)
+    if kept is None:
+        kept = (fit.fields, {})
+        _PURE.put(source, key, kept)
+    done = kept[1]
+    if (kg, factors) not in done:
+        done[(kg, factors)] = _pure_basis_measured(prep, fit, kg, factors)
+    return done[(kg, factors)]
+
+
+def _pure_basis_measured(
+    prep: Prepared, fit: BasisFit, kg: float, factors: tuple[float, ...]
+) -> tuple[bytes, float] | None:
     counts = component_counts(prep, fit, kg, factors)
     counts += [k for k in component_counts(prep, fit, kg) if k not in counts]
     found: list[QuantizedBasis] = []

@@ -195,7 +195,9 @@ def _encode(
         return assemble(prep, plans, progress), None
     if prep.extent <= 0:
         raise InputError("the animation has no extent (all vertices coincide)")
-    search = _KgSearch(prep, spatial, effort)
+    # a bpvf search keeps the fit and basis streams for its input: codec/segments.py may
+    # search a layered segment again (the layers' extra bytes off its share)
+    search = _KgSearch(prep, spatial, effort, keep=bpvf is not None)
     ended: SearchHint | None = None
     if kg is not None:
         best = search.stream(kg, progress)
@@ -259,13 +261,14 @@ class _KgSearch:
     prep: Prepared
     spatial: bool
     effort: str
+    keep: bool = False  # remember the fit and basis streams for this input (fit_of)
     _fit: Any = _UNSET
     _model: RateDistortionModel | None = None
     skipped_bytes: float = 0.0  # the model size of the plain stream `measured` last skipped
 
     def fit(self) -> BasisFit | None:
         if self._fit is _UNSET:
-            self._fit = fit_of(self.prep) if self.spatial else None
+            self._fit = fit_of(self.prep, self.keep) if self.spatial else None
         return cast("BasisFit | None", self._fit)
 
     def model(self) -> RateDistortionModel:
@@ -301,7 +304,7 @@ class _KgSearch:
         fit = self.fit()
         if progress is not None:
             progress(0.3)
-        pure = pure_basis_measured(prep, fit, kg, factors) if self.spatial else None
+        pure = pure_basis_measured(prep, fit, kg, factors, self.keep) if self.spatial else None
         if progress is not None:
             progress(0.5)
         if pure is not None and effort == "fast" and t * v > FAST_SMALL_INPUT:

@@ -452,6 +452,9 @@ def _layer_segment(
     h, st, qb, band_bodies = _split_v10(v10)
     ref = np.asarray(positions, dtype=np.float64)
     extent = float(np.linalg.norm(ref - ref.mean(axis=1, keepdims=True)))
+    if ref is not positions:  # the KGs below subtract in float64 from `positions` as given
+        del ref  # (the same numbers): no float64 copy held while the prefixes are decoded
+        ref = positions
     if qb is None:
         kinds = [LayerKind.BAND] * len(band_bodies)
         bodies = band_bodies
@@ -487,8 +490,19 @@ def choose_shifts(qb: QuantizedBasis, st: Stencils, total: int) -> list[int]:
     top = MAX_AUTO_SHIFT
     if qb.components:
         top = min(top, int(np.abs(qb.fields_q[0]).max()).bit_length() - 1)
+    limit = max(FIRST_SHARE * total, MIN_FIRST_BYTES)
+    # layer 0 without its fields' residual stream: header, scales, step, the stream's length
+    # and the temporal coefficients of its components (at full precision, often most of it)
+    fixed = BASIS_LAYER_HEADER.size + 4 * len(qb.scales) + LAYER_STEP.size + 4
+    sections: dict[int, bytes] = {}
     for b in range(0, max(top, 0) + 1):
-        if len(basis_layer_bodies_first(qb, st, b)) <= max(FIRST_SHARE * total, MIN_FIRST_BYTES):
+        k0 = qb.components if b == 0 else _alive(qb, b)
+        if k0 not in sections:
+            sections[k0] = _first_coef_sections(qb, k0)
+        if fixed + len(sections[k0]) > limit:
+            continue  # too big whatever its fields code to: not entropy-coded
+        step = LayerStep(b, k0)
+        if len(basis_layer_bodies_prefix(qb, st, step, sections[k0])) <= limit:
             return pass_shifts(b)
     return pass_shifts(max(top, 0))
 
@@ -499,20 +513,33 @@ def basis_layer_bodies_first(qb: QuantizedBasis, st: Stencils, shift: int) -> by
     return basis_layer_bodies_prefix(qb, st, LayerStep(shift, k0))
 
 
-def basis_layer_bodies_prefix(qb: QuantizedBasis, st: Stencils, step: LayerStep) -> bytes:
+def _first_coef_sections(qb: QuantizedBasis, k0: int) -> bytes:
+    """Layer 0's coefficient sections: components [0, k0) and the translation, every band."""
+    rows = [*range(k0), qb.components]
+    return b"".join(
+        write_coef_section(q[:, :, rows], qb.band_factors[band])
+        for band, q in enumerate(qb.coefs_q)
+    )
+
+
+def basis_layer_bodies_prefix(
+    qb: QuantizedBasis, st: Stencils, step: LayerStep, coef_sections: bytes | None = None
+) -> bytes:
+    """Layer 0's body for `step` (placeholder steps in its header: what choose_shifts
+    measures); `coef_sections`: `_first_coef_sections(qb, step.components)` if known."""
     k_all, k0, b = qb.components, step.components, step.shift
     cols = np.concatenate([qb.mean_q, qb.fields_q[:k0].T], axis=1)[st.order]
     resid, predictors = column_residuals(at_shift(cols, b), st)
+    if coef_sections is None:
+        coef_sections = _first_coef_sections(qb, k0)
     parts = [
         BASIS_LAYER_HEADER.pack(k_all, 1, 0, 0, 1.0, 1.0, 1.0),
         qb.scales.astype("<f4").tobytes(),
         LAYER_STEP.pack(b, k0, 0, 0),
         predictors.astype(np.uint8).tobytes(),
         _u32_block(encode_residuals(resid, st)),
+        coef_sections,
     ]
-    rows = [*range(k0), k_all]
-    for band, q in enumerate(qb.coefs_q):
-        parts.append(write_coef_section(q[:, :, rows], qb.band_factors[band]))
     return b"".join(parts)
 
 
