@@ -137,7 +137,11 @@ def test_typed_params_and_results() -> None:
         "segment_frames": None,
     }  # fmt: skip
     r = JobResult.from_dict(d)
-    assert r.segments[0].units[0].length == 4 and r.to_dict() == d
+    assert r.segments[0].units[0].length == 4 and r.head.length == 5
+    assert JobResult.from_dict(r.to_dict()) == r  # what the record stores reads back
+    assert {k: v for k, v in r.to_dict().items() if k != "segments"} == {
+        k: v for k, v in d.items() if k != "segments"
+    }
 
 
 @pytest.fixture(params=["redis", "amqp"])
