@@ -150,14 +150,19 @@ def test_each_layer_fetched_from_the_server_decodes_to_its_recorded_kg(
     client: httpx.Client, done: dict[str, Any]
 ) -> None:
     """Head + units (s, 0..j) as the server sends them decode every frame of segment s; the
-    KG against the uploaded positions is the KG the manifest lists, non-increasing in j."""
+    KG against the uploaded positions is the KG the manifest lists, non-increasing in j
+    (measured over the frames the segment codes: its own and the O_s it overlaps the next
+    one by, docs/format.md 10.9)."""
+    from codec.container import read_stream_info
     from codec.metrics import kg_error
     from codec.segments import decode_units
 
     man, orig = done["manifest"], done["anim"].positions
+    overlaps = [seg.overlap for seg in read_stream_info(done["data"]).segments]
     head = client.get(man["head"]["url"]).content
     for sg in man["segments"]:
         first, frames = sg["first"], sg["frames"]
+        coded = frames + overlaps[sg["index"]]
         units: list[bytes] = []
         kgs = []
         for u in sg["units"]:
@@ -167,7 +172,9 @@ def test_each_layer_fetched_from_the_server_decodes_to_its_recorded_kg(
             assert len(head) + sum(map(len, units)) == u["bytes"]
             anim = decode_units(head, units)
             assert anim.frames == u["frames"] == frames and anim.fps == u["fps"]
-            kg = kg_error(orig[first : first + frames], anim.positions)
+            coded_anim = decode_units(head, units, overlap=True)
+            assert coded_anim.frames == coded
+            kg = kg_error(orig[first : first + coded], coded_anim.positions)
             assert kg == pytest.approx(u["kg"], rel=1e-4, abs=1e-6), (sg["index"], u)
             kgs.append(kg)
         assert all(b <= a + 1e-9 for a, b in zip(kgs, kgs[1:], strict=False)), kgs
@@ -199,10 +206,12 @@ def test_server_decode_of_a_layered_stream(client: httpx.Client, done: dict[str,
 
 
 def test_client_fetches_layer_by_layer(srv: Server, done: dict[str, Any]) -> None:
+    from codec.container import read_stream_info
     from codec.segments import decode, decode_units
     from service.client import Client, LayerTiming, LevelTiming
 
     aid, data, man = done["id"], done["data"], done["manifest"]
+    overlaps = [seg.overlap for seg in read_stream_info(data).segments]
     head = data[: man["head"]["length"]]
     seen: list[tuple[int, int, np.ndarray]] = []
     lt: list[LayerTiming] = []
@@ -218,7 +227,12 @@ def test_client_fetches_layer_by_layer(srv: Server, done: dict[str, Any]) -> Non
         for s, j, pos in seen:  # each report is that layer prefix's decode
             units = [data[u["offset"] : u["offset"] + u["length"]]
                      for u in man["segments"][s]["units"][: j + 1]]  # fmt: skip
-            np.testing.assert_array_equal(pos, decode_units(head, units).positions)
+            o = overlaps[s - 1] if s else 0  # the first O_{s-1} frames are cross-faded
+            np.testing.assert_array_equal(pos[o:], decode_units(head, units).positions[o:])
+        last = [
+            pos for k, (s, _, pos) in enumerate(seen) if k + 1 == len(seen) or seen[k + 1][0] != s
+        ]
+        np.testing.assert_array_equal(np.concatenate(last), decode(data).positions)
         # at most one layer of every segment, frames 40:70: what the codec decodes
         parts: list[np.ndarray] = []
         c.fetch_segments(aid, lambda s, a: parts.append(a.positions), frames=(40, 70), layers=1)
@@ -250,8 +264,9 @@ def test_cli_fetch_progressive_reports_layers(
     capsys.readouterr()
     assert main(["fetch", url, str(out), "--progressive", "--api-key", KEY]) == 0
     _, err = capsys.readouterr()
-    u = man["segments"][1]["units"][2]
-    assert f"segment 1 layer 2 ({u['kind']}): {u['length']} bytes ({u['bytes']} with" in err
+    u = man["segments"][1]["units"][-1]
+    j = u["layer"]
+    assert f"segment 1 layer {j} ({u['kind']}): {u['length']} bytes ({u['bytes']} with" in err
     assert f"KG {u['kg']:.3f} %" in err
     np.testing.assert_array_equal(read_animation(out).positions, decode(data).positions)
     assert main(["fetch", url, str(out), "--progressive", "--json", "--api-key", KEY]) == 0
