@@ -48,13 +48,11 @@ class ArrayMemo(Generic[_V]):
     """The last value computed from one input array (and a key), kept while that array lives:
     the bpvf searches of a layered segment (codec/segments.py) encode the same frames several
     times. A hit needs the same array object, the same key and the same contents (a digest,
-    so that an array changed in place is not mistaken for the one remembered)."""
+    so that an array changed in place is not mistaken for the one remembered). The entry is
+    one tuple, replaced whole (threads see an old entry or a new one, never a mix)."""
 
     def __init__(self) -> None:
-        self._ref: weakref.ref[np.ndarray] | None = None
-        self._digest = b""
-        self._key: Any = None
-        self._value: _V | None = None
+        self._entry: tuple[weakref.ref[np.ndarray], bytes, Any, _V] | None = None
 
     @staticmethod
     def _digest_of(arr: np.ndarray) -> bytes:
@@ -63,21 +61,24 @@ class ArrayMemo(Generic[_V]):
         h.update(np.ascontiguousarray(arr).reshape(-1).view(np.uint8).data)
         return h.digest()
 
-    def _drop(self, _ref: object = None) -> None:
-        self._ref, self._digest, self._key, self._value = None, b"", None, None
+    def _drop(self, ref: weakref.ref[np.ndarray]) -> None:
+        entry = self._entry
+        if entry is not None and entry[0] is ref:
+            self._entry = None
 
     def get(self, arr: np.ndarray, key: Any) -> _V | None:
-        if self._ref is None or self._ref() is not arr or self._key != key:
+        entry = self._entry
+        if entry is None or entry[0]() is not arr or entry[2] != key:
             return None
-        return self._value if self._digest_of(arr) == self._digest else None
+        return entry[3] if self._digest_of(arr) == entry[1] else None
 
     def put(self, arr: np.ndarray, key: Any, value: _V) -> None:
         try:
             ref = weakref.ref(arr, self._drop)
         except TypeError:  # not weakly referenceable: nothing kept
-            self._drop()
+            self._entry = None
             return
-        self._ref, self._digest, self._key, self._value = ref, self._digest_of(arr), key, value
+        self._entry = (ref, self._digest_of(arr), key, value)
 
 
 MAX_COMPONENTS = 1024
