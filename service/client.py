@@ -510,6 +510,9 @@ class Client:
         needed = [
             sg for sg in segs if int(sg["first"]) < b and int(sg["first"]) + int(sg["frames"]) > a
         ]
+        i = segs.index(needed[0])
+        if i > 0 and a < int(needed[0]["first"]) + int(segs[i - 1].get("overlap") or 0):
+            needed.insert(0, segs[i - 1])  # frame a is cross-faded with the previous segment
         if _layer_kgs(man):
             if levels is not None:
                 raise ValueError(

@@ -118,6 +118,10 @@ class ManifestSegment(BaseModel):
     """(first + frames) / fps, seconds."""
     basis: bool
     """The segment is coded with a trajectory basis."""
+    overlap: int = 0
+    """Format 1.2 (docs/format.md 10.9): the segment also codes the next segment's first
+    `overlap` frames, which a decoder cross-fades with that segment's own: decoding them needs
+    both segments (0: no overlap, and every stream before 1.2)."""
     units: list[ManifestUnit]
 
 

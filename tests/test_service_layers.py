@@ -238,6 +238,15 @@ def test_client_fetches_layer_by_layer(srv: Server, done: dict[str, Any]) -> Non
         c.fetch_segments(aid, lambda s, a: parts.append(a.positions), frames=(40, 70), layers=1)
         ref = decode(data, layers=1, frames=(40, 70)).positions
         np.testing.assert_array_equal(np.concatenate(parts), ref)
+        # a range starting among segment 1's cross-faded first frames: the manifest's overlap
+        # makes the client fetch segment 0 too, so those frames are cross-faded as decode's
+        assert [sg["overlap"] for sg in man["segments"]] == overlaps
+        assert overlaps[0] > 0
+        parts = []
+        c.fetch_segments(aid, lambda s, a: parts.append(a.positions), frames=(S, S + 10))
+        assert c.plan_segments(aid, frames=(S, S + 10)).segments[0]["index"] == 0
+        ref = decode(data, frames=(S, S + 10)).positions
+        np.testing.assert_array_equal(np.concatenate(parts), ref)
         with pytest.raises(ValueError, match="choose layers, not levels"):
             c.plan_segments(aid, levels=1)
         # the level-by-level paths: segment 0's layers, every frame, with their KG

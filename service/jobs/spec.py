@@ -123,6 +123,9 @@ class SegmentInfo:
     frames: int
     basis: bool
     units: list[UnitInfo] = field(default_factory=list)
+    overlap: int = 0
+    """Format 1.2 (docs/format.md 10.9): frames after the segment that it also codes; the next
+    segment's first `overlap` frames are cross-faded with them (0: none, and before 1.2)."""
 
 
 @dataclass(frozen=True)

@@ -165,6 +165,7 @@ def stream_facts(data: bytes) -> dict[str, Any]:
             "first": int(seg.first),
             "frames": int(seg.frames),
             "basis": bool(seg.basis),
+            "overlap": int(seg.overlap),
             "units": [
                 {
                     "level": int(u.level),

@@ -172,6 +172,7 @@ def _segments(rec: AnimationRecord, base: str, query: str) -> list[ManifestSegme
                 start_time=first / fps,
                 end_time=(first + frames) / fps,
                 basis=bool(sg["basis"]),
+                overlap=int(sg.get("overlap", 0)),
                 units=units,
             )
         )
