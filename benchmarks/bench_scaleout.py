@@ -137,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     report["sequence"] = label
     load = (args.clients, args.rounds, args.max_seconds)
 
-    env = server_env(api_keys=KEY, log_level="warning")
+    # rate limits off in both configurations: they count per API process, so with them on the
+    # one embedded server refuses (429) what two replicas accept, and latency is not compared
+    env = server_env(api_keys=KEY, log_level="warning", rate_limit_per_s="0")
     base_srv = Server(data_dir=work / "embedded", env=env)
     base_srv.start()
     try:
@@ -150,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     queue_url, queue = broker_url("redis"), f"mw-bench-{uuid.uuid4().hex[:8]}"
     with s3_server(work) as s3, aws_env(s3), fresh_database() as db:
         env = server_env(
-            api_keys=KEY, log_level="warning", database_url=db, queue_url=queue_url,
+            api_keys=KEY, log_level="warning", rate_limit_per_s="0", database_url=db,
+            queue_url=queue_url,
             queue_name=queue, blob_url=f"s3://{s3.new_bucket()}", token_secret="bench-secret",
         )  # fmt: skip
         apis = [Server(data_dir=work / f"api{i}", env=env) for i in range(2)]
