@@ -29,6 +29,7 @@ from codec.animation import Faces
 from codec.connectivity_halfedges import add_face as _add_face
 from codec.connectivity_halfedges import open_set as _open_set
 from codec.connectivity_streams import (
+    CORNERS_PER_BYTE,
     EG_ALPHABET,
     BitReader,
     eg_merge,
@@ -39,6 +40,7 @@ from codec.connectivity_streams import (
     range_decode,
     range_decoder,
     range_encode,
+    read_envelope,
     read_table,
     read_varint,
     scale_counts,
@@ -57,8 +59,6 @@ MAX_VERTICES = 1 << 28
 MAX_CORNERS = 1 << 30
 """Largest total corner count either coder accepts."""
 
-CORNERS_PER_BYTE = 1024
-"""ADJACENCY decoder bound: n_corners <= CORNERS_PER_BYTE * len(payload) (work ~ input)."""
 
 NEAR = 16
 """NEAR symbols reach back this many corners."""
@@ -283,19 +283,7 @@ def _adjacency_payload(
 
 def decode_adjacency(payload: bytes, n_vertices: int, n_faces: int, n_corners: int) -> Faces:
     """Inverse of encode_adjacency; every inconsistency raises FormatError."""
-    if n_corners > CORNERS_PER_BYTE * len(payload):
-        raise fail(
-            f"{n_corners} corners cannot come from a {len(payload)}-byte ADJACENCY payload", 0
-        )
-    if len(payload) < 2:
-        raise fail("truncated ADJACENCY header", len(payload))
-    if payload[1] != 0:
-        raise fail(f"unknown ADJACENCY flags {payload[1]}", 1)
-    pos = 2
-    kind_counts = []
-    for _ in range(N_KIND_CTX):
-        n, pos = read_varint(payload, pos, n_corners)
-        kind_counts.append(n)
+    kind_counts, pos = read_envelope(payload, n_corners, "ADJACENCY", N_KIND_CTX)
     if sum(kind_counts) != n_corners:
         raise fail(f"kind counts add up to {sum(kind_counts)}, not {n_corners}", 2)
     tables: list[np.ndarray | None] = []

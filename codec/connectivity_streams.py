@@ -41,6 +41,33 @@ def fail(msg: str, offset: int) -> FormatError:
 # ---------------------------------------------------------------- varints
 
 
+CORNERS_PER_BYTE = 1024
+"""Density bound of the entropy-coded methods (ADJACENCY §7.3.1, TRAVERSAL §7.6): a decoder
+rejects n_corners > CORNERS_PER_BYTE * len(payload), so its work follows the input's size."""
+
+
+def read_envelope(
+    payload: bytes, n_corners: int, method: str, n_counts: int
+) -> tuple[list[int], int]:
+    """The opening of an ADJACENCY or TRAVERSAL payload: the density bound, the method and
+    flags bytes (flags 0), then `n_counts` varints (each <= n_corners); returns them and the
+    offset after them. FormatError names `method` and the offset."""
+    if n_corners > CORNERS_PER_BYTE * len(payload):
+        raise fail(
+            f"{n_corners} corners cannot come from a {len(payload)}-byte {method} payload", 0
+        )
+    if len(payload) < 2:
+        raise fail(f"truncated {method} header", len(payload))
+    if payload[1] != 0:
+        raise fail(f"unknown {method} flags {payload[1]}", 1)
+    pos = 2
+    counts = []
+    for _ in range(n_counts):
+        n, pos = read_varint(payload, pos, n_corners)
+        counts.append(n)
+    return counts, pos
+
+
 def write_varint(out: bytearray, value: int) -> None:
     """Append unsigned LEB128 `value` (7 bits per byte, low group first)."""
     write_uvarint(out, value)

@@ -24,6 +24,7 @@ import numpy as np
 from codec.animation import Faces
 from codec.connectivity_halfedges import close_or_open, is_open, map_get, map_insert, open_set
 from codec.connectivity_streams import (
+    CORNERS_PER_BYTE,
     EG_ALPHABET,
     PRECISION,
     BitReader,
@@ -36,6 +37,7 @@ from codec.connectivity_streams import (
     range_decode,
     range_decoder,
     range_encode,
+    read_envelope,
     read_table,
     read_varint,
     scale_counts,
@@ -44,9 +46,6 @@ from codec.connectivity_streams import (
 )
 from codec.format import ConnectivityMethod
 from codec.jit import kernel
-
-CORNERS_PER_BYTE = 1024
-"""Decoder bound: n_corners <= CORNERS_PER_BYTE * len(payload) (work ~ input)."""
 
 MAX_WALK = 64
 """Largest WALK step count m (decoder work per corner is at most this)."""
@@ -547,19 +546,7 @@ def _decode_walk(
 
 def decode_traversal(payload: bytes, n_vertices: int, n_faces: int, n_corners: int) -> Faces:
     """Faces from a TRAVERSAL payload (docs §7.6); every inconsistency raises FormatError."""
-    if n_corners > CORNERS_PER_BYTE * len(payload):
-        raise fail(
-            f"{n_corners} corners cannot come from a {len(payload)}-byte TRAVERSAL payload", 0
-        )
-    if len(payload) < 2:
-        raise fail("truncated TRAVERSAL header", len(payload))
-    if payload[1] != 0:
-        raise fail(f"unknown TRAVERSAL flags {payload[1]}", 1)
-    pos = 2
-    counts = []
-    for _ in range(N_STATIC):
-        n, pos = read_varint(payload, pos, n_corners)
-        counts.append(n)
+    counts, pos = read_envelope(payload, n_corners, "TRAVERSAL", N_STATIC)
     tables: list[np.ndarray | None] = []
     table_pos: list[int] = []
     for _ in range(N_STATIC):
