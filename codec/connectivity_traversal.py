@@ -73,6 +73,42 @@ N_STATIC = 3
 
 
 @kernel
+def _open_face(
+    table: np.ndarray,
+    nv: int,
+    oin: np.ndarray,
+    oout: np.ndarray,
+    face: np.ndarray,
+    k: int,
+    st_u: np.ndarray,
+    st_v: np.ndarray,
+    sp: int,
+) -> int:
+    """Step 4 of §7.6.3 for the corners face[0:k] (encoder and decoder): each half-edge closes
+    its open twin or opens (boundary maps oin, oout `(nv,)` updated); the opened ones are pushed
+    on the gate stack st_u, st_v from `sp` so that the first opened is popped first. Returns
+    the new stack top."""
+    top = sp
+    for i in range(k):
+        a = face[i]
+        b = face[i + 1 if i + 1 < k else 0]
+        if close_or_open(table, nv, a, b):
+            if oout[b] == a:
+                oout[b] = -1
+            if oin[a] == b:
+                oin[a] = -1
+        else:
+            oout[a] = b
+            oin[b] = a
+            st_u[top] = a
+            st_v[top] = b
+            top += 1
+    st_u[sp:top] = st_u[sp:top][::-1].copy()
+    st_v[sp:top] = st_v[sp:top][::-1].copy()
+    return top
+
+
+@kernel
 def _initial_counts() -> np.ndarray:
     """`(N_MODELS, 8)` int64: every model's counts before its first symbol."""
     c = np.ones((N_MODELS, MODEL_SYMBOLS), dtype=np.int64)
@@ -281,25 +317,7 @@ def _traverse(
         order[nd] = f
         rot[nd] = r
         nd += 1
-        # step 4; the opened half-edges pushed so that the first opened is popped first
-        top = sp
-        for i in range(k):
-            a = face[i]
-            b = face[i + 1 if i + 1 < k else 0]
-            if close_or_open(table, nv, a, b):
-                if oout[b] == a:
-                    oout[b] = -1
-                if oin[a] == b:
-                    oin[a] = -1
-            else:
-                oout[a] = b
-                oin[b] = a
-                st_u[top] = a
-                st_v[top] = b
-                top += 1
-        st_u[sp:top] = st_u[sp:top][::-1].copy()
-        st_v[sp:top] = st_v[sp:top][::-1].copy()
-        sp = top
+        sp = _open_face(table, nv, oin, oout, face, k, st_u, st_v, sp)  # step 4
     return (
         0,
         seq_sym[:n_seq],
@@ -519,25 +537,7 @@ def _decode_walk(
         t = 0 if gctx == 0 else lk
         sizes[nd] = k
         nd += 1
-        # step 4; the opened half-edges pushed so that the first opened is popped first
-        top = sp
-        for i in range(k):
-            a = out[base + i]
-            b = out[base + (i + 1 if i + 1 < k else 0)]
-            if close_or_open(table, nv, a, b):
-                if oout[b] == a:
-                    oout[b] = -1
-                if oin[a] == b:
-                    oin[a] = -1
-            else:
-                oout[a] = b
-                oin[b] = a
-                st_u[top] = a
-                st_v[top] = b
-                top += 1
-        st_u[sp:top] = st_u[sp:top][::-1].copy()
-        st_v[sp:top] = st_v[sp:top][::-1].copy()
-        sp = top
+        sp = _open_face(table, nv, oin, oout, out[base : base + k], k, st_u, st_v, sp)  # step 4
         base += k
     if base != nc or i_size != len(size_v) or i_walk != len(walk_v) or i_abs != len(abs_v):
         return 9, nf
