@@ -41,7 +41,13 @@ from codec.entropy import decode_residuals, encode_residuals, parent_activity
 from codec.errors import FormatError
 from codec.format import BandMode, LayerKind, Predictor, SpatialMode
 from codec.jit import kernel
-from codec.prediction import column_residuals, from_column_residuals, order0_bits
+from codec.prediction import (
+    column_residuals,
+    from_column_residuals,
+    order0_bits,
+    predicted,
+    row_sums,
+)
 from codec.stencils import Stencils
 
 BASIS_LAYER_HEADER = struct.Struct("<IBBH3d")
@@ -133,29 +139,12 @@ def _clamped_kernel(
     s_par = np.zeros(n_cols, dtype=np.int64)
     s_mean = np.zeros(n_cols, dtype=np.int64)
     for i in range(n):
-        t0, t1 = term_ptr[i], term_ptr[i + 1]
-        m0, m1 = mean_ptr[i], mean_ptr[i + 1]
         n_par = divisor[i]
-        n_mean = m1 - m0
-        s_par[:] = 0
-        s_mean[:] = 0
-        for t in range(t0, t1):
-            r, w = term_row[t], term_weight[t]
-            for j in range(n_cols):
-                s_par[j] += w * rows[r, j]
-        for t in range(m0, m1):
-            r = mean_row[t]
-            for j in range(n_cols):
-                s_mean[j] += rows[r, j]
+        n_mean = mean_ptr[i + 1] - mean_ptr[i]
+        row_sums(rows, i, term_ptr, term_row, term_weight, mean_ptr, mean_row, s_par, s_mean,
+                 True, True)  # fmt: skip
         for j in range(n_cols):
-            p = predictors[j]
-            if p == 0 or (p == 1 and n_mean == 0):
-                pred = (2 * s_par[j] + n_par) // (2 * n_par) if n_par > 0 else 0
-            elif p == 2 or n_par == 0:
-                pred = (2 * s_mean[j] + n_mean) // (2 * n_mean) if n_mean > 0 else 0
-            else:
-                ab = n_par * n_mean
-                pred = (2 * (s_par[j] * n_mean + s_mean[j] * n_par) + 2 * ab) // (4 * ab)
+            pred = predicted(predictors[j], s_par[j], s_mean[j], n_par, n_mean)
             pred = min(max(pred, lo[i, j]), hi[i, j])
             up = hi[i, j] - pred
             down = pred - lo[i, j]

@@ -23,6 +23,49 @@ _MEAN = int(Predictor.MEAN)
 
 
 @kernel
+def row_sums(
+    rows: np.ndarray,
+    i: int,
+    term_ptr: np.ndarray,
+    term_row: np.ndarray,
+    term_weight: np.ndarray,
+    mean_ptr: np.ndarray,
+    mean_row: np.ndarray,
+    s_par: np.ndarray,
+    s_mean: np.ndarray,
+    need_par: bool,
+    need_mean: bool,
+) -> None:
+    """Row i's weighted parallelogram sums into s_par and neighbour sums into s_mean
+    `(n_cols,)` (docs/format.md 6.4), each only when needed (else left 0)."""
+    s_par[:] = 0
+    s_mean[:] = 0
+    n_cols = rows.shape[1]
+    if need_par:
+        for t in range(term_ptr[i], term_ptr[i + 1]):
+            r, w = term_row[t], term_weight[t]
+            for j in range(n_cols):
+                s_par[j] += w * rows[r, j]
+    if need_mean:
+        for t in range(mean_ptr[i], mean_ptr[i + 1]):
+            r = mean_row[t]
+            for j in range(n_cols):
+                s_mean[j] += rows[r, j]
+
+
+@kernel
+def predicted(p: int, s_par: int, s_mean: int, n_par: int, n_mean: int) -> int:
+    """The prediction of `Predictor` p (docs/format.md 6.4, exact integer rounding) from the
+    parallelogram sum s_par over divisor n_par and the neighbour sum s_mean of n_mean."""
+    if p == _PARALLELOGRAM or (p == _BLEND and n_mean == 0):
+        return (2 * s_par + n_par) // (2 * n_par) if n_par > 0 else 0
+    if p == _MEAN or n_par == 0:
+        return (2 * s_mean + n_mean) // (2 * n_mean) if n_mean > 0 else 0
+    ab = n_par * n_mean
+    return (2 * (s_par * n_mean + s_mean * n_par) + 2 * ab) // (4 * ab)
+
+
+@kernel
 def _predict_kernel(
     rows: np.ndarray,
     residuals: np.ndarray,
@@ -47,31 +90,12 @@ def _predict_kernel(
         need_par |= predictors[j] != _MEAN
         need_mean |= predictors[j] != _PARALLELOGRAM
     for i in range(n):
-        t0, t1 = term_ptr[i], term_ptr[i + 1]
-        m0, m1 = mean_ptr[i], mean_ptr[i + 1]
         n_par = divisor[i]
-        n_mean = m1 - m0
-        s_par[:] = 0
-        s_mean[:] = 0
-        if need_par:
-            for t in range(t0, t1):
-                r, w = term_row[t], term_weight[t]
-                for j in range(n_cols):
-                    s_par[j] += w * rows[r, j]
-        if need_mean:
-            for t in range(m0, m1):
-                r = mean_row[t]
-                for j in range(n_cols):
-                    s_mean[j] += rows[r, j]
+        n_mean = mean_ptr[i + 1] - mean_ptr[i]
+        row_sums(rows, i, term_ptr, term_row, term_weight, mean_ptr, mean_row, s_par, s_mean,
+                 need_par, need_mean)  # fmt: skip
         for j in range(n_cols):
-            p = predictors[j]
-            if p == _PARALLELOGRAM or (p == _BLEND and n_mean == 0):
-                pred = (2 * s_par[j] + n_par) // (2 * n_par) if n_par > 0 else 0
-            elif p == _MEAN or n_par == 0:
-                pred = (2 * s_mean[j] + n_mean) // (2 * n_mean) if n_mean > 0 else 0
-            else:
-                ab = n_par * n_mean
-                pred = (2 * (s_par[j] * n_mean + s_mean[j] * n_par) + 2 * ab) // (4 * ab)
+            pred = predicted(predictors[j], s_par[j], s_mean[j], n_par, n_mean)
             if inverse:
                 rows[i, j] = residuals[i, j] + pred
             else:
