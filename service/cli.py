@@ -10,8 +10,11 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit, urlunsplit
+
+if TYPE_CHECKING:
+    from service.settings import Settings
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 
@@ -76,11 +79,13 @@ def _check_listen(host: str, port: int) -> None:
         raise ValueError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
+def _settings(args: argparse.Namespace) -> Settings:
+    """The MESHWAVE_* settings with serve's and worker's command-line overrides (--data-dir,
+    --workers), validated, and the data directory checked: ValueError naming the problem (the
+    argument, or the environment variable it came from)."""
     from pydantic import ValidationError
 
-    from service.server import run
-    from service.settings import Settings, check_data_dir, describe_errors, is_loopback
+    from service.settings import Settings, check_data_dir, describe_errors
 
     overrides: dict[str, Any] = {}
     if args.data_dir:
@@ -91,11 +96,19 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         settings = Settings(**overrides)
     except ValidationError as exc:
         raise ValueError("invalid settings: " + "; ".join(describe_errors(exc))) from None
-    where = "--data-dir" if args.data_dir else "MESHWAVE_DATA_DIR"
     try:
         check_data_dir(settings.data_dir)
     except ValueError as exc:
+        where = "--data-dir" if args.data_dir else "MESHWAVE_DATA_DIR"
         raise ValueError(f"{where}: {exc}") from None
+    return settings
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from service.server import run
+    from service.settings import is_loopback
+
+    settings = _settings(args)
     if settings.open_mode and not is_loopback(args.host):
         raise ValueError(
             f"refusing to listen on {args.host!r} without API keys; set MESHWAVE_API_KEYS "
@@ -120,28 +133,12 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from pydantic import ValidationError
-
     from service.jobs.runner import LocalProcessRunner, build_runner
-    from service.settings import Settings, check_data_dir, describe_errors
     from service.storage import open_blob_store
     from service.storage.scratch import close_scratch, open_scratch
     from service.storage.sql import open_metadata_store
 
-    overrides: dict[str, Any] = {}
-    if args.data_dir:
-        overrides["data_dir"] = Path(args.data_dir)
-    if args.workers is not None:
-        overrides["workers"] = args.workers
-    try:
-        settings = Settings(**overrides)
-    except ValidationError as exc:
-        raise ValueError("invalid settings: " + "; ".join(describe_errors(exc))) from None
-    try:
-        check_data_dir(settings.data_dir)
-    except ValueError as exc:
-        where = "--data-dir" if args.data_dir else "MESHWAVE_DATA_DIR"
-        raise ValueError(f"{where}: {exc}") from None
+    settings = _settings(args)
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s"
     )
