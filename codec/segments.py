@@ -28,8 +28,9 @@ from __future__ import annotations
 import io
 import os
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, BinaryIO, Protocol
 from zlib import crc32 as zlib_crc
@@ -347,74 +348,24 @@ def encode_to(
     smaller error). reorder: renumber vertices and faces first (codec/reorder.py; the stream
     keeps the new order, not the input's).
     """
-    from codec.assembly import check_levels  # lazily: decoding needs none of the encoder
-    from codec.coder import RateUnreachable
-    from codec.connectivity import encode_connectivity
-
-    if reorder:
-        from codec.reorder import reordered
-
-        source = reordered(source)
-    src: FrameSource = AnimationSource(source) if isinstance(source, Animation) else source
-    t, v = int(src.frames), int(src.vertices)
-    if t < 1 or v < 1:
-        raise ValueError(f"nothing to encode: {t} frames x {v} vertices")
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    check_levels(levels)
-    minor = VERSION_MINOR if layers else 1
-    n_levels = effective_levels(t, levels)
-    s_len = segment_length(t, levels, segment_frames)
-    plan = plan_segments(t, s_len)
-    o_len = overlap_length(t, s_len, overlap)
-    if o_len and not layers:
-        if overlap:
-            raise ValueError(f"overlap {overlap} needs format 1.2 (layers=True): 1.1 has none")
-        o_len = 0
-    faces = src.faces
-    header = StreamHeader(
-        frames=t,
-        vertices=v,
-        faces=faces.count,
-        corners=int(len(faces.indices)),
-        fps=float(src.fps),
-        scheme_id=parse_scheme(scheme),
-        levels=n_levels,
-        spatial=SpatialMode.PARALLELOGRAM if spatial else SpatialMode.NONE,
-        version=f"1.{minor}",
-        segment_frames=s_len,
+    plan = SegmentPlan(
+        source,
+        bpvf=bpvf,
+        kg=kg,
+        max_error=max_error,
+        scheme=scheme,
+        levels=levels,
+        spatial=spatial,
+        effort=effort,
+        segment_frames=segment_frames,
+        overlap=overlap,
+        reorder=reorder,
+        layers=layers,
     )
-    connectivity = encode_connectivity(faces, v)
-    head = _head_bytes(header, connectivity, minor)
-    options: dict[str, Any] = {
-        "kg": kg,
-        "max_error": max_error,
-        "scheme": scheme,
-        "levels": n_levels,
-        "spatial": spatial,
-    }
-    if effort is not None:
-        options["effort"] = effort
-    # bpvf: each segment's v1.0 stream counts its own file header, HEADER and CONNECTIVITY;
-    # here the segment pays a SEGMENT chunk and its share (by frames) of the one head.
-    own_fixed = FILE_HEADER.size + 2 * (CHUNK_HEADER.size + CRC.size)
-    own_fixed += STREAM_HEADER.size + len(connectivity)
-    whole_fixed = len(head)
-
-    hint: list[SearchHint | None] = [None]  # where segment 0's bpvf search ended
-
-    def seg_options(count: int, coded: int) -> dict[str, Any]:
-        if bpvf is None:
-            return options
-        # the segment's share is by its own frames; its v1.0 stream codes `coded` frames
-        target = bpvf * count * v / 8.0 - whole_fixed * count / t + own_fixed
-        target -= SEGMENT_CHUNK_BYTES
-        floor = own_fixed + 64.0
-        share = max(target, floor) * 8.0 / (coded * v)
-        return {**options, "bpvf": share, "search_hint": hint[0]}
-
-    out.write(head)
-    written = len(head)
+    out.write(plan.head)
+    written = len(plan.head)
     done = 0
 
     def finish(result: Encoded) -> None:
@@ -423,41 +374,215 @@ def encode_to(
         written += len(result[2])
         done += 1
         if result[0] == 0:
-            hint[0] = result[3]
+            plan.hint = result[3]
         if searched is not None:
             searched.append(result[3])
         if progress is not None:
-            progress(done / len(plan))
+            progress(done / plan.count)
 
-    def job(index: int) -> _Job:
-        first, count = plan[index]
-        extra = o_len if index < len(plan) - 1 else 0
-        coded = count + extra
-        pos = np.asarray(src.read(first, first + coded))
+    with plan.unreachable_restated():
+        _run_jobs(plan.segments, plan.job, finish, jobs, progress, first_alone=bpvf is not None)
+    return written
+
+
+class SegmentPlan:
+    """The plan of one segmented encode (what `encode_to` does, taken apart so that segments
+    can be encoded by separate processes or machines and assembled later, byte for byte the
+    same stream): `head` (file header, HEADER, CONNECTIVITY), `count` segments, and
+    `encode(index, hint)` giving segment `index`'s SEGMENT + LF/DETAIL or LAYER chunks.
+
+    Options as `encode_to`. With `bpvf`, segments 1.. start their search from where segment
+    0's ended (`hint`, set by `encode(0)` or given to `encode(i, hint)`): encode segment 0
+    first and pass its hint on (`hint_to_dict` / `hint_from_dict` carry it between
+    processes). The stream is `assemble(head, [body 0, body 1, ...])` in segment order.
+    """
+
+    def __init__(
+        self,
+        source: FrameSource | Animation,
+        *,
+        bpvf: float | None = None,
+        kg: float | None = None,
+        max_error: float | None = None,
+        scheme: str = "4,2",
+        levels: int = 4,
+        spatial: bool = True,
+        effort: str | None = None,
+        segment_frames: int | None = None,
+        overlap: int | None = None,
+        reorder: bool = False,
+        layers: bool = True,
+    ) -> None:
+        from codec.assembly import check_levels  # lazily: decoding needs none of the encoder
+        from codec.connectivity import encode_connectivity
+
+        if reorder:
+            from codec.reorder import reordered
+
+            source = reordered(source)
+        src: FrameSource = AnimationSource(source) if isinstance(source, Animation) else source
+        t, v = int(src.frames), int(src.vertices)
+        if t < 1 or v < 1:
+            raise ValueError(f"nothing to encode: {t} frames x {v} vertices")
+        check_levels(levels)
+        minor = VERSION_MINOR if layers else 1
+        n_levels = effective_levels(t, levels)
+        s_len = segment_length(t, levels, segment_frames)
+        o_len = overlap_length(t, s_len, overlap)
+        if o_len and not layers:
+            if overlap:
+                raise ValueError(f"overlap {overlap} needs format 1.2 (layers=True): 1.1 has none")
+            o_len = 0
+        faces = src.faces
+        header = StreamHeader(
+            frames=t,
+            vertices=v,
+            faces=faces.count,
+            corners=int(len(faces.indices)),
+            fps=float(src.fps),
+            scheme_id=parse_scheme(scheme),
+            levels=n_levels,
+            spatial=SpatialMode.PARALLELOGRAM if spatial else SpatialMode.NONE,
+            version=f"1.{minor}",
+            segment_frames=s_len,
+        )
+        self.connectivity = encode_connectivity(faces, v)
+        self.head = _head_bytes(header, self.connectivity, minor)
+        """File header, HEADER and CONNECTIVITY chunks: the stream's first bytes."""
+        self.segments = plan_segments(t, s_len)
+        """(first frame, own frame count) per segment."""
+        self.count = len(self.segments)
+        self.overlap = o_len
+        self.bpvf = bpvf
+        self.hint: SearchHint | None = None
+        """Where segment 0's bpvf search ended (None: not known yet, or not bpvf)."""
+        self._src, self._t, self._v, self._faces, self._layers = src, t, v, faces, layers
+        options: dict[str, Any] = {
+            "kg": kg,
+            "max_error": max_error,
+            "scheme": scheme,
+            "levels": n_levels,
+            "spatial": spatial,
+        }
+        if effort is not None:
+            options["effort"] = effort
+        self._options = options
+        # bpvf: each segment's v1.0 stream counts its own file header, HEADER and
+        # CONNECTIVITY; here the segment pays a SEGMENT chunk and its share (by frames) of
+        # the one head.
+        own_fixed = FILE_HEADER.size + 2 * (CHUNK_HEADER.size + CRC.size)
+        self._own_fixed = own_fixed + STREAM_HEADER.size + len(self.connectivity)
+
+    def _seg_options(self, count: int, coded: int, hint: SearchHint | None) -> dict[str, Any]:
+        if self.bpvf is None:
+            return self._options
+        # the segment's share is by its own frames; its v1.0 stream codes `coded` frames
+        target = self.bpvf * count * self._v / 8.0 - len(self.head) * count / self._t
+        target += self._own_fixed - SEGMENT_CHUNK_BYTES
+        floor = self._own_fixed + 64.0
+        share = max(target, floor) * 8.0 / (coded * self._v)
+        return {**self._options, "bpvf": share, "search_hint": hint}
+
+    def frames(self, index: int) -> tuple[int, int]:
+        """The frames segment `index` reads from the source: [first, stop) (its own and the
+        overlap)."""
+        first, count = self.segments[index]
+        return first, first + count + (self.overlap if index < self.count - 1 else 0)
+
+    def job(self, index: int, hint: SearchHint | None = None) -> _Job:
+        """What encodes segment `index` (its frames read from the source now)."""
+        first, count = self.segments[index]
+        stop = self.frames(index)[1]
+        coded = stop - first
+        v = self._v
+        pos = np.asarray(self._src.read(first, stop))
         if pos.shape != (coded, v, 3):
             raise ValueError(
-                f"frame source gave {pos.shape} for frames [{first}, {first + coded}), "
+                f"frame source gave {pos.shape} for frames [{first}, {stop}), "
                 f"expected {(coded, v, 3)}"
             )
-        opts = seg_options(count, coded)
+        opts = self._seg_options(count, coded, hint if hint is not None else self.hint)
+        bpvf = self.bpvf
         target = "" if bpvf is None else (
             f" of the --bpvf {bpvf:g} stream (its share, head counted, is "
             f"{opts['bpvf']:.4g} bpvf of the segment's own v1.0 stream)"
         )
-        return _Job(index, first, pos, faces, float(src.fps), opts, target, layers, extra)
+        return _Job(
+            index, first, pos, self._faces, float(self._src.fps), opts, target, self._layers,
+            coded - count,
+        )  # fmt: skip
 
-    try:
-        _run_jobs(plan, job, finish, jobs, progress, first_alone=bpvf is not None)
-    except _SegmentUnreachable as exc:
-        # restate for the whole stream what the user asked for: each segment's smallest body
-        # (SEGMENT chunk + coarsest LF/DETAILs, mostly the mean shape) taken as this one's
-        body = exc.smallest_bytes - own_fixed + SEGMENT_CHUNK_BYTES
-        smallest = whole_fixed + body * len(plan)
-        assert bpvf is not None
-        raise RateUnreachable(
-            bpvf, smallest, t * v, len(connectivity), estimated=len(plan) > 1
-        ) from None
+    def encode(
+        self, index: int, hint: SearchHint | None = None, progress: Progress | None = None
+    ) -> tuple[bytes, SearchHint | None]:
+        """Segment `index` encoded here: its chunks (SEGMENT first) and where its bpvf search
+        ended (None for the other targets). `hint`: segment 0's (default: `self.hint`, which
+        `encode(0)` sets). bpvf: raises codec.coder.RateUnreachable for the whole stream
+        when the segment's share is below its smallest stream."""
+        if not 0 <= index < self.count:
+            raise ValueError(f"segment {index} out of range: the stream has {self.count}")
+        with self.unreachable_restated():
+            _, _, body, ended = _encode_segment(self.job(index, hint), progress)
+        if index == 0:
+            self.hint = ended
+        return body, ended
+
+    @contextmanager
+    def unreachable_restated(self) -> Iterator[None]:
+        """A segment's unreachable bpvf share restated for the whole stream (what the user
+        asked for: each segment's smallest body, SEGMENT chunk + coarsest LF/DETAILs, mostly
+        the mean shape, taken as this one's)."""
+        from codec.coder import RateUnreachable
+
+        try:
+            yield
+        except _SegmentUnreachable as exc:
+            body = exc.smallest_bytes - self._own_fixed + SEGMENT_CHUNK_BYTES
+            smallest = len(self.head) + body * self.count
+            assert self.bpvf is not None
+            raise RateUnreachable(
+                self.bpvf, smallest, self._t * self._v, len(self.connectivity),
+                estimated=self.count > 1,
+            ) from None  # fmt: skip
+
+
+def assemble(head: bytes, bodies: Iterable[bytes], out: BinaryIO) -> int:
+    """Write the stream of a `SegmentPlan`: `head`, then each segment's chunks in segment
+    order (`bodies`: `SegmentPlan.encode(i)[0]` for i = 0, 1, ...); returns its size in
+    bytes. Each body's SEGMENT chunk must name the next index (ValueError otherwise)."""
+    from codec.container import SEGMENT_PAYLOAD
+
+    out.write(head)
+    written = len(head)
+    for s, body in enumerate(bodies):
+        at = CHUNK_HEADER.size
+        kind = CHUNK_HEADER.unpack_from(body)[0] if len(body) >= at else None
+        if kind != ChunkType.SEGMENT or len(body) < at + SEGMENT_PAYLOAD.size:
+            raise ValueError(f"segment {s}: its chunks do not start with a SEGMENT chunk")
+        index = SEGMENT_PAYLOAD.unpack_from(body, at)[0]
+        if index != s:
+            raise ValueError(f"segment {s}: its SEGMENT chunk names segment {index}")
+        out.write(body)
+        written += len(body)
     return written
+
+
+def hint_to_dict(hint: SearchHint | None) -> dict[str, Any] | None:
+    """A `SearchHint` as JSON-able values (None stays None)."""
+    if hint is None:
+        return None
+    return {"kg_targets": [float(k) for k in hint.kg_targets], "short": bool(hint.short),
+            "basis": bool(hint.basis)}  # fmt: skip
+
+
+def hint_from_dict(data: dict[str, Any] | None) -> SearchHint | None:
+    """The `SearchHint` of `hint_to_dict` (floats round-trip exactly through JSON)."""
+    if data is None:
+        return None
+    from codec.coder import SearchHint
+
+    return SearchHint(tuple(float(k) for k in data["kg_targets"]), bool(data["short"]),
+                      bool(data["basis"]))  # fmt: skip
 
 
 def _run_jobs(
@@ -1018,6 +1143,8 @@ __all__ = [
     "FrameSource",
     "Joiner",
     "DEFAULT_OVERLAP_FRAMES",
+    "SegmentPlan",
+    "assemble",
     "crossfade",
     "decode",
     "decode_segment",
@@ -1025,6 +1152,8 @@ __all__ = [
     "default_jobs",
     "encode",
     "encode_to",
+    "hint_from_dict",
+    "hint_to_dict",
     "is_segmented",
     "iter_decode",
     "iter_plan",
