@@ -16,6 +16,7 @@ Decoder (`SegmentDecoder`): layers added one by one, `positions()` for the prefi
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -310,8 +311,15 @@ def plan_layers(
     return plan
 
 
-def basis_layer_bodies(qb: QuantizedBasis, st: Stencils, plan: list[LayerStep]) -> list[bytes]:
-    """The BASIS layer bodies of `qb` following `plan` (see plan_layers)."""
+def basis_layer_bodies(
+    qb: QuantizedBasis,
+    st: Stencils,
+    plan: list[LayerStep],
+    first: tuple[int, bytes] | None = None,
+) -> list[bytes]:
+    """The BASIS layer bodies of `qb` following `plan` (see plan_layers); `first`: layer 0's
+    field section as `_choose_first` coded it, `(shift, bytes)` (used when the shift is
+    plan[0]'s)."""
     k_all = qb.components
     cols = np.concatenate([qb.mean_q, qb.fields_q.T], axis=1)[st.order]  # processing order
     shift = np.zeros(3 + k_all, dtype=np.int64)
@@ -341,10 +349,13 @@ def basis_layer_bodies(qb: QuantizedBasis, st: Stencils, plan: list[LayerStep]) 
             shift[sel] = b
         if j == 0 or kj > k_prev:
             c0, c1 = (0, 3 + kj) if j == 0 else (3 + k_prev, 3 + kj)
-            vals = at_shift(cols[:, c0:c1], b)
-            resid, predictors = column_residuals(vals, st)
-            parts.append(predictors.astype(np.uint8).tobytes())
-            parts.append(_u32_block(encode_residuals(resid, st)))
+            if j == 0 and first is not None and first[0] == b:
+                parts.append(first[1])
+            else:
+                vals = at_shift(cols[:, c0:c1], b)
+                resid, predictors = column_residuals(vals, st)
+                parts.append(predictors.astype(np.uint8).tobytes())
+                parts.append(_u32_block(encode_residuals(resid, st)))
             shift[c0:c1] = b
             rows = list(range(k_prev, kj)) + ([k_all] if j == 0 else [])
             for band, q in enumerate(qb.coefs_q):
@@ -444,56 +455,135 @@ def _layer_segment(
     if ref is not positions:  # the KGs below subtract in float64 from `positions` as given
         del ref  # (the same numbers): no float64 copy held while the prefixes are decoded
         ref = positions
+    plan: list[LayerStep] = []
+    bands = band_bodies
     if qb is None:
         kinds = [LayerKind.BAND] * len(band_bodies)
         bodies = band_bodies
     else:
         share = LAYER_SHARE if layer_share is None else layer_share
+        first = None
         if shifts is None:
-            shifts = choose_shifts(qb, st, len(v10))
+            shifts, first = _choose_first(qb, st, len(v10))
         target = max(share * len(v10), MIN_LAYER_BYTES)
         plan = plan_layers(qb, st, shifts, target)
-        basis_bodies = basis_layer_bodies(qb, st, plan)
+        basis_bodies = basis_layer_bodies(qb, st, plan, first)
         bands = [] if all(_is_empty_band(b) for b in band_bodies) else band_bodies
         kinds = [LayerKind.BASIS] * len(basis_bodies) + [LayerKind.BAND] * len(bands)
         bodies = basis_bodies + bands
     if len(bodies) > MAX_LAYERS:
         raise ValueError(f"{len(bodies)} layers, at most {MAX_LAYERS}")
     n = len(bodies)
-    dec = SegmentDecoder(st, h)
     payloads, kgs = [], []
-    for j, (kind, body) in enumerate(zip(kinds, bodies, strict=True)):
-        dec.add(LAYER_HEAD.pack(int(kind), n, 0, 0.0) + body, 0, j)
-        kg = _kg(ref, dec.positions(h.levels, True), extent)
+    for j, out in enumerate(_prefix_positions(h, st, qb, plan, bands)):
+        kg = _kg(ref, out, extent)
         kgs.append(kg)
-        payloads.append(LAYER_HEAD.pack(int(kind), n, 0, kg) + body)
+        payloads.append(LAYER_HEAD.pack(int(kinds[j]), n, 0, kg) + bodies[j])
+    if len(kgs) != n:
+        raise AssertionError(f"{len(kgs)} prefixes reconstructed for {n} layers")
     return LayeredSegment(qb is not None, payloads, kgs)
+
+
+def _prefix_positions(
+    h: StreamHeader,
+    st: Stencils,
+    qb: QuantizedBasis | None,
+    plan: list[LayerStep],
+    band_bodies: list[bytes],
+) -> Iterator[np.ndarray]:
+    """The float32 `(T_s, V, 3)` full-rate positions a decoder reconstructs from each prefix
+    of the layers (the BASIS layers of `plan`, then the BAND layers `band_bodies`), from the
+    encoder's own indices (the refined index of a column at shift b is `at_shift(q, b)`)
+    instead of decoding the layers: SegmentDecoder.positions' arithmetic (`reconstruct`) on
+    the same numbers, so the same float32 results; the bands are decoded once."""
+    from codec.decoder import decode_bands
+
+    lf_len, detail_lens = subband_frame_counts(h)
+    lens = [lf_len, *detail_lens]
+    bs: _BasisState | None = None
+    if qb is not None:
+        k_all = qb.components
+        cols = np.concatenate([qb.mean_q, qb.fields_q.T], axis=1)  # (V, 3 + K) vertex order
+        coefs = qb.coefficient_bands()  # (n_b, 3, K + 1): q * step, as read_coefs gives
+        shifts = np.zeros(3 + k_all, dtype=np.int64)
+        bs = _BasisState(
+            components=k_all,
+            basis_layers=len(plan),
+            steps=(qb.mean_step, qb.field_step, qb.coef_step),
+            scales=np.zeros(0),
+            index=np.zeros((st.vertices, 0), dtype=np.int64),
+            coefs=[],
+            translation=[c[:, :, k_all:] for c in coefs],
+            shifts=shifts,
+        )
+        for j, step in enumerate(plan):
+            kj = step.components
+            shifts[step.r0 : step.r1] = step.shift
+            if j == 0 or kj > bs.present:
+                shifts[(0 if j == 0 else 3 + bs.present) : 3 + kj] = step.shift
+            bs.present = kj
+            bs.index = np.sign(cols[:, : 3 + kj]) * (np.abs(cols[:, : 3 + kj]) >> shifts[: 3 + kj])
+            bs.coefs = [c[:, :, :kj] for c in coefs]
+            if j < len(plan) - 1 or not band_bodies:
+                yield reconstruct(h, st.vertices, lens, [], bs, h.levels, True)
+    if not band_bodies:
+        return
+    names = [f"band {b}" for b in range(len(band_bodies))]
+    heads = [
+        parse_band(body, st, n, name, 0)
+        for body, n, name in zip(band_bodies, lens, names, strict=False)
+    ]
+    bands = decode_bands(heads, st, lens[: len(heads)], names)
+    for b in range(len(bands)):
+        yield reconstruct(h, st.vertices, lens, bands[: b + 1], bs, h.levels, True)
 
 
 def choose_shifts(qb: QuantizedBasis, st: Stencils, total: int) -> list[int]:
     """The passes (`pass_shifts`) of the smallest first shift B whose BASIS layer 0 is at
     most FIRST_SHARE of `total` bytes (or MIN_FIRST_BYTES), B at most the shift where the
     first component enters and MAX_AUTO_SHIFT."""
+    return _choose_first(qb, st, total)[0]
+
+
+def _choose_first(
+    qb: QuantizedBasis, st: Stencils, total: int
+) -> tuple[list[int], tuple[int, bytes] | None]:
+    """choose_shifts, and layer 0's field section (b), `(B, bytes)`, if it was coded.
+
+    Layer 0's size falls as B grows (fewer components, each index `2^-B` of the final one:
+    about 1.5x per shift on every stream measured), so the scan starts at the largest B
+    allowed, where layer 0 is cheapest to code, and goes down while it fits."""
     # at most the shift where the first component enters (a first layer without any would
     # show the mean shape alone)
     top = MAX_AUTO_SHIFT
     if qb.components:
         top = min(top, int(np.abs(qb.fields_q[0]).max()).bit_length() - 1)
+    top = max(top, 0)
     limit = max(FIRST_SHARE * total, MIN_FIRST_BYTES)
     # layer 0 without its fields' residual stream: header, scales, step, the stream's length
     # and the temporal coefficients of its components (at full precision, often most of it)
     fixed = BASIS_LAYER_HEADER.size + 4 * len(qb.scales) + LAYER_STEP.size + 4
     sections: dict[int, bytes] = {}
-    for b in range(0, max(top, 0) + 1):
+    best: tuple[int, bytes] | None = None
+    for b in range(top, -1, -1):
         k0 = qb.components if b == 0 else _alive(qb, b)
         if k0 not in sections:
             sections[k0] = _first_coef_sections(qb, k0)
         if fixed + len(sections[k0]) > limit:
-            continue  # too big whatever its fields code to: not entropy-coded
-        step = LayerStep(b, k0)
-        if len(basis_layer_bodies_prefix(qb, st, step, sections[k0])) <= limit:
-            return pass_shifts(b)
-    return pass_shifts(max(top, 0))
+            break  # too big whatever its fields code to: not entropy-coded
+        fields = _first_fields(qb, st, LayerStep(b, k0))
+        if fixed - 4 + len(fields) + len(sections[k0]) > limit:
+            break
+        best = (b, fields)
+    return pass_shifts(top if best is None else best[0]), best
+
+
+def _first_fields(qb: QuantizedBasis, st: Stencils, step: LayerStep) -> bytes:
+    """Layer 0's field section (b) for `step`: predictors, u32 length, residual stream of
+    the mean and the first `step.components` fields at `step.shift`."""
+    cols = np.concatenate([qb.mean_q, qb.fields_q[: step.components].T], axis=1)[st.order]
+    resid, predictors = column_residuals(at_shift(cols, step.shift), st)
+    return predictors.astype(np.uint8).tobytes() + _u32_block(encode_residuals(resid, st))
 
 
 def basis_layer_bodies_first(qb: QuantizedBasis, st: Stencils, shift: int) -> bytes:
@@ -517,16 +607,13 @@ def basis_layer_bodies_prefix(
     """Layer 0's body for `step` (placeholder steps in its header: what choose_shifts
     measures); `coef_sections`: `_first_coef_sections(qb, step.components)` if known."""
     k_all, k0, b = qb.components, step.components, step.shift
-    cols = np.concatenate([qb.mean_q, qb.fields_q[:k0].T], axis=1)[st.order]
-    resid, predictors = column_residuals(at_shift(cols, b), st)
     if coef_sections is None:
         coef_sections = _first_coef_sections(qb, k0)
     parts = [
         BASIS_LAYER_HEADER.pack(k_all, 1, 0, 0, 1.0, 1.0, 1.0),
         qb.scales.astype("<f4").tobytes(),
         LAYER_STEP.pack(b, k0, 0, 0),
-        predictors.astype(np.uint8).tobytes(),
-        _u32_block(encode_residuals(resid, st)),
+        _first_fields(qb, st, step),
         coef_sections,
     ]
     return b"".join(parts)
@@ -733,7 +820,7 @@ class SegmentDecoder:
     def positions(self, levels: int | None = None, full_rate: bool = True) -> np.ndarray:
         """float32 positions of the prefix so far: `(T_s, V, 3)` at full rate, else the
         `levels` frames (docs/format.md 11.5); missing subbands and components are zero."""
-        from codec.decoder import basis_part, decode_bands, synthesize
+        from codec.decoder import decode_bands
 
         h = self.header
         k = h.levels if levels is None else levels
@@ -741,7 +828,6 @@ class SegmentDecoder:
             raise FormatError("no layer of the segment", chunk=self._where(0), offset=0)
         if self.header.basis and self.basis is None:
             raise FormatError("no BASIS layer", chunk=self._where(0), offset=0)
-        _, detail_lens = subband_frame_counts(h)
         first_band = self.count - len(self.band_heads)
         names = [self._where(j) for j in range(first_band, self.count)]
         bands = (
@@ -749,40 +835,51 @@ class SegmentDecoder:
             if self.band_heads
             else []
         )
-        v = self.st.vertices
-        have = bands[: k + 1]
-        while len(have) < k + 1:
-            have.append(np.zeros((self.lens[len(have)], v, 3)))
-        # a corrupt stream may overflow float32: no warning, the check below refuses it
-        with np.errstate(over="ignore", invalid="ignore"):
-            positions = synthesize(
-                have, detail_lens, k, full_rate, h, skip_zero=self.basis is not None
-            )
-            if self.basis is not None:
-                bs = self.basis
-                kc = bs.present
-                assert bs.shifts is not None
-                mean = index_values(bs.index[:, :3], bs.shifts[:3]) * bs.steps[0]
-                fields = (
-                    index_values(bs.index[:, 3 : 3 + kc], bs.shifts[3 : 3 + kc]).T * bs.steps[1]
-                )
-                coefs = [  # the details applied, the translation last
-                    np.concatenate([c, t], axis=2)
-                    for c, t in zip(bs.coefs[: k + 1], bs.translation, strict=False)
-                ]
-                if positions is None:
-                    out = basis_part(mean, fields, coefs, h, k, full_rate, np.float32)
-                else:
-                    positions += basis_part(mean, fields, coefs, h, k, full_rate)
-                    out = positions.astype(np.float32)
-            else:
-                assert positions is not None
-                out = positions.astype(np.float32)
+        out = reconstruct(h, self.st.vertices, self.lens, bands, self.basis, k, full_rate)
         if not np.all(np.isfinite(out)):
             raise FormatError(
                 "decoded positions are not finite", chunk=self._where(self.count - 1), offset=0
             )
         return out
+
+
+def reconstruct(
+    h: StreamHeader,
+    v: int,
+    lens: list[int],
+    bands: list[np.ndarray],
+    bs: _BasisState | None,
+    k: int,
+    full_rate: bool,
+) -> np.ndarray:
+    """float32 positions of a segment's prefix (docs/format.md 11.5): the decoded residual
+    subbands `bands` (`(n_b, V, 3)` float64, the first few; the rest zero) plus the basis of
+    `bs` (its present columns at their shifts), `k` detail levels, full rate or not. May be
+    non-finite for a corrupt stream (no warning)."""
+    from codec.decoder import basis_part, synthesize
+
+    _, detail_lens = subband_frame_counts(h)
+    have = bands[: k + 1]
+    while len(have) < k + 1:
+        have.append(np.zeros((lens[len(have)], v, 3)))
+    # a corrupt stream may overflow float32: no warning, the caller refuses it
+    with np.errstate(over="ignore", invalid="ignore"):
+        positions = synthesize(have, detail_lens, k, full_rate, h, skip_zero=bs is not None)
+        if bs is None:
+            assert positions is not None
+            return positions.astype(np.float32)
+        kc = bs.present
+        assert bs.shifts is not None
+        mean = index_values(bs.index[:, :3], bs.shifts[:3]) * bs.steps[0]
+        fields = index_values(bs.index[:, 3 : 3 + kc], bs.shifts[3 : 3 + kc]).T * bs.steps[1]
+        coefs = [  # the details applied, the translation last
+            np.concatenate([c, t], axis=2)
+            for c, t in zip(bs.coefs[: k + 1], bs.translation, strict=False)
+        ]
+        if positions is None:
+            return basis_part(mean, fields, coefs, h, k, full_rate, np.float32)
+        positions += basis_part(mean, fields, coefs, h, k, full_rate)
+        return positions.astype(np.float32)
 
 
 def _read_block(body: bytes, pos: int, where: str, at: int) -> tuple[bytes, int]:
