@@ -6,6 +6,7 @@
 import { FormatError } from './errors.js';
 import { u32 } from './bytes.js';
 import { fillCdf, fillCdfFrom } from './rangecoder.js';
+import { WASM_BASE64 } from './wasm/residuals.wasm.js';
 
 const MAX_SYMBOL = 20;
 const ALPHABET = 2 * MAX_SYMBOL + 2; // 42
@@ -183,6 +184,10 @@ export function decodeResiduals(payload, st, nCols, act, chunk, offset) {
   const escEnd = payload.length;
   const V = st.vertices;
   const C = nCols;
+  if (wasmWanted && C > 0 && V > 0) {
+    const w = decodeWasm(payload, st, C, act, chunk, offset, esc0, escEnd);
+    if (w) return w;
+  }
   const out = new Float64Array(V * C);
   const s = new Float64Array(9);
   s[EP] = esc0;
@@ -511,3 +516,149 @@ function decodeLayer(s, out, i0, i1, C, act, termPtr, termRow, acc, mrow, counts
   s[BIG] = big ? 1 : 0;
   s[WP] = wp;
 }
+
+// ---- the same decoding in WebAssembly (wasm/residuals.ts; the JS above is the fallback) ----
+
+/** 'auto': WebAssembly where it loads, else JS; false: JS only (tests, benchmarks). */
+let wasmWanted = true;
+/** @type {{memory: WebAssembly.Memory, decode: Function, errorPosition: Function, escapePosition: Function, fixed: number} | null | undefined} */
+let WASM; // undefined: not tried yet; null: unavailable
+/** @type {import('./stencils.js').Stencils | null} the stencils in the wasm memory */
+let wasmStencils = null;
+let wasmDyn = 0; // first byte after them
+
+const W_FIXED = 64; // the fixed area's offset (act = 0 means none, so nothing lives at 0)
+
+/**
+ * Choose the residual decoder: true (default) WebAssembly where it can be instantiated, false
+ * the JS loops. Both decode the same streams to the same residuals (test/wasm.test.js).
+ * @param {boolean} on
+ */
+export function useWasm(on) {
+  wasmWanted = !!on;
+}
+
+/** @returns {boolean} whether residual streams are decoded in WebAssembly */
+export function wasmActive() {
+  return wasmWanted && !!loadWasm();
+}
+
+/** Instantiate the module once (synchronously: 1.6 KB, allowed in workers and Node). */
+function loadWasm() {
+  if (WASM !== undefined) return WASM;
+  WASM = null;
+  try {
+    if (typeof WebAssembly !== 'object' || typeof atob !== 'function') return null;
+    const bin = atob(WASM_BASE64);
+    const bytes = new Uint8Array(bin.length);
+    for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+    const inst = new WebAssembly.Instance(new WebAssembly.Module(bytes), {});
+    const e = /** @type {any} */ (inst.exports);
+    const fixed = W_FIXED;
+    const memory = /** @type {WebAssembly.Memory} */ (e.memory);
+    if (e.FIXED_BYTES.value !== FIXED_BYTES_JS) return null; // (a module built from another layout)
+    const need = fixed + e.FIXED_BYTES.value;
+    if (memory.buffer.byteLength < need) memory.grow(Math.ceil((need - memory.buffer.byteLength) / 65536));
+    // the initial models (counts0 u64, cdf0 u32, totals0 u64, tops0 i32) and the context LUT
+    const init = initialModels();
+    const buf = memory.buffer;
+    const n = MODELS * ALPHABET;
+    const counts0 = new BigUint64Array(buf, fixed, n);
+    for (let i = 0; i < n; i++) counts0[i] = BigInt(init.counts[i]);
+    let at = fixed + 8 * n;
+    new Uint32Array(buf, at, MODELS * CDF_W).set(init.cdf);
+    at += 4 * MODELS * CDF_W;
+    const totals0 = new BigUint64Array(buf, at, MODELS);
+    for (let m = 0; m < MODELS; m++) totals0[m] = BigInt(init.totals[m]);
+    at += 8 * MODELS;
+    new Int32Array(buf, at, MODELS).set(init.tops);
+    at += 4 * MODELS;
+    // counts, cdf, totals, tops (copied from the above per stream), stale, changed, then the LUT
+    at += 8 * n + 4 * MODELS * CDF_W + 8 * MODELS + 4 * MODELS + 2 * MODELS;
+    new Uint8Array(buf, at, CTX_LUT.length).set(CTX_LUT);
+    WASM = { memory, decode: e.decode, errorPosition: e.errorPosition, escapePosition: e.escapePosition, fixed };
+  } catch {
+    WASM = null;
+  }
+  return WASM;
+}
+
+/**
+ * @param {WebAssembly.Memory} memory
+ * @param {number} end bytes needed
+ * @returns {boolean} false if the memory cannot grow that far
+ */
+function ensure(memory, end) {
+  const have = memory.buffer.byteLength;
+  if (end <= have) return true;
+  try {
+    memory.grow(Math.ceil((end - have) / 65536));
+    return true;
+  } catch {
+    return false;
+  }
+}
+
+/** @param {number} x @returns {number} x rounded up to a multiple of 8 */
+const align8 = (x) => (x + 7) & ~7;
+
+/**
+ * decodeResiduals in WebAssembly (same checks, same messages); null if the module is not
+ * available, the memory cannot hold the stream, or a model's counts pass 2^40 (then the JS
+ * loops decode it with exact wide arithmetic).
+ * @param {Uint8Array} payload
+ * @param {import('./stencils.js').Stencils} st
+ * @param {number} C
+ * @param {Uint8Array|null} act
+ * @param {string} chunk
+ * @param {number} offset
+ * @param {number} esc0
+ * @param {number} escEnd
+ * @returns {Float64Array|null}
+ */
+function decodeWasm(payload, st, C, act, chunk, offset, esc0, escEnd) {
+  const w = loadWasm();
+  if (!w) return null;
+  const V = st.vertices;
+  const { layerStart, termPtr, termRow } = st;
+  const nl = layerStart.length - 1;
+  const base = align8(w.fixed + FIXED_BYTES_JS);
+  if (wasmStencils !== st) {
+    wasmStencils = null;
+    const need = base + 4 * (layerStart.length + termPtr.length + termRow.length) + 8;
+    if (!ensure(w.memory, need)) return null;
+    const buf = w.memory.buffer;
+    let at = base;
+    new Int32Array(buf, at, layerStart.length).set(layerStart);
+    at += 4 * layerStart.length;
+    new Int32Array(buf, at, termPtr.length).set(termPtr);
+    at += 4 * termPtr.length;
+    new Int32Array(buf, at, termRow.length).set(termRow);
+    at += 4 * termRow.length;
+    wasmDyn = align8(at);
+    wasmStencils = st;
+  }
+  const pLayers = base;
+  const pTermPtr = pLayers + 4 * layerStart.length;
+  const pTermRow = pTermPtr + 4 * termPtr.length;
+  const pOut = wasmDyn;
+  const pAcc = pOut + 8 * V * C;
+  const pAct = pAcc + 8 * C;
+  const pPay = pAct + (act ? 3 * V : 0);
+  if (!ensure(w.memory, pPay + payload.length + 8)) return null;
+  const buf = w.memory.buffer;
+  if (act) new Uint8Array(buf, pAct, 3 * V).set(act.subarray(0, 3 * V));
+  new Uint8Array(buf, pPay, payload.length).set(payload);
+  const status = w.decode(w.fixed, pPay, payload.length, V, C, pLayers, nl, pTermPtr, pTermRow, act ? pAct : 0, pOut, pAcc);
+  if (status === 0) return new Float64Array(buf, pOut, V * C).slice();
+  const pos = w.errorPosition();
+  if (status === 1) throw invalid(pos, chunk, offset);
+  if (status === 2) throw new FormatError(`escape varint longer than 8 bytes at escape byte ${pos - esc0}`, chunk, offset + pos);
+  if (status === 3) throw new FormatError(`truncated escape varint at escape byte ${pos - esc0}`, chunk, offset + pos);
+  if (status === 4) throw new FormatError(`escape value above 2^47 at escape byte ${pos - esc0}`, chunk, offset + pos);
+  if (status === 6) throw new FormatError(`${escEnd - pos} unused escape bytes`, chunk, offset + pos);
+  return null; // 5: counts beyond the u64 fast path
+}
+
+/** Bytes of the module's fixed area (wasm/residuals.ts FIXED_BYTES). */
+const FIXED_BYTES_JS = 8 * MODELS * ALPHABET * 2 + 4 * MODELS * CDF_W * 2 + 8 * MODELS * 2 + 4 * MODELS * 2 + 2 * MODELS + 488;

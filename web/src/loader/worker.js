@@ -40,6 +40,7 @@ import '../decoder/lifting.js';
 import '../decoder/simd.js';
 import '../decoder/rangecoder.js';
 import '../decoder/layers.js';
+import '../decoder/wasm/residuals.wasm.js';
 
 // when this module (and so the whole decoder) had loaded: ms since the epoch (timeOrigin based)
 const LOADED_AT = performance.timeOrigin + performance.now();
