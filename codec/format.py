@@ -14,11 +14,12 @@ MAGIC = b"MWV1"
 VERSION_MAJOR = 1
 """Incompatible changes bump the major version; a decoder rejects any other major."""
 
-VERSION_MINOR = 2
+VERSION_MINOR = 3
 """Compatible additions bump the minor; a decoder rejects a minor newer than its own.
 1.1 added segments (ChunkType.SEGMENT, the 32-byte HEADER); 1.2 quality layers
 (ChunkType.LAYER, LayerKind, docs/format.md 11) and overlapping segments (the SEGMENT overlap
-field, docs/format.md 10.9); 1.0 and 1.1 streams still decode."""
+field, docs/format.md 10.9); 1.3 (in progress, docs/format.md 9.1) has the 1.2 layout so far;
+1.0, 1.1 and 1.2 streams still decode."""
 
 
 class ChunkType(IntEnum):

@@ -954,7 +954,7 @@ def plan_decode(
         last = max(len(info.segments) - 1, 0)
         raise FormatError(
             f"stream prefix ends before segment {last}'s "
-            + ("LAYER 0" if h.version == "1.2" else "LF chunk")
+            + ("LF chunk" if h.version in ("1.0", "1.1") else "LAYER 0")
             + " (a prefix must end on a unit boundary)",
             chunk=f"LF of segment {last}",
             offset=len(data),

@@ -15,10 +15,13 @@ from codec import segments
 from codec.animation import Animation
 from codec.container import CHUNK_HEADER, LAYER_HEAD, read_stream_info, write_chunk
 from codec.errors import FormatError
-from codec.format import ChunkType, LayerKind
+from codec.format import VERSION_MAJOR, VERSION_MINOR, ChunkType, LayerKind
 from codec.layers import LAYER_STEP
 from codec.metrics import kg_error
 from tests.conftest import lowrank_animation, need_data, tube
+
+CURRENT = f"{VERSION_MAJOR}.{VERSION_MINOR}"
+"""The format version the encoder writes (1.2 and later have quality layers)."""
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 
@@ -59,7 +62,7 @@ def _check_layers(anim: Animation, data: bytes) -> int:
     """Every layer prefix of every segment decodes to all its frames with the recorded KG,
     non-increasing; returns the number of prefixes checked."""
     info = read_stream_info(data)
-    assert info.header.version == "1.2"
+    assert info.header.version == CURRENT
     checked = 0
     for seg in info.segments:
         assert seg.layered and len(seg.units) == seg.layers >= 2
@@ -133,7 +136,7 @@ def test_real_sequence_layers(real_data):
 
 def test_info_lists_layers(basis_stream):
     doc = read_stream_info(basis_stream).to_dict()
-    assert doc["version"] == "1.2"
+    assert doc["version"] == CURRENT
     seg = doc["segments"][0]
     assert seg["layers"] == len(seg["units"])
     for u in seg["units"]:
@@ -201,9 +204,9 @@ def test_layers_out_of_order_duplicated_missing(basis_stream, multi_stream):
 
 def test_chunk_kinds_per_version(basis_stream, basis_anim):
     head, chunks = _layer_chunks(basis_stream)
-    # an LF chunk in a v1.2 stream
+    # an LF chunk in a v1.2 (or later) stream
     lf = chunks[:3] + [(ChunkType.LF, 0, chunks[3][2])] + chunks[4:]
-    with pytest.raises(FormatError, match="LF chunk in a v1.2 stream"):
+    with pytest.raises(FormatError, match=f"LF chunk in a v{CURRENT} stream"):
         read_stream_info(_reframe(lf, head))
     # a LAYER chunk in a v1.1 stream
     old = segments.encode(basis_anim, kg=0.2, levels=3, layers=False)
@@ -280,7 +283,7 @@ def test_write_chunk_layer_level_is_the_index(basis_stream):
 
 def test_bpvf_holds_for_the_layered_stream(basis_anim):
     data = segments.encode(basis_anim, bpvf=3.0, levels=3)
-    assert read_stream_info(data).header.version == "1.2"
+    assert read_stream_info(data).header.version == CURRENT
     rate = 8.0 * len(data) / (basis_anim.frames * basis_anim.vertices)
     # never above the size asked (+0.4 %), a little below where the size jumps
     assert 0.95 * 3.0 <= rate <= 3.0 * 1.004

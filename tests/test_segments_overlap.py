@@ -16,7 +16,7 @@ from codec.animation import Animation
 from codec.cli import main as cli_main
 from codec.container import CHUNK_HEADER, read_stream_info
 from codec.errors import FormatError
-from codec.format import ChunkType
+from codec.format import VERSION_MAJOR, VERSION_MINOR, ChunkType
 from tests.conftest import tube
 
 S, O, LEVELS = 32, 4, 3  # noqa: E741  (O is no multiple of 2^N = 8: ceil(O / step) per level)
@@ -84,7 +84,7 @@ def test_no_seam_at_the_boundaries(anim, stream):
 
 def test_stream_lists_the_overlap(stream):
     info = read_stream_info(stream)
-    assert info.header.version == "1.2"
+    assert info.header.version == f"{VERSION_MAJOR}.{VERSION_MINOR}"
     assert [(s.first, s.frames, s.overlap, s.coded) for s in info.segments] == [
         (0, 32, O, 32 + O), (32, 32, O, 32 + O), (64, 32, 0, 32)
     ]

@@ -124,12 +124,12 @@ def vectors_of(data: bytes, name: str) -> tuple[dict[str, Any], bytes]:
 
 
 def _levels_of(anim: Any, prefix: bytes) -> int:
-    """Detail levels a default decode applied: N - log2(header fps / decoded fps); v1.2
+    """Detail levels a default decode applied: N - log2(header fps / decoded fps); v1.2 and later
     (whose default decode is at full rate, docs/format.md 11.6): the lowest any segment of
     the prefix can be decoded at (all N for a basis segment, its BAND layers' otherwise)."""
     info = read_stream_info(prefix)
     h = info.header
-    if h.version == "1.2":
+    if h.version not in ("1.0", "1.1"):
         from codec.segments import available_levels
 
         return min(available_levels(s, None, h.levels) for s in info.segments if s.units)

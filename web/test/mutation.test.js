@@ -55,7 +55,11 @@ test('every single bit flip (CRCs left as they are) is a FormatError', () => {
     for (let i = 0; i < data.length; i++) {
       for (let b = 0; b < 8; b++) {
         bad[i] ^= 1 << b;
-        assert.equal(outcome(bad, `${name} flip ${i}.${b}`), 'FormatError', `${name}: flip of byte ${i} bit ${b}`);
+        const got = outcome(bad, `${name} flip ${i}.${b}`);
+        // the minor version byte: 1.2 and 1.3 share their layout (docs/format.md 9.1), so a
+        // stream relabelled between them may decode (any other minor is refused)
+        const relabelled = i === 5 && data[5] >= 2 && bad[5] >= 2 && bad[5] <= 3;
+        if (!relabelled) assert.equal(got, 'FormatError', `${name}: flip of byte ${i} bit ${b}`);
         bad[i] ^= 1 << b;
       }
     }

@@ -15,7 +15,7 @@ import { projectSimd } from './simd.js';
 
 const MAGIC = [0x4d, 0x57, 0x56, 0x31];
 const VERSION_MAJOR = 1;
-const VERSION_MINOR = 2;
+const VERSION_MINOR = 3;
 const HEADER = 1;
 const CONNECTIVITY = 2;
 const LF = 3;
@@ -372,7 +372,7 @@ export class StreamDecoder {
     if (type === SEGMENT && minor === 0) throw new FormatError('SEGMENT chunk in a v1.0 stream', name, at);
     if (type === LAYER && minor < 2) throw new FormatError(`LAYER chunk in a v1.${minor} stream (quality layers are v1.2's)`, name, at);
     if ((type === LF || type === DETAIL) && minor >= 2) {
-      throw new FormatError(`${TYPE_NAMES[type]} chunk in a v1.2 stream (LAYER chunks are v1.2's, LF and DETAIL chunks v1.0's and v1.1's)`, name, at);
+      throw new FormatError(`${TYPE_NAMES[type]} chunk in a v1.${minor} stream (LAYER chunks are v1.2's, LF and DETAIL chunks v1.0's and v1.1's)`, name, at);
     }
     if (minor >= 2) {
       this._order12(type, level, payload, at, name);
