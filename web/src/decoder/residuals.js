@@ -563,13 +563,14 @@ function loadWasm() {
     const init = initialModels();
     const buf = memory.buffer;
     const n = MODELS * ALPHABET;
-    const counts0 = new BigUint64Array(buf, fixed, n);
-    for (let i = 0; i < n; i++) counts0[i] = BigInt(init.counts[i]);
+    // u64 little-endian: the low words (the prior counts and totals are below 2^32), high 0
+    const counts0 = new Uint32Array(buf, fixed, 2 * n);
+    for (let i = 0; i < n; i++) counts0[2 * i] = init.counts[i];
     let at = fixed + 8 * n;
     new Uint32Array(buf, at, MODELS * CDF_W).set(init.cdf);
     at += 4 * MODELS * CDF_W;
-    const totals0 = new BigUint64Array(buf, at, MODELS);
-    for (let m = 0; m < MODELS; m++) totals0[m] = BigInt(init.totals[m]);
+    const totals0 = new Uint32Array(buf, at, 2 * MODELS);
+    for (let m = 0; m < MODELS; m++) totals0[2 * m] = init.totals[m];
     at += 8 * MODELS;
     new Int32Array(buf, at, MODELS).set(init.tops);
     at += 4 * MODELS;
