@@ -2,6 +2,9 @@
 
     python web/bench/bench_decode_browser.py [--runs 7] [--contexts 3] [--json OUT] [FILE ...]
 
+Each stream is decoded with the default decoder (residual streams in WebAssembly) and with its
+JS fallback (`wasm=0`), alternately in fresh contexts: both columns come from the same run.
+
 Without files: the six real sequences (../shared/data), encoded once at KG 0.1 % into
 /tmp/meshwave-bench/v12 (as `node web/bench/decode.mjs`, which gives Node's and the Python
 decoder's figures on the same files). A static server on loopback serves web/ and the
@@ -81,37 +84,47 @@ def main() -> None:
         threading.Thread(target=srv.serve_forever, daemon=True).start()
         base = f"http://127.0.0.1:{srv.server_address[1]}/web/bench/decode.html?runs={args.runs}"
         load0 = os.getloadavg()
-        results: list[list[dict[str, Any]]] = []
+        results: list[dict[str, list[dict[str, Any]]]] = []
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             print(f"chromium {browser.version}, load average {load0[0]:.1f}", flush=True)
             for _ in range(args.contexts):
-                res = []
+                res: dict[str, list[dict[str, Any]]] = {"wasm": [], "js": []}
                 for f in files:  # each stream in a fresh context: its first decode is cold
-                    ctx = browser.new_context()
-                    page = ctx.new_page()
-                    page.goto(f"{base}&streams=/streams/{f.name}")
-                    page.wait_for_function("window.result", timeout=600_000)
-                    got = page.evaluate("window.result")
-                    if isinstance(got, dict):
-                        sys.exit(f"decode page failed on {f.name}: {got['error']}")
-                    res += got
-                    ctx.close()
+                    for mode in ("wasm", "js"):
+                        ctx = browser.new_context()
+                        page = ctx.new_page()
+                        flag = "" if mode == "wasm" else "&wasm=0"
+                        page.goto(f"{base}&streams=/streams/{f.name}{flag}")
+                        page.wait_for_function("window.result", timeout=600_000)
+                        got = page.evaluate("window.result")
+                        if isinstance(got, dict):
+                            sys.exit(f"decode page failed on {f.name}: {got['error']}")
+                        res[mode] += got
+                        ctx.close()
                 results.append(res)
             browser.close()
         srv.shutdown()
     rows = []
     print(f"| sequence | T x V | bytes | Chromium M vf/s (best of {args.runs} x {args.contexts}) "
-          "| first decode in a fresh context, ms (median) |")  # fmt: skip
-    print("|---|---|---|---|---|")
+          "| JS-only M vf/s | first decode in a fresh context, ms (median) "
+          "| JS-only first, ms |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     for i, f in enumerate(files):
-        per = [r[i] for r in results]
-        vf = per[0]["frames"] * per[0]["vertices"]
-        best = min(min(p["times"]) for p in per)
-        first = statistics.median(p["first"] for p in per)
-        rows.append({"name": f.stem, "vf": vf, "bytes": per[0]["bytes"], "m_vf_s": vf / best / 1e3,
-                     "best_ms": best, "first_ms": first})  # fmt: skip
-        print(f"| {f.stem} | {vf} | {per[0]['bytes']} | {vf / best / 1e3:.2f} | {first:.0f} |")
+        row: dict[str, Any] = {"name": f.stem}
+        for mode in ("wasm", "js"):
+            per = [r[mode][i] for r in results]
+            vf = per[0]["frames"] * per[0]["vertices"]
+            best = min(min(p["times"]) for p in per)
+            first = statistics.median(p["first"] for p in per)
+            row.update({"vf": vf, "bytes": per[0]["bytes"], f"{mode}_m_vf_s": vf / best / 1e3,
+                        f"{mode}_best_ms": best, f"{mode}_first_ms": first,
+                        f"{mode}_active": per[0].get("wasm")})  # fmt: skip
+        rows.append(row)
+        print(
+            f"| {f.stem} | {row['vf']} | {row['bytes']} | {row['wasm_m_vf_s']:.2f} "
+            f"| {row['js_m_vf_s']:.2f} | {row['wasm_first_ms']:.0f} | {row['js_first_ms']:.0f} |"
+        )
     print(f"load average before / after: {load0[0]:.1f} / {os.getloadavg()[0]:.1f}")
     if args.json:
         args.json.write_text(json.dumps({"load": [load0, os.getloadavg()], "rows": rows}, indent=2))

@@ -88,6 +88,11 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--viewport", default="960x640", help="browser window, WxH pixels")
     ap.add_argument("--only", choices=["load", "play"], help="run only one part")
+    ap.add_argument(
+        "--baseline",
+        action="store_true",
+        help="also time the page with the residual streams decoded in JS (?wasm=0), alternately",
+    )
     args = ap.parse_args()
     vw, vh = (int(x) for x in args.viewport.split("x"))
     viewport: Any = {"width": vw, "height": vh}  # (playwright's ViewportSize)
@@ -107,35 +112,45 @@ def main() -> None:
                 continue
             link = srv.url + _upload(srv, name)
             res: dict[str, Any] = {}
+            variants = {"wasm": "", "js": "&wasm=0"} if args.baseline else {"wasm": ""}
             for mode in ("cold", "warm") if args.only != "play" else ():
-                first, full, marks = [], [], []
-                ctx = browser.new_context(viewport=viewport)
-                page = ctx.new_page()
-                for _ in range(args.runs):
-                    if mode == "cold":
-                        ctx.close()
-                        ctx = browser.new_context(viewport=viewport)
-                        page = ctx.new_page()
-                    s = _open(page, link)
-                    first.append(s["firstDrawAt"])
-                    full.append(s["completeAt"])
-                    marks.append(s["marks"])
-                ctx.close()
-                keys = sorted({k for m in marks for k in m}, key=lambda k: marks[0].get(k, 0))
-                med = {k: statistics.median(m[k] for m in marks if k in m) for k in keys}
-                print(f"  {name} {mode} milestones (median ms since navigation): "
-                      + ", ".join(f"{k} {v:.0f}" for k, v in med.items()), flush=True)  # fmt: skip
-                res[mode] = {
-                    "marks": med,
-                    "first_frame_ms": statistics.median(first),
-                    "full_quality_ms": statistics.median(full),
-                    "first_all": first,
-                    "full_all": full,
+                # the variants alternate run by run: the baseline (residual streams in JS,
+                # ?wasm=0) sees the same machine load as the default
+                got: dict[str, dict[str, list[Any]]] = {
+                    v: {"first": [], "full": [], "marks": []} for v in variants
                 }
-                print(f"{name} {mode}: first frame {statistics.median(first):.0f} ms, "
-                      f"full quality {statistics.median(full):.0f} ms (median of {args.runs}; "
-                      f"{[round(x) for x in first]} / {[round(x) for x in full]})",
-                      flush=True)  # fmt: skip
+                ctxs = {v: browser.new_context(viewport=viewport) for v in variants}
+                pages = {v: ctxs[v].new_page() for v in variants}
+                for _ in range(args.runs):
+                    for v, flag in variants.items():
+                        if mode == "cold":
+                            ctxs[v].close()
+                            ctxs[v] = browser.new_context(viewport=viewport)
+                            pages[v] = ctxs[v].new_page()
+                        s = _open(pages[v], link + flag)
+                        got[v]["first"].append(s["firstDrawAt"])
+                        got[v]["full"].append(s["completeAt"])
+                        got[v]["marks"].append(s["marks"])
+                for c in ctxs.values():
+                    c.close()
+                for v in variants:
+                    first, full, marks = got[v]["first"], got[v]["full"], got[v]["marks"]
+                    keys = sorted({k for m in marks for k in m}, key=lambda k: marks[0].get(k, 0))
+                    med = {k: statistics.median(m[k] for m in marks if k in m) for k in keys}
+                    tag = f"{name} {mode} {v}"
+                    ms = ", ".join(f"{k} {x:.0f}" for k, x in med.items())
+                    print(f"  {tag} milestones (median ms since navigation): {ms}", flush=True)
+                    res[f"{mode}_{v}" if v != "wasm" else mode] = {
+                        "marks": med,
+                        "first_frame_ms": statistics.median(first),
+                        "full_quality_ms": statistics.median(full),
+                        "first_all": first,
+                        "full_all": full,
+                    }
+                    print(f"{tag}: first frame {statistics.median(first):.0f} ms, "
+                          f"full quality {statistics.median(full):.0f} ms (median of {args.runs}; "
+                          f"{[round(x) for x in first]} / {[round(x) for x in full]}), "
+                          f"load {os.getloadavg()[0]:.1f}", flush=True)  # fmt: skip
             for synthesis in ("cpu", "gpu", "auto") if args.only != "load" else ():
                 ctx = browser.new_context(viewport=viewport)
                 page = ctx.new_page()

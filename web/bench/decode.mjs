@@ -12,7 +12,9 @@ import { readFileSync, existsSync, mkdirSync } from 'node:fs';
 import { spawnSync } from 'node:child_process';
 import { fileURLToPath } from 'node:url';
 import { join, basename } from 'node:path';
+import os from 'node:os';
 import { decode } from '../src/decoder/index.js';
+import { useWasm, wasmActive } from '../src/decoder/residuals.js';
 
 const ROOT = fileURLToPath(new URL('../../', import.meta.url));
 const NAMES = ['chicken-crossing', 'elastic-cow', 'horse-collapse', 'horse-gallop', 'samba', 'walking-cat'];
@@ -74,12 +76,20 @@ for (const f of files) {
   const data = new Uint8Array(readFileSync(f));
   const a = decode(data, { fullRate: true });
   const vf = a.frames * a.vertices;
+  // the residual streams in WebAssembly (the default) and with the JS loops only, interleaved
   let best = Infinity;
+  let bestJs = Infinity;
   for (let i = 0; i < runs; i++) {
-    const c0 = cpu();
+    useWasm(true);
+    let c0 = cpu();
     decode(data, { fullRate: true });
     best = Math.min(best, cpu() - c0);
+    useWasm(false);
+    c0 = cpu();
+    decode(data, { fullRate: true });
+    bestJs = Math.min(bestJs, cpu() - c0);
   }
+  useWasm(true);
   // whole process, once: node start-up, module load, one decode
   const js = spawnSync(process.execPath, ['--input-type=module', '-e',
     `import {decode} from ${JSON.stringify(join(ROOT, 'web/src/decoder/index.js'))}; import {readFileSync} from 'node:fs';` +
@@ -96,6 +106,7 @@ for (const f of files) {
     vf,
     bytes: data.length,
     js: vf / best / 1e6,
+    jsOnly: vf / bestJs / 1e6,
     py: vf / pyBest / 1e6,
     jsProc,
     jsFirst,
@@ -103,9 +114,9 @@ for (const f of files) {
     pyWhole,
   });
 }
-console.log(`CPU time (user + system), best of ${runs} warm runs; first = the first decode in a fresh process (JIT / kernel dispatch cold); process = module load or imports + first decode`);
-console.log('| sequence | T x V | bytes | JS M vf/s | Python M vf/s | JS / Python | JS first decode s | Python first decode s | JS process s | Python imports + first decode s |');
-console.log('|---|---|---|---|---|---|---|---|---|---|');
+console.log(`CPU time (user + system), best of ${runs} warm runs, load ${os.loadavg().map((x) => x.toFixed(1)).join(' ')}; JS = the default decoder (residual streams in WebAssembly: ${wasmActive()}), JS-only = its JS fallback; first = the first decode in a fresh process (JIT / kernel dispatch cold); process = module load or imports + first decode`);
+console.log('| sequence | T x V | bytes | JS M vf/s | JS-only M vf/s | Python M vf/s | JS / Python | JS first decode s | Python first decode s | JS process s | Python imports + first decode s |');
+console.log('|---|---|---|---|---|---|---|---|---|---|---|');
 for (const r of rows) {
-  console.log(`| ${r.name} | ${r.vf} | ${r.bytes} | ${r.js.toFixed(2)} | ${r.py.toFixed(2)} | ${(r.js / r.py).toFixed(2)} | ${r.jsFirst.toFixed(3)} | ${r.pyFirst.toFixed(3)} | ${r.jsProc.toFixed(2)} | ${r.pyWhole.toFixed(2)} |`);
+  console.log(`| ${r.name} | ${r.vf} | ${r.bytes} | ${r.js.toFixed(2)} | ${r.jsOnly.toFixed(2)} | ${r.py.toFixed(2)} | ${(r.js / r.py).toFixed(2)} | ${r.jsFirst.toFixed(3)} | ${r.pyFirst.toFixed(3)} | ${r.jsProc.toFixed(2)} | ${r.pyWhole.toFixed(2)} |`);
 }

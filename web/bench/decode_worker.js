@@ -1,9 +1,11 @@
 // Module worker of web/bench/decode.html: decodes each stream (all levels, full rate) once
-// cold, then `runs` times, and answers the wall times (ms). Not a test.
+// cold, then `runs` times (`wasm: false`: the JS fallback of the residual decoder), and answers the wall times (ms). Not a test.
 import { decode } from '../src/decoder/index.js';
+import { useWasm, wasmActive } from '../src/decoder/residuals.js';
 
 self.onmessage = async (e) => {
-  const { urls, runs } = e.data;
+  const { urls, runs, wasm } = e.data;
+  useWasm(wasm !== false); // false: the residual streams with the JS loops only
   const out = [];
   for (const url of urls) {
     const data = new Uint8Array(await (await fetch(url)).arrayBuffer());
@@ -16,7 +18,7 @@ self.onmessage = async (e) => {
       decode(data, { fullRate: true });
       times.push(performance.now() - t);
     }
-    out.push({ url, bytes: data.length, frames: a.frames, vertices: a.vertices, first, times });
+    out.push({ url, wasm: wasmActive(), bytes: data.length, frames: a.frames, vertices: a.vertices, first, times });
   }
   self.postMessage(out);
 };

@@ -1,7 +1,8 @@
-// The residual decoder in WebAssembly (src/decoder/wasm/residuals.ts) and its JS fallback
-// (src/decoder/residuals.js) on the same inputs: the golden vectors with the JS path (the
-// other tests run the default, WebAssembly), and bit-flipped payloads with fixed CRCs, where
-// both must give the same residuals or the same FormatError (message, chunk, byte offset).
+// The residual decoder and the stencils in WebAssembly (src/decoder/wasm/*.ts) and their JS
+// fallbacks (src/decoder/residuals.js, stencils.js) on the same inputs: the golden vectors with
+// the JS paths (the other tests run the default, WebAssembly), the stencils of golden and random
+// meshes, and bit-flipped payloads with fixed CRCs, where both residual decoders must give the
+// same result or the same FormatError (message, chunk, byte offset).
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
 import { readFileSync, readdirSync } from 'node:fs';
@@ -9,23 +10,77 @@ import { fileURLToPath } from 'node:url';
 import { join } from 'node:path';
 import { decode, FormatError } from '../src/decoder/index.js';
 import { useWasm, wasmActive } from '../src/decoder/residuals.js';
+import { buildStencils, buildStencilsJs, useWasmStencils, wasmStencilsActive } from '../src/decoder/stencils.js';
 import { WASM_BASE64 } from '../src/decoder/wasm/residuals.wasm.js';
+import { WASM_BASE64 as STENCILS_BASE64 } from '../src/decoder/wasm/stencils.wasm.js';
 import { checkVectors } from './vectors.js';
 import { goldenStreams, splitChunks, assemble, prng } from './streams.js';
 
 const GOLDEN = fileURLToPath(new URL('../../tests/golden/', import.meta.url));
 
-test('residuals.wasm.js holds the bytes of residuals.wasm (rebuild: node src/decoder/wasm/build.mjs)', () => {
-  const wasm = readFileSync(fileURLToPath(new URL('../src/decoder/wasm/residuals.wasm', import.meta.url)));
-  assert.equal(Buffer.from(WASM_BASE64, 'base64').compare(wasm), 0);
+test('NAME.wasm.js holds the bytes of NAME.wasm (rebuild: node src/decoder/wasm/build.mjs)', () => {
+  for (const [name, b64] of [['residuals', WASM_BASE64], ['stencils', STENCILS_BASE64]]) {
+    const wasm = readFileSync(fileURLToPath(new URL(`../src/decoder/wasm/${name}.wasm`, import.meta.url)));
+    assert.equal(Buffer.from(b64, 'base64').compare(wasm), 0, name);
+  }
   useWasm(true);
-  assert.ok(wasmActive(), 'the module instantiates in Node');
+  assert.ok(wasmActive(), 'residuals.wasm instantiates in Node');
+  useWasmStencils(true);
+  assert.ok(wasmStencilsActive(), 'stencils.wasm instantiates in Node');
+});
+
+/**
+ * @param {import('../src/decoder/stencils.js').Stencils} x
+ * @param {import('../src/decoder/stencils.js').Stencils} y
+ * @param {string} what
+ */
+function sameStencils(x, y, what) {
+  for (const k of /** @type {(keyof typeof x)[]} */ (Object.keys(x))) {
+    const a = x[k];
+    const b = y[k];
+    if (typeof a === 'number') assert.equal(b, a, `${what}: ${k}`);
+    else assert.deepEqual(b, a, `${what}: ${k}`);
+  }
+}
+
+test('stencils: WebAssembly and JS build the same arrays (golden meshes, random meshes)', () => {
+  let n = 0;
+  for (const v of readdirSync(GOLDEN).filter((d) => /^v\d+\.\d+$/.test(d))) {
+    for (const f of readdirSync(join(GOLDEN, v)).filter((x) => x.endsWith('.mwv'))) {
+      const a = decode(new Uint8Array(readFileSync(join(GOLDEN, v, f))), { levels: 0 });
+      sameStencils(buildStencilsJs(a.faceSizes, a.faceIndices, a.vertices), buildStencils(a.faceSizes, a.faceIndices, a.vertices), `${v}/${f}`);
+      n++;
+    }
+  }
+  // random polygon soups: repeated and degenerate corners, a hub vertex of high degree (runs
+  // longer than 32: the sorts' other branch), isolated vertices, several components
+  const rnd = prng(7);
+  for (let round = 0; round < 40; round++) {
+    const nv = 1 + rnd(300);
+    const nf = rnd(400);
+    const sizes = [];
+    const idx = [];
+    for (let f = 0; f < nf; f++) {
+      const m = 3 + (rnd(4) === 0 ? rnd(5) : 0);
+      sizes.push(m);
+      for (let k = 0; k < m; k++) idx.push(round % 3 === 0 && k === 0 ? 0 : rnd(Math.max(1, nv >> (rnd(3)))));
+    }
+    const S = Uint32Array.from(sizes);
+    const I = Uint32Array.from(idx);
+    sameStencils(buildStencilsJs(S, I, nv), buildStencils(S, I, nv), `random mesh ${round}`);
+    n++;
+  }
+  // bad input (a corner out of range): the JS loops take it, no trap
+  const bad = buildStencils(Uint32Array.of(3), Uint32Array.of(0, 1, 7), 3);
+  assert.equal(bad.vertices, 3);
+  assert.ok(n > 40);
 });
 
 test('the JS fallback decodes every golden prefix as the reference decoder', () => {
   useWasm(false);
+  useWasmStencils(false);
   try {
-    assert.ok(!wasmActive());
+    assert.ok(!wasmActive() && !wasmStencilsActive());
     let n = 0;
     for (const v of readdirSync(GOLDEN).filter((d) => /^v\d+\.\d+$/.test(d))) {
       for (const f of readdirSync(join(GOLDEN, v)).filter((x) => x.endsWith('.mwv'))) {
@@ -36,6 +91,7 @@ test('the JS fallback decodes every golden prefix as the reference decoder', () 
     assert.ok(n > 0);
   } finally {
     useWasm(true);
+    useWasmStencils(true);
   }
 });
 

@@ -16,6 +16,8 @@
  * @property {Int32Array} meanRow rows of the mean terms (weight +1)
  */
 
+import { WASM_BASE64 } from './wasm/stencils.wasm.js';
+
 const NO_PREDICTION_LAYERS = 32;
 const MAX_PARTNERS = 8;
 
@@ -129,6 +131,21 @@ function bfs(ptr, nbr, dist, queue, head, tail) {
  * @returns {Stencils}
  */
 export function buildStencils(sizes, indices, n) {
+  if (stencilsWasm) {
+    const w = buildWasm(sizes, indices, n);
+    if (w) return w;
+  }
+  return buildStencilsJs(sizes, indices, n);
+}
+
+/**
+ * buildStencils with the JS loops (the fallback of stencils.wasm, and its reference).
+ * @param {Uint32Array} sizes face sizes
+ * @param {Uint32Array} indices corners
+ * @param {number} n vertices
+ * @returns {Stencils}
+ */
+export function buildStencilsJs(sizes, indices, n) {
   // 1. fan triangles
   let ntri = 0;
   for (let f = 0; f < sizes.length; f++) ntri += sizes[f] - 2;
@@ -458,4 +475,72 @@ function sortTriples(x, s, e) {
     x[3 * (s + k) + 1] = copy[3 * i + 1];
     x[3 * (s + k) + 2] = copy[3 * i + 2];
   }
+}
+
+// ---- the same in WebAssembly (wasm/stencils.ts) ----
+
+let stencilsWasm = true;
+/** @type {any} undefined: not tried; null: unavailable */
+let SW;
+
+/**
+ * Build the stencils in WebAssembly (true, default, where it instantiates) or in JS (false).
+ * @param {boolean} on
+ */
+export function useWasmStencils(on) {
+  stencilsWasm = !!on;
+}
+
+/** @returns {boolean} whether buildStencils runs in WebAssembly */
+export function wasmStencilsActive() {
+  return stencilsWasm && !!loadStencilsWasm();
+}
+
+function loadStencilsWasm() {
+  if (SW !== undefined) return SW;
+  SW = null;
+  try {
+    if (typeof WebAssembly !== 'object' || typeof atob !== 'function') return null;
+    const bin = atob(WASM_BASE64);
+    const bytes = new Uint8Array(bin.length);
+    for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+    SW = new WebAssembly.Instance(new WebAssembly.Module(bytes), {}).exports;
+  } catch {
+    SW = null;
+  }
+  return SW;
+}
+
+/**
+ * @param {Uint32Array} sizes
+ * @param {Uint32Array} indices
+ * @param {number} n
+ * @returns {Stencils|null} null: not available, out of memory or input the JS loops handle
+ */
+function buildWasm(sizes, indices, n) {
+  const e = loadStencilsWasm();
+  if (!e) return null;
+  e.reset(16);
+  const ps = e.alloc(4 * sizes.length);
+  const pi = e.alloc(4 * indices.length);
+  if (!ps || !pi) return null;
+  new Uint32Array(e.memory.buffer, ps, sizes.length).set(sizes);
+  new Uint32Array(e.memory.buffer, pi, indices.length).set(indices);
+  const status = e.build(ps, sizes.length, pi, indices.length, n);
+  if (status === 1) return noPrediction(n);
+  if (status !== 0) return null;
+  const buf = e.memory.buffer;
+  const tab = new Int32Array(buf, e.resultTable(), 16);
+  const i32 = (/** @type {number} */ k) => new Int32Array(buf, tab[2 * k], tab[2 * k + 1]).slice();
+  return {
+    vertices: n,
+    order: i32(0),
+    layerStart: i32(1),
+    termPtr: i32(2),
+    termRow: i32(3),
+    termWeight: new Int8Array(buf, tab[8], tab[9]).slice(),
+    divisor: i32(5),
+    meanPtr: i32(6),
+    meanRow: i32(7),
+  };
 }

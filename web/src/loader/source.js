@@ -104,6 +104,8 @@ export class DecoderClient {
  * @property {string} [workerUrl]
  * @property {number} [levels] use at most this many detail levels (default: all that arrive)
  * @property {number} [layers] a v1.2 stream: use at most this many quality layers per segment
+ * @property {boolean} [wasm] false: the decoder's residual streams with its JS loops instead of
+ *   WebAssembly (a benchmark's baseline; default true where WebAssembly runs)
  * @property {{worker?: Worker, manifest?: Promise<Response>, bitstream?: Promise<Response>}} [boot]
  *   a worker and requests a page started before this module loaded (web/pages/player.html):
  *   the manifest of `url` and its bitstream
@@ -232,7 +234,8 @@ export class StreamSource {
           let o = 0;
           for (const p of all) { bytes.set(p, o); o += p.byteLength; }
         }
-        const r = await this.client.request({ type: 'push', bytes, levels: this.opts.levels, layers: this.opts.layers },
+        const r = await this.client.request({ type: 'push', bytes, levels: this.opts.levels, layers: this.opts.layers,
+          wasm: this.opts.wasm },
           [bytes.buffer]);
         this.stats.decodeMs += r.ms;
         const marks = this.stats.marks; // (worker clock: epoch ms; here: ms since navigation)

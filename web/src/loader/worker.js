@@ -4,7 +4,7 @@
 // by id, times it, and synthesizes what the player shows in the same round trip as the push.)
 //
 // Requests (each with a numeric `id`; every request gets exactly one answer with the same id):
-//   {type:'push', id, bytes: Uint8Array, levels?: number, layers?: number}
+//   {type:'push', id, bytes: Uint8Array, levels?: number, layers?: number, wasm?: boolean}
 //     -> {type:'pushed', id, events, segments: SegmentInfo[], done, data: SegmentData[], ms,
 //         received, loadedAt (epoch ms: the push's start, the worker's load), timings (decoder's),
 //         meshCached (the mesh came from the page's IndexedDB cache, meshStore.js)}
@@ -26,6 +26,7 @@
 
 import { StreamDecoder } from '../decoder/index.js';
 import { addMesh } from '../decoder/stream.js';
+import { useWasm } from '../decoder/residuals.js';
 import * as meshStore from './meshStore.js';
 // The decoder's modules, listed here so that the browser requests them all at once with this
 // file's imports instead of level by level down the import graph (4 round trips to 2).
@@ -41,6 +42,7 @@ import '../decoder/simd.js';
 import '../decoder/rangecoder.js';
 import '../decoder/layers.js';
 import '../decoder/wasm/residuals.wasm.js';
+import '../decoder/wasm/stencils.wasm.js';
 
 // when this module (and so the whole decoder) had loaded: ms since the epoch (timeOrigin based)
 const LOADED_AT = performance.timeOrigin + performance.now();
@@ -119,6 +121,7 @@ async function handle(m) {
   const t0 = performance.now();
   try {
     if (m.type === 'push') {
+      if (pushes === 0 && m.wasm === false) useWasm(false);
       if (pushes++ === 0 && m.layers !== undefined && m.layers !== null) decoder.setMaxLayers(m.layers);
       if (head) await primeMesh(m.bytes);
       const computed = !decoder.mesh;
