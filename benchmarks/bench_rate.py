@@ -10,7 +10,10 @@ so each column shows what that tool is worth on that sequence (ratio to PCA, and
 increase over the default in percent).
 
     python -m benchmarks.bench_rate [--data DIR] [--only NAME ...] [--kg 0.1 0.3 1]
-        [--no-ablation] [--json out.json] [--pca-cache benchmarks/results/pca_rate.json]
+        [--rate-tools] [--no-ablation] [--json out.json] [--pca-cache FILE]
+
+--rate-tools switches the encoder tools of codec.basis.RATE_TOOLS on (off by default) and
+adds the ablation columns.
 
 The PCA results are cached in `--pca-cache` (keyed on sequence, T, V and target): the
 baseline does not change when the codec does, and its search is the slow part.
@@ -110,7 +113,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-ablation", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--pca-cache", type=Path, default=DEFAULT_CACHE)
+    ap.add_argument("--rate-tools", action="store_true",
+                    help="every codec.basis.RATE_TOOLS tool on (they are off by default)")
     args = ap.parse_args(argv)
+    if args.rate_tools:
+        from codec.basis import RATE_TOOLS
+
+        for name in RATE_TOOLS.names():
+            setattr(RATE_TOOLS, name, True)
     if not args.data.is_dir():
         print(f"no data folder {args.data} (set MESHWAVE_DATA)")
         return 2
@@ -120,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     cache: dict[str, Any] = {}
     if args.pca_cache.exists():
         cache = json.loads(args.pca_cache.read_text())
-    tools = [] if args.no_ablation else ablation_tools()
+    tools = [] if args.no_ablation or not args.rate_tools else ablation_tools()
     load = os.getloadavg()
     print(f"load average at start {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}; tools: {tools}")
     rows: list[dict[str, Any]] = []

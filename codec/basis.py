@@ -10,6 +10,10 @@ its level. The wavelet coder then codes what the basis misses (the residual subb
 Quantization: fields (and the mean) with one step each, spatially predicted and range-coded like
 any mesh field; coefficient k of subband b with step `coef_step / scale_k / sqrt(w_b)` (the
 error of component k reaches the output with weight scale_k^2 and the lifting gain w_b).
+The encoder's rate tools (`RateTools`, no format change) refine that: each component's field
+step by its own D + lambda R choice (folded into the component's transmitted scale, which only
+sets its coefficient steps), and the field indices chosen in prediction order with a dead zone
+on their prediction residuals.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ from __future__ import annotations
 import hashlib
 import struct
 import weakref
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any, Generic, TypeVar
 
@@ -27,7 +33,13 @@ from codec.errors import FormatError
 from codec.format import Predictor
 from codec.jit import kernel
 from codec.lifting import Decomposition, lift
-from codec.prediction import column_residuals, from_column_residuals
+from codec.prediction import (
+    column_bits,
+    column_residuals,
+    dpcm_quantize,
+    from_column_residuals,
+    to_residuals,
+)
 from codec.quantization import dequantize, quantize
 from codec.stencils import Stencils
 
@@ -81,6 +93,57 @@ class ArrayMemo(Generic[_V]):
         self._entry = (ref, self._digest_of(arr), key, value)
 
 
+@dataclass
+class RateTools:
+    """The basis quantizer's encoder-only rate tools (no format change: any decoder reads
+    what they choose). Off by default for now: on a 98-vertex test clip they make the size
+    jitter with the KG target, which breaks the bpvf search's restart from a hint
+    (tests/test_segments.py, codec/coder.py, not ours); `python -m benchmarks.bench_rate
+    --rate-tools` measures them on (and each off alone, `off`, for its ablation table).
+
+    rd_steps: each component's field step (and the mean's) scaled by the multiplier of
+    STEP_GRID minimising D + lambda R (`_step_multipliers`); the multiplier goes into the
+    component's transmitted scale, so its coefficient steps follow.
+    dpcm: the fields quantized in prediction order, each prediction residual rounded with
+    dead zone DPCM_DEADZONE (`codec.prediction.dpcm_quantize`)."""
+
+    rd_steps: bool = False
+    dpcm: bool = False
+
+    @staticmethod
+    def names() -> tuple[str, ...]:
+        return ("rd_steps", "dpcm")
+
+    @contextmanager
+    def off(self, name: str) -> Iterator[None]:
+        """Switch tool `name` off inside the block (single-threaded benchmarks only)."""
+        with self.using(**{name: False}):
+            yield
+
+    @contextmanager
+    def using(self, **flags: bool) -> Iterator[None]:
+        """Set the named tools inside the block (single-threaded benchmarks and tests)."""
+        for name in flags:
+            if name not in self.names():
+                raise ValueError(f"unknown rate tool {name!r}; known: {', '.join(self.names())}")
+        was = {name: getattr(self, name) for name in flags}
+        for name, value in flags.items():
+            setattr(self, name, value)
+        try:
+            yield
+        finally:
+            for name, value in was.items():
+                setattr(self, name, value)
+
+
+RATE_TOOLS = RateTools()
+"""The process's rate tools (all off: the default encoder, see RateTools)."""
+
+DPCM_DEADZONE = 0.1
+"""Dead zone of the fields' prediction residuals (rate tool `dpcm`). Measured at KG 0.1 % on
+horse-collapse / walking-cat: 0.05 / 0.1 / 0.15 / 0.2 / 0.3 gave -1.7 / -2.2 / -2.0 / -1.2 /
++1.1 % and -0.7 / -0.7 / +0.2 / +1.3 / +4.8 % of the stream (benchmarks/README_rate.md)."""
+
 MAX_COMPONENTS = 1024
 """Largest number of basis components a stream may carry."""
 
@@ -102,6 +165,7 @@ class BasisFit:
     like: Decomposition  # scheme, levels and frame count of the stream (arrays unused)
     open_coefs: list[np.ndarray]  # per subband (n_b, 3, K + 1): lifted open-loop coefficients
     dropped_energy: float = 0.0  # energy of the components left out of `fields`
+    mean_factor: float = 1.0  # the mean's step is field_step * mean_factor / sqrt(T)
 
 
 @dataclass(frozen=True)
@@ -216,7 +280,7 @@ def estimated_sse(fit: BasisFit, gains: list[float], field_step: float) -> float
     quantization errors, the latter weighted by the component scale and the lifting gains."""
     t = fit.like.frames
     v = fit.fields.shape[1]
-    mean_step = field_step / np.sqrt(t)
+    mean_step = field_step * fit.mean_factor / np.sqrt(t)
     one = np.ones(1)
     total = fit.dropped_energy
     total += _rounding_energy(fit.fields.reshape(-1, 1), one * field_step, one)
@@ -272,18 +336,22 @@ def _closed_loop(fit: BasisFit, mean_hat: np.ndarray, fields_hat: np.ndarray) ->
 
 
 def quantize_basis(
-    fit: BasisFit, gains: list[float], field_step: float, coef_ratio: float = 1.0
+    fit: BasisFit, gains: list[float], field_step: float, coef_ratio: float = 1.0,
+    stencils: Stencils | None = None,
 ) -> QuantizedBasis:
     """Quantize a fit: trailing components whose field is all zero are dropped; the
     coefficients are refitted to the decoded mean and fields (closed loop) before lifting."""
     t = fit.like.frames
-    fields_q = quantize(fit.fields, field_step)
+    mean_step = field_step * fit.mean_factor / np.sqrt(t)
+    fields = fit.fields
+    fields_q = quantize(fields, field_step)
     alive = np.flatnonzero(np.any(fields_q != 0, axis=1))
     k = int(alive[-1]) + 1 if len(alive) else 0
     fields_q = fields_q[:k]
     scales = fit.scales[:k].astype(np.float32)
-    mean_step = field_step / np.sqrt(t)
     mean_q = quantize(fit.mean, mean_step)
+    if stencils is not None and RATE_TOOLS.dpcm and k:
+        fields_q = _dpcm_fields(fields, mean_q, fields_q, field_step, stencils)
     v = fit.positions.shape[1]
     fields_all = np.concatenate([dequantize(fields_q, field_step), np.ones((1, v))])
     coefs = _closed_loop(fit, dequantize(mean_q, mean_step), fields_all)
@@ -303,6 +371,72 @@ def quantize_basis(
         for b, c in enumerate([lifted.lf, *lifted.details])
     ]
     return replace(qb, coefs_q=coefs_q)
+
+
+STEP_GRID = np.array([0.8, 0.9, 1.0, 1.12, 1.26, 1.41, 1.6, 1.8, 2.0])
+"""Step multipliers the rate tool `rd_steps` chooses from (at high rate 1 is the optimum)."""
+
+
+def rd_fit(fit: BasisFit, field_step: float, st: Stencils) -> BasisFit:
+    """Rate tool `rd_steps`: the fit with each component's field step (and the mean's)
+    scaled by its multiplier of STEP_GRID at a field step near `field_step` (a model's guess
+    of the final one: fixed multipliers keep the error smooth in the step the searches
+    bisect). Component k's field is divided by m_k and its scale too (the coefficients,
+    refitted in closed loop, grow by m_k; a decoder sees one more basis). Unchanged when the
+    tool is off or there are no components."""
+    if not RATE_TOOLS.rd_steps or not len(fit.scales):
+        return fit
+    mean_step = field_step * fit.mean_factor / np.sqrt(fit.like.frames)
+    mult, m_mean = _step_multipliers(fit, field_step, mean_step, st)
+    keep = np.append(mult, 1.0)  # the translation's coefficients are unchanged
+    return replace(
+        fit,
+        fields=fit.fields / mult[:, None],
+        scales=(fit.scales / mult).astype(fit.scales.dtype),
+        open_coefs=[c * keep[None, None, :] for c in fit.open_coefs],
+        mean_factor=fit.mean_factor * m_mean,
+    )
+
+
+def _step_multipliers(
+    fit: BasisFit, field_step: float, mean_step: float, st: Stencils
+) -> tuple[np.ndarray, float]:
+    """`(K,)` field step multipliers and the mean's, each minimising D + lambda R on its own
+    (R: order-0 bits of the parallelogram residuals, D: output error energy), lambda the
+    high-rate slope 2 ln2 step^2 / 12 of the plain step."""
+    lam = 2.0 * np.log(2.0) * field_step**2 / 12.0
+    t = fit.like.frames
+    x = np.concatenate([fit.mean, fit.fields.T], axis=1)[st.order]  # (V, 3 + K)
+    base = np.concatenate([np.full(3, mean_step), np.full(fit.fields.shape[0], field_step)])
+    weight = np.concatenate([np.full(3, float(t)), np.ones(fit.fields.shape[0])])
+    cost = np.empty((len(STEP_GRID), x.shape[1]))
+    for i, m in enumerate(STEP_GRID):
+        step = base * m
+        q = quantize(x, step[None, :])
+        d = weight * ((x - q * step[None, :]) ** 2).sum(axis=0)
+        r = column_bits(to_residuals(q, st))
+        cost[i] = d + lam * r
+    best = STEP_GRID[np.argmin(cost, axis=0)]
+    mean_cost = cost[:, :3].sum(axis=1)
+    m_mean = float(STEP_GRID[int(np.argmin(mean_cost))])
+    return best[3:].astype(np.float64), m_mean
+
+
+def _dpcm_fields(
+    fields: np.ndarray, mean_q: np.ndarray, fields_q: np.ndarray, field_step: float,
+    st: Stencils,
+) -> np.ndarray:
+    """`(K, V)` field indices re-chosen in prediction order (rate tool `dpcm`): each column
+    keeps the predictor `column_residuals` picks for its plainly rounded indices, and its
+    residuals are rounded with dead zone DPCM_DEADZONE."""
+    k = fields_q.shape[0]
+    q0 = np.concatenate([mean_q, fields_q.T], axis=1)[st.order]
+    _, predictors = column_residuals(q0, st)
+    x = (fields[:k].T / field_step)[st.order]
+    out = dpcm_quantize(x, st, predictors[3:], DPCM_DEADZONE)
+    spatial = np.empty_like(out)
+    spatial[st.order] = out
+    return spatial.T.copy()
 
 
 def chain_stencils(rows: int) -> Stencils:

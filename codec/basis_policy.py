@@ -11,6 +11,7 @@ import numpy as np
 from codec.assembly import Prepared, assemble, basis_error, basis_only, empty_plans
 from codec.basis import (
     MAX_COMPONENTS,
+    RATE_TOOLS,
     ArrayMemo,
     BasisFit,
     QuantizedBasis,
@@ -19,6 +20,7 @@ from codec.basis import (
     estimated_sse,
     fit_basis,
     quantize_basis,
+    rd_fit,
     truncate_fit,
 )
 from codec.lifting import Decomposition
@@ -91,6 +93,14 @@ def basis_step_measured(
     prep: Prepared, fit: BasisFit, goal: float
 ) -> tuple[float, float] | None:
     """`basis_step`'s step and the exact KG error (percent) of the basis alone at it."""
+    lo = model_step(prep, fit, goal)
+    if lo is None:
+        return None
+    return _exact_step(prep, fit, goal, lo)
+
+
+def model_step(prep: Prepared, fit: BasisFit, goal: float) -> float | None:
+    """log2 of the largest field step whose error model (`estimated_sse`) meets `goal`."""
     norm = prep.extent
     target = (goal / 100.0 * norm) ** 2
     # the largest component's scale (without components: the mean shape's, ~ the extent)
@@ -113,10 +123,16 @@ def basis_step_measured(
             hi = mid
         if hi - lo < 0.01:
             break
+    return lo
 
+
+def _exact_step(
+    prep: Prepared, fit: BasisFit, goal: float, lo: float
+) -> tuple[float, float] | None:
     def exact(log_step: float) -> float:
         try:
-            return basis_error(prep, quantize_basis(fit, prep.gains, 2.0**log_step))
+            qb = quantize_basis(fit, prep.gains, 2.0**log_step, stencils=prep.stencils)
+            return basis_error(prep, qb)
         except ValueError:
             return float("inf")
 
@@ -198,9 +214,12 @@ def _pure_basis_measured(
         if found and i >= len(factors):
             break
         part = truncate_fit(fit, k)
+        guess = model_step(prep, part, kg) if RATE_TOOLS.rd_steps else None
+        if guess is not None:
+            part = rd_fit(part, 2.0**guess, prep.stencils)
         measured = basis_step_measured(prep, part, kg)
         if measured is not None:
-            found.append(quantize_basis(part, prep.gains, measured[0]))
+            found.append(quantize_basis(part, prep.gains, measured[0], stencils=prep.stencils))
             errors.append(measured[1])
     if not found:
         return None

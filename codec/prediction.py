@@ -185,6 +185,12 @@ def _column_bits(values: np.ndarray) -> np.ndarray:
     return out
 
 
+def column_bits(values: np.ndarray) -> np.ndarray:
+    """`(C,)` order-0 entropy (bits) of each column of `(V, C)` integers (escape-charged
+    beyond +-64, like `order0_bits`): a cheap per-column rate estimate."""
+    return _column_bits(values)
+
+
 def best_residuals(rows: np.ndarray, st: Stencils) -> tuple[np.ndarray, int]:
     """Residuals under whichever `Predictor` has the lowest order-0 entropy over the whole
     block; returns (residuals, predictor)."""
@@ -243,3 +249,55 @@ def float_residuals(rows: np.ndarray, st: Stencils) -> np.ndarray:
         st.divisor,
     )
     return out
+
+
+@kernel
+def _dpcm_kernel(
+    x: np.ndarray,
+    rows: np.ndarray,
+    term_ptr: np.ndarray,
+    term_row: np.ndarray,
+    term_weight: np.ndarray,
+    divisor: np.ndarray,
+    mean_ptr: np.ndarray,
+    mean_row: np.ndarray,
+    predictors: np.ndarray,
+    deadzone: float,
+) -> None:
+    n, n_cols = rows.shape
+    s_par = np.zeros(n_cols, dtype=np.int64)
+    s_mean = np.zeros(n_cols, dtype=np.int64)
+    need_par = False
+    need_mean = False
+    for j in range(n_cols):
+        need_par |= predictors[j] != _MEAN
+        need_mean |= predictors[j] != _PARALLELOGRAM
+    for i in range(n):
+        n_par = divisor[i]
+        n_mean = mean_ptr[i + 1] - mean_ptr[i]
+        row_sums(rows, i, term_ptr, term_row, term_weight, mean_ptr, mean_row, s_par, s_mean,
+                 need_par, need_mean)  # fmt: skip
+        for j in range(n_cols):
+            pred = predicted(predictors[j], s_par[j], s_mean[j], n_par, n_mean)
+            e = x[i, j] - pred
+            m = np.floor(abs(e) + 0.5 - deadzone)
+            if m < 0:
+                m = 0.0
+            r = int(m)
+            rows[i, j] = pred + (r if e >= 0 else -r)
+
+
+def dpcm_quantize(
+    x: np.ndarray, st: Stencils, predictors: np.ndarray, deadzone: float
+) -> np.ndarray:
+    """Indices `(V, C)` int64 (processing order) of values `x` already divided by their step,
+    chosen in prediction order so that each prediction residual is `x - pred` rounded with a
+    dead zone `deadzone` (in [0, 1/2); 0: plain rounding of x): residuals shrink toward 0,
+    each decoded value within (1/2 + deadzone) of x."""
+    rows = np.zeros(x.shape, dtype=np.int64)
+    per_column = np.ascontiguousarray(np.broadcast_to(np.asarray(predictors, np.int64),
+                                                      (x.shape[1],)))
+    _dpcm_kernel(np.ascontiguousarray(x, dtype=np.float64), rows, st.term_ptr, st.term_row,
+                 st.term_weight, st.divisor, st.mean_ptr, st.mean_row, per_column,
+                 float(deadzone))
+    return rows
