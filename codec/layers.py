@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -195,6 +195,83 @@ def _clamped(
             inverse,
         )
     )
+
+
+@kernel
+def _group_prepare_kernel(rows: np.ndarray, d: np.ndarray, act: np.ndarray) -> int:
+    """Before the refinement of a group's `(V, w)` indices `rows` (processing order) by `d`
+    `(w,)` bits: its parent activity `act` `(V, 3)` (docs/format.md 11.5 (a), 0 past w);
+    returns 1 + the first row whose index would leave the 2^52 bound (0 if none)."""
+    n, w = rows.shape
+    for i in range(n):
+        for j in range(3):
+            act[i, j] = 0
+        for j in range(w):
+            a = abs(rows[i, j])
+            if a > (INDEX_LIMIT >> d[j]):
+                return i + 1
+            level = 16 * a
+            c = 0
+            for t in (2, 6, 16, 40, 96):
+                if t <= level:
+                    c += 1
+            act[i, j] = c
+    return 0
+
+
+@kernel
+def _refine_kernel(
+    rows: np.ndarray,
+    d: np.ndarray,
+    residuals: np.ndarray,
+    term_ptr: np.ndarray,
+    term_row: np.ndarray,
+    term_weight: np.ndarray,
+    divisor: np.ndarray,
+    mean_ptr: np.ndarray,
+    mean_row: np.ndarray,
+    predictors: np.ndarray,
+) -> int:
+    """The refinement of a group in place (docs/format.md 11.5 (a)): `rows` `(V, w)` the
+    indices before (a view of the decoder's processing-order indices), each taken by `d[j]`
+    bits to the index of rank `residuals[i, j]` in its interval around the clamped spatial
+    prediction (the `_clamped_kernel` inverse with the interval of `refinement_interval`,
+    computed row by row; the term rows are earlier rows, refined already). Returns 1 + the
+    first row with a rank outside its interval (0 if none)."""
+    n, w = rows.shape
+    s_par = np.zeros(w, dtype=np.int64)
+    s_mean = np.zeros(w, dtype=np.int64)
+    for i in range(n):
+        n_par = divisor[i]
+        n_mean = mean_ptr[i + 1] - mean_ptr[i]
+        row_sums(rows, i, term_ptr, term_row, term_weight, mean_ptr, mean_row, s_par, s_mean,
+                 True, True)  # fmt: skip
+        for j in range(w):
+            old = rows[i, j]
+            span = (np.int64(1) << d[j]) - 1
+            base = old << d[j]
+            if old > 0:
+                lo, hi = base, base + span
+            elif old < 0:
+                lo, hi = base - span, base
+            else:
+                lo, hi = -span, span
+            pred = predicted(predictors[j], s_par[j], s_mean[j], n_par, n_mean)
+            pred = min(max(pred, lo), hi)
+            up = hi - pred
+            down = pred - lo
+            r = residuals[i, j]
+            if r < 0 or r > up + down:
+                return i + 1
+            m = min(up, down)
+            if r <= 2 * m:
+                delta = (r + 1) // 2 if r % 2 == 1 else -(r // 2)
+            elif up > down:
+                delta = r - down
+            else:
+                delta = up - r
+            rows[i, j] = pred + delta
+    return 0
 
 
 def refinement_residuals(
@@ -629,7 +706,8 @@ class _BasisState:
     basis_layers: int
     steps: tuple[float, float, float]  # mean, field, coefficient
     scales: np.ndarray  # (K + 1,) float64, the translation's sqrt(V) last
-    index: np.ndarray  # (V, 3 + K_j) int64 of the present columns, vertex order (grows)
+    index: np.ndarray  # (V, 3 + K_j) int64 of the present columns (grows): rows in the
+    # decoder's processing order, in vertex order for `reconstruct`
     coefs: list[np.ndarray]  # per subband (n_b, 3, K_j) float64 coefficients (grows)
     translation: list[np.ndarray]  # per subband (n_b, 3, 1), from layer 0
     shifts: np.ndarray | None = None  # (3 + K,) each column's shift
@@ -737,7 +815,6 @@ class SegmentDecoder:
                 offset=at + pos,
             )
         pos += LAYER_STEP.size
-        order = self.st.order
         for g in range(r0, r1, 3):
             sel = np.arange(g, min(g + 3, r1))
             w = len(sel)
@@ -756,13 +833,16 @@ class SegmentDecoder:
                 raise FormatError("unknown refinement predictor", chunk=where, offset=at + pos)
             pos += w
             payload, pos = _read_block(body, pos, where, at)
-            old = np.ascontiguousarray(bs.index[order[:, None], sel[None, :]])
-            if np.any(np.abs(old).max(axis=0, initial=0) > (INDEX_LIMIT >> d)):
+            rows = np.ascontiguousarray(bs.index[:, g : g + w])  # refined in place
+            act = np.empty((v, 3), dtype=np.int64)
+            if _group_prepare_kernel(rows, d, act):
                 raise FormatError("refined index out of range", chunk=where, offset=at + pos)
-            r = decode_residuals(payload, self.st, w, _group_activity(old), where=where)
-            lo, hi = refinement_interval(old, d)
-            new = np.zeros_like(r)
-            bad = _clamped(new, np.ascontiguousarray(r), lo, hi, self.st, predictors, True)
+            r = decode_residuals(payload, self.st, w, act, where=where)
+            st = self.st
+            bad = _refine_kernel(
+                rows, d, r, st.term_ptr, st.term_row, st.term_weight, st.divisor, st.mean_ptr,
+                st.mean_row, predictors,
+            )  # fmt: skip
             if bad:
                 raise FormatError(
                     f"refinement rank outside its interval in columns {g}..{g + w - 1} (row "
@@ -770,7 +850,7 @@ class SegmentDecoder:
                     chunk=where,
                     offset=at + pos,
                 )
-            bs.index[order[:, None], sel[None, :]] = new
+            bs.index[:, g : g + w] = rows
             bs.shifts[sel] = b
         if j == 0 or kj > k_prev:
             c0, c1 = (0, 3 + kj) if j == 0 else (3 + k_prev, 3 + kj)
@@ -788,10 +868,8 @@ class SegmentDecoder:
             rows = from_column_residuals(resid, self.st, predictors)
             if rows.size and int(np.abs(rows).max()) > INDEX_LIMIT:
                 raise FormatError("field index out of range", chunk=where, offset=at + pos)
-            block = np.empty_like(rows)
-            block[order] = rows
             assert c0 == bs.index.shape[1]
-            bs.index = np.concatenate([bs.index, block], axis=1)
+            bs.index = np.concatenate([bs.index, rows], axis=1)
             bs.shifts[c0:c1] = b
             comp_rows = [*range(k_prev, kj)] + ([bs.components] if j == 0 else [])
             for band, n in enumerate(self.lens):
@@ -835,7 +913,12 @@ class SegmentDecoder:
             if self.band_heads
             else []
         )
-        out = reconstruct(h, self.st.vertices, self.lens, bands, self.basis, k, full_rate)
+        bs = self.basis
+        if bs is not None:  # the indices to vertex order
+            index = np.empty_like(bs.index)
+            index[self.st.order] = bs.index
+            bs = replace(bs, index=index)
+        out = reconstruct(h, self.st.vertices, self.lens, bands, bs, k, full_rate)
         if not np.all(np.isfinite(out)):
             raise FormatError(
                 "decoded positions are not finite", chunk=self._where(self.count - 1), offset=0

@@ -174,10 +174,7 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
     if (nc * V > 2 ** 22 + len * 65536) throw new FormatError('field section too large for its payload', chunk, offset + pos);
     const rows = decodeResiduals(body.subarray(pos, pos + len), st, nc, null, chunk, offset + pos);
     unpredict(rows, st, nc, predictors, chunk, offset + pos);
-    for (let c = 0; c < nc; c++) {
-      const o = (first + c) * V;
-      for (let i = 0; i < V; i++) idx[o + i] = rows[i * nc + c];
-    }
+    transposeInto(rows, V, nc, idx, first * V);
     for (let c = 0; c < nc; c++) shifts[first + c] = b;
     pos += len;
   }
@@ -193,14 +190,7 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
       const n = lens[s];
       const sec = readCoefRows(body, pos, n, rowScales, state.coefStep, `${chunk} subband ${s}`, offset);
       pos = sec.end;
-      const dst = state.coefs[s];
-      const src = sec.coefs;
-      const rows = ks.length;
-      for (let t = 0; t < n; t++) {
-        for (let c = 0; c < 3; c++) {
-          for (let x = 0; x < rows; x++) dst[(t * 3 + c) * R + ks[x]] = src[(t * 3 + c) * rows + x];
-        }
-      }
+      scatterRows(sec.coefs, n * 3, ks, state.coefs[s], R);
     }
   }
   if (pos !== body.length) throw new FormatError(`${body.length - pos} bytes left at the end of BASIS layer ${j}`, chunk, offset + pos);
@@ -212,6 +202,38 @@ export function decodeBasisLayer(state, body, pos, j, st, lens, chunk, offset) {
     if (Kj !== K || top !== 0) {
       throw new FormatError(`after the last BASIS layer every column must be at shift 0 with all ${K} components (${Kj} present, a shift ${top} left)`, chunk, offset);
     }
+  }
+}
+
+/**
+ * `dst[at + c V + i] = src[i C + c]`: a `(V, C)` row-major block into C columns of the
+ * column-major indices (a small function: V8 optimizes it, where the loop inside the large
+ * decodeBasisLayer would run interpreted).
+ * @param {Float64Array} src
+ * @param {number} V
+ * @param {number} C
+ * @param {Float64Array} dst
+ * @param {number} at
+ */
+function transposeInto(src, V, C, dst, at) {
+  for (let c = 0; c < C; c++) {
+    const o = at + c * V;
+    for (let i = 0; i < V; i++) dst[o + i] = src[i * C + c];
+  }
+}
+
+/**
+ * `dst[x R + ks[r]] = src[x rows + r]` for the `n` rows x of `src` (`rows = ks.length`).
+ * @param {Float64Array} src
+ * @param {number} n
+ * @param {number[]} ks
+ * @param {Float64Array} dst
+ * @param {number} R
+ */
+function scatterRows(src, n, ks, dst, R) {
+  const rows = ks.length;
+  for (let x = 0; x < n; x++) {
+    for (let r = 0; r < rows; r++) dst[x * R + ks[r]] = src[x * rows + r];
   }
 }
 
