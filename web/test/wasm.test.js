@@ -15,6 +15,7 @@ import { WASM_BASE64 } from '../src/decoder/wasm/residuals.wasm.js';
 import { WASM_BASE64 as STENCILS_BASE64 } from '../src/decoder/wasm/stencils.wasm.js';
 import { checkVectors } from './vectors.js';
 import { goldenStreams, splitChunks, assemble, prng } from './streams.js';
+import { unpredict, unpredictJs } from '../src/decoder/band.js';
 
 const GOLDEN = fileURLToPath(new URL('../../tests/golden/', import.meta.url));
 
@@ -136,4 +137,37 @@ test('bit flips with fixed CRCs: WebAssembly and JS give the same result or the 
     }
   }
   assert.ok(errors > 0 && same > errors, `${same} compared, ${errors} errors`);
+});
+
+test('spatial inverse: WebAssembly and JS give the same indices or the same range error', () => {
+  const rnd = prng(5);
+  let errors = 0;
+  for (let round = 0; round < 30; round++) {
+    const nv = 2 + rnd(200);
+    const sizes = [];
+    const idx = [];
+    for (let f = 0; f < 2 * nv; f++) {
+      sizes.push(3);
+      for (let k = 0; k < 3; k++) idx.push(rnd(nv));
+    }
+    const st = buildStencils(Uint32Array.from(sizes), Uint32Array.from(idx), nv);
+    const C = 1 + rnd(9);
+    const pred = Uint8Array.from({ length: C }, () => rnd(3)); // parallelogram, blend, mean
+    const big = round % 5 === 4 ? 2 ** 51 : 40; // large values: some rows leave |q| <= 2^52
+    const rows = Float64Array.from({ length: nv * C }, () => rnd(2 * big + 1) - big);
+    const run = (/** @type {typeof unpredict} */ fn) => {
+      const r = rows.slice();
+      try {
+        fn(r, st, C, pred, 'T', 0);
+        return Array.from(r).join(',');
+      } catch (e) {
+        assert.ok(e instanceof FormatError);
+        return e.message;
+      }
+    };
+    const js = run(unpredictJs);
+    assert.equal(run(unpredict), js, `round ${round}`);
+    if (js.includes('out of range')) errors++;
+  }
+  assert.ok(errors > 0, 'some rounds leave the range');
 });

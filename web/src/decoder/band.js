@@ -5,7 +5,7 @@
  */
 import { FormatError } from './errors.js';
 import { u16, u32, f64, f32, floorDivBy } from './bytes.js';
-import { decodeResiduals } from './residuals.js';
+import { decodeResiduals, unpredictWasm } from './residuals.js';
 import { chainStencils } from './stencils.js';
 
 const BAND_HEADER = 32;
@@ -26,6 +26,22 @@ const MEAN = 2;
  * @param {number} offset
  */
 export function unpredict(rows, st, C, predictors, chunk, offset) {
+  const w = unpredictWasm(rows, st, C, predictors);
+  if (w === 0) return;
+  if (w === 1) throw outOfRange(chunk, offset);
+  unpredictJs(rows, st, C, predictors, chunk, offset);
+}
+
+/**
+ * unpredict with the JS loops (the fallback of the WebAssembly one, and its reference).
+ * @param {Float64Array} rows
+ * @param {import('./stencils.js').Stencils} st
+ * @param {number} C
+ * @param {Uint8Array} predictors
+ * @param {string} chunk
+ * @param {number} offset
+ */
+export function unpredictJs(rows, st, C, predictors, chunk, offset) {
   const { termPtr, termRow, termWeight, divisor, meanPtr, meanRow } = st;
   const V = st.vertices;
   const sPar = new Float64Array(C);

@@ -521,7 +521,7 @@ function decodeLayer(s, out, i0, i1, C, act, termPtr, termRow, acc, mrow, counts
 
 /** 'auto': WebAssembly where it loads, else JS; false: JS only (tests, benchmarks). */
 let wasmWanted = true;
-/** @type {{memory: WebAssembly.Memory, decode: Function, errorPosition: Function, escapePosition: Function, fixed: number} | null | undefined} */
+/** @type {{memory: WebAssembly.Memory, decode: Function, unpredict: Function, errorPosition: Function, escapePosition: Function, fixed: number} | null | undefined} */
 let WASM; // undefined: not tried yet; null: unavailable
 /** @type {import('./stencils.js').Stencils | null} the stencils in the wasm memory */
 let wasmStencils = null;
@@ -577,7 +577,7 @@ function loadWasm() {
     // counts, cdf, totals, tops (copied from the above per stream), stale, changed, then the LUT
     at += 8 * n + 4 * MODELS * CDF_W + 8 * MODELS + 4 * MODELS + 2 * MODELS;
     new Uint8Array(buf, at, CTX_LUT.length).set(CTX_LUT);
-    WASM = { memory, decode: e.decode, errorPosition: e.errorPosition, escapePosition: e.escapePosition, fixed };
+    WASM = { memory, decode: e.decode, unpredict: e.unpredict, errorPosition: e.errorPosition, escapePosition: e.escapePosition, fixed };
   } catch {
     WASM = null;
   }
@@ -621,27 +621,12 @@ function decodeWasm(payload, st, C, act, chunk, offset, esc0, escEnd) {
   const w = loadWasm();
   if (!w) return null;
   const V = st.vertices;
-  const { layerStart, termPtr, termRow } = st;
-  const nl = layerStart.length - 1;
-  const base = align8(w.fixed + FIXED_BYTES_JS);
-  if (wasmStencils !== st) {
-    wasmStencils = null;
-    const need = base + 4 * (layerStart.length + termPtr.length + termRow.length) + 8;
-    if (!ensure(w.memory, need)) return null;
-    const buf = w.memory.buffer;
-    let at = base;
-    new Int32Array(buf, at, layerStart.length).set(layerStart);
-    at += 4 * layerStart.length;
-    new Int32Array(buf, at, termPtr.length).set(termPtr);
-    at += 4 * termPtr.length;
-    new Int32Array(buf, at, termRow.length).set(termRow);
-    at += 4 * termRow.length;
-    wasmDyn = align8(at);
-    wasmStencils = st;
-  }
-  const pLayers = base;
-  const pTermPtr = pLayers + 4 * layerStart.length;
-  const pTermRow = pTermPtr + 4 * termPtr.length;
+  const nl = st.layerStart.length - 1;
+  const sp = wasmStencilsIn(w, st);
+  if (!sp) return null;
+  const pLayers = sp.layerStart;
+  const pTermPtr = sp.termPtr;
+  const pTermRow = sp.termRow;
   const pOut = wasmDyn;
   const pAcc = pOut + 8 * V * C;
   const pAct = pAcc + 8 * C;
@@ -659,6 +644,67 @@ function decodeWasm(payload, st, C, act, chunk, offset, esc0, escEnd) {
   if (status === 4) throw new FormatError(`escape value above 2^47 at escape byte ${pos - esc0}`, chunk, offset + pos);
   if (status === 6) throw new FormatError(`${escEnd - pos} unused escape bytes`, chunk, offset + pos);
   return null; // 5: counts beyond the u64 fast path
+}
+
+/** @type {Record<string, number>} byte offsets of the stencils' arrays in the wasm memory */
+let wasmStencilPtrs = {};
+const STENCIL_ARRAYS = /** @type {const} */ (['layerStart', 'termPtr', 'termRow', 'termWeight', 'divisor', 'meanPtr', 'meanRow']);
+
+/**
+ * The stencils' arrays in the wasm memory (copied once per stencils object, after the fixed
+ * area); sets wasmDyn to the first free byte after them.
+ * @param {NonNullable<typeof WASM>} w
+ * @param {import('./stencils.js').Stencils} st
+ * @returns {Record<string, number>|null} byte offsets, or null if the memory cannot hold them
+ */
+function wasmStencilsIn(w, st) {
+  if (wasmStencils === st) return wasmStencilPtrs;
+  wasmStencils = null;
+  let at = align8(w.fixed + FIXED_BYTES_JS);
+  /** @type {Record<string, number>} */
+  const ptrs = {};
+  for (const k of STENCIL_ARRAYS) {
+    ptrs[k] = at;
+    at = align8(at + st[k].byteLength);
+  }
+  if (!ensure(w.memory, at + 8)) return null;
+  const buf = w.memory.buffer;
+  for (const k of STENCIL_ARRAYS) {
+    const a = st[k];
+    new Uint8Array(buf, ptrs[k], a.byteLength).set(new Uint8Array(a.buffer, a.byteOffset, a.byteLength));
+  }
+  wasmDyn = at;
+  wasmStencilPtrs = ptrs;
+  wasmStencils = st;
+  return ptrs;
+}
+
+/**
+ * The spatial inverse of band.js `unpredict` in WebAssembly, in place on `rows`.
+ * @param {Float64Array} rows `(V, C)` residuals in, indices out
+ * @param {import('./stencils.js').Stencils} st
+ * @param {number} C
+ * @param {Uint8Array} predictors `(C,)`
+ * @returns {number} 0: done; 1: an index out of range; -1: not available (run the JS loops)
+ */
+export function unpredictWasm(rows, st, C, predictors) {
+  if (!wasmWanted || C <= 0) return -1;
+  const w = loadWasm();
+  if (!w) return -1;
+  const V = st.vertices;
+  const sp = wasmStencilsIn(w, st);
+  if (!sp) return -1;
+  const pRows = wasmDyn;
+  const pScratch = pRows + 8 * V * C;
+  const pPred = pScratch + 16 * C;
+  if (!ensure(w.memory, pPred + C + 8)) return -1;
+  const buf = w.memory.buffer;
+  const view = new Float64Array(buf, pRows, V * C);
+  view.set(rows.subarray(0, V * C));
+  new Uint8Array(buf, pPred, C).set(predictors.subarray(0, C));
+  const status = w.unpredict(pRows, V, C, pPred, sp.termPtr, sp.termRow, sp.termWeight, sp.divisor, sp.meanPtr, sp.meanRow, pScratch);
+  rows.set(new Float64Array(w.memory.buffer, pRows, V * C));
+  return status;
 }
 
 /** Bytes of the module's fixed area (wasm/residuals.ts FIXED_BYTES). */

@@ -227,3 +227,112 @@ export function decode(fx: usize, pay: usize, payLen: i32, V: i32, C: i32, layer
   }
   return OK;
 }
+
+// ---- the spatial inverse (§6.4), in place: rows[i][j] = resid[i][j] + pred[i][j] ----
+
+const MAX_Q: f64 = 4503599627370496; // 2^52
+
+/** floor(a / b) given inv = 1 / b, exact for |a| < 2^52 (as bytes.js floorDivBy). */
+@inline function floorDivBy(a: f64, b: f64, inv: f64): f64 {
+  let q = Math.floor(a * inv);
+  const r = a - q * b;
+  if (r < 0) q -= 1;
+  else if (r >= b) q += 1;
+  return q;
+}
+
+/**
+ * rows f64[V C] (residuals in, indices out, rows in processing order); pred u8[C] (0
+ * parallelogram, 1 blend, 2 mean); the stencils' termPtr, termRow, termWeight (i8), divisor,
+ * meanPtr, meanRow; scratch f64[2 C]. Returns 0, or 1 if an index leaves |q| <= 2^52
+ * (errPos: the row).
+ */
+export function unpredict(rows: usize, V: i32, C: i32, pred: usize, termPtr: usize, termRow: usize,
+  termWeight: usize, divisor: usize, meanPtr: usize, meanRow: usize, scratch: usize): i32 {
+  const sPar = scratch;
+  const sMean = scratch + 8 * <usize>C;
+  let p0 = C;
+  let p1 = 0;
+  let q0 = C;
+  let q1 = 0;
+  for (let j = 0; j < C; j++) {
+    const k = load<u8>(pred + <usize>j);
+    if (k != 2) {
+      if (j < p0) p0 = j;
+      p1 = j + 1;
+    }
+    if (k != 0) {
+      if (j < q0) q0 = j;
+      q1 = j + 1;
+    }
+  }
+  for (let i = 0; i < V; i++) {
+    const t0 = load<i32>(termPtr + 4 * <usize>i);
+    const t1 = load<i32>(termPtr + 4 * <usize>(i + 1));
+    const m0 = load<i32>(meanPtr + 4 * <usize>i);
+    const m1 = load<i32>(meanPtr + 4 * <usize>(i + 1));
+    const row = rows + 8 * <usize>(i * C);
+    if (t1 != t0 || m1 != m0) {
+      const nPar = <f64>load<i32>(divisor + 4 * <usize>i);
+      const nMean = <f64>(m1 - m0);
+      if (p1 > p0) {
+        for (let j = p0; j < p1; j++) store<f64>(sPar + 8 * <usize>j, 0);
+        for (let t = t0; t < t1; t++) {
+          const r = rows + 8 * <usize>(load<i32>(termRow + 4 * <usize>t) * C);
+          if (load<i8>(termWeight + <usize>t) > 0) {
+            for (let j = p0; j < p1; j++) {
+              const a = sPar + 8 * <usize>j;
+              store<f64>(a, load<f64>(a) + load<f64>(r + 8 * <usize>j));
+            }
+          } else {
+            for (let j = p0; j < p1; j++) {
+              const a = sPar + 8 * <usize>j;
+              store<f64>(a, load<f64>(a) - load<f64>(r + 8 * <usize>j));
+            }
+          }
+        }
+      }
+      if (q1 > q0) {
+        for (let j = q0; j < q1; j++) store<f64>(sMean + 8 * <usize>j, 0);
+        for (let t = m0; t < m1; t++) {
+          const r = rows + 8 * <usize>(load<i32>(meanRow + 4 * <usize>t) * C);
+          for (let j = q0; j < q1; j++) {
+            const a = sMean + 8 * <usize>j;
+            store<f64>(a, load<f64>(a) + load<f64>(r + 8 * <usize>j));
+          }
+        }
+      }
+      const dPar = 2 * nPar;
+      const iPar = 1 / dPar;
+      const dMean = 2 * nMean;
+      const iMean = 1 / dMean;
+      const ab = nPar * nMean;
+      const dB = 4 * ab;
+      const iB = 1 / dB;
+      for (let j = 0; j < C; j++) {
+        const k = load<u8>(pred + <usize>j);
+        const sp = load<f64>(sPar + 8 * <usize>j);
+        const sm = load<f64>(sMean + 8 * <usize>j);
+        const x = row + 8 * <usize>j;
+        if (k == 0) {
+          if (nPar > 0) store<f64>(x, load<f64>(x) + floorDivBy(2 * sp + nPar, dPar, iPar));
+        } else if (k == 2) {
+          if (nMean > 0) store<f64>(x, load<f64>(x) + floorDivBy(2 * sm + nMean, dMean, iMean));
+        } else if (nPar > 0 && nMean > 0) {
+          store<f64>(x, load<f64>(x) + floorDivBy(2 * (sp * nMean + sm * nPar) + 2 * ab, dB, iB));
+        } else if (nPar > 0) {
+          store<f64>(x, load<f64>(x) + floorDivBy(2 * sp + nPar, dPar, iPar));
+        } else if (nMean > 0) {
+          store<f64>(x, load<f64>(x) + floorDivBy(2 * sm + nMean, dMean, iMean));
+        }
+      }
+    }
+    for (let j = 0; j < C; j++) {
+      if (!(Math.abs(load<f64>(row + 8 * <usize>j)) <= MAX_Q)) {
+        errPos = i;
+        return 1;
+      }
+    }
+  }
+  return 0;
+}
