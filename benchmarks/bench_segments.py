@@ -22,7 +22,8 @@ forward and back (frames 0..149, 148..1, 0.. ...), as in the issue.
 * scale: whole-process encode and decode (fresh `python` child each, start-up included) of
   generated sequences of the given lengths, frames made on demand from the 150 real ones (the
   input is never whole in memory), encode written segment by segment to a file, decode segment
-  by segment (discarding the frames). Reports wall seconds, M vertex-frames/s and peak RSS of
+  by segment (discarding the frames). Reports wall seconds of the whole child process (start-up
+  and exit included), M vertex-frames/s and peak RSS of
   the child (VmHWM; ru_maxrss would include the parent's peak at the fork), the largest of its
   worker processes' with --jobs > 1 (ru_maxrss of the children) and the CPU seconds of the
   process and its workers (this 2-core machine is shared: wall time depends on the load, CPU
@@ -201,12 +202,23 @@ _CHILD_DECODE = textwrap.dedent(
 
 
 def _child(code: str, *argv: str) -> dict[str, Any]:
+    """Run `code` in a fresh `python` (argv after it); its JSON line, with `process_wall`:
+    wall seconds of the whole process (interpreter start-up and exit included) and
+    `process_cpu`: CPU seconds of it and every process it waited for (its workers)."""
+    import resource
+
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True,
                          cwd=ROOT, env=env, timeout=3600)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if res.returncode != 0:
         raise SystemExit(res.stderr[-3000:])
     out: dict[str, Any] = json.loads(res.stdout.strip().splitlines()[-1])
+    out["process_wall"] = wall
+    out["process_cpu"] = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     return out
 
 
@@ -220,19 +232,22 @@ def cmd_scale(args: argparse.Namespace) -> list[dict[str, Any]]:
     for rate, value in rates:
         for jobs in args.jobs:
             for t in args.lengths:
-                path = OUT / f"segments_scale_{t}.mwv"
+                path = OUT / f"segments_scale_{t}_{os.getpid()}.mwv"  # runs may overlap
                 enc = _child(_CHILD_ENCODE, str(t), str(jobs), rate, str(value), str(path))
                 dec = _child(_CHILD_DECODE, str(path))
                 bound = 4 * DEFAULT_SEGMENT_FRAMES * v * 12 + 250 * 2**20
                 row = {
                     "rate": f"{rate} {value:g}", "jobs": jobs, "frames": t, "vertices": v,
                     "bpvf": 8.0 * enc["bytes"] / (t * v),
-                    "encode_s": enc["wall"], "encode_Mvfs": t * v / enc["wall"] / 1e6,
-                    "encode_cpu_s": enc["cpu"],
+                    "encode_s": enc["process_wall"],
+                    "encode_Mvfs": t * v / enc["process_wall"] / 1e6,
+                    "encode_cpu_s": enc["process_cpu"],
                     "encode_rss_MB": enc["rss"] / 2**20,
                     "encode_worker_rss_MB": enc["rss_children"] / 2**20,
-                    "decode_s": dec["wall"], "decode_Mvfs": t * v / dec["wall"] / 1e6,
-                    "decode_cpu_s": dec["cpu"],
+                    "decode_s": dec["process_wall"],
+                    "decode_Mvfs": t * v / dec["process_wall"] / 1e6,
+                    "decode_cpu_s": dec["process_cpu"],
+                    "load_avg": os.getloadavg()[0],
                     "decode_rss_MB": dec["rss"] / 2**20, "rss_bound_MB": bound / 2**20,
                 }
                 rows.append(row)
