@@ -81,9 +81,22 @@ def kernel(fn: F) -> F:
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel of the encoder and the decoder by coding
     a tiny animation in each mode that reaches a distinct kernel signature."""
+    from codec import segments
     from codec.coder import decode, encode
     from codec.sample import sample_animation
 
     anim = sample_animation(frames=9, rings=5, segments=6)
     for kwargs in ({"kg": 1.0}, {"bpvf": 30.0}, {"kg": 1.0, "spatial": False}):
         decode(encode(anim, **kwargs))  # type: ignore[arg-type]
+    # the quality layers' kernels (codec/layers.py: the default stream's segments)
+    segments.decode(segments.encode(anim, kg=0.1))
+
+
+def warm_encoder() -> None:
+    """Load the kernels of the default (layered) encoder, at any rate target, for a process
+    about to fork encoding workers (codec/segments.py): one tiny segmented encode, about the
+    cost of the loading itself (`warm_up` covers the decoder and every mode, ~2x the CPU)."""
+    from codec import segments
+    from codec.sample import sample_animation
+
+    segments.encode(sample_animation(frames=9, rings=5, segments=6), kg=0.1)

@@ -282,11 +282,16 @@ def _layered_bpvf(
         if share <= 0:
             break
         try:
-            data, ended = encode_searched(
+            again, ended = encode_searched(
                 anim, **{**job.options, "bpvf": share, "search_hint": ended}
             )
         except ValueError:  # below the smallest stream: keep what fits best
             break
+        if again == data:
+            # the same stream at another share (e.g. short of it on the finest basis stream,
+            # the plain ones far bigger): the next share, moved as much again, finds it too
+            break
+        data = again
         info = read_stream_info(data)
         body = _layered_body(data, info, job)
         tried.append((data, info, body, ended))
@@ -594,23 +599,30 @@ def _run_jobs(
     first_alone: bool = False,
 ) -> None:
     """Encode the segments of `plan` in order, here (jobs == 1) or in `jobs` processes;
-    first_alone: segment 0 here before the others (their jobs depend on its result)."""
-    start = 0
-    if first_alone or jobs == 1 or len(plan) == 1:
-        within = None if progress is None else _scaled_progress(progress, 0, len(plan))
-        finish(_encode_segment(job(0), within))
-        start = 1
+    first_alone: segment 0 before the others (their jobs depend on its result).
+
+    With processes, this one only reads frames and writes results: every segment (also the
+    first) is encoded by a worker, so this process's memory stays that of one job's frames.
+    Forked workers inherit the compiled kernels, loaded here once
+    (`codec.jit.warm_encoder`) before the first fork instead of once in every worker."""
     if jobs == 1 or len(plan) == 1:
-        for s in range(start, len(plan)):
+        for s in range(len(plan)):
             within = None if progress is None else _scaled_progress(progress, s, len(plan))
             finish(_encode_segment(job(s), within))
         return
     import multiprocessing as mp
 
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    if method == "fork":
+        from codec.jit import warm_encoder
+
+        warm_encoder()
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context(method)) as pool:
         pending: deque[Future[Encoded]] = deque()
-        nxt = start
+        nxt = 0
+        if first_alone:
+            finish(pool.submit(_encode_segment, job(0)).result())
+            nxt = 1
         while nxt < len(plan) or pending:
             while nxt < len(plan) and len(pending) < jobs + 1:
                 pending.append(pool.submit(_encode_segment, job(nxt)))

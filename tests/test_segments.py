@@ -559,3 +559,25 @@ def test_long_generated_sequence_encodes_within_the_memory_bound(tmp_path):
     assert size == out.stat().st_size and len(info.segments) == frames // seg
     bound = 4 * seg * info.header.vertices * 3 * 4 + 250 * 2**20
     assert peak <= bound, f"peak RSS {peak / 2**20:.0f} MB > bound {bound / 2**20:.0f} MB"
+
+
+def test_layered_bpvf_stops_when_a_round_repeats_its_stream(monkeypatch, long_anim):
+    """Above the finest stream (short of the share on every search), a layered segment's
+    bpvf rounds (the layers' bytes taken off the share) give the same v1.0 stream again:
+    one repeat ends them (was LAYERED_BPVF_ROUNDS encodes per segment), same bytes."""
+    from codec import coder
+
+    real = coder.encode_searched
+    calls: list[tuple[int, bytes]] = []
+
+    def counted(anim, **kw):
+        data, ended = real(anim, **kw)
+        calls.append((anim.frames, data))
+        return data, ended
+
+    monkeypatch.setattr(coder, "encode_searched", counted)
+    data = segments.encode(long_anim, bpvf=200.0, levels=3, segment_frames=16)
+    per_segment = [n for n, _ in calls]
+    assert per_segment == [17, 17, 29, 29]  # the search, then one round that repeats it
+    assert calls[0][1] == calls[1][1] and calls[2][1] == calls[3][1]
+    assert segments.decode(data).frames == 45
