@@ -128,7 +128,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 def _cmd_worker(args: argparse.Namespace) -> int:
     """Run encoder workers until SIGTERM/SIGINT: jobs from MESHWAVE_QUEUE_URL's queue (or,
-    unset, the data directory's SQLite queue), with the same MESHWAVE_* settings as serve."""
+    unset, the data directory's SQLite queue), with the same MESHWAVE_* settings as serve.
+    On the signal no new job is taken, running ones get MESHWAVE_SHUTDOWN_GRACE_S to finish,
+    then are stopped and given back to the queue."""
     import logging
     import signal
     import threading
@@ -156,6 +158,14 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     done = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:
+        # graceful: take no new message; running jobs may finish within the grace period,
+        # then they are stopped and given back to the queue (another worker takes them at
+        # once, not after their lease); a second signal stops them now
+        grace = 0.0 if done.is_set() else settings.shutdown_grace_s
+        runner.drain(time.monotonic() + grace)
+        if not done.is_set():
+            log.info("signal %d: stopping; %d running job(s) have %g s to finish "
+                     "(MESHWAVE_SHUTDOWN_GRACE_S)", signum, runner.running(), grace)  # fmt: skip
         done.set()
 
     signal.signal(signal.SIGTERM, on_signal)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sqlite3
 from http import HTTPStatus
 from typing import Any
 
@@ -36,6 +37,27 @@ class ProblemError(Exception):
         self.status = status
         self.detail = detail
         self.headers = headers
+
+
+STORAGE_RETRY_S = 30
+"""Retry-After of a storage refusal, seconds."""
+
+
+def storage_problem(exc: BaseException) -> ProblemError | None:
+    """The answer for a storage failure `exc` (None when it is not one; see
+    `service.storage.blobs.storage_failure`): the server's disk full -> 507 Insufficient
+    Storage; its data directory read-only or failing, or the object store unreachable or
+    refusing -> 503; both with Retry-After."""
+    from service.storage.blobs import storage_failure
+
+    found = storage_failure(exc)
+    if found is None:
+        return None
+    status, reason = found
+    return ProblemError(
+        status, f"{reason} right now; nothing was stored, retry later",
+        {"Retry-After": str(STORAGE_RETRY_S)},
+    )  # fmt: skip
 
 
 def problem_response(
@@ -85,8 +107,34 @@ def install(app: FastAPI) -> None:
         detail = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors) or "invalid request"
         return problem_response(request, 422, detail, errors=errors)
 
+    async def _storage(request: Request, exc: Exception) -> JSONResponse:
+        found = storage_problem(exc)
+        if found is None:
+            log.exception("unhandled error on %s %s", request.method, request.url.path,
+                          exc_info=exc)  # fmt: skip
+            return problem_response(request, 500, "internal server error")
+        log.warning("storage failure on %s %s: %s: %s", request.method, request.url.path,
+                    type(exc).__name__, exc)  # fmt: skip
+        return problem_response(request, found.status, found.detail, found.headers)
+
+    # storage failures (the disk, the SQLite file, S3) answered inside the middleware stack,
+    # so that a refused upload's body is drained first (service/refusals.py)
+    app.add_exception_handler(OSError, _storage)
+    app.add_exception_handler(sqlite3.Error, _storage)
+    try:
+        from boto3.exceptions import Boto3Error
+        from botocore.exceptions import BotoCoreError, ClientError
+    except ImportError:  # no S3 support installed
+        pass
+    else:
+        for cls in (BotoCoreError, ClientError, Boto3Error):
+            app.add_exception_handler(cls, _storage)
+
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        found = storage_problem(exc)
+        if found is not None:
+            return await _storage(request, exc)
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return problem_response(request, 500, "internal server error")
 

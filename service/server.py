@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import json
 import logging
+import math
 import re
 import resource
 import sys
@@ -188,6 +189,32 @@ def guarded_protocol(settings: Settings) -> type[GuardedH11Protocol]:
     return type("GuardedH11Protocol", (GuardedH11Protocol,), attrs)
 
 
+class GracefulServer(uvicorn.Server):
+    """uvicorn's server, whose first SIGTERM/SIGINT also starts draining the job runner at
+    once (no new job is claimed; running ones may finish within the grace period) while
+    uvicorn stops accepting connections and lets the requests in flight finish within the
+    same period (`timeout_graceful_shutdown`); the lifespan's shutdown then stops what is
+    still running and gives its jobs back to the queue (service/jobs/runner.py `stop`)."""
+
+    def __init__(self, config: uvicorn.Config, app: Any, grace_s: float) -> None:
+        super().__init__(config)
+        self.app = app
+        self.grace_s = grace_s
+
+    def handle_exit(self, sig: int, frame: Any) -> None:
+        first = not self.should_exit
+        super().handle_exit(sig, frame)
+        services = getattr(self.app.state, "services", None)
+        if services is None:
+            return
+        if first:
+            log.info("signal %d: stopping; requests in flight and running jobs have %g s "
+                     "(MESHWAVE_SHUTDOWN_GRACE_S)", sig, self.grace_s)  # fmt: skip
+            services.runner.drain(time.monotonic() + self.grace_s)
+        else:  # a second signal: no more waiting for jobs
+            services.runner.drain(time.monotonic())
+
+
 def load_settings(data_dir: Path | None = None, workers: int | None = None) -> Settings:
     """Settings from the environment plus overrides; exits with the reasons when invalid."""
     overrides: dict[str, object] = {}
@@ -236,17 +263,23 @@ def run(host: str, port: int, data_dir: Path | None, workers: int | None) -> Non
         "data directory %s, %d encoder worker(s)", settings.data_dir.resolve(), settings.workers
     )
     logging.getLogger("uvicorn.access").addFilter(_RedactTokens())
-    uvicorn.run(
-        create_app(settings),
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app,
         host=host,
         port=port,
         log_level=settings.log_level,
-        timeout_graceful_shutdown=5,
+        # in-flight requests (uploads, streaming downloads) get this long after SIGTERM
+        timeout_graceful_shutdown=math.ceil(settings.shutdown_grace_s),
         http=guarded_protocol(settings),
         timeout_keep_alive=settings.keep_alive_s,  # type: ignore[arg-type]
         # h11's own bound, a backstop above ours (ours answers 431 first)
         h11_max_incomplete_event_size=2 * settings.max_header_bytes,
     )
+    server = GracefulServer(config, app, settings.shutdown_grace_s)
+    server.run()
+    if not server.started:  # start-up failed (uvicorn.run exits so too)
+        sys.exit(3)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -156,6 +156,14 @@ class Settings(BaseSettings):
     max_unpacked_bytes: int = Field(default=4 << 30, ge=1024)
     """Cap on the total uncompressed size of an uploaded archive."""
     max_upload_files: int = Field(default=10_000, ge=1)
+    min_free_bytes: int = Field(default=64 << 20, ge=0)
+    """Free space kept on the scratch filesystem: an upload whose declared length would leave
+    less (or during which the free space falls below it) is refused with 507, so that the
+    metadata file and running jobs keep room. 0: only a full disk refuses."""
+    shutdown_grace_s: float = Field(default=30.0, ge=0, le=3600)
+    """On SIGTERM (`meshwave serve` and `meshwave worker`): no new connections or jobs are
+    taken, requests in flight and running jobs get this long to finish; jobs still running
+    then are stopped and given back to the queue (another worker starts them at once)."""
     worker_memory_bytes: int | None = Field(default=None, ge=256 << 20)
     """Memory one job may need (estimated from the input's real counts before the encode; a
     job over it fails at once with the reason). Default: 80 % of the machine's memory (or its

@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator, model_v
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect
 
-from service.problems import ProblemError
+from service.problems import STORAGE_RETRY_S, ProblemError, storage_problem
 
 SINGLE_TYPES = (".glb", ".gltf", ".zip", ".obj", ".npz", ".pc2", ".mdd")
 MESH_TYPES = (".obj", ".glb", ".gltf", ".npz")
@@ -115,16 +115,47 @@ def _too_large(cap: int) -> ProblemError:
     return ProblemError(413, f"upload is larger than the limit of {cap} bytes")
 
 
+FREE_CHECK_BYTES = 4 << 20
+"""While a body arrives, the scratch filesystem's free space is looked at every this many
+bytes (one statvfs)."""
+
+
+def _no_room(what: str) -> ProblemError:
+    return ProblemError(
+        507, f"the server's storage has no room for {what} right now; nothing was stored, "
+        "retry later", {"Retry-After": str(STORAGE_RETRY_S)},
+    )  # fmt: skip
+
+
+def free_bytes(path: Path) -> int:
+    """Bytes an unprivileged writer may still use on the filesystem holding `path`."""
+    return shutil.disk_usage(path).free
+
+
 async def receive_multipart(
-    request: Request, scratch: Path, cap: int, max_files: int, max_unpacked: int | None = None
+    request: Request,
+    scratch: Path,
+    cap: int,
+    max_files: int,
+    max_unpacked: int | None = None,
+    min_free: int = 0,
 ) -> ParsedUpload:
-    """Stream a multipart body to files under `scratch`, answering 413 once `cap` is passed."""
+    """Stream a multipart body to files under `scratch`, answering 413 once `cap` is passed.
+
+    Storage: a declared `Content-Length` that would leave less than `min_free` bytes free on
+    the scratch filesystem answers 507 before the body is read; so does the free space
+    falling below `min_free` while it arrives, or the disk filling up (ENOSPC); a read-only
+    or failing scratch directory answers 503. Nothing of a refused upload is kept."""
     ctype, opts = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data" or not opts.get(b"boundary"):
         raise ProblemError(415, "upload must be multipart/form-data with a boundary")
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > cap:
         raise _too_large(cap)
+    if declared is not None and declared.isdigit() and (
+        int(declared) + min_free > free_bytes(scratch)
+    ):
+        raise _no_room(f"an upload of {int(declared)} bytes")
 
     tmpdir = Path(tempfile.mkdtemp(prefix="upload-", dir=scratch))
     out = ParsedUpload(fields={}, files=[], tmpdir=tmpdir)
@@ -208,12 +239,17 @@ async def receive_multipart(
         "on_part_end": on_part_end,
     }
     parser = MultipartParser(opts[b"boundary"], callbacks)
+    check_at = FREE_CHECK_BYTES
     try:
         try:
             async for chunk in request.stream():
                 out.body_bytes += len(chunk)
                 if out.body_bytes > cap:
                     raise _too_large(cap)
+                if min_free and out.body_bytes >= check_at:
+                    check_at = out.body_bytes + FREE_CHECK_BYTES
+                    if free_bytes(tmpdir) < min_free:
+                        raise _no_room("this upload")
                 if chunk:
                     parser.write(chunk)
                 if errors:
@@ -225,6 +261,11 @@ async def receive_multipart(
             raise
         except ClientDisconnect:
             raise
+        except OSError as exc:  # writing the parts to scratch space: disk full, read-only
+            found = storage_problem(exc)
+            if found is None:
+                raise
+            raise found from exc
         except Exception as exc:  # the multipart parser's errors
             raise ProblemError(400, f"malformed multipart body: {exc}") from exc
         finally:

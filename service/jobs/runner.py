@@ -15,6 +15,7 @@ enqueues.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import multiprocessing as mp
@@ -33,7 +34,7 @@ from service.jobs.budget import resident_bytes
 from service.jobs.queue import Claim, JobQueue, worker_identity
 from service.jobs.spec import EncodeParams, JobInput, JobResult, WorkerSpec
 from service.settings import Settings
-from service.storage.blobs import BlobStore
+from service.storage.blobs import BlobStore, storage_failure
 from service.storage.keys import animation_prefix, stream_key, upload_prefix
 from service.storage.meta import AnimationRecord, MetadataStore
 from service.storage.sql import MetadataUnavailable
@@ -59,6 +60,11 @@ class JobRunner(Protocol):
 
     def usable(self) -> bool: ...
 
+    def drain(self, deadline: float) -> None:
+        """Take no new job; those running may finish until `deadline` (time.monotonic()),
+        when `stop` stops them and gives them back to the queue (a graceful shutdown)."""
+        ...
+
 
 class QueueClient:
     """The job engine of an API process when jobs go through a task queue: it enqueues;
@@ -80,6 +86,9 @@ class QueueClient:
 
     def cancel(self, anim_id: str) -> None:
         pass  # the worker's next `store.renew` fails: it stops the job
+
+    def drain(self, deadline: float) -> None:
+        pass  # runs no job
 
     def usable(self) -> bool:
         with self._lock:
@@ -230,6 +239,9 @@ class LocalProcessRunner:
         self._renew_due = 0.0
         self._ready = threading.Event()
         """Set once the supervisor can start jobs and has looked at the queue once."""
+        self._drain_until: float | None = None
+        """Set by `drain`: no job is claimed any more; running ones may go on until then
+        (time.monotonic())."""
 
     # -- public interface -------------------------------------------------------------------
 
@@ -244,9 +256,26 @@ class LocalProcessRunner:
         self._thread = threading.Thread(target=self._loop, name="meshwave-jobs", daemon=True)
         self._thread.start()
 
-    def stop(self) -> None:
+    def drain(self, deadline: float) -> None:
+        """Claim no more jobs; the running ones may finish until `deadline` (monotonic
+        seconds; an earlier deadline given later wins). Safe to call from a signal handler."""
+        if self._drain_until is None or deadline < self._drain_until:
+            self._drain_until = deadline
+        self.wake()
+
+    def stop(self, grace_s: float | None = None) -> None:
         """Stop the supervisor and its workers; their jobs go back to the queue (started
-        again by the next supervisor, within `MAX_ATTEMPTS`)."""
+        again by the next supervisor, within `MAX_ATTEMPTS`). With `grace_s` (or after
+        `drain`), no job is claimed any more and the running ones may first finish, until the
+        grace period ends (their outcomes stored as usual)."""
+        if grace_s is not None:
+            self.drain(time.monotonic() + grace_s)
+        if self._drain_until is not None:
+            left = max(self._drain_until - time.monotonic(), 0.0)
+            if self.running():
+                log.info("stopping: up to %.1f s for %d running job(s)", left, self.running())
+            while self.running() and time.monotonic() < self._drain_until and self.alive():
+                time.sleep(0.05)
         self._stop.set()
         self.wake()
         if self._thread is not None:
@@ -259,6 +288,7 @@ class LocalProcessRunner:
             self._cleanup(r)
             try:
                 self.queue.release(r.claim)
+                log.info("job %s given back to the queue (stopping)", r.rec.id)
             except Exception:  # the lease lapses instead
                 log.exception("could not give job %s back to the queue", r.rec.id)
         self.queue.close()
@@ -318,8 +348,12 @@ class LocalProcessRunner:
             except MetadataUnavailable as exc:  # an outage: one line, then retry
                 log.warning("job supervisor: the metadata store is unavailable (%s)", exc)
                 time.sleep(1.0)
-            except Exception:  # keep supervising whatever happens
-                log.exception("job supervisor step failed")
+            except Exception as exc:  # keep supervising whatever happens
+                storage = storage_failure(exc)
+                if storage is None:
+                    log.exception("job supervisor step failed")
+                else:  # the disk full or read-only: one line, then retry
+                    log.warning("job supervisor: %s (%s: %s)", storage[1], type(exc).__name__, exc)
                 time.sleep(0.5)
 
     def _step(self) -> None:
@@ -381,7 +415,7 @@ class LocalProcessRunner:
                 self._finish(r)
 
     def _fill(self) -> None:
-        while not self._stop.is_set():
+        while not self._stop.is_set() and self._drain_until is None:
             with self._lock:
                 used = sum(r.slots for r in self._running.values())
             if used >= self.workers:
@@ -415,7 +449,10 @@ class LocalProcessRunner:
                 self._launch(rec, claim, idle if share else 1)
             except Exception as exc:
                 log.exception("could not start a worker for %s", rec.id)
-                self.store.fail(rec.id, f"could not start a worker process: {exc}")
+                storage = storage_failure(exc)
+                why = (f"could not fetch the upload: {storage[1]}" if storage
+                       else f"could not start a worker process: {exc}")  # fmt: skip
+                self.store.fail(rec.id, why)
                 self.queue.complete(claim)
 
     def _fetch_inputs(self, rec: AnimationRecord, where: Path) -> tuple[list[Path], Path | None]:
@@ -537,23 +574,38 @@ class LocalProcessRunner:
         self._fill_due = 0.0  # a worker is free
         r.conn.close()
         anim_id = r.rec.id
+        settled = False  # the outcome is stored (or there is none to store)
         try:
             if r.cancelled:
+                settled = True
                 return
             # still this job's holder? (a supervisor that stalled past its lease has lost
             # the job to another worker: it stores nothing)
             if not self.store.renew(anim_id, self.holder, r.claim.token, self.lease_s):
                 log.warning("job %s: deleted or taken over meanwhile; nothing stored", anim_id)
+                settled = True
                 return
             if r.outcome is not None and r.outcome[0] == "done":
                 result: JobResult = r.outcome[1]
-                self.blobs.put_file(stream_key(anim_id), Path(r.out))
-                if self.store.finish(anim_id, result.to_dict()):
-                    self.blobs.delete_prefix(upload_prefix(anim_id))
-                    log.info("job %s done (worker peak ~%d MiB)", anim_id, r.peak_rss >> 20)
-                else:  # deleted while running
-                    self.blobs.delete_prefix(animation_prefix(anim_id))
-                return
+                try:
+                    self.blobs.put_file(stream_key(anim_id), Path(r.out))
+                except Exception as exc:  # S3 unreachable, disk full: fail it, with the reason
+                    storage = storage_failure(exc)
+                    r.outcome = ("failed", "could not store the stream: " + (
+                        storage[1] if storage else f"{type(exc).__name__}: {exc}"))  # fmt: skip
+                    log.warning("job %s: storing the stream failed: %s: %s", anim_id,
+                                type(exc).__name__, exc)  # fmt: skip
+                    with contextlib.suppress(Exception):  # no partial stream is left
+                        self.blobs.delete_prefix(stream_key(anim_id))
+                else:
+                    if self.store.finish(anim_id, result.to_dict()):
+                        log.info("job %s done (worker peak ~%d MiB)", anim_id, r.peak_rss >> 20)
+                        settled = True
+                        self.blobs.delete_prefix(upload_prefix(anim_id))
+                    else:  # deleted while running
+                        settled = True
+                        self.blobs.delete_prefix(animation_prefix(anim_id))
+                    return
             if r.outcome is not None:
                 reason = str(r.outcome[1])
             elif (code := r.proc.exitcode) is not None and code < 0:
@@ -563,12 +615,20 @@ class LocalProcessRunner:
             else:
                 reason = f"the worker process exited unexpectedly with code {code}"
             log.info("job %s failed: %s", anim_id, reason)
-            if self.store.fail(anim_id, reason):
+            stored = self.store.fail(anim_id, reason)
+            settled = True
+            if stored:
                 self.blobs.delete_prefix(upload_prefix(anim_id))
         finally:
             self._cleanup(r)
-            try:  # the outcome is stored: the message is done (a redelivery finds it so)
-                self.queue.complete(r.claim)
+            try:  # the outcome is stored: the message is done (a redelivery finds it so);
+                # else (the metadata store failed) it goes back to the queue to run again
+                if settled:
+                    self.queue.complete(r.claim)
+                else:
+                    log.warning("job %s: its outcome could not be stored; given back to the "
+                                "queue", anim_id)  # fmt: skip
+                    self.queue.release(r.claim)
             except Exception:
                 log.exception("could not acknowledge the message of job %s", anim_id)
 

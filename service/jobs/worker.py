@@ -341,6 +341,13 @@ def job_main(conn: Connection, spec: WorkerSpec) -> None:
             else ""
         )
         conn.send(("failed", f"out of memory while encoding{why}"))
+    except OSError as exc:  # the scratch disk full or read-only: say so, without its path
+        from service.storage.blobs import storage_failure
+
+        found = storage_failure(exc)
+        conn.send(("failed", f"{found[1]}: the encoder could not write the stream; upload again "
+                   "later" if found else f"internal error: {type(exc).__name__}: "
+                   f"{_clean_message(exc, upload_dir)}"))  # fmt: skip
     except Exception as exc:  # report, do not crash: the reason goes to the job record
         conn.send(
             ("failed", f"internal error: {type(exc).__name__}: {_clean_message(exc, upload_dir)}")

@@ -89,6 +89,7 @@ async def create_animation(
             cap,
             settings.max_upload_files,
             settings.max_unpacked_bytes,
+            settings.min_free_bytes,
         )
     except ClientDisconnect:
         raise ProblemError(400, "the client disconnected during the upload") from None

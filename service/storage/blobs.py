@@ -19,6 +19,41 @@ from typing import BinaryIO, Protocol
 
 CHUNK = 64 * 1024
 
+FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+"""No space (or quota) left where the server writes."""
+DOWN_ERRNOS = frozenset({errno.EROFS, errno.EIO, errno.EACCES, errno.EPERM})
+"""The server's storage refuses writes (read-only, I/O errors, permissions)."""
+
+
+def storage_failure(exc: BaseException) -> tuple[int, str] | None:
+    """(HTTP status, reason) when `exc` (or its explicit `__cause__`) is a storage failure:
+    507 for a full disk (ENOSPC, EDQUOT, SQLite's "database or disk is full"); 503 for a
+    read-only or failing disk (EROFS, EIO, EACCES, EPERM, a read-only SQLite file) or an
+    object store that is unreachable or refusing (any boto3/botocore error). None otherwise.
+    The reason never names a path (it may reach clients)."""
+    import sqlite3
+
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        if isinstance(cur, OSError) and cur.errno in FULL_ERRNOS:
+            return 507, "the server's storage is full"
+        if isinstance(cur, OSError) and cur.errno in DOWN_ERRNOS:
+            return 503, "the server's storage is " + (
+                "read-only" if cur.errno == errno.EROFS else "not writable"
+            )
+        if isinstance(cur, sqlite3.OperationalError):
+            text = str(cur).lower()
+            if "disk is full" in text:
+                return 507, "the server's storage is full"
+            if "readonly" in text or "read-only" in text or "disk i/o error" in text:
+                return 503, "the server's metadata file is not writable"
+        if type(cur).__module__.startswith(("botocore", "boto3", "s3transfer")):
+            return 503, f"the object store is unavailable ({type(cur).__name__})"
+        cur = cur.__cause__
+    return None
+
 
 class BlobStore(Protocol):
     """What the service needs from a blob store. Blobs are immutable once written; a missing
