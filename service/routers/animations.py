@@ -68,7 +68,7 @@ def _check_capacity(services: Services, owner: str) -> None:
     status_code=202,
     response_model=Created,
     openapi_extra=upload_openapi(),
-    responses=problems.responses(400, 401, 413, 415, 422, 429, 503),
+    responses=problems.responses(400, 401, 413, 415, 422, 429, 503, 507),
 )
 async def create_animation(
     request: Request, response: Response, services: ServicesDep, principal: KeyDep
