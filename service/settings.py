@@ -160,7 +160,7 @@ class Settings(BaseSettings):
     """Free space kept on the scratch filesystem: an upload whose declared length would leave
     less (or during which the free space falls below it) is refused with 507, so that the
     metadata file and running jobs keep room. 0: only a full disk refuses."""
-    shutdown_grace_s: float = Field(default=30.0, ge=0, le=3600)
+    shutdown_grace_s: float = Field(default=25.0, ge=0, le=3600)
     """On SIGTERM (`meshwave serve` and `meshwave worker`): no new connections or jobs are
     taken, requests in flight and running jobs get this long to finish; jobs still running
     then are stopped and given back to the queue (another worker starts them at once)."""

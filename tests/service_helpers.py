@@ -114,6 +114,9 @@ def server_env(**settings: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MESHWAVE_")}
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     env["MESHWAVE_LOG_LEVEL"] = "info"
+    # a stop (SIGTERM) lets running jobs finish this long (the default, 25 s, would make every
+    # test that ends with a job running wait for it); tests of shutdown set their own
+    env["MESHWAVE_SHUTDOWN_GRACE_S"] = "3"
     for k, v in settings.items():
         env[f"MESHWAVE_{k.upper()}"] = v
     return env

@@ -79,7 +79,8 @@ def test_crash_restart_serves_old_and_requeues_interrupted(tmp_path: Path) -> No
 def test_interrupted_too_often_is_failed_not_lost(tmp_path: Path) -> None:
     srv = Server(
         data_dir=tmp_path / "data",
-        env=server_env(api_keys="service-test-key-0001", max_attempts="1"),
+        # no grace: the stop interrupts the job (with one, it would let the job finish)
+        env=server_env(api_keys="service-test-key-0001", max_attempts="1", shutdown_grace_s="0"),
     )
     srv.start()
     try:
