@@ -28,6 +28,7 @@ import numpy as np
 from codec.animation import Faces
 from codec.connectivity_halfedges import add_face as _add_face
 from codec.connectivity_halfedges import open_set as _open_set
+from codec.connectivity_labels import decode_labelled, encode_labelled
 from codec.connectivity_streams import (
     CORNERS_PER_BYTE,
     EG_ALPHABET,
@@ -92,9 +93,13 @@ def _alphabet(stream: int) -> int:
 # ------------------------------------------------------------------------------ public API
 
 
-def encode_connectivity(faces: Faces, n_vertices: int) -> bytes:
-    """Payload for `faces` over `n_vertices` vertices: the shortest of RAW, ADJACENCY and
-    (for faces in its canonical form, e.g. after codec/reorder.py) TRAVERSAL."""
+def encode_connectivity(
+    faces: Faces, n_vertices: int, *, keep_face_order: bool = True
+) -> bytes:
+    """Payload for `faces` over `n_vertices` vertices: the shortest of RAW, ADJACENCY,
+    (for faces in its canonical form, e.g. after codec/reorder.py) TRAVERSAL and, when
+    `keep_face_order` is False (format 1.3), LABELLED (docs §7.7: vertex labels kept, the
+    faces decoded in another order; `decode_connectivity` of the payload gives that order)."""
     _check_faces(faces, n_vertices)
     raw = encode_raw(faces, n_vertices)
     if faces.count == 0:
@@ -106,6 +111,10 @@ def encode_connectivity(faces: Faces, n_vertices: int) -> bytes:
     trav = encode_traversal(faces, n_vertices)  # None unless the faces are in canonical form
     if trav is not None and len(trav) < len(best):
         best = trav
+    if not keep_face_order and trav is None:
+        lab = encode_labelled(faces, n_vertices)
+        if lab is not None and len(lab) < len(best):
+            best = lab
     return best
 
 
@@ -122,6 +131,8 @@ def decode_connectivity(payload: bytes, n_vertices: int, n_faces: int, n_corners
         faces = decode_adjacency(payload, n_vertices, n_faces, n_corners)
     elif method == ConnectivityMethod.TRAVERSAL:
         faces = decode_traversal(payload, n_vertices, n_faces, n_corners)
+    elif method == ConnectivityMethod.LABELLED:
+        faces = decode_labelled(payload, n_vertices, n_faces, n_corners)
     else:
         raise fail(f"unknown connectivity method {method}", 0)
     return faces

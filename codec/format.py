@@ -77,6 +77,7 @@ class ConnectivityMethod(IntEnum):
     RAW = 0  # face sizes and indices as plain little-endian integers
     ADJACENCY = 1  # adjacency-predicted, entropy-coded (codec/connectivity.py)
     TRAVERSAL = 2  # v1.2: canonical gate traversal (codec/connectivity_traversal.py)
+    LABELLED = 3  # v1.3: TRAVERSAL + the input vertex labels (codec/connectivity_labels.py)
 
 
 HEADER_FLAG_BASIS = 0x01

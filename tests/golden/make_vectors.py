@@ -168,12 +168,30 @@ def write_connectivity_vectors(out_dir: Path) -> list[Path]:
     return paths
 
 
+def write_labelled_vectors(out_dir: Path) -> list[Path]:
+    """LABELLED payloads alone (docs/format.md 7.7; tests/test_connectivity_labels.py makes the
+    meshes) as NAME.bin, with V, F, C and the Python decoder's faces in NAME.json
+    (web/test/connectivity-labelled.test.js decodes them with the JS decoder)."""
+    from tests.test_connectivity_labels import payloads
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, (payload, record) in payloads().items():
+        (out_dir / f"{name}.bin").write_bytes(payload)
+        path = out_dir / f"{name}.json"
+        path.write_text(json.dumps(record) + "\n")
+        paths.append(path)
+    return paths
+
+
 def main() -> None:
     for stream in golden_streams():
         version = stream.parent.name
         path = write_vectors(stream, VECTOR_DIR / version, f"{version}/{stream.name}")
         print(path.relative_to(ROOT))
     for path in write_connectivity_vectors(VECTOR_DIR / "connectivity"):
+        print(path.relative_to(ROOT))
+    for path in write_labelled_vectors(VECTOR_DIR / "connectivity-labelled"):
         print(path.relative_to(ROOT))
 
 

@@ -1,5 +1,6 @@
 /**
- * CONNECTIVITY payload (docs/format.md §7): RAW, ADJACENCY and TRAVERSAL (format 1.2) methods.
+ * CONNECTIVITY payload (docs/format.md §7): RAW, ADJACENCY, TRAVERSAL (format 1.2) and LABELLED
+ * (format 1.3) methods.
  * Errors name the byte offset inside the payload.
  * @module
  */
@@ -58,6 +59,7 @@ export function decodeConnectivity(payload, nv, nf, nc) {
   if (method === 0) return decodeRaw(payload, nv, nf, nc);
   if (method === 1) return decodeAdjacency(payload, nv, nf, nc);
   if (method === 2) return decodeTraversal(payload, nv, nf, nc);
+  if (method === 3) return decodeLabelled(payload, nv, nf, nc);
   throw fail(`unknown connectivity method ${method}`, 0);
 }
 
@@ -756,4 +758,171 @@ class OpenSet {
     kb[i] = b;
     return false;
   }
+}
+
+// ------------------------------------------------------------------ §7.7 LABELLED
+
+const L_WIDTH = 32;
+const L_MAX_ROT_SIZE = 8;
+const L_ROT_MODELS = L_MAX_ROT_SIZE - 3;
+const L_CONTEXTS = 16;
+
+/**
+ * One symbol of adaptive model `m` (32 symbols, §7.7.2 = §7.6.2's rule): cdf, decode, update.
+ * @param {Float64Array} dec
+ * @param {Uint32Array} words
+ * @param {Float64Array} counts 32 per model
+ * @param {number} m
+ * @param {Int32Array} cdf scratch (33)
+ * @param {Int32Array} sym scratch (1)
+ * @returns {number} the symbol, or -1 for invalid data
+ */
+function labelSymbol(dec, words, counts, m, cdf, sym) {
+  const at = m * L_WIDTH;
+  fillCdf(counts, at, L_WIDTH, cdf, 0);
+  if (!rangeDecodeAll(dec, words, cdf, 0, L_WIDTH, sym)) return -1;
+  const s = sym[0];
+  counts[at + s] += T_STEP;
+  let total = 0;
+  for (let i = 0; i < L_WIDTH; i++) total += counts[at + i];
+  if (total > T_LIMIT) for (let i = 0; i < L_WIDTH; i++) counts[at + i] = Math.floor((counts[at + i] + 1) / 2);
+  return s;
+}
+
+/**
+ * `w` raw bits, MSB first, from a BitReader (w <= 32).
+ * @param {BitReader} bits
+ * @param {number} w
+ * @returns {number}
+ */
+function rawBits(bits, w) {
+  const total = 8 * bits.nbytes;
+  if (bits.used + w > total) throw fail('raw-bit section is truncated', bits.start + bits.nbytes);
+  let v = 0;
+  for (let k = 0; k < w; k++) {
+    const bit = bits.used + k;
+    v = v * 2 + ((bits.buf[bits.start + (bit >> 3)] >> (7 - (bit & 7))) & 1);
+  }
+  bits.used += w;
+  return v;
+}
+
+/**
+ * §7.7 LABELLED: the TRAVERSAL faces (§7.6) with the input vertex labels and the first
+ * corners of faces of 4 or more corners; faces in the traversal's order.
+ * @param {Uint8Array} p
+ * @param {number} nv
+ * @param {number} nf
+ * @param {number} nc
+ * @returns {Faces}
+ */
+function decodeLabelled(p, nv, nf, nc) {
+  if (nc > CORNERS_PER_BYTE * p.length) throw fail(`${nc} corners cannot come from a ${p.length}-byte LABELLED payload`, 0);
+  if (p.length < 2) throw fail('truncated LABELLED header', p.length);
+  if (p[1] !== 0) throw fail(`unknown LABELLED flags ${p[1]}`, 1);
+  let pos = 2;
+  const at0 = pos;
+  let nInner;
+  [nInner, pos] = readVarint(p, pos, p.length - pos, 9, CHUNK);
+  if (pos + nInner > p.length) throw fail('LABELLED: the TRAVERSAL part runs past the end of the payload', at0);
+  if (nInner === 0 || p[pos] !== 2) throw fail('LABELLED: the embedded payload is not a TRAVERSAL payload', pos);
+  let canon;
+  try {
+    canon = decodeTraversal(p.subarray(pos, pos + nInner), nv, nf, nc);
+  } catch (e) {
+    if (!(e instanceof FormatError)) throw e;
+    const msg = e.message.replace(/ \(chunk [^)]*\)$/, '');
+    throw fail(`LABELLED: ${msg}`, pos + (e.offset ?? 0));
+  }
+  pos += nInner;
+  const sizes = canon.sizes;
+  const cidx = canon.indices;
+  let nLabels = 0;
+  for (let i = 0; i < cidx.length; i++) if (cidx[i] + 1 > nLabels) nLabels = cidx[i] + 1;
+  const at = pos;
+  let nbytes;
+  [nbytes, pos] = readVarint(p, pos, p.length, 9, CHUNK);
+  if (nbytes % 4) throw fail(`range-coded section length ${nbytes} is not a multiple of 4`, pos);
+  if (pos + nbytes > p.length) throw fail('range-coded section runs past the end of the payload', pos);
+  const words = new Uint32Array(nbytes / 4);
+  for (let i = 0; i < words.length; i++) {
+    const q = pos + 4 * i;
+    words[i] = (p[q] | (p[q + 1] << 8) | (p[q + 2] << 16) | (p[q + 3] << 24)) >>> 0;
+  }
+  const dec = rangeState(words);
+  const counts = new Float64Array((L_ROT_MODELS + L_CONTEXTS) * L_WIDTH).fill(1);
+  for (let m = 0; m < L_ROT_MODELS; m++) for (let s = m + 4; s < L_WIDTH; s++) counts[m * L_WIDTH + s] = 0;
+  const cdf = new Int32Array(L_WIDTH + 1);
+  const sym = new Int32Array(1);
+  const rot = new Int32Array(nf);
+  const invalid = 'corrupt LABELLED stream: invalid range-coded data (quantile outside the model)';
+  const badRot = "corrupt LABELLED stream: a rotation not below its face's size";
+  for (let f = 0; f < nf; f++) {
+    const k = sizes[f];
+    if (k >= 4 && k <= L_MAX_ROT_SIZE) {
+      const s = labelSymbol(dec, words, counts, k - 4, cdf, sym);
+      if (s < 0) throw fail(invalid, pos);
+      if (s >= k) throw fail(badRot, pos);
+      rot[f] = s;
+    }
+  }
+  const buckets = new Int32Array(nLabels);
+  let prev = 0;
+  for (let c = 0; c < nLabels; c++) {
+    const s = labelSymbol(dec, words, counts, L_ROT_MODELS + Math.min(prev, L_CONTEXTS - 1), cdf, sym);
+    if (s < 0) throw fail(invalid, pos);
+    if (s >= 30) throw fail('corrupt LABELLED stream: a label bucket above 29', pos);
+    buckets[c] = s;
+    prev = s;
+  }
+  const extra = dec[4] - Math.max(words.length, 2);
+  if (extra < 0 || extra > 1) throw fail('corrupt LABELLED stream: the range-coded section does not end with the last label', at);
+  const bits = new BitReader(p, pos + nbytes);
+  for (let f = 0; f < nf; f++) {
+    const k = sizes[f];
+    if (k > L_MAX_ROT_SIZE) {
+      let w = 0;
+      for (let v = k - 1; v; v = Math.floor(v / 2)) w++;
+      const r = rawBits(bits, w);
+      if (r >= k) throw fail(badRot, bits.start);
+      rot[f] = r;
+    }
+  }
+  const z = bits.expGolomb(buckets);
+  bits.finish();
+  // input labels from the ranks among the unlabelled input indices (a Fenwick tree)
+  const tree = new Int32Array(nv + 1);
+  let top = 1;
+  while (top * 2 <= nv) top *= 2;
+  const x = new Uint32Array(nLabels);
+  let pnext = 0;
+  for (let c = 0; c < nLabels; c++) {
+    const zc = z[c];
+    const r = zc % 2 === 0 ? zc / 2 : -(zc + 1) / 2;
+    let below = 0;
+    for (let i = pnext; i > 0; i -= i & -i) below += tree[i];
+    const q = pnext - below + r;
+    if (q < 0 || q >= nv - c) throw fail(`corrupt LABELLED stream: label ${c}'s rank lies outside the unlabelled vertices`, bits.start);
+    let posf = 0;
+    let rem = q + 1;
+    for (let step = top; step; step >>= 1) {
+      const nxt = posf + step;
+      if (nxt <= nv && step - tree[nxt] < rem) {
+        posf = nxt;
+        rem -= step - tree[nxt];
+      }
+    }
+    x[c] = posf;
+    for (let i = posf + 1; i <= nv; i += i & -i) tree[i]++;
+    pnext = posf + 1;
+  }
+  const out = new Uint32Array(cidx.length);
+  let base = 0;
+  for (let f = 0; f < nf; f++) {
+    const k = sizes[f];
+    const r = rot[f];
+    for (let j = 0; j < k; j++) out[base + j] = x[cidx[base + ((j + r) % k)]];
+    base += k;
+  }
+  return { sizes, indices: out };
 }
