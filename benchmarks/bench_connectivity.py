@@ -4,7 +4,9 @@ Usage: python -m benchmarks.bench_connectivity [DATA_DIR] [--repeat N] [--stream
 
 For each sequence folder present it reads the first frame (`v` and `f` lines, `v/vt` faces
 taken by their vertex index), and reports for the chosen payload (input order kept) and for
-RAW: bytes, bits per vertex, encode and decode CPU time (time.process_time, best of N after one
+RAW: bytes, bits per vertex, encode and decode CPU time, the same with the face order free
+(`keep_face_order=False`: LABELLED, docs/format.md 7.7, vertex order kept)
+(time.process_time, best of N after one
 untimed call, so the numba kernels' compilation or cache load is excluded); then the same after
 `--reorder` (codec/reorder.py: canonical order, TRAVERSAL, docs/format.md 7.6; the encode time
 includes the reordering). `--streams` also encodes every whole sequence at the default
@@ -122,6 +124,19 @@ def row(name: str, pts: np.ndarray, faces: Faces, repeat: int) -> str:
         f"{t_dec:.1f}",
     ]
 
+    lab, t_lenc = timed(lambda: encode_connectivity(faces, nv, keep_face_order=False), repeat)
+    assert isinstance(lab, bytes)
+    back3, t_ldec = timed(
+        lambda: decode_connectivity(lab, nv, faces.count, len(faces.indices)), repeat
+    )
+    assert isinstance(back3, Faces) and back3.count == faces.count
+    cells += [
+        ConnectivityMethod(lab[0]).name,
+        f"{8 * len(lab) / nv:.2f}",
+        f"{t_lenc:.1f}",
+        f"{t_ldec:.1f}",
+    ]
+
     def reordered() -> bytes:
         got = reorder_faces(faces, nv)
         return encode_connectivity(faces if got is None else got.faces, nv)
@@ -160,11 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     print(
         "| mesh | V | F | method | bytes | bits/vertex | RAW bits/vertex | encode CPU ms "
+        "| decode CPU ms | face order free: method | bits/vertex | encode CPU ms "
         "| decode CPU ms | --reorder method | --reorder bits/vertex | --reorder encode CPU ms "
         "| --reorder decode CPU ms "
         "| Draco canonical bpv | Draco preserve_order bpv | uncoded-permutation bpv |"
     )
-    print("|" + "---|" * 16)
+    print("|" + "---|" * 20)
     pts, faces = grid(100)
     print(row("grid 100x100 (generated)", pts, faces, args.repeat))
     data = Path(args.data)
@@ -177,10 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.streams:
         print()
         print(
-            "| sequence | frames x V | stream bytes | --reorder stream bytes | saved "
-            "| bpvf | --reorder bpvf | encode CPU s | --reorder encode CPU s |"
+            "| sequence | frames x V | stream bytes | face order free (LABELLED) | saved "
+            "| --reorder stream bytes | saved | bpvf | free bpvf | --reorder bpvf |"
         )
-        print("|" + "---|" * 9)
+        print("|" + "---|" * 10)
         for seq in SEQUENCES:
             if (data / seq).is_dir():
                 print(stream_row(data / seq), flush=True)
@@ -188,21 +204,23 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def stream_row(folder: Path) -> str:
-    """Whole-stream sizes at the default settings, input order and --reorder."""
+    """Whole-stream sizes at the default settings (KG 0.1 %): face order kept, face order
+    free (LABELLED, docs/format.md 7.7) and --reorder."""
     from codec.io import read_animation
     from codec.segments import encode
 
     anim = read_animation(folder)
-    sizes, cpu = [], []
-    for reorder in (False, True):
-        t = time.process_time()
-        sizes.append(len(encode(anim, reorder=reorder, jobs=1)))
-        cpu.append(time.process_time() - t)
+    sizes = [
+        len(encode(anim, kg=0.1, jobs=1)),
+        len(encode(anim, kg=0.1, jobs=1, keep_face_order=False)),
+        len(encode(anim, kg=0.1, jobs=1, reorder=True)),
+    ]
     tv = anim.frames * anim.vertices
     return (
         f"| {folder.name} | {anim.frames} x {anim.vertices} | {sizes[0]} | {sizes[1]} "
-        f"| {100 * (1 - sizes[1] / sizes[0]):.1f} % | {8 * sizes[0] / tv:.3f} "
-        f"| {8 * sizes[1] / tv:.3f} | {cpu[0]:.1f} | {cpu[1]:.1f} |"
+        f"| {100 * (1 - sizes[1] / sizes[0]):.1f} % | {sizes[2]} "
+        f"| {100 * (1 - sizes[2] / sizes[0]):.1f} % | {8 * sizes[0] / tv:.3f} "
+        f"| {8 * sizes[1] / tv:.3f} | {8 * sizes[2] / tv:.3f} |"
     )
 
 

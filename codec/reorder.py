@@ -111,3 +111,48 @@ def reordered(source: Any) -> Any:
         return reorder_animation(source)
     got = reorder_faces(source.faces, int(source.vertices))
     return source if got is None else ReorderedSource(source, got)
+
+
+class FacesSource:
+    """A frame source with the same frames and other faces (`read` passes through)."""
+
+    def __init__(self, source: Any, faces: Faces) -> None:
+        self._source = source
+        self._faces = faces
+
+    @property
+    def frames(self) -> int:
+        return int(self._source.frames)
+
+    @property
+    def vertices(self) -> int:
+        return int(self._source.vertices)
+
+    @property
+    def faces(self) -> Faces:
+        return self._faces
+
+    @property
+    def fps(self) -> float:
+        return float(self._source.fps)
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        return np.asarray(self._source.read(start, stop))
+
+    def close(self) -> None:
+        close = getattr(self._source, "close", None)
+        if close is not None:
+            close()
+
+
+def coded_faces(payload: bytes, faces: Faces, source: Any) -> tuple[Faces, Any]:
+    """The faces a decoder gets from CONNECTIVITY `payload` and `source` seen with them: for a
+    LABELLED payload (docs/format.md 7.7) the input's faces in the traversal's order (the
+    encoder codes the geometry against those), otherwise `faces` and `source` unchanged."""
+    from codec.connectivity import decode_connectivity
+    from codec.format import ConnectivityMethod
+
+    if not payload or payload[0] != ConnectivityMethod.LABELLED:
+        return faces, source
+    out = decode_connectivity(payload, int(source.vertices), faces.count, len(faces.indices))
+    return out, FacesSource(source, out)

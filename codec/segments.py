@@ -60,7 +60,7 @@ from codec.container import (
     write_segment,
 )
 from codec.errors import FormatError
-from codec.format import VERSION_MINOR, ChunkType, SpatialMode
+from codec.format import VERSION_MINOR, ChunkType, ConnectivityMethod, SpatialMode
 from codec.lifting import effective_levels, parse_scheme
 
 if TYPE_CHECKING:
@@ -335,6 +335,7 @@ def encode_to(
     searched: list[SearchHint | None] | None = None,
     reorder: bool = False,
     layers: bool = True,
+    keep_face_order: bool = True,
 ) -> int:
     """Encode `source` as a v1.2 stream (quality layers, docs/format.md 11, and overlapping
     segments, 10.9; layers=False: v1.1, LF and DETAIL chunks, no overlap) written to `out`
@@ -351,7 +352,9 @@ def encode_to(
     `jobs`). searched: if given, receives per segment, in order, where its bpvf search ended
     (`.short`: the segment's stream is smaller than asked: none up to that size has a
     smaller error). reorder: renumber vertices and faces first (codec/reorder.py; the stream
-    keeps the new order, not the input's).
+    keeps the new order, not the input's). keep_face_order: keep the input's face list order
+    (the default; ADJACENCY); False (format 1.3): the vertex order is kept but the faces may
+    decode in another order (LABELLED, docs/format.md 7.7, 2-3x smaller connectivity).
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
@@ -368,6 +371,7 @@ def encode_to(
         overlap=overlap,
         reorder=reorder,
         layers=layers,
+        keep_face_order=keep_face_order,
     )
     out.write(plan.head)
     written = len(plan.head)
@@ -417,9 +421,11 @@ class SegmentPlan:
         overlap: int | None = None,
         reorder: bool = False,
         layers: bool = True,
+        keep_face_order: bool = True,
     ) -> None:
         from codec.assembly import check_levels  # lazily: decoding needs none of the encoder
         from codec.connectivity import encode_connectivity
+        from codec.reorder import coded_faces
 
         if reorder:
             from codec.reorder import reordered
@@ -451,7 +457,10 @@ class SegmentPlan:
             version=f"1.{minor}",
             segment_frames=s_len,
         )
-        self.connectivity = encode_connectivity(faces, v)
+        keep = keep_face_order or minor < 3  # LABELLED is format 1.3's
+        self.connectivity = encode_connectivity(faces, v, keep_face_order=keep)
+        # LABELLED decodes the faces in another order: code the geometry against that order
+        faces, src = coded_faces(self.connectivity, faces, src)
         self.head = _head_bytes(header, self.connectivity, minor)
         """File header, HEADER and CONNECTIVITY chunks: the stream's first bytes."""
         self.segments = plan_segments(t, s_len)
@@ -476,7 +485,11 @@ class SegmentPlan:
         # CONNECTIVITY; here the segment pays a SEGMENT chunk and its share (by frames) of
         # the one head.
         own_fixed = FILE_HEADER.size + 2 * (CHUNK_HEADER.size + CRC.size)
-        self._own_fixed = own_fixed + STREAM_HEADER.size + len(self.connectivity)
+        # (the v1.0 stream keeps its faces' order: not LABELLED, whose faces it has)
+        own_conn = self.connectivity
+        if own_conn[0] == ConnectivityMethod.LABELLED:
+            own_conn = encode_connectivity(faces, v)
+        self._own_fixed = own_fixed + STREAM_HEADER.size + len(own_conn)
 
     def _seg_options(self, count: int, coded: int, hint: SearchHint | None) -> dict[str, Any]:
         if self.bpvf is None:
@@ -647,6 +660,7 @@ def encode(
     searched: list[SearchHint | None] | None = None,
     reorder: bool = False,
     layers: bool = True,
+    keep_face_order: bool = True,
 ) -> bytes:
     """`encode_to` into memory: the v1.2 `.mwv` stream of `anim` (positions `(T, V, 3)`;
     layers=False: v1.1)."""
@@ -668,6 +682,7 @@ def encode(
         searched=searched,
         reorder=reorder,
         layers=layers,
+        keep_face_order=keep_face_order,
     )
     return buf.getvalue()
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -42,6 +43,19 @@ def _load_cases():
 
 MAKE = _load_cases()
 CASES = MAKE.CASES
+
+
+def oriented_faces(f) -> Counter:  # type: ignore[no-untyped-def]
+    """Faces as a multiset of corner cycles: triangles from their smallest corner, polygons
+    as they are (what LABELLED keeps: winding, and polygons' first corner)."""
+    out: Counter = Counter()
+    for a, b in zip(f.offsets[:-1], f.offsets[1:], strict=True):
+        c = f.indices[a:b].tolist()
+        if len(c) == 3:
+            r = c.index(min(c))
+            c = c[r:] + c[:r]
+        out[tuple(c)] += 1
+    return out
 
 
 def _stored(name: str) -> bytes:
@@ -84,7 +98,10 @@ def test_golden_stream_decodes_within_its_target(name):
     assert (info.header.frames, info.header.vertices) == (src.frames, src.vertices)
     out = decode(data)
     assert out.positions.shape == src.positions.shape
-    assert out.faces == src.faces
+    if case.options.get("keep_face_order", True):
+        assert out.faces == src.faces
+    else:  # LABELLED (docs/format.md 7.7): the same oriented faces, in another order
+        assert oriented_faces(out.faces) == oriented_faces(src.faces)
     assert out.fps == src.fps
     opts = case.options
     if "max_error" in opts:

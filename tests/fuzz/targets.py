@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import atexit
 import functools
+import json
 import os
 import shutil
 import struct
@@ -213,6 +214,13 @@ def connectivity_seeds() -> list[bytes]:
         h = info.header
         if max(h.vertices, h.faces, h.corners) < 1 << 16:
             out.append(_COUNTS.pack(h.vertices, h.faces, h.corners) + info.chunks[1].payload)
+    # LABELLED payloads (docs/format.md 7.7) of shuffled meshes: TRAVERSAL inside, ranks,
+    # rotations of quads, a pentagon and a 10-gon
+    folder = Path(__file__).resolve().parents[1] / "golden" / "vectors" / "connectivity-labelled"
+    for path in sorted(folder.glob("*.json")):
+        rec = json.loads(path.read_text())
+        payload = path.with_suffix(".bin").read_bytes()
+        out.append(_COUNTS.pack(rec["vertices"], rec["faces"], rec["corners"]) + payload)
     return out
 
 

@@ -58,6 +58,19 @@ def polygon_patch(frames: int = 6) -> Animation:
     return Animation(pos.astype(np.float32), faces, fps=15.0, name="polygon-patch")
 
 
+def shuffled_faces(anim: Animation) -> Animation:
+    """`anim` with its face list in a fixed pseudo-random order, each face rotated (vertex
+    order kept): an input whose face order no traversal reproduces."""
+    from dataclasses import replace
+
+    offs = anim.faces.offsets
+    lists = [anim.faces.indices[a:b].tolist() for a, b in zip(offs[:-1], offs[1:], strict=True)]
+    n = len(lists)
+    order = [(7 * i + 3) % n for i in range(n)] if n % 7 else list(range(n))[::-1]
+    out = [lists[f][i % 3:] + lists[f][: i % 3] for i, f in enumerate(order)]
+    return replace(anim, faces=Faces.from_lists(out))
+
+
 @dataclass(frozen=True)
 class Case:
     """One golden stream: how to build the input, how to encode it, what error to expect."""
@@ -98,6 +111,13 @@ CASES: dict[str, Case] = {
     "conn-traversal-tube-kg1": Case(
         lambda: reorder_animation(sample_animation(frames=12, rings=6, segments=8, fps=24.0)),
         {"kg": 1.0},
+    ),
+    # v1.3: the tube, faces shuffled and rotated (vertex order kept), with keep_face_order
+    # False: CONNECTIVITY is LABELLED (docs/format.md 7.7: the vertex order kept, the faces
+    # decoded in the traversal's order, the geometry coded against that order)
+    "conn-labelled-tube-kg1": Case(
+        lambda: shuffled_faces(sample_animation(frames=12, rings=6, segments=8, fps=24.0)),
+        {"kg": 1.0, "keep_face_order": False},
     ),
 }
 
