@@ -1,6 +1,7 @@
 """Graceful shutdown, with real processes on loopback and real signals.
 
-SIGTERM to the API (`python -m service.server`): it stops accepting connections at once,
+SIGTERM to the API (`python -m service.server`; sent to its whole process tree, as systemd
+does, so its encoders get it too and must not die of it): it stops accepting connections at once,
 lets requests in flight finish (a slow upload, a slow streaming download) and running jobs
 finish within `MESHWAVE_SHUTDOWN_GRACE_S`, then exits 0; a job still running at the end of
 the grace period is stopped and given back to the queue (the next server runs it again).
@@ -14,7 +15,9 @@ scale-out one (PostgreSQL + Redis + S3 on moto, an API and `meshwave worker`s).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import os
 import signal
 import socket
 import threading
@@ -129,6 +132,18 @@ class SlowUpload(threading.Thread):
             self.error = exc
 
 
+def sigterm_tree(pid: int) -> int:
+    """SIGTERM to `pid` and every process under it (its forkserver, encoders), as systemd's
+    control-group stop does (Ctrl-C signals the whole process group alike); the count."""
+    from service.jobs.runner import process_tree
+
+    tree = process_tree(pid)
+    for p in tree:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p, signal.SIGTERM)
+    return len(tree)
+
+
 def refused(port: int) -> bool:
     """True when nothing accepts connections on `port` any more."""
     try:
@@ -176,7 +191,7 @@ def test_embedded_sigterm_drains_requests_and_jobs(tmp_path: Path) -> None:
             up.start()
             assert down.started_reading.wait(30) and up.sending.wait(30)
             t0 = time.monotonic()
-            srv.proc.send_signal(signal.SIGTERM)
+            assert sigterm_tree(srv.proc.pid) >= 3  # the server, its forkserver, the encoder
             time.sleep(0.5)
             assert srv.proc.poll() is None and refused(srv.port)  # draining, not accepting
             down.join(60)
@@ -289,7 +304,7 @@ def test_scaleout_sigterm_workers_and_api(tmp_path: Path, s3: S3Server) -> None:
                 victim = next(w for w in workers if w.pid == pid)
                 other = next(w for w in workers if w is not victim)
                 assert victim.proc is not None
-                victim.proc.send_signal(signal.SIGTERM)
+                sigterm_tree(victim.pid)
                 assert wait_exit(victim.proc, 20) < 12 and victim.proc.returncode == 0
                 t0 = time.monotonic()
                 while f"job {slow} started" not in other.log():
@@ -310,7 +325,7 @@ def test_scaleout_sigterm_workers_and_api(tmp_path: Path, s3: S3Server) -> None:
                 job = upload(c, [medium_part(1)], **MEDIUM).json()["id"]
                 holder_pid(db, job)
                 assert patient.proc is not None
-                patient.proc.send_signal(signal.SIGTERM)
+                assert sigterm_tree(patient.pid) >= 3
                 time.sleep(0.5)
                 waiting = upload(c, [small_part(2)], **MEDIUM).json()["id"]
                 wait_exit(patient.proc, 90)

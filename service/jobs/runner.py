@@ -637,12 +637,11 @@ class LocalProcessRunner:
 
     @staticmethod
     def _kill(proc: BaseProcess) -> None:
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(timeout=2)
+        # SIGKILL at once: encoders ignore SIGTERM (service/jobs/preload.py) and have nothing
+        # to clean up (their scratch is the supervisor's; their forks die with them)
         if proc.is_alive():
             proc.kill()
-            proc.join(timeout=2)
+            proc.join(timeout=5)
 
 
 def build_runner(
