@@ -113,6 +113,7 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
                 progress=update,
                 searched=searched,
                 layers=not getattr(args, "no_layers", False),
+                keep_face_order=not getattr(args, "any_face_order", False),
             )
         tmp.replace(out)
     finally:
@@ -326,6 +327,13 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
         action="store_true",
         help="renumber vertices and faces for the cheapest connectivity (the decoded mesh "
         "keeps the new order, not the input's)",
+    )
+    p.add_argument(
+        "--any-face-order",
+        action="store_true",
+        help="keep the vertex order but not the face list order: connectivity 2-4x smaller "
+        "(format 1.3 LABELLED, docs/format.md 7.7; the decoded faces, each with its winding, "
+        "come in another order)",
     )
     p.add_argument(
         "--no-layers",

@@ -238,3 +238,32 @@ def test_js_decoder_gives_the_same_faces(tmp_path: Path) -> None:
         timeout=600,
     )
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
+
+
+def test_cli_encode_any_face_order(tmp_path: Path) -> None:
+    """`meshwave encode --any-face-order`: LABELLED in the stream, smaller than without the
+    flag; the decoded animation has the input's vertex order (positions within the KG asked)
+    and the input's oriented faces in another order."""
+    from codec.cli import main
+    from codec.container import read_stream_info
+    from codec.io import read_animation, write_animation
+    from codec.metrics import kg_error
+    from codec.sample import sample_animation
+    from codec.segments import decode
+
+    anim = sample_animation(frames=10, rings=9, segments=12)
+    lists = [anim.faces.indices[a:b].tolist() for a, b in
+             zip(anim.faces.offsets[:-1], anim.faces.offsets[1:], strict=True)]
+    anim = type(anim)(anim.positions, Faces.from_lists(lists[::-1]), anim.fps)  # reversed list
+    write_animation(anim, str(tmp_path / "in"))
+    src = read_animation(tmp_path / "in")
+    args = ["encode", str(tmp_path / "in"), "-q"]
+    assert main([*args[:2], str(tmp_path / "a.mwv"), "-q"]) == 0
+    assert main([*args[:2], str(tmp_path / "b.mwv"), "--any-face-order", "-q"]) == 0
+    plain, data = (tmp_path / "a.mwv").read_bytes(), (tmp_path / "b.mwv").read_bytes()
+    assert read_stream_info(data).chunks[1].payload[0] == ConnectivityMethod.LABELLED
+    assert len(data) < len(plain)
+    out = decode(data)
+    assert out.faces != src.faces and oriented(out.faces) == oriented(src.faces)
+    assert kg_error(src.positions, out.positions) <= 0.1
+    assert decode(plain).faces == src.faces
