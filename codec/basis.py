@@ -166,6 +166,7 @@ class BasisFit:
     open_coefs: list[np.ndarray]  # per subband (n_b, 3, K + 1): lifted open-loop coefficients
     dropped_energy: float = 0.0  # energy of the components left out of `fields`
     mean_factor: float = 1.0  # the mean's step is field_step * mean_factor / sqrt(T)
+    predictors: np.ndarray | None = None  # (K,) the fields' predictors for `dpcm` (rd_fit's)
 
 
 @dataclass(frozen=True)
@@ -268,6 +269,7 @@ def truncate_fit(fit: BasisFit, k: int) -> BasisFit:
     return replace(
         fit,
         fields=fit.fields[:k],
+        predictors=None if fit.predictors is None else fit.predictors[:k],
         scales=fit.scales[:k],
         open_coefs=[c[:, :, keep] for c in fit.open_coefs],
         dropped_energy=fit.dropped_energy + float(np.sum(fit.scales[k:].astype(np.float64) ** 2)),
@@ -351,7 +353,7 @@ def quantize_basis(
     scales = fit.scales[:k].astype(np.float32)
     mean_q = quantize(fit.mean, mean_step)
     if stencils is not None and RATE_TOOLS.dpcm and k:
-        fields_q = _dpcm_fields(fields, mean_q, fields_q, field_step, stencils)
+        fields_q = _dpcm_fields(fields, mean_q, fields_q, field_step, stencils, fit.predictors)
     v = fit.positions.shape[1]
     fields_all = np.concatenate([dequantize(fields_q, field_step), np.ones((1, v))])
     coefs = _closed_loop(fit, dequantize(mean_q, mean_step), fields_all)
@@ -389,12 +391,16 @@ def rd_fit(fit: BasisFit, field_step: float, st: Stencils) -> BasisFit:
     mean_step = field_step * fit.mean_factor / np.sqrt(fit.like.frames)
     mult, m_mean = _step_multipliers(fit, field_step, mean_step, st)
     keep = np.append(mult, 1.0)  # the translation's coefficients are unchanged
+    fields = fit.fields / mult[:, None]
+    # the predictors `dpcm` keeps, chosen once here (not at every step the search tries)
+    _, predictors = column_residuals(quantize(fields.T[st.order], field_step), st)
     return replace(
         fit,
-        fields=fit.fields / mult[:, None],
+        fields=fields,
         scales=(fit.scales / mult).astype(fit.scales.dtype),
         open_coefs=[c * keep[None, None, :] for c in fit.open_coefs],
         mean_factor=fit.mean_factor * m_mean,
+        predictors=predictors,
     )
 
 
@@ -424,16 +430,19 @@ def _step_multipliers(
 
 def _dpcm_fields(
     fields: np.ndarray, mean_q: np.ndarray, fields_q: np.ndarray, field_step: float,
-    st: Stencils,
+    st: Stencils, chosen: np.ndarray | None = None,
 ) -> np.ndarray:
     """`(K, V)` field indices re-chosen in prediction order (rate tool `dpcm`): each column
-    keeps the predictor `column_residuals` picks for its plainly rounded indices, and its
-    residuals are rounded with dead zone DPCM_DEADZONE."""
+    keeps the predictor `chosen` gives it (rd_fit's), else the one `column_residuals` picks
+    for its plainly rounded indices, and its residuals are rounded with dead zone
+    DPCM_DEADZONE."""
     k = fields_q.shape[0]
-    q0 = np.concatenate([mean_q, fields_q.T], axis=1)[st.order]
-    _, predictors = column_residuals(q0, st)
+    if chosen is not None and len(chosen) >= k:
+        predictors = chosen[:k]
+    else:
+        _, predictors = column_residuals(fields_q.T[st.order], st)
     x = (fields[:k].T / field_step)[st.order]
-    out = dpcm_quantize(x, st, predictors[3:], DPCM_DEADZONE)
+    out = dpcm_quantize(x, st, predictors, DPCM_DEADZONE)
     spatial = np.empty_like(out)
     spatial[st.order] = out
     return spatial.T.copy()
