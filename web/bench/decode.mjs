@@ -15,6 +15,7 @@ import { join, basename } from 'node:path';
 import os from 'node:os';
 import { decode } from '../src/decoder/index.js';
 import { useWasm, wasmActive } from '../src/decoder/residuals.js';
+import { useWasmStencils } from '../src/decoder/stencils.js';
 
 const ROOT = fileURLToPath(new URL('../../', import.meta.url));
 const NAMES = ['chicken-crossing', 'elastic-cow', 'horse-collapse', 'horse-gallop', 'samba', 'walking-cat'];
@@ -81,15 +82,18 @@ for (const f of files) {
   let bestJs = Infinity;
   for (let i = 0; i < runs; i++) {
     useWasm(true);
+    useWasmStencils(true);
     let c0 = cpu();
     decode(data, { fullRate: true });
     best = Math.min(best, cpu() - c0);
     useWasm(false);
+    useWasmStencils(false);
     c0 = cpu();
     decode(data, { fullRate: true });
     bestJs = Math.min(bestJs, cpu() - c0);
   }
   useWasm(true);
+  useWasmStencils(true);
   // whole process, once: node start-up, module load, one decode
   const js = spawnSync(process.execPath, ['--input-type=module', '-e',
     `import {decode} from ${JSON.stringify(join(ROOT, 'web/src/decoder/index.js'))}; import {readFileSync} from 'node:fs';` +
@@ -114,7 +118,7 @@ for (const f of files) {
     pyWhole,
   });
 }
-console.log(`CPU time (user + system), best of ${runs} warm runs, load ${os.loadavg().map((x) => x.toFixed(1)).join(' ')}; JS = the default decoder (residual streams in WebAssembly: ${wasmActive()}), JS-only = its JS fallback; first = the first decode in a fresh process (JIT / kernel dispatch cold); process = module load or imports + first decode`);
+console.log(`CPU time (user + system), best of ${runs} warm runs, load ${os.loadavg().map((x) => x.toFixed(1)).join(' ')}; JS = the default decoder (residual streams in WebAssembly: ${wasmActive()}), JS-only = its JS fallbacks (residuals, spatial inverse, stencils); first = the first decode in a fresh process (JIT / kernel dispatch cold); process = module load or imports + first decode`);
 console.log('| sequence | T x V | bytes | JS M vf/s | JS-only M vf/s | Python M vf/s | JS / Python | JS first decode s | Python first decode s | JS process s | Python imports + first decode s |');
 console.log('|---|---|---|---|---|---|---|---|---|---|---|');
 for (const r of rows) {

@@ -2,10 +2,12 @@
 // cold, then `runs` times (`wasm: false`: the JS fallback of the residual decoder), and answers the wall times (ms). Not a test.
 import { decode } from '../src/decoder/index.js';
 import { useWasm, wasmActive } from '../src/decoder/residuals.js';
+import { useWasmStencils } from '../src/decoder/stencils.js';
 
 self.onmessage = async (e) => {
   const { urls, runs, wasm } = e.data;
-  useWasm(wasm !== false); // false: the residual streams with the JS loops only
+  useWasm(wasm !== false); // false: the JS loops only (residuals, spatial inverse, stencils)
+  useWasmStencils(wasm !== false);
   const out = [];
   for (const url of urls) {
     const data = new Uint8Array(await (await fetch(url)).arrayBuffer());

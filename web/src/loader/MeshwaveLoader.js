@@ -152,8 +152,11 @@ export class MeshwaveAnimation extends EventDispatcher {
     if (steps[steps.length - 1] !== this.stats.step) steps.push(this.stats.step);
     this.stats.path = this.path;
     if (firstTime) {
+      const marks = this.stats.marks; // (ms since navigation: the first frame's own cost)
+      marks.firstSegment = performance.now();
       this._setBounds();
       this.update(0);
+      marks.firstUpdate = performance.now();
       this.dispatchEvent({ type: 'firstframe' });
     }
     this.dispatchEvent({ type: 'level', segment: seg.index, level: seg.levels, levelShown: lv });

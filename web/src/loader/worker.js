@@ -27,6 +27,7 @@
 import { StreamDecoder } from '../decoder/index.js';
 import { addMesh } from '../decoder/stream.js';
 import { useWasm } from '../decoder/residuals.js';
+import { useWasmStencils } from '../decoder/stencils.js';
 import * as meshStore from './meshStore.js';
 // The decoder's modules, listed here so that the browser requests them all at once with this
 // file's imports instead of level by level down the import graph (4 round trips to 2).
@@ -121,7 +122,7 @@ async function handle(m) {
   const t0 = performance.now();
   try {
     if (m.type === 'push') {
-      if (pushes === 0 && m.wasm === false) useWasm(false);
+      if (pushes === 0 && m.wasm === false) { useWasm(false); useWasmStencils(false); }
       if (pushes++ === 0 && m.layers !== undefined && m.layers !== null) decoder.setMaxLayers(m.layers);
       if (head) await primeMesh(m.bytes);
       const computed = !decoder.mesh;

@@ -118,6 +118,7 @@ export class MeshwavePlayer {
         anim.controller.play();
         this._start();
         this._draw(0);
+        anim.stats.marks.firstDraw = performance.now();
         anim.stats.firstDrawMs = performance.now() - anim.stats.startedAt;
         anim.stats.firstDrawAt = performance.now(); // since the page's navigation start
         resolve(anim);
