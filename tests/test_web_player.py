@@ -301,6 +301,7 @@ def test_upload_through_the_index_and_play(
     assert stats["level"] == stats["totalLevels"] and stats["totalLevels"] >= 1
     assert stats["bytesLoaded"] == stats["bytesTotal"] > 0
     assert stats["decodeMs"] > 0
+    assert stats["bodyReader"] == "worker", stats  # the body went to the decoder's worker
     # progressive: coarse first, each finer quality layer (format 1.2; levels before) swapped in
     seen = stats["stepsSeen"]
     assert seen == sorted(seen) and seen[0] < seen[-1] == stats["steps"], seen
@@ -388,11 +389,14 @@ def test_player_partial_levels_are_the_full_rate_decode(
     page = browser.new_context(viewport={"width": 480, "height": 360}).new_page()
     # levels=1 fetches level by level: the manifest's URLs, which carry the read token
     fetch = "&fetch=levels" if levels == 1 else ""
+    # levels=0 reads the bitstream's body on the page (?transfer=0), the others in the worker
+    transfer = "&transfer=0" if levels == 0 else ""
     urls: list[str] = []
     page.on("request", lambda r: urls.append(r.url))
-    page.goto(server.url + uploaded + f"&levels={levels}{fetch}")
+    page.goto(server.url + uploaded + f"&levels={levels}{fetch}{transfer}")
     stats = _wait_full(page, top=False)
     assert stats["level"] == levels and stats["available"] == stats["frames"]
+    assert stats["bodyReader"] == ("page" if fetch or transfer else "worker"), stats
     assert stats["bytesLoaded"] == stats["bytesTotal"]
     level_urls = [u for u in urls if "/levels/" in u]
     if fetch:

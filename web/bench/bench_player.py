@@ -91,7 +91,7 @@ def main() -> None:
     ap.add_argument(
         "--baseline",
         action="store_true",
-        help="also time the page with the residual streams decoded in JS (?wasm=0), alternately",
+        help="also time the page as it was (?wasm=0&transfer=0), alternately",
     )
     args = ap.parse_args()
     vw, vh = (int(x) for x in args.viewport.split("x"))
@@ -112,7 +112,9 @@ def main() -> None:
                 continue
             link = srv.url + _upload(srv, name)
             res: dict[str, Any] = {}
-            variants = {"wasm": "", "js": "&wasm=0"} if args.baseline else {"wasm": ""}
+            # baseline: this session's start (residuals, stencils in JS; the page reads the body)
+            base = "&wasm=0&transfer=0"
+            variants = {"wasm": "", "js": base} if args.baseline else {"wasm": ""}
             for mode in ("cold", "warm") if args.only != "play" else ():
                 # the variants alternate run by run: the baseline (residual streams in JS,
                 # ?wasm=0) sees the same machine load as the default

@@ -15,7 +15,7 @@
 // and its per-frame coefficients at the full frame rate, else its positions at the full frame
 // rate (the missing details zero, as `--full-rate`).
 
-const PIECE = 64 * 1024; // largest push to the worker, bytes
+export const PIECE = 64 * 1024; // largest push to the worker, bytes
 
 const UNIT_ENDS = new Set([2, 3, 4, 6]); // CONNECTIVITY, LF, DETAIL, LAYER (docs/format.md §2)
 
@@ -54,33 +54,57 @@ export class ChunkScanner {
   }
 }
 
+/** The Error of a worker's error answer (a FormatError's chunk and offset kept). */
+function workerError(m) {
+  const err = new Error(m.message);
+  err.name = m.name || 'Error';
+  if (m.chunk !== undefined) err.chunk = m.chunk;
+  if (m.offset !== undefined) err.offset = m.offset;
+  return err;
+}
+
 /** Worker client: request/answer by id. */
 export class DecoderClient {
-  /** @param {string | URL | Worker} worker the worker script, or a worker already started */
-  constructor(worker) {
+  /**
+   * @param {string | URL | Worker} worker the worker script, or a worker already started
+   * @param {any[]} [backlog] messages that worker sent before this client took it over
+   */
+  constructor(worker, backlog = []) {
     this.worker = worker instanceof Worker ? worker : new Worker(worker, { type: 'module' });
     this.pending = new Map();
-    this.nextId = 1;
+    this.nextId = 1; // (id 0: the 'stream' request a page's boot script sent)
     this.failed = null;
-    this.worker.onmessage = (e) => {
-      const m = e.data;
-      const p = this.pending.get(m.id);
-      if (!p) return;
-      this.pending.delete(m.id);
-      if (m.type === 'error') {
-        const err = new Error(m.message);
-        err.name = m.name || 'Error';
-        if (m.chunk !== undefined) err.chunk = m.chunk;
-        if (m.offset !== undefined) err.offset = m.offset;
-        p.reject(err);
-      } else p.resolve(m);
-    };
+    this.streamMessages = [];
+    this.onStream = null;
+    this.worker.onmessage = (e) => this._message(e.data);
+    for (const m of backlog.splice(0)) this._message(m);
     this.worker.onerror = (e) => {
       const err = new Error(`meshwave decoder worker failed: ${e.message || 'could not start'}`);
       for (const p of this.pending.values()) p.reject(err);
       this.pending.clear();
       this.failed = err;
+      if (this.onStream) this.onStream({ type: 'error', id: 0, message: err.message });
     };
+  }
+
+  /** Messages of the boot script's 'stream' request (id 0) go to `fn`, the earlier ones first. */
+  streamTo(fn) {
+    this.onStream = fn;
+    for (const m of this.streamMessages.splice(0)) fn(m);
+    if (this.failed) fn({ type: 'error', id: 0, message: this.failed.message });
+  }
+
+  _message(m) {
+    if (m.id === 0) {
+      if (this.onStream) this.onStream(m);
+      else this.streamMessages.push(m);
+      return;
+    }
+    const p = this.pending.get(m.id);
+    if (!p) return;
+    this.pending.delete(m.id);
+    if (m.type === 'error') p.reject(workerError(m));
+    else p.resolve(m);
   }
 
   request(msg, transfer = []) {
@@ -106,9 +130,12 @@ export class DecoderClient {
  * @property {number} [layers] a v1.2 stream: use at most this many quality layers per segment
  * @property {boolean} [wasm] false: the decoder's residual streams with its JS loops instead of
  *   WebAssembly (a benchmark's baseline; default true where WebAssembly runs)
- * @property {{worker?: Worker, manifest?: Promise<Response>, bitstream?: Promise<Response>}} [boot]
+ * @property {{worker?: Worker, manifest?: Promise<Response>, bitstream?: Promise<Response>,
+ *   streamed?: Promise<Response|null>, messages?: any[]}} [boot]
  *   a worker and requests a page started before this module loaded (web/pages/player.html):
- *   the manifest of `url` and its bitstream
+ *   the manifest of `url` and its bitstream; `streamed`: the bitstream's response once its
+ *   body went to the worker (a 'stream' request, id 0, with the levels / layers / wasm options),
+ *   null if it did not (the page then reads it); `messages`: what the worker sent meanwhile
  */
 
 export class StreamSource {
@@ -118,7 +145,8 @@ export class StreamSource {
     this.opts = opts;
     const boot = opts.boot || {};
     this.boot = boot;
-    this.client = new DecoderClient(boot.worker || opts.workerUrl || new URL('./worker.js', import.meta.url).href);
+    this.client = new DecoderClient(boot.worker || opts.workerUrl || new URL('./worker.js', import.meta.url).href,
+      boot.worker ? boot.messages : []);
     this.manifest = null;
     this.header = null;
     this.connectivity = null;
@@ -189,6 +217,16 @@ export class StreamSource {
     let received = 0;
     for (const src of urls) {
       const early = this.opts.fetchMode !== 'levels' ? this.boot.bitstream : undefined;
+      if (early && this.boot.streamed) {
+        const sent = await this.boot.streamed;
+        if (sent) { // the worker reads the body itself
+          if (!this.stats.bytesTotal) this.stats.bytesTotal = Number(sent.headers.get('Content-Length')) || 0;
+          this.stats.bodyReader = 'worker';
+          await this._workerStream();
+          continue;
+        }
+      }
+      this.stats.bodyReader = 'page';
       const res = await this._fetch(new URL(src, u).href, early);
       if (!this.stats.bytesTotal) this.stats.bytesTotal = Number(res.headers.get('Content-Length')) || 0;
       const reader = res.body.getReader();
@@ -237,19 +275,40 @@ export class StreamSource {
         const r = await this.client.request({ type: 'push', bytes, levels: this.opts.levels, layers: this.opts.layers,
           wasm: this.opts.wasm },
           [bytes.buffer]);
-        this.stats.decodeMs += r.ms;
-        const marks = this.stats.marks; // (worker clock: epoch ms; here: ms since navigation)
-        if (!marks.workerLoaded) marks.workerLoaded = r.loadedAt - performance.timeOrigin;
-        if (!marks.firstPush) marks.firstPush = r.received - performance.timeOrigin;
-        this.stats.timings = r.timings;
-        if (r.meshCached) this.stats.meshCached = true; // faces and stencils from the page's cache
-        this._events(r);
+        this._answer(r);
       }
     } catch (err) {
       this.error = err;
     } finally {
       this.busy = null;
     }
+  }
+
+  /** The worker reads the bitstream (the boot script's 'stream' request): its answers. */
+  _workerStream() {
+    return new Promise((resolve, reject) => {
+      this.client.streamTo((m) => {
+        if (m.type === 'progress') {
+          if (!this.stats.bytesLoaded) this.stats.marks.firstBytes = m.at - performance.timeOrigin;
+          this.stats.bytesLoaded = m.loaded;
+          this._emit({ type: 'progress', loaded: m.loaded, total: this.stats.bytesTotal });
+        } else if (m.type === 'pushed') {
+          try { this._answer(m); } catch (err) { reject(err); }
+        } else if (m.type === 'streamed') resolve(undefined);
+        else if (m.type === 'error') reject(workerError(m));
+      });
+    });
+  }
+
+  /** A push's answer: timings, marks, then the events and the segments' data. */
+  _answer(r) {
+    this.stats.decodeMs += r.ms;
+    const marks = this.stats.marks; // (worker clock: epoch ms; here: ms since navigation)
+    if (!marks.workerLoaded) marks.workerLoaded = r.loadedAt - performance.timeOrigin;
+    if (!marks.firstPush) marks.firstPush = r.received - performance.timeOrigin;
+    this.stats.timings = r.timings;
+    if (r.meshCached) this.stats.meshCached = true; // faces and stencils from the page's cache
+    this._events(r);
   }
 
   _events(r) {

@@ -21,6 +21,12 @@
 //     (`layer`: the index of the last layer decoded, v1.0 / v1.1: the detail level; `layers`:
 //      the segment's layer count; `kg`: its KG in percent, v1.2 only, else null)
 //   {type:'positions', id, segment, levels?} -> {type:'positions', id, ...the 'frames' data}
+//   {type:'stream', id, body: ReadableStream, levels?, layers?, wasm?} (the bitstream's response
+//     body, transferred by the page as soon as its headers are in): the worker reads it itself,
+//     cuts it on unit boundaries and pushes it as 'push' does, answering every push with a
+//     'pushed' message of this id, {type:'progress', id, loaded, at} per network read, and
+//     {type:'streamed', id, bytes} at the end; the page's main thread (busy loading three.js
+//     meanwhile) is then not between the network and the decoder.
 // A failure answers {type:'error', id, name, message, chunk?, offset?}: a FormatError names the
 // chunk and the byte offset. After an error in 'push' the stream is unusable.
 
@@ -29,6 +35,7 @@ import { addMesh } from '../decoder/stream.js';
 import { useWasm } from '../decoder/residuals.js';
 import { useWasmStencils } from '../decoder/stencils.js';
 import * as meshStore from './meshStore.js';
+import { ChunkScanner, PIECE } from './source.js';
 // The decoder's modules, listed here so that the browser requests them all at once with this
 // file's imports instead of level by level down the import graph (4 round trips to 2).
 import '../decoder/stream.js';
@@ -114,37 +121,114 @@ async function primeMesh(bytes) {
   if (cached) addMesh(cached);
 }
 
-// Requests are handled one after the other (a push may wait for the mesh cache).
+// Requests are handled one after the other (a push may wait for the mesh cache); a 'stream'
+// reads on its own and puts its pushes in the same chain.
 let chain = Promise.resolve();
-self.onmessage = (e) => { chain = chain.then(() => handle(e.data)); };
+self.onmessage = (e) => {
+  if (e.data && e.data.type === 'stream') stream(e.data);
+  else chain = chain.then(() => handle(e.data));
+};
+
+/** Decode one push; returns the 'pushed' message and its transfer list. */
+async function pushBytes(m, t0) {
+  if (pushes === 0 && m.wasm === false) { useWasm(false); useWasmStencils(false); }
+  if (pushes++ === 0 && m.layers !== undefined && m.layers !== null) decoder.setMaxLayers(m.layers);
+  if (head) await primeMesh(m.bytes);
+  const computed = !decoder.mesh;
+  const events = decoder.push(m.bytes);
+  if (computed && decoder.mesh && conn && decoder.timings.connectivity > 0) {
+    const mesh = decoder.mesh; // decoded here: kept for the next visit, after this answer
+    setTimeout(() => meshStore.store(conn, mesh).catch(() => {}), 0);
+  }
+  const grew = events.filter((ev) => ev.type === 'unit' || ev.type === 'layer');
+  const changed = [...new Set(grew.map((ev) => ev.segment))];
+  const data = [];
+  const transfer = [];
+  for (const s of changed.sort((a, b) => a - b)) {
+    const [d, t] = segmentData(s, m.levels);
+    data.push(d);
+    transfer.push(...t);
+  }
+  const segments = (decoder.segments || []).map((s) => ({ ...s }));
+  return [{ type: 'pushed', id: m.id, events: events.filter((ev) => ev.type !== 'unit'),
+    segments, done: !!decoder.done, data, ms: performance.now() - t0,
+    received: performance.timeOrigin + t0, loadedAt: LOADED_AT, timings: { ...decoder.timings },
+    meshCached: !!(decoder.mesh && decoder.timings.connectivity === 0) }, transfer];
+}
+
+/** The 'stream' request: read the body, push it piece by piece (see source.js _pump). */
+async function stream(m) {
+  const scan = new ChunkScanner();
+  const parts = [];
+  let received = 0;
+  let shown = false; // a push has given data: later pushes take everything that has arrived
+  let failed = null;
+  let pumping = null;
+  const pump = async () => {
+    while (parts.length && !failed) {
+      let bytes = parts.shift();
+      if (shown && parts.length) {
+        const all = [bytes, ...parts.splice(0)];
+        bytes = new Uint8Array(all.reduce((n, p) => n + p.byteLength, 0));
+        let o = 0;
+        for (const p of all) { bytes.set(p, o); o += p.byteLength; }
+      }
+      const t0 = performance.now();
+      const [msg, transfer] = await pushBytes({ ...m, bytes }, t0);
+      if (msg.data.length) shown = true;
+      self.postMessage(msg, transfer);
+      // (let the reads that completed meanwhile queue their bytes before the next push)
+      await new Promise((resolve) => setTimeout(resolve, 0));
+    }
+  };
+  // pushes go through the request chain (one request at a time, as the page's own)
+  const schedule = () => {
+    if (pumping) return;
+    pumping = chain = chain.then(pump).catch((err) => { failed = err; }).finally(() => { pumping = null; });
+  };
+  const reader = m.body.getReader();
+  try {
+    for (;;) {
+      const { done, value } = await reader.read();
+      if (done) break;
+      scan.feed(value);
+      self.postMessage({ type: 'progress', id: m.id, loaded: received + value.byteLength, at: performance.timeOrigin + performance.now() });
+      let start = 0;
+      while (start < value.byteLength) {
+        const at = received + start;
+        let end = Math.min(value.byteLength, start + PIECE);
+        const cut = scan.cuts.find((c) => c > at && c < received + end);
+        if (cut !== undefined) end = cut - received;
+        parts.push(value.slice(start, end));
+        start = end;
+      }
+      received += value.byteLength;
+      schedule();
+      if (failed) throw failed;
+    }
+    while (pumping || (parts.length && !failed)) {
+      schedule();
+      await pumping;
+    }
+    if (failed) throw failed;
+    self.postMessage({ type: 'streamed', id: m.id, bytes: received });
+  } catch (err) {
+    reader.cancel().catch(() => {});
+    postError(m.id, err);
+  }
+}
+
+function postError(id, err) {
+  self.postMessage({ type: 'error', id, name: err && err.name,
+    message: String((err && err.message) || err), chunk: err && err.chunk, offset: err && err.offset });
+}
 
 async function handle(m) {
   const t0 = performance.now();
   try {
     if (m.type === 'push') {
-      if (pushes === 0 && m.wasm === false) { useWasm(false); useWasmStencils(false); }
-      if (pushes++ === 0 && m.layers !== undefined && m.layers !== null) decoder.setMaxLayers(m.layers);
-      if (head) await primeMesh(m.bytes);
-      const computed = !decoder.mesh;
-      const events = decoder.push(m.bytes);
-      if (computed && decoder.mesh && conn && decoder.timings.connectivity > 0) {
-        const mesh = decoder.mesh; // decoded here: kept for the next visit, after this answer
-        setTimeout(() => meshStore.store(conn, mesh).catch(() => {}), 0);
-      }
-      const grew = events.filter((ev) => ev.type === 'unit' || ev.type === 'layer');
-      const changed = [...new Set(grew.map((ev) => ev.segment))];
-      const data = [];
-      const transfer = [];
-      for (const s of changed.sort((a, b) => a - b)) {
-        const [d, t] = segmentData(s, m.levels);
-        data.push(d);
-        transfer.push(...t);
-      }
-      const segments = (decoder.segments || []).map((s) => ({ ...s }));
-      self.postMessage({ type: 'pushed', id: m.id, events: events.filter((ev) => ev.type !== 'unit'),
-        segments, done: !!decoder.done, data, ms: performance.now() - t0,
-        received: performance.timeOrigin + t0, loadedAt: LOADED_AT, timings: { ...decoder.timings },
-        meshCached: !!(decoder.mesh && decoder.timings.connectivity === 0) }, transfer);
+      const [msg, transfer] = await pushBytes(m, t0);
+      self.postMessage(msg, transfer);
     } else if (m.type === 'positions') {
       const info = segmentInfo(m.segment);
       const avail = info ? info.levelsAvailable : 0;
@@ -157,7 +241,6 @@ async function handle(m) {
       throw new Error(`unknown request type ${JSON.stringify(m.type)}`);
     }
   } catch (err) {
-    self.postMessage({ type: 'error', id: m.id, name: err && err.name,
-      message: String((err && err.message) || err), chunk: err && err.chunk, offset: err && err.offset });
+    postError(m.id, err);
   }
 }
