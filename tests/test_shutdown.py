@@ -46,7 +46,10 @@ from tests.service_helpers import (
     wait_running,
 )
 
-pytestmark = needs_codec
+pytestmark = [
+    needs_codec,
+    pytest.mark.filterwarnings("ignore:BlockingConnection is deprecated:DeprecationWarning"),
+]
 
 MEDIUM = {"kg": 0.5, "levels": 2}
 SLOW = {"bpvf": 12, "levels": 3}
@@ -355,6 +358,45 @@ def test_scaleout_sigterm_workers_and_api(tmp_path: Path, s3: S3Server) -> None:
             assert up.response is not None and up.response.status_code == 202, up.error
             assert pg_row(db, up.response.json()["id"])["status"] == "queued"
             assert ready_messages(queue_url, queue) == 2
+        finally:
+            api.stop()
+            for w in workers:
+                w.stop()
+            drop_queue(queue_url, queue)
+
+
+def test_worker_sigterm_gives_back_on_rabbitmq(tmp_path: Path, s3: S3Server) -> None:
+    """The same release over RabbitMQ (PostgreSQL + S3 as above): a SIGTERM'd worker's
+    message goes back when its connection closes, and the other worker starts the job within
+    seconds, not after the 30 s lease (attempt 2, done)."""
+    from tests.test_queue_workers import Worker, broker_url, drop_queue
+
+    queue_url = broker_url("amqp")
+    queue = f"mw-shutdown-{uuid.uuid4().hex[:10]}"
+    with fresh_database() as db:
+        env = server_env(api_keys=KEY, database_url=db, blob_url=f"s3://{s3.new_bucket()}/d",
+                         queue_url=queue_url, queue_name=queue, token_secret="shared-secret-01",
+                         queue_lease_s="30", shutdown_grace_s="1")  # fmt: skip
+        api = Server(data_dir=tmp_path / "api", env=env)
+        workers = [Worker(tmp_path / f"w{i}", env, f"worker{i}") for i in range(2)]
+        try:
+            api.start(timeout=120)
+            for w in workers:
+                w.start()
+            with api.client() as c:
+                slow = upload(c, [slow_part(5)], **SLOW).json()["id"]
+                pid = holder_pid(db, slow)
+                victim = next(w for w in workers if w.pid == pid)
+                other = next(w for w in workers if w is not victim)
+                assert victim.proc is not None
+                sigterm_tree(victim.pid)
+                assert wait_exit(victim.proc, 20) < 12 and victim.proc.returncode == 0
+                t0 = time.monotonic()
+                while f"job {slow} started" not in other.log():
+                    assert time.monotonic() - t0 < 10, other.log()  # the lease is 30 s
+                    time.sleep(0.05)
+                st = wait_job(c, slow, timeout=180)
+                assert st["status"] == "done" and pg_row(db, slow)["attempts"] == 2, st
         finally:
             api.stop()
             for w in workers:
