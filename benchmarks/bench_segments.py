@@ -7,6 +7,7 @@ memory against length (issue 9).
     python -m benchmarks.bench_segments seamfix [--carry 0 8 32] [--overlap 16]
     python -m benchmarks.bench_segments scale [--lengths 1600 18000] [--jobs 1 2] [--bpvf 4]
     python -m benchmarks.bench_segments real  [--kg 0.1 0.3]
+    python -m benchmarks.bench_segments startup [--repeat 5]
 
 The long sequence is chicken-crossing (../shared/data, 150 frames, 3030 vertices) played
 forward and back (frames 0..149, 148..1, 0.. ...), as in the issue.
@@ -29,6 +30,8 @@ forward and back (frames 0..149, 148..1, 0.. ...), as in the issue.
   process and its workers (this 2-core machine is shared: wall time depends on the load, CPU
   time less). Goals: encode >= 2 M, decode >= 5 M
   vertex-frames/s, time(18000)/time(1600) <= 12, peak RSS <= 4 x one float32 segment + 250 MB.
+* startup: `meshwave decode` of a small stream in a fresh process: start-up (to the decoder's
+  first step; goal <= 0.4 s) and the whole command, wall and CPU, best of --repeat.
 * real: bpvf of the default (v1.1) stream against codec.coder's v1.0 stream on the six
   real sequences (all shorter than the default S: one segment each).
 
@@ -344,6 +347,55 @@ def cmd_real(args: argparse.Namespace) -> list[dict[str, Any]]:
     return rows
 
 
+_CHILD_STARTUP = textwrap.dedent(
+    """
+    import json, resource, sys, time
+    import codec.segments as segments
+    began = {}
+    real = segments.plan_decode
+
+    def plan_decode(*args, **kwargs):  # the decoder's first step: start-up ends here
+        if not began:
+            u = resource.getrusage(resource.RUSAGE_SELF)
+            began.update(cpu=u.ru_utime + u.ru_stime, at=time.time())
+        return real(*args, **kwargs)
+
+    segments.plan_decode = plan_decode
+    from codec.cli import main
+    code = main(sys.argv[1:])
+    u = resource.getrusage(resource.RUSAGE_SELF)
+    print(json.dumps({"code": code, "began_at": began["at"], "began_cpu": began["cpu"],
+                      "cpu": u.ru_utime + u.ru_stime, "ended_at": time.time()}))
+    """
+)
+
+
+def cmd_startup(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """`meshwave decode` of a small stream (chicken-crossing, 150 frames, KG 0.3 %) in a
+    fresh process, best of --repeat: start-up (process start to the decoder's first step,
+    `plan_decode`: interpreter, imports, argument parsing, reading the file) and the whole
+    command; the kernels' loading falls in the decode (they load on first use)."""
+    from codec import segments
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    src = OUT / f"startup_{os.getpid()}.mwv"
+    dst = OUT / f"startup_{os.getpid()}.npz"
+    src.write_bytes(segments.encode(_base(), kg=0.3, jobs=1))
+    rows = []
+    for _ in range(args.repeat):
+        t0 = time.time()
+        out = _child(_CHILD_STARTUP, "decode", str(src), str(dst))
+        rows.append({"bytes": src.stat().st_size, "startup_s": out["began_at"] - t0,
+                     "startup_cpu_s": out["began_cpu"], "whole_s": out["process_wall"],
+                     "whole_cpu_s": out["process_cpu"], "load_avg": os.getloadavg()[0]})
+        print(json.dumps(rows[-1]), flush=True)
+    src.unlink(missing_ok=True)
+    dst.unlink(missing_ok=True)
+    best = {k: min(r[k] for r in rows) for k in rows[0] if k != "bytes"}
+    print("best:", json.dumps(best))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="mode", required=True)
@@ -375,9 +427,11 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("real")
     p.add_argument("--kg", type=float, nargs="+", default=[0.1, 0.3])
     p.add_argument("--sequences", nargs="*")
+    p = sub.add_parser("startup")
+    p.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     modes = {"rate": cmd_rate, "seams": cmd_seams, "seamfix": cmd_seamfix, "scale": cmd_scale,
-             "real": cmd_real}
+             "real": cmd_real, "startup": cmd_startup}
     rows = modes[args.mode](args)
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / f"segments_{args.mode}.json").write_text(json.dumps(rows, indent=2))
