@@ -182,25 +182,38 @@ def pure_basis_measured(
     kg: float,
     factors: tuple[float, ...] = BASIS_K_FACTORS,
     keep: bool = False,
+    found: _Found | None = None,
 ) -> tuple[bytes, float] | None:
     """`pure_basis`'s stream and its exact KG error (percent), measured while searching the
     step (no decode). keep: remember the results for the same input array (unchanged, the
     same faces and settings) searched again with the same fit (fit_of's, kept, reuses its
-    fields), and reuse those remembered."""
+    fields), and reuse those remembered. found: `pure_basis_found(prep, fit)`, looked up
+    once by a caller trying several targets on one input (each look-up checks a digest of
+    the whole input)."""
     if fit is None:
         return None
+    if found is None:
+        if not keep or not isinstance(prep.anim.positions, np.ndarray):
+            return _pure_basis_measured(prep, fit, kg, factors)
+        found = pure_basis_found(prep, fit)
+    if (kg, factors) not in found:
+        found[(kg, factors)] = _pure_basis_measured(prep, fit, kg, factors)
+    return found[(kg, factors)]
+
+
+def pure_basis_found(prep: Prepared, fit: BasisFit) -> _Found:
+    """The results remembered for `prep`'s input array and `fit` (pure_basis_measured with
+    keep=True), per (kg, factors): a new empty record when there are none; only an input
+    array (not a view of something else) is remembered."""
     source = prep.anim.positions
-    if not keep or not isinstance(source, np.ndarray):
-        return _pure_basis_measured(prep, fit, kg, factors)
+    if not isinstance(source, np.ndarray):
+        return {}
     key = (prep.header, prep.connectivity, prep.extent, id(fit.fields))
     kept = _PURE.get(source, key)
     if kept is None:
         kept = (fit.fields, {})
         _PURE.put(source, key, kept)
-    done = kept[1]
-    if (kg, factors) not in done:
-        done[(kg, factors)] = _pure_basis_measured(prep, fit, kg, factors)
-    return done[(kg, factors)]
+    return kept[1]
 
 
 def _pure_basis_measured(

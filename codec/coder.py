@@ -24,7 +24,7 @@ from codec.animation import Animation
 from codec.assembly import Prepared, Progress, assemble, plans_error, prepare
 from codec.band import BAND_HEADER, BAND_PREDICTOR_MASK, band_rows
 from codec.basis import BasisFit
-from codec.basis_policy import BASIS_K_FACTORS, fit_of, pure_basis_measured
+from codec.basis_policy import BASIS_K_FACTORS, fit_of, pure_basis_found, pure_basis_measured
 from codec.blas import single_threaded_blas
 from codec.container import read_stream_info
 from codec.decoder import decode, mesh_of
@@ -265,6 +265,7 @@ class _KgSearch:
     _fit: Any = _UNSET
     _model: RateDistortionModel | None = None
     skipped_bytes: float = 0.0  # the model size of the plain stream `measured` last skipped
+    _found: Any = None  # keep: the basis streams remembered for this input (pure_basis_found)
 
     def fit(self) -> BasisFit | None:
         if self._fit is _UNSET:
@@ -304,7 +305,13 @@ class _KgSearch:
         fit = self.fit()
         if progress is not None:
             progress(0.3)
-        pure = pure_basis_measured(prep, fit, kg, factors, self.keep) if self.spatial else None
+        if self.keep and fit is not None and self._found is None:
+            self._found = pure_basis_found(prep, fit)  # one digest of the input per search
+        pure = (
+            pure_basis_measured(prep, fit, kg, factors, self.keep, self._found)
+            if self.spatial
+            else None
+        )
         if progress is not None:
             progress(0.5)
         if pure is not None and effort == "fast" and t * v > FAST_SMALL_INPUT:
