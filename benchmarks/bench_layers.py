@@ -221,15 +221,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kg", type=float, default=0.1)
     ap.add_argument("--plot", type=Path)
     ap.add_argument(
-        "--pass-bits",
-        type=int,
-        help="bit planes per refinement pass (codec.layers.PASS_BITS; default the encoder's)",
+        "--mid-fraction",
+        type=float,
+        help="the middle pass's shift as a fraction of the first (codec.layers.MID_FRACTION; "
+        "default the encoder's)",
     )
     args = ap.parse_args(argv)
-    if args.pass_bits is not None:
+    if args.mid_fraction is not None:
         import codec.layers
 
-        codec.layers.PASS_BITS = args.pass_bits
+        codec.layers.MID_FRACTION = args.mid_fraction
     rows = []
     for name in args.sequences:
         if not (data_dir() / name).is_dir():
@@ -238,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(measure(name, args.kg))
         print(f"{name}: done", flush=True)
     OUT.mkdir(exist_ok=True)
-    suffix = "" if args.pass_bits is None else f"_pass{args.pass_bits}"
+    suffix = "" if args.mid_fraction is None else f"_mid{args.mid_fraction:g}"
     (OUT / f"layers{suffix}.json").write_text(json.dumps(rows, indent=1) + "\n")
     print(table(rows))
     print(curves(rows))

@@ -75,14 +75,24 @@ hold the mean shape alone)."""
 MAX_AUTO_SHIFT = 12
 """Largest first shift the encoder's choice considers."""
 
-PASS_BITS = 5
-"""Bit planes per refinement pass, at most (fewer passes cost fewer bytes in all)."""
+MID_FRACTION = 1 / 3
+"""The middle pass's shift, as a fraction of the first shift B: passes B, round(B / 3), 0
+(measured on the six real sequences against B / 2 and 1, 2, 3 bit planes: docs/format.md
+11.8)."""
+
+ONE_PASS_MAX = 5
+"""Up to this first shift, one refinement pass (a small segment's extra pass costs more in
+stream overheads than it brings)."""
 
 LAYER_SHARE = 0.10
 """The layers of a pass are cut at about this share of the segment's v1.0 stream."""
 
 MIN_LAYER_BYTES = 512
 """... and at least this many bytes."""
+
+ORDER_BY_GAIN = True
+"""Within a pass, order the refinements and the new components by the squared error each
+removes per byte (plan_layers' weights) rather than the new components first."""
 
 
 def at_shift(q: np.ndarray, b: int) -> np.ndarray:
@@ -335,19 +345,49 @@ def _alive(qb: QuantizedBasis, b: int) -> int:
 
 
 def pass_shifts(first: int) -> list[int]:
-    """The refinement passes' shifts after a first shift `first`: ceil(first / PASS_BITS)
-    passes evenly spaced down to 0."""
-    n = -(-first // PASS_BITS)
-    return [first] + [int(round(first * (n - i) / n)) for i in range(1, n + 1)] if n else [0]
+    """The refinement passes' shifts after a first shift `first`: `first`, `round(first *
+    MID_FRACTION)` (when `first` > ONE_PASS_MAX), 0."""
+    mid = int(round(first * MID_FRACTION))
+    return [first] + ([mid] if first > ONE_PASS_MAX else []) + ([0] if first else [])
+
+
+def column_weights(qb: QuantizedBasis, h: StreamHeader) -> np.ndarray:
+    """`(3 + K,)` what a unit of squared index error costs in squared position error, per
+    column, summed over the segment's frames at full rate: `T m^2` for the mean columns, `f^2
+    sum_{t,c} P[t][c][k]^2` for field k (`P` its synthesized coefficients; the components'
+    cross terms neglected: their trajectories are nearly orthogonal)."""
+    from codec.decoder import synthesize
+
+    _, detail_lens = subband_frame_counts(h)
+    part = synthesize(qb.coefficient_bands(), detail_lens, h.levels, True, h)
+    assert part is not None  # (T, 3, K + 1)
+    energy = np.einsum("tck,tck->k", part[:, :, :-1], part[:, :, :-1])
+    return np.concatenate([np.full(3, part.shape[0] * qb.mean_step**2), energy * qb.field_step**2])
+
+
+def _index_error(q: np.ndarray, b: int | None) -> np.ndarray:
+    """Per column of final indices `q` `(V, w)`: the squared error sum of their values at
+    shift b (None: the column absent, its values 0)."""
+    if b is None:
+        return np.sum(q.astype(np.float64) ** 2, axis=0)
+    e = index_values(at_shift(q, b), np.full(q.shape[1], b)) - q
+    return np.sum(e**2, axis=0)
 
 
 def plan_layers(
-    qb: QuantizedBasis, st: Stencils, shifts: list[int], target: float
+    qb: QuantizedBasis,
+    st: Stencils,
+    shifts: list[int],
+    target: float,
+    weights: np.ndarray | None = None,
 ) -> list[LayerStep]:
     """The BASIS layers of passes at `shifts` (decreasing to 0): layer 0 = the mean and the
     components alive at shifts[0]; each later pass refines the present columns (mean first,
-    then the components in order of energy) and brings the components alive at its shift, cut
-    into layers of about `target` bytes (estimated by order-0 entropy)."""
+    then the components in order of energy), the last pass also brings the other components
+    (at shift 0), cut into layers of about `target` bytes (estimated by order-0 entropy).
+    weights: `(3 + K,)` `column_weights`: the last pass's refinements and new components are
+    then merged, each sequence in its order, by the squared error each removes per estimated
+    byte (else: the new components first)."""
     pairs = zip(shifts, shifts[1:], strict=False)
     if not shifts or shifts[-1] != 0 or any(a <= b for a, b in pairs):
         raise ValueError(f"shifts must decrease strictly to 0, got {shifts}")
@@ -357,7 +397,8 @@ def plan_layers(
     plan = [LayerStep(shifts[0], k0)]
     present = k0
     for prev, b in zip(shifts, shifts[1:], strict=False):
-        new_k = k_all if b == 0 else max(_alive(qb, b), present)
+        # components enter in layer 0 or at shift 0 (coded once, directly: no refinement)
+        new_k = k_all if b == 0 else present
         old = at_shift(cols[:, : 3 + present], prev)
         refined = at_shift(cols[:, : 3 + present], b)
         lo, hi = refinement_interval(old, np.full(old.shape[1], prev - b))
@@ -368,11 +409,33 @@ def plan_layers(
         if fresh.shape[1]:
             resid, _ = column_residuals(fresh, st)
             costs += [order0_bits(resid[:, c : c + 1]) / 8.0 + 8.0 for c in range(resid.shape[1])]
-        # the new components first, then the refinements of the present columns (mean, then
-        # components by energy; the reverse order measured no better); cut by size
+        # items: the refinements of the present columns (mean, then components by energy)
+        # and the new components; cut by size
         n_ref = 3 + present
         n_new = new_k - present
-        order_items = [*range(n_ref, n_ref + n_new), *range(n_ref)]
+        if weights is None:
+            order_items = [*range(n_ref, n_ref + n_new), *range(n_ref)]
+        else:
+            gain_ref = weights[:n_ref] * (
+                _index_error(cols[:, :n_ref], prev) - _index_error(cols[:, :n_ref], b)
+            )
+            new_cols = cols[:, n_ref : n_ref + n_new]
+            gain_new = weights[n_ref : n_ref + n_new] * (
+                _index_error(new_cols, None) - _index_error(new_cols, b)
+            )
+            gains = np.concatenate([gain_ref, gain_new])
+            order_items, i_r, i_n = [], 0, n_ref
+            while i_r < n_ref or i_n < n_ref + n_new:
+                take_new = i_r == n_ref or (
+                    i_n < n_ref + n_new
+                    and gains[i_n] * costs[i_r] > gains[i_r] * costs[i_n]
+                )
+                if take_new:
+                    order_items.append(i_n)
+                    i_n += 1
+                else:
+                    order_items.append(i_r)
+                    i_r += 1
         cuts, acc = [], 0.0
         for pos_i, item in enumerate(order_items):
             acc += costs[item]
@@ -381,8 +444,9 @@ def plan_layers(
                 acc = 0.0
         bounds = [0, *cuts, len(order_items)]
         for a, z in zip(bounds, bounds[1:], strict=False):
-            k_after = present + min(z, n_new)
-            r0, r1 = max(a - n_new, 0), max(z - n_new, 0)
+            ref = [c for c in order_items[a:z] if c < n_ref]
+            k_after = present + sum(1 for c in order_items[:z] if c >= n_ref)
+            r0, r1 = (ref[0], ref[-1] + 1) if ref else (0, 0)
             plan.append(LayerStep(b, k_after, r0, r1))
         present = new_k
     return plan
@@ -543,7 +607,7 @@ def _layer_segment(
         if shifts is None:
             shifts, first = _choose_first(qb, st, len(v10))
         target = max(share * len(v10), MIN_LAYER_BYTES)
-        plan = plan_layers(qb, st, shifts, target)
+        plan = plan_layers(qb, st, shifts, target, column_weights(qb, h) if ORDER_BY_GAIN else None)
         basis_bodies = basis_layer_bodies(qb, st, plan, first)
         bands = [] if all(_is_empty_band(b) for b in band_bodies) else band_bodies
         kinds = [LayerKind.BASIS] * len(basis_bodies) + [LayerKind.BAND] * len(bands)
