@@ -109,6 +109,16 @@ def tree(pid: int) -> list[int]:
     return out
 
 
+def fd_targets(pid: int) -> list[str]:
+    """What the open fds of `pid` point at (sockets and pipes by inode)."""
+    out = []
+    with contextlib.suppress(OSError):
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            with contextlib.suppress(OSError):
+                out.append(os.readlink(f"/proc/{pid}/fd/{fd}"))
+    return out
+
+
 def proc_stats(pid: int) -> tuple[int, int, int]:
     """(RSS bytes, open fds, threads) of one process; zeros if it is gone."""
     try:
@@ -554,6 +564,10 @@ class SoakResult:
     jobs_failed: int
     conf: dict[str, Any]
     load: tuple[float, float, float]
+    settled_s: float
+    """Seconds from the workload's end until the API fds were back at the baseline."""
+    extra_fds: list[str]
+    """What the API process had open at the end that it did not after warm-up."""
 
     @property
     def requests(self) -> int:
@@ -595,6 +609,7 @@ def run_soak(
     cache_mb: float = 8.0,
     workers: int = 1,
     think_s: float = 0.01,
+    settle_s: float = 30.0,
     seed: int = 0,
     work: Path | None = None,
     progress: Any = None,
@@ -619,6 +634,7 @@ def run_soak(
                 c.get(u["url"])
         time.sleep(1.0)
         baseline = sample(roots, 0.0, counts)
+        base_fds = set(fd_targets(roots[0]))
         w = Workload(base, think_s=think_s)
         w.pool.append(Live(r.json()["id"], r.json().get("read_token"), False, m))
         threads = [threading.Thread(target=uploader, args=(w, seed), daemon=True),
@@ -644,14 +660,23 @@ def run_soak(
         for th in threads:
             th.join(timeout=120)
         elapsed = time.monotonic() - t0
-        time.sleep(2.0)  # the clients have closed their connections; the server sees the FINs
-        end = sample(roots, elapsed, Counter(w.counts))
+        # the clients have closed their connections; a job still running holds its pipes and
+        # files until it ends: wait (at most settle_s) for the fds to come back to the baseline
+        t_end = time.monotonic()
+        while True:
+            time.sleep(0.5)
+            end = sample(roots, elapsed, Counter(w.counts))
+            if end.api_fds <= baseline.api_fds or time.monotonic() - t_end > settle_s:
+                break
+        settled = time.monotonic() - t_end
+        extra = sorted(set(fd_targets(roots[0])) - base_fds)
         return SoakResult(
             seconds=round(elapsed, 1), samples=samples, baseline=baseline, start=start, end=end,
             warm_index=min(warm_index + 1, len(samples) - 1), counts=dict(w.counts),
             by_kind=dict(w.by_kind), unexpected=list(w.unexpected), uploads=w.uploads,
             unexpected_by=dict(w.unexpected_by), errors=list(w.errors), retries=w.retries,
             deletes=w.deletes, jobs_failed=w.jobs_failed, conf=conf, load=os.getloadavg(),
+            settled_s=round(settled, 1), extra_fds=extra,
         )  # fmt: skip
 
 
@@ -707,6 +732,8 @@ def write_outputs(res: SoakResult, out: Path, rss_bound: int) -> str:
         p(f"{name}: fresh {getattr(res.start, attr)}, idle baseline "
           f"{getattr(res.baseline, attr)}, end (idle) {vals[-1]}, max {max(vals)}")
     p(f"API RSS growth after warm-up: {res.rss_growth() / MB:.1f} MiB (bound {rss_bound / MB:.0f})")
+    p(f"fds back at the baseline {res.settled_s} s after the workload stopped; still open then "
+      f"and not after warm-up: {res.extra_fds or 'none'}")
     p(f"load average at the end: {' '.join(f'{x:.2f}' for x in res.load)} ({os.cpu_count()} cpus)")
     probs = res.problems(rss_bound)
     p("checks: " + ("passed" if not probs else "FAILED: " + "; ".join(probs)))
