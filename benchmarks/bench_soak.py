@@ -344,6 +344,11 @@ def _wait(w: Workload, c: httpx.Client, anim_id: str) -> dict[str, Any] | None:
     return None
 
 
+GONE = (401, 403, 404)
+"""A deleted animation's answers: 404 with the key, 401 without credentials, 403 with its
+read token (service/README.md: no answer tells a deleted id from one never readable)."""
+
+
 def fetcher(w: Workload, seed: int) -> None:
     """Progressive fetches of random finished animations, with varied credentials."""
     rng = random.Random(seed)
@@ -374,11 +379,11 @@ def fetcher(w: Workload, seed: int) -> None:
                 headers = {}
                 if p in etags and rng.random() < 0.3:
                     headers["If-None-Match"] = etags[p]
-                r = w.call(c, "fetch", "GET", p, (200, 304, 404), params=params, headers=headers)
+                r = w.call(c, "fetch", "GET", p, (200, 304) + GONE, params=params, headers=headers)
                 if r is None:
                     continue
-                if r.status_code == 404 and live.id not in w.deleted:
-                    w.note("fetch", "404-live", False, p)
+                if r.status_code in GONE and live.id not in w.deleted:
+                    w.note("fetch", f"{r.status_code}-live", False, p)
                 if r.status_code == 200 and "etag" in r.headers:
                     etags[p] = r.headers["etag"]
                     if len(etags) > 500:
@@ -387,10 +392,10 @@ def fetcher(w: Workload, seed: int) -> None:
             size = int(m.get("bytes") or 0)
             if size > 10:
                 a = rng.randrange(size - 1)
-                r = w.call(c, "fetch", "GET", f"/v1/animations/{live.id}/bitstream", (206, 404),
+                r = w.call(c, "fetch", "GET", f"/v1/animations/{live.id}/bitstream", (206,) + GONE,
                            params=params, headers={"Range": f"bytes={a}-{a + 4096}"})  # fmt: skip
-                if r is not None and r.status_code == 404 and live.id not in w.deleted:
-                    w.note("fetch", "404-live", False, "bitstream")
+                if r is not None and r.status_code in GONE and live.id not in w.deleted:
+                    w.note("fetch", f"{r.status_code}-live", False, "bitstream")
 
 
 def _raw(base: str, payload: bytes, read: bool = True) -> str:
@@ -451,7 +456,8 @@ def bad_client(w: Workload, seed: int) -> None:
                 files = _parts([("a.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")])
                 w.call(keyed, "bad", "POST", up, (400, 422), files=files, data=data)
             elif case == "wrong_key":
-                w.call(wrong, "bad", "GET", f"{up}/{aid}", (401, 403))  # taken for a token: 403
+                pub = live is not None and live.public  # readable by anyone holding the id
+                w.call(wrong, "bad", "GET", f"{up}/{aid}", (200, 401, 403) if pub else (401, 403))
             elif case == "no_key":
                 w.call(anon, "bad", "GET", up, (401,))
             elif case == "other_tenant":
