@@ -528,13 +528,33 @@ def servers(work: Path, scaleout: bool, cache_mb: float, workers: int) -> Iterat
     from tests.s3_helpers import aws_env, s3_server
     from tests.test_queue_workers import Worker, broker_url, drop_queue
 
+    class SlowWorker(Worker):
+        """Worker with START_TIMEOUT to print its banner (its helper allows 30 s)."""
+
+        def start(self, slots: int = 1) -> None:
+            import subprocess
+
+            self.log_path = self.data_dir.parent / f"{self.name}.log"
+            self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in stop()
+            cmd = [sys.executable, "-m", "service.cli", "worker", "--data-dir",
+                   str(self.data_dir), "--workers", str(slots)]  # fmt: skip
+            self.proc = subprocess.Popen(
+                cmd, cwd=REPO, env=self.env, stdout=self._log, stderr=subprocess.STDOUT
+            )
+            deadline = time.monotonic() + START_TIMEOUT
+            while "meshwave worker:" not in self.log():
+                if self.proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"meshwave worker did not start:\n{self.log()}")
+                time.sleep(0.1)
+
     queue_url, queue = broker_url("redis"), f"mw-soak-{uuid.uuid4().hex[:8]}"
     with s3_server(work) as s3, aws_env(s3), fresh_database() as db:
         bucket = f"s3://{s3.new_bucket()}"
         env = server_env(**settings, database_url=db, queue_url=queue_url, queue_name=queue,
                          blob_url=bucket, token_secret="soak-secret")  # fmt: skip
         api = Server(data_dir=work / "api", env=env)
-        worker = Worker(work / "worker", env, "worker")
+        # the worker's banner ("meshwave worker: ...", waited for) is logged at info
+        worker = SlowWorker(work / "worker", {**env, "MESHWAVE_LOG_LEVEL": "info"}, "worker")
         try:
             api.start(timeout=START_TIMEOUT)
             worker.start(slots=workers)
