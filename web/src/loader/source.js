@@ -131,11 +131,12 @@ export class DecoderClient {
  * @property {boolean} [wasm] false: the decoder's residual streams with its JS loops instead of
  *   WebAssembly (a benchmark's baseline; default true where WebAssembly runs)
  * @property {{worker?: Worker, manifest?: Promise<Response>, bitstream?: Promise<Response>,
- *   streamed?: Promise<Response|null>, messages?: any[]}} [boot]
+ *   streamed?: Promise<boolean>, messages?: any[]}} [boot]
  *   a worker and requests a page started before this module loaded (web/pages/player.html):
- *   the manifest of `url` and its bitstream; `streamed`: the bitstream's response once its
- *   body went to the worker (a 'stream' request, id 0, with the levels / layers / wasm options),
- *   null if it did not (the page then reads it); `messages`: what the worker sent meanwhile
+ *   the manifest of `url` and its bitstream; `streamed`: true if the worker was asked to
+ *   request and decode the bitstream itself (a 'stream' request, id 0, with the levels /
+ *   layers / wasm options; then `bitstream` is not requested); `messages`: what the worker sent
+ *   meanwhile
  */
 
 export class StreamSource {
@@ -217,10 +218,9 @@ export class StreamSource {
     let received = 0;
     for (const src of urls) {
       const early = this.opts.fetchMode !== 'levels' ? this.boot.bitstream : undefined;
-      if (early && this.boot.streamed) {
+      if (this.opts.fetchMode !== 'levels' && this.boot.streamed) {
         const sent = await this.boot.streamed;
-        if (sent) { // the worker reads the body itself
-          if (!this.stats.bytesTotal) this.stats.bytesTotal = Number(sent.headers.get('Content-Length')) || 0;
+        if (sent) { // the worker requests and reads the bitstream itself
           this.stats.bodyReader = 'worker';
           await this._workerStream();
           continue;

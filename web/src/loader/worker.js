@@ -21,8 +21,8 @@
 //     (`layer`: the index of the last layer decoded, v1.0 / v1.1: the detail level; `layers`:
 //      the segment's layer count; `kg`: its KG in percent, v1.2 only, else null)
 //   {type:'positions', id, segment, levels?} -> {type:'positions', id, ...the 'frames' data}
-//   {type:'stream', id, body: ReadableStream, levels?, layers?, wasm?} (the bitstream's response
-//     body, transferred by the page as soon as its headers are in): the worker reads it itself,
+//   {type:'stream', id, url, headers?, levels?, layers?, wasm?} (or `body`, a ReadableStream
+//     instead of `url`): the worker requests the bitstream and reads it itself,
 //     cuts it on unit boundaries and pushes it as 'push' does, answering every push with a
 //     'pushed' message of this id, {type:'progress', id, loaded, at} per network read, and
 //     {type:'streamed', id, bytes} at the end; the page's main thread (busy loading three.js
@@ -186,7 +186,22 @@ async function stream(m) {
     if (pumping) return;
     pumping = chain = chain.then(pump).catch((err) => { failed = err; }).finally(() => { pumping = null; });
   };
-  const reader = m.body.getReader();
+  let body = m.body;
+  if (!body) { // the worker's own request: no thread but this one between the network and the decoder
+    try {
+      const res = await fetch(m.url, { headers: m.headers || {} });
+      if (!res.ok) {
+        let detail = res.statusText;
+        try { const j = await res.json(); detail = j.detail || j.title || detail; } catch { /* not JSON */ }
+        throw new Error(`GET ${new URL(m.url).pathname}: ${res.status} ${detail}`);
+      }
+      body = res.body;
+    } catch (err) {
+      postError(m.id, err);
+      return;
+    }
+  }
+  const reader = body.getReader();
   try {
     for (;;) {
       const { done, value } = await reader.read();
