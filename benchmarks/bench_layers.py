@@ -223,14 +223,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--mid-fraction",
         type=float,
-        help="the middle pass's shift as a fraction of the first (codec.layers.MID_FRACTION; "
-        "default the encoder's)",
+        help="the middle pass's shift as a fraction of the first "
+        "(codec.layers_encoder.MID_FRACTION; default the encoder's)",
     )
     args = ap.parse_args(argv)
     if args.mid_fraction is not None:
-        import codec.layers
+        import codec.layers_encoder
 
-        codec.layers.MID_FRACTION = args.mid_fraction
+        codec.layers_encoder.MID_FRACTION = args.mid_fraction
     rows = []
     for name in args.sequences:
         if not (data_dir() / name).is_dir():

@@ -311,7 +311,7 @@ def _layered_bpvf(
 
 def _layered_body(data: bytes, info: StreamInfo, job: _Job) -> bytes:
     """The LAYER chunks of a segment's v1.0 stream `data` (codec/layers.py)."""
-    from codec.layers import layer_segment
+    from codec.layers_encoder import layer_segment
 
     layered = layer_segment(data, job.positions)
     return b"".join(write_chunk(ChunkType.LAYER, j, p) for j, p in enumerate(layered.payloads))
@@ -816,7 +816,7 @@ def _decode_layered(
     """A v1.2 segment from its layers (codec/layers.py): all its coded frames (own and
     overlap, docs/format.md 10.9)."""
     from codec.decoder import mesh_of
-    from codec.layers import SegmentDecoder
+    from codec.layers_decoder import SegmentDecoder
 
     h = info.header
     conn = info.chunks[1]
