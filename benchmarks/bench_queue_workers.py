@@ -4,6 +4,12 @@ run: real processes on loopback (an API process, N workers of one encoder proces
 Redis or RabbitMQ), the same generated uploads each time.
 
     python -m benchmarks.bench_queue_workers [--queue redis://127.0.0.1:6379/0] [--jobs 12]
+    python -m benchmarks.bench_queue_workers --long 2048 [--segment-frames 256]
+
+`--long T`: instead, one long job (T frames, several segments) split into segment tasks
+over 1 and 2 workers (service/jobs/segtasks.py), beside the embedded server (not split: its
+one worker encodes the segments, in child processes for its idle slots) and the same job as
+one stream by `meshwave encode` in one process: wall time of each and the load.
 
 Prints per configuration: wall seconds from the first upload to the last job done, jobs per
 minute, the 1-minute load average before and after (the machine may be shared), and the CPU
@@ -90,8 +96,11 @@ def _env(data: Path, **settings: str) -> dict[str, str]:
     return env
 
 
-def run(queue: str | None, workers: int, uploads: list[bytes], tmp: Path) -> dict[str, float]:
-    """One configuration: returns wall seconds, jobs per minute and load averages."""
+def run(queue: str | None, workers: int, uploads: list[bytes], tmp: Path,
+        fields: dict[str, str] | None = None) -> dict[str, float]:  # fmt: skip
+    """One configuration: returns wall seconds, jobs per minute and load averages
+    (`fields`: the upload's encoder parameters, default kg 0.5, 3 levels)."""
+    fields = fields or {"kg": "0.5", "levels": "3"}
     data = tmp / f"data-{uuid.uuid4().hex[:6]}"
     name = f"bench-{uuid.uuid4().hex[:8]}"
     settings = {"queue_url": queue, "queue_name": name} if queue else {}
@@ -128,7 +137,7 @@ def run(queue: str | None, workers: int, uploads: list[bytes], tmp: Path) -> dic
             ids = []
             for i, body in enumerate(uploads):
                 r = c.post("/v1/animations", files={"file": (f"a{i}.npz", body)},
-                           data={"kg": "0.5", "levels": "3"})  # fmt: skip
+                           data=fields)  # fmt: skip
                 r.raise_for_status()
                 ids.append(r.json()["id"])
             pending = set(ids)
@@ -163,13 +172,57 @@ def run(queue: str | None, workers: int, uploads: list[bytes], tmp: Path) -> dic
             b.close()
 
 
+def one_process(body: bytes, tmp: Path, fields: dict[str, str]) -> dict[str, float]:
+    """The same job by `meshwave encode` in one process (--jobs 1): wall and CPU seconds."""
+    src = tmp / "long.npz"
+    src.write_bytes(body)
+    cmd = [sys.executable, "-m", "codec.cli", "encode", str(src), str(tmp / "long.mwv"),
+           "--jobs", "1"] + [a for k, v in fields.items() for a in (f"--{k.replace('_', '-')}", v)]
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OPENBLAS_NUM_THREADS": "1"}
+    load0 = os.getloadavg()[0]
+    t0 = time.monotonic()
+    r0 = os.times()
+    subprocess.run(cmd, cwd=REPO, env=env, check=True, capture_output=True)
+    r1 = os.times()
+    return {"wall": time.monotonic() - t0, "cpu": (r1.children_user - r0.children_user)
+            + (r1.children_system - r0.children_system), "load0": load0,
+            "load1": os.getloadavg()[0]}  # fmt: skip
+
+
+def long_job(args: argparse.Namespace) -> None:
+    """One long job split into segment tasks over 1 and 2 workers (see the module)."""
+    nx, ny, _ = args.size
+    body = _npz(0, nx, ny, args.long)
+    fields = {"kg": "0.5", "levels": "3", "segment_frames": str(args.segment_frames)}
+    n_seg = max(1, args.long // args.segment_frames)
+    print(f"one job of {args.long} frames x {nx * ny} vertices (kg 0.5 %, {n_seg} segments of "
+          f"{args.segment_frames}), {os.cpu_count()} cores; queue {args.queue.split('://')[0]}")
+    with tempfile.TemporaryDirectory() as tmp:
+        res = one_process(body, Path(tmp), fields)
+        print(f"{'meshwave encode --jobs 1':28s} {res['wall']:6.1f} s  CPU {res['cpu']:6.1f} s  "
+              f"load {res['load0']:.1f} -> {res['load1']:.1f}")
+        for queue, n in [(None, 1)] + [(args.queue, n) for n in args.workers]:
+            res = run(queue, n, [body], Path(tmp), fields)
+            what = "embedded serve --workers 1" if queue is None else f"split, {n} worker(s)"
+            print(f"{what:28s} {res['wall']:6.1f} s  CPU {res['cpu']:6.1f} s  "
+                  f"load {res['load0']:.1f} -> {res['load1']:.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--long", type=int, default=0, metavar="T",
+                    help="one long job of T frames split over the workers instead")
+    ap.add_argument("--segment-frames", type=int, default=256)
     ap.add_argument("--queue", default="redis://127.0.0.1:6379/0")
     ap.add_argument("--jobs", type=int, default=12)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--size", type=int, nargs=3, default=[40, 50, 96], metavar=("NX", "NY", "T"))
     args = ap.parse_args()
+    if args.long:
+        if args.workers == [1, 2, 4]:
+            args.workers = [1, 2]
+        long_job(args)
+        return
     nx, ny, t = args.size
     uploads = [_npz(s, nx, ny, t) for s in range(args.jobs)]
     print(f"{args.jobs} jobs of {t} frames x {nx * ny} vertices (kg 0.5 %), {os.cpu_count()} "

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import json
+from typing import Any
 
 import pytest
 
@@ -13,8 +14,8 @@ from codec.segments import SegmentPlan, assemble, encode, hint_from_dict, hint_t
 from tests.service_helpers import grid_animation
 
 
-@pytest.mark.parametrize("target", [{"kg": 0.5}, {"bpvf": 6.0}])
-def test_segments_apart_assemble_to_the_stream(target: dict[str, float]) -> None:
+@pytest.mark.parametrize("target", [{"kg": 0.5}])  # bpvf: tests/test_segment_tasks.py
+def test_segments_apart_assemble_to_the_stream(target: dict[str, Any]) -> None:
     anim = grid_animation(6, 8, 52)
     ref = encode(anim, segment_frames=16, levels=3, **target)
     first = SegmentPlan(anim, segment_frames=16, levels=3, **target)

@@ -16,6 +16,7 @@ enqueues.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import multiprocessing as mp
@@ -32,11 +33,30 @@ from typing import Any, Protocol
 
 from service.jobs.budget import resident_bytes
 from service.jobs.queue import Claim, JobQueue, worker_identity
+from service.jobs.segtasks import (
+    SegmentOut,
+    Split,
+    TaskId,
+    assemble_job,
+    assemble_task,
+    file_sha256,
+    parse_task,
+    plan_job,
+    segment_job,
+    segment_task,
+)
 from service.jobs.spec import EncodeParams, JobInput, JobResult, WorkerSpec
 from service.settings import Settings
 from service.storage.blobs import BlobStore, storage_failure
-from service.storage.keys import animation_prefix, stream_key, upload_prefix
-from service.storage.meta import AnimationRecord, MetadataStore
+from service.storage.keys import (
+    animation_prefix,
+    head_key,
+    segment_key,
+    stream_key,
+    tasks_prefix,
+    upload_prefix,
+)
+from service.storage.meta import ASSEMBLE, AnimationRecord, MetadataStore
 from service.storage.sql import MetadataUnavailable
 
 log = logging.getLogger("meshwave.jobs")
@@ -114,6 +134,17 @@ class _Running:
     eta: tuple[float, float, float, float] | None = None
     """(monotonic start, progress at start, span, expected seconds) of the encode, reported
     by the worker: progress moves on in time between the codec's stage reports."""
+    task: TaskId | None = None
+    """A split job's segment or assemble task (None: a job message)."""
+
+    @property
+    def key(self) -> str:
+        """Its entry in the runner's table: the message's name."""
+        return self.claim.job_id
+
+    @property
+    def is_task(self) -> bool:
+        return self.task is not None and self.task.kind != "job"
 
 
 WORKER_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -203,6 +234,7 @@ class LocalProcessRunner:
         max_attempts: int = 2,
         share_idle: bool = True,
         role: str = "server",
+        split: bool = False,
     ) -> None:
         from service.jobs.budget import default_worker_budget
 
@@ -227,6 +259,9 @@ class LocalProcessRunner:
         """Give a job the idle worker slots for its segments when no other job waits."""
         self.role = role
         """What this supervisor runs in ("server" or "worker"), for messages."""
+        self.split = split
+        """Split a job of several segments into segment tasks (service/jobs/segtasks.py)
+        that any worker on the queue takes, instead of encoding it in one worker."""
         self.holder = worker_identity()
         self._ctx = _context()
         self._running: dict[str, _Running] = {}
@@ -235,6 +270,8 @@ class LocalProcessRunner:
         self._wake_r, self._wake_w = mp.Pipe(duplex=False)
         self._thread: threading.Thread | None = None
         self._cancel: set[str] = set()
+        self._cancel_keys: set[str] = set()
+        """Tasks (message names) to stop: their job or task is no longer this worker's."""
         self._fill_due = 0.0
         self._renew_due = 0.0
         self._ready = threading.Event()
@@ -342,6 +379,7 @@ class LocalProcessRunner:
                 probe.join()
             except Exception:
                 log.exception("could not start the worker forkserver early")
+        log.info("job supervisor ready: %d worker slot(s)", self.workers)
         while not self._stop.is_set():
             try:
                 self._step()
@@ -423,6 +461,15 @@ class LocalProcessRunner:
             claim = self.queue.claim(self.holder, self.lease_s)
             if claim is None:
                 return
+            try:
+                task = parse_task(claim.job_id)
+            except ValueError:
+                log.error("dropping message %r: not a meshwave job or task", claim.job_id)
+                self.queue.complete(claim)
+                continue
+            if task.kind != "job":
+                self._start_task(claim, task)
+                continue
             rec = self.store.start(claim.job_id, self.holder, claim.token, self.lease_s)
             if rec is None:  # deleted, finished, or a duplicate of a message running elsewhere
                 log.info("job %s: nothing to do for message %s", claim.job_id, claim.token)
@@ -446,7 +493,7 @@ class LocalProcessRunner:
                 # its segments ("slots")
                 idle = self.workers - used
                 share = self.share_idle and idle > 1 and self.store.count_queued() == 0
-                self._launch(rec, claim, idle if share else 1)
+                self._launch(rec, claim, idle if share else 1, run=plan_job if self.split else None)
             except Exception as exc:
                 log.exception("could not start a worker for %s", rec.id)
                 storage = storage_failure(exc)
@@ -467,18 +514,43 @@ class LocalProcessRunner:
             (mesh if item.role == "mesh" else frames).append(dest)
         return frames, mesh[0] if mesh else None
 
-    def _launch(self, rec: AnimationRecord, claim: Claim, slots: int = 1) -> None:
+    def _scratch_dir(self, rec: AnimationRecord, task: TaskId | None, attempt: int | None
+                     ) -> Path:  # fmt: skip
+        """Where a job's (or a task's) attempt works."""
+        if task is None or task.kind == "job":
+            return self.scratch / f"{rec.id}-{rec.attempts}"
+        return self.scratch / f"{rec.id}-{task.kind}{max(task.index, 0)}-{attempt}"
+
+    def _launch(
+        self,
+        rec: AnimationRecord,
+        claim: Claim,
+        slots: int = 1,
+        *,
+        run: Any = None,
+        task: TaskId | None = None,
+        attempt: int | None = None,
+        parts: list[str] | None = None,
+    ) -> None:
+        """Start a worker process for `rec`'s job (`run`: what it runs, default
+        `encode_job`), or for one of its tasks (`task`, its `attempt`; `parts`: blob keys
+        fetched into the scratch directory's `parts/` first, for the assemble)."""
         from service.jobs.worker import job_main
 
         missing = [i["filename"] for i in rec.inputs if not self.blobs.exists(i["key"])]
         if missing:
             if self.store.fail(rec.id, f"the uploaded file {missing[0]} is missing from storage"):
-                self.blobs.delete_prefix(upload_prefix(rec.id))
+                self._clean_failed(rec.id)
             self.queue.complete(claim)
             return
-        where = self.scratch / f"{rec.id}-{rec.attempts}"
+        where = self._scratch_dir(rec, task, attempt)
+        name = where.name
         shutil.rmtree(where, ignore_errors=True)
         try:
+            if parts:
+                (where / "parts").mkdir(parents=True, exist_ok=True)
+                for i, key in enumerate(parts):
+                    self.blobs.get_file(key, where / "parts" / f"{i:06d}.bin")
             frames, mesh = self._fetch_inputs(rec, where / "in")
             spec = WorkerSpec(
                 frames=frames,
@@ -492,20 +564,26 @@ class LocalProcessRunner:
                 jobs=max(1, slots),
             )
             parent, child = self._ctx.Pipe(duplex=False)
+            args: tuple[Any, ...] = (child, spec) if run is None else (child, spec, run)
             proc = self._ctx.Process(
-                target=job_main, args=(child, spec), name=f"meshwave-job-{rec.id}", daemon=True
+                target=job_main, args=args, name=f"meshwave-job-{name}", daemon=True
             )
             proc.start()
         except BaseException:
             shutil.rmtree(where, ignore_errors=True)
             raise
         child.close()
-        self.store.set_worker(rec.id, proc.pid)
-        log.info("job %s started in worker pid %s (attempt %d)", rec.id, proc.pid, rec.attempts)
+        if task is None:
+            self.store.set_worker(rec.id, proc.pid)
+            log.info("job %s started in worker pid %s (attempt %d)", rec.id, proc.pid,
+                     rec.attempts)  # fmt: skip
+        else:
+            log.info("task %s started in worker pid %s (attempt %d)", claim.job_id, proc.pid,
+                     attempt)  # fmt: skip
         with self._lock:
-            self._running[rec.id] = _Running(
+            self._running[claim.job_id] = _Running(
                 rec, claim, proc, parent, str(spec.out), where,
-                time.monotonic() + self.timeout_s, slots=max(1, slots),
+                time.monotonic() + self.timeout_s, slots=max(1, slots), task=task,
             )  # fmt: skip
 
     def _renew(self) -> None:
@@ -515,15 +593,26 @@ class LocalProcessRunner:
             running = list(self._running.values())
         for r in running:
             self.queue.heartbeat(r.claim, self.lease_s)
-            if not self.store.renew(r.rec.id, self.holder, r.claim.token, self.lease_s):
-                log.warning("job %s: deleted or taken over by another worker; stopped", r.rec.id)
+            if not self._still_held(r):
+                what = r.key if r.is_task else f"job {r.key}"
+                log.warning("%s: deleted or taken over by another worker; stopped", what)
                 with self._lock:
-                    self._cancel.add(r.rec.id)
+                    self._cancel_keys.add(r.key)
+
+    def _still_held(self, r: _Running) -> bool:
+        """Renew `r`'s lease on its job or task; False when it is no longer this worker's."""
+        if r.is_task:
+            assert r.task is not None
+            return self.store.renew_task(r.rec.id, r.task.index, self.holder, r.claim.token,
+                                         self.lease_s)  # fmt: skip
+        return self.store.renew(r.rec.id, self.holder, r.claim.token, self.lease_s)
 
     def _drain(self, r: _Running) -> None:
         try:
             while r.conn.poll():
                 msg = r.conn.recv()
+                if msg[0] in ("progress", "segments", "eta") and r.is_task:
+                    continue  # a split job's progress is its segments done (`task_done`)
                 if msg[0] == "progress":
                     p = float(msg[1])
                     self._progress(r, p)
@@ -561,7 +650,8 @@ class LocalProcessRunner:
     def _handle_cancel(self) -> None:
         with self._lock:
             ids, self._cancel = self._cancel, set()
-            targets = [self._running[i] for i in ids if i in self._running]
+            keys, self._cancel_keys = self._cancel_keys, set()
+            targets = [r for r in self._running.values() if r.rec.id in ids or r.key in keys]
         for r in targets:
             r.cancelled = True
             self._kill(r.proc)
@@ -569,7 +659,7 @@ class LocalProcessRunner:
 
     def _finish(self, r: _Running) -> None:
         with self._lock:
-            if self._running.pop(r.rec.id, None) is None:
+            if self._running.pop(r.key, None) is None:
                 return
         self._fill_due = 0.0  # a worker is free
         r.conn.close()
@@ -581,9 +671,20 @@ class LocalProcessRunner:
                 return
             # still this job's holder? (a supervisor that stalled past its lease has lost
             # the job to another worker: it stores nothing)
-            if not self.store.renew(anim_id, self.holder, r.claim.token, self.lease_s):
-                log.warning("job %s: deleted or taken over meanwhile; nothing stored", anim_id)
+            if not self._still_held(r):
+                what = r.key if r.is_task else f"job {r.key}"
+                log.warning("%s: deleted or taken over meanwhile; nothing stored", what)
                 settled = True
+                return
+            if r.outcome is not None and isinstance(r.outcome[1], (Split, SegmentOut)):
+                try:  # a split or a segment stored, or (storage failing) delivered again
+                    if isinstance(r.outcome[1], Split):
+                        self._store_split(r, r.outcome[1])
+                    else:
+                        self._store_segment(r, r.outcome[1])
+                    settled = True
+                except Exception:
+                    log.exception("%s: storing its outcome failed; it runs again", r.key)
                 return
             if r.outcome is not None and r.outcome[0] == "done":
                 result: JobResult = r.outcome[1]
@@ -602,6 +703,9 @@ class LocalProcessRunner:
                         log.info("job %s done (worker peak ~%d MiB)", anim_id, r.peak_rss >> 20)
                         settled = True
                         self.blobs.delete_prefix(upload_prefix(anim_id))
+                        if r.is_task:  # an assembled split job: its parts go
+                            self.blobs.delete_prefix(tasks_prefix(anim_id))
+                            self.store.drop_tasks(anim_id)
                     else:  # deleted while running
                         settled = True
                         self.blobs.delete_prefix(animation_prefix(anim_id))
@@ -614,26 +718,153 @@ class LocalProcessRunner:
                     reason += " (killed externally or out of memory)"
             else:
                 reason = f"the worker process exited unexpectedly with code {code}"
+            if r.task is not None and r.task.kind == "segment" and not reason.startswith(
+                "segment "
+            ):
+                reason = f"segment {r.task.index}: {reason}"
+            elif r.task is not None and r.task.kind == "assemble":
+                reason = f"assembling the segments: {reason}"
             log.info("job %s failed: %s", anim_id, reason)
             stored = self.store.fail(anim_id, reason)
             settled = True
             if stored:
-                self.blobs.delete_prefix(upload_prefix(anim_id))
+                self._clean_failed(anim_id)
         finally:
             self._cleanup(r)
             try:  # the outcome is stored: the message is done (a redelivery finds it so);
-                # else (the metadata store failed) it goes back to the queue to run again
+                # else (the metadata or blob store failed) it goes back to the queue to run
+                # again (attempts bound the retries: `start` / `start_task`)
                 if settled:
                     self.queue.complete(r.claim)
                 else:
-                    log.warning("job %s: its outcome could not be stored; given back to the "
-                                "queue", anim_id)  # fmt: skip
+                    log.warning("%s: its outcome could not be stored; given back to the "
+                                "queue", r.key)  # fmt: skip
                     self.queue.release(r.claim)
             except Exception:
                 log.exception("could not acknowledge the message of job %s", anim_id)
 
     def _cleanup(self, r: _Running) -> None:
         shutil.rmtree(r.scratch, ignore_errors=True)
+
+    def _clean_failed(self, anim_id: str) -> None:
+        """A failed job's upload and the parts of its split go (the record stays)."""
+        self.blobs.delete_prefix(upload_prefix(anim_id))
+        self.blobs.delete_prefix(tasks_prefix(anim_id))
+        self.store.drop_tasks(anim_id)
+
+    # -- a long job's segment tasks (service/jobs/segtasks.py) ------------------------------
+
+    def _store_split(self, r: _Running, split: Split) -> None:
+        """The job of `r` becomes segment tasks: its head (and segments done) stored, the
+        split recorded, one message per segment left to do; the job message is then done."""
+        anim_id = r.rec.id
+        self.blobs.put_file(head_key(anim_id), split.head)
+        done: dict[int, tuple[int, str]] = {}
+        for index, path in split.done.items():
+            done[index] = (path.stat().st_size, file_sha256(path))  # before: a put may move it
+            self.blobs.put_file(segment_key(anim_id, index), path)
+        if not self.store.split(anim_id, self.holder, r.claim.token, split.total, split.hint,
+                                done):  # fmt: skip
+            if self.store.get(anim_id) is None:  # deleted meanwhile
+                self.blobs.delete_prefix(animation_prefix(anim_id))
+            return
+        plan = self.store.segment_plan(anim_id)
+        todo = [] if plan is None else [
+            i for i in range(split.total) if plan.tasks[i].status != "done"
+        ]  # fmt: skip
+        for index in todo:
+            self.queue.enqueue(segment_task(anim_id, index))
+        if not todo:
+            self.queue.enqueue(assemble_task(anim_id))
+        self.store.split_enqueued(anim_id)
+        log.info("job %s split into %d segment tasks (%d queued)", anim_id, split.total,
+                 len(todo))  # fmt: skip
+        self.wake()
+
+    def _start_task(self, claim: Claim, task: TaskId) -> None:
+        """Run a segment or assemble message (`task`) if its job still wants it: a task done
+        already, of a job gone or finished, or running for another message under a live
+        lease, is acknowledged and dropped."""
+        anim_id = task.anim_id
+        idx = task.index if task.kind == "segment" else ASSEMBLE
+        row = self.store.start_task(anim_id, idx, self.holder, claim.token, self.lease_s)
+        if row is None:
+            if task.kind == "segment":  # its done may not have reached the assemble yet
+                self._assemble_if_complete(anim_id)
+            log.info("%s: nothing to do for message %s", claim.job_id, claim.token)
+            self.queue.complete(claim)
+            return
+        rec = self.store.get(anim_id)
+        plan = self.store.segment_plan(anim_id)
+        if rec is None or plan is None:
+            self.queue.complete(claim)
+            return
+        what = f"segment {task.index}" if task.kind == "segment" else "the assemble step"
+        if row.attempts > self.max_attempts:
+            reason = (
+                f"{what}: the {self.role} stopped while it was running, {row.attempts - 1} "
+                "time(s); not retried again"
+            )
+            log.warning("job %s failed: %s", anim_id, reason)
+            if self.store.fail(anim_id, reason):
+                self._clean_failed(anim_id)
+            self.queue.complete(claim)
+            return
+        if row.attempts > 1:
+            log.warning("%s re-queued after its %s stopped: attempt %d", claim.job_id,
+                        self.role, row.attempts)  # fmt: skip
+        try:
+            if task.kind == "segment":
+                run: Any = functools.partial(segment_job, index=task.index, hint=plan.hint)
+                self._launch(rec, claim, task=task, attempt=row.attempts, run=run)
+                return
+            keys = [head_key(anim_id)] + [segment_key(anim_id, i) for i in range(plan.total)]
+            shas = [str(plan.tasks[i].sha256) for i in range(plan.total)]
+            where = self._scratch_dir(rec, task, row.attempts) / "parts"
+            run = functools.partial(
+                assemble_job,
+                head=where / f"{0:06d}.bin",
+                parts=[(where / f"{i + 1:06d}.bin", shas[i]) for i in range(plan.total)],
+            )
+            self._launch(rec, claim, task=task, attempt=row.attempts, run=run, parts=keys)
+        except Exception as exc:
+            log.exception("could not start a worker for %s", claim.job_id)
+            if self.store.fail(anim_id, f"{what}: could not start a worker process: {exc}"):
+                self._clean_failed(anim_id)
+            self.queue.complete(claim)
+
+    def _store_segment(self, r: _Running, out: SegmentOut) -> None:
+        """A segment task's chunks stored and its task marked done (once); the task that
+        completes the count queues the assemble."""
+        anim_id = r.rec.id
+        key = segment_key(anim_id, out.index)
+        self.blobs.put_file(key, Path(out.path))
+        state, n, total = self.store.task_done(
+            anim_id, out.index, self.holder, r.claim.token, out.bytes, out.sha256
+        )
+        if state == "gone":  # deleted or failed while it ran: leave nothing behind
+            self.blobs.delete_prefix(key)
+            log.info("%s: its job is gone; its chunks removed", r.key)
+            return
+        log.info("%s done (%d/%d)", r.key, n, total)
+        if state == "ok" and n == total:
+            self.queue.enqueue(assemble_task(anim_id))
+            self.wake()
+
+    def _assemble_if_complete(self, anim_id: str) -> None:
+        """Queue the assemble of `anim_id`'s split job if every segment is done and the job
+        still runs (a segment message delivered again after its worker stored it and died
+        before queueing the assemble)."""
+        rec = self.store.get(anim_id)
+        plan = self.store.segment_plan(anim_id)
+        if rec is None or rec.status != "running" or plan is None:
+            return
+        segs = [plan.tasks.get(i) for i in range(plan.total)]
+        assembling = plan.tasks.get(ASSEMBLE)
+        if all(t is not None and t.status == "done" for t in segs) and (
+            assembling is not None and assembling.status != "done"
+        ):
+            self.queue.enqueue(assemble_task(anim_id))
 
     @staticmethod
     def _kill(proc: BaseProcess) -> None:
@@ -682,4 +913,5 @@ def build_runner(
         settings.worker_memory_bytes, settings.worker_memory_limit_bytes,
         queue=queue, scratch=Path(scratch) / "jobs", lease_s=settings.queue_lease_s,
         max_attempts=settings.max_attempts, share_idle=not settings.queue_url, role=role,
+        split=bool(settings.queue_url),
     )  # fmt: skip

@@ -11,6 +11,7 @@ import hashlib
 import os
 import threading
 import time
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -206,8 +207,7 @@ def encode_job(spec: WorkerSpec, send: Any, *, layers: bool = True) -> JobResult
     time); the verifying decode runs segment by segment too, against the input re-read the
     same way."""
     from codec.container import segment_count
-    from codec.metrics import bpvf
-    from codec.segments import encode_to, iter_decode, segment_length
+    from codec.segments import encode_to, segment_length
 
     if spec.memory_budget:
         _check_budget(spec, spec.memory_budget)
@@ -215,7 +215,7 @@ def encode_job(spec: WorkerSpec, send: Any, *, layers: bool = True) -> JobResult
     params = spec.params
     out = spec.out
     with _open_source(spec) as src:
-        frames, vertices, faces, fps = int(src.frames), int(src.vertices), src.faces, src.fps
+        frames, vertices = int(src.frames), int(src.vertices)
         send(("progress", 0.05))
         per_vf = SECONDS_PER_VF_BPVF if params.bpvf else SECONDS_PER_VF
         seconds = frames * vertices * per_vf
@@ -270,12 +270,21 @@ def encode_job(spec: WorkerSpec, send: Any, *, layers: bool = True) -> JobResult
     data = out.read_bytes()
     if len(data) != size:
         raise RuntimeError(f"the stream file holds {len(data)} bytes, the encoder wrote {size}")
+    return verify_stream(spec, data, send)
+
+
+def verify_stream(spec: WorkerSpec, data: bytes, send: Any) -> JobResult:
+    """Decode the stream `data` segment by segment against the input `spec` names (re-read
+    the same way) and return its facts, the KG error summed over segments (its numerator and
+    its per-frame-centred denominator are both sums over frames); progress 0.85 -> 0.95."""
+    from codec.metrics import bpvf
+    from codec.segments import iter_decode
+
     facts = stream_facts(data)
-    # verify: decode segment by segment, the KG error summed over segments (its numerator and
-    # its per-frame-centred denominator are both sums over frames)
     err2 = ext2 = 0.0
     pos = 0
     with _open_source(spec) as src:
+        frames, vertices, faces, fps = int(src.frames), int(src.vertices), src.faces, src.fps
         for part in iter_decode(data):
             n = len(part)
             orig = src.read(pos, pos + n).astype(np.float64)
@@ -315,8 +324,10 @@ def _clean_message(exc: BaseException, upload_dir: str) -> str:
     return msg
 
 
-def job_main(conn: Connection, spec: WorkerSpec) -> None:
-    """Process entry point: run one job and send ("done", JobResult) or ("failed", reason)."""
+def job_main(conn: Connection, spec: WorkerSpec, run: Callable[..., Any] = encode_job) -> None:
+    """Process entry point: run one job and send ("done", JobResult) or ("failed", reason).
+    `run(spec, send)`: what the process does (default `encode_job`; a split job's tasks,
+    service/jobs/segtasks.py), its return value sent as the "done" message."""
     _release_forkserver()
     die_with_parent()
     # the processes this worker forks to encode segments die with it too (PR_SET_PDEATHSIG
@@ -328,7 +339,7 @@ def job_main(conn: Connection, spec: WorkerSpec) -> None:
     try:
         if limit:
             _limit_address_space(int(limit))
-        result = encode_job(spec, conn.send)
+        result = run(spec, conn.send)
     except MeshwaveError as exc:
         conn.send(("failed", _clean_message(exc, upload_dir)))
     except ValueError as exc:

@@ -6,6 +6,8 @@ Every blob of an animation is under `animation_prefix(id)`, so deleting an anima
     animations/<id>/upload/<file name>          an uploaded frame file (role "frame")
     animations/<id>/upload/mesh/<file name>     the mesh of a point cache (role "mesh")
     animations/<id>/stream.mwv                  the encoded stream (appears when the job is done)
+    animations/<id>/tasks/head.bin              a split job's stream head (until it is assembled)
+    animations/<id>/tasks/segment-<s>.bin       a split job's segment s chunks (the same)
     animations/<id>/decoded/L<k>[-full]<ext>    a server-side decode, cached
 """
 
@@ -38,6 +40,23 @@ def input_key(anim_id: str, role: str, filename: str) -> str:
 def stream_key(anim_id: str) -> str:
     """The encoded `.mwv` stream of `anim_id`."""
     return f"{animation_prefix(anim_id)}/stream.mwv"
+
+
+def tasks_prefix(anim_id: str) -> str:
+    """The parts of a job split into segment tasks (removed once it is assembled or failed)."""
+    return f"{animation_prefix(anim_id)}/tasks"
+
+
+def head_key(anim_id: str) -> str:
+    """A split job's stream head (file header, HEADER, CONNECTIVITY)."""
+    return f"{tasks_prefix(anim_id)}/head.bin"
+
+
+def segment_key(anim_id: str, index: int) -> str:
+    """A split job's segment `index`: its SEGMENT chunk and the chunks that follow it."""
+    if index < 0:
+        raise ValueError(f"segment index must be >= 0, got {index}")
+    return f"{tasks_prefix(anim_id)}/segment-{int(index):06d}.bin"
 
 
 def decoded_key(anim_id: str, level: int, full_rate: bool, ext: str) -> str:

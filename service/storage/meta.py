@@ -8,6 +8,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 ACTIVE = ("queued", "running")
+ASSEMBLE = -1
+"""The task index of a split job's assemble step (segment tasks are 0 .. total - 1)."""
 
 
 @dataclass
@@ -43,6 +45,35 @@ class AnimationRecord:
     """The job message that worker runs it for (`Claim.token`)."""
     lease_until: float | None = None
     """Unix time the worker's lease on the job lapses unless renewed."""
+
+
+@dataclass
+class TaskRow:
+    """One task of a job split into segment tasks (service/jobs/segtasks.py)."""
+
+    idx: int
+    """Segment index, or ASSEMBLE."""
+    status: str
+    """"queued", "running" or "done"."""
+    attempts: int = 0
+    holder: str | None = None
+    token: str | None = None
+    lease_until: float | None = None
+    bytes: int | None = None
+    """Size of the segment's stored chunks (done), bytes."""
+    sha256: str | None = None
+
+
+@dataclass
+class SegmentPlanRow:
+    """The split of a long job: `total` segment tasks and an assemble task."""
+
+    anim_id: str
+    total: int
+    hint: dict[str, Any] | None
+    """Segment 0's bpvf search end (codec.segments.hint_to_dict), for segments 1.."""
+    enqueued: bool
+    tasks: dict[int, TaskRow]
 
 
 class MetadataStore(Protocol):
@@ -103,10 +134,50 @@ class MetadataStore(Protocol):
         """Queued/running -> failed with `error`; False if it was not active."""
         ...
 
+    # segment tasks of a split job (service/jobs/segtasks.py; see SQLMetadataStore)
+
+    def split(
+        self,
+        anim_id: str,
+        holder: str,
+        token: str,
+        total: int,
+        hint: dict[str, Any] | None,
+        done: dict[int, tuple[int, str]],
+    ) -> bool: ...
+
+    def split_enqueued(self, anim_id: str) -> None: ...
+
+    def segment_plan(self, anim_id: str) -> SegmentPlanRow | None: ...
+
+    def start_task(
+        self, anim_id: str, idx: int, holder: str, token: str, lease_s: float
+    ) -> TaskRow | None: ...
+
+    def renew_task(
+        self, anim_id: str, idx: int, holder: str, token: str, lease_s: float
+    ) -> bool: ...
+
+    def release_task(self, anim_id: str, idx: int, holder: str, token: str) -> None: ...
+
+    def task_done(
+        self, anim_id: str, idx: int, holder: str, token: str, size: int, sha256: str
+    ) -> tuple[str, int, int]: ...
+
+    def drop_tasks(self, anim_id: str) -> None: ...
+
     def usable(self) -> bool: ...
 
 
 # The stores (SQLite, PostgreSQL: one SQL code path) live in service/storage/sql.py.
 from service.storage.sql import SQLiteMetadataStore  # noqa: E402
 
-__all__ = ["ACTIVE", "AnimationRecord", "MetadataStore", "SQLiteMetadataStore"]
+__all__ = [
+    "ACTIVE",
+    "ASSEMBLE",
+    "AnimationRecord",
+    "MetadataStore",
+    "SQLiteMetadataStore",
+    "SegmentPlanRow",
+    "TaskRow",
+]

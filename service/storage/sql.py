@@ -24,7 +24,7 @@ from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import Any
 
-from service.storage.meta import ACTIVE, AnimationRecord
+from service.storage.meta import ACTIVE, ASSEMBLE, AnimationRecord, SegmentPlanRow, TaskRow
 
 
 class MetadataUnavailable(RuntimeError):
@@ -62,6 +62,18 @@ def _row(row: Any) -> AnimationRecord:
         lease_token=row["lease_token"],
         lease_until=row["lease_until"],
     )
+
+
+SPLIT_PROGRESS = (0.05, 0.85)
+"""A split job's progress: start + span * segments done / total (the assemble does the
+rest)."""
+
+
+def _task_row(t: Any) -> TaskRow:
+    return TaskRow(
+        idx=int(t["idx"]), status=t["status"], attempts=int(t["attempts"]), holder=t["holder"],
+        token=t["token"], lease_until=t["lease_until"], bytes=t["bytes"], sha256=t["sha256"],
+    )  # fmt: skip
 
 
 class _Conn:
@@ -111,10 +123,26 @@ def _m3_leases(c: _Conn, b: _Backend) -> None:
     _add_columns(c, b, (("lease_holder", "TEXT"), ("lease_token", "TEXT"), ("lease_until", b.real)))
 
 
+def _m4_segment_tasks(c: _Conn, b: _Backend) -> None:
+    # a long job split into segment tasks (service/jobs/segtasks.py): its plan, and per
+    # task (segment index, or ASSEMBLE) its state and lease
+    c.execute(
+        "CREATE TABLE IF NOT EXISTS segment_plans (anim_id TEXT PRIMARY KEY, "
+        "total INTEGER NOT NULL, hint TEXT, enqueued INTEGER NOT NULL DEFAULT 0, "
+        f"created_at {b.real} NOT NULL)"
+    )
+    c.execute(
+        "CREATE TABLE IF NOT EXISTS segment_tasks (anim_id TEXT NOT NULL, idx INTEGER NOT NULL, "
+        "status TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0, holder TEXT, token TEXT, "
+        f"lease_until {b.real}, bytes INTEGER, sha256 TEXT, PRIMARY KEY (anim_id, idx))"
+    )
+
+
 _MIGRATIONS: tuple[Callable[[_Conn, _Backend], None], ...] = (
     _m1_create,
     _m2_segments,
     _m3_leases,
+    _m4_segment_tasks,
 )
 """Schema version i + 1 is made by `_MIGRATIONS[i]`; append, never change one that shipped."""
 SCHEMA_VERSION = len(_MIGRATIONS)
@@ -378,6 +406,8 @@ class SQLMetadataStore:
 
     def delete(self, anim_id: str) -> bool:
         with self._b.write() as c:
+            c.execute("DELETE FROM segment_tasks WHERE anim_id = ?", (anim_id,))
+            c.execute("DELETE FROM segment_plans WHERE anim_id = ?", (anim_id,))
             return int(c.execute("DELETE FROM animations WHERE id = ?", (anim_id,)).rowcount) > 0
 
     def count_active(self, owner: str) -> int:
@@ -404,6 +434,11 @@ class SQLMetadataStore:
                 f"SELECT {_COLUMNS} FROM animations WHERE id = ?{self._b.lock_row}", (anim_id,)
             ).fetchone()
             if row is None or row["status"] not in ACTIVE:
+                return None
+            split = c.execute(
+                "SELECT enqueued FROM segment_plans WHERE anim_id = ?", (anim_id,)
+            ).fetchall()
+            if split and split[0]["enqueued"]:  # its segment tasks run: a stale job message
                 return None
             if row["status"] == "running" and row["lease_token"] != token:
                 until = row["lease_until"]  # None: started before leases existed
@@ -472,6 +507,210 @@ class SQLMetadataStore:
                 (error, now, now, anim_id, *ACTIVE),
             )
             return int(cur.rowcount) > 0
+
+    # -- segment tasks (service/jobs/segtasks.py) ----------------------------------------------
+
+    def split(
+        self,
+        anim_id: str,
+        holder: str,
+        token: str,
+        total: int,
+        hint: dict[str, Any] | None,
+        done: dict[int, tuple[int, str]],
+    ) -> bool:
+        """The running job of `anim_id` (held by `holder` for message `token`) becomes
+        `total` segment tasks and an ASSEMBLE task; `done`: segments already encoded and
+        stored ({index: (bytes, sha256)}); `hint`: segment 0's bpvf search end (JSON).
+        Again for the same job (its message delivered again before the tasks were
+        enqueued): tasks already done stay done. False when the job is not this holder's."""
+        now = time.time()
+        with self._b.write() as c:
+            row = c.execute(
+                f"SELECT status, lease_holder, lease_token FROM animations WHERE id = ?"
+                f"{self._b.lock_row}",
+                (anim_id,),
+            ).fetchone()
+            if row is None or row["status"] != "running" or row["lease_holder"] != holder or (
+                row["lease_token"] != token
+            ):
+                return False
+            c.execute("DELETE FROM segment_plans WHERE anim_id = ?", (anim_id,))
+            c.execute(
+                "INSERT INTO segment_plans (anim_id, total, hint, enqueued, created_at) "
+                "VALUES (?, ?, ?, 0, ?)",
+                (anim_id, int(total), json.dumps(hint), now),
+            )
+            have = {
+                int(r["idx"]): r["status"]
+                for r in c.execute(
+                    "SELECT idx, status FROM segment_tasks WHERE anim_id = ?", (anim_id,)
+                ).fetchall()
+            }
+            for idx in [*range(int(total)), ASSEMBLE]:
+                if idx in done and have.get(idx) != "done":
+                    size, sha = done[idx]
+                    c.execute("DELETE FROM segment_tasks WHERE anim_id = ? AND idx = ?",
+                              (anim_id, idx))  # fmt: skip
+                    c.execute(
+                        "INSERT INTO segment_tasks (anim_id, idx, status, bytes, sha256) "
+                        "VALUES (?, ?, 'done', ?, ?)",
+                        (anim_id, idx, int(size), sha),
+                    )
+                elif idx not in have:
+                    c.execute(
+                        "INSERT INTO segment_tasks (anim_id, idx, status) VALUES (?, ?, 'queued')",
+                        (anim_id, idx),
+                    )
+            n = self._count_done(c, anim_id)
+            c.execute(
+                "UPDATE animations SET segments_done = ?, segments_total = ?, worker_pid = NULL, "
+                "updated_at = ? WHERE id = ?",
+                (n, int(total), now, anim_id),
+            )
+        return True
+
+    def split_enqueued(self, anim_id: str) -> None:
+        """The segment tasks of `anim_id` are all on the queue: its job message is done with
+        (a stale delivery of it is dropped by `start`)."""
+        with self._b.write() as c:
+            c.execute("UPDATE segment_plans SET enqueued = 1 WHERE anim_id = ?", (anim_id,))
+
+    def segment_plan(self, anim_id: str) -> SegmentPlanRow | None:
+        """The split of `anim_id`'s job (None: not split) and its tasks."""
+        with self._b.read(snapshot=True) as c:
+            rows = c.execute(
+                "SELECT total, hint, enqueued FROM segment_plans WHERE anim_id = ?", (anim_id,)
+            ).fetchall()
+            if not rows:
+                return None
+            tasks = c.execute(
+                "SELECT idx, status, attempts, holder, token, lease_until, bytes, sha256 "
+                "FROM segment_tasks WHERE anim_id = ? ORDER BY idx",
+                (anim_id,),
+            ).fetchall()
+        return SegmentPlanRow(
+            anim_id=anim_id,
+            total=int(rows[0]["total"]),
+            hint=json.loads(rows[0]["hint"]) if rows[0]["hint"] else None,
+            enqueued=bool(rows[0]["enqueued"]),
+            tasks={int(t["idx"]): _task_row(t) for t in tasks},
+        )
+
+    def start_task(
+        self, anim_id: str, idx: int, holder: str, token: str, lease_s: float
+    ) -> TaskRow | None:
+        """Start (or take over) task `idx` (a segment index, or ASSEMBLE) of `anim_id`'s
+        split job for `holder`, delivered by message `token` (attempts + 1, leased for
+        `lease_s` seconds). Taken over when its lease lapsed or it runs for the same
+        message (a redelivery). None when the job is not running, the task is done, or it
+        runs under a live lease for another message (a duplicate)."""
+        now = time.time()
+        with self._b.write() as c:
+            job = c.execute(
+                f"SELECT status FROM animations WHERE id = ?{self._b.lock_row}", (anim_id,)
+            ).fetchone()
+            if job is None or job["status"] != "running":
+                return None
+            rows = c.execute(
+                "SELECT idx, status, attempts, holder, token, lease_until, bytes, sha256 "
+                "FROM segment_tasks WHERE anim_id = ? AND idx = ?",
+                (anim_id, idx),
+            ).fetchall()
+            if not rows or rows[0]["status"] == "done":
+                return None
+            if idx == ASSEMBLE:  # only once every segment is stored (a duplicate may be early)
+                plan = c.execute(
+                    "SELECT total FROM segment_plans WHERE anim_id = ?", (anim_id,)
+                ).fetchall()
+                if not plan or self._count_done(c, anim_id) < int(plan[0]["total"]):
+                    return None
+            t = rows[0]
+            if t["status"] == "running" and t["token"] != token:
+                if t["lease_until"] is not None and t["lease_until"] >= now:
+                    return None
+            c.execute(
+                "UPDATE segment_tasks SET status = 'running', attempts = attempts + 1, "
+                "holder = ?, token = ?, lease_until = ? WHERE anim_id = ? AND idx = ?",
+                (holder, token, now + lease_s, anim_id, idx),
+            )
+        task = _task_row(t)
+        task.status, task.attempts = "running", task.attempts + 1
+        task.holder, task.token, task.lease_until = holder, token, now + lease_s
+        return task
+
+    def renew_task(self, anim_id: str, idx: int, holder: str, token: str, lease_s: float) -> bool:
+        """Extend `holder`'s lease on task `idx`; False when the job was deleted, failed or
+        finished, or the task was taken over (the holder must stop, storing nothing)."""
+        with self._b.write() as c:
+            cur = c.execute(
+                "UPDATE segment_tasks SET lease_until = ? WHERE anim_id = ? AND idx = ? "
+                "AND status = 'running' AND holder = ? AND token = ? AND EXISTS "
+                "(SELECT 1 FROM animations WHERE id = ? AND status = 'running')",
+                (time.time() + lease_s, anim_id, idx, holder, token, anim_id),
+            )
+            return int(cur.rowcount) > 0
+
+    def release_task(self, anim_id: str, idx: int, holder: str, token: str) -> None:
+        """Give task `idx` back unfinished (its message goes back to the queue)."""
+        with self._b.write() as c:
+            c.execute(
+                "UPDATE segment_tasks SET status = 'queued', holder = NULL, lease_until = NULL "
+                "WHERE anim_id = ? AND idx = ? AND status = 'running' AND holder = ? "
+                "AND token = ?",
+                (anim_id, idx, holder, token),
+            )
+
+    def task_done(
+        self, anim_id: str, idx: int, holder: str, token: str, size: int, sha256: str
+    ) -> tuple[str, int, int]:
+        """Segment task `idx` encoded, its bytes stored (`size` bytes, `sha256`): done once,
+        however often this is called. Returns (state, segments done, total); state "ok",
+        "taken" (the task is another holder's now: nothing to do) or "gone" (the job was
+        deleted, failed or finished: the caller removes what it stored). Race-free across
+        processes: the job's row is locked first (PostgreSQL; SQLite locks the file), so of
+        two last segments finishing together exactly one sees done == total."""
+        now = time.time()
+        with self._b.write() as c:
+            job = c.execute(
+                f"SELECT status FROM animations WHERE id = ?{self._b.lock_row}", (anim_id,)
+            ).fetchone()
+            plan = c.execute(
+                "SELECT total FROM segment_plans WHERE anim_id = ?", (anim_id,)
+            ).fetchall()
+            if job is None or job["status"] != "running" or not plan:
+                return "gone", 0, 0
+            total = int(plan[0]["total"])
+            cur = c.execute(
+                "UPDATE segment_tasks SET status = 'done', bytes = ?, sha256 = ?, "
+                "lease_until = NULL WHERE anim_id = ? AND idx = ? AND status = 'running' "
+                "AND holder = ? AND token = ?",
+                (int(size), sha256, anim_id, idx, holder, token),
+            )
+            if int(cur.rowcount) == 0:
+                return "taken", self._count_done(c, anim_id), total
+            n = self._count_done(c, anim_id)
+            c.execute(
+                "UPDATE animations SET segments_done = ?, progress = ?, updated_at = ? "
+                "WHERE id = ?",
+                (n, SPLIT_PROGRESS[0] + SPLIT_PROGRESS[1] * n / total, now, anim_id),
+            )
+        return "ok", n, total
+
+    def drop_tasks(self, anim_id: str) -> None:
+        """Forget the split of `anim_id`'s job (it is finished or failed)."""
+        with self._b.write() as c:
+            c.execute("DELETE FROM segment_tasks WHERE anim_id = ?", (anim_id,))
+            c.execute("DELETE FROM segment_plans WHERE anim_id = ?", (anim_id,))
+
+    @staticmethod
+    def _count_done(c: _Conn, anim_id: str) -> int:
+        row = c.execute(
+            "SELECT COUNT(*) AS n FROM segment_tasks WHERE anim_id = ? AND idx >= 0 "
+            "AND status = 'done'",
+            (anim_id,),
+        ).fetchone()
+        return int(row["n"])
 
     def usable(self) -> bool:
         try:
