@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -154,7 +154,7 @@ def plan_job(spec: WorkerSpec, send: Any) -> JobResult | Split:
                 _write(done[0], body)
                 hint = hint_to_dict(ended)
             return Split(plan.count, head, hint, done)
-    return encode_job(spec, send)
+    return encode_job(replace(spec, memory_budget=None), send)  # (its budget checked above)
 
 
 def segment_job(spec: WorkerSpec, send: Any, *, index: int, hint: dict[str, Any] | None
