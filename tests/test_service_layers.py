@@ -111,11 +111,12 @@ def done(client: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> dict
     return {"id": aid, "manifest": man, "data": data, "anim": anim, "status": st}
 
 
-def test_the_service_writes_format_1_2(done: dict[str, Any]) -> None:
+def test_the_service_writes_the_current_format(done: dict[str, Any]) -> None:
+    from codec.format import VERSION_MAJOR, VERSION_MINOR
     from codec.segments import encode
 
     data = done["data"]
-    assert data[5] == 2  # the file header's minor version
+    assert (data[4], data[5]) == (VERSION_MAJOR, VERSION_MINOR)  # the file header's version
     assert data == encode(done["anim"], kg=1.0, levels=LEVELS, segment_frames=S)
 
 
