@@ -1,4 +1,4 @@
-"""Write the decoder test vectors: `python tests/golden/make_vectors.py`.
+"""Write the decoder test vectors: `python tests/golden/make_vectors.py` (`--all`: every version).
 
 For every golden stream `tests/golden/v*/NAME.mwv` and every chunk-aligned prefix of it, the
 reference decoder's output (`codec.coder.decode(prefix, levels=k)` for every k the prefix
@@ -184,9 +184,17 @@ def write_labelled_vectors(out_dir: Path) -> list[Path]:
     return paths
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    """Write the current version's vectors; `--all` also rewrites the frozen versions' ones
+    (their streams never change, but float statistics may move in the last digit with numpy)."""
+    from codec.format import VERSION_MAJOR, VERSION_MINOR
+
+    rewrite_all = "--all" in (sys.argv[1:] if argv is None else argv)
+    current = f"v{VERSION_MAJOR}.{VERSION_MINOR}"
     for stream in golden_streams():
         version = stream.parent.name
+        if version != current and not rewrite_all and (VECTOR_DIR / version).is_dir():
+            continue
         path = write_vectors(stream, VECTOR_DIR / version, f"{version}/{stream.name}")
         print(path.relative_to(ROOT))
     for path in write_connectivity_vectors(VECTOR_DIR / "connectivity"):
