@@ -209,7 +209,16 @@ ended (None for the other rate targets)."""
 
 
 def _encode_segment(job: _Job, progress: Progress | None = None) -> Encoded:
-    """One segment encoded (see Encoded); `progress`: the coder's 0..1 progress within it."""
+    """One segment encoded (see Encoded); `progress`: the coder's 0..1 progress within it.
+    The layering and the layered bpvf rounds run with one BLAS thread, as the coder does
+    (codec/blas.py): their float results (prefix KGs, error per byte) pick bytes too."""
+    from codec.blas import single_threaded_blas
+
+    with single_threaded_blas():
+        return _encode_segment_unlimited(job, progress)
+
+
+def _encode_segment_unlimited(job: _Job, progress: Progress | None) -> Encoded:
     from codec.coder import RateUnreachable, encode_searched
 
     anim = Animation(positions=job.positions, faces=job.faces, fps=job.fps)

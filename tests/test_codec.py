@@ -508,15 +508,20 @@ _ENCODE_SAMPLE = """
 import hashlib, sys
 from codec.coder import encode
 from codec.sample import sample_animation
+from codec.segments import encode as encode_stream
 data = encode(sample_animation(), kg=0.1)
 sys.stdout.write(f"{len(data)} {hashlib.sha256(data).hexdigest()}")
+for kw in ({"kg": 0.1}, {"bpvf": 4.0}):  # the layered stream (the CLI's and service's default)
+    data = encode_stream(sample_animation(), **kw)
+    sys.stdout.write(f" {kw} {len(data)} {hashlib.sha256(data).hexdigest()}")
 """
 
 
 def test_stream_bytes_do_not_depend_on_blas_threads():
     """The same input gave different bytes with one and two BLAS threads (service workers vs
     the CLI): encode in fresh processes with each setting and compare (on this sample the
-    bytes differed before BLAS was held to one thread inside encode)."""
+    bytes differed before BLAS was held to one thread inside encode, and the layered streams'
+    before the layering ran under the same limit)."""
     import os
     import subprocess
     import sys
