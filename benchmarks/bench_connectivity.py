@@ -211,7 +211,7 @@ def stream_row(folder: Path) -> str:
 
     anim = read_animation(folder)
     sizes = [
-        len(encode(anim, kg=0.1, jobs=1)),
+        len(encode(anim, kg=0.1, jobs=1, keep_face_order=True)),
         len(encode(anim, kg=0.1, jobs=1, keep_face_order=False)),
         len(encode(anim, kg=0.1, jobs=1, reorder=True)),
     ]

@@ -113,7 +113,7 @@ def _encode_source(args: argparse.Namespace, src: Any) -> int:
                 progress=update,
                 searched=searched,
                 layers=not getattr(args, "no_layers", False),
-                keep_face_order=not getattr(args, "any_face_order", False),
+                keep_face_order=getattr(args, "keep_face_order", False),
             )
         tmp.replace(out)
     finally:
@@ -329,11 +329,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
         "keeps the new order, not the input's)",
     )
     p.add_argument(
-        "--any-face-order",
+        "--keep-face-order",
         action="store_true",
-        help="keep the vertex order but not the face list order: connectivity 2-4x smaller "
-        "(format 1.3 LABELLED, docs/format.md 7.7; the decoded faces, each with its winding, "
-        "come in another order)",
+        help="keep the input's face list order too (by default only the vertex order is kept "
+        "and the faces, each with its winding, may decode in another order: format 1.3 "
+        "LABELLED connectivity, docs/format.md 7.7, 2-4x smaller)",
     )
     p.add_argument(
         "--no-layers",

@@ -344,7 +344,7 @@ def encode_to(
     searched: list[SearchHint | None] | None = None,
     reorder: bool = False,
     layers: bool = True,
-    keep_face_order: bool = True,
+    keep_face_order: bool = False,
 ) -> int:
     """Encode `source` as a v1.2 stream (quality layers, docs/format.md 11, and overlapping
     segments, 10.9; layers=False: v1.1, LF and DETAIL chunks, no overlap) written to `out`
@@ -362,8 +362,8 @@ def encode_to(
     (`.short`: the segment's stream is smaller than asked: none up to that size has a
     smaller error). reorder: renumber vertices and faces first (codec/reorder.py; the stream
     keeps the new order, not the input's). keep_face_order: keep the input's face list order
-    (the default; ADJACENCY); False (format 1.3): the vertex order is kept but the faces may
-    decode in another order (LABELLED, docs/format.md 7.7, 2-3x smaller connectivity).
+    (ADJACENCY); by default (format 1.3) the vertex order is kept but the faces may decode in
+    another order (LABELLED, docs/format.md 7.7, 2-4x smaller connectivity).
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
@@ -430,7 +430,7 @@ class SegmentPlan:
         overlap: int | None = None,
         reorder: bool = False,
         layers: bool = True,
-        keep_face_order: bool = True,
+        keep_face_order: bool = False,
     ) -> None:
         from codec.assembly import check_levels  # lazily: decoding needs none of the encoder
         from codec.connectivity import encode_connectivity
@@ -669,7 +669,7 @@ def encode(
     searched: list[SearchHint | None] | None = None,
     reorder: bool = False,
     layers: bool = True,
-    keep_face_order: bool = True,
+    keep_face_order: bool = False,
 ) -> bytes:
     """`encode_to` into memory: the v1.2 `.mwv` stream of `anim` (positions `(T, V, 3)`;
     layers=False: v1.1)."""

@@ -23,6 +23,7 @@ from codec.io import read_animation, write_animation
 from codec.metrics import bpvf, kg_error, max_error, rmse
 from service.cli import main
 from tests.conftest import grid_animation, need_data, tube
+from tests.test_connectivity_labels import oriented
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -82,7 +83,7 @@ def test_encode_npz_at_kg(capsys, work, npz_file):
     src = read_animation(npz_file)
     dec = decode(out.read_bytes())
     assert kg_error(src.positions, dec.positions) <= 0.5
-    assert dec.faces == src.faces
+    assert oriented(dec.faces) == oriented(src.faces)  # 1.3: LABELLED, another face order
     assert read_stream_info(out.read_bytes()).header.scheme == "2,2"
     assert "KG" in stdout
 
@@ -143,7 +144,7 @@ def test_decode_levels(capsys, work, encoded, levels, fmt):
     frames = -(-16 // 2 ** (3 - levels))
     assert back.frames == frames
     assert f"{frames} frames" in stdout
-    assert back.faces == read_animation(encoded.parent / "tube_obj").faces
+    assert oriented(back.faces) == oriented(read_animation(encoded.parent / "tube_obj").faces)
     expected = decode(encoded.read_bytes(), levels=levels).positions
     np.testing.assert_allclose(back.positions, expected, atol=1e-6)
     if fmt == "npz":  # the folder format has no frame rate
@@ -327,7 +328,8 @@ def test_real_sequence_end_to_end(capsys, work):
     dec = work / "cat_dec"
     assert run_cli(capsys, "decode", out, dec)[0] == 0
     back = read_animation(dec)
-    assert back.faces == read_animation(folder).faces  # the polygons survive as given
+    # the polygons survive as given (LABELLED: each with its first corner, in another order)
+    assert oriented(back.faces) == oriented(read_animation(folder).faces)
     code, stdout, _ = run_cli(capsys, "eval", folder, dec, "--json")
     assert code == 0
     assert json.loads(stdout)["max_error"] <= 1e-3

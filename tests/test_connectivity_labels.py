@@ -240,10 +240,11 @@ def test_js_decoder_gives_the_same_faces(tmp_path: Path) -> None:
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
 
 
-def test_cli_encode_any_face_order(tmp_path: Path) -> None:
-    """`meshwave encode --any-face-order`: LABELLED in the stream, smaller than without the
-    flag; the decoded animation has the input's vertex order (positions within the KG asked)
-    and the input's oriented faces in another order."""
+def test_cli_encode_default_and_keep_face_order(tmp_path: Path) -> None:
+    """`meshwave encode`: LABELLED in the stream by default, smaller than with
+    `--keep-face-order`; the decoded animation has the input's vertex order (positions within
+    the KG asked) and the input's oriented faces in another order; --keep-face-order gives the
+    input's exact face list."""
     from codec.cli import main
     from codec.container import read_stream_info
     from codec.io import read_animation, write_animation
@@ -252,14 +253,14 @@ def test_cli_encode_any_face_order(tmp_path: Path) -> None:
     from codec.segments import decode
 
     anim = sample_animation(frames=10, rings=9, segments=12)
-    lists = [anim.faces.indices[a:b].tolist() for a, b in
-             zip(anim.faces.offsets[:-1], anim.faces.offsets[1:], strict=True)]
+    offs = anim.faces.offsets
+    lists = [anim.faces.indices[a:b].tolist() for a, b in zip(offs[:-1], offs[1:], strict=True)]
     anim = type(anim)(anim.positions, Faces.from_lists(lists[::-1]), anim.fps)  # reversed list
     write_animation(anim, str(tmp_path / "in"))
     src = read_animation(tmp_path / "in")
-    args = ["encode", str(tmp_path / "in"), "-q"]
-    assert main([*args[:2], str(tmp_path / "a.mwv"), "-q"]) == 0
-    assert main([*args[:2], str(tmp_path / "b.mwv"), "--any-face-order", "-q"]) == 0
+    inp = str(tmp_path / "in")
+    assert main(["encode", inp, str(tmp_path / "a.mwv"), "--keep-face-order", "-q"]) == 0
+    assert main(["encode", inp, str(tmp_path / "b.mwv"), "-q"]) == 0
     plain, data = (tmp_path / "a.mwv").read_bytes(), (tmp_path / "b.mwv").read_bytes()
     assert read_stream_info(data).chunks[1].payload[0] == ConnectivityMethod.LABELLED
     assert len(data) < len(plain)

@@ -312,7 +312,8 @@ def test_cli_encode_reorder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     data = (tmp_path / "b.mwv").read_bytes()
     assert len(data) < len(plain)
     assert decode(data).faces == reorder_animation(src).faces
-    assert decode(plain).faces == src.faces
+    # (format 1.3's default, LABELLED: the input's oriented faces, in another order)
+    assert same_mesh(src.faces, src.vertices, decode(plain).faces, np.arange(src.vertices))
 
 
 def test_random_submeshes_shuffled_roundtrip() -> None:

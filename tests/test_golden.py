@@ -98,9 +98,9 @@ def test_golden_stream_decodes_within_its_target(name):
     assert (info.header.frames, info.header.vertices) == (src.frames, src.vertices)
     out = decode(data)
     assert out.positions.shape == src.positions.shape
-    if case.options.get("keep_face_order", True):
+    if case.options.get("keep_face_order", False):
         assert out.faces == src.faces
-    else:  # LABELLED (docs/format.md 7.7): the same oriented faces, in another order
+    else:  # LABELLED (the 1.3 default, docs/format.md 7.7): the same oriented faces
         assert oriented_faces(out.faces) == oriented_faces(src.faces)
     assert out.fps == src.fps
     opts = case.options

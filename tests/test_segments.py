@@ -214,14 +214,16 @@ def test_an_unreachable_bpvf_is_stated_for_the_whole_stream(long_anim):
     # the smallest stream of the whole animation; the same from worker processes
     for jobs in (1, 2):
         with pytest.raises(RateUnreachable) as info:
-            segments.encode(long_anim, bpvf=0.1, levels=3, segment_frames=16, jobs=jobs)
+            segments.encode(long_anim, bpvf=0.1, levels=3, segment_frames=16, jobs=jobs,
+                            keep_face_order=True)  # the margins below: ADJACENCY's head
         exc = info.value
         assert str(exc).startswith("bpvf 0.1 is below the smallest stream of this animation")
         assert exc.bpvf == 0.1 and exc.estimated
         assert exc.smallest_bpvf > 0.1
         # a little above the stated smallest size is reachable
         data = segments.encode(
-            long_anim, bpvf=1.3 * exc.smallest_bpvf, levels=3, segment_frames=16
+            long_anim, bpvf=1.3 * exc.smallest_bpvf, levels=3, segment_frames=16,
+            keep_face_order=True,
         )
         assert 8.0 * len(data) / (45 * 26) <= 1.3 * exc.smallest_bpvf * 1.01
     # one segment: exact (the v1.0 encoder's own smallest stream plus the SEGMENT chunk)
@@ -272,7 +274,9 @@ def test_bpvf_above_the_finest_stream_is_reported(tmp_path, capsys, long_anim):
     fine: list = []
     # overlap 0: with the default (1 frame at S = 16) segment 0's 17 frames of 26 vertices
     # have no stream within 2 % under their share (332 bytes; 344 without overlap)
-    segments.encode(long_anim, bpvf=8.0, levels=3, segment_frames=16, searched=fine, overlap=0)
+    # (keep_face_order: these byte margins are those of ADJACENCY's 143-byte connectivity)
+    segments.encode(long_anim, bpvf=8.0, levels=3, segment_frames=16, searched=fine, overlap=0,
+                    keep_face_order=True)
     assert not any(h.short for h in fine)
     src = tmp_path / "in.npz"
     write_animation(long_anim, src)

@@ -112,12 +112,17 @@ CASES: dict[str, Case] = {
         lambda: reorder_animation(sample_animation(frames=12, rings=6, segments=8, fps=24.0)),
         {"kg": 1.0},
     ),
-    # v1.3: the tube, faces shuffled and rotated (vertex order kept), with keep_face_order
-    # False: CONNECTIVITY is LABELLED (docs/format.md 7.7: the vertex order kept, the faces
-    # decoded in the traversal's order, the geometry coded against that order)
+    # v1.3: the tube, faces shuffled and rotated (vertex order kept): by default CONNECTIVITY
+    # is LABELLED (docs/format.md 7.7: the vertex order kept, the faces decoded in the
+    # traversal's order, the geometry coded against that order); with keep_face_order the
+    # exact face list (RAW is the shortest at this size)
     "conn-labelled-tube-kg1": Case(
         lambda: shuffled_faces(sample_animation(frames=12, rings=6, segments=8, fps=24.0)),
-        {"kg": 1.0, "keep_face_order": False},
+        {"kg": 1.0},
+    ),
+    "conn-keep-face-order-kg1": Case(
+        lambda: shuffled_faces(sample_animation(frames=12, rings=6, segments=8, fps=24.0)),
+        {"kg": 1.0, "keep_face_order": True},
     ),
 }
 
