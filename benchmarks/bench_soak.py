@@ -510,7 +510,10 @@ def servers(work: Path, scaleout: bool, cache_mb: float, workers: int) -> Iterat
         "api_keys": f"{KEY},{OTHER_KEY}",
         "log_level": "warning",
         "stream_cache_bytes": str(int(cache_mb * (1 << 20))),
-        # the workload's own key unthrottled; the bad client's wrong/no keys keep the default
+        # no rate limits (as bench_scaleout): the soak measures resources, not the limiter
+        # (tests/test_hostile*.py do); a 20-minute run at load 4-10 with the workload's key
+        # alone unthrottled had 3886 fetches by read token or without credentials refused 429
+        "rate_limit_per_s": "0",
         "key_limits": json.dumps({key_id(KEY): {"rate_limit_per_s": 0}}),
         "key_max_concurrent_jobs": "8",
     }
