@@ -281,3 +281,25 @@ def wait_gone(pid: int, timeout: float = 10.0) -> bool:
             return True
         time.sleep(0.05)
     return False
+
+
+def in_parallel(*calls: Any) -> None:
+    """Call every function in `calls` at once, each in its own thread, and wait for all; the
+    first exception raised by one of them is raised here (after all have returned)."""
+    import concurrent.futures
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(len(calls), 1)) as pool:
+        futures = [pool.submit(c) for c in calls]
+    for f in futures:
+        f.result()
+
+
+def start_all(*starts: Any) -> None:
+    """Start processes (`srv.start`, `worker.start`, a lambda) in parallel: servers that load
+    the codec in their forkservers start side by side instead of one after the other."""
+    in_parallel(*starts)
+
+
+def stop_all(*stops: Any) -> None:
+    """Stop processes (`srv.stop`, `worker.stop`) in parallel: each may wait out its grace."""
+    in_parallel(*stops)

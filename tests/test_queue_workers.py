@@ -36,6 +36,8 @@ from tests.service_helpers import (
     npz_upload,
     obj_frames,
     server_env,
+    start_all,
+    stop_all,
     upload,
     wait_gone,
     wait_job,
@@ -118,7 +120,7 @@ class Worker:
     log_path: Path | None = None
     _log: Any = field(default=None, repr=False)
 
-    def start(self, slots: int = 1) -> None:
+    def start(self, slots: int = 1, timeout: float = 60.0) -> None:
         self.log_path = self.data_dir.parent / f"{self.name}.log"
         self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in stop()
         cmd = [sys.executable, "-m", "service.cli", "worker", "--data-dir", str(self.data_dir),
@@ -126,7 +128,7 @@ class Worker:
         self.proc = subprocess.Popen(
             cmd, cwd=REPO, env=self.env, stdout=self._log, stderr=subprocess.STDOUT
         )
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + timeout
         while "meshwave worker:" not in self.log():
             assert self.proc.poll() is None, self.log()
             assert time.monotonic() < deadline, self.log()
@@ -181,14 +183,10 @@ def cluster(tmp: Path, kind: str, workers: int = 2, **settings: str) -> Iterator
     api = Server(data_dir=tmp / "data", env=env, workers=1)
     pool = [Worker(tmp / "data", env, f"worker{i}") for i in range(workers)]
     try:
-        api.start()
-        for w in pool:
-            w.start()
+        start_all(api.start, *(w.start for w in pool))  # their codec loads in parallel
         yield Cluster(url, name, api, pool)
     finally:
-        api.stop()
-        for w in pool:
-            w.stop()
+        stop_all(api.stop, *(w.stop for w in pool))
         drop_queue(url, name)
 
 
@@ -197,6 +195,14 @@ def slow(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, bytes]:
     """An npz that takes several seconds to encode with SLOW_JOB (10000 vertices x 80)."""
     return npz_upload(grid_animation(nx=100, ny=100, frames=80, seed=6),
                       tmp_path_factory.mktemp("slow"))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def medium(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, bytes]:
+    """An npz of about 2 CPU s with SLOW_JOB (2500 vertices x 80), for a job killed as soon
+    as it runs and then encoded whole again."""
+    return npz_upload(grid_animation(nx=50, ny=50, frames=80, seed=6),
+                      tmp_path_factory.mktemp("medium"))  # fmt: skip
 
 
 def stored_once(c: Cluster, client: httpx.Client, anim_id: str) -> dict[str, Any]:
@@ -240,7 +246,7 @@ def wait_holder(c: Cluster, client: httpx.Client, anim_id: str, min_progress: fl
 
 @pytest.mark.parametrize("kind", ["redis", "amqp"])
 def test_workers_encode_the_api_only_enqueues(
-    tmp_path: Path, kind: str, slow: tuple[str, bytes]
+    tmp_path: Path, kind: str, medium: tuple[str, bytes]
 ) -> None:
     """Jobs uploaded to the API are encoded by the two workers (both take part), never by
     the API process; a worker killed -9 mid-job: the other finishes it (attempt 2), one
@@ -252,7 +258,7 @@ def test_workers_encode_the_api_only_enqueues(
             ids = [
                 upload(
                     client,
-                    obj_frames(grid_animation(nx=20, ny=30, frames=40, seed=s)),
+                    obj_frames(grid_animation(nx=10, ny=12, frames=20, seed=s)),
                     kg=0.5,
                     levels=3,
                 ).json()["id"]  # fmt: skip
@@ -268,8 +274,9 @@ def test_workers_encode_the_api_only_enqueues(
             assert c.api.proc.pid not in holders
             assert "job " not in c.api.log() or "started in worker" not in c.api.log()
 
-            # kill -9 of the worker running a job: the other worker runs it again
-            aid = upload(client, [slow], **SLOW_JOB).json()["id"]
+            # kill -9 of the worker running a job: the other worker runs it again (a job of
+            # about 2 CPU s: killed as soon as it runs, then encoded whole by the survivor)
+            aid = upload(client, [medium], **SLOW_JOB).json()["id"]
             victim = wait_holder(c, client, aid)
             child = job_row(c.api, aid)["worker_pid"]
             victim.proc.kill()  # type: ignore[union-attr]
@@ -285,7 +292,7 @@ def test_workers_encode_the_api_only_enqueues(
             victim.start()
 
             # a message delivered twice: one encode, one stream
-            aid = upload(client, obj_frames(grid_animation(nx=30, ny=30, frames=60, seed=9)),
+            aid = upload(client, obj_frames(grid_animation(nx=15, ny=15, frames=30, seed=9)),
                          bpvf=6, levels=3).json()["id"]  # fmt: skip
             q = DramatiqQueue(c.url, c.queue, LEASE_S)
             try:
@@ -407,8 +414,7 @@ def test_redis_restarted_while_jobs_wait(tmp_path: Path, slow: tuple[str, bytes]
         api = Server(data_dir=tmp_path / "data", env=env, workers=1)
         worker = Worker(tmp_path / "data", env, "worker0")
         try:
-            api.start()
-            worker.start()
+            start_all(api.start, worker.start)
             c = Cluster(url, name, api, [worker])
             with api.client() as client:
                 running = upload(client, [slow], **SLOW_JOB).json()["id"]

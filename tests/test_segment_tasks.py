@@ -28,6 +28,8 @@ from tests.service_helpers import (
     needs_codec,
     npz_upload,
     server_env,
+    start_all,
+    stop_all,
     upload,
 )
 from tests.test_queue_workers import Worker, broker_url, drop_queue, ready_messages
@@ -85,18 +87,14 @@ def split_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SplitClu
         api = Server(data_dir=tmp / "data", env=env, workers=1)
         pool = [Worker(tmp / "data", env, f"worker{i}") for i in range(2)]
         try:
-            for w in pool:  # their forkservers load the codec while the API starts
-                w.start()
-            api.start()
+            start_all(api.start, *(w.start for w in pool))  # their codec loads in parallel
             deadline = time.monotonic() + 60
             while not all("job supervisor ready" in w.log() for w in pool):
                 assert time.monotonic() < deadline, [w.log() for w in pool]
                 time.sleep(0.05)
             yield SplitCluster(api, pool, db, url, name)
         finally:
-            api.stop()
-            for w in pool:
-                w.stop()
+            stop_all(api.stop, *(w.stop for w in pool))
             drop_queue(url, name)
 
 

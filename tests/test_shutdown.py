@@ -15,6 +15,7 @@ scale-out one (PostgreSQL + Redis + S3 on moto, an API and `meshwave worker`s).
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import hashlib
 import os
@@ -40,6 +41,8 @@ from tests.service_helpers import (
     needs_codec,
     npz_upload,
     server_env,
+    start_all,
+    stop_all,
     upload,
     wait_gone,
     wait_job,
@@ -62,7 +65,9 @@ def medium_part(seed: int = 0) -> tuple[str, bytes]:
 
 
 def slow_part(seed: int = 0) -> tuple[str, bytes]:
-    return npz_upload(grid_animation(nx=100, ny=100, frames=80, seed=seed), Path("."))
+    """With SLOW, 6400 vertices x 80 frames: about 7 CPU s (idle), long enough to outlast
+    a 1 s grace; half the 10000-vertex input's 14 CPU s, paid again by every job given back."""
+    return npz_upload(grid_animation(nx=80, ny=80, frames=80, seed=seed), Path("."))
 
 
 def small_part(seed: int = 0) -> tuple[str, bytes]:
@@ -296,11 +301,9 @@ def test_scaleout_sigterm_workers_and_api(tmp_path: Path, s3: S3Server) -> None:
         api = Server(data_dir=tmp_path / "api", env=env)
         workers = [Worker(tmp_path / f"w{i}", quick, f"worker{i}") for i in range(2)]
         try:
-            api.start(timeout=120)
-            for w in workers:
-                w.start()
+            start_all(lambda: api.start(timeout=120), *(w.start for w in workers))
             assert api.proc is not None
-            with api.client() as c:
+            with api.client() as c, concurrent.futures.ThreadPoolExecutor(1) as pool:
                 # the worker running a job stops: the job goes to the other one at once
                 slow = upload(c, [slow_part()], **SLOW).json()["id"]
                 pid = holder_pid(db, slow)
@@ -314,8 +317,14 @@ def test_scaleout_sigterm_workers_and_api(tmp_path: Path, s3: S3Server) -> None:
                     assert time.monotonic() - t0 < 10, other.log()  # the lease is 30 s
                     time.sleep(0.05)
                 assert f"job {slow} given back to the queue" in victim.log()
+                # the next stage's worker starts (loads the codec) while the job runs again;
+                # nothing is ready in the queue meanwhile, so it takes no message yet
+                patient = Worker(tmp_path / "w2", env, "worker2")
+                workers.append(patient)
+                starting = pool.submit(patient.start)
                 st = wait_job(c, slow, timeout=180)
                 assert st["status"] == "done" and pg_row(db, slow)["attempts"] == 2, st
+                assert f"job {slow} started" not in patient.log()
                 victim.stop()
 
                 # an idle worker stops at once; one with a long grace finishes its job
@@ -323,8 +332,7 @@ def test_scaleout_sigterm_workers_and_api(tmp_path: Path, s3: S3Server) -> None:
                 other.proc.send_signal(signal.SIGTERM)
                 assert wait_exit(other.proc, 20) < 10 and other.proc.returncode == 0
                 other.stop()
-                patient = Worker(tmp_path / "w2", env, "worker2")
-                patient.start()
+                starting.result()
                 job = upload(c, [medium_part(1)], **MEDIUM).json()["id"]
                 holder_pid(db, job)
                 assert patient.proc is not None
@@ -359,9 +367,7 @@ def test_scaleout_sigterm_workers_and_api(tmp_path: Path, s3: S3Server) -> None:
             assert pg_row(db, up.response.json()["id"])["status"] == "queued"
             assert ready_messages(queue_url, queue) == 2
         finally:
-            api.stop()
-            for w in workers:
-                w.stop()
+            stop_all(api.stop, *(w.stop for w in workers))
             drop_queue(queue_url, queue)
 
 
@@ -380,9 +386,7 @@ def test_worker_sigterm_gives_back_on_rabbitmq(tmp_path: Path, s3: S3Server) -> 
         api = Server(data_dir=tmp_path / "api", env=env)
         workers = [Worker(tmp_path / f"w{i}", env, f"worker{i}") for i in range(2)]
         try:
-            api.start(timeout=120)
-            for w in workers:
-                w.start()
+            start_all(lambda: api.start(timeout=120), *(w.start for w in workers))
             with api.client() as c:
                 slow = upload(c, [slow_part(5)], **SLOW).json()["id"]
                 pid = holder_pid(db, slow)
@@ -398,7 +402,5 @@ def test_worker_sigterm_gives_back_on_rabbitmq(tmp_path: Path, s3: S3Server) -> 
                 st = wait_job(c, slow, timeout=180)
                 assert st["status"] == "done" and pg_row(db, slow)["attempts"] == 2, st
         finally:
-            api.stop()
-            for w in workers:
-                w.stop()
+            stop_all(api.stop, *(w.stop for w in workers))
             drop_queue(queue_url, queue)

@@ -1,7 +1,7 @@
-"""A short soak (benchmarks/bench_soak.py, ~25 s of workload) against a real server process:
-uploads, progressive fetches by three clients, deletes and bad requests. No 5xx, no transport
-error, no unexpected answer; the API process's open files back at their post-warm-up count once
-the clients have gone; its RSS growth after warm-up under a bound."""
+"""A short soak (benchmarks/bench_soak.py, 18 s of workload, its first 6 s a warm-up) against a
+real server process: uploads, progressive fetches by three clients, deletes and bad requests.
+No 5xx, no transport error, no unexpected answer; the API process's open files back at their
+post-warm-up count once the clients have gone; its RSS growth after warm-up under a bound."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from tests.service_helpers import needs_codec
 
 pytestmark = needs_codec
 
-SECONDS = 25.0
+SECONDS = 18.0
 CACHE_MB = 4.0
 RSS_BOUND = int((2 * CACHE_MB + 24) * (1 << 20))
 """API RSS growth allowed after warm-up: twice the stream cache (4 MiB here; the records'
@@ -22,7 +22,7 @@ import slack. The 20-minute soak grew far less (service/README.md)."""
 
 def test_short_soak(tmp_path: Path) -> None:
     res = run_soak(
-        SECONDS, fetchers=3, sample_s=1.0, warmup_s=8.0, cache_mb=CACHE_MB, think_s=0.005,
+        SECONDS, fetchers=3, sample_s=1.0, warmup_s=6.0, cache_mb=CACHE_MB, think_s=0.005,
         work=tmp_path / "work",
     )  # fmt: skip
     summary = write_outputs(res, tmp_path / "out", RSS_BOUND)

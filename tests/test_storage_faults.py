@@ -42,6 +42,8 @@ from tests.service_helpers import (
     needs_codec,
     npz_upload,
     server_env,
+    start_all,
+    stop_all,
     temp_files,
     upload,
     wait_gone,
@@ -273,8 +275,7 @@ def test_scaleout_object_store_down_and_scratch_full(tmp_path: Path, s3: S3Serve
         worker = Worker(tmp_path / "worker", {**env, "MESHWAVE_SCRATCH_DIR": str(fs / "worker")},
                         "worker0")  # fmt: skip
         try:
-            api.start(timeout=120)
-            worker.start()
+            start_all(lambda: api.start(timeout=120), worker.start)
             with api.client() as c:
                 first = upload(c, [small_job()], **JOB).json()["id"]
                 assert wait_job(c, first, timeout=120)["status"] == "done", worker.log()
@@ -322,7 +323,6 @@ def test_scaleout_object_store_down_and_scratch_full(tmp_path: Path, s3: S3Serve
                 assert wait_job(c, r.json()["id"], timeout=120)["status"] == "done"
             assert "Traceback" not in api.log(), api.log()
         finally:
-            api.stop()
-            worker.stop()
+            stop_all(api.stop, worker.stop)
             relay.close()
             drop_queue(queue_url, queue)
