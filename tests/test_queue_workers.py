@@ -310,13 +310,14 @@ def test_workers_encode_the_api_only_enqueues(
 
 
 @pytest.mark.parametrize("kind", ["redis", "amqp"])
-def test_stalled_worker_loses_its_job(tmp_path: Path, kind: str, slow: tuple[str, bytes]) -> None:
+def test_stalled_worker_loses_its_job(tmp_path: Path, kind: str, medium: tuple[str, bytes]) -> None:
     """A worker stopped (SIGSTOP) past its lease: the queue delivers its job to the other
     worker, which finishes it; resumed, the stalled one finds its lease taken and stores
-    nothing (one stream)."""
+    nothing (one stream). (The job is stalled as soon as it runs, then encoded whole by the
+    other worker: the medium input, not the slow one.)"""
     with cluster(tmp_path, kind) as c:
         with c.api.client() as client:
-            aid = upload(client, [slow], **SLOW_JOB).json()["id"]
+            aid = upload(client, [medium], **SLOW_JOB).json()["id"]
             stalled = wait_holder(c, client, aid)
             os.kill(stalled.pid, signal.SIGSTOP)
             try:
