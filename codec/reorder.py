@@ -70,49 +70,6 @@ def reorder_animation(anim: Animation) -> Animation:
     )
 
 
-class ReorderedSource:
-    """A frame source (codec/segments.py FrameSource) seen in canonical order: `faces`
-    reordered, every `read(start, stop)` `(frames, V, 3)` with its vertices permuted."""
-
-    def __init__(self, source: Any, reordering: Reordering) -> None:
-        self._source = source
-        self._order = reordering.vertex_order
-        self._faces = reordering.faces
-
-    @property
-    def frames(self) -> int:
-        return int(self._source.frames)
-
-    @property
-    def vertices(self) -> int:
-        return int(self._source.vertices)
-
-    @property
-    def faces(self) -> Faces:
-        return self._faces
-
-    @property
-    def fps(self) -> float:
-        return float(self._source.fps)
-
-    def read(self, start: int, stop: int) -> np.ndarray:
-        return np.ascontiguousarray(np.asarray(self._source.read(start, stop))[:, self._order])
-
-    def close(self) -> None:
-        close = getattr(self._source, "close", None)
-        if close is not None:
-            close()
-
-
-def reordered(source: Any) -> Any:
-    """`source` (an Animation or a FrameSource) in canonical order, or itself when
-    TRAVERSAL does not apply to its mesh."""
-    if isinstance(source, Animation):
-        return reorder_animation(source)
-    got = reorder_faces(source.faces, int(source.vertices))
-    return source if got is None else ReorderedSource(source, got)
-
-
 class FacesSource:
     """A frame source with the same frames and other faces (`read` passes through)."""
 
@@ -143,6 +100,27 @@ class FacesSource:
         close = getattr(self._source, "close", None)
         if close is not None:
             close()
+
+
+class ReorderedSource(FacesSource):
+    """A frame source (codec/segments.py FrameSource) seen in canonical order: `faces`
+    reordered, every `read(start, stop)` `(frames, V, 3)` with its vertices permuted."""
+
+    def __init__(self, source: Any, reordering: Reordering) -> None:
+        super().__init__(source, reordering.faces)
+        self._order = reordering.vertex_order
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        return np.ascontiguousarray(np.asarray(self._source.read(start, stop))[:, self._order])
+
+
+def reordered(source: Any) -> Any:
+    """`source` (an Animation or a FrameSource) in canonical order, or itself when
+    TRAVERSAL does not apply to its mesh."""
+    if isinstance(source, Animation):
+        return reorder_animation(source)
+    got = reorder_faces(source.faces, int(source.vertices))
+    return source if got is None else ReorderedSource(source, got)
 
 
 def coded_faces(payload: bytes, faces: Faces, source: Any) -> tuple[Faces, Any]:
