@@ -75,6 +75,20 @@ def refinement_interval(old: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.
 
 
 @kernel
+def unranked(r: int, pred: int, lo: int, hi: int) -> int:
+    """The index of rank `r` (0 <= r <= hi - lo) in [lo, hi] by its distance to `pred`
+    (docs/format.md 11.5: 0 for pred, then pred + 1, pred - 1, pred + 2, ... skipping values
+    outside), the inverse of the rank `_clamped_kernel` codes."""
+    up = hi - pred
+    down = pred - lo
+    if r <= 2 * min(up, down):
+        return pred + ((r + 1) // 2 if r % 2 == 1 else -(r // 2))
+    if up > down:
+        return pred + r - down
+    return pred + up - r
+
+
+@kernel
 def _clamped_kernel(
     rows: np.ndarray,
     residuals: np.ndarray,
@@ -111,14 +125,7 @@ def _clamped_kernel(
                 r = residuals[i, j]
                 if r < 0 or r > up + down:
                     return i + 1
-                m = min(up, down)
-                if r <= 2 * m:
-                    delta = (r + 1) // 2 if r % 2 == 1 else -(r // 2)
-                elif up > down:
-                    delta = r - down
-                else:
-                    delta = up - r
-                rows[i, j] = pred + delta
+                rows[i, j] = unranked(r, pred, lo[i, j], hi[i, j])
             else:
                 delta = rows[i, j] - pred
                 if delta > 0:
@@ -216,19 +223,10 @@ def _refine_kernel(
                 lo, hi = -span, span
             pred = predicted(predictors[j], s_par[j], s_mean[j], n_par, n_mean)
             pred = min(max(pred, lo), hi)
-            up = hi - pred
-            down = pred - lo
             r = residuals[i, j]
-            if r < 0 or r > up + down:
+            if r < 0 or r > hi - lo:
                 return i + 1
-            m = min(up, down)
-            if r <= 2 * m:
-                delta = (r + 1) // 2 if r % 2 == 1 else -(r // 2)
-            elif up > down:
-                delta = r - down
-            else:
-                delta = up - r
-            rows[i, j] = pred + delta
+            rows[i, j] = unranked(r, pred, lo, hi)
     return 0
 
 
