@@ -537,24 +537,26 @@ function decodeTraversal(p, nv, nf, nc) {
 }
 
 /**
- * One symbol with adaptive model `m` (§7.6.2): its cdf from the counts, decode, update.
+ * One symbol with adaptive model `m` of `width` symbols (§7.6.2; LABELLED's 32-symbol models
+ * follow the same rule, §7.7.2): its cdf from the counts, decode, update.
  * @param {Float64Array} dec range decoder state
  * @param {Uint32Array} words
- * @param {Float64Array} counts all models' counts, 8 per model
+ * @param {Float64Array} counts all models' counts, `width` per model
  * @param {number} m model
- * @param {Int32Array} cdf scratch (9 entries)
+ * @param {number} width symbols per model (T_SYMBOLS or L_WIDTH)
+ * @param {Int32Array} cdf scratch (width + 1 entries)
  * @param {Int32Array} sym scratch (1 entry)
  * @returns {number} the symbol, or -1 for invalid data
  */
-function adaptiveSymbol(dec, words, counts, m, cdf, sym) {
-  const at = m * T_SYMBOLS;
-  fillCdf(counts, at, T_SYMBOLS, cdf, 0);
-  if (!rangeDecodeAll(dec, words, cdf, 0, T_SYMBOLS, sym)) return -1;
+function adaptiveSymbol(dec, words, counts, m, width, cdf, sym) {
+  const at = m * width;
+  fillCdf(counts, at, width, cdf, 0);
+  if (!rangeDecodeAll(dec, words, cdf, 0, width, sym)) return -1;
   const s = sym[0];
   counts[at + s] += T_STEP;
   let total = 0;
-  for (let i = 0; i < T_SYMBOLS; i++) total += counts[at + i];
-  if (total > T_LIMIT) for (let i = 0; i < T_SYMBOLS; i++) counts[at + i] = Math.floor((counts[at + i] + 1) / 2);
+  for (let i = 0; i < width; i++) total += counts[at + i];
+  if (total > T_LIMIT) for (let i = 0; i < width; i++) counts[at + i] = Math.floor((counts[at + i] + 1) / 2);
   return s;
 }
 
@@ -610,7 +612,7 @@ function traverse(nv, nf, nc, dec, words, sizeV, walkV, absV, errPos) {
       if (!open.has(u, v)) continue;
       gctx = 1 + t;
     }
-    const g = adaptiveSymbol(dec, words, counts, gctx, cdf, sym);
+    const g = adaptiveSymbol(dec, words, counts, gctx, T_SYMBOLS, cdf, sym);
     if (g < 0) throw err(10, nd);
     if (g === 0) {
       if (gctx === 0) throw err(2, nd);
@@ -642,7 +644,7 @@ function traverse(nv, nf, nc, dec, words, sizeV, walkV, absV, errPos) {
         const w = oin[prev] < 0 ? 0 : oin[prev] === oout[v] ? 2 : 1;
         ctx = 2 + (pp * 6 + lk) * 3 + w;
       }
-      const s = adaptiveSymbol(dec, words, counts, T_GATE_MODELS + ctx, cdf, sym);
+      const s = adaptiveSymbol(dec, words, counts, T_GATE_MODELS + ctx, T_SYMBOLS, cdf, sym);
       if (s < 0) throw err(10, nd);
       if (s >= T_KIND_ALPHABET) throw err(11, nd);
       let x;
@@ -768,28 +770,6 @@ const L_ROT_MODELS = L_MAX_ROT_SIZE - 3;
 const L_CONTEXTS = 16;
 
 /**
- * One symbol of adaptive model `m` (32 symbols, §7.7.2 = §7.6.2's rule): cdf, decode, update.
- * @param {Float64Array} dec
- * @param {Uint32Array} words
- * @param {Float64Array} counts 32 per model
- * @param {number} m
- * @param {Int32Array} cdf scratch (33)
- * @param {Int32Array} sym scratch (1)
- * @returns {number} the symbol, or -1 for invalid data
- */
-function labelSymbol(dec, words, counts, m, cdf, sym) {
-  const at = m * L_WIDTH;
-  fillCdf(counts, at, L_WIDTH, cdf, 0);
-  if (!rangeDecodeAll(dec, words, cdf, 0, L_WIDTH, sym)) return -1;
-  const s = sym[0];
-  counts[at + s] += T_STEP;
-  let total = 0;
-  for (let i = 0; i < L_WIDTH; i++) total += counts[at + i];
-  if (total > T_LIMIT) for (let i = 0; i < L_WIDTH; i++) counts[at + i] = Math.floor((counts[at + i] + 1) / 2);
-  return s;
-}
-
-/**
  * `w` raw bits, MSB first, from a BitReader (w <= 32).
  * @param {BitReader} bits
  * @param {number} w
@@ -860,7 +840,7 @@ function decodeLabelled(p, nv, nf, nc) {
   for (let f = 0; f < nf; f++) {
     const k = sizes[f];
     if (k >= 4 && k <= L_MAX_ROT_SIZE) {
-      const s = labelSymbol(dec, words, counts, k - 4, cdf, sym);
+      const s = adaptiveSymbol(dec, words, counts, k - 4, L_WIDTH, cdf, sym);
       if (s < 0) throw fail(invalid, pos);
       if (s >= k) throw fail(badRot, pos);
       rot[f] = s;
@@ -869,7 +849,7 @@ function decodeLabelled(p, nv, nf, nc) {
   const buckets = new Int32Array(nLabels);
   let prev = 0;
   for (let c = 0; c < nLabels; c++) {
-    const s = labelSymbol(dec, words, counts, L_ROT_MODELS + Math.min(prev, L_CONTEXTS - 1), cdf, sym);
+    const s = adaptiveSymbol(dec, words, counts, L_ROT_MODELS + Math.min(prev, L_CONTEXTS - 1), L_WIDTH, cdf, sym);
     if (s < 0) throw fail(invalid, pos);
     if (s >= 30) throw fail('corrupt LABELLED stream: a label bucket above 29', pos);
     buckets[c] = s;
