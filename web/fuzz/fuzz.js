@@ -31,6 +31,7 @@ import { createHash } from 'node:crypto';
 import { join, resolve } from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { Session } from 'node:inspector';
+import { prng } from '../test/streams.js';
 
 const HERE = fileURLToPath(new URL('.', import.meta.url));
 const REPO = resolve(HERE, '../..');
@@ -57,22 +58,6 @@ export function seeds() {
 
 /** @param {Uint8Array} b */
 const sha1 = (b) => createHash('sha1').update(b).digest('hex');
-
-/**
- * Deterministic PRNG (mulberry32): integers in [0, n).
- * @param {number} seed
- * @returns {(n: number) => number}
- */
-function prng(seed) {
-  let a = seed >>> 0;
-  return (n) => {
-    a = (a + 0x6d2b79f5) >>> 0;
-    let t = a;
-    t = Math.imul(t ^ (t >>> 15), t | 1);
-    t ^= t + Math.imul(t ^ (t >>> 7), t | 61);
-    return Math.floor((((t ^ (t >>> 14)) >>> 0) / 4294967296) * n);
-  };
-}
 
 // -- the worker: the fuzzing loop ---------------------------------------------------------------
 
