@@ -247,15 +247,8 @@ function decodeAdjacency(p, nv, nf, nc) {
     [t, pos] = readTable(p, pos, alphabet(s));
     tables.push(t);
   }
-  let nbytes;
-  [nbytes, pos] = readVarint(p, pos, p.length, 9, CHUNK);
-  if (nbytes % 4) throw fail(`range-coded section length ${nbytes} is not a multiple of 4`, pos);
-  if (pos + nbytes > p.length) throw fail('range-coded section runs past the end of the payload', pos);
-  const words = new Uint32Array(nbytes / 4);
-  for (let i = 0; i < words.length; i++) {
-    const q = pos + 4 * i;
-    words[i] = (p[q] | (p[q + 1] << 8) | (p[q + 2] << 16) | (p[q + 3] << 24)) >>> 0;
-  }
+  let words, nbytes;
+  [words, nbytes, pos] = readRangeSection(p, pos);
   const rangePos = pos;
   const dec = rangeState(words);
   const bits = new BitReader(p, pos + nbytes);
@@ -505,15 +498,8 @@ function decodeTraversal(p, nv, nf, nc) {
     [t, pos] = readTable(p, pos, EG_ALPHABET);
     tables.push(t);
   }
-  let nbytes;
-  [nbytes, pos] = readVarint(p, pos, p.length, 9, CHUNK);
-  if (nbytes % 4) throw fail(`range-coded section length ${nbytes} is not a multiple of 4`, pos);
-  if (pos + nbytes > p.length) throw fail('range-coded section runs past the end of the payload', pos);
-  const words = new Uint32Array(nbytes / 4);
-  for (let i = 0; i < words.length; i++) {
-    const q = pos + 4 * i;
-    words[i] = (p[q] | (p[q + 1] << 8) | (p[q + 2] << 16) | (p[q + 3] << 24)) >>> 0;
-  }
+  let words, nbytes;
+  [words, nbytes, pos] = readRangeSection(p, pos);
   const rangePos = pos;
   const dec = rangeState(words);
   const bits = new BitReader(p, pos + nbytes);
@@ -534,6 +520,26 @@ function decodeTraversal(p, nv, nf, nc) {
   const extra = dec[4] - Math.max(words.length, 2); // the next-word index (rangeState slot 4)
   if (extra < 0 || extra > 1) throw fail('corrupt TRAVERSAL stream: the range-coded section does not end with the last face', rangePos);
   return faces;
+}
+
+/**
+ * A range-coded section (§7.2; ADJACENCY, TRAVERSAL, LABELLED): its byte length (a varint, a multiple of 4,
+ * within the payload) and its little-endian u32 words.
+ * @param {Uint8Array} p payload
+ * @param {number} pos offset of the length varint
+ * @returns {[Uint32Array, number, number]} the words, the byte length, the words' offset
+ */
+function readRangeSection(p, pos) {
+  let nbytes;
+  [nbytes, pos] = readVarint(p, pos, p.length, 9, CHUNK);
+  if (nbytes % 4) throw fail(`range-coded section length ${nbytes} is not a multiple of 4`, pos);
+  if (pos + nbytes > p.length) throw fail('range-coded section runs past the end of the payload', pos);
+  const words = new Uint32Array(nbytes / 4);
+  for (let i = 0; i < words.length; i++) {
+    const q = pos + 4 * i;
+    words[i] = (p[q] | (p[q + 1] << 8) | (p[q + 2] << 16) | (p[q + 3] << 24)) >>> 0;
+  }
+  return [words, nbytes, pos];
 }
 
 /**
@@ -820,15 +826,8 @@ function decodeLabelled(p, nv, nf, nc) {
   let nLabels = 0;
   for (let i = 0; i < cidx.length; i++) if (cidx[i] + 1 > nLabels) nLabels = cidx[i] + 1;
   const at = pos;
-  let nbytes;
-  [nbytes, pos] = readVarint(p, pos, p.length, 9, CHUNK);
-  if (nbytes % 4) throw fail(`range-coded section length ${nbytes} is not a multiple of 4`, pos);
-  if (pos + nbytes > p.length) throw fail('range-coded section runs past the end of the payload', pos);
-  const words = new Uint32Array(nbytes / 4);
-  for (let i = 0; i < words.length; i++) {
-    const q = pos + 4 * i;
-    words[i] = (p[q] | (p[q + 1] << 8) | (p[q + 2] << 16) | (p[q + 3] << 24)) >>> 0;
-  }
+  let words, nbytes;
+  [words, nbytes, pos] = readRangeSection(p, pos);
   const dec = rangeState(words);
   const counts = new Float64Array((L_ROT_MODELS + L_CONTEXTS) * L_WIDTH).fill(1);
   for (let m = 0; m < L_ROT_MODELS; m++) for (let s = m + 4; s < L_WIDTH; s++) counts[m * L_WIDTH + s] = 0;
