@@ -52,6 +52,28 @@ export class ChunkScanner {
     }
     this.offset += bytes.length;
   }
+
+  /**
+   * Feed `bytes` and return them cut into pushes: at most PIECE bytes each, and cut where a
+   * unit ends, so that a unit is decoded without waiting for the next bytes.
+   * @param {Uint8Array} bytes the next bytes of the stream
+   * @returns {Uint8Array[]}
+   */
+  split(bytes) {
+    const received = this.offset;
+    this.feed(bytes);
+    const out = [];
+    let start = 0;
+    while (start < bytes.byteLength) {
+      const at = received + start;
+      let end = Math.min(bytes.byteLength, start + PIECE);
+      const cut = this.cuts.find((c) => c > at && c < received + end);
+      if (cut !== undefined) end = cut - received;
+      out.push(bytes.slice(start, end));
+      start = end;
+    }
+    return out;
+  }
 }
 
 /** The Error of a worker's error answer (a FormatError's chunk and offset kept). */
@@ -215,7 +237,6 @@ export class StreamSource {
     // pushes end on unit boundaries: the ends of the CONNECTIVITY, LF, DETAIL and LAYER chunks,
     // found in the bytes themselves (the manifest's units, and a plain .mwv file's too)
     const scan = new ChunkScanner();
-    let received = 0;
     for (const src of urls) {
       const early = this.opts.fetchMode !== 'levels' ? this.boot.bitstream : undefined;
       if (this.opts.fetchMode !== 'levels' && this.boot.streamed) {
@@ -235,19 +256,9 @@ export class StreamSource {
         if (done) break;
         if (this.error) throw this.error;
         if (!this.stats.bytesLoaded) this.stats.marks.firstBytes = performance.now();
-        scan.feed(value);
         this.stats.bytesLoaded += value.byteLength;
         this._emit({ type: 'progress', loaded: this.stats.bytesLoaded, total: this.stats.bytesTotal });
-        let start = 0;
-        while (start < value.byteLength) {
-          const at = received + start;
-          let end = Math.min(value.byteLength, start + PIECE);
-          const cut = scan.cuts.find((c) => c > at && c < received + end);
-          if (cut !== undefined) end = cut - received;
-          this._push(value.slice(start, end));
-          start = end;
-        }
-        received += value.byteLength;
+        for (const piece of scan.split(value)) this._push(piece);
       }
     }
     while (this.busy) await this.busy;

@@ -35,7 +35,7 @@ import { addMesh } from '../decoder/stream.js';
 import { useWasm } from '../decoder/residuals.js';
 import { useWasmStencils } from '../decoder/stencils.js';
 import * as meshStore from './meshStore.js';
-import { ChunkScanner, PIECE } from './source.js';
+import { ChunkScanner } from './source.js';
 // The decoder's modules, listed here so that the browser requests them all at once with this
 // file's imports instead of level by level down the import graph (4 round trips to 2).
 import '../decoder/stream.js';
@@ -206,17 +206,8 @@ async function stream(m) {
     for (;;) {
       const { done, value } = await reader.read();
       if (done) break;
-      scan.feed(value);
       self.postMessage({ type: 'progress', id: m.id, loaded: received + value.byteLength, at: performance.timeOrigin + performance.now() });
-      let start = 0;
-      while (start < value.byteLength) {
-        const at = received + start;
-        let end = Math.min(value.byteLength, start + PIECE);
-        const cut = scan.cuts.find((c) => c > at && c < received + end);
-        if (cut !== undefined) end = cut - received;
-        parts.push(value.slice(start, end));
-        start = end;
-      }
+      for (const piece of scan.split(value)) parts.push(piece);
       received += value.byteLength;
       schedule();
       if (failed) throw failed;
