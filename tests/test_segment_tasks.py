@@ -187,8 +187,11 @@ def test_long_job_split_over_two_workers(split_cluster: SplitCluster, tmp_path: 
         assert st["segments_done"] == st["segments_total"] == 6
         assert seen and seen[-1][1] == 6 and any(0 < d < 6 for d, _ in seen), seen
         assert [d for d, _ in seen] == sorted(d for d, _ in seen), seen  # never backwards
-        for w in c.workers:  # both took segments
-            assert f"task {aid}/segment/" in w.log(), c.logs()
+        # every segment ran as a task of its own in some worker (which worker is the broker's
+        # choice: on an idle machine one worker may take all six before the other asks)
+        logs = "".join(w.log() for w in c.workers)
+        for s in range(6):
+            assert f"task {aid}/segment/{s} started" in logs, c.logs()
         nothing_left(c, aid, ["stream.mwv"])
 
         from service.jobs.segtasks import assemble_task, segment_task
